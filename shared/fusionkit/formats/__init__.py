@@ -1,0 +1,1 @@
+"""Readers and writers of file formats: BVH, recordings, NTU RGB+D skeletons."""

@@ -1,0 +1,192 @@
+"""Rigid transforms between named frames, quaternions, and the weighted Kabsch solve.
+
+Naming follows pytransform3d / tf2: a transform ``cam2world`` maps coordinates expressed in the
+``cam`` frame to the ``world`` frame, ``p_world = R @ p_cam + t``. Quaternions are scalar-first
+``(w, x, y, z)``, the Kinect SDK's order; conversions use :mod:`scipy.spatial.transform`.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+
+import numpy as np
+from scipy.spatial.transform import Rotation
+
+__all__ = [
+    "RigidTransform",
+    "kabsch",
+    "quat_to_matrix",
+    "matrix_to_quat",
+    "rotation_about_y",
+    "look_at",
+    "rotation_angle_deg",
+]
+
+
+def _check_rotation(R: np.ndarray) -> np.ndarray:
+    R = np.asarray(R, dtype=np.float64)
+    if R.shape != (3, 3):
+        raise ValueError(f"rotation: expected shape (3, 3), got {R.shape}")
+    if not np.all(np.isfinite(R)):
+        raise ValueError("rotation: contains non-finite values")
+    if not np.allclose(R @ R.T, np.eye(3), atol=1e-6) or np.linalg.det(R) < 0:
+        raise ValueError("rotation: not a proper rotation matrix (R R^T != I or det(R) < 0)")
+    return R
+
+
+@dataclass(frozen=True)
+class RigidTransform:
+    """A proper rigid transform ``source2target``: ``p_target = rotation @ p_source + translation``.
+
+    rotation: (3, 3) orthonormal, det +1. translation: (3,) metres.
+    """
+
+    rotation: np.ndarray
+    translation: np.ndarray
+    source: str = "source"
+    target: str = "target"
+    _matrix: np.ndarray = field(init=False, repr=False, compare=False)
+
+    def __post_init__(self) -> None:
+        R = _check_rotation(self.rotation)
+        t = np.asarray(self.translation, dtype=np.float64).reshape(-1)
+        if t.shape != (3,) or not np.all(np.isfinite(t)):
+            raise ValueError(f"translation: expected 3 finite values, got {self.translation!r}")
+        M = np.eye(4)
+        M[:3, :3], M[:3, 3] = R, t
+        M.setflags(write=False)
+        object.__setattr__(self, "rotation", M[:3, :3])
+        object.__setattr__(self, "translation", M[:3, 3])
+        object.__setattr__(self, "_matrix", M)
+
+    @classmethod
+    def identity(cls, source: str = "source", target: str = "target") -> RigidTransform:
+        return cls(np.eye(3), np.zeros(3), source, target)
+
+    @classmethod
+    def from_matrix(cls, M: np.ndarray, source: str = "source", target: str = "target"):
+        M = np.asarray(M, dtype=np.float64)
+        if M.shape != (4, 4) or not np.allclose(M[3], [0, 0, 0, 1]):
+            raise ValueError(f"matrix: expected a 4x4 homogeneous transform, got shape {M.shape}")
+        return cls(M[:3, :3], M[:3, 3], source, target)
+
+    @classmethod
+    def from_quat(cls, quat_wxyz, translation, source: str = "source", target: str = "target"):
+        return cls(quat_to_matrix(quat_wxyz), translation, source, target)
+
+    @property
+    def matrix(self) -> np.ndarray:
+        """The (4, 4) homogeneous matrix (read-only)."""
+        return self._matrix
+
+    @property
+    def quat(self) -> np.ndarray:
+        """Rotation as a unit quaternion (w, x, y, z)."""
+        return matrix_to_quat(self.rotation)
+
+    def apply(self, points: np.ndarray) -> np.ndarray:
+        """Map points (..., 3) from ``source`` to ``target``."""
+        points = np.asarray(points, dtype=np.float64)
+        return points @ self.rotation.T + self.translation
+
+    def apply_vectors(self, vectors: np.ndarray) -> np.ndarray:
+        """Rotate direction vectors (..., 3) (no translation), e.g. bone vectors."""
+        return np.asarray(vectors, dtype=np.float64) @ self.rotation.T
+
+    def inverse(self) -> RigidTransform:
+        R_inv = self.rotation.T
+        return RigidTransform(R_inv, -R_inv @ self.translation, self.target, self.source)
+
+    def compose(self, first: RigidTransform) -> RigidTransform:
+        """``self ∘ first``: apply ``first`` (a2b), then ``self`` (b2c), giving a2c."""
+        if first.target != self.source:
+            raise ValueError(
+                f"cannot compose {first.source}2{first.target} then {self.source}2{self.target}"
+            )
+        return RigidTransform(
+            self.rotation @ first.rotation,
+            self.rotation @ first.translation + self.translation,
+            first.source,
+            self.target,
+        )
+
+    def to_dict(self) -> dict:
+        return {
+            "source": self.source,
+            "target": self.target,
+            "rotation": self.rotation.tolist(),
+            "translation": self.translation.tolist(),
+        }
+
+    @classmethod
+    def from_dict(cls, d: dict) -> RigidTransform:
+        try:
+            return cls(d["rotation"], d["translation"], d["source"], d["target"])
+        except KeyError as e:
+            raise ValueError(f"transform: missing field {e.args[0]!r}") from None
+
+
+def quat_to_matrix(quat_wxyz) -> np.ndarray:
+    """Unit quaternion(s) (..., 4) scalar-first -> rotation matrices (..., 3, 3)."""
+    q = np.asarray(quat_wxyz, dtype=np.float64)
+    return Rotation.from_quat(q[..., [1, 2, 3, 0]]).as_matrix()
+
+
+def matrix_to_quat(R) -> np.ndarray:
+    """Rotation matrices (..., 3, 3) -> unit quaternions (..., 4) scalar-first, w >= 0."""
+    q = Rotation.from_matrix(np.asarray(R, dtype=np.float64)).as_quat()[..., [3, 0, 1, 2]]
+    return np.where(q[..., :1] < 0, -q, q)
+
+
+def rotation_about_y(angle_rad: float) -> np.ndarray:
+    """Rotation (3, 3) about +Y (up) by a right-handed angle."""
+    c, s = np.cos(angle_rad), np.sin(angle_rad)
+    return np.array([[c, 0.0, s], [0.0, 1.0, 0.0], [-s, 0.0, c]])
+
+
+def look_at(position, target, up=(0.0, 1.0, 0.0)) -> np.ndarray:
+    """Rotation cam2world of a Kinect at ``position`` looking at ``target``.
+
+    Kinect camera axes: +Z forward, +Y up, +X to the sensor's left. Returns the (3, 3) matrix
+    whose columns are the camera axes expressed in world coordinates.
+    """
+    z = np.asarray(target, float) - np.asarray(position, float)
+    z /= np.linalg.norm(z)
+    x = np.cross(np.asarray(up, float), z)  # up x forward = left (right-handed)
+    x /= np.linalg.norm(x)
+    y = np.cross(z, x)
+    return np.column_stack([x, y, z])
+
+
+def rotation_angle_deg(R_a: np.ndarray, R_b: np.ndarray) -> float:
+    """Angle in degrees of the rotation that takes R_a to R_b (geodesic distance)."""
+    c = (np.trace(np.asarray(R_a).T @ np.asarray(R_b)) - 1.0) / 2.0
+    return float(np.degrees(np.arccos(np.clip(c, -1.0, 1.0))))
+
+
+def kabsch(P: np.ndarray, Q: np.ndarray, weights: np.ndarray | None = None):
+    """Weighted least-squares rigid fit: R, t minimising ``sum w_i |R p_i + t - q_i|^2``.
+
+    The paper's equation (1): the covariance ``H = sum w (p - c_P)(q - c_Q)^T`` is decomposed by
+    SVD, ``H = U S V^T``, and ``R = V diag(1, 1, d) U^T`` with ``d = sign(det(V U^T))`` so that a
+    reflection is never returned; ``t = c_Q - R c_P``.
+
+    P, Q: (N, 3) corresponding points, N >= 3 not collinear. weights: (N,) >= 0 or None.
+    Returns (R (3, 3), t (3,)).
+    """
+    P = np.asarray(P, dtype=np.float64)
+    Q = np.asarray(Q, dtype=np.float64)
+    if P.ndim != 2 or P.shape[1] != 3 or P.shape != Q.shape:
+        raise ValueError(f"kabsch: P and Q must both be (N, 3), got {P.shape} and {Q.shape}")
+    if P.shape[0] < 3:
+        raise ValueError(f"kabsch: need at least 3 point pairs, got {P.shape[0]}")
+    w = np.ones(len(P)) if weights is None else np.asarray(weights, dtype=np.float64).reshape(-1)
+    if w.shape != (len(P),) or np.any(w < 0) or not np.all(np.isfinite(w)) or w.sum() <= 0:
+        raise ValueError("kabsch: weights must be N finite non-negative values with a positive sum")
+    w = w / w.sum()
+    c_P, c_Q = w @ P, w @ Q
+    H = (P - c_P).T @ ((Q - c_Q) * w[:, None])
+    U, _, Vt = np.linalg.svd(H)
+    d = np.sign(np.linalg.det(Vt.T @ U.T)) or 1.0
+    R = Vt.T @ np.diag([1.0, 1.0, d]) @ U.T
+    return R, c_Q - R @ c_P
