@@ -29,7 +29,8 @@ class Body:
     """One tracked body as the Kinect SDK reports it, in the sensor's camera space.
 
     tracking_id: the SDK's per-body id, new each time a body is (re)acquired.
-    positions: (25, 3) float64 metres. states: (25,) int8 :class:`~fusionkit.skeleton.TrackingState`.
+    positions: (25, 3) float64 metres.
+    states: (25,) int8 :class:`~fusionkit.skeleton.TrackingState`.
     orientations: (25, 4) float64 unit quaternions (w, x, y, z), the bone's rotation.
     """
 

@@ -182,7 +182,7 @@ def to_relative(absolute: np.ndarray) -> np.ndarray:
 
 
 def to_absolute(relative: np.ndarray) -> np.ndarray:
-    """Relative skeleton (..., 25, 3) -> absolute skeleton: the bone vectors summed along the chain."""
+    """Relative skeleton (..., 25, 3) -> absolute: the bone vectors summed along the chain."""
     relative = _check_joints(relative, "relative")
     absolute = np.empty_like(relative)
     absolute[..., ROOT, :] = relative[..., ROOT, :]

@@ -10,7 +10,8 @@ Motion types (paper, "Participants' Movements"): ``frontal`` (towards and away f
 facing it), ``lateral`` (sideways at a fixed distance, frontal to one sensor), ``circle``
 (walking a circular path), ``pointing`` (with an extended arm), ``arm_rotation``, ``bending``
 (arms and knees at a fixed position) and ``natural`` (random natural movement across the space).
-People are right-handed by default: pointing, waving and rotating use the right arm four times in five.
+People are right-handed by default: pointing, waving and rotating use the right arm four
+times in five.
 """
 
 from __future__ import annotations
