@@ -1,0 +1,118 @@
+"""The ``fusionkit`` command line.
+
+fusionkit sim report [--json PATH] [--png PATH] [--duration S] [--seed N]
+fusionkit simulate --out FILE [--duration S] [--sensors N] [--people N] [--motion TYPE]
+"""
+
+from __future__ import annotations
+
+import argparse
+import sys
+from pathlib import Path
+
+from fusionkit.sim.motion import MOTION_TYPES
+
+__all__ = ["main"]
+
+
+def _progress_bar(total_s: float, desc: str):
+    from tqdm import tqdm
+
+    bar = tqdm(
+        total=round(total_s), unit="sim s", desc=desc, file=sys.stderr, disable=None, leave=False
+    )
+
+    def update(done_s: float) -> None:
+        bar.update(round(done_s) - bar.n)
+
+    return bar, update
+
+
+def _cmd_sim_report(args: argparse.Namespace) -> int:
+    import orjson
+
+    from fusionkit.sim.report import calibration_report, format_report, plot_per_joint
+    from fusionkit.sim.rig import default_rig
+
+    spec = default_rig(n_sensors=args.sensors, seed=args.seed)
+    bar, update = _progress_bar(args.duration, "simulating")
+    with bar:
+        report = calibration_report(spec, args.duration, progress=update)
+    print(format_report(report))
+    if args.json:
+        Path(args.json).write_bytes(orjson.dumps(report, option=orjson.OPT_INDENT_2))
+        print(f"\nwrote {args.json}")
+    png = (
+        Path(args.png) if args.png else (Path(args.json).with_suffix(".png") if args.json else None)
+    )
+    if png:
+        plot_per_joint(report, png)
+        print(f"wrote {png}")
+    return 0
+
+
+def _cmd_simulate(args: argparse.Namespace) -> int:
+    from fusionkit.sim.record import write_simulation
+    from fusionkit.sim.rig import default_rig
+
+    spec = default_rig(
+        n_sensors=args.sensors, n_people=args.people, motion=args.motion, seed=args.seed
+    )
+    bar, update = _progress_bar(args.duration, "simulating")
+    with bar:
+        counts = write_simulation(spec, args.duration, Path(args.out), progress=update)
+    print(
+        f"wrote {args.out}: {counts['bodies']} body frames from {args.sensors} sensors, "
+        f"{counts['truth']} truth frames"
+    )
+    return 0
+
+
+def _positive(kind):
+    def parse(text: str):
+        value = kind(text)
+        if value <= 0:
+            raise argparse.ArgumentTypeError(f"must be positive, got {text}")
+        return value
+
+    return parse
+
+
+def build_parser() -> argparse.ArgumentParser:
+    parser = argparse.ArgumentParser(prog="fusionkit", description=__doc__.split("\n")[0])
+    sub = parser.add_subparsers(dest="command", required=True)
+
+    sim = sub.add_parser("sim", help="the simulated rig")
+    sim_sub = sim.add_subparsers(dest="sim_command", required=True)
+    rep = sim_sub.add_parser("report", help="simulated Kinect error beside the paper's figures")
+    rep.add_argument("--json", help="write the figures as JSON here (and a PNG beside it)")
+    rep.add_argument("--png", help="write the per-joint bar chart here")
+    rep.add_argument(
+        "--duration", type=_positive(float), default=300.0, help="simulated seconds (default 300)"
+    )
+    rep.add_argument("--sensors", type=_positive(int), default=4)
+    rep.add_argument("--seed", type=int, default=0)
+    rep.set_defaults(func=_cmd_sim_report)
+
+    simulate = sub.add_parser("simulate", help="simulate the rig into a recording file")
+    simulate.add_argument("--out", required=True, help="recording path (.jsonl or .jsonl.gz)")
+    simulate.add_argument("--duration", type=_positive(float), default=120.0)
+    simulate.add_argument("--sensors", type=_positive(int), default=4)
+    simulate.add_argument("--people", type=int, default=1)
+    simulate.add_argument("--motion", choices=MOTION_TYPES, default="natural")
+    simulate.add_argument("--seed", type=int, default=0)
+    simulate.set_defaults(func=_cmd_simulate)
+    return parser
+
+
+def main(argv: list[str] | None = None) -> int:
+    args = build_parser().parse_args(argv)
+    try:
+        return args.func(args)
+    except (ValueError, OSError) as e:
+        print(f"fusionkit: error: {e}", file=sys.stderr)
+        return 2
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())
