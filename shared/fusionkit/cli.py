@@ -99,7 +99,7 @@ def build_parser() -> argparse.ArgumentParser:
     simulate.add_argument("--duration", type=_positive(float), default=120.0)
     simulate.add_argument("--sensors", type=_positive(int), default=4)
     simulate.add_argument("--people", type=int, default=1)
-    simulate.add_argument("--motion", choices=MOTION_TYPES, default="natural")
+    simulate.add_argument("--motion", choices=(*MOTION_TYPES, "mocap"), default="natural")
     simulate.add_argument("--seed", type=int, default=0)
     simulate.set_defaults(func=_cmd_simulate)
     return parser

@@ -51,6 +51,10 @@ from fusionkit.formats.bvh import BvhMotion, read_bvh
 from fusionkit.skeleton import JOINT_COUNT, JointType
 
 __all__ = [
+    "BUNDLED_CMU_CLIP",
+    "MocapPlayer",
+    "load_clip",
+    "save_clip",
     "CMU_UNIT_TO_METRES",
     "CMU_CREDIT",
     "CMU_TO_KINECT",
@@ -210,3 +214,52 @@ def resample(clip: MocapClip, rate_hz: float) -> MocapClip:
     frac = (u - i0)[:, None, None]
     p = clip.positions
     return MocapClip(p[i0] * (1.0 - frac) + p[i1] * frac, 1.0 / rate_hz, clip.source, clip.credit)
+
+
+#: The CMU capture 01_01 retargeted to the Kinect joints, shipped with the package (120 Hz).
+BUNDLED_CMU_CLIP = Path(__file__).resolve().parents[1] / "data" / "cmu_01_01_kinect25.npz"
+
+
+def save_clip(clip: MocapClip, path: str | Path) -> None:
+    """Write a clip as a compressed .npz (float32 positions, frame time, source, credit)."""
+    np.savez_compressed(
+        path,
+        positions=clip.positions.astype(np.float32),
+        frame_time_s=clip.frame_time_s,
+        source=clip.source,
+        credit=clip.credit,
+    )
+
+
+def load_clip(path: str | Path = BUNDLED_CMU_CLIP) -> MocapClip:
+    """Read a clip written by :func:`save_clip` (default: the bundled CMU 01_01 clip)."""
+    try:
+        with np.load(path, allow_pickle=False) as z:
+            return MocapClip(
+                z["positions"].astype(np.float64),
+                float(z["frame_time_s"]),
+                str(z["source"]),
+                str(z["credit"]),
+            )
+    except (KeyError, ValueError, OSError) as e:
+        raise ValueError(f"{path}: not a mocap clip written by fusionkit ({e})") from None
+
+
+class MocapPlayer:
+    """Plays a clip on the rig's grid, forwards then backwards (so it never jumps), placed at
+    floor offset ``xz`` (m) and turned by ``yaw`` (rad) about the vertical axis.
+
+    ``joints(n)`` returns the next (n, 25, 3) world positions at ``fs`` Hz.
+    """
+
+    def __init__(self, clip: MocapClip, fs: float, xz=(0.0, 0.0), yaw: float = 0.0):
+        c, s = np.cos(yaw), np.sin(yaw)
+        R = np.array([[c, 0.0, s], [0.0, 1.0, 0.0], [-s, 0.0, c]])
+        p = resample(clip, fs).positions @ R.T + np.array([xz[0], 0.0, xz[1]])
+        self._cycle = np.concatenate([p, p[-2:0:-1]]) if len(p) > 2 else p
+        self._i = 0
+
+    def joints(self, n: int) -> np.ndarray:
+        idx = (self._i + np.arange(n)) % len(self._cycle)
+        self._i += n
+        return self._cycle[idx]

@@ -22,6 +22,7 @@ from fusionkit.sim.body import DEFAULT_BUILDS, BodyBuild, forward_kinematics
 from fusionkit.sim.clock import SIM_EPOCH_NS, DeliveryDelay, NodeClock
 from fusionkit.sim.intrinsics import DEFAULT_SERIALS, KINECT2_IR_INTRINSICS
 from fusionkit.sim.kinect import KinectTrackerSim, TrackerOutput, TrackerParams
+from fusionkit.sim.mocap import MocapPlayer, load_clip
 from fusionkit.sim.motion import MOTION_TYPES, CaptureArea, MotionGenerator
 
 __all__ = [
@@ -72,6 +73,9 @@ class SensorSpec:
 
 @dataclass(frozen=True)
 class PersonSpec:
+    """A person in the scene. motion: a procedural type (see motion.MOTION_TYPES) or "mocap",
+    the bundled real CMU capture (the build is then the captured subject's own)."""
+
     person_id: int
     build: BodyBuild
     motion: str = "natural"
@@ -95,7 +99,7 @@ class RigSpec:
         if len(set(ids)) != len(ids):
             raise ValueError(f"rig: sensor ids must be unique, got {ids}")
         for p in self.people:
-            if p.motion not in MOTION_TYPES:
+            if p.motion not in (*MOTION_TYPES, "mocap"):
                 raise ValueError(f"rig: person {p.person_id} has unknown motion {p.motion!r}")
         if GRID_HZ % self.truth_hz:
             raise ValueError(f"rig: truth_hz must divide {GRID_HZ}, got {self.truth_hz}")
@@ -187,14 +191,7 @@ class RigSimulator:
         root = np.random.SeedSequence(spec.seed)
         people_seq, sensor_seq, delay_seq = root.spawn(3)
         self._motions = [
-            MotionGenerator(
-                p.motion,
-                p.build,
-                np.random.default_rng(s),
-                fs=GRID_HZ,
-                area=spec.area,
-                sensor_xz=np.array([spec.sensors[0].position[0], spec.sensors[0].position[2]]),
-            )
+            self._motion_source(p, np.random.default_rng(s))
             for p, s in zip(spec.people, people_seq.spawn(len(spec.people)), strict=True)
         ]
         self._trackers = [
@@ -207,6 +204,24 @@ class RigSimulator:
         self._grid_i = 0  # next grid sample index
         self._last = None  # (t_ns, joints) of the previous chunk's last grid sample
         self._next_frame = [0] * len(spec.sensors)
+
+    def _motion_source(self, person: PersonSpec, rng: np.random.Generator):
+        """A callable n -> (n, 25, 3) world joints on the grid, for one person."""
+        if person.motion == "mocap":
+            player = MocapPlayer(
+                load_clip(), GRID_HZ, xz=rng.uniform(-0.3, 0.3, 2), yaw=rng.uniform(-np.pi, np.pi)
+            )
+            return player.joints
+        sensor = self.spec.sensors[0].position
+        gen = MotionGenerator(
+            person.motion,
+            person.build,
+            rng,
+            fs=GRID_HZ,
+            area=self.spec.area,
+            sensor_xz=np.array([sensor[0], sensor[2]]),
+        )
+        return lambda n: forward_kinematics(person.build, gen.take(n))
 
     @property
     def time_s(self) -> float:
@@ -227,10 +242,7 @@ class RigSimulator:
         t_grid = spec.epoch_ns + np.round(gi * (1e9 / GRID_HZ)).astype(np.int64)
         if spec.people:
             W = np.stack(
-                [
-                    forward_kinematics(p.build, m.take(n))
-                    for p, m in zip(spec.people, self._motions, strict=True)
-                ],
+                [joints(n) for joints in self._motions],
                 axis=1,
             )
         else:
