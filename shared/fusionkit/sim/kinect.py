@@ -8,8 +8,9 @@ Every error has a physical cause (docs/simulator.md lists each with its default)
   degree frustum are inferred and placed on its border;
 * **self-occlusion**: a joint hidden behind the user's own torso is inferred and pulled towards
   its visible mirror partner (both arms merged when the user stands sideways);
-* **mirroring**: past a per-episode angle (about 100-130 degrees) from facing the sensor, the SDK
-  fits a frontal body to the user's back: left and right swap, and the joints stay *tracked*;
+* **mirroring**: past a per-episode angle (150-172 degrees by default) from facing the sensor,
+  the SDK fits a frontal body to the user's back: left and right swap, and the joints stay
+  *tracked*;
 * **occlusion between people**: joints behind another person are inferred; a body mostly hidden
   is lost;
 * **persistent tracker error**: per-joint offsets that drift over about half a second (an
@@ -171,6 +172,38 @@ class TrackerParams:
     lost_occluded_fraction: float = 0.6
     acquire_frames: tuple[int, int] = (6, 18)
     max_bodies: int = 6
+
+    def __post_init__(self) -> None:
+        for name in (
+            "hfov_deg",
+            "vfov_deg",
+            "min_range_m",
+            "drift_tau_s",
+            "merge_tau_s",
+            "bone_tau_s",
+            "jitter_m",
+            "torso_occluder_radius_m",
+            "max_bodies",
+        ):
+            if not getattr(self, name) > 0:
+                raise ValueError(f"tracker.{name}: must be positive, got {getattr(self, name)}")
+        if not self.min_range_m < self.sweet_spot_m < self.max_range_m:
+            raise ValueError(
+                "tracker: need min_range_m < sweet_spot_m < max_range_m, got "
+                f"{self.min_range_m}, {self.sweet_spot_m}, {self.max_range_m}"
+            )
+        for name in ("occluded_still_tracked", "random_inferred", "lost_occluded_fraction"):
+            if not 0.0 <= getattr(self, name) <= 1.0:
+                raise ValueError(
+                    f"tracker.{name}: a probability in [0, 1], got {getattr(self, name)}"
+                )
+        lo, hi = self.mirror_on_deg
+        if not 0 <= lo <= hi <= 180:
+            raise ValueError(f"tracker.mirror_on_deg: need 0 <= lo <= hi <= 180, got {lo}, {hi}")
+        if not 1 <= self.acquire_frames[0] < self.acquire_frames[1]:
+            raise ValueError(
+                f"tracker.acquire_frames: need 1 <= lo < hi, got {self.acquire_frames}"
+            )
 
 
 class _OU:
