@@ -181,15 +181,20 @@ def mocap_clip_from_bvh(
     floor: bool = True,
     recentre: bool = True,
     credit: str = CMU_CREDIT,
+    first_frame: int = 0,
 ) -> MocapClip:
     """Read (or take) a CMU BVH motion and retarget it to a :class:`MocapClip`.
 
     scale: metres per BVH unit. floor: shift vertically so the lowest ankle/foot joint over the
     whole clip is at y = 0. recentre: shift horizontally (x, z) so the SpineBase's mean over the
-    clip is at the origin. credit: the attribution stored with the clip.
+    clip is at the origin. credit: the attribution stored with the clip. first_frame: frames
+    before it are dropped (CMU files begin with a rest pose: pass 1 to play the motion without
+    that jump).
     """
     motion = path_or_motion if isinstance(path_or_motion, BvhMotion) else read_bvh(path_or_motion)
-    positions = retarget_to_kinect(motion, scale)
+    if not 0 <= first_frame < motion.n_frames:
+        raise ValueError(f"first_frame: {first_frame} is outside 0..{motion.n_frames - 1}")
+    positions = retarget_to_kinect(motion, scale)[first_frame:]
     shift = np.zeros(3)
     if floor:
         shift[1] = -positions[:, list(_FOOT_JOINTS), 1].min()
