@@ -151,8 +151,12 @@ def look_at(position, target, up=(0.0, 1.0, 0.0)) -> np.ndarray:
     whose columns are the camera axes expressed in world coordinates.
     """
     z = np.asarray(target, float) - np.asarray(position, float)
+    if np.linalg.norm(z) < 1e-12:
+        raise ValueError("look_at: position and target are the same point")
     z /= np.linalg.norm(z)
     x = np.cross(np.asarray(up, float), z)  # up x forward = left (right-handed)
+    if np.linalg.norm(x) < 1e-9:
+        raise ValueError("look_at: the viewing direction is parallel to 'up'; give another up")
     x /= np.linalg.norm(x)
     y = np.cross(z, x)
     return np.column_stack([x, y, z])
@@ -185,6 +189,9 @@ def kabsch(P: np.ndarray, Q: np.ndarray, weights: np.ndarray | None = None):
         raise ValueError("kabsch: weights must be N finite non-negative values with a positive sum")
     w = w / w.sum()
     c_P, c_Q = w @ P, w @ Q
+    used = w > 0
+    if np.linalg.matrix_rank(P[used] - c_P, tol=1e-9) < 2:
+        raise ValueError("kabsch: the weighted points of P are collinear; rotation is undefined")
     H = (P - c_P).T @ ((Q - c_Q) * w[:, None])
     U, _, Vt = np.linalg.svd(H)
     d = np.sign(np.linalg.det(Vt.T @ U.T)) or 1.0

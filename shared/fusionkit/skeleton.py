@@ -201,4 +201,7 @@ def bone_lengths(absolute: np.ndarray) -> np.ndarray:
 
 def mirror_labels(joints: np.ndarray) -> np.ndarray:
     """Swap left and right joint labels of (..., 25, k) data (positions keep their values)."""
-    return np.asarray(joints)[..., MIRROR, :]
+    joints = np.asarray(joints)
+    if joints.ndim < 2 or joints.shape[-2] != JOINT_COUNT:
+        raise ValueError(f"joints: expected shape (..., {JOINT_COUNT}, k), got {joints.shape}")
+    return joints[..., MIRROR, :]

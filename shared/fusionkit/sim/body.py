@@ -65,12 +65,18 @@ class BodyBuild:
         return 0.150 * self.height_m * self.arm_ratio
 
     @property
+    def trunk(self) -> float:
+        """SpineBase -> SpineShoulder: what puts the Head joint (the head's centre) at 0.935 h
+        when standing, whatever the leg ratio (neck and head add 0.105 h above the trunk)."""
+        return (0.935 - 0.105) * self.height_m - self.pelvis_height
+
+    @property
     def spine_low(self) -> float:  # SpineBase -> SpineMid
-        return 0.150 * self.height_m
+        return 0.49 * self.trunk
 
     @property
     def spine_up(self) -> float:  # SpineMid -> SpineShoulder
-        return 0.155 * self.height_m
+        return 0.51 * self.trunk
 
     @property
     def shoulder_half_width(self) -> float:
@@ -254,11 +260,9 @@ def forward_kinematics(build: BodyBuild, c: PoseControls) -> np.ndarray:
         X[:, ha] = X[:, wr] + 0.045 * b.height_m * fore
         X[:, tip] = X[:, ha] + 0.040 * b.height_m * fore
         palm_out = _unit(np.cross(fore, _apply(R_torso, (0.0, 0.0, 1.0))) * side)
-        X[:, th] = (
-            X[:, wr]
-            + 0.025 * b.height_m * fore
-            + 0.025 * b.height_m * _unit(_apply(R_torso, (0.0, 0.0, 1.0)) - 0.3 * palm_out)
-        )
+        # The thumb: a fixed length from the wrist, between the forearm and the palm's front.
+        thumb_dir = _unit(fore + _unit(_apply(R_torso, (0.0, 0.0, 1.0)) - 0.3 * palm_out))
+        X[:, th] = X[:, wr] + 0.035 * b.height_m * thumb_dir
 
     leg_sides = (
         (+1.0, J.HipLeft, J.KneeLeft, J.AnkleLeft, J.FootLeft, c.ankle_l),

@@ -314,6 +314,7 @@ class KinectTrackerSim:
         self._acquire_after = rng.integers(*self.p.acquire_frames, P)
         self._ids = np.zeros(P, np.uint64)
         self._sensor_pos = cam2world.translation
+        self._prev_C = None  # last true camera-space joints seen, for velocities
 
     # -- geometry helpers ---------------------------------------------------------------------
     def _view(self, C: np.ndarray):
@@ -452,7 +453,11 @@ class KinectTrackerSim:
         noise_gain = np.where(mirrored, p.mirror_noise_gain, 1.0)[..., None, None]
         reported = perceived + (drift + jit) * gain[..., None] * noise_gain
         # Fast joints: the tracker's smoothing trails them and motion blur blurs them.
-        velocity = np.gradient(C, self.dt, axis=0) if K > 1 else np.zeros_like(C)
+        # Backward differences, continued from the previous call, so that how frames are
+        # batched (a 10 s chunk or one frame at a time) does not change the result.
+        prev = C[:1] if self._prev_C is None else self._prev_C[None]
+        velocity = np.diff(np.concatenate([prev, C]), axis=0) / self.dt
+        self._prev_C = C[-1].copy()
         speed = np.linalg.norm(velocity, axis=-1, keepdims=True)
         reported += -p.lag_s * velocity + p.blur_sigma_s * speed * rng.standard_normal(C.shape)
 

@@ -182,7 +182,7 @@ class _Scripter:
     def point(self) -> None:
         """Raise one arm, extended, towards a random direction; hold; lower it."""
         side = self._pick_arm()
-        az = self.rng.uniform(-0.4, 1.3) * (-side)  # mostly forward, towards the arm's side
+        az = self.rng.uniform(-0.4, 1.3) * side  # mostly forward, towards the arm's own side
         el = self.rng.uniform(-0.35, 0.7)
         direction = np.array([np.sin(az) * np.cos(el), np.sin(el), np.cos(az) * np.cos(el)])
         target = 0.99 * self.b.arm_reach * direction
