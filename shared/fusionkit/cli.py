@@ -40,12 +40,14 @@ def _cmd_sim_report(args: argparse.Namespace) -> int:
         report = calibration_report(spec, args.duration, progress=update)
     print(format_report(report))
     if args.json:
+        Path(args.json).parent.mkdir(parents=True, exist_ok=True)
         Path(args.json).write_bytes(orjson.dumps(report, option=orjson.OPT_INDENT_2))
         print(f"\nwrote {args.json}")
     png = (
         Path(args.png) if args.png else (Path(args.json).with_suffix(".png") if args.json else None)
     )
     if png:
+        png.parent.mkdir(parents=True, exist_ok=True)
         plot_per_joint(report, png)
         print(f"wrote {png}")
     return 0
@@ -58,6 +60,7 @@ def _cmd_simulate(args: argparse.Namespace) -> int:
     spec = default_rig(
         n_sensors=args.sensors, n_people=args.people, motion=args.motion, seed=args.seed
     )
+    Path(args.out).parent.mkdir(parents=True, exist_ok=True)
     bar, update = _progress_bar(args.duration, "simulating")
     with bar:
         counts = write_simulation(spec, args.duration, Path(args.out), progress=update)

@@ -14,7 +14,7 @@ from fusionkit.skeleton import JOINT_NAMES
 
 
 def test_sim_report_writes_json_with_the_paper_figures_and_a_png(tmp_path, capsys):
-    out = tmp_path / "r.json"
+    out = tmp_path / "new-folder" / "r.json"
     assert main(["sim", "report", "--json", str(out), "--duration", "40"]) == 0
     report = json.loads(out.read_text())
     assert set(report["per_joint_cm"]) == set(JOINT_NAMES)
