@@ -227,16 +227,16 @@ class TrackerOutput:
     """One chunk of tracker output for one sensor.
 
     positions: (K, P, 25, 3) camera space (m); states: (K, P, 25) int8; tracked: (K, P) bool;
-    tracking_ids: (K, P) uint64 (0 where not tracked); mirrored: (K, P) bool (truth: for
-    evaluation only).
+    tracking_ids: (K, P) uint64 (0 where not tracked); orientations: (K, P, 25, 4) (w, x, y, z);
+    mirrored: (K, P) bool (truth: for evaluation only).
     """
 
     positions: np.ndarray
     states: np.ndarray
     tracked: np.ndarray
     tracking_ids: np.ndarray
+    orientations: np.ndarray = field(repr=False)
     mirrored: np.ndarray
-    orientations: np.ndarray = field(repr=False, default=None)
 
     def bodies(self, k: int) -> tuple[Body, ...]:
         """The SDK's view of frame k: the tracked bodies."""
@@ -470,6 +470,4 @@ class KinectTrackerSim:
         m = mirrored[..., None]
         reported = np.where(m[..., None], reported[..., MIRROR, :], reported)
         states = np.where(m, states[..., MIRROR], states)
-        out = TrackerOutput(reported, states, tracked, ids, mirrored)
-        out.orientations = _bone_frames(reported)
-        return out
+        return TrackerOutput(reported, states, tracked, ids, _bone_frames(reported), mirrored)

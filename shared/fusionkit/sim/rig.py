@@ -259,14 +259,13 @@ class RigSimulator:
 
         sensors = {}
         for i, (s, tracker) in enumerate(zip(spec.sensors, self._trackers, strict=True)):
+            # This chunk's frames: after the previous chunk's end, up to and including t_end.
             k0, k = self._next_frame[i], self._next_frame[i]
             while self._frame_true_ns(i, np.array([k]))[0] <= t_end:
                 k += 1
             ks = np.arange(k0, k)
             self._next_frame[i] = k
             t_true = self._frame_true_ns(i, ks)
-            t_true = t_true[t_true >= t_i[0]]
-            ks = ks[-len(t_true) :] if len(t_true) else ks[:0]
             truth = _interp(t_i, W_i, t_true)
             out = tracker.observe(truth)
             arrival = t_true + spec.delivery.sample_ns(self._delay_rng, len(t_true))
