@@ -112,6 +112,9 @@ def main(argv: list[str] | None = None) -> int:
     args = build_parser().parse_args(argv)
     try:
         return args.func(args)
+    except BrokenPipeError:  # the reader went away (e.g. `| head`): not an error of ours
+        sys.stderr.close()
+        return 0
     except (ValueError, OSError) as e:
         print(f"fusionkit: error: {e}", file=sys.stderr)
         return 2
