@@ -205,8 +205,8 @@ class _Scripter:
         osc = np.stack(
             [
                 side * (0.30 + 0.15 * np.sin(2 * np.pi * 2.0 * seg.t)),
-                0.32 + 0.0 * seg.t,
-                0.05 + 0.0 * seg.t,
+                np.full_like(seg.t, 0.32),
+                np.full_like(seg.t, 0.05),
             ],
             -1,
         )
@@ -226,7 +226,7 @@ class _Scripter:
             circle = (
                 0.97
                 * self.b.arm_reach
-                * np.stack([side * 0.25 + 0 * phase, -np.cos(phase), np.sin(phase)], -1)
+                * np.stack([np.full_like(phase, side * 0.25), -np.cos(phase), np.sin(phase)], -1)
             )
             hand[:] = rest + env * (circle - rest)
         self._commit(seg)
