@@ -340,6 +340,33 @@ def test_reported_bone_lengths_vary_while_truth_is_constant():
     np.testing.assert_allclose(np.median(reported, axis=0), truth[0], atol=0.06)
 
 
+def test_bone_length_process_is_its_own_cause():
+    """The tracker's bone-length process is a cause of its own, beyond per-joint drift: with a
+    strong process (bone_sigma 0.15) the long limb bones vary clearly more than without one.
+    (At the default 0.035 the per-joint drift dominates a limb bone's variation.)"""
+    n = int(20 * FPS)
+    W = standing((0.0, 2.5), np.pi, n)[:, None]
+    limbs = [
+        BONES.index((int(p), int(c)))
+        for p, c in (
+            (J.HipLeft, J.KneeLeft),
+            (J.KneeLeft, J.AnkleLeft),
+            (J.HipRight, J.KneeRight),
+            (J.KneeRight, J.AnkleRight),
+            (J.ShoulderLeft, J.ElbowLeft),
+            (J.ShoulderRight, J.ElbowRight),
+        )
+    ]
+
+    def limb_std(params: TrackerParams | None) -> float:
+        out = observe(W, seed=21, params=params)
+        return float(bone_lengths(out.positions[out.tracked[:, 0], 0])[:, limbs].std(axis=0).mean())
+
+    with_process = limb_std(TrackerParams(bone_sigma=0.15))
+    without = limb_std(TrackerParams(bone_sigma=0.0))
+    assert with_process > 1.3 * without, (with_process, without)
+
+
 def test_truth_keeps_limb_and_trunk_bone_lengths_in_natural_motion(natural_run):
     """In natural movement the IK keeps every true bone (except the thumbs, see below) at the
     build's length: trunk, arms, legs, feet, hands."""
