@@ -137,6 +137,12 @@ def _int(v: Any, name: str, lo: int | None = None, hi: int | None = None) -> int
     return v
 
 
+def _opt_int(d: Mapping, key: str) -> int | None:
+    """An optional integer field: None when absent or null."""
+    v = d.get(key)
+    return None if v is None else _int(v, key)
+
+
 def _float(v: Any, name: str) -> float:
     if type(v) not in (int, float):
         raise _FieldError(name, f"expected a number, got {v!r}")
@@ -619,9 +625,7 @@ def _decode_bodies(d: Mapping, sensor_ids: frozenset[str]) -> BodyRecord:
         raise _FieldError("sensor", f"{sensor!r} is not a sensor of the header's rig")
     seq = _int(_get(d, "seq", ""), "seq", lo=0)
     t_capture = _int(_get(d, "t_capture_ns", ""), "t_capture_ns")
-    t_arrival = d.get("t_arrival_ns")
-    if t_arrival is not None:
-        t_arrival = _int(t_arrival, "t_arrival_ns")
+    t_arrival = _opt_int(d, "t_arrival_ns")
     raw_bodies = _get(d, "bodies", "")
     if not isinstance(raw_bodies, list):
         raise _FieldError("bodies", f"expected an array, got {raw_bodies!r:.40}")
@@ -648,9 +652,7 @@ def _decode_truth(d: Mapping) -> TruthFrame:
 
 
 def _decode_truth_extrinsics(d: Mapping, sensor_ids: frozenset[str]) -> TruthExtrinsics:
-    t_ns = d.get("t_ns")
-    if t_ns is not None:
-        t_ns = _int(t_ns, "t_ns")
+    t_ns = _opt_int(d, "t_ns")
     raw = _get(d, "sensors", "")
     if not isinstance(raw, dict):
         raise _FieldError("sensors", f"expected an object, got {raw!r:.40}")

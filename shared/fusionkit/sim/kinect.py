@@ -315,25 +315,26 @@ class KinectTrackerSim:
         self._ids = np.zeros(P, np.uint64)
         self._sensor_pos = cam2world.translation
         self._prev_C = None  # last true camera-space joints seen, for velocities
+        self._half_h = np.radians(self.p.hfov_deg / 2)  # half field of view (rad)
+        self._half_v = np.radians(self.p.vfov_deg / 2)
 
     # -- geometry helpers ---------------------------------------------------------------------
     def _view(self, C: np.ndarray):
         """Normalised view angles (|u| = 1 on the frustum border) of camera points (..., 3)."""
-        hx, hy = np.radians(self.p.hfov_deg / 2), np.radians(self.p.vfov_deg / 2)
         z = np.maximum(C[..., 2], 1e-6)
-        return np.arctan2(C[..., 0], z) / hx, np.arctan2(C[..., 1], z) / hy
+        return np.arctan2(C[..., 0], z) / self._half_h, np.arctan2(C[..., 1], z) / self._half_v
 
-    def _noise_gain(self, C: np.ndarray) -> np.ndarray:
+    def _noise_gain(self, C: np.ndarray, uh: np.ndarray, uv: np.ndarray) -> np.ndarray:
+        """Distance and view-edge gain of camera points C (..., 3) with view angles uh, uv."""
         p = self.p
         z = C[..., 2]
         far = np.clip((z - p.sweet_spot_m) / (p.max_range_m - p.sweet_spot_m), 0, None) ** 2
         near = np.clip((p.sweet_spot_m - z) / (p.sweet_spot_m - 1.0), 0, None) ** 2
-        uh, uv = self._view(C)
         edge = np.minimum(np.maximum(np.abs(uh), np.abs(uv)), 1.0) ** p.fov_power
         return (1 + p.far_gain * far + p.near_gain * near) * (1 + p.fov_gain * edge)
 
     def _clamp_to_frustum(self, C: np.ndarray) -> np.ndarray:
-        hx, hy = np.radians(self.p.hfov_deg / 2), np.radians(self.p.vfov_deg / 2)
+        hx, hy = self._half_h, self._half_v
         z = np.clip(C[..., 2], self.p.min_range_m, None)
         ax = np.clip(np.arctan2(C[..., 0], np.maximum(C[..., 2], 1e-6)), -0.97 * hx, 0.97 * hx)
         ay = np.clip(np.arctan2(C[..., 1], np.maximum(C[..., 2], 1e-6)), -0.97 * hy, 0.97 * hy)
@@ -439,7 +440,7 @@ class KinectTrackerSim:
             np.linalg.norm(bone, axis=-1) * np.linalg.norm(C, axis=-1), 1e-9
         )
         along *= _FORESHORTENS
-        gain = self._noise_gain(C) * (1 + p.bone_view_gain * along**2)
+        gain = self._noise_gain(C, uh, uv) * (1 + p.bone_view_gain * along**2)
         hidden = occluded | ~in_view
         drift = _BASE_SIGMA[:, None] * self._drift.step(K) + p.inferred_sigma_m * hidden[
             ..., None

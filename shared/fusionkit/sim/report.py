@@ -19,7 +19,7 @@ from pathlib import Path
 
 import numpy as np
 
-from fusionkit.sim.rig import RigSpec, SimChunk, default_rig, simulate
+from fusionkit.sim.rig import RigSpec, SimChunk, bracket, default_rig, simulate
 from fusionkit.skeleton import JOINT_COUNT, JOINT_GROUPS, JOINT_NAMES, TrackingState
 from fusionkit.skeleton import JointType as J
 
@@ -66,7 +66,7 @@ def _interpolate_tracked(
     Returns (positions (M, 25, 3), is_tracked_joint (M, 25) bool, valid (M,) bool): valid where
     the frames before and after t track the same body.
     """
-    i = np.clip(np.searchsorted(t_frames, t, side="right") - 1, 0, len(t_frames) - 2)
+    i, w = bracket(t_frames, t)
     valid = (
         (t >= t_frames[i])
         & (t <= t_frames[i + 1])
@@ -74,7 +74,7 @@ def _interpolate_tracked(
         & tracked[i + 1]
         & (ids[i] == ids[i + 1])
     )
-    w = ((t - t_frames[i]) / np.maximum(t_frames[i + 1] - t_frames[i], 1))[:, None, None]
+    w = w[:, None, None]
     P = X[i] * (1 - w) + X[i + 1] * w
     good = (states[i] == TrackingState.Tracked) & (states[i + 1] == TrackingState.Tracked)
     return P, good & valid[:, None], valid

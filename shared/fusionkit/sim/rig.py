@@ -277,14 +277,20 @@ class RigSimulator:
         )
 
 
+def bracket(t_grid: np.ndarray, t: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """For times t (K,) in a sorted grid t_grid (N >= 2,): the index i of the sample at or
+    before each t (clipped to 0..N-2) and the linear weight w of sample i + 1 (float, (K,))."""
+    i = np.clip(np.searchsorted(t_grid, t, side="right") - 1, 0, len(t_grid) - 2)
+    w = (t - t_grid[i]) / np.maximum(t_grid[i + 1] - t_grid[i], 1).astype(np.float64)
+    return i, w
+
+
 def _interp(t_grid: np.ndarray, X: np.ndarray, t: np.ndarray) -> np.ndarray:
     """Linear interpolation of X (N, ...) sampled at t_grid (N,) to times t (K,)."""
     if len(t) == 0:
         return np.zeros((0, *X.shape[1:]))
-    i = np.clip(np.searchsorted(t_grid, t, side="right") - 1, 0, len(t_grid) - 2)
-    w = ((t - t_grid[i]) / (t_grid[i + 1] - t_grid[i]).astype(np.float64)).reshape(
-        -1, *([1] * (X.ndim - 1))
-    )
+    i, w = bracket(t_grid, t)
+    w = w.reshape(-1, *([1] * (X.ndim - 1)))
     return X[i] * (1 - w) + X[i + 1] * w
 
 
