@@ -1,0 +1,689 @@
+"""The mesh's message schemas: what travels on each key, as JSON objects encoded with orjson.
+
+Every payload is one JSON object with ``"type"`` (which message) and ``"v"`` (the schema version,
+:data:`SCHEMA_VERSION`). Each message is a frozen dataclass with ``encode() -> bytes`` and
+``decode(payload) -> message``; :func:`decode_message` dispatches on ``"type"`` and
+:func:`message_to_jsonable` returns the validated JSON object (what ``fusionkit sub`` prints).
+
+Wire format (all times are int nanoseconds of MESH time, positions metres)::
+
+    bodies       {"type":"bodies","v":1,"sensor":id,"seq":int>=0,"t_capture_ns":int,
+                  "t_sent_ns":int|null,"bodies":[{"tracking_id":int>=0,
+                  "positions":[[x,y,z]]*25,"states":[0..2]*25,"orientations":[[w,x,y,z]]*25}]}
+    sensor_info  {"type":"sensor_info","v":1,"info":{sensor_id, serial, intrinsics, fps, source,
+                  extra} (fusionkit.formats.recording.sensor_info_to_dict),
+                  "clock":{"offset_ns","rtt_ns","t_sync_ns","samples"}|null}
+    truth        {"type":"truth","v":1,"t_ns":int,"person_ids":[int]*P,"positions":[[[x,y,z]]*25]*P}
+    clock        {"type":"clock","v":1,"t_ns":int}
+    stats        {"type":"stats","v":1,"service":id,"instance":id,"t_ns":int,"uptime_s":float,
+                  "counters":{name:int>=0},"latency_ms":{name:float>=0}}
+
+Precision: to keep payloads small, positions (body and truth) are rounded on encode to 4 decimals
+(0.1 mm) and quaternion components to 5 decimals (1e-5); every other number is exact. A decoded
+message therefore equals the encoded one within those roundings.
+
+Validation: decoding checks everything before building a message, and encoding checks the same
+rules before sending, so a publisher fails at its end rather than every consumer dropping its
+frames. Every failure is a :class:`MessageError` whose ``field`` is the dotted path of the first
+bad value (``bodies[1].positions[7][2]``), or ``payload`` for the payload as a whole. The rules:
+
+* the payload is at most :data:`MAX_PAYLOAD_BYTES` (checked before parsing), one JSON object;
+* ``v`` is an integer, not newer than :data:`SCHEMA_VERSION` (a newer sender needs a newer
+  reader) and not older than 1; ``type`` names this message;
+* integers are JSON integers (never booleans or floats), timestamps fit in a signed 64-bit int,
+  ``seq`` >= 0, ``tracking_id`` in 0..2**64-1, tracking states in 0..2; numbers are finite;
+* at most :data:`MAX_BODIES` bodies with distinct tracking ids; arrays have exactly the shapes
+  above; at most :data:`MAX_PERSONS` truth persons with distinct ids;
+* each orientation is a unit quaternion within :data:`UNIT_QUATERNION_TOLERANCE` (1e-2, loose
+  enough for the SDK's float32 output and our 1e-5 rounding) **or all zeros**: the Kinect SDK
+  (and NTU RGB+D files) report ``0 0 0 0`` for the end joints, which have no orientation;
+* ids (sensor, service, instance, stats names) follow :data:`fusionkit.mesh.keys.ID_RE`;
+  free text (serial, source) is at most :data:`MAX_TEXT_LENGTH` characters; a stats message
+  holds at most :data:`MAX_STATS_ENTRIES` counters and as many latencies.
+
+Object fields not listed above are ignored, so a reader tolerates additions that do not change
+the meaning of a version.
+"""
+
+from __future__ import annotations
+
+import math
+from collections.abc import Callable, Mapping
+from dataclasses import dataclass
+from itertools import chain
+from types import MappingProxyType
+from typing import Any, ClassVar, NoReturn, Self
+
+import numpy as np
+import orjson
+
+from fusionkit.formats.recording import (
+    POSITION_DECIMALS,
+    QUAT_DECIMALS,
+    sensor_info_from_dict,
+    sensor_info_to_dict,
+)
+from fusionkit.frames import Body, BodyFrame, SensorInfo, TruthFrame
+from fusionkit.mesh.keys import ID_RE, ID_RULE
+from fusionkit.skeleton import JOINT_COUNT
+
+__all__ = [
+    "MAX_BODIES",
+    "MAX_PAYLOAD_BYTES",
+    "MAX_PERSONS",
+    "MAX_STATS_ENTRIES",
+    "MAX_TEXT_LENGTH",
+    "MESSAGE_TYPES",
+    "POSITION_DECIMALS",
+    "QUAT_DECIMALS",
+    "SCHEMA_VERSION",
+    "UNIT_QUATERNION_TOLERANCE",
+    "BodyFrameMsg",
+    "ClockReplyMsg",
+    "ClockStatus",
+    "Message",
+    "MessageError",
+    "SensorInfoMsg",
+    "ServiceStatsMsg",
+    "TruthFrameMsg",
+    "decode_message",
+    "message_to_jsonable",
+]
+
+#: The schema version this module writes; it reads this version and older ones (only 1 exists).
+SCHEMA_VERSION = 1
+#: Payloads above this size are refused before parsing (a frame of 6 bodies is ~10 kB).
+MAX_PAYLOAD_BYTES = 1 << 20
+#: The Kinect v2 tracks at most 6 bodies.
+MAX_BODIES = 6
+MAX_PERSONS = 64
+MAX_TEXT_LENGTH = 256
+MAX_STATS_ENTRIES = 256
+#: Allowed deviation of a quaternion's norm from 1 (all-zero quaternions are also allowed).
+UNIT_QUATERNION_TOLERANCE = 1e-2
+
+_UNIT_NORM2_LO = (1.0 - UNIT_QUATERNION_TOLERANCE) ** 2
+_UNIT_NORM2_HI = (1.0 + UNIT_QUATERNION_TOLERANCE) ** 2
+_I64_MIN, _I64_MAX = -(2**63), 2**63 - 1
+_U64_MAX = 2**64 - 1
+_DUMPS_OPTIONS = orjson.OPT_SERIALIZE_NUMPY
+_NUMBER_TYPES = frozenset({int, float})
+_POSITIONS_SHAPE = (JOINT_COUNT, 3)
+_ORIENTATIONS_SHAPE = (JOINT_COUNT, 4)
+
+
+class MessageError(ValueError):
+    """A payload (or a message to encode) is malformed.
+
+    field: dotted path of the first bad value (``bodies[0].positions[3][1]``), ``payload`` for
+    the payload as a whole. reason: what is wrong. ``str(err)`` is ``"<field>: <reason>"``.
+    """
+
+    def __init__(self, field: str, reason: str):
+        self.field = field
+        self.reason = reason
+        super().__init__(f"{field}: {reason}")
+
+
+# --------------------------------------------------------------------------------------------
+# Field validation (shared by decode and encode: the encoder validates what it will send)
+# --------------------------------------------------------------------------------------------
+
+
+def _brief(v: Any) -> str:
+    r = repr(v)
+    return r if len(r) <= 40 else r[:37] + "..."
+
+
+def _req(d: dict, key: str, where: str = "") -> Any:
+    try:
+        return d[key]
+    except KeyError:
+        raise MessageError(f"{where}.{key}" if where else key, "missing") from None
+
+
+def _obj(v: Any, field: str) -> dict:
+    if type(v) is not dict:
+        raise MessageError(field, f"expected an object, got {_brief(v)}")
+    return v
+
+
+def _int(v: Any, field: str, lo: int = _I64_MIN, hi: int = _I64_MAX) -> int:
+    if type(v) is not int:  # bool is a subclass of int, not an int here
+        if not isinstance(v, np.integer):
+            raise MessageError(field, f"expected an integer, got {_brief(v)}")
+        v = int(v)
+    if v < lo:
+        raise MessageError(field, f"must be >= {lo}, got {v}")
+    if v > hi:
+        raise MessageError(field, f"must be <= {hi}, got {v}")
+    return v
+
+
+def _opt_int(v: Any, field: str) -> int | None:
+    return None if v is None else _int(v, field)
+
+
+def _float(v: Any, field: str, lo: float | None = None) -> float:
+    if type(v) not in _NUMBER_TYPES and not isinstance(v, np.integer | np.floating):
+        raise MessageError(field, f"expected a number, got {_brief(v)}")
+    v = float(v)
+    if not math.isfinite(v):
+        raise MessageError(field, f"not a finite number ({v!r})")
+    if lo is not None and v < lo:
+        raise MessageError(field, f"must be >= {lo}, got {v}")
+    return v
+
+
+def _id(v: Any, field: str) -> str:
+    if type(v) is not str or ID_RE.fullmatch(v) is None:
+        raise MessageError(field, f"invalid id {_brief(v)}; an id is {ID_RULE}")
+    return v
+
+
+def _text(v: Any, field: str) -> str:
+    if type(v) is not str:
+        raise MessageError(field, f"expected a string, got {_brief(v)}")
+    if len(v) > MAX_TEXT_LENGTH:
+        raise MessageError(field, f"at most {MAX_TEXT_LENGTH} characters, got {len(v)}")
+    return v
+
+
+def _list(v: Any, field: str, max_len: int, what: str) -> list:
+    if type(v) is not list:
+        raise MessageError(field, f"expected an array of {what}, got {_brief(v)}")
+    if len(v) > max_len:
+        raise MessageError(field, f"at most {max_len} {what}, got {len(v)}")
+    return v
+
+
+def _float_array(v: Any, shape: tuple[int, ...], field: str) -> np.ndarray:
+    """A finite float64 array of exactly ``shape`` from nested JSON lists (or, when encoding, an
+    array). Whole-array numpy checks; only a failure walks the lists to name the bad element.
+    """
+    if isinstance(v, np.ndarray):  # encoding: our own rounded array
+        if v.dtype.kind not in "iuf":
+            raise MessageError(field, f"expected numbers, got an array of {v.dtype}")
+        if v.shape != shape:
+            raise MessageError(field, f"expected shape {shape}, got {v.shape}")
+        a = v.astype(np.float64, copy=False)
+        if not np.isfinite(a).all():
+            _raise_first_bad(a.tolist(), shape, field)
+        return a
+    if shape[0] == 0 and v == []:
+        return np.zeros(shape, dtype=np.float64)
+    try:
+        a = np.asarray(v, dtype=np.float64)
+    except (ValueError, TypeError):
+        _raise_first_bad(v, shape, field)
+    # numpy turns booleans and numeric strings into floats: check the element types too.
+    if a.shape != shape or not np.isfinite(a).all() or not _numbers_only(v, len(shape)):
+        _raise_first_bad(v, shape, field)
+    return a
+
+
+def _numbers_only(v: list, ndim: int) -> bool:
+    flat = v
+    for _ in range(ndim - 1):
+        flat = chain.from_iterable(flat)
+    return set(map(type, flat)) <= _NUMBER_TYPES
+
+
+def _raise_first_bad(v: Any, shape: tuple[int, ...], field: str) -> NoReturn:
+    err = _first_bad(v, shape, field) or MessageError(field, f"expected shape {shape}")
+    raise err
+
+
+def _first_bad(v: Any, shape: tuple[int, ...], field: str) -> MessageError | None:
+    if type(v) is not list:
+        return MessageError(field, f"expected an array of shape {shape}, got {_brief(v)}")
+    if len(v) != shape[0]:
+        return MessageError(field, f"expected {shape[0]} elements, got {len(v)}")
+    for k, x in enumerate(v):
+        where = f"{field}[{k}]"
+        if len(shape) > 1:
+            err = _first_bad(x, shape[1:], where)
+            if err is not None:
+                return err
+        elif type(x) not in _NUMBER_TYPES:
+            return MessageError(where, f"expected a number, got {_brief(x)}")
+        elif not math.isfinite(x):
+            return MessageError(where, f"not a finite number ({x!r})")
+    return None
+
+
+def _states(v: Any, field: str) -> np.ndarray:
+    """(25,) int8 tracking states 0..2."""
+    if isinstance(v, np.ndarray):  # encoding: Body.states, already (25,) int8
+        if v.shape == (JOINT_COUNT,) and v.dtype.kind in "iu" and ((v >= 0) & (v <= 2)).all():
+            return v
+        v = v.tolist()
+    elif (
+        type(v) is list
+        and len(v) == JOINT_COUNT
+        and set(map(type, v)) == {int}
+        and min(v) >= 0
+        and max(v) <= 2
+    ):
+        return np.array(v, dtype=np.int8)
+    if type(v) is not list:
+        raise MessageError(field, f"expected an array of {JOINT_COUNT} states, got {_brief(v)}")
+    if len(v) != JOINT_COUNT:
+        raise MessageError(field, f"expected {JOINT_COUNT} tracking states, got {len(v)}")
+    for j, s in enumerate(v):
+        if type(s) is not int or not 0 <= s <= 2:
+            raise MessageError(f"{field}[{j}]", f"expected a tracking state 0..2, got {_brief(s)}")
+    raise MessageError(field, "malformed tracking states")  # unreachable
+
+
+def _orientations(v: Any, field: str) -> np.ndarray:
+    """(25, 4) quaternions (w, x, y, z), each unit-norm within the tolerance or all zeros."""
+    q = _float_array(v, _ORIENTATIONS_SHAPE, field)
+    norm2 = (q * q).sum(axis=1)
+    if norm2.min() >= _UNIT_NORM2_LO and norm2.max() <= _UNIT_NORM2_HI:
+        return q  # fast path: every joint has an orientation
+    norm = np.sqrt(norm2)
+    bad = (np.abs(norm - 1.0) > UNIT_QUATERNION_TOLERANCE) & (norm != 0.0)
+    if bad.any():
+        j = int(np.argmax(bad))
+        raise MessageError(
+            f"{field}[{j}]",
+            f"not a unit quaternion (norm {norm[j]:.6g}); expected norm 1 ± "
+            f"{UNIT_QUATERNION_TOLERANCE} or all zeros (no orientation)",
+        )
+    return q
+
+
+def _name_map(v: Any, field: str, value: Callable[[Any, str], Any]) -> dict:
+    """A stats mapping: at most MAX_STATS_ENTRIES id-like names -> validated values."""
+    v = _obj(v, field)
+    if len(v) > MAX_STATS_ENTRIES:
+        raise MessageError(field, f"at most {MAX_STATS_ENTRIES} entries, got {len(v)}")
+    out = {}
+    for name, x in v.items():
+        if type(name) is not str or ID_RE.fullmatch(name) is None:
+            raise MessageError(field, f"invalid name {_brief(name)}; a name is {ID_RULE}")
+        out[name] = value(x, f"{field}.{name}")
+    return out
+
+
+def _round(a: np.ndarray, decimals: int) -> np.ndarray:
+    r = np.round(np.asarray(a, dtype=np.float64), decimals)
+    r += 0.0  # -0.0 -> 0.0: the same value, one byte shorter
+    return r
+
+
+# --------------------------------------------------------------------------------------------
+# Payload framing
+# --------------------------------------------------------------------------------------------
+
+
+def _load(payload: bytes | bytearray | memoryview) -> dict:
+    """Size check, then parse: the payload's JSON object."""
+    if isinstance(payload, bytes | bytearray):
+        size = len(payload)
+    elif isinstance(payload, memoryview):
+        size = payload.nbytes
+    else:
+        raise TypeError(
+            f"payload: expected bytes, bytearray or memoryview, got {type(payload).__name__}"
+        )
+    if size > MAX_PAYLOAD_BYTES:
+        raise MessageError("payload", f"{size} bytes, over the limit of {MAX_PAYLOAD_BYTES}")
+    try:
+        d = orjson.loads(payload)
+    except orjson.JSONDecodeError as e:
+        raise MessageError("payload", f"not valid JSON ({e})") from None
+    if type(d) is not dict:
+        raise MessageError("payload", f"expected a JSON object, got {type(d).__name__}")
+    return d
+
+
+def _type_of(d: dict) -> str:
+    """Check ``v`` (first: a newer sender's new types should say "upgrade"), return ``type``."""
+    v = _req(d, "v")
+    if type(v) is not int:
+        raise MessageError("v", f"expected an integer schema version, got {_brief(v)}")
+    if v > SCHEMA_VERSION:
+        raise MessageError(
+            "v",
+            f"schema version {v} is newer than this reader ({SCHEMA_VERSION}); upgrade fusionkit",
+        )
+    if v < 1:
+        raise MessageError(
+            "v", f"unsupported schema version {v}; this reader reads 1..{SCHEMA_VERSION}"
+        )
+    t = _req(d, "type")
+    if type(t) is not str:
+        raise MessageError("type", f"expected a string, got {_brief(t)}")
+    return t
+
+
+def _dumps(d: dict) -> bytes:
+    out = orjson.dumps(d, option=_DUMPS_OPTIONS)
+    if len(out) > MAX_PAYLOAD_BYTES:
+        raise MessageError("payload", f"{len(out)} bytes, over the limit of {MAX_PAYLOAD_BYTES}")
+    return out
+
+
+class _Wire:
+    """Shared encode/decode; each message defines TYPE, _to_wire and _from_wire."""
+
+    TYPE: ClassVar[str]
+
+    def _to_wire(self) -> dict:
+        raise NotImplementedError
+
+    @classmethod
+    def _from_wire(cls, d: dict) -> Self:
+        raise NotImplementedError
+
+    def encode(self) -> bytes:
+        """The JSON payload; MessageError (naming the field) if the message breaks a rule."""
+        d = self._to_wire()
+        type(self)._from_wire(d)  # the reader's rules, applied before sending
+        return _dumps(d)
+
+    @classmethod
+    def decode(cls, payload: bytes | bytearray | memoryview) -> Self:
+        """Parse and validate a payload of this type; MessageError naming the first bad field."""
+        d = _load(payload)
+        t = _type_of(d)
+        if t != cls.TYPE:
+            raise MessageError("type", f"expected {cls.TYPE!r}, got {_brief(t)}")
+        return cls._from_wire(d)
+
+    @classmethod
+    def summarise(cls, d: dict) -> dict:
+        """The validated wire object as a printable dict, large arrays summarised.
+
+        No message has large arrays yet; an image message would override this to replace its
+        pixels by e.g. ``{"shape": [424, 512], "dtype": "uint16", "bytes": 434176}``.
+        """
+        return d
+
+
+# --------------------------------------------------------------------------------------------
+# Messages
+# --------------------------------------------------------------------------------------------
+
+
+@dataclass(frozen=True)
+class BodyFrameMsg(_Wire):
+    """One sensor's body frame on ``{p}/sensors/{sensor}/bodies``.
+
+    frame.t_capture_ns: MESH time (the capture node converts its local clock before sending).
+    t_sent_ns: mesh time at which the frame was put, or None.
+    """
+
+    TYPE: ClassVar[str] = "bodies"
+
+    frame: BodyFrame
+    t_sent_ns: int | None = None
+
+    def _to_wire(self) -> dict:
+        f = self.frame
+        if not isinstance(f, BodyFrame):
+            raise TypeError(f"frame: expected a BodyFrame, got {_brief(f)}")
+        bodies = []
+        for i, b in enumerate(f.bodies):
+            if not isinstance(b, Body):
+                raise TypeError(f"bodies[{i}]: expected a Body, got {_brief(b)}")
+            bodies.append(
+                {
+                    "tracking_id": b.tracking_id,
+                    "positions": _round(b.positions, POSITION_DECIMALS),
+                    "states": b.states,
+                    "orientations": _round(b.orientations, QUAT_DECIMALS),
+                }
+            )
+        return {
+            "type": self.TYPE,
+            "v": SCHEMA_VERSION,
+            "sensor": f.sensor_id,
+            "seq": f.seq,
+            "t_capture_ns": f.t_capture_ns,
+            "t_sent_ns": self.t_sent_ns,
+            "bodies": bodies,
+        }
+
+    @classmethod
+    def _from_wire(cls, d: dict) -> Self:
+        sensor = _id(_req(d, "sensor"), "sensor")
+        seq = _int(_req(d, "seq"), "seq", lo=0)
+        t_capture = _int(_req(d, "t_capture_ns"), "t_capture_ns")
+        t_sent = _opt_int(_req(d, "t_sent_ns"), "t_sent_ns")
+        raw = _list(_req(d, "bodies"), "bodies", MAX_BODIES, "bodies")
+        bodies = []
+        seen: dict[int, int] = {}
+        for i, b in enumerate(raw):
+            w = f"bodies[{i}]"
+            b = _obj(b, w)
+            tid = _int(_req(b, "tracking_id", w), f"{w}.tracking_id", lo=0, hi=_U64_MAX)
+            if tid in seen:
+                raise MessageError(
+                    f"{w}.tracking_id", f"duplicate tracking id {tid} (also bodies[{seen[tid]}])"
+                )
+            seen[tid] = i
+            p = _float_array(_req(b, "positions", w), _POSITIONS_SHAPE, f"{w}.positions")
+            s = _states(_req(b, "states", w), f"{w}.states")
+            q = _orientations(_req(b, "orientations", w), f"{w}.orientations")
+            bodies.append(Body(tid, p, s, q))
+        return cls(BodyFrame(sensor, seq, t_capture, tuple(bodies)), t_sent)
+
+
+@dataclass(frozen=True)
+class ClockStatus:
+    """A capture node's view of the mesh clock.
+
+    offset_ns: mesh - local. rtt_ns: round-trip time of the best sample (>= 0).
+    t_sync_ns: mesh time of the last sync. samples: clock queries behind the estimate (>= 0).
+    """
+
+    offset_ns: int
+    rtt_ns: int
+    t_sync_ns: int
+    samples: int
+
+
+@dataclass(frozen=True)
+class SensorInfoMsg(_Wire):
+    """What a sensor says about itself, the reply of ``{p}/sensors/{sensor}/info``.
+
+    clock: its node's mesh-clock status, or None before the first sync.
+    """
+
+    TYPE: ClassVar[str] = "sensor_info"
+
+    info: SensorInfo
+    clock: ClockStatus | None = None
+
+    def _to_wire(self) -> dict:
+        if not isinstance(self.info, SensorInfo):
+            raise TypeError(f"info: expected a SensorInfo, got {_brief(self.info)}")
+        try:
+            info = sensor_info_to_dict(self.info)
+        except (TypeError, ValueError) as e:
+            raise MessageError("info", str(e)) from None
+        try:  # extra is free-form: make sure it can go on the wire
+            orjson.dumps(info["extra"], option=_DUMPS_OPTIONS)
+        except orjson.JSONEncodeError as e:
+            raise MessageError("info.extra", f"not JSON-serialisable ({e})") from None
+        c = self.clock
+        if c is not None and not isinstance(c, ClockStatus):
+            raise TypeError(f"clock: expected a ClockStatus or None, got {_brief(c)}")
+        clock = (
+            None
+            if c is None
+            else {
+                "offset_ns": c.offset_ns,
+                "rtt_ns": c.rtt_ns,
+                "t_sync_ns": c.t_sync_ns,
+                "samples": c.samples,
+            }
+        )
+        return {"type": self.TYPE, "v": SCHEMA_VERSION, "info": info, "clock": clock}
+
+    @classmethod
+    def _from_wire(cls, d: dict) -> Self:
+        raw = _obj(_req(d, "info"), "info")
+        _id(_req(raw, "sensor_id", "info"), "info.sensor_id")
+        _text(_req(raw, "serial", "info"), "info.serial")
+        if "source" in raw:
+            _text(raw["source"], "info.source")
+        try:
+            info = sensor_info_from_dict(raw, "info")
+        except ValueError as e:  # recording's field errors carry .field and .msg
+            raise MessageError(getattr(e, "field", "info"), getattr(e, "msg", str(e))) from None
+        c = _req(d, "clock")
+        clock = None
+        if c is not None:
+            c = _obj(c, "clock")
+            clock = ClockStatus(
+                offset_ns=_int(_req(c, "offset_ns", "clock"), "clock.offset_ns"),
+                rtt_ns=_int(_req(c, "rtt_ns", "clock"), "clock.rtt_ns", lo=0),
+                t_sync_ns=_int(_req(c, "t_sync_ns", "clock"), "clock.t_sync_ns"),
+                samples=_int(_req(c, "samples", "clock"), "clock.samples", lo=0),
+            )
+        return cls(info, clock)
+
+
+@dataclass(frozen=True)
+class TruthFrameMsg(_Wire):
+    """Simulated ground truth on ``{p}/truth/world`` (evaluation and training only).
+
+    frame.t_ns: mesh time. frame.positions: (P, 25, 3) world-frame metres.
+    """
+
+    TYPE: ClassVar[str] = "truth"
+
+    frame: TruthFrame
+
+    def _to_wire(self) -> dict:
+        f = self.frame
+        if not isinstance(f, TruthFrame):
+            raise TypeError(f"frame: expected a TruthFrame, got {_brief(f)}")
+        return {
+            "type": self.TYPE,
+            "v": SCHEMA_VERSION,
+            "t_ns": f.t_ns,
+            "person_ids": f.person_ids.tolist(),
+            "positions": _round(f.positions, POSITION_DECIMALS),
+        }
+
+    @classmethod
+    def _from_wire(cls, d: dict) -> Self:
+        t_ns = _int(_req(d, "t_ns"), "t_ns")
+        raw_ids = _list(_req(d, "person_ids"), "person_ids", MAX_PERSONS, "person ids")
+        ids: dict[int, int] = {}
+        for i, pid in enumerate(raw_ids):
+            pid = _int(pid, f"person_ids[{i}]")
+            if pid in ids:
+                raise MessageError(
+                    f"person_ids[{i}]", f"duplicate person id {pid} (also person_ids[{ids[pid]}])"
+                )
+            ids[pid] = i
+        shape = (len(ids), JOINT_COUNT, 3)
+        p = _float_array(_req(d, "positions"), shape, "positions")
+        return cls(TruthFrame(t_ns, np.array(list(ids), dtype=np.int64), p))
+
+
+@dataclass(frozen=True)
+class ClockReplyMsg(_Wire):
+    """The mesh clock's reply on ``{p}/clock``: its time ``t_ns`` when it answered."""
+
+    TYPE: ClassVar[str] = "clock"
+
+    t_ns: int
+
+    def _to_wire(self) -> dict:
+        return {"type": self.TYPE, "v": SCHEMA_VERSION, "t_ns": self.t_ns}
+
+    @classmethod
+    def _from_wire(cls, d: dict) -> Self:
+        return cls(_int(_req(d, "t_ns"), "t_ns"))
+
+
+@dataclass(frozen=True)
+class ServiceStatsMsg(_Wire):
+    """A service's health on ``{p}/stats/{service}/{instance}``.
+
+    t_ns: mesh time of the snapshot. uptime_s: seconds since the service started (>= 0).
+    counters: name -> count (>= 0). latency_ms: name -> milliseconds (>= 0). Names follow
+    the id rule (e.g. ``frames_published``, ``decode.p99``).
+    """
+
+    TYPE: ClassVar[str] = "stats"
+
+    service: str
+    instance: str
+    t_ns: int
+    uptime_s: float
+    counters: Mapping[str, int]
+    latency_ms: Mapping[str, float]
+
+    def _to_wire(self) -> dict:
+        for name in ("counters", "latency_ms"):
+            if not isinstance(getattr(self, name), Mapping):
+                raise TypeError(f"{name}: expected a mapping, got {_brief(getattr(self, name))}")
+        return {
+            "type": self.TYPE,
+            "v": SCHEMA_VERSION,
+            "service": self.service,
+            "instance": self.instance,
+            "t_ns": self.t_ns,
+            "uptime_s": self.uptime_s,
+            "counters": dict(self.counters),
+            "latency_ms": dict(self.latency_ms),
+        }
+
+    @classmethod
+    def _from_wire(cls, d: dict) -> Self:
+        return cls(
+            service=_id(_req(d, "service"), "service"),
+            instance=_id(_req(d, "instance"), "instance"),
+            t_ns=_int(_req(d, "t_ns"), "t_ns"),
+            uptime_s=_float(_req(d, "uptime_s"), "uptime_s", lo=0.0),
+            counters=_name_map(_req(d, "counters"), "counters", lambda x, f: _int(x, f, lo=0)),
+            latency_ms=_name_map(
+                _req(d, "latency_ms"), "latency_ms", lambda x, f: _float(x, f, lo=0.0)
+            ),
+        )
+
+
+Message = BodyFrameMsg | SensorInfoMsg | TruthFrameMsg | ClockReplyMsg | ServiceStatsMsg
+
+#: Wire ``"type"`` -> message class.
+MESSAGE_TYPES: Mapping[str, type[Message]] = MappingProxyType(
+    {
+        cls.TYPE: cls
+        for cls in (BodyFrameMsg, SensorInfoMsg, TruthFrameMsg, ClockReplyMsg, ServiceStatsMsg)
+    }
+)
+
+
+def _class_of(d: dict) -> type[Message]:
+    t = _type_of(d)
+    try:
+        return MESSAGE_TYPES[t]
+    except KeyError:
+        known = ", ".join(sorted(MESSAGE_TYPES))
+        raise MessageError("type", f"unknown message type {_brief(t)}; known: {known}") from None
+
+
+def decode_message(payload: bytes | bytearray | memoryview) -> Message:
+    """Decode any message, dispatching on its ``"type"``; MessageError naming the bad field."""
+    d = _load(payload)
+    return _class_of(d)._from_wire(d)
+
+
+def message_to_jsonable(payload: bytes | bytearray | memoryview, *, summarise: bool = True) -> dict:
+    """The payload's JSON object after full validation (what ``fusionkit sub`` prints).
+
+    summarise: pass it through the message's :meth:`summarise` (large arrays replaced by a
+    summary); False returns the object as received.
+    """
+    d = _load(payload)
+    cls = _class_of(d)
+    cls._from_wire(d)
+    return cls.summarise(d) if summarise else d

@@ -1,0 +1,850 @@
+"""The message contract: wire field names, round trips, and a refusal for every malformed field."""
+
+from __future__ import annotations
+
+import copy
+import dataclasses
+import math
+from collections.abc import Callable
+from typing import Any
+
+import numpy as np
+import orjson
+import pytest
+
+from fusionkit.frames import Body, BodyFrame, Intrinsics, SensorInfo, TruthFrame
+from fusionkit.mesh.messages import (
+    MAX_BODIES,
+    MAX_PAYLOAD_BYTES,
+    MAX_PERSONS,
+    MAX_STATS_ENTRIES,
+    MAX_TEXT_LENGTH,
+    MESSAGE_TYPES,
+    SCHEMA_VERSION,
+    BodyFrameMsg,
+    ClockReplyMsg,
+    ClockStatus,
+    MessageError,
+    SensorInfoMsg,
+    ServiceStatsMsg,
+    TruthFrameMsg,
+    decode_message,
+    message_to_jsonable,
+)
+from fusionkit.skeleton import JOINT_COUNT
+
+POS_TOL = 0.5e-4 + 1e-12  # rounding to 0.1 mm
+QUAT_TOL = 0.5e-5 + 1e-12  # rounding to 1e-5
+LEAF_JOINTS = (3, 15, 19, 21, 22, 23, 24)  # the SDK gives these no orientation (all zeros)
+
+
+# --------------------------------------------------------------------------------------------
+# Sample messages
+# --------------------------------------------------------------------------------------------
+
+
+def random_body(rng: np.random.Generator, tracking_id: int) -> Body:
+    q = rng.normal(size=(JOINT_COUNT, 4))
+    q /= np.linalg.norm(q, axis=1, keepdims=True)
+    q[list(LEAF_JOINTS)] = 0.0
+    return Body(
+        tracking_id,
+        rng.uniform(-4.0, 8.0, (JOINT_COUNT, 3)),
+        rng.integers(0, 3, JOINT_COUNT),
+        q,
+    )
+
+
+def random_frame(seed: int) -> BodyFrameMsg:
+    rng = np.random.default_rng(seed)
+    n = int(rng.integers(0, MAX_BODIES + 1))
+    ids = rng.choice(2**62, size=n, replace=False).tolist()
+    if n:
+        ids[0] = 2**64 - 1  # the largest SDK tracking id
+    bodies = tuple(random_body(rng, int(t)) for t in ids)
+    t_capture = int(rng.integers(-(2**62), 2**62))
+    t_sent = None if seed % 3 == 0 else t_capture + int(rng.integers(0, 10**8))
+    return BodyFrameMsg(
+        BodyFrame(f"kinect-{seed}", int(rng.integers(0, 2**40)), t_capture, bodies), t_sent
+    )
+
+
+def small_body(tracking_id: int) -> Body:
+    positions = np.array([[0.01 * j, 0.5, 2.0] for j in range(JOINT_COUNT)])
+    states = np.array([2] * 20 + [1, 1, 0, 0, 0])
+    orientations = np.array([[1.0, 0.0, 0.0, 0.0]] * JOINT_COUNT)
+    return Body(tracking_id, positions, states, orientations)
+
+
+def sample_info() -> SensorInfo:
+    intr = Intrinsics(365.5, 365.25, 256.0, 212.0, (0.09, -0.27, 0.0, 0.0, 0.09))
+    return SensorInfo("k1", "SN-0042", intr, fps=30.0, source="sim", extra={"room": "lab"})
+
+
+SAMPLES: dict[type, Callable[[], Any]] = {
+    BodyFrameMsg: lambda: BodyFrameMsg(
+        BodyFrame("k1", 7, 1_000_000, (small_body(11), small_body(12))), 1_000_500
+    ),
+    SensorInfoMsg: lambda: SensorInfoMsg(sample_info(), ClockStatus(-250, 1200, 999, 8)),
+    TruthFrameMsg: lambda: TruthFrameMsg(
+        TruthFrame(5_000, np.array([0, 1]), np.arange(150, dtype=float).reshape(2, 25, 3) / 100)
+    ),
+    ClockReplyMsg: lambda: ClockReplyMsg(123_456_789),
+    ServiceStatsMsg: lambda: ServiceStatsMsg(
+        "kinect-capture",
+        "host-1",
+        42,
+        12.5,
+        {"frames_published": 360, "decode_errors": 0},
+        {"publish.p50": 0.4, "publish.p99": 1.25},
+    ),
+}
+
+
+def wire(cls: type) -> dict:
+    """The sample message of ``cls`` as its parsed JSON object."""
+    return orjson.loads(SAMPLES[cls]().encode())
+
+
+def assert_frames_close(a: BodyFrame, b: BodyFrame) -> None:
+    assert (a.sensor_id, a.seq, a.t_capture_ns) == (b.sensor_id, b.seq, b.t_capture_ns)
+    assert len(a.bodies) == len(b.bodies)
+    for x, y in zip(a.bodies, b.bodies, strict=True):
+        assert x.tracking_id == y.tracking_id
+        assert type(y.tracking_id) is int
+        assert np.abs(x.positions - y.positions).max() <= POS_TOL
+        assert np.array_equal(x.states, y.states)
+        assert y.states.dtype == np.int8
+        assert np.abs(x.orientations - y.orientations).max() <= QUAT_TOL
+
+
+# --------------------------------------------------------------------------------------------
+# Wire field names (user programs parse these: changing one is a schema version bump)
+# --------------------------------------------------------------------------------------------
+
+
+def test_golden_body_frame() -> None:
+    msg = BodyFrameMsg(BodyFrame("k1", 7, 1_000_000, (small_body(11),)), 1_000_500)
+    assert orjson.loads(msg.encode()) == {
+        "type": "bodies",
+        "v": 1,
+        "sensor": "k1",
+        "seq": 7,
+        "t_capture_ns": 1_000_000,
+        "t_sent_ns": 1_000_500,
+        "bodies": [
+            {
+                "tracking_id": 11,
+                "positions": [[round(0.01 * j, 4), 0.5, 2.0] for j in range(25)],
+                "states": [2] * 20 + [1, 1, 0, 0, 0],
+                "orientations": [[1.0, 0.0, 0.0, 0.0]] * 25,
+            }
+        ],
+    }
+
+
+def test_golden_bytes_of_the_smallest_messages() -> None:
+    assert ClockReplyMsg(123).encode() == b'{"type":"clock","v":1,"t_ns":123}'
+    empty = BodyFrameMsg(BodyFrame("k1", 0, -5, ()))
+    assert empty.encode() == (
+        b'{"type":"bodies","v":1,"sensor":"k1","seq":0,"t_capture_ns":-5,"t_sent_ns":null,'
+        b'"bodies":[]}'
+    )
+
+
+def test_golden_sensor_info_truth_and_stats() -> None:
+    assert wire(SensorInfoMsg) == {
+        "type": "sensor_info",
+        "v": 1,
+        "info": {
+            "sensor_id": "k1",
+            "serial": "SN-0042",
+            "intrinsics": {
+                "fx": 365.5,
+                "fy": 365.25,
+                "cx": 256.0,
+                "cy": 212.0,
+                "dist": [0.09, -0.27, 0.0, 0.0, 0.09],
+                "width": 512,
+                "height": 424,
+            },
+            "fps": 30.0,
+            "source": "sim",
+            "extra": {"room": "lab"},
+        },
+        "clock": {"offset_ns": -250, "rtt_ns": 1200, "t_sync_ns": 999, "samples": 8},
+    }
+    assert SensorInfoMsg(sample_info(), None).encode().endswith(b',"clock":null}')
+    truth = wire(TruthFrameMsg)
+    assert list(truth) == ["type", "v", "t_ns", "person_ids", "positions"]
+    assert (truth["type"], truth["v"], truth["t_ns"], truth["person_ids"]) == (
+        "truth",
+        1,
+        5000,
+        [0, 1],
+    )
+    assert truth["positions"][1][2] == [0.81, 0.82, 0.83]
+    assert wire(ServiceStatsMsg) == {
+        "type": "stats",
+        "v": 1,
+        "service": "kinect-capture",
+        "instance": "host-1",
+        "t_ns": 42,
+        "uptime_s": 12.5,
+        "counters": {"frames_published": 360, "decode_errors": 0},
+        "latency_ms": {"publish.p50": 0.4, "publish.p99": 1.25},
+    }
+
+
+def test_type_tags_and_version() -> None:
+    assert SCHEMA_VERSION == 1
+    assert {t: c.__name__ for t, c in MESSAGE_TYPES.items()} == {
+        "bodies": "BodyFrameMsg",
+        "sensor_info": "SensorInfoMsg",
+        "truth": "TruthFrameMsg",
+        "clock": "ClockReplyMsg",
+        "stats": "ServiceStatsMsg",
+    }
+    for cls in SAMPLES:
+        assert wire(cls)["v"] == SCHEMA_VERSION
+        assert wire(cls)["type"] == cls.TYPE
+
+
+def test_rounding_keeps_payloads_small() -> None:
+    q = np.zeros((25, 4))
+    q[:, 0] = 1.0
+    q[0] = [0.7071067811865476, 0.0, -0.7071067811865476, -1e-9]
+    p = np.full((25, 3), 1.23456789)
+    p[0] = [-1e-9, -0.00004, 2.00005]
+    msg = BodyFrameMsg(BodyFrame("k1", 0, 0, (Body(1, p, np.zeros(25), q),)))
+    body = orjson.loads(msg.encode())["bodies"][0]
+    assert body["positions"][1] == [1.2346] * 3
+    assert body["positions"][0][:2] == [0.0, 0.0]
+    assert abs(body["positions"][0][2] - 2.00005) <= POS_TOL
+    payload = msg.encode()
+    assert b"-0.0," not in payload and b"-0.0]" not in payload  # negative zero written as 0.0
+    assert body["orientations"][0] == [0.70711, 0.0, -0.70711, 0.0]
+
+
+# --------------------------------------------------------------------------------------------
+# Round trips
+# --------------------------------------------------------------------------------------------
+
+
+@pytest.mark.parametrize("seed", range(12))
+def test_body_frames_round_trip(seed: int) -> None:
+    msg = random_frame(seed)
+    payload = msg.encode()
+    for decoded in (BodyFrameMsg.decode(payload), decode_message(payload)):
+        assert isinstance(decoded, BodyFrameMsg)
+        assert decoded.t_sent_ns == msg.t_sent_ns
+        assert_frames_close(msg.frame, decoded.frame)
+    # decoding what we decoded and encoded again is exact (the rounding is idempotent)
+    again = BodyFrameMsg.decode(payload).encode()
+    assert again == payload
+
+
+def test_six_bodies_round_trip() -> None:
+    rng = np.random.default_rng(99)
+    frame = BodyFrame("k1", 1, 2, tuple(random_body(rng, i) for i in range(MAX_BODIES)))
+    decoded = BodyFrameMsg.decode(BodyFrameMsg(frame, 3).encode())
+    assert_frames_close(frame, decoded.frame)
+
+
+@pytest.mark.parametrize("payload_type", [bytes, bytearray, memoryview])
+def test_decode_accepts_bytes_like(payload_type: type) -> None:
+    payload = SAMPLES[ClockReplyMsg]().encode()
+    assert ClockReplyMsg.decode(payload_type(payload)) == ClockReplyMsg(123_456_789)
+    assert decode_message(payload_type(payload)) == ClockReplyMsg(123_456_789)
+
+
+def test_decode_refuses_non_bytes() -> None:
+    with pytest.raises(TypeError, match="^payload: expected bytes"):
+        decode_message('{"type":"clock","v":1,"t_ns":1}')  # type: ignore[arg-type]
+
+
+@pytest.mark.parametrize("clock", [None, ClockStatus(-(2**62), 0, 2**62, 0)])
+def test_sensor_info_round_trips(clock: ClockStatus | None) -> None:
+    info = SensorInfo(
+        "kinect-7",
+        "",
+        Intrinsics(1.0, 2.0, -3.0, 4.5, (0.1, 0.2, 0.3, 0.4, 0.5), width=1, height=2),
+        fps=29.97,
+        source="kinect",
+        extra={"nested": {"a": [1, 2.5, None, True, "x"]}},
+    )
+    decoded = decode_message(SensorInfoMsg(info, clock).encode())
+    assert decoded == SensorInfoMsg(info, clock)
+
+
+def test_sensor_info_extra_with_numpy_goes_as_lists() -> None:
+    info = sample_info()
+    info = SensorInfo(info.sensor_id, info.serial, info.intrinsics, extra={"a": np.arange(3)})
+    assert SensorInfoMsg.decode(SensorInfoMsg(info).encode()).info.extra == {"a": [0, 1, 2]}
+
+
+@pytest.mark.parametrize("persons", [0, 1, 5, MAX_PERSONS])
+def test_truth_round_trips(persons: int) -> None:
+    rng = np.random.default_rng(persons)
+    ids = rng.choice(2**62, size=persons, replace=False) - 2**61
+    frame = TruthFrame(-17, ids, rng.uniform(-10, 10, (persons, 25, 3)))
+    decoded = TruthFrameMsg.decode(TruthFrameMsg(frame).encode())
+    assert decoded.frame.t_ns == -17
+    assert decoded.frame.person_ids.dtype == np.int64
+    assert np.array_equal(decoded.frame.person_ids, frame.person_ids)
+    assert decoded.frame.positions.shape == (persons, 25, 3)
+    assert np.abs(decoded.frame.positions - frame.positions).max(initial=0.0) <= POS_TOL
+
+
+@pytest.mark.parametrize("t_ns", [0, -(2**63), 2**63 - 1])
+def test_clock_round_trips(t_ns: int) -> None:
+    assert ClockReplyMsg.decode(ClockReplyMsg(t_ns).encode()) == ClockReplyMsg(t_ns)
+
+
+def test_stats_round_trip() -> None:
+    msg = SAMPLES[ServiceStatsMsg]()
+    decoded = ServiceStatsMsg.decode(msg.encode())
+    assert decoded == msg
+    empty = ServiceStatsMsg("mesh-clock", "i", 0, 0, {}, {})
+    assert decode_message(empty.encode()) == empty
+    assert type(decode_message(empty.encode()).uptime_s) is float
+
+
+def test_numpy_scalars_encode_as_plain_numbers() -> None:
+    msg = ServiceStatsMsg("s", "i", np.int64(5), np.float32(1.5), {"n": np.uint32(3)}, {})
+    assert orjson.loads(msg.encode())["counters"] == {"n": 3}
+    frame = BodyFrame("k1", np.int64(3), np.int64(-4), (small_body(np.uint64(2**64 - 1)),))
+    decoded = BodyFrameMsg.decode(BodyFrameMsg(frame).encode()).frame
+    assert (decoded.seq, decoded.t_capture_ns, decoded.bodies[0].tracking_id) == (3, -4, 2**64 - 1)
+
+
+def test_unknown_fields_are_ignored() -> None:
+    d = wire(ClockReplyMsg)
+    d["future_field"] = {"x": 1}
+    assert decode_message(orjson.dumps(d)) == ClockReplyMsg(123_456_789)
+
+
+def test_orientations_may_be_absent_or_slightly_off_unit() -> None:
+    d = wire(BodyFrameMsg)
+    d["bodies"][0]["orientations"][3] = [0, 0, 0, 0]  # no orientation (SDK end joint)
+    d["bodies"][0]["orientations"][4] = [1.0099, 0, 0, 0]  # within the 1e-2 tolerance
+    d["bodies"][0]["orientations"][5] = [0, 0, 0.9901, 0]
+    q = BodyFrameMsg.decode(orjson.dumps(d)).frame.bodies[0].orientations
+    assert q[3].tolist() == [0, 0, 0, 0]
+
+
+def test_integral_floats_are_accepted_where_numbers_are() -> None:
+    d = wire(BodyFrameMsg)
+    d["bodies"][0]["positions"][0] = [1, 2, 3]  # JSON integers are numbers too
+    d["uptime_s"] = 1
+    p = BodyFrameMsg.decode(orjson.dumps(d)).frame.bodies[0].positions
+    assert p.dtype == np.float64 and p[0].tolist() == [1.0, 2.0, 3.0]
+
+
+# --------------------------------------------------------------------------------------------
+# Refusals: every field of every message
+# --------------------------------------------------------------------------------------------
+
+DELETE = object()
+
+
+@dataclasses.dataclass(frozen=True)
+class Raw:
+    """JSON text put in verbatim (orjson cannot write integers beyond 64 bits)."""
+
+    text: str
+
+
+_RAW_MARK = "@@raw@@"
+
+
+def _set(d: Any, path: tuple, value: Any) -> None:
+    for k in path[:-1]:
+        d = d[k]
+    if value is DELETE:
+        del d[path[-1]]
+    else:
+        d[path[-1]] = value
+
+
+def _seven_bodies(d: dict) -> None:
+    b = d["bodies"][0]
+    d["bodies"] = [dict(b, tracking_id=i) for i in range(MAX_BODIES + 1)]
+
+
+def _many(n: int, value: Any) -> dict:
+    return {f"n{i}": value for i in range(n)}
+
+
+B = BodyFrameMsg
+S = SensorInfoMsg
+T = TruthFrameMsg
+C = ClockReplyMsg
+ST = ServiceStatsMsg
+P0 = ("bodies", 0, "positions")
+Q0 = ("bodies", 0, "orientations")
+S0 = ("bodies", 0, "states")
+INTR = ("info", "intrinsics")
+
+#: (message, path to change, new value or DELETE or a function of the dict, expected .field)
+CASES: list[tuple[type, tuple | None, Any, str]] = [
+    # the envelope, for every message
+    *[(cls, ("v",), DELETE, "v") for cls in SAMPLES],
+    *[(cls, ("v",), bad, "v") for cls in SAMPLES for bad in ("1", 1.0, True, None, 2, 0, -1)],
+    *[(cls, ("type",), DELETE, "type") for cls in SAMPLES],
+    *[(cls, ("type",), bad, "type") for cls in SAMPLES for bad in (5, None, "nope", "BODIES")],
+    # bodies
+    (B, ("sensor",), DELETE, "sensor"),
+    (B, ("sensor",), 5, "sensor"),
+    (B, ("sensor",), "", "sensor"),
+    (B, ("sensor",), "a/b", "sensor"),
+    (B, ("sensor",), "*", "sensor"),
+    (B, ("sensor",), "k" * 65, "sensor"),
+    (B, ("seq",), DELETE, "seq"),
+    (B, ("seq",), -1, "seq"),
+    (B, ("seq",), 1.5, "seq"),
+    (B, ("seq",), 1.0, "seq"),
+    (B, ("seq",), True, "seq"),
+    (B, ("seq",), "1", "seq"),
+    (B, ("seq",), 2**63, "seq"),
+    (B, ("t_capture_ns",), DELETE, "t_capture_ns"),
+    (B, ("t_capture_ns",), None, "t_capture_ns"),
+    (B, ("t_capture_ns",), 1e9, "t_capture_ns"),
+    (B, ("t_capture_ns",), False, "t_capture_ns"),
+    (B, ("t_capture_ns",), 2**63, "t_capture_ns"),
+    (B, ("t_capture_ns",), Raw(str(2**64 + 1)), "t_capture_ns"),  # parsed as a float
+    (B, ("t_sent_ns",), DELETE, "t_sent_ns"),
+    (B, ("t_sent_ns",), 1.5, "t_sent_ns"),
+    (B, ("t_sent_ns",), True, "t_sent_ns"),
+    (B, ("t_sent_ns",), "now", "t_sent_ns"),
+    (B, ("bodies",), DELETE, "bodies"),
+    (B, ("bodies",), {}, "bodies"),
+    (B, ("bodies",), None, "bodies"),
+    (B, None, _seven_bodies, "bodies"),
+    (B, ("bodies", 0), [1, 2], "bodies[0]"),
+    (B, ("bodies", 1), None, "bodies[1]"),
+    (B, ("bodies", 0, "tracking_id"), DELETE, "bodies[0].tracking_id"),
+    (B, ("bodies", 0, "tracking_id"), -1, "bodies[0].tracking_id"),
+    (B, ("bodies", 0, "tracking_id"), 11.0, "bodies[0].tracking_id"),
+    (B, ("bodies", 0, "tracking_id"), True, "bodies[0].tracking_id"),
+    (B, ("bodies", 0, "tracking_id"), Raw(str(2**64)), "bodies[0].tracking_id"),
+    (B, ("bodies", 1, "tracking_id"), 11, "bodies[1].tracking_id"),  # duplicate of bodies[0]
+    (B, P0, DELETE, "bodies[0].positions"),
+    (B, P0, "x", "bodies[0].positions"),
+    (B, P0, None, "bodies[0].positions"),
+    (B, P0, [[0.0, 0.0, 0.0]] * 24, "bodies[0].positions"),
+    (B, P0, [[0.0, 0.0, 0.0]] * 26, "bodies[0].positions"),
+    (B, P0, [0.0] * 75, "bodies[0].positions"),
+    (B, P0, [0.0] * 25, "bodies[0].positions[0]"),
+    (B, (*P0, 7), [0.0, 0.0], "bodies[0].positions[7]"),
+    (B, (*P0, 7), [0.0, 0.0, 0.0, 0.0], "bodies[0].positions[7]"),
+    (B, (*P0, 7), {"x": 0}, "bodies[0].positions[7]"),
+    (B, (*P0, 7, 2), "1.5", "bodies[0].positions[7][2]"),
+    (B, (*P0, 7, 2), True, "bodies[0].positions[7][2]"),
+    (B, (*P0, 7, 2), None, "bodies[0].positions[7][2]"),
+    (B, (*P0, 7, 2), [1.0], "bodies[0].positions[7][2]"),
+    (B, ("bodies", 1, "positions", 24, 0), "nan", "bodies[1].positions[24][0]"),
+    (B, S0, DELETE, "bodies[0].states"),
+    (B, S0, 2, "bodies[0].states"),
+    (B, S0, [2] * 24, "bodies[0].states"),
+    (B, S0, [2] * 26, "bodies[0].states"),
+    (B, (*S0, 4), 3, "bodies[0].states[4]"),
+    (B, (*S0, 4), -1, "bodies[0].states[4]"),
+    (B, (*S0, 4), 1.0, "bodies[0].states[4]"),
+    (B, (*S0, 4), True, "bodies[0].states[4]"),
+    (B, (*S0, 4), "2", "bodies[0].states[4]"),
+    (B, (*S0, 4), Raw(str(2**70)), "bodies[0].states[4]"),
+    (B, Q0, DELETE, "bodies[0].orientations"),
+    (B, Q0, [[1.0, 0.0, 0.0, 0.0]] * 24, "bodies[0].orientations"),
+    (B, (*Q0, 3), [1.0, 0.0, 0.0], "bodies[0].orientations[3]"),
+    (B, (*Q0, 3), [0.5, 0.0, 0.0, 0.0], "bodies[0].orientations[3]"),
+    (B, (*Q0, 3), [1.0, 1.0, 0.0, 0.0], "bodies[0].orientations[3]"),
+    (B, (*Q0, 3), [1.011, 0.0, 0.0, 0.0], "bodies[0].orientations[3]"),
+    (B, (*Q0, 3), [1e-9, 0.0, 0.0, 0.0], "bodies[0].orientations[3]"),
+    (B, (*Q0, 3, 1), "0", "bodies[0].orientations[3][1]"),
+    (B, (*Q0, 3, 1), False, "bodies[0].orientations[3][1]"),
+    # sensor_info
+    (S, ("info",), DELETE, "info"),
+    (S, ("info",), [], "info"),
+    (S, ("info", "sensor_id"), DELETE, "info.sensor_id"),
+    (S, ("info", "sensor_id"), 1, "info.sensor_id"),
+    (S, ("info", "sensor_id"), "a b", "info.sensor_id"),
+    (S, ("info", "sensor_id"), "k" * 65, "info.sensor_id"),
+    (S, ("info", "serial"), DELETE, "info.serial"),
+    (S, ("info", "serial"), 42, "info.serial"),
+    (S, ("info", "serial"), "s" * (MAX_TEXT_LENGTH + 1), "info.serial"),
+    (S, (*INTR,), DELETE, "info.intrinsics"),
+    (S, (*INTR,), 365.0, "info.intrinsics"),
+    *[(S, (*INTR, k), DELETE, f"info.intrinsics.{k}") for k in ("fx", "fy", "cx", "cy")],
+    *[(S, (*INTR, k), "365", f"info.intrinsics.{k}") for k in ("fx", "fy", "cx", "cy")],
+    *[(S, (*INTR, k), None, f"info.intrinsics.{k}") for k in ("fx", "fy", "cx", "cy")],
+    (S, (*INTR, "fx"), 0.0, "info.intrinsics.fx"),
+    (S, (*INTR, "fy"), -1.0, "info.intrinsics.fy"),
+    (S, (*INTR, "dist"), DELETE, "info.intrinsics.dist"),
+    (S, (*INTR, "dist"), [0.0] * 4, "info.intrinsics.dist"),
+    (S, (*INTR, "dist"), [0.0, 0.0, "x", 0.0, 0.0], "info.intrinsics.dist"),
+    (S, (*INTR, "width"), DELETE, "info.intrinsics.width"),
+    (S, (*INTR, "width"), 0, "info.intrinsics.width"),
+    (S, (*INTR, "width"), 512.0, "info.intrinsics.width"),
+    (S, (*INTR, "height"), DELETE, "info.intrinsics.height"),
+    (S, (*INTR, "height"), True, "info.intrinsics.height"),
+    (S, ("info", "fps"), DELETE, "info.fps"),
+    (S, ("info", "fps"), 0, "info.fps"),
+    (S, ("info", "fps"), -30.0, "info.fps"),
+    (S, ("info", "fps"), "30", "info.fps"),
+    (S, ("info", "source"), 5, "info.source"),
+    (S, ("info", "source"), "x" * (MAX_TEXT_LENGTH + 1), "info.source"),
+    (S, ("info", "extra"), [], "info.extra"),
+    (S, ("info", "extra"), "x", "info.extra"),
+    (S, ("clock",), DELETE, "clock"),
+    (S, ("clock",), 5, "clock"),
+    (S, ("clock",), [], "clock"),
+    (S, ("clock", "offset_ns"), DELETE, "clock.offset_ns"),
+    (S, ("clock", "offset_ns"), 1.5, "clock.offset_ns"),
+    (S, ("clock", "rtt_ns"), DELETE, "clock.rtt_ns"),
+    (S, ("clock", "rtt_ns"), -1, "clock.rtt_ns"),
+    (S, ("clock", "t_sync_ns"), DELETE, "clock.t_sync_ns"),
+    (S, ("clock", "t_sync_ns"), "x", "clock.t_sync_ns"),
+    (S, ("clock", "samples"), DELETE, "clock.samples"),
+    (S, ("clock", "samples"), -1, "clock.samples"),
+    (S, ("clock", "samples"), True, "clock.samples"),
+    # truth
+    (T, ("t_ns",), DELETE, "t_ns"),
+    (T, ("t_ns",), 5.0, "t_ns"),
+    (T, ("person_ids",), DELETE, "person_ids"),
+    (T, ("person_ids",), 0, "person_ids"),
+    (T, ("person_ids",), list(range(MAX_PERSONS + 1)), "person_ids"),
+    (T, ("person_ids", 0), 0.0, "person_ids[0]"),
+    (T, ("person_ids", 1), "1", "person_ids[1]"),
+    (T, ("person_ids", 1), 0, "person_ids[1]"),  # duplicate
+    (T, ("person_ids", 0), 2**63, "person_ids[0]"),
+    (T, ("positions",), DELETE, "positions"),
+    (T, ("positions",), [], "positions"),
+    (T, ("positions", 1), DELETE, "positions"),  # one person short
+    (T, ("positions", 0, 3), [0.0, 0.0], "positions[0][3]"),
+    (T, ("positions", 1, 3, 1), None, "positions[1][3][1]"),
+    (T, ("positions", 1, 24, 2), "0", "positions[1][24][2]"),
+    # clock
+    (C, ("t_ns",), DELETE, "t_ns"),
+    (C, ("t_ns",), 1.5, "t_ns"),
+    (C, ("t_ns",), True, "t_ns"),
+    (C, ("t_ns",), "1", "t_ns"),
+    (C, ("t_ns",), None, "t_ns"),
+    (C, ("t_ns",), 2**63, "t_ns"),
+    (C, ("t_ns",), Raw(str(-(2**63) - 1)), "t_ns"),
+    # stats
+    (ST, ("service",), DELETE, "service"),
+    (ST, ("service",), "kinect capture", "service"),
+    (ST, ("service",), None, "service"),
+    (ST, ("instance",), DELETE, "instance"),
+    (ST, ("instance",), "", "instance"),
+    (ST, ("instance",), "h/1", "instance"),
+    (ST, ("t_ns",), DELETE, "t_ns"),
+    (ST, ("t_ns",), 4.2, "t_ns"),
+    (ST, ("uptime_s",), DELETE, "uptime_s"),
+    (ST, ("uptime_s",), -0.5, "uptime_s"),
+    (ST, ("uptime_s",), "12", "uptime_s"),
+    (ST, ("uptime_s",), True, "uptime_s"),
+    (ST, ("counters",), DELETE, "counters"),
+    (ST, ("counters",), [], "counters"),
+    (ST, ("counters",), {"bad name": 1}, "counters"),
+    (ST, ("counters",), _many(MAX_STATS_ENTRIES + 1, 1), "counters"),
+    (ST, ("counters", "frames_published"), -1, "counters.frames_published"),
+    (ST, ("counters", "frames_published"), 1.5, "counters.frames_published"),
+    (ST, ("counters", "decode_errors"), True, "counters.decode_errors"),
+    (ST, ("counters", "decode_errors"), None, "counters.decode_errors"),
+    (ST, ("latency_ms",), DELETE, "latency_ms"),
+    (ST, ("latency_ms",), 3, "latency_ms"),
+    (ST, ("latency_ms",), {"*": 1.0}, "latency_ms"),
+    (ST, ("latency_ms",), _many(MAX_STATS_ENTRIES + 1, 1.0), "latency_ms"),
+    (ST, ("latency_ms", "publish.p50"), -0.1, "latency_ms.publish.p50"),
+    (ST, ("latency_ms", "publish.p99"), "1", "latency_ms.publish.p99"),
+    (ST, ("latency_ms", "publish.p99"), False, "latency_ms.publish.p99"),
+]
+
+
+def _case_id(case: tuple) -> str:
+    cls, path, value, field = case
+    what = "DELETE" if value is DELETE else getattr(value, "__name__", None) or repr(value)
+    return f"{cls.__name__}-{field}-{what[:24]}"
+
+
+@pytest.mark.parametrize("case", CASES, ids=[_case_id(c) for c in CASES])
+def test_malformed_field_is_refused_naming_it(case: tuple) -> None:
+    cls, path, change, field = case
+    d = wire(cls)
+    raw = isinstance(change, Raw)
+    if path is None:
+        change(d)
+    else:
+        _set(d, path, _RAW_MARK if raw else change if change is DELETE else copy.deepcopy(change))
+    payload = orjson.dumps(d)
+    if raw:
+        payload = payload.replace(f'"{_RAW_MARK}"'.encode(), change.text.encode())
+    decoders = [decode_message, message_to_jsonable, cls.decode]
+    for decode in decoders:
+        with pytest.raises(MessageError) as err:
+            decode(payload)
+        assert err.value.field == field, f"{decode.__name__}: {err.value}"
+        assert str(err.value).startswith(f"{field}: ")
+        assert err.value.reason
+
+
+def test_every_field_has_a_malformed_case() -> None:
+    tested = {c[3] for c in CASES}
+    for cls in SAMPLES:
+        for field in _fields(wire(cls)):
+            assert any(t == field or t.startswith(field + "[") for t in tested), (cls, field)
+
+
+def _fields(d: dict, where: str = "") -> list[str]:
+    """The dotted path of every field of a wire object (list elements: the first one)."""
+    out = []
+    for k, v in d.items():
+        f = f"{where}.{k}" if where else k
+        out.append(f)
+        if isinstance(v, dict) and k not in {"extra", "counters", "latency_ms"}:
+            out += _fields(v, f)
+        elif isinstance(v, list) and v and isinstance(v[0], dict):
+            out += _fields(v[0], f"{f}[0]")
+        elif k in {"counters", "latency_ms"}:
+            out += [f"{f}.{name}" for name in v]
+    return out
+
+
+def test_wrong_type_tag_for_the_decoding_class() -> None:
+    with pytest.raises(MessageError, match=r"^type: expected 'bodies', got 'clock'$") as err:
+        BodyFrameMsg.decode(ClockReplyMsg(1).encode())
+    assert err.value.field == "type"
+    with pytest.raises(MessageError, match="unknown message type 'nope'"):
+        decode_message(b'{"type":"nope","v":1}')
+
+
+def test_newer_version_says_upgrade() -> None:
+    d = wire(BodyFrameMsg)
+    d["v"] = 2
+    d["type"] = "something_new"  # the version is checked first: the hint is the useful part
+    with pytest.raises(MessageError) as err:
+        decode_message(orjson.dumps(d))
+    assert str(err.value) == "v: schema version 2 is newer than this reader (1); upgrade fusionkit"
+
+
+@pytest.mark.parametrize(
+    "payload",
+    [b"", b"{", b"not json", b'{"type":"clock","v":1,"t_ns":1', b"[NaN]", b'{"t_ns": Infinity}'],
+)
+def test_not_json_is_refused(payload: bytes) -> None:
+    with pytest.raises(MessageError, match=r"^payload: not valid JSON") as err:
+        decode_message(payload)
+    assert err.value.field == "payload"
+
+
+def test_infinite_number_literal_is_refused() -> None:
+    with pytest.raises(MessageError, match=r"^payload: not valid JSON"):
+        decode_message(b'{"type":"clock","v":1,"t_ns":1e999}')
+
+
+@pytest.mark.parametrize("payload", [b"[]", b"1", b'"bodies"', b"null", b'[{"type":"clock"}]'])
+def test_not_an_object_is_refused(payload: bytes) -> None:
+    for decode in (decode_message, ClockReplyMsg.decode, message_to_jsonable):
+        with pytest.raises(MessageError, match=r"^payload: expected a JSON object") as err:
+            decode(payload)
+        assert err.value.field == "payload"
+
+
+def test_oversize_payload_is_refused_before_parsing() -> None:
+    # not JSON at all: the size must be what is reported, so it was checked before parsing
+    with pytest.raises(MessageError, match=r"^payload: 1048577 bytes, over the limit") as err:
+        decode_message(b"x" * (MAX_PAYLOAD_BYTES + 1))
+    assert err.value.field == "payload"
+    big = b'{"type":"clock","v":1,"t_ns":1,"pad":"' + b" " * MAX_PAYLOAD_BYTES + b'"}'
+    for decode in (decode_message, ClockReplyMsg.decode, message_to_jsonable):
+        with pytest.raises(MessageError, match="over the limit"):
+            decode(memoryview(big))
+    at_limit = b'{"type":"clock","v":1,"t_ns":1}'.ljust(MAX_PAYLOAD_BYTES)
+    assert decode_message(at_limit) == ClockReplyMsg(1)
+
+
+# --------------------------------------------------------------------------------------------
+# The encoder refuses what the decoder would (NaN and inf cannot even be written in JSON)
+# --------------------------------------------------------------------------------------------
+
+
+def _body_with(**arrays: np.ndarray) -> Body:
+    b = small_body(1)
+    return Body(
+        1,
+        arrays.get("positions", b.positions),
+        arrays.get("states", b.states),
+        arrays.get("orientations", b.orientations),
+    )
+
+
+def _positions_with(j: int, k: int, value: float) -> np.ndarray:
+    p = small_body(1).positions.copy()
+    p[j, k] = value
+    return p
+
+
+def _quats_with(j: int, q: list[float]) -> np.ndarray:
+    o = small_body(1).orientations.copy()
+    o[j] = q
+    return o
+
+
+def _frame_msg(*bodies: Body, sensor: str = "k1", seq: int = 0, t_sent: Any = None) -> BodyFrameMsg:
+    return BodyFrameMsg(BodyFrame(sensor, seq, 0, bodies), t_sent)
+
+
+ENCODE_CASES: list[tuple[str, Callable[[], Any], str]] = [
+    (
+        "nan position",
+        lambda: _frame_msg(_body_with(positions=_positions_with(7, 2, math.nan))),
+        "bodies[0].positions[7][2]",
+    ),
+    (
+        "inf position",
+        lambda: _frame_msg(small_body(2), _body_with(positions=_positions_with(0, 0, -math.inf))),
+        "bodies[1].positions[0][0]",
+    ),
+    (
+        "inf quaternion",
+        lambda: _frame_msg(_body_with(orientations=_quats_with(5, [math.inf, 0, 0, 0]))),
+        "bodies[0].orientations[5][0]",
+    ),
+    (
+        "nan quaternion",
+        lambda: _frame_msg(_body_with(orientations=_quats_with(5, [1, math.nan, 0, 0]))),
+        "bodies[0].orientations[5][1]",
+    ),
+    (
+        "non-unit quaternion",
+        lambda: _frame_msg(_body_with(orientations=_quats_with(9, [2, 0, 0, 0]))),
+        "bodies[0].orientations[9]",
+    ),
+    (
+        "state 3",
+        lambda: _frame_msg(_body_with(states=np.array([2] * 24 + [3]))),
+        "bodies[0].states[24]",
+    ),
+    (
+        "negative state",
+        lambda: _frame_msg(_body_with(states=np.array([-1] + [2] * 24))),
+        "bodies[0].states[0]",
+    ),
+    ("seven bodies", lambda: _frame_msg(*(small_body(i) for i in range(7))), "bodies"),
+    (
+        "duplicate ids",
+        lambda: _frame_msg(small_body(4), small_body(5), small_body(4)),
+        "bodies[2].tracking_id",
+    ),
+    ("negative id", lambda: _frame_msg(small_body(-1)), "bodies[0].tracking_id"),
+    ("bool id", lambda: _frame_msg(small_body(True)), "bodies[0].tracking_id"),
+    ("bad sensor", lambda: _frame_msg(sensor="k/1"), "sensor"),
+    ("negative seq", lambda: _frame_msg(seq=-1), "seq"),
+    ("float t_sent", lambda: _frame_msg(t_sent=1.0), "t_sent_ns"),
+    (
+        "fps nan",
+        lambda: SensorInfoMsg(SensorInfo("k1", "s", sample_info().intrinsics, fps=math.nan)),
+        "info.fps",
+    ),
+    (
+        "extra set",
+        lambda: SensorInfoMsg(SensorInfo("k1", "s", sample_info().intrinsics, extra={"x": {1}})),
+        "info.extra",
+    ),
+    (
+        "extra oversize",
+        lambda: SensorInfoMsg(
+            SensorInfo("k1", "s", sample_info().intrinsics, extra={"x": "y" * MAX_PAYLOAD_BYTES})
+        ),
+        "payload",
+    ),
+    (
+        "bad sensor id",
+        lambda: SensorInfoMsg(SensorInfo("k 1", "s", sample_info().intrinsics)),
+        "info.sensor_id",
+    ),
+    (
+        "negative rtt",
+        lambda: SensorInfoMsg(sample_info(), ClockStatus(0, -1, 0, 0)),
+        "clock.rtt_ns",
+    ),
+    (
+        "truth nan",
+        lambda: TruthFrameMsg(TruthFrame(0, [3], np.full((1, 25, 3), math.nan))),
+        "positions[0][0][0]",
+    ),
+    (
+        "truth duplicate",
+        lambda: TruthFrameMsg(TruthFrame(0, [3, 3], np.zeros((2, 25, 3)))),
+        "person_ids[1]",
+    ),
+    ("clock float", lambda: ClockReplyMsg(1.5), "t_ns"),
+    ("clock overflow", lambda: ClockReplyMsg(2**63), "t_ns"),
+    ("uptime nan", lambda: ServiceStatsMsg("s", "i", 0, math.nan, {}, {}), "uptime_s"),
+    ("latency inf", lambda: ServiceStatsMsg("s", "i", 0, 1.0, {}, {"x": math.inf}), "latency_ms.x"),
+    ("counter float", lambda: ServiceStatsMsg("s", "i", 0, 1.0, {"n": 1.5}, {}), "counters.n"),
+    ("counter name", lambda: ServiceStatsMsg("s", "i", 0, 1.0, {3: 1}, {}), "counters"),
+    ("service id", lambda: ServiceStatsMsg("s*", "i", 0, 1.0, {}, {}), "service"),
+]
+
+
+@pytest.mark.parametrize(("name", "make", "field"), ENCODE_CASES, ids=[c[0] for c in ENCODE_CASES])
+def test_encode_refuses_what_decode_would(name: str, make: Callable[[], Any], field: str) -> None:
+    msg = make()
+    with pytest.raises(MessageError) as err:
+        msg.encode()
+    assert err.value.field == field, str(err.value)
+
+
+def test_encode_names_non_finite_numbers() -> None:
+    msg = _frame_msg(_body_with(positions=_positions_with(7, 2, math.nan)))
+    with pytest.raises(
+        MessageError, match=r"^bodies\[0\]\.positions\[7\]\[2\]: not a finite number"
+    ):
+        msg.encode()
+
+
+def test_encode_refuses_wrong_object_types() -> None:
+    with pytest.raises(TypeError, match="^frame: expected a BodyFrame"):
+        BodyFrameMsg("not a frame").encode()  # type: ignore[arg-type]
+    with pytest.raises(TypeError, match=r"^bodies\[0\]: expected a Body"):
+        BodyFrameMsg(BodyFrame("k1", 0, 0, ("x",))).encode()  # type: ignore[arg-type]
+    with pytest.raises(TypeError, match="^info: expected a SensorInfo"):
+        SensorInfoMsg({"sensor_id": "k1"}).encode()  # type: ignore[arg-type]
+    with pytest.raises(TypeError, match="^clock: expected a ClockStatus"):
+        SensorInfoMsg(sample_info(), {"offset_ns": 0}).encode()  # type: ignore[arg-type]
+    with pytest.raises(TypeError, match="^counters: expected a mapping"):
+        ServiceStatsMsg("s", "i", 0, 0.0, [("n", 1)], {}).encode()  # type: ignore[arg-type]
+
+
+# --------------------------------------------------------------------------------------------
+# What `fusionkit sub` prints
+# --------------------------------------------------------------------------------------------
+
+
+@pytest.mark.parametrize("cls", list(SAMPLES), ids=lambda c: c.__name__)
+def test_message_to_jsonable_is_the_validated_wire_object(cls: type) -> None:
+    payload = SAMPLES[cls]().encode()
+    out = message_to_jsonable(payload)
+    assert out == orjson.loads(payload)
+    assert orjson.loads(orjson.dumps(out)) == out  # JSON-ready
+    assert message_to_jsonable(payload, summarise=False) == out  # nothing to summarise yet
+
+
+def test_message_to_jsonable_uses_the_summarise_hook(monkeypatch: pytest.MonkeyPatch) -> None:
+    def summarise(cls: type, d: dict) -> dict:
+        return {"type": d["type"], "bodies": len(d["bodies"])}
+
+    monkeypatch.setattr(BodyFrameMsg, "summarise", classmethod(summarise))
+    payload = SAMPLES[BodyFrameMsg]().encode()
+    assert message_to_jsonable(payload) == {"type": "bodies", "bodies": 2}
+    assert message_to_jsonable(payload, summarise=False) == orjson.loads(payload)
+    assert message_to_jsonable(ClockReplyMsg(5).encode()) == {"type": "clock", "v": 1, "t_ns": 5}
+
+
+def test_messages_are_frozen() -> None:
+    msg = ClockReplyMsg(1)
+    with pytest.raises(AttributeError):
+        msg.t_ns = 2  # type: ignore[misc]
