@@ -1,0 +1,151 @@
+"""The mesh clock over Zenoh: the queryable that answers mesh time, and the nodes' offset polling.
+
+Protocol (docs/clock.md): one queryable on ``{p}/clock`` replies ``ClockReplyMsg(t_ns)`` read
+from its host clock when the query arrives. A capture node polls it every ``period_s``
+(default 10 s) with ``samples`` queries ``spacing_s`` apart, keeps the sample with the lowest
+round trip and maps its local capture times to mesh time with the estimated offset
+(:mod:`fusionkit.timesync`). The clock host is the fuser in the full mesh; ``mesh-clock`` is
+a standalone host until then.
+"""
+
+from __future__ import annotations
+
+import asyncio
+import logging
+import time
+from collections.abc import Awaitable, Callable
+from dataclasses import dataclass
+
+from fusionkit.mesh.bridge import aget
+from fusionkit.mesh.keys import KeySpace
+from fusionkit.mesh.messages import ClockReplyMsg, ClockStatus, MessageError
+from fusionkit.timesync import ClockSample, OffsetEstimator
+
+__all__ = ["ClockPoll", "ClockSync", "clock_handler", "poll_clock"]
+
+log = logging.getLogger(__name__)
+
+
+def clock_handler(
+    keys: KeySpace,
+    clock: Callable[[], int] = time.time_ns,
+    delay: Callable[[], Awaitable[None]] | None = None,
+):
+    """The queryable handler answering mesh time.
+
+    ``delay`` (tests only) is awaited before reading the clock, to stand for the request's
+    network leg; the reply leg is the caller's to simulate.
+    """
+    key = keys.clock()
+
+    async def answer(_query) -> list[tuple[str, bytes]]:
+        if delay is not None:
+            await delay()
+        return [(key, ClockReplyMsg(t_ns=clock()).encode())]
+
+    return answer
+
+
+@dataclass(frozen=True)
+class ClockPoll:
+    """How a node polls: ``samples`` queries ``spacing_s`` apart, every ``period_s``."""
+
+    period_s: float = 10.0
+    samples: int = 16
+    spacing_s: float = 0.02
+    timeout_s: float = 1.0
+
+    def __post_init__(self) -> None:
+        if self.period_s <= 0 or self.samples < 1 or self.spacing_s < 0 or self.timeout_s <= 0:
+            raise ValueError(
+                f"clock poll: need period_s > 0, samples >= 1, spacing_s >= 0, timeout_s > 0; "
+                f"got {self}"
+            )
+
+
+async def poll_clock(
+    session,
+    keys: KeySpace,
+    local_clock: Callable[[], int],
+    poll: ClockPoll,
+    after_reply: Callable[[], Awaitable[None]] | None = None,
+) -> list[ClockSample]:
+    """One poll: the samples that got a valid reply (possibly none).
+
+    ``after_reply`` (tests only) is awaited between receiving a reply and reading the local
+    clock, standing for the reply's network leg.
+    """
+    samples: list[ClockSample] = []
+    for i in range(poll.samples):
+        if i:
+            await asyncio.sleep(poll.spacing_s)
+        t0 = local_clock()
+        replies = await aget(session, keys.clock(), timeout_s=poll.timeout_s)
+        if after_reply is not None:
+            await after_reply()
+        t1 = local_clock()
+        for r in replies:
+            if not r.ok:
+                continue
+            try:
+                samples.append(ClockSample(t0, ClockReplyMsg.decode(r.payload).t_ns, t1))
+            except MessageError as exc:
+                log.warning("malformed mesh clock reply from %s: %s", r.key, exc)
+            break  # one clock host answers; a second reply would have waited longer
+    return samples
+
+
+class ClockSync:
+    """Offsets of several local clocks (e.g. one per simulated sensor) to the mesh clock."""
+
+    def __init__(self, session, keys: KeySpace, poll: ClockPoll | None = None):
+        self._session, self._keys = session, keys
+        self.poll = poll or ClockPoll()
+        self._clocks: dict[str, Callable[[], int]] = {}
+        self._estimators: dict[str, OffsetEstimator] = {}
+        self._t_sync_ns: dict[str, int] = {}
+        self.synced = asyncio.Event()
+
+    def add_clock(self, name: str, local_clock: Callable[[], int]) -> None:
+        self._clocks[name] = local_clock
+        self._estimators[name] = OffsetEstimator()
+
+    def to_mesh(self, name: str, t_local_ns: int) -> int:
+        """Mesh time of a local timestamp (raises RuntimeError before the first sync)."""
+        return self._estimators[name].to_mesh(t_local_ns)
+
+    def status(self, name: str) -> ClockStatus | None:
+        est = self._estimators[name]
+        if not est.synced:
+            return None
+        e = est.estimate
+        return ClockStatus(
+            offset_ns=e.offset_ns,
+            rtt_ns=e.rtt_ns,
+            t_sync_ns=self._t_sync_ns[name],
+            samples=e.samples,
+        )
+
+    async def sync_once(self) -> bool:
+        """Poll every clock once; True when all of them have an offset."""
+        for name, clock in self._clocks.items():
+            samples = await poll_clock(self._session, self._keys, clock, self.poll)
+            if not samples:
+                log.warning("mesh clock did not answer (%s); keeping the last offset", name)
+                continue
+            try:
+                est = self._estimators[name].add_poll(samples)
+            except ValueError as exc:
+                log.warning("%s: %s", name, exc)
+                continue
+            self._t_sync_ns[name] = self.to_mesh(name, est.t_local_ns)
+        ok = all(e.synced for e in self._estimators.values())
+        if ok:
+            self.synced.set()
+        return ok
+
+    async def run(self) -> None:
+        """Poll until cancelled: quickly until first synced, then every ``poll.period_s``."""
+        while True:
+            ok = await self.sync_once()
+            await asyncio.sleep(self.poll.period_s if ok else 0.5)
