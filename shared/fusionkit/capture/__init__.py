@@ -1,0 +1,44 @@
+"""Capture sources: where the kinect-capture service's body frames (and simulated truth) come from.
+
+Pure library code (no Zenoh, no asyncio). A source gives ``sensors`` (their SensorInfo), a
+``local_clock(sensor_id)`` and an event stream ``events()`` of :class:`CapturedFrame` and
+:class:`CapturedTruth` in due order; the service publishes each at its ``due_ns``
+(host wall time, ``time.time_ns``; None = at once), converting ``t_capture_ns`` from the local
+clock to mesh time.
+
+* :class:`SimulatedRigSource` (``sim``): the simulated rig, paced as it would arrive;
+* :class:`ReplaySource` (``replay``): a FusionKit recording;
+* :class:`NtuSource` (``ntu``): NTU RGB+D ``.skeleton`` files at 30 fps;
+* :class:`KinectV2Source` (``kinect``): a real Kinect v2 via pykinect2 (Windows);
+* :func:`open_source`: any of them by name and options.
+"""
+
+from fusionkit.capture.base import (
+    CapturedFrame,
+    CapturedTruth,
+    CaptureEvent,
+    CaptureSource,
+    CaptureSourceError,
+    nominal_kinect2_intrinsics,
+)
+from fusionkit.capture.factory import SOURCE_KINDS, SOURCE_OPTIONS, open_source
+from fusionkit.capture.kinect_v2 import KinectV2Source
+from fusionkit.capture.ntu import NtuSource
+from fusionkit.capture.replay import ReplaySource
+from fusionkit.capture.sim import SimulatedRigSource
+
+__all__ = [
+    "CapturedFrame",
+    "CapturedTruth",
+    "CaptureEvent",
+    "CaptureSource",
+    "CaptureSourceError",
+    "nominal_kinect2_intrinsics",
+    "SimulatedRigSource",
+    "ReplaySource",
+    "NtuSource",
+    "KinectV2Source",
+    "open_source",
+    "SOURCE_KINDS",
+    "SOURCE_OPTIONS",
+]

@@ -1,0 +1,141 @@
+"""The simulated rig as a live capture source: every sensor's frames, due when they would arrive.
+
+Simulated true time maps to the host's wall clock by one shift,
+``wall = sim_true - spec.epoch_ns + start_wall_ns``. Every time the source hands out is shifted
+this way:
+
+* ``due_ns``: the frame's simulated ARRIVAL time (capture + delivery delay), so pacing the
+  stream in real time reproduces the delivery delay and its jitter;
+* ``frame.t_capture_ns``: the sensor's node-clock reading at capture, shifted the same way.
+  A node clock is linear (``local = true + offset + drift * (true - epoch)``), so shifting its
+  input and output by one constant keeps its offset and drift against the wall clock;
+* :meth:`SimulatedRigSource.local_clock`: that node clock read at the wall time now;
+* truth (at ``spec.truth_hz``): ``t_ns`` shifted, due at that time.
+
+The simulator always runs every sensor of the rig, also when only some are published, so
+two sources of the same spec publishing different sensors give parts of one consistent rig.
+"""
+
+from __future__ import annotations
+
+import heapq
+import itertools
+import math
+import time
+from collections.abc import Callable, Iterator, Sequence
+from dataclasses import replace
+
+from fusionkit.capture.base import (
+    CapturedFrame,
+    CapturedTruth,
+    check_sensor_id,
+    select_sensors,
+    unknown_sensor,
+)
+from fusionkit.frames import SensorInfo
+from fusionkit.sim.rig import RigSimulator, RigSpec
+
+__all__ = ["SimulatedRigSource"]
+
+
+class SimulatedRigSource:
+    """A :class:`~fusionkit.sim.rig.RigSimulator` run chunk after chunk, as a capture source.
+
+    spec: the rig. start_wall_ns: host wall time (ns) that ``spec.epoch_ns`` maps to.
+    sensor_ids: the rig's sensors to publish (None = all), in this order in ``sensors``.
+    publish_truth: also yield the truth frames (world joints at ``spec.truth_hz``).
+    chunk_s: simulated seconds per simulator step (smaller = less work per ``next()``).
+    wall_clock: the host wall clock, int ns (injectable for tests).
+
+    The event stream is infinite, in non-decreasing ``due_ns``; per sensor ``seq`` runs
+    0, 1, 2, ... without gaps. Not blocking: a 0.1 s chunk of a 4-sensor rig takes ~10 ms.
+    """
+
+    kind = "sim"
+    blocking = False
+
+    def __init__(
+        self,
+        spec: RigSpec,
+        *,
+        start_wall_ns: int,
+        sensor_ids: Sequence[str] | None = None,
+        publish_truth: bool = True,
+        chunk_s: float = 0.1,
+        wall_clock: Callable[[], int] = time.time_ns,
+    ) -> None:
+        if not isinstance(spec, RigSpec):
+            raise TypeError(f"spec: expected a RigSpec, got {type(spec).__name__}")
+        if type(start_wall_ns) is not int:
+            raise ValueError(f"start_wall_ns: expected an integer of ns, got {start_wall_ns!r}")
+        if not (isinstance(chunk_s, int | float) and math.isfinite(chunk_s) and chunk_s > 0):
+            raise ValueError(f"chunk_s: must be a positive number of seconds, got {chunk_s!r}")
+        by_id = {s.sensor_id: s for s in spec.sensors}
+        self._ids = select_sensors(by_id, sensor_ids)
+        for sid in self._ids:
+            check_sensor_id(sid, "spec.sensors.sensor_id")
+        self.spec = spec
+        self.sensors: tuple[SensorInfo, ...] = tuple(by_id[s].info() for s in self._ids)
+        self._clocks = {s: by_id[s].clock for s in self._ids}
+        self._start_wall_ns = start_wall_ns
+        self._publish_truth = bool(publish_truth)
+        self._chunk_s = float(chunk_s)
+        self._wall_clock = wall_clock
+        self._events: Iterator[CapturedFrame | CapturedTruth] | None = None
+        self._closed = False
+
+    def to_wall_ns(self, sim_ns: int) -> int:
+        """Simulated (true or node-clock) time -> the host wall-time axis."""
+        return int(sim_ns) - self.spec.epoch_ns + self._start_wall_ns
+
+    def to_sim_ns(self, wall_ns: int) -> int:
+        """Inverse of :meth:`to_wall_ns`."""
+        return int(wall_ns) - self._start_wall_ns + self.spec.epoch_ns
+
+    def local_clock(self, sensor_id: str) -> Callable[[], int]:
+        """``sensor_id``'s node clock now: ``node.local_ns(sim(wall_now))`` mapped to wall."""
+        clock = self._clocks.get(sensor_id)
+        if clock is None:
+            raise unknown_sensor(sensor_id, self._ids)
+
+        def read() -> int:
+            return self.to_wall_ns(clock.local_ns(self.to_sim_ns(self._wall_clock())))
+
+        return read
+
+    def events(self) -> Iterator[CapturedFrame | CapturedTruth]:
+        """The event stream (one per source: every call returns the same iterator)."""
+        if self._events is None:
+            self._events = self._generate()
+        return self._events
+
+    def close(self) -> None:
+        self._closed = True
+
+    def _generate(self) -> Iterator[CapturedFrame | CapturedTruth]:
+        sim = RigSimulator(self.spec)
+        pending: list[tuple[int, int, CapturedFrame | CapturedTruth]] = []  # (due, tiebreak, ev)
+        order = itertools.count()
+        horizon: int | None = None  # every event due at or before this is final (wall ns)
+        while not self._closed:
+            chunk = sim.step(self._chunk_s)
+            for sid in self._ids:
+                sc = chunk.sensors[sid]
+                for frame, arrival in zip(sc.body_frames(), sc.t_arrival_ns, strict=True):
+                    due = self.to_wall_ns(arrival)
+                    frame = replace(frame, t_capture_ns=self.to_wall_ns(frame.t_capture_ns))
+                    heapq.heappush(pending, (due, next(order), CapturedFrame(frame, due)))
+            if len(chunk.truth_t_ns):
+                if self._publish_truth:
+                    for truth in chunk.truth_frames():
+                        due = self.to_wall_ns(truth.t_ns)
+                        event = CapturedTruth(replace(truth, t_ns=due), due)
+                        heapq.heappush(pending, (due, next(order), event))
+                # Later chunks capture strictly after this chunk's last grid sample (and truth
+                # lies on that grid), and a delivery delay is >= 0: nothing later can be due
+                # at or before the last truth instant, so what is due by then is final.
+                horizon = self.to_wall_ns(chunk.truth_t_ns[-1])
+            while pending and horizon is not None and pending[0][0] <= horizon:
+                yield heapq.heappop(pending)[2]
+                if self._closed:
+                    return
