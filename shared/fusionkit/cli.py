@@ -2,6 +2,8 @@
 
 fusionkit sim report [--json PATH] [--png PATH] [--duration S] [--seed N]
 fusionkit simulate --out FILE [--duration S] [--sensors N] [--people N] [--motion TYPE]
+fusionkit up [--port P] [--sensors N] [--people N] [--motion TYPE] [--only SERVICE,...]
+fusionkit sub KEYEXPR [--count N] [--timeout S]     fusionkit get SELECTOR     fusionkit ps
 """
 
 from __future__ import annotations
@@ -71,6 +73,29 @@ def _cmd_simulate(args: argparse.Namespace) -> int:
     return 0
 
 
+def _cmd_up(args: argparse.Namespace) -> int:
+    import asyncio
+
+    from fusionkit.supervisor import Supervisor, embedded_default
+
+    only = [s.strip() for s in args.only.split(",") if s.strip()] if args.only else None
+    procs = embedded_default(
+        port=args.port,
+        sensors=args.sensors,
+        people=args.people,
+        motion=args.motion,
+        seed=args.seed,
+        log_format=args.log_format,
+        only=only,
+    )
+    print(
+        f"fusionkit up: {', '.join(p.name for p in procs)} on tcp/127.0.0.1:{args.port} "
+        "(Ctrl-C stops all)",
+        file=sys.stderr,
+    )
+    return asyncio.run(Supervisor(procs).run())
+
+
 def _positive(kind):
     def parse(text: str):
         value = kind(text)
@@ -105,6 +130,20 @@ def build_parser() -> argparse.ArgumentParser:
     simulate.add_argument("--motion", choices=(*MOTION_TYPES, "mocap"), default="natural")
     simulate.add_argument("--seed", type=int, default=0)
     simulate.set_defaults(func=_cmd_simulate)
+
+    up = sub.add_parser("up", help="run every service on this machine (the embedded default)")
+    up.add_argument("--port", type=int, default=7447, help="the seed's loopback port (7447)")
+    up.add_argument("--sensors", type=_positive(int), default=4)
+    up.add_argument("--people", type=_positive(int), default=1)
+    up.add_argument("--motion", choices=(*MOTION_TYPES, "mocap"), default="natural")
+    up.add_argument("--seed", type=int, default=0)
+    up.add_argument("--only", metavar="SERVICE,...", help="start only these services")
+    up.add_argument("--log-format", choices=("text", "json"), default="text")
+    up.set_defaults(func=_cmd_up)
+
+    from fusionkit.cli_mesh import add_mesh_commands
+
+    add_mesh_commands(sub)
     return parser
 
 

@@ -1,0 +1,18 @@
+"""kinect-capture: body frames from a source, stamped in mesh time, one key per sensor.
+
+Sources (``--source``): ``sim`` (the simulated rig, live, paced in real time; default),
+``replay`` (a recording, in real time, at a speed factor or as fast as possible), ``ntu``
+(NTU RGB+D ``.skeleton`` files) and ``kinect`` (a physical Kinect v2 through pykinect2 on
+Windows). One instance serves one sensor or a whole simulated rig.
+
+Publishes:
+  ``{p}/sensors/{sensor}/bodies``  ``BodyFrameMsg``, capture time in mesh ns, gap-free seq
+  ``{p}/truth/world``              ``TruthFrameMsg`` (sim source only; evaluation/training only)
+Answers:
+  ``{p}/sensors/{sensor}/info``    ``SensorInfoMsg``: intrinsics, frame rate, source, clock offset
+Queries:
+  ``{p}/clock``                    the mesh clock, every 10 s, best of 16 samples (docs/clock.md)
+
+Frames are not published until the first clock sync: a frame in the mesh is always stamped in
+mesh time.
+"""

@@ -1,0 +1,247 @@
+"""The kinect-capture coroutine: pace the source, stamp mesh time, publish (see the package doc)."""
+
+from __future__ import annotations
+
+import asyncio
+import dataclasses
+import time
+from dataclasses import dataclass
+from functools import partial
+
+import zenoh
+
+from fusionkit.capture import CapturedFrame, CapturedTruth, CaptureSource, open_source
+from fusionkit.mesh.clock import ClockPoll, ClockSync
+from fusionkit.mesh.messages import BodyFrameMsg, SensorInfoMsg, TruthFrameMsg
+from fusionkit.mesh.service import ServiceContext
+from fusionkit.sim.motion import MOTION_TYPES
+
+SERVICE = "kinect-capture"
+SOURCES = ("sim", "replay", "ntu", "kinect")
+HOST_CLOCK = "host"
+
+#: Start the simulated rig this far in the future, so the first clock sync is done by then.
+_START_LEAD_S = 1.0
+
+
+@dataclass(frozen=True)
+class CaptureConfig:
+    """kinect-capture options (``--config`` JSON, ``FUSIONKIT_<NAME>`` env, flags)."""
+
+    source: str = "sim"
+    sensors: int = 4
+    people: int = 1
+    motion: str = "natural"
+    seed: int = 0
+    sensor_id: tuple[str, ...] = ()
+    recording: str | None = None
+    speed: str = "1"
+    loop: bool = False
+    ntu: tuple[str, ...] = ()
+    truth: bool = True
+    clock_period_s: float = 10.0
+    clock_samples: int = 16
+
+    def __post_init__(self) -> None:
+        if self.source not in SOURCES:
+            raise ValueError(f"source must be one of {', '.join(SOURCES)}, got {self.source!r}")
+        if not 1 <= self.sensors <= 16:
+            raise ValueError(f"sensors must be 1..16, got {self.sensors}")
+        if not 1 <= self.people <= 6:
+            raise ValueError(f"people must be 1..6, got {self.people}")
+        if self.motion not in (*MOTION_TYPES, "mocap"):
+            raise ValueError(f"motion must be one of {', '.join((*MOTION_TYPES, 'mocap'))}")
+        if self.source == "replay" and not self.recording:
+            raise ValueError("source replay needs --recording PATH")
+        if self.source == "ntu" and not self.ntu:
+            raise ValueError("source ntu needs at least one --ntu PATH")
+        self.speed_factor()  # validates
+
+    def speed_factor(self) -> float | None:
+        """Replay speed: a factor > 0, or None for as fast as possible (``fast``)."""
+        if self.speed == "fast":
+            return None
+        try:
+            f = float(self.speed)
+        except ValueError:
+            raise ValueError(
+                f"speed must be a factor like 1 or 0.5, or 'fast'; got {self.speed!r}"
+            ) from None
+        if not f > 0:
+            raise ValueError(f"speed must be > 0, got {self.speed!r}")
+        return f
+
+
+def open_capture_source(cfg: CaptureConfig, start_wall_ns: int) -> CaptureSource:
+    """The configured source (a CaptureSourceError says what a source needs to work)."""
+    if cfg.source == "sim":
+        from fusionkit.sim.rig import default_rig
+
+        spec = default_rig(
+            n_sensors=cfg.sensors, n_people=cfg.people, motion=cfg.motion, seed=cfg.seed
+        )
+        return open_source(
+            "sim",
+            spec=spec,
+            start_wall_ns=start_wall_ns,
+            sensor_ids=cfg.sensor_id or None,
+            publish_truth=cfg.truth,
+        )
+    if cfg.source == "replay":
+        return open_source(
+            "replay",
+            path=cfg.recording,
+            start_wall_ns=start_wall_ns,
+            speed=cfg.speed_factor(),
+            loop=cfg.loop,
+            sensor_ids=cfg.sensor_id or None,
+            include_truth=cfg.truth,
+        )
+    if cfg.source == "ntu":
+        return open_source(
+            "ntu",
+            paths=cfg.ntu,
+            sensor_id=(cfg.sensor_id or ("ntu-1",))[0],
+            start_wall_ns=start_wall_ns,
+            speed=cfg.speed_factor(),
+            loop=cfg.loop,
+        )
+    return open_source("kinect", sensor_id=(cfg.sensor_id or ("kinect-1",))[0])
+
+
+def _info_handler(ctx: ServiceContext, source: CaptureSource, sync: ClockSync):
+    infos = {i.sensor_id: i for i in source.sensors}
+
+    async def answer(query) -> list[tuple[str, bytes]]:
+        asked = zenoh.KeyExpr(query.key_expr)
+        replies = []
+        for sid, info in infos.items():
+            key = ctx.keys.sensor_info(sid)
+            if zenoh.KeyExpr(key).intersects(asked):
+                replies.append((key, SensorInfoMsg(info=info, clock=sync.status(sid)).encode()))
+        return replies
+
+    return answer
+
+
+async def _next_event(source: CaptureSource, events):
+    if source.blocking:  # a real device read may wait for the next frame
+        return await asyncio.to_thread(next, events, None)
+    return next(events, None)
+
+
+async def main(ctx: ServiceContext, cfg: CaptureConfig) -> None:
+    start_wall_ns = time.time_ns() + int(_START_LEAD_S * 1e9)
+    source = await asyncio.to_thread(open_capture_source, cfg, start_wall_ns)
+    try:
+        await _run(ctx, cfg, source)
+    finally:
+        source.close()
+
+
+async def _run(ctx: ServiceContext, cfg: CaptureConfig, source: CaptureSource) -> None:
+    sync = ClockSync(
+        ctx.session, ctx.keys, ClockPoll(period_s=cfg.clock_period_s, samples=cfg.clock_samples)
+    )
+    for info in source.sensors:
+        sync.add_clock(info.sensor_id, source.local_clock(info.sensor_id))
+    sync.add_clock(HOST_CLOCK, time.time_ns)
+    pubs = {i.sensor_id: ctx.publisher(ctx.keys.sensor_bodies(i.sensor_id)) for i in source.sensors}
+    truth_pub = ctx.publisher(ctx.keys.truth_world()) if cfg.truth else None
+    ctx.queryable(ctx.keys.sensor_info("*"), _info_handler(ctx, source, sync))
+    ctx.spawn(sync.run(), "clock-sync")
+    ctx.log.info(
+        "waiting for the mesh clock",
+        extra={"fields": {"key": ctx.keys.clock(), "source": source.kind}},
+    )
+    await sync.synced.wait()
+    ctx.log.info(
+        "publishing",
+        extra={"fields": {"sensors": ",".join(pubs), "offset_ms": _offsets_ms(sync, pubs)}},
+    )
+    events = iter(source.events())
+    while True:
+        ev = await _next_event(source, events)
+        if ev is None:
+            ctx.log.info("source finished")
+            return
+        if ev.due_ns is not None:
+            wait_ns = ev.due_ns - time.time_ns()
+            if wait_ns > 0:
+                await asyncio.sleep(wait_ns / 1e9)
+        now_ns = time.time_ns()
+        if isinstance(ev, CapturedFrame):
+            frame = ev.frame
+            sid = frame.sensor_id
+            stamped = dataclasses.replace(frame, t_capture_ns=sync.to_mesh(sid, frame.t_capture_ns))
+            msg = BodyFrameMsg(frame=stamped, t_sent_ns=sync.to_mesh(HOST_CLOCK, now_ns))
+            pubs[sid].put(msg.encode())
+        elif isinstance(ev, CapturedTruth):
+            if truth_pub is None:
+                continue
+            t = ev.frame
+            truth = dataclasses.replace(t, t_ns=sync.to_mesh(HOST_CLOCK, t.t_ns))
+            truth_pub.put(TruthFrameMsg(frame=truth).encode())
+        ctx.stats.count("messages_out")
+        if ev.due_ns is not None:
+            ctx.stats.latency.add_ns(time.time_ns() - ev.due_ns)
+
+
+def _offsets_ms(sync: ClockSync, sensors) -> str:
+    parts = []
+    for sid in sensors:
+        st = sync.status(sid)
+        parts.append(f"{sid}:{st.offset_ns / 1e6:+.2f}" if st else f"{sid}:?")
+    return ",".join(parts)
+
+
+def build(args) -> partial:
+    """``main`` bound to the CaptureConfig from file, env and flags."""
+    import os
+
+    from fusionkit.mesh.config import load_config
+
+    flags = {
+        "source": args.source,
+        "sensors": args.sensors,
+        "people": args.people,
+        "motion": args.motion,
+        "seed": args.seed,
+        "sensor_id": tuple(args.sensor_id) if args.sensor_id else None,
+        "recording": args.recording,
+        "speed": args.speed,
+        "loop": args.loop,
+        "ntu": tuple(args.ntu) if args.ntu else None,
+        "truth": args.truth,
+        "clock_period_s": args.clock_period,
+    }
+    cfg = load_config(CaptureConfig, file=args.config, env=os.environ, flags=flags)
+    return partial(main, cfg=cfg)
+
+
+def add_arguments(parser) -> None:
+    g = parser.add_argument_group("capture")
+    g.add_argument("--config", metavar="FILE.json", help="options as a JSON object")
+    g.add_argument("--source", choices=SOURCES, help="sim (default), replay, ntu or kinect")
+    g.add_argument("--sensors", type=int, help="sim: sensors in the rig (4)")
+    g.add_argument("--people", type=int, help="sim: people in the area (1)")
+    g.add_argument("--motion", help="sim: motion type (natural)")
+    g.add_argument("--seed", type=int, help="sim: seed (0)")
+    g.add_argument(
+        "--sensor-id",
+        action="append",
+        metavar="ID",
+        help="sim/replay: publish only these sensors; ntu/kinect: the sensor's id",
+    )
+    g.add_argument("--recording", metavar="PATH", help="replay: the recording")
+    g.add_argument("--speed", help="replay/ntu: speed factor, or 'fast' (1)")
+    g.add_argument("--loop", action="store_const", const=True, help="replay/ntu: repeat")
+    g.add_argument("--ntu", action="append", metavar="PATH", help="ntu: a .skeleton file")
+    g.add_argument(
+        "--no-truth",
+        dest="truth",
+        action="store_const",
+        const=False,
+        help="do not publish simulator truth",
+    )
+    g.add_argument("--clock-period", type=float, metavar="S", help="clock poll period (10)")

@@ -1,0 +1,191 @@
+"""``fusionkit sub | get | ps``: look into a running mesh from the command line.
+
+By default these join the mesh of ``fusionkit up`` on this machine (connect to
+``tcp/127.0.0.1:7447``, multicast off); ``--connect``, ``--zenoh-config`` or the
+``FUSIONKIT_*`` environment point them elsewhere.
+
+``sub`` prints one JSON line per message, ``{"key": ..., "payload": ...}`` with the payload
+decoded and validated (a malformed one is reported on stderr and skipped); ``get`` prints the
+replies of a query the same way; ``ps`` lists the live services from their liveliness tokens.
+"""
+
+from __future__ import annotations
+
+import argparse
+import asyncio
+import sys
+
+import orjson
+
+from fusionkit.mesh.config import add_common_arguments, common_options, mesh_settings
+from fusionkit.mesh.session import LOOPBACK_SEED
+
+__all__ = ["add_mesh_commands"]
+
+
+def _settings(args: argparse.Namespace):
+    opts = common_options(args)
+    if opts.zenoh_config:  # the file says how to join; only explicit flags/env go on top
+        return mesh_settings(opts)
+    return mesh_settings(
+        opts,
+        listen=("tcp/127.0.0.1:0",),
+        connect=(LOOPBACK_SEED,),
+        multicast=False,
+    )
+
+
+def _line(key: str, payload: bytes) -> tuple[bytes | None, str | None]:
+    """(JSON line, None) or (None, error text) for one received payload."""
+    from fusionkit.mesh.messages import MessageError, message_to_jsonable
+
+    try:
+        obj = message_to_jsonable(payload)
+    except MessageError as exc:
+        return None, f"{key}: malformed message: {exc}"
+    return orjson.dumps({"key": key, "payload": obj}), None
+
+
+def _write(line: bytes) -> None:
+    sys.stdout.buffer.write(line + b"\n")
+    sys.stdout.buffer.flush()
+
+
+async def _sub(args: argparse.Namespace) -> int:
+    from fusionkit.mesh.bridge import AsyncSubscriber
+    from fusionkit.mesh.session import close_session, open_session
+
+    session = await open_session(_settings(args))
+    n = 0
+    try:
+        sub = AsyncSubscriber(session, args.keyexpr, maxlen=4096)
+        try:
+            async with asyncio.timeout(args.timeout):
+                async for r in sub:
+                    line, err = _line(r.key, r.payload)
+                    if err:
+                        print(err, file=sys.stderr)
+                        continue
+                    _write(line)
+                    n += 1
+                    if args.count and n >= args.count:
+                        break
+        except TimeoutError:
+            pass
+        finally:
+            if sub.dropped:
+                print(f"fusionkit sub: {sub.dropped} messages dropped (too slow)", file=sys.stderr)
+            sub.close()
+    finally:
+        await close_session(session)
+    return 0 if n or not args.count else 1
+
+
+async def _get(args: argparse.Namespace) -> int:
+    from fusionkit.mesh.bridge import aget
+    from fusionkit.mesh.session import close_session, open_session, wait_for_peers
+
+    session = await open_session(_settings(args))
+    try:
+        await wait_for_peers(session)
+        replies = await aget(session, args.selector, timeout_s=args.timeout)
+    finally:
+        await close_session(session)
+    ok = 0
+    for r in replies:
+        if not r.ok:
+            print(f"{r.key or args.selector}: error reply: {r.error}", file=sys.stderr)
+            continue
+        line, err = _line(r.key, r.payload)
+        if err:
+            print(err, file=sys.stderr)
+            continue
+        _write(line)
+        ok += 1
+    if not replies:
+        print(f"fusionkit get: no reply to {args.selector!r}", file=sys.stderr)
+    return 0 if ok else 1
+
+
+async def _ps(args: argparse.Namespace) -> int:
+    from fusionkit.mesh.bridge import aget
+    from fusionkit.mesh.keys import KeySpace, service_instance_of
+    from fusionkit.mesh.liveliness import list_alive
+    from fusionkit.mesh.messages import MessageError, ServiceStatsMsg
+    from fusionkit.mesh.session import close_session, open_session, wait_for_peers
+
+    settings = _settings(args)
+    keys = KeySpace(settings.prefix)
+    session = await open_session(settings)
+    try:
+        await wait_for_peers(session)
+        alive = await list_alive(session, keys.alive(), timeout_s=args.timeout)
+        stats: dict[tuple[str, str], ServiceStatsMsg] = {}
+        for r in await aget(session, keys.stats(), timeout_s=args.timeout):
+            if r.ok:
+                try:
+                    m = ServiceStatsMsg.decode(r.payload)
+                except MessageError:
+                    continue
+                stats[(m.service, m.instance)] = m
+    finally:
+        await close_session(session)
+    rows = [("SERVICE", "INSTANCE", "UPTIME", "IN", "OUT", "DROPPED", "BAD", "P99 MS")]
+    for key in alive:
+        service, instance = service_instance_of(key)
+        m = stats.get((service, instance))
+        if m is None:
+            rows.append((service, instance, "?", "", "", "", "", ""))
+            continue
+        c = m.counters
+        p99 = m.latency_ms.get("p99")
+        rows.append(
+            (
+                service,
+                instance,
+                f"{m.uptime_s:.0f}s",
+                str(c.get("messages_in", 0)),
+                str(c.get("messages_out", 0)),
+                str(c.get("dropped", 0)),
+                str(c.get("decode_errors", 0)),
+                f"{p99:.2f}" if p99 is not None else "",
+            )
+        )
+    if len(rows) == 1:
+        print("no live services found (is `fusionkit up` running?)", file=sys.stderr)
+        return 1
+    widths = [max(len(r[i]) for r in rows) for i in range(len(rows[0]))]
+    for r in rows:
+        print("  ".join(c.ljust(w) for c, w in zip(r, widths, strict=True)).rstrip())
+    return 0
+
+
+def _run(coro_fn):
+    def run(args: argparse.Namespace) -> int:
+        try:
+            return asyncio.run(coro_fn(args))
+        except KeyboardInterrupt:  # Ctrl-C ends `sub`; the session was closed on the way out
+            return 0
+
+    return run
+
+
+def add_mesh_commands(sub: argparse._SubParsersAction) -> None:
+    """Register ``sub``, ``get`` and ``ps`` on the ``fusionkit`` parser."""
+    p = sub.add_parser("sub", help="print the messages on a key expression as JSON lines")
+    p.add_argument("keyexpr", help="e.g. 'fusionkit/sensors/*/bodies'")
+    p.add_argument("--count", type=int, default=0, help="exit after N messages")
+    p.add_argument("--timeout", type=float, default=None, help="exit after S seconds")
+    add_common_arguments(p)
+    p.set_defaults(func=_run(_sub))
+
+    p = sub.add_parser("get", help="query a key expression and print the replies")
+    p.add_argument("selector", help="e.g. 'fusionkit/sensors/*/info'")
+    p.add_argument("--timeout", type=float, default=2.0, help="seconds to wait (2)")
+    add_common_arguments(p)
+    p.set_defaults(func=_run(_get))
+
+    p = sub.add_parser("ps", help="list the live services of the mesh")
+    p.add_argument("--timeout", type=float, default=1.0, help="seconds to wait (1)")
+    add_common_arguments(p)
+    p.set_defaults(func=_run(_ps))

@@ -1,0 +1,189 @@
+"""``fusionkit up``: every service of the mesh as a supervised child process on this machine.
+
+The embedded default: 4 simulated sensors, one person in natural movement, peer mode on
+loopback with multicast off. ``mesh-clock`` starts first and listens on
+``tcp/127.0.0.1:{port}`` (the seed); every other service listens on a loopback port of its
+own and connects to the seed, and gossip links them to each other.
+
+Each child runs in its own process group, so Ctrl-C reaches the supervisor only; it forwards
+SIGINT to every child and waits for them (a second Ctrl-C kills them). A child that exits by
+itself is restarted with exponential backoff (0.5 s doubling to 30 s; the backoff resets after
+a minute of running). Every line a child writes is printed prefixed with its service name.
+"""
+
+from __future__ import annotations
+
+import asyncio
+import contextlib
+import importlib.util
+import os
+import signal
+import sys
+import time
+from collections.abc import Sequence
+from dataclasses import dataclass
+
+__all__ = ["SERVICE_MODULES", "ServiceProcess", "Supervisor", "embedded_default"]
+
+#: Mesh services in start order: (service name, module). Only those whose module exists run.
+SERVICE_MODULES: tuple[tuple[str, str], ...] = (
+    ("mesh-clock", "fusionkit_services.mesh_clock"),
+    ("kinect-capture", "fusionkit_services.kinect_capture"),
+    ("error-predict", "fusionkit_services.error_predict"),
+    ("registrar", "fusionkit_services.registrar"),
+    ("fuser", "fusionkit_services.fuser"),
+    ("exporter", "fusionkit_services.exporter"),
+)
+
+BACKOFF_START_S = 0.5
+BACKOFF_MAX_S = 30.0
+BACKOFF_RESET_S = 60.0
+STOP_GRACE_S = 10.0
+
+
+@dataclass(frozen=True)
+class ServiceProcess:
+    """One supervised child: ``python -m {module} {args}``."""
+
+    name: str
+    module: str
+    args: tuple[str, ...] = ()
+
+    def argv(self) -> list[str]:
+        return [sys.executable, "-m", self.module, *self.args]
+
+
+def available(module: str) -> bool:
+    try:
+        return importlib.util.find_spec(module) is not None
+    except ModuleNotFoundError:
+        return False
+
+
+def embedded_default(
+    port: int = 7447,
+    sensors: int = 4,
+    people: int = 1,
+    motion: str = "natural",
+    seed: int = 0,
+    log_format: str = "text",
+    only: Sequence[str] | None = None,
+) -> list[ServiceProcess]:
+    """The services of the embedded default, wired for loopback."""
+    seed_ep = f"tcp/127.0.0.1:{port}"
+    common = ("--no-multicast", "--instance", "local", "--log-format", log_format)
+    peer = ("--listen", "tcp/127.0.0.1:0", "--connect", seed_ep, *common)
+    extra = {
+        "mesh-clock": ("--listen", seed_ep, *common),
+        "kinect-capture": (
+            *peer,
+            "--source",
+            "sim",
+            "--sensors",
+            str(sensors),
+            "--people",
+            str(people),
+            "--motion",
+            motion,
+            "--seed",
+            str(seed),
+        ),
+    }
+    known = [name for name, _ in SERVICE_MODULES]
+    if only:
+        unknown = sorted(set(only) - set(known))
+        if unknown:
+            raise ValueError(f"unknown service(s) {', '.join(unknown)}; known: {', '.join(known)}")
+    procs = []
+    for name, module in SERVICE_MODULES:
+        if only and name not in only:
+            continue
+        if not available(module):
+            continue
+        procs.append(ServiceProcess(name, module, extra.get(name, peer)))
+    return procs
+
+
+class Supervisor:
+    """Start, watch, restart and stop a set of service processes."""
+
+    def __init__(self, procs: Sequence[ServiceProcess], out=None):
+        self.procs = list(procs)
+        self._out = out or sys.stdout
+        self._children: dict[str, asyncio.subprocess.Process] = {}
+        self._stopping = asyncio.Event()
+        self._width = max((len(p.name) for p in self.procs), default=0)
+        self.restarts: dict[str, int] = {p.name: 0 for p in self.procs}
+
+    def _print(self, name: str, text: str) -> None:
+        self._out.write(f"{name:<{self._width}} | {text}\n")
+        self._out.flush()
+
+    async def _pump(self, name: str, stream: asyncio.StreamReader) -> None:
+        while line := await stream.readline():
+            self._print(name, line.decode(errors="replace").rstrip("\n"))
+
+    async def _supervise(self, proc: ServiceProcess) -> None:
+        backoff = BACKOFF_START_S
+        while not self._stopping.is_set():
+            t_start = time.monotonic()
+            child = await asyncio.create_subprocess_exec(
+                *proc.argv(),
+                stdout=asyncio.subprocess.PIPE,
+                stderr=asyncio.subprocess.STDOUT,
+                start_new_session=True,  # Ctrl-C goes to the supervisor, which forwards it
+                env={**os.environ, "PYTHONUNBUFFERED": "1"},
+            )
+            self._children[proc.name] = child
+            await asyncio.gather(self._pump(proc.name, child.stdout), child.wait())
+            if self._stopping.is_set():
+                self._print(proc.name, f"[exited with code {child.returncode}]")
+                return
+            if time.monotonic() - t_start > BACKOFF_RESET_S:
+                backoff = BACKOFF_START_S
+            self.restarts[proc.name] += 1
+            self._print(
+                proc.name, f"[exited with code {child.returncode}; restarting in {backoff:.1f} s]"
+            )
+            with contextlib.suppress(TimeoutError):
+                await asyncio.wait_for(self._stopping.wait(), backoff)
+            backoff = min(backoff * 2, BACKOFF_MAX_S)
+
+    def _signal_all(self, sig: int) -> None:
+        for child in self._children.values():
+            if child.returncode is None:
+                with contextlib.suppress(ProcessLookupError):
+                    child.send_signal(sig)
+
+    def stop(self) -> None:
+        """First call: SIGINT to every child; a second call kills them."""
+        if self._stopping.is_set():
+            self._signal_all(signal.SIGKILL)
+            return
+        self._stopping.set()
+        self._signal_all(signal.SIGINT)
+
+    async def run(self, started: asyncio.Event | None = None) -> int:
+        """Run until stopped; returns 0 when every child stopped cleanly after the signal."""
+        if not self.procs:
+            print("fusionkit up: no services found to start", file=sys.stderr)
+            return 1
+        loop = asyncio.get_running_loop()
+        for sig in (signal.SIGINT, signal.SIGTERM):
+            loop.add_signal_handler(sig, self.stop)
+        tasks = []
+        for i, proc in enumerate(self.procs):
+            tasks.append(asyncio.ensure_future(self._supervise(proc)))
+            if i == 0:  # the seed first, so the others find it on their first try
+                await asyncio.sleep(0.3)
+        if started is not None:
+            started.set()
+        await self._stopping.wait()
+        try:
+            await asyncio.wait_for(asyncio.gather(*tasks), STOP_GRACE_S)
+        except TimeoutError:
+            self._print("up", f"children still running after {STOP_GRACE_S:.0f} s: killing")
+            self._signal_all(signal.SIGKILL)
+            await asyncio.gather(*tasks)
+        codes = [c.returncode for c in self._children.values()]
+        return 0 if all(c == 0 for c in codes) else 1

@@ -1,0 +1,75 @@
+"""Each service's ``__main__`` as a subprocess: it starts, joins the mesh, exits 0 on SIGINT,
+and refuses a bad configuration with exit code 2 and a message naming the problem."""
+
+from __future__ import annotations
+
+import subprocess
+import sys
+
+import pytest
+
+from tests.integration.meshutil import free_port
+from tests.smoke.procutil import service
+
+pytestmark = [pytest.mark.integration, pytest.mark.slow]
+
+
+def test_mesh_clock_and_kinect_capture_exit_0_on_sigint():
+    seed = f"tcp/127.0.0.1:{free_port()}"
+    clock = service("mesh_clock", "--listen", seed, "--no-multicast", "--instance", "smoke")
+    capture = None
+    try:
+        clock.wait_for("started")
+        capture = service(
+            "kinect_capture",
+            "--listen",
+            "tcp/127.0.0.1:0",
+            "--connect",
+            seed,
+            "--no-multicast",
+            "--instance",
+            "smoke",
+            "--sensors",
+            "2",
+        )
+        capture.wait_for("publishing")
+        assert capture.interrupt() == 0, capture.output()
+        assert "stopped" in capture.output()
+        assert clock.interrupt() == 0, clock.output()
+    finally:
+        clock.kill()
+        if capture is not None:
+            capture.kill()
+
+
+@pytest.mark.parametrize(
+    ("module", "args", "message"),
+    [
+        ("kinect_capture", ["--source", "replay"], "needs --recording"),
+        ("kinect_capture", ["--sensors", "0"], "sensors must be 1..16"),
+        ("kinect_capture", ["--speed", "-1", "--source", "replay", "--recording", "x"], "speed"),
+        ("mesh_clock", ["--connect", "localhost"], "localhost"),
+        ("mesh_clock", ["--instance", "a/b"], "instance"),
+    ],
+)
+def test_bad_configuration_is_refused_with_a_message(module, args, message):
+    r = subprocess.run(
+        [sys.executable, "-m", f"fusionkit_services.{module}", "--no-multicast", *args],
+        capture_output=True,
+        text=True,
+        timeout=60,
+    )
+    assert r.returncode == 2, r.stderr
+    assert message in r.stderr
+
+
+def test_bad_environment_is_refused_with_its_name():
+    r = subprocess.run(
+        [sys.executable, "-m", "fusionkit_services.kinect_capture"],
+        capture_output=True,
+        text=True,
+        timeout=60,
+        env={**__import__("os").environ, "FUSIONKIT_SENSORS": "four"},
+    )
+    assert r.returncode == 2
+    assert "FUSIONKIT_SENSORS" in r.stderr

@@ -1,0 +1,64 @@
+"""The acceptance path: ``fusionkit up`` with ``fusionkit sub``, ``get`` and ``ps`` beside it."""
+
+from __future__ import annotations
+
+import subprocess
+import sys
+from collections import Counter
+
+import orjson
+import pytest
+
+from tests.integration.meshutil import free_port
+from tests.smoke.procutil import fusionkit
+
+pytestmark = [pytest.mark.integration, pytest.mark.slow]
+
+
+def _cli(*args: str, timeout: float = 60) -> subprocess.CompletedProcess:
+    return subprocess.run(
+        [sys.executable, "-m", "fusionkit.cli", *args],
+        capture_output=True,
+        timeout=timeout,
+    )
+
+
+def test_up_serves_four_sensors_at_30_fps_and_stops_cleanly():
+    port = free_port()
+    seed = ("--connect", f"tcp/127.0.0.1:{port}")
+    up = fusionkit("up", "--port", str(port))
+    try:
+        up.wait_for("kinect-capture | ", 30)
+        up.wait_for("publishing", 30)
+        r = _cli("sub", "fusionkit/sensors/*/bodies", *seed, "--timeout", "3")
+        assert r.returncode == 0, r.stderr.decode()
+        msgs = [orjson.loads(line) for line in r.stdout.splitlines()]
+        per_sensor = Counter(m["key"] for m in msgs)
+        assert sorted(per_sensor) == [f"fusionkit/sensors/kinect-{i}/bodies" for i in range(4)]
+        for key, n in per_sensor.items():
+            # 3 s at 30 fps; the subscriber's own start-up eats into the first second
+            assert 60 <= n <= 95, f"{key}: {n} frames in 3 s"
+        seqs = {}
+        for m in msgs:
+            p = m["payload"]
+            assert p["type"] == "bodies" and p["v"] == 1
+            seqs.setdefault(p["sensor"], []).append(p["seq"])
+        for sensor, s in seqs.items():
+            # A frame can be lost in the first moments of a new subscriber, while gossip sets
+            # up its direct links (docs/mesh.md); after that, none.
+            s = s[0:]
+            assert s == list(range(s[0], s[0] + len(s))), f"{sensor}: seq gaps"
+
+        r = _cli("get", "fusionkit/sensors/*/info", *seed)
+        assert r.returncode == 0, r.stderr.decode()
+        infos = [orjson.loads(line) for line in r.stdout.splitlines()]
+        assert len(infos) == 4 and all(i["payload"]["clock"] for i in infos)
+
+        r = _cli("ps", *seed)
+        assert r.returncode == 0, r.stderr.decode()
+        table = r.stdout.decode()
+        assert "mesh-clock" in table and "kinect-capture" in table
+        assert up.interrupt(30) == 0, up.output()
+        assert "restarting" not in up.output()
+    finally:
+        up.kill()
