@@ -1,0 +1,57 @@
+# FusionKit mesh, overlay for the hub machine of a multi-machine mesh (docs/deployment.md).
+#
+#   FUSIONKIT_HUB=192.168.1.10 \
+#     docker compose -f docker-compose.yml -f deploy/compose.hub.yml up -d --build
+#
+# The hub runs the seed (mesh-clock) and, in later issues, the pipeline services; the
+# cameras are on other machines (deploy/compose.capture-node.yml, one per camera PC).
+#
+# Host networking: container addresses on a compose bridge are not reachable from other
+# machines, and Zenoh peers gossip the addresses they listen on, so the hub's services listen
+# on the hub's own LAN address instead. They share the host's ports, so each one gets a port
+# of its own: 7447 is the seed; the others take the next ones (open 7447-7457/tcp on the
+# hub). Camera PCs need only 7447/tcp open.
+#
+# Paths in an overlay are relative to the project directory (the first file's), so this file
+# mounts nothing new; the configuration mount comes from docker-compose.yml.
+
+services:
+  mesh-clock:
+    network_mode: host
+    environment:
+      # The hub's address on the network the camera PCs share: the locator that gossip hands
+      # to every node. A wildcard (0.0.0.0) would also advertise docker0 and other addresses
+      # that the camera PCs cannot reach and would try one by one.
+      FUSIONKIT_LISTEN: tcp/${FUSIONKIT_HUB:?set FUSIONKIT_HUB to this hub machine's IP address on the network the camera PCs reach}:7447
+
+  # The simulated rig stays off on the hub (the cameras are the capture nodes); start it to
+  # try the multi-machine wiring without cameras:
+  #   docker compose -f docker-compose.yml -f deploy/compose.hub.yml --profile hub-sim up
+  kinect-capture:
+    profiles: ["hub-sim"]
+    network_mode: host
+    depends_on:
+      - mesh-clock
+    environment:
+      FUSIONKIT_LISTEN: tcp/${FUSIONKIT_HUB:?set FUSIONKIT_HUB to this hub machine's IP address on the network the camera PCs reach}:7448
+      FUSIONKIT_CONNECT: tcp/${FUSIONKIT_HUB:?set FUSIONKIT_HUB to this hub machine's IP address on the network the camera PCs reach}:7447
+
+  # Scaled replicas on one host share its ports: each listens on a port the system picks.
+  # Remote nodes may not reach those ports through a firewall; the links still form from the
+  # replica's side (outgoing), since a Zenoh link between two peers needs only one of them to
+  # reach the other.
+  kinect-capture-node:
+    network_mode: host
+    environment:
+      FUSIONKIT_LISTEN: tcp/${FUSIONKIT_HUB:?set FUSIONKIT_HUB to this hub machine's IP address on the network the camera PCs reach}:0
+      FUSIONKIT_CONNECT: tcp/${FUSIONKIT_HUB:?set FUSIONKIT_HUB to this hub machine's IP address on the network the camera PCs reach}:7447
+
+  # Later issues, each on its own port (uncomment together with docker-compose.yml):
+  # error-predict:
+  #   network_mode: host
+  #   environment:
+  #     FUSIONKIT_LISTEN: tcp/${FUSIONKIT_HUB:?set FUSIONKIT_HUB ...}:7449
+  #     FUSIONKIT_CONNECT: tcp/${FUSIONKIT_HUB:?set FUSIONKIT_HUB ...}:7447
+  # registrar:      ... :7450
+  # fuser:          ... :7451
+  # exporter:       ... :7452  (its REST port is then the host's own)

@@ -1,0 +1,146 @@
+# FusionKit mesh on one host: every service in its own container, all from one image.
+#
+#   docker compose up --build                  # the seed + the whole simulated rig (4 sensors)
+#   docker compose --profile per-sensor up --scale kinect-capture=0 --scale kinect-capture-node=4
+#                                              # capture in separate containers (see below)
+#   docker compose down
+#
+# (docker-compose v1.28+ reads this file too: `docker-compose up`.)
+# Several machines: deploy/compose.hub.yml (overlay for the hub) and
+# deploy/compose.capture-node.yml (one per camera PC); docs/deployment.md explains both.
+#
+# Discovery: every container is a Zenoh peer listening on its own tcp/0.0.0.0:7447; all
+# connect to the seed, mesh-clock, by its compose DNS name and learn the others from it by
+# gossip. Multicast is off (the mounted config and FUSIONKIT_MULTICAST=0), so nothing outside
+# this compose network joins by accident. The container addresses are mutually reachable on
+# the compose network, which a peer mesh needs: peers do not forward for each other.
+
+# Settings every FusionKit service shares.
+x-fusionkit-service: &fusionkit-service
+  image: fusionkit-mesh:latest
+  build:
+    context: .
+    dockerfile: deploy/Dockerfile
+  # tini as PID 1: forwards SIGTERM to Python (a PID 1 without handlers would ignore it) and
+  # reaps children, so `docker compose stop` shuts the service down cleanly.
+  init: true
+  # Time between SIGTERM and SIGKILL: a service closes its Zenoh session and flushes state.
+  stop_grace_period: 15s
+  restart: unless-stopped
+  volumes:
+    - ./deploy/zenoh/peer.json5:/etc/fusionkit/zenoh.json5:ro
+
+# Zenoh settings of every node that is not the seed.
+x-mesh-env: &mesh-env
+  FUSIONKIT_ZENOH_CONFIG: /etc/fusionkit/zenoh.json5
+  FUSIONKIT_CONNECT: tcp/mesh-clock:7447
+  FUSIONKIT_MULTICAST: "0"
+  FUSIONKIT_LOG_LEVEL: ${FUSIONKIT_LOG_LEVEL:-info}
+  FUSIONKIT_LOG_FORMAT: ${FUSIONKIT_LOG_FORMAT:-text}
+
+services:
+  # The seed of the mesh and its clock: every node connects here first (port 7447) and every
+  # capture node measures its clock offset against it. It connects to nobody itself.
+  mesh-clock:
+    <<: *fusionkit-service
+    command: ["python", "-m", "fusionkit_services.mesh_clock"]
+    environment:
+      FUSIONKIT_ZENOH_CONFIG: /etc/fusionkit/zenoh.json5
+      FUSIONKIT_LISTEN: tcp/0.0.0.0:7447
+      FUSIONKIT_MULTICAST: "0"
+      FUSIONKIT_INSTANCE: mesh-clock
+      FUSIONKIT_LOG_LEVEL: ${FUSIONKIT_LOG_LEVEL:-info}
+      FUSIONKIT_LOG_FORMAT: ${FUSIONKIT_LOG_FORMAT:-text}
+
+  # The whole simulated rig in one process: 4 Kinect v2 around a 4 x 4 m area, one person in
+  # natural movement, body frames on fusionkit/sensors/kinect-{0..3}/bodies, ground truth on
+  # fusionkit/truth/world. The embedded default.
+  kinect-capture:
+    <<: *fusionkit-service
+    command:
+      - python
+      - -m
+      - fusionkit_services.kinect_capture
+      - --source
+      - sim
+      - --sensors
+      - "4"
+    environment:
+      <<: *mesh-env
+      FUSIONKIT_INSTANCE: rig
+    depends_on:
+      - mesh-clock
+
+  # One capture process per sensor (profile per-sensor, off by default), scalable:
+  #   docker compose --profile per-sensor up --scale kinect-capture=0 --scale kinect-capture-node=4
+  # Replicas must differ, so nothing here names them: no container_name, no hostname, no
+  # published port. What the service makes of that (docs/deployment.md):
+  #   instance id = --instance, else FUSIONKIT_INSTANCE, else the container's host name (the
+  #                 container id: unique per replica);
+  #   sensor ids  = --sensor-id, else FUSIONKIT_SENSOR_ID, else every sensor of the rig
+  #                 (not derived from the instance id).
+  # FUSIONKIT_SENSOR_ID and FUSIONKIT_INSTANCE are passed through from the shell only when
+  # set there, and then every replica gets the same value: today one replica per sensor id
+  # (`FUSIONKIT_SENSOR_ID=kinect-2 docker compose --profile per-sensor up kinect-capture-node`).
+  # Unscaled kinect-capture above publishes the same rig: run one or the other.
+  kinect-capture-node:
+    <<: *fusionkit-service
+    profiles: ["per-sensor"]
+    command:
+      - python
+      - -m
+      - fusionkit_services.kinect_capture
+      - --source
+      - sim
+      - --sensors
+      - "4"
+    environment:
+      <<: *mesh-env
+      # Bare names: copied from the shell running compose when set there, absent otherwise.
+      FUSIONKIT_SENSOR_ID:
+      FUSIONKIT_INSTANCE:
+    depends_on:
+      - mesh-clock
+
+  # ---------------------------------------------------------------------------------------
+  # Services of later issues. Uncomment each once services/<module>/__main__.py exists
+  # (tests/deploy/test_compose.py refuses a command whose module does not exist).
+  #
+  # error-predict:                      # issue 4: rates every joint with the ONNX error model
+  #   <<: *fusionkit-service
+  #   command: ["python", "-m", "fusionkit_services.error_predict"]
+  #   environment:
+  #     <<: *mesh-env
+  #   depends_on: [mesh-clock]
+  #
+  # registrar:                          # per-sensor transforms, persisted across restarts
+  #   <<: *fusionkit-service
+  #   command: ["python", "-m", "fusionkit_services.registrar"]
+  #   environment:
+  #     <<: *mesh-env
+  #   volumes:
+  #     - ./deploy/zenoh/peer.json5:/etc/fusionkit/zenoh.json5:ro
+  #     - registrar-state:/var/lib/fusionkit
+  #   depends_on: [mesh-clock]
+  #
+  # fuser:                              # fused users, markers and rigid bodies
+  #   <<: *fusionkit-service
+  #   command: ["python", "-m", "fusionkit_services.fuser"]
+  #   environment:
+  #     <<: *mesh-env
+  #   depends_on: [mesh-clock]
+  #
+  # exporter:                           # REST /frame, UDP streaming, JSON/BVH captures
+  #   <<: *fusionkit-service
+  #   command: ["python", "-m", "fusionkit_services.exporter"]
+  #   environment:
+  #     <<: *mesh-env
+  #   ports: ["127.0.0.1:8080:8080"]    # the REST API, to the host only
+  #   volumes:
+  #     - ./deploy/zenoh/peer.json5:/etc/fusionkit/zenoh.json5:ro
+  #     - exporter-captures:/var/lib/fusionkit
+  #   depends_on: [mesh-clock]
+#
+# volumes:
+#   registrar-state:
+#   exporter-captures:

@@ -1,0 +1,1 @@
+"""Multi-host tests: several machines emulated with Linux network namespaces (root only)."""
