@@ -5,6 +5,7 @@ from __future__ import annotations
 import asyncio
 import dataclasses
 import time
+from collections import Counter
 from dataclasses import dataclass
 from functools import partial
 
@@ -155,10 +156,12 @@ async def _run(ctx: ServiceContext, cfg: CaptureConfig, source: CaptureSource) -
         extra={"fields": {"key": ctx.keys.clock(), "source": source.kind}},
     )
     await sync.synced.wait()
+    sent: Counter[str] = Counter()
     ctx.log.info(
         "publishing",
         extra={"fields": {"sensors": ",".join(pubs), "offset_ms": _offsets_ms(sync, pubs)}},
     )
+    ctx.spawn(_report_rates(ctx, sent), "rates")
     events = iter(source.events())
     while True:
         ev = await _next_event(source, events)
@@ -176,6 +179,7 @@ async def _run(ctx: ServiceContext, cfg: CaptureConfig, source: CaptureSource) -
             stamped = dataclasses.replace(frame, t_capture_ns=sync.to_mesh(sid, frame.t_capture_ns))
             msg = BodyFrameMsg(frame=stamped, t_sent_ns=sync.to_mesh(HOST_CLOCK, now_ns))
             pubs[sid].put(msg.encode())
+            sent[sid] += 1
         elif isinstance(ev, CapturedTruth):
             if truth_pub is None:
                 continue
@@ -185,6 +189,26 @@ async def _run(ctx: ServiceContext, cfg: CaptureConfig, source: CaptureSource) -
         ctx.stats.count("messages_out")
         if ev.due_ns is not None:
             ctx.stats.latency.add_ns(time.time_ns() - ev.due_ns)
+
+
+async def _report_rates(ctx: ServiceContext, sent: Counter[str], period_s: float = 10.0) -> None:
+    """Log each sensor's frame rate every ``period_s``: what `fusionkit up` shows it is alive."""
+    last = Counter(sent)
+    while True:
+        await asyncio.sleep(period_s)
+        now = Counter(sent)
+        rates = {sid: (now[sid] - last[sid]) / period_s for sid in sorted(now)}
+        last = now
+        lat = ctx.stats.latency.summary()
+        ctx.log.info(
+            "rates",
+            extra={
+                "fields": {
+                    "fps": ",".join(f"{sid}:{r:.1f}" for sid, r in rates.items()),
+                    "late_p99_ms": round(lat.get("p99", 0.0), 2),
+                }
+            },
+        )
 
 
 def _offsets_ms(sync: ClockSync, sensors) -> str:

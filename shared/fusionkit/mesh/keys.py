@@ -231,7 +231,7 @@ KEY_TABLE: tuple[KeyRow, ...] = (
     ),
     KeyRow("{p}/sensors/{sensor}/info", "SensorInfoMsg", "kinect-capture", ("fusionkit get",)),
     KeyRow("{p}/sensors/{sensor}/rated", None, "error-predict", ("registrar", "fuser")),
-    KeyRow("{p}/sensors/{sensor}/markers", None, "kinect-capture", ("registrar", "fuser")),
+    KeyRow("{p}/sensors/{sensor}/markers", None, "marker-extract", ("registrar", "fuser")),
     KeyRow("{p}/truth/world", "TruthFrameMsg", "kinect-capture", ("evaluation", "training")),
     KeyRow("{p}/clock", "ClockReplyMsg", "mesh-clock", ("kinect-capture",)),
     KeyRow(
