@@ -26,7 +26,10 @@ BUILDERS: dict[str, tuple[tuple[str, ...], str]] = {
     "registration": (("sensor",), "fusionkit/registration/*"),
     "fused_frame": ((), "fusionkit/fused/frame"),
     "fused_user": (("user",), "fusionkit/fused/users/*"),
-    "error_model": (("leaf",), "fusionkit/models/error/*"),
+    "model_active": ((), "fusionkit/models/error/active"),
+    "model_status": ((), "fusionkit/models/error/status"),
+    "model_swap": ((), "fusionkit/models/error/swap"),
+    "model_upload": ((), "fusionkit/models/error/upload"),
     "config": (("service",), "fusionkit/config/*"),
 }
 SENSOR_BUILDERS = ("sensor_bodies", "sensor_info", "sensor_rated", "sensor_markers")
@@ -63,7 +66,8 @@ def test_every_public_builder_is_covered() -> None:
         for n, f in inspect.getmembers(KeySpace, inspect.isfunction)
         if not n.startswith("_") and n not in {"sensor_of", "service_instance_of"}
     }
-    assert public == set(BUILDERS)
+    # error_model(leaf) is the generic form of the four model_* keys (``*``: all of them)
+    assert public == set(BUILDERS) | {"error_model"}
 
 
 @pytest.mark.parametrize("name", sorted(BUILDERS))

@@ -25,6 +25,11 @@ from fusionkit.mesh.messages import (
     ClockReplyMsg,
     ClockStatus,
     MessageError,
+    ModelInfoMsg,
+    ModelRef,
+    ModelStatusMsg,
+    ModelSwapMsg,
+    RatedFrameMsg,
     SensorInfoMsg,
     ServiceStatsMsg,
     TruthFrameMsg,
@@ -81,6 +86,21 @@ def sample_info() -> SensorInfo:
     return SensorInfo("k1", "SN-0042", intr, fps=30.0, source="sim", extra={"room": "lab"})
 
 
+def sample_model_info() -> ModelInfoMsg:
+    return ModelInfoMsg(
+        name="boosting",
+        kind="boosting",
+        version="1.0.0",
+        sha256="0123456789abcdef",
+        feature_names=("joint", "state"),
+        metrics={"offset_cm": 3.1, "per_joint": [1.0, 2.0]},
+        source="models/error-boosting.onnx",
+        t_loaded_ns=5,
+        service="error-predict",
+        instance="host-1",
+    )
+
+
 SAMPLES: dict[type, Callable[[], Any]] = {
     BodyFrameMsg: lambda: BodyFrameMsg(
         BodyFrame("k1", 7, 1_000_000, (small_body(11), small_body(12))), 1_000_500
@@ -98,6 +118,24 @@ SAMPLES: dict[type, Callable[[], Any]] = {
         {"frames_published": 360, "decode_errors": 0},
         {"publish.p50": 0.4, "publish.p99": 1.25},
     ),
+    RatedFrameMsg: lambda: RatedFrameMsg(
+        BodyFrame("k1", 7, 1_000_000, (small_body(11), small_body(12))),
+        np.full((2, 25), 2.5),
+        ModelRef("boosting", "1.0.0", "0123456789abcdef"),
+        1_000_500,
+        1_001_000,
+    ),
+    ModelInfoMsg: lambda: sample_model_info(),
+    ModelStatusMsg: lambda: ModelStatusMsg(
+        False,
+        "upload",
+        "refused: input width 8, expected 9",
+        77,
+        sample_model_info(),
+        "error-predict",
+        "host-1",
+    ),
+    ModelSwapMsg: lambda: ModelSwapMsg("error-gamma.onnx"),
 }
 
 
@@ -204,6 +242,10 @@ def test_type_tags_and_version() -> None:
         "truth": "TruthFrameMsg",
         "clock": "ClockReplyMsg",
         "stats": "ServiceStatsMsg",
+        "rated": "RatedFrameMsg",
+        "model_info": "ModelInfoMsg",
+        "model_status": "ModelStatusMsg",
+        "model_swap": "ModelSwapMsg",
     }
     for cls in SAMPLES:
         assert wire(cls)["v"] == SCHEMA_VERSION
@@ -381,6 +423,10 @@ S = SensorInfoMsg
 T = TruthFrameMsg
 C = ClockReplyMsg
 ST = ServiceStatsMsg
+R = RatedFrameMsg
+MI = ModelInfoMsg
+MS = ModelStatusMsg
+SW = ModelSwapMsg
 P0 = ("bodies", 0, "positions")
 Q0 = ("bodies", 0, "orientations")
 S0 = ("bodies", 0, "states")
@@ -393,6 +439,38 @@ CASES: list[tuple[type, tuple | None, Any, str]] = [
     *[(cls, ("v",), bad, "v") for cls in SAMPLES for bad in ("1", 1.0, True, None, 2, 0, -1)],
     *[(cls, ("type",), DELETE, "type") for cls in SAMPLES],
     *[(cls, ("type",), bad, "type") for cls in SAMPLES for bad in (5, None, "nope", "BODIES")],
+    # rated: the body frame's rules apply, plus the errors and the model
+    (R, ("sensor",), "a/b", "sensor"),
+    (R, ("bodies", 0, "errors_cm"), DELETE, "bodies[0].errors_cm"),
+    (R, ("bodies", 0, "errors_cm"), [1.0] * 24, "bodies[0].errors_cm"),
+    (R, ("bodies", 1, "errors_cm", 3), -0.5, "bodies[1].errors_cm[3]"),
+    (R, ("bodies", 1, "errors_cm", 3), "x", "bodies[1].errors_cm[3]"),
+    (R, ("model",), DELETE, "model"),
+    (R, ("model", "sha256"), "XYZ!", "model.sha256"),
+    (R, ("model", "name"), 5, "model.name"),
+    (R, ("model", "version"), None, "model.version"),
+    (MI, ("name",), DELETE, "name"),
+    (MI, ("version",), 1, "version"),
+    (MI, ("kind",), None, "kind"),
+    (MI, ("source",), 5, "source"),
+    (MI, ("instance",), "", "instance"),
+    (MS, ("candidate",), 5, "candidate"),
+    (MS, ("t_ns",), "x", "t_ns"),
+    (MS, ("service",), "a/b", "service"),
+    (MS, ("instance",), "", "instance"),
+    (R, ("t_rated_ns",), "soon", "t_rated_ns"),
+    (MI, ("feature_names",), "joint", "feature_names"),
+    (MI, ("feature_names", 0), 3, "feature_names[0]"),
+    (MI, ("metrics",), [1, 2], "metrics"),
+    (MI, ("sha256",), "", "sha256"),
+    (MI, ("service",), "a b", "service"),
+    (MI, ("t_loaded_ns",), 1.5, "t_loaded_ns"),
+    (MS, ("accepted",), 1, "accepted"),
+    (MS, ("message",), None, "message"),
+    (MS, ("serving",), 5, "serving"),
+    (MS, ("serving", "kind"), DELETE, "kind"),
+    (SW, ("path",), "", "path"),
+    (SW, ("path",), DELETE, "path"),
     # bodies
     (B, ("sensor",), DELETE, "sensor"),
     (B, ("sensor",), 5, "sensor"),
@@ -603,7 +681,7 @@ def _fields(d: dict, where: str = "") -> list[str]:
     for k, v in d.items():
         f = f"{where}.{k}" if where else k
         out.append(f)
-        if isinstance(v, dict) and k not in {"extra", "counters", "latency_ms"}:
+        if isinstance(v, dict) and k not in {"extra", "counters", "latency_ms", "metrics"}:
             out += _fields(v, f)
         elif isinstance(v, list) and v and isinstance(v[0], dict):
             out += _fields(v[0], f"{f}[0]")

@@ -130,8 +130,24 @@ class KeySpace:
         return f"{self.prefix}/fused/users/{_id_or_wildcard('user', user)}"
 
     def error_model(self, leaf: str = WILDCARD) -> str:
-        """``{p}/models/error/{leaf}``: the error model's artefacts (later issue)."""
+        """``{p}/models/error/{leaf}``: one of the error model's keys (``*``: all of them)."""
         return f"{self.prefix}/models/error/{_id_or_wildcard('leaf', leaf)}"
+
+    def model_active(self) -> str:
+        """``{p}/models/error/active``: queryable, the model being served (ModelInfoMsg)."""
+        return self.error_model("active")
+
+    def model_status(self) -> str:
+        """``{p}/models/error/status``: latched outcome of the last swap (ModelStatusMsg)."""
+        return self.error_model("status")
+
+    def model_swap(self) -> str:
+        """``{p}/models/error/swap``: serve a model file under models/ (ModelSwapMsg)."""
+        return self.error_model("swap")
+
+    def model_upload(self) -> str:
+        """``{p}/models/error/upload``: serve the model in this payload (raw ONNX bytes)."""
+        return self.error_model("upload")
 
     def config(self, service: str = WILDCARD) -> str:
         """``{p}/config/{service}``: a service's configuration (later issue)."""
@@ -230,7 +246,7 @@ KEY_TABLE: tuple[KeyRow, ...] = (
         ("error-predict", "registrar", "recorders", "fusionkit sub"),
     ),
     KeyRow("{p}/sensors/{sensor}/info", "SensorInfoMsg", "kinect-capture", ("fusionkit get",)),
-    KeyRow("{p}/sensors/{sensor}/rated", None, "error-predict", ("registrar", "fuser")),
+    KeyRow("{p}/sensors/{sensor}/rated", "RatedFrameMsg", "error-predict", ("registrar", "fuser")),
     KeyRow("{p}/sensors/{sensor}/markers", None, "marker-extract", ("registrar", "fuser")),
     KeyRow("{p}/truth/world", "TruthFrameMsg", "kinect-capture", ("evaluation", "training")),
     KeyRow("{p}/clock", "ClockReplyMsg", "mesh-clock", ("kinect-capture",)),
@@ -244,6 +260,9 @@ KEY_TABLE: tuple[KeyRow, ...] = (
     KeyRow("{p}/registration/{sensor}", None, "registrar", ("fuser",)),
     KeyRow("{p}/fused/frame", None, "fuser", ("exporter",)),
     KeyRow("{p}/fused/users/{user}", None, "fuser", ("exporter",)),
-    KeyRow("{p}/models/error/{leaf}", None, "training", ("error-predict",)),
+    KeyRow("{p}/models/error/active", "ModelInfoMsg", "error-predict", ("fusionkit model show",)),
+    KeyRow("{p}/models/error/status", "ModelStatusMsg", "error-predict", ("fusionkit model swap",)),
+    KeyRow("{p}/models/error/swap", "ModelSwapMsg", "fusionkit model swap", ("error-predict",)),
+    KeyRow("{p}/models/error/upload", None, "fusionkit model swap", ("error-predict",)),
     KeyRow("{p}/config/{service}", None, "fusionkit CLI", ("every service",)),
 )

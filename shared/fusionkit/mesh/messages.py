@@ -48,6 +48,7 @@ the meaning of a version.
 from __future__ import annotations
 
 import math
+import re
 from collections.abc import Callable, Mapping
 from dataclasses import dataclass
 from itertools import chain
@@ -81,8 +82,14 @@ __all__ = [
     "BodyFrameMsg",
     "ClockReplyMsg",
     "ClockStatus",
+    "ERROR_DECIMALS",
     "Message",
     "MessageError",
+    "ModelInfoMsg",
+    "ModelRef",
+    "ModelStatusMsg",
+    "ModelSwapMsg",
+    "RatedFrameMsg",
     "SensorInfoMsg",
     "ServiceStatsMsg",
     "TruthFrameMsg",
@@ -99,6 +106,9 @@ MAX_BODIES = 6
 MAX_PERSONS = 64
 MAX_TEXT_LENGTH = 256
 MAX_STATS_ENTRIES = 256
+MAX_METRICS_BYTES = 64 * 1024
+#: Predicted errors are rounded to 0.01 cm on the wire.
+ERROR_DECIMALS = 2
 #: Allowed deviation of a quaternion's norm from 1 (all-zero quaternions are also allowed).
 UNIT_QUATERNION_TOLERANCE = 1e-2
 
@@ -108,6 +118,7 @@ _I64_MIN, _I64_MAX = -(2**63), 2**63 - 1
 _U64_MAX = 2**64 - 1
 _DUMPS_OPTIONS = orjson.OPT_SERIALIZE_NUMPY
 _NUMBER_TYPES = frozenset({int, float})
+_HEX_RE = re.compile(r"[0-9a-f]{8,64}")
 _POSITIONS_SHAPE = (JOINT_COUNT, 3)
 _ORIENTATIONS_SHAPE = (JOINT_COUNT, 4)
 
@@ -651,13 +662,256 @@ class ServiceStatsMsg(_Wire):
         )
 
 
-Message = BodyFrameMsg | SensorInfoMsg | TruthFrameMsg | ClockReplyMsg | ServiceStatsMsg
+@dataclass(frozen=True)
+class ModelRef:
+    """Which error model rated a frame: its name, version and content hash (sha256 hex)."""
+
+    name: str
+    version: str
+    sha256: str
+
+    def _to_wire(self) -> dict:
+        return {"name": self.name, "version": self.version, "sha256": self.sha256}
+
+    @classmethod
+    def _from_wire(cls, v: Any, field: str) -> Self:
+        """From the object ``v`` at ``field`` ("" = the top level of a message)."""
+        d = _obj(v, field or "payload")
+        at = f"{field}." if field else ""
+        sha = _text(_req(d, "sha256", field), f"{at}sha256")
+        if _HEX_RE.fullmatch(sha) is None:
+            raise MessageError(f"{at}sha256", f"expected hex digits, got {_brief(sha)}")
+        return cls(
+            name=_text(_req(d, "name", field), f"{at}name"),
+            version=_text(_req(d, "version", field), f"{at}version"),
+            sha256=sha,
+        )
+
+
+@dataclass(frozen=True)
+class RatedFrameMsg(_Wire):
+    """A body frame with a predicted error per joint, on ``{p}/sensors/{sensor}/rated``.
+
+    The wire object is the ``bodies`` message's with ``"type": "rated"``, an ``errors_cm``
+    array of 25 non-negative numbers (cm, rounded to 0.01) in every body, and ``model``: the
+    error model that rated it. errors_cm: (B, 25) float, B = len(frame.bodies).
+    t_rated_ns: mesh time at which the rating was published.
+    """
+
+    TYPE: ClassVar[str] = "rated"
+
+    frame: BodyFrame
+    errors_cm: np.ndarray
+    model: ModelRef
+    t_sent_ns: int | None = None
+    t_rated_ns: int | None = None
+
+    def _to_wire(self) -> dict:
+        d = BodyFrameMsg(self.frame, self.t_sent_ns)._to_wire()
+        d["type"] = self.TYPE
+        e = np.asarray(self.errors_cm, dtype=np.float64)
+        if e.shape != (len(self.frame.bodies), JOINT_COUNT):
+            raise MessageError(
+                "errors_cm",
+                f"expected shape ({len(self.frame.bodies)}, {JOINT_COUNT}), got {e.shape}",
+            )
+        for i, b in enumerate(d["bodies"]):
+            b["errors_cm"] = _round(e[i], ERROR_DECIMALS)
+        if not isinstance(self.model, ModelRef):
+            raise TypeError(f"model: expected a ModelRef, got {_brief(self.model)}")
+        d["model"] = self.model._to_wire()
+        d["t_rated_ns"] = self.t_rated_ns
+        return d
+
+    @classmethod
+    def _from_wire(cls, d: dict) -> Self:
+        inner = BodyFrameMsg._from_wire(d)
+        raw = d["bodies"]  # validated as a list of objects by the line above
+        errors = np.empty((len(raw), JOINT_COUNT), dtype=np.float64)
+        for i, b in enumerate(raw):
+            w = f"bodies[{i}].errors_cm"
+            e = _float_array(_req(b, "errors_cm", f"bodies[{i}]"), (JOINT_COUNT,), w)
+            if (e < 0).any():
+                j = int(np.flatnonzero(e < 0)[0])
+                raise MessageError(f"{w}[{j}]", f"must be >= 0, got {e[j]}")
+            errors[i] = e
+        return cls(
+            frame=inner.frame,
+            errors_cm=errors,
+            model=ModelRef._from_wire(_req(d, "model"), "model"),
+            t_sent_ns=inner.t_sent_ns,
+            t_rated_ns=_opt_int(_req(d, "t_rated_ns"), "t_rated_ns"),
+        )
+
+
+def _metrics(v: Any, field: str) -> dict:
+    """A JSON object of metrics (numbers, strings, nested objects and arrays), size-bounded."""
+    d = _obj(v, field)
+    if len(orjson.dumps(d)) > MAX_METRICS_BYTES:
+        raise MessageError(field, f"larger than {MAX_METRICS_BYTES} bytes")
+    return d
+
+
+@dataclass(frozen=True)
+class ModelInfoMsg(_Wire):
+    """The error model a service is serving, answered on ``{p}/models/error/active``.
+
+    kind: boosting | gamma | linear | state_linear. sha256: hex digest of the ONNX bytes.
+    feature_names: the model's input columns in order. metrics: its cross-validated metrics.
+    source: where it came from (a path, or ``upload``). t_loaded_ns: mesh time it went live.
+    service / instance: who serves it.
+    """
+
+    TYPE: ClassVar[str] = "model_info"
+
+    name: str
+    kind: str
+    version: str
+    sha256: str
+    feature_names: tuple[str, ...]
+    metrics: Mapping[str, Any]
+    source: str
+    t_loaded_ns: int
+    service: str
+    instance: str
+
+    def ref(self) -> ModelRef:
+        return ModelRef(self.name, self.version, self.sha256)
+
+    def _to_wire(self) -> dict:
+        return {
+            "type": self.TYPE,
+            "v": SCHEMA_VERSION,
+            "name": self.name,
+            "kind": self.kind,
+            "version": self.version,
+            "sha256": self.sha256,
+            "feature_names": list(self.feature_names),
+            "metrics": dict(self.metrics),
+            "source": self.source,
+            "t_loaded_ns": self.t_loaded_ns,
+            "service": self.service,
+            "instance": self.instance,
+        }
+
+    @classmethod
+    def _from_wire(cls, d: dict) -> Self:
+        ref = ModelRef._from_wire(d, "")
+        names = _list(_req(d, "feature_names"), "feature_names", 64, "names")
+        return cls(
+            name=ref.name,
+            kind=_text(_req(d, "kind"), "kind"),
+            version=ref.version,
+            sha256=ref.sha256,
+            feature_names=tuple(_text(n, f"feature_names[{i}]") for i, n in enumerate(names)),
+            metrics=_metrics(_req(d, "metrics"), "metrics"),
+            source=_text(_req(d, "source"), "source"),
+            t_loaded_ns=_int(_req(d, "t_loaded_ns"), "t_loaded_ns"),
+            service=_id(_req(d, "service"), "service"),
+            instance=_id(_req(d, "instance"), "instance"),
+        )
+
+
+@dataclass(frozen=True)
+class ModelStatusMsg(_Wire):
+    """The outcome of a model swap, on ``{p}/models/error/status`` (latched).
+
+    accepted: True when ``candidate`` went live. message: what happened, in words a user can
+    act on (for a refusal: why, e.g. "input width 8, expected 9 features ..."). serving: the
+    model serving after the attempt (the old one when refused), or None.
+    """
+
+    TYPE: ClassVar[str] = "model_status"
+
+    accepted: bool
+    candidate: str
+    message: str
+    t_ns: int
+    serving: ModelInfoMsg | None
+    service: str
+    instance: str
+
+    def _to_wire(self) -> dict:
+        return {
+            "type": self.TYPE,
+            "v": SCHEMA_VERSION,
+            "accepted": self.accepted,
+            "candidate": self.candidate,
+            "message": self.message[:MAX_TEXT_LENGTH],
+            "t_ns": self.t_ns,
+            "serving": None if self.serving is None else self.serving._to_wire(),
+            "service": self.service,
+            "instance": self.instance,
+        }
+
+    @classmethod
+    def _from_wire(cls, d: dict) -> Self:
+        accepted = _req(d, "accepted")
+        if type(accepted) is not bool:
+            raise MessageError("accepted", f"expected true/false, got {_brief(accepted)}")
+        serving = _req(d, "serving")
+        return cls(
+            accepted=accepted,
+            candidate=_text(_req(d, "candidate"), "candidate"),
+            message=_text(_req(d, "message"), "message"),
+            t_ns=_int(_req(d, "t_ns"), "t_ns"),
+            serving=None if serving is None else ModelInfoMsg._from_wire(_obj(serving, "serving")),
+            service=_id(_req(d, "service"), "service"),
+            instance=_id(_req(d, "instance"), "instance"),
+        )
+
+
+@dataclass(frozen=True)
+class ModelSwapMsg(_Wire):
+    """A request to serve the model file at ``path``, on ``{p}/models/error/swap``.
+
+    path: relative to the service's models directory (``models/`` by default); paths that
+    leave it are refused. (A model can also be put as raw ONNX bytes on
+    ``{p}/models/error/upload``.)
+    """
+
+    TYPE: ClassVar[str] = "model_swap"
+
+    path: str
+
+    def _to_wire(self) -> dict:
+        return {"type": self.TYPE, "v": SCHEMA_VERSION, "path": self.path}
+
+    @classmethod
+    def _from_wire(cls, d: dict) -> Self:
+        path = _text(_req(d, "path"), "path")
+        if not path:
+            raise MessageError("path", "empty")
+        return cls(path)
+
+
+Message = (
+    BodyFrameMsg
+    | SensorInfoMsg
+    | TruthFrameMsg
+    | ClockReplyMsg
+    | ServiceStatsMsg
+    | RatedFrameMsg
+    | ModelInfoMsg
+    | ModelStatusMsg
+    | ModelSwapMsg
+)
 
 #: Wire ``"type"`` -> message class.
 MESSAGE_TYPES: Mapping[str, type[Message]] = MappingProxyType(
     {
         cls.TYPE: cls
-        for cls in (BodyFrameMsg, SensorInfoMsg, TruthFrameMsg, ClockReplyMsg, ServiceStatsMsg)
+        for cls in (
+            BodyFrameMsg,
+            SensorInfoMsg,
+            TruthFrameMsg,
+            ClockReplyMsg,
+            ServiceStatsMsg,
+            RatedFrameMsg,
+            ModelInfoMsg,
+            ModelStatusMsg,
+            ModelSwapMsg,
+        )
     }
 )
 
