@@ -795,21 +795,28 @@ class ModelInfoMsg(_Wire):
         }
 
     @classmethod
-    def _from_wire(cls, d: dict) -> Self:
-        ref = ModelRef._from_wire(d, "")
-        names = _list(_req(d, "feature_names"), "feature_names", 64, "names")
+    def _from_wire(cls, d: dict, at: str = "") -> Self:
+        """``at``: the field path when embedded in another message (e.g. ``serving``)."""
+        f = f"{at}." if at else ""
+        ref = ModelRef._from_wire(d, at)
+        names = _list(_req(d, "feature_names", at), f"{f}feature_names", 64, "names")
         return cls(
             name=ref.name,
-            kind=_text(_req(d, "kind"), "kind"),
+            kind=_text(_req(d, "kind", at), f"{f}kind"),
             version=ref.version,
             sha256=ref.sha256,
-            feature_names=tuple(_text(n, f"feature_names[{i}]") for i, n in enumerate(names)),
-            metrics=_metrics(_req(d, "metrics"), "metrics"),
-            source=_text(_req(d, "source"), "source"),
-            t_loaded_ns=_int(_req(d, "t_loaded_ns"), "t_loaded_ns"),
-            service=_id(_req(d, "service"), "service"),
-            instance=_id(_req(d, "instance"), "instance"),
+            feature_names=tuple(_text(n, f"{f}feature_names[{i}]") for i, n in enumerate(names)),
+            metrics=_metrics(_req(d, "metrics", at), f"{f}metrics"),
+            source=_text(_req(d, "source", at), f"{f}source"),
+            t_loaded_ns=_int(_req(d, "t_loaded_ns", at), f"{f}t_loaded_ns"),
+            service=_id(_req(d, "service", at), f"{f}service"),
+            instance=_id(_req(d, "instance", at), f"{f}instance"),
         )
+
+
+def _nested(d: dict) -> dict:
+    """A message's wire object embedded in another: without its own type and version."""
+    return {k: v for k, v in d.items() if k not in ("type", "v")}
 
 
 @dataclass(frozen=True)
@@ -839,7 +846,7 @@ class ModelStatusMsg(_Wire):
             "candidate": self.candidate,
             "message": self.message[:MAX_TEXT_LENGTH],
             "t_ns": self.t_ns,
-            "serving": None if self.serving is None else self.serving._to_wire(),
+            "serving": None if self.serving is None else _nested(self.serving._to_wire()),
             "service": self.service,
             "instance": self.instance,
         }
@@ -855,7 +862,9 @@ class ModelStatusMsg(_Wire):
             candidate=_text(_req(d, "candidate"), "candidate"),
             message=_text(_req(d, "message"), "message"),
             t_ns=_int(_req(d, "t_ns"), "t_ns"),
-            serving=None if serving is None else ModelInfoMsg._from_wire(_obj(serving, "serving")),
+            serving=None
+            if serving is None
+            else ModelInfoMsg._from_wire(_obj(serving, "serving"), "serving"),
             service=_id(_req(d, "service"), "service"),
             instance=_id(_req(d, "instance"), "instance"),
         )
