@@ -52,6 +52,9 @@ __all__ = [
 log = logging.getLogger(__name__)
 
 T = TypeVar("T")
+
+#: A consumer taking items without ever waiting yields to the loop this often.
+_YIELD_EVERY = 64
 R = TypeVar("R")
 
 #: Extra time (s) an `aget` waits beyond the Zenoh query timeout for Zenoh's "done" signal.
@@ -101,6 +104,7 @@ class DropOldestBuffer(Generic[T]):
         self._wake_pending = False  # a call_soon_threadsafe wake-up is queued and not yet run
         self._closed = False
         self._event = asyncio.Event()
+        self._streak = 0  # items returned since the consumer last waited
         self._received = 0
         self._dropped = 0
 
@@ -168,13 +172,23 @@ class DropOldestBuffer(Generic[T]):
         self._event.set()
 
     async def get(self) -> T:
-        """Loop thread: the oldest item, waiting for one. Raises BufferClosed when closed."""
+        """Loop thread: the oldest item, waiting for one. Raises BufferClosed when closed.
+
+        A consumer that never catches up would never suspend here, and would starve every
+        other task of its loop (stats, queries, stop): every ``_YIELD_EVERY`` items taken
+        without waiting, it gives the loop a turn first.
+        """
+        self._streak += 1
+        if self._streak >= _YIELD_EVERY:
+            self._streak = 0
+            await asyncio.sleep(0)
         while True:
             with self._lock:
                 if self._items:
                     return self._items.popleft()
                 if self._closed:
                     raise BufferClosed
+            self._streak = 0  # about to wait: the loop gets its turn anyway
             # No await between the check and clear(): _wake runs on this same thread.
             self._event.clear()
             await self._event.wait()

@@ -1,0 +1,40 @@
+"""The drop-oldest buffer of the asyncio bridge, without Zenoh."""
+
+import asyncio
+
+from fusionkit.mesh.bridge import DropOldestBuffer
+
+
+def test_a_consumer_with_a_backlog_does_not_starve_the_loop():
+    async def run():
+        buf: DropOldestBuffer[int] = DropOldestBuffer(10_000)
+        for i in range(5_000):
+            buf.push(i)
+        turns = 0
+
+        async def other():
+            nonlocal turns
+            while True:
+                turns += 1
+                await asyncio.sleep(0)
+
+        task = asyncio.ensure_future(other())
+        await asyncio.sleep(0)
+        got = [await buf.get() for _ in range(5_000)]
+        task.cancel()
+        return got, turns
+
+    got, turns = asyncio.run(run())
+    assert got == list(range(5_000))
+    assert turns >= 5_000 // 64 - 1  # the other task ran while the backlog was drained
+
+
+def test_drop_oldest_keeps_the_newest_and_counts():
+    async def run():
+        buf: DropOldestBuffer[int] = DropOldestBuffer(3)
+        for i in range(10):
+            buf.push(i)
+        return [await buf.get() for _ in range(3)], buf.dropped, buf.received
+
+    items, dropped, received = asyncio.run(run())
+    assert items == [7, 8, 9] and dropped == 7 and received == 10
