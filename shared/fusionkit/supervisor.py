@@ -23,6 +23,8 @@ import time
 from collections.abc import Sequence
 from dataclasses import dataclass
 
+from fusionkit.mesh.service import SUPERVISOR_PID_ENV
+
 __all__ = ["SERVICE_MODULES", "ServiceProcess", "Supervisor", "embedded_default"]
 
 #: Mesh services in start order: (service name, module). Only those whose module exists run.
@@ -132,7 +134,8 @@ class Supervisor:
                 stdout=asyncio.subprocess.PIPE,
                 stderr=asyncio.subprocess.STDOUT,
                 start_new_session=True,  # Ctrl-C goes to the supervisor, which forwards it
-                env={**os.environ, "PYTHONUNBUFFERED": "1"},
+                # the child stops by itself if this process dies (mesh.service)
+                env={**os.environ, "PYTHONUNBUFFERED": "1", SUPERVISOR_PID_ENV: str(os.getpid())},
             )
             self._children[proc.name] = child
             await asyncio.gather(self._pump(proc.name, child.stdout), child.wait())

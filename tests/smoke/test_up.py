@@ -62,3 +62,40 @@ def test_up_serves_four_sensors_at_30_fps_and_stops_cleanly():
         assert "restarting" not in up.output()
     finally:
         up.kill()
+
+
+def test_services_stop_when_the_supervisor_is_killed():
+    """A killed `fusionkit up` leaves no services behind (they watch their supervisor)."""
+    import os
+    import signal
+    import time
+
+    port = free_port()
+    up = fusionkit("up", "--port", str(port), "--only", "mesh-clock,kinect-capture")
+    try:
+        up.wait_for("publishing", 30)
+        children = [
+            int(p)
+            for p in subprocess.run(
+                ["pgrep", "-P", str(up.popen.pid)], capture_output=True, text=True
+            ).stdout.split()
+        ]
+        assert len(children) == 2
+        os.kill(up.popen.pid, signal.SIGKILL)
+        up.popen.wait(5)
+        deadline = time.monotonic() + 20
+        alive = children
+        while alive and time.monotonic() < deadline:
+            alive = [p for p in alive if _running(p)]
+            time.sleep(0.1)
+        assert not alive, f"services still running after their supervisor died: {alive}"
+    finally:
+        up.kill()
+
+
+def _running(pid: int) -> bool:
+    try:
+        with open(f"/proc/{pid}/stat") as f:
+            return f.read().split()[2] != "Z"
+    except FileNotFoundError:
+        return False

@@ -100,6 +100,10 @@ class ServiceContext:
         self._closers.append(pub.undeclare)
         return pub
 
+    def on_close(self, close: Callable[[], None]) -> None:
+        """Call ``close()`` when the service stops (after its tasks are cancelled)."""
+        self._closers.append(close)
+
     def spawn(self, coro: Awaitable[None], name: str) -> asyncio.Task:
         """Run a background task; if it fails, the service logs why and stops."""
         task = asyncio.ensure_future(coro)
@@ -146,6 +150,23 @@ class ServiceContext:
             except Exception:  # closing must go on for the rest
                 self.log.exception("error while closing")
         self._closers.clear()
+
+
+#: Set by ``fusionkit up`` in its children: the supervisor's pid.
+SUPERVISOR_PID_ENV = "FUSIONKIT_SUPERVISOR_PID"
+
+
+async def _watch_supervisor(ctx: ServiceContext, pid: int, period_s: float = 1.0) -> None:
+    """Stop when the supervisor that started us is gone (killed, crashed).
+
+    Its children run in sessions of their own (so Ctrl-C reaches only the supervisor), which
+    also means nothing else would stop them: without this, a killed ``fusionkit up`` would
+    leave its services running, connected to each other, forever.
+    """
+    while os.getppid() == pid:
+        await asyncio.sleep(period_s)
+    ctx.log.warning("supervisor (pid %d) is gone; stopping", pid)
+    ctx.stop.set()
 
 
 async def _publish_stats(ctx: ServiceContext, period_s: float) -> None:
@@ -212,6 +233,9 @@ async def serve(
 
         ctx.queryable(keys.stats(name, instance), answer_stats)
         ctx.spawn(_publish_stats(ctx, stats_period_s), "stats")
+        supervisor = os.environ.get(SUPERVISOR_PID_ENV, "")
+        if supervisor.isdigit():
+            ctx.spawn(_watch_supervisor(ctx, int(supervisor)), "supervisor-watch")
         logger.info(
             "started",
             extra={
@@ -228,7 +252,9 @@ async def serve(
         if main_task in done:
             exc = main_task.exception()
             if exc is not None:
-                logger.error("failed: %s", exc, exc_info=exc)
+                # A refused input (bad model, missing file) is the user's to fix: no traceback.
+                user_error = isinstance(exc, ValueError | OSError)
+                logger.error("failed: %s", exc, exc_info=None if user_error else exc)
                 code = 1
         else:
             main_task.cancel()
