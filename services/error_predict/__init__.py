@@ -1,0 +1,24 @@
+"""error-predict: rates every joint of every body frame with a predicted error in cm.
+
+For each body frame it computes the paper's 8 heuristics per joint (``fusionkit.heuristics``),
+runs the error model (ONNX, through onnxruntime: one batch per frame) and publishes the frame
+with a predicted error per joint and the version of the model that rated it. Several instances
+can split the sensors (``--sensors 'kinect-0'``, a key chunk or wildcard).
+
+Subscribes:
+  ``{p}/sensors/{sensors}/bodies``  ``BodyFrameMsg``
+  ``{p}/models/error/upload``       raw ONNX bytes: serve this model (attachment: its name)
+  ``{p}/models/error/swap``         ``ModelSwapMsg``: serve this file under the models directory
+Publishes:
+  ``{p}/sensors/{sensor}/rated``    ``RatedFrameMsg``
+  ``{p}/models/error/status``       ``ModelStatusMsg`` (latched): each swap's outcome
+Answers:
+  ``{p}/models/error/active``       ``ModelInfoMsg``: name, kind, version, hash, metrics
+Queries:
+  ``{p}/clock``                     the mesh clock (for ``t_rated_ns``)
+
+Hot-swap: a new model is validated off the event loop (ONNX checks, input and output shapes,
+metadata, the golden probe, finite outputs on edge rows) and then swapped between two frames;
+a frame is rated by exactly one model, named in its message. A bad model is refused with the
+reason on the status key and in the log, and the old model keeps serving.
+"""

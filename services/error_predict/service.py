@@ -1,0 +1,216 @@
+"""The error-predict coroutine: heuristics -> ONNX model -> rated frames (see the package doc)."""
+
+from __future__ import annotations
+
+import asyncio
+import time
+from dataclasses import dataclass
+from functools import partial
+
+import numpy as np
+
+from fusionkit.errormodel.onnx_model import ErrorModel, ModelRefused
+from fusionkit.heuristics import HeuristicsTracker
+from fusionkit.mesh.bridge import LatchedPublisher
+from fusionkit.mesh.clock import ClockPoll, ClockSync
+from fusionkit.mesh.keys import validate_id
+from fusionkit.mesh.messages import (
+    BodyFrameMsg,
+    MessageError,
+    ModelInfoMsg,
+    ModelStatusMsg,
+    ModelSwapMsg,
+    RatedFrameMsg,
+)
+from fusionkit.mesh.service import ServiceContext
+from fusionkit.skeleton import JOINT_COUNT
+
+from .models import (
+    Candidate,
+    ModelSlot,
+    Serving,
+    load_candidate,
+    models_dir_from,
+    read_candidate,
+)
+
+SERVICE = "error-predict"
+HOST_CLOCK = "host"
+
+
+@dataclass(frozen=True)
+class PredictConfig:
+    """error-predict options (``--config`` JSON, ``FUSIONKIT_<NAME>`` env, flags)."""
+
+    sensors: str = "*"
+    model: str = "error-boosting.onnx"
+    models_dir: str | None = None
+    clock_period_s: float = 10.0
+
+    def __post_init__(self) -> None:
+        if self.sensors != "*":
+            validate_id("sensors", self.sensors)
+
+
+def _info(ctx: ServiceContext, model: ErrorModel, t_loaded_ns: int | None) -> ModelInfoMsg:
+    i = model.info
+    return ModelInfoMsg(
+        name=i.name,
+        kind=i.kind,
+        version=i.version,
+        sha256=i.sha256,
+        feature_names=tuple(i.feature_names),
+        metrics=dict(i.metrics),
+        source=i.source[-200:],
+        t_loaded_ns=time.time_ns() if t_loaded_ns is None else t_loaded_ns,
+        service=ctx.name,
+        instance=ctx.instance,
+    )
+
+
+def rate(tracker: HeuristicsTracker, model: ErrorModel, msg: BodyFrameMsg) -> np.ndarray:
+    """Predicted error (cm) per joint of every body of the frame: (B, 25)."""
+    features = tracker.features(msg.frame)
+    if not len(features):
+        return np.zeros((0, JOINT_COUNT))
+    return model.predict(features).reshape(len(msg.frame.bodies), JOINT_COUNT)
+
+
+class Swapper:
+    """Takes swap requests from the mesh, one at a time, and reports each outcome."""
+
+    def __init__(self, ctx: ServiceContext, slot: ModelSlot, models_dir, status: LatchedPublisher):
+        self.ctx, self.slot, self.models_dir, self.status = ctx, slot, models_dir, status
+
+    def _report(self, accepted: bool, candidate: str, message: str) -> None:
+        (self.ctx.log.info if accepted else self.ctx.log.warning)("model %s", message)
+        self.ctx.stats.count("model_swaps" if accepted else "model_refusals")
+        self.status.put(
+            ModelStatusMsg(
+                accepted=accepted,
+                candidate=candidate[-200:],
+                message=message,
+                t_ns=time.time_ns(),
+                serving=self.slot.current.info,
+                service=self.ctx.name,
+                instance=self.ctx.instance,
+            ).encode()
+        )
+
+    async def offer(self, candidate: Candidate) -> None:
+        try:
+            serving = await self.slot.swap(candidate)
+        except ModelRefused as exc:
+            self._report(False, candidate.label, f"refused {candidate.label}: {exc}")
+            return
+        i = serving.info
+        self._report(
+            True, candidate.label, f"serving {i.name} {i.version} ({i.kind}) from {candidate.label}"
+        )
+
+    async def from_uploads(self) -> None:
+        sub = self.ctx.subscribe(self.ctx.keys.model_upload(), maxlen=4)
+        async for r in sub:
+            self.ctx.stats.count("messages_in")
+            name = (r.attachment or b"upload").decode(errors="replace")[:120]
+            await self.offer(Candidate(r.payload, f"upload {name}"))
+
+    async def from_swap_requests(self) -> None:
+        sub = self.ctx.subscribe(self.ctx.keys.model_swap(), maxlen=4)
+        async for _r, req in self.ctx.decoded(sub, ModelSwapMsg.decode):
+            try:
+                candidate = await asyncio.to_thread(read_candidate, self.models_dir, req.path)
+            except ModelRefused as exc:
+                self._report(False, req.path, f"refused {req.path}: {exc}")
+                continue
+            await self.offer(candidate)
+
+
+async def main(ctx: ServiceContext, cfg: PredictConfig) -> None:
+    models_dir = models_dir_from(cfg.models_dir)
+    first = await asyncio.to_thread(read_candidate, models_dir, cfg.model)
+    model = await asyncio.to_thread(load_candidate, first)
+    describe = partial(_info, ctx, t_loaded_ns=None)
+    slot = ModelSlot(Serving(model, describe(model)), describe)
+    status = LatchedPublisher(ctx.session, ctx.keys.model_status())
+    ctx.on_close(status.close)
+    swapper = Swapper(ctx, slot, models_dir, status)
+    info = slot.current.info
+    ctx.log.info(
+        "serving",
+        extra={
+            "fields": {
+                "model": info.name,
+                "version": info.version,
+                "sha256": info.sha256[:12],
+                "sensors": cfg.sensors,
+            }
+        },
+    )
+
+    async def answer_model(_q):
+        return [(ctx.keys.model_active(), slot.current.info.encode())]
+
+    ctx.queryable(ctx.keys.model_active(), answer_model)
+    ctx.spawn(swapper.from_uploads(), "uploads")
+    ctx.spawn(swapper.from_swap_requests(), "swap-requests")
+    sync = ClockSync(ctx.session, ctx.keys, ClockPoll(period_s=cfg.clock_period_s, samples=8))
+    sync.add_clock(HOST_CLOCK, time.time_ns)
+    ctx.spawn(sync.run(), "clock-sync")
+
+    tracker = HeuristicsTracker()
+    pubs: dict[str, object] = {}
+    sub = ctx.subscribe(ctx.keys.sensor_bodies(cfg.sensors))
+    async for r, msg in ctx.decoded(sub, BodyFrameMsg.decode):
+        serving = slot.current  # once per frame: a frame is rated by exactly one model
+        try:
+            errors = rate(tracker, serving.model, msg)
+        except ValueError as exc:
+            ctx.stats.count("errors")
+            ctx.log.warning("could not rate %s seq %d: %s", msg.frame.sensor_id, msg.frame.seq, exc)
+            continue
+        sid = msg.frame.sensor_id
+        pub = pubs.get(sid)
+        if pub is None:
+            pub = pubs[sid] = ctx.publisher(ctx.keys.sensor_rated(sid))
+        t_rated = sync.to_mesh(HOST_CLOCK, time.time_ns()) if sync.synced.is_set() else None
+        out = RatedFrameMsg(
+            frame=msg.frame,
+            errors_cm=errors,
+            model=serving.info.ref(),
+            t_sent_ns=msg.t_sent_ns,
+            t_rated_ns=t_rated,
+        )
+        try:
+            payload = out.encode()
+        except MessageError as exc:
+            ctx.stats.count("errors")
+            ctx.log.warning("rated frame refused by its schema: %s", exc)
+            continue
+        pub.put(payload)
+        ctx.stats.count("messages_out")
+        ctx.stats.latency.add_ns(time.time_ns() - r.t_received_ns)
+
+
+def build(args) -> partial:
+    import os
+
+    from fusionkit.mesh.config import load_config
+
+    flags = {
+        "sensors": args.sensors,
+        "model": args.model,
+        "models_dir": args.models_dir,
+        "clock_period_s": args.clock_period,
+    }
+    cfg = load_config(PredictConfig, file=args.config, env=os.environ, flags=flags)
+    return partial(main, cfg=cfg)
+
+
+def add_arguments(parser) -> None:
+    g = parser.add_argument_group("error-predict")
+    g.add_argument("--config", metavar="FILE.json", help="options as a JSON object")
+    g.add_argument("--sensors", help="which sensors: an id or '*' (all)")
+    g.add_argument("--model", help="model file in the models directory (error-boosting.onnx)")
+    g.add_argument("--models-dir", help="the models directory (./models or the checkout's)")
+    g.add_argument("--clock-period", type=float, metavar="S", help="clock poll period (10)")

@@ -1,0 +1,268 @@
+"""error-predict on real Zenoh sessions: capture -> rated frames, hot-swap, refused models.
+
+The services run in-process, each with its own session (``fusionkit.mesh.service.serve``).
+Every rated frame is checked against an independent recomputation: the body frames the test
+received, run through a fresh HeuristicsTracker and the model the frame names.
+"""
+
+from __future__ import annotations
+
+import asyncio
+import contextlib
+import hashlib
+from functools import partial
+
+import numpy as np
+import pytest
+
+from fusionkit.errormodel import load_error_model
+from fusionkit.heuristics import HeuristicsTracker
+from fusionkit.mesh.bridge import AsyncSubscriber, aget, control_publisher, latched_subscriber
+from fusionkit.mesh.keys import KeySpace
+from fusionkit.mesh.messages import (
+    BodyFrameMsg,
+    ModelInfoMsg,
+    ModelStatusMsg,
+    ModelSwapMsg,
+    RatedFrameMsg,
+)
+from fusionkit.mesh.service import serve
+from fusionkit.mesh.session import MeshSettings, close_session, open_session
+from fusionkit_services.error_predict.service import PredictConfig
+from fusionkit_services.error_predict.service import main as predict_main
+from fusionkit_services.kinect_capture.service import CaptureConfig
+from fusionkit_services.kinect_capture.service import main as capture_main
+from fusionkit_services.mesh_clock.service import main as clock_main
+from tests.integration.meshutil import async_wait_until, free_port
+from tests.modelutil import boosting_bytes, handmade
+
+pytestmark = [pytest.mark.integration, pytest.mark.slow]
+
+KEYS = KeySpace()
+
+
+@pytest.fixture(scope="module")
+def models(tmp_path_factory):
+    """Two different real models in a models directory, plus their bytes."""
+    d = tmp_path_factory.mktemp("models")
+    a, b = boosting_bytes(seed=1, name="model-a"), boosting_bytes(seed=2, name="model-b")
+    (d / "a.onnx").write_bytes(a)
+    (d / "b.onnx").write_bytes(b)
+    return d, a, b
+
+
+def _sha(data: bytes) -> str:
+    return hashlib.sha256(data).hexdigest()
+
+
+@contextlib.asynccontextmanager
+async def _running(name, settings, main):
+    stop = asyncio.Event()
+    task = asyncio.ensure_future(
+        serve(name, "t", settings, main, stats_period_s=0.2, stop=stop, handle_signals=False)
+    )
+    try:
+        yield task
+    finally:
+        stop.set()
+        code = await asyncio.wait_for(task, 15)
+        assert code == 0, f"{name} exited with {code}"
+
+
+@contextlib.asynccontextmanager
+async def _mesh(models_dir, sensors=2):
+    """mesh-clock, kinect-capture (sim) and error-predict, and a session for the test."""
+    seed = f"tcp/127.0.0.1:{free_port()}"
+    clock = MeshSettings(listen=(seed,), multicast=False)
+    peer = MeshSettings(listen=("tcp/127.0.0.1:0",), connect=(seed,), multicast=False)
+    cap = CaptureConfig(sensors=sensors, seed=2, clock_samples=4, truth=False)
+    pred = PredictConfig(model="a.onnx", models_dir=str(models_dir))
+    async with (
+        _running("mesh-clock", clock, clock_main),
+        _running("error-predict", peer, partial(predict_main, cfg=pred)),
+        _running("kinect-capture", peer, partial(capture_main, cfg=cap)),
+    ):
+        session = await open_session(peer)
+        try:
+            yield session
+        finally:
+            await close_session(session)
+
+
+class _Recorder:
+    """Body frames and rated frames as the test session receives them."""
+
+    def __init__(self, session):
+        self.bodies: dict[tuple[str, int], BodyFrameMsg] = {}
+        self.order: list[tuple[str, int]] = []
+        self.rated: list[RatedFrameMsg] = []
+        self._subs = [
+            AsyncSubscriber(session, KEYS.sensor_bodies("*"), maxlen=10_000),
+            AsyncSubscriber(session, KEYS.sensor_rated("*"), maxlen=10_000),
+        ]
+        self._tasks = [
+            asyncio.ensure_future(self._bodies(self._subs[0])),
+            asyncio.ensure_future(self._rated(self._subs[1])),
+        ]
+
+    async def _bodies(self, sub):
+        async for r in sub:
+            m = BodyFrameMsg.decode(r.payload)
+            key = (m.frame.sensor_id, m.frame.seq)
+            self.bodies[key] = m
+            self.order.append(key)
+
+    async def _rated(self, sub):
+        async for r in sub:
+            self.rated.append(RatedFrameMsg.decode(r.payload))
+
+    def close(self):
+        for t in self._tasks:
+            t.cancel()
+        for s in self._subs:
+            s.close()
+
+
+def _check_against_recomputation(rec: _Recorder, models: dict[str, bytes]) -> dict[str, int]:
+    """Every rated frame's errors equal its named model's prediction; returns frames per model.
+
+    The service's tracker saw every body frame of a sensor in order, so a fresh tracker fed
+    the same frames in the same order computes the same heuristics. Frames the test missed at
+    its start (before its subscriber was live) are skipped together with everything before.
+    """
+    loaded = {sha: load_error_model(data, source=sha[:8]) for sha, data in models.items()}
+    rated = {(m.frame.sensor_id, m.frame.seq): m for m in rec.rated}
+    tracker = HeuristicsTracker()
+    per_model = dict.fromkeys(models, 0)
+    first_seq: dict[str, int] = {}
+    for key in rec.order:
+        sid, seq = key
+        first_seq.setdefault(sid, seq)
+        body = rec.bodies[key]
+        features = tracker.features(body.frame)
+        if key not in rated or seq < first_seq[sid] + 3:  # the tracker's history warms up
+            continue
+        m = rated[key]
+        assert m.frame.t_capture_ns == body.frame.t_capture_ns
+        assert m.errors_cm.shape == (len(body.frame.bodies), 25)
+        if not len(features):
+            continue
+        expected = loaded[m.model.sha256].predict(features).reshape(m.errors_cm.shape)
+        np.testing.assert_allclose(m.errors_cm, expected, atol=0.006)  # wire: 0.01 cm
+        per_model[m.model.sha256] += 1
+    return per_model
+
+
+def _gap_free(rated: list[RatedFrameMsg], skip: int = 10) -> None:
+    by_sensor: dict[str, list[int]] = {}
+    for m in rated:
+        by_sensor.setdefault(m.frame.sensor_id, []).append(m.frame.seq)
+    for sid, seqs in by_sensor.items():
+        seqs = seqs[skip:]
+        assert seqs == list(range(seqs[0], seqs[0] + len(seqs))), f"{sid}: lost rated frames"
+
+
+def test_capture_to_rated_frames_rated_by_the_served_model(models):
+    models_dir, a, _b = models
+
+    async def run():
+        async with _mesh(models_dir) as session:
+            rec = _Recorder(session)
+            await async_wait_until(lambda: len(rec.rated) >= 90, 20, what="90 rated frames")
+            replies = await aget(session, KEYS.model_active())
+            rec.close()
+            return rec, replies
+
+    rec, replies = asyncio.run(run())
+    info = ModelInfoMsg.decode(replies[0].payload)
+    assert info.sha256 == _sha(a) and info.name == "model-a"
+    assert {m.model.sha256 for m in rec.rated} == {_sha(a)}
+    assert all(m.t_rated_ns is None or m.t_rated_ns >= m.frame.t_capture_ns for m in rec.rated)
+    _gap_free(rec.rated)
+    per_model = _check_against_recomputation(rec, {_sha(a): a})
+    assert per_model[_sha(a)] >= 30
+
+
+def test_a_swap_during_the_stream_loses_no_frame_and_never_mixes_models(models):
+    models_dir, a, b = models
+
+    async def run():
+        async with _mesh(models_dir, sensors=4) as session:
+            rec = _Recorder(session)
+            status = latched_subscriber(session, KEYS.model_status())
+            await async_wait_until(lambda: len(rec.rated) >= 120, 20, what="rated frames")
+            pub = control_publisher(session, KEYS.model_upload())
+            pub.put(b, attachment=b"b.onnx")
+            async for r in status:
+                m = ModelStatusMsg.decode(r.payload)
+                if _sha(b)[:12] in m.candidate:
+                    break
+            n = len(rec.rated)
+            await async_wait_until(lambda: len(rec.rated) >= n + 120, 20, what="more frames")
+            pub.undeclare()
+            status.close()
+            rec.close()
+            return rec, m
+
+    rec, status = asyncio.run(run())
+    assert status.accepted, status.message
+    assert status.serving.sha256 == _sha(b)
+    _gap_free(rec.rated)
+    # per sensor, frames switch from model a to model b once and never back
+    for sid in {m.frame.sensor_id for m in rec.rated}:
+        shas = [m.model.sha256 for m in rec.rated if m.frame.sensor_id == sid]
+        switch = shas.index(_sha(b))
+        assert set(shas[:switch]) == {_sha(a)} and set(shas[switch:]) == {_sha(b)}, sid
+    per_model = _check_against_recomputation(rec, {_sha(a): a, _sha(b): b})
+    assert per_model[_sha(a)] >= 30 and per_model[_sha(b)] >= 30
+
+
+def test_bad_models_are_refused_and_the_old_one_keeps_serving(models, tmp_path):
+    models_dir, a, _b = models
+    good = a
+    bad = {
+        "corrupt": b"\x08\x07garbage" * 100,
+        "truncated": good[: len(good) // 2],
+        "narrow": handmade(0.1, width=8),
+        "nan": handmade(float("nan"), probe_y=np.zeros(25)),
+    }
+
+    async def run():
+        async with _mesh(models_dir, sensors=1) as session:
+            rec = _Recorder(session)
+            status = latched_subscriber(session, KEYS.model_status())
+            await async_wait_until(lambda: len(rec.rated) >= 30, 20, what="rated frames")
+            pub = control_publisher(session, KEYS.model_upload())
+            outcomes = {}
+            for name, data in bad.items():
+                pub.put(data, attachment=name.encode())
+                async for r in status:
+                    m = ModelStatusMsg.decode(r.payload)
+                    if name in m.candidate:
+                        outcomes[name] = m
+                        break
+            swap = control_publisher(session, KEYS.model_swap())
+            swap.put(ModelSwapMsg("../outside.onnx").encode())
+            async for r in status:
+                m = ModelStatusMsg.decode(r.payload)
+                if "outside" in m.candidate:
+                    outcomes["escape"] = m
+                    break
+            n = len(rec.rated)
+            await async_wait_until(lambda: len(rec.rated) >= n + 30, 20, what="frames after")
+            pub.undeclare()
+            swap.undeclare()
+            status.close()
+            rec.close()
+            return rec, outcomes
+
+    rec, outcomes = asyncio.run(run())
+    reasons = {name: m.message for name, m in outcomes.items()}
+    assert all(not m.accepted for m in outcomes.values()), reasons
+    assert all(m.serving.sha256 == _sha(a) for m in outcomes.values())
+    assert "not an ONNX model" in reasons["corrupt"]
+    assert "input width 8" in reasons["narrow"]
+    assert "NaN" in reasons["nan"]
+    assert "leaves the models directory" in reasons["escape"]
+    assert {m.model.sha256 for m in rec.rated} == {_sha(a)}
+    _gap_free(rec.rated)
