@@ -4,11 +4,19 @@ from __future__ import annotations
 
 import asyncio
 import hashlib
+import sys
 from collections.abc import Callable
+from concurrent.futures import ProcessPoolExecutor
 from dataclasses import dataclass
+from multiprocessing import get_context
 from pathlib import Path
 
-from fusionkit.errormodel.onnx_model import ErrorModel, ModelRefused, load_error_model
+from fusionkit.errormodel.onnx_model import (
+    ErrorModel,
+    ModelRefused,
+    check_onnx,
+    load_error_model,
+)
 
 #: Uploaded models above this size are refused before validation.
 MAX_MODEL_BYTES = 64 * 1024 * 1024
@@ -66,29 +74,49 @@ class Serving:
 class ModelSlot:
     """What is being served. Frames read ``slot.current`` once each; a swap replaces it whole.
 
-    ``swap`` validates off the event loop (``load_error_model`` in a worker thread) and
-    serialises swaps (onnxruntime sessions are built one at a time).
+    ``swap`` validates without stalling the event loop: the ONNX parse and checker (which hold
+    the GIL ~10 ms per MB) run in a child process, the onnxruntime session and the numeric
+    checks in a worker thread, with a short GIL switch interval so the loop gets its turns
+    (docs/benchmarks.md, "swap stall"). Swaps are serialised: onnxruntime sessions are built
+    one at a time.
     """
 
     def __init__(self, current: Serving, describe: Callable[[ErrorModel], object]):
         self.current = current
         self._describe = describe
         self._lock = asyncio.Lock()
+        self._checker: ProcessPoolExecutor | None = None
 
     async def swap(self, candidate: Candidate) -> Serving:
         """Serve ``candidate``; ModelRefused (the old model stays) if it does not validate."""
         if len(candidate.data) > MAX_MODEL_BYTES:
             raise ModelRefused(f"{len(candidate.data)} bytes, over the limit of {MAX_MODEL_BYTES}")
         async with self._lock:
-            model = await asyncio.to_thread(load_candidate, candidate)
+            if self._checker is None:  # spawn, not fork: this process runs Zenoh's threads
+                self._checker = ProcessPoolExecutor(1, mp_context=get_context("spawn"))
+            loop = asyncio.get_running_loop()
+            why = await loop.run_in_executor(self._checker, check_onnx, candidate.data)
+            if why is not None:
+                raise ModelRefused(why)
+            interval = sys.getswitchinterval()
+            sys.setswitchinterval(0.001)
+            try:
+                model = await asyncio.to_thread(load_candidate, candidate, True)
+            finally:
+                sys.setswitchinterval(interval)
             # One assignment, between two frames: the loop runs one thing at a time.
             self.current = Serving(model, self._describe(model))
             return self.current
 
+    def close(self) -> None:
+        if self._checker is not None:
+            self._checker.shutdown(wait=False, cancel_futures=True)
+            self._checker = None
 
-def load_candidate(candidate: Candidate) -> ErrorModel:
+
+def load_candidate(candidate: Candidate, checked: bool = False) -> ErrorModel:
     """Validate and load (any thread; never touches a live session)."""
-    return load_error_model(candidate.data, source=candidate.source)
+    return load_error_model(candidate.data, source=candidate.source, checked=checked)
 
 
 def models_dir_from(option: str | None) -> Path:

@@ -132,6 +132,7 @@ async def main(ctx: ServiceContext, cfg: PredictConfig) -> None:
     model = await asyncio.to_thread(load_candidate, first)
     describe = partial(_info, ctx, t_loaded_ns=None)
     slot = ModelSlot(Serving(model, describe(model)), describe)
+    ctx.on_close(slot.close)
     status = LatchedPublisher(ctx.session, ctx.keys.model_status())
     ctx.on_close(status.close)
     swapper = Swapper(ctx, slot, models_dir, status)

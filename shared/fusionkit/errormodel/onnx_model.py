@@ -59,6 +59,7 @@ __all__ = [
     "embed_metadata",
     "verify_export",
     "save_model",
+    "check_onnx",
     "load_error_model",
     "load_error_model_file",
 ]
@@ -560,27 +561,22 @@ def load_error_model_file(path: str | os.PathLike) -> ErrorModel:
     return load_error_model(data, source=str(path))
 
 
-def load_error_model(data: bytes, *, source: str) -> ErrorModel:
-    """Validate the bytes of an ONNX error model and return it ready to predict.
+def check_onnx(data: bytes) -> str | None:
+    """Step 1 of the validation alone: why ``data`` is not a well-formed ONNX model, or None.
 
-    ``source`` names where the bytes came from (a path, a key) for messages and ``info``.
-    Checks, in order: ONNX parse + checker; onnxruntime session; metadata (schema, feature names
-    and order, joint set, units, kind, probe); one float input ``[N, 9]`` with dynamic ``N`` and
-    one float output; batches of 1, 25 and 150 rows give ``(n, 1)`` finite outputs; the golden
-    probe is reproduced within :data:`TOLERANCE`; edge rows (zeros, huge values, NaN in each
-    feature) give finite outputs. Raises :class:`ModelRefused` at the first failure.
-    Builds its own session and touches no other state, so it may run in a worker thread.
+    Parsing and the ONNX checker hold the GIL for ~10 ms on a 1 MB model, which would stall
+    an event loop by that much even from a worker thread; a service runs this in a child
+    process instead and then calls ``load_error_model(..., checked=True)``. Returns text
+    rather than raising, so the answer crosses a process boundary as it is.
     """
     try:
-        return _validate(bytes(data), source)
+        _check_onnx(bytes(data))
     except ModelRefused as e:
-        raise ModelRefused(e.reason, source=source) from e.__cause__
+        return e.reason
+    return None
 
 
-def _validate(data: bytes, source: str) -> ErrorModel:
-    features = _features()
-    n = len(features)
-    # 1. A well-formed ONNX model.
+def _check_onnx(data: bytes) -> None:
     if not data:
         raise ModelRefused("not an ONNX model: the file is empty")
     try:
@@ -592,6 +588,34 @@ def _validate(data: bytes, source: str) -> ErrorModel:
     except Exception as e:
         first = str(e).strip().splitlines()[0] if str(e).strip() else type(e).__name__
         raise ModelRefused(f"not an ONNX model: the ONNX checker says {first}") from e
+
+
+def load_error_model(data: bytes, *, source: str, checked: bool = False) -> ErrorModel:
+    """Validate the bytes of an ONNX error model and return it ready to predict.
+
+    ``source`` names where the bytes came from (a path, a key) for messages and ``info``.
+    Checks, in order: ONNX parse + checker; onnxruntime session; metadata (schema, feature names
+    and order, joint set, units, kind, probe); one float input ``[N, 9]`` with dynamic ``N`` and
+    one float output; batches of 1, 25 and 150 rows give ``(n, 1)`` finite outputs; the golden
+    probe is reproduced within :data:`TOLERANCE`; edge rows (zeros, huge values, NaN in each
+    feature) give finite outputs. Raises :class:`ModelRefused` at the first failure.
+    Builds its own session and touches no other state, so it may run in a worker thread.
+    ``checked``: :func:`check_onnx` already passed (in another process): skip step 1.
+    """
+    try:
+        return _validate(bytes(data), source, checked)
+    except ModelRefused as e:
+        raise ModelRefused(e.reason, source=source) from e.__cause__
+
+
+def _validate(data: bytes, source: str, checked: bool = False) -> ErrorModel:
+    features = _features()
+    n = len(features)
+    # 1. A well-formed ONNX model.
+    if not checked:
+        _check_onnx(data)
+    elif not data:
+        raise ModelRefused("not an ONNX model: the file is empty")
     # 2. onnxruntime can run it.
     try:
         session = _session(data)
