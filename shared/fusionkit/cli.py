@@ -96,6 +96,54 @@ def _cmd_up(args: argparse.Namespace) -> int:
     return asyncio.run(Supervisor(procs).run())
 
 
+def _cmd_train(args: argparse.Namespace) -> int:
+    import dataclasses
+    import shlex
+
+    import orjson
+
+    from fusionkit.errormodel.dataset import StudyConfig
+    from fusionkit.errormodel.train import TrainConfig, train, write_outputs
+
+    study = StudyConfig(seed=args.seed)
+    if args.minutes is not None:
+        per = args.minutes * 60 / (len(study.participants) * len(study.motions))
+        study = dataclasses.replace(study, seconds_per_motion=per)
+    cfg = TrainConfig(study=study, seed=args.seed)
+    result = train(cfg, progress=True)
+    report = result.report
+    if args.models_dir != "none":
+        from fusionkit.errormodel.ship import export_models, model_card
+
+        shipped = export_models(result, args.models_dir)
+        report["shipped"] = shipped
+        command = " ".join(["fusionkit train", *map(shlex.quote, args.argv_rest)])
+        card = Path(args.models_dir) / "README.md"
+        card.write_text(model_card(report, shipped, command.strip()))
+        for kind, s in shipped.items():
+            print(
+                f"wrote {s['path']} ({kind}, sha256 {s['sha256'][:12]}, "
+                f"ONNX vs native max {s['max_abs_diff_cm']:.1e} cm)"
+            )
+        print(f"wrote {card}")
+    m = report["models"]
+    print(
+        f"mean error {report['mean_error_cm']:.2f} cm; offsets (cm): "
+        + ", ".join(
+            f"{k} {m[k]['offset_cm']:.2f}" for k in ("state_linear", "linear", "gamma", "boosting")
+        )
+        + "; paper 8.5 / 6.4 / 4.4 / 3.2"
+    )
+    if args.json:
+        for path in write_outputs(report, args.json, args.png_dir):
+            print(f"wrote {path}")
+    else:
+        print(
+            orjson.dumps(report["models"]["boosting"], option=orjson.OPT_INDENT_2).decode()[:2000]
+        )
+    return 0
+
+
 def _positive(kind):
     def parse(text: str):
         value = kind(text)
@@ -131,6 +179,21 @@ def build_parser() -> argparse.ArgumentParser:
     simulate.add_argument("--seed", type=int, default=0)
     simulate.set_defaults(func=_cmd_simulate)
 
+    tr = sub.add_parser(
+        "train", help="simulate the error study, fit and compare the 4 error models, export ONNX"
+    )
+    tr.add_argument("--json", help="write the report here (tables and PNGs beside it)")
+    tr.add_argument("--png-dir", help="where the PNGs go (default: beside the JSON)")
+    tr.add_argument(
+        "--models-dir",
+        default="models",
+        help="write error-boosting.onnx, error-gamma.onnx and the model card here "
+        "('none': do not export; default: ./models)",
+    )
+    tr.add_argument("--minutes", type=_positive(float), help="simulated study minutes (21)")
+    tr.add_argument("--seed", type=int, default=0)
+    tr.set_defaults(func=_cmd_train)
+
     up = sub.add_parser("up", help="run every service on this machine (the embedded default)")
     up.add_argument("--port", type=int, default=7447, help="the seed's loopback port (7447)")
     up.add_argument("--sensors", type=_positive(int), default=4)
@@ -148,7 +211,9 @@ def build_parser() -> argparse.ArgumentParser:
 
 
 def main(argv: list[str] | None = None) -> int:
+    argv = sys.argv[1:] if argv is None else argv
     args = build_parser().parse_args(argv)
+    args.argv_rest = argv[1:]  # for records of the exact command (model card)
     try:
         return args.func(args)
     except BrokenPipeError:  # the reader went away (e.g. `| head`): not an error of ours
