@@ -168,13 +168,30 @@ def _rotation_map(up) -> np.ndarray:
 _ROTATION_MAP_Y_UP = _rotation_map((0.0, 1.0, 0.0))
 
 
-def _rotation(p: np.ndarray, rotation_map: np.ndarray) -> np.ndarray:
+def _rotation(p: np.ndarray, rotation_map: np.ndarray, up=(0.0, 1.0, 0.0)) -> np.ndarray:
     # One matrix product gives both plane vectors (a real product, then viewed as complex).
     fs = (p.reshape(*p.shape[:-2], JOINT_COUNT * 3) @ rotation_map).view(np.complex128)
     # The angle between plane vectors a, b is |arg(b conj(a))|; a zero vector leaves z = 0 and
     # arctan2(tiny, 0) = 90 degrees (the tiny changes no other angle).
     z = fs[..., 1] * fs[..., 0]
-    return np.degrees(np.arctan2(np.abs(z.imag) + _TINY, z.real))
+    deg = np.degrees(np.arctan2(np.abs(z.imag) + _TINY, z.real))
+    # The SDK fits a frontal body to a user seen from behind: left and right swap labels and
+    # the torso normal then points at the sensor. The feet still point where the user faces
+    # (mirroring swaps which foot is which, not where the toes are), so a torso normal that
+    # disagrees with the feet is reversed: the user is turned the other way.
+    return np.where(_feet_disagree(p, up), 180.0 - deg, deg)
+
+
+def _feet_disagree(p: np.ndarray, up) -> np.ndarray:
+    """(..., 25, 3) -> (...) bool: the feet point against the torso's facing direction."""
+    left = (p[..., J.ShoulderLeft, :] - p[..., J.ShoulderRight, :]) + (
+        p[..., J.HipLeft, :] - p[..., J.HipRight, :]
+    )
+    facing = np.cross(left, np.asarray(up, dtype=np.float64))
+    feet = (p[..., J.FootLeft, :] - p[..., J.AnkleLeft, :]) + (
+        p[..., J.FootRight, :] - p[..., J.AnkleRight, :]
+    )
+    return np.einsum("...i,...i->...", facing, feet) < 0.0
 
 
 def user_rotation_deg(positions, up=(0.0, 1.0, 0.0)) -> np.ndarray:
@@ -185,7 +202,7 @@ def user_rotation_deg(positions, up=(0.0, 1.0, 0.0)) -> np.ndarray:
     (left hip - right hip)) x up) and the direction from SpineMid to the sensor.
     0 = facing the sensor, 90 = side on, 180 = back to the sensor; 90 when undefined.
     """
-    return _rotation(_check_skeletons(positions), _rotation_map(up))
+    return _rotation(_check_skeletons(positions), _rotation_map(up), up)
 
 
 def _bones(p: np.ndarray) -> np.ndarray:

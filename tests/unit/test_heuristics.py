@@ -30,7 +30,7 @@ from fusionkit.sim.clock import SIM_EPOCH_NS
 from fusionkit.sim.intrinsics import DEFAULT_SERIALS
 from fusionkit.sim.motion import rest_state
 from fusionkit.sim.rig import RigSimulator, SensorSpec, default_rig
-from fusionkit.skeleton import JOINT_COUNT, PARENTS, JointType, TrackingState
+from fusionkit.skeleton import JOINT_COUNT, MIRROR, PARENTS, JointType, TrackingState
 
 J = JointType
 BUILD = DEFAULT_BUILDS[2]
@@ -612,3 +612,23 @@ def test_rotation_from_reported_simulated_bodies_follows_the_truth():
     assert ok.sum() > 60
     assert np.ptp(true) > 90  # walking a circle turns the user through a wide range
     assert np.median(np.abs(reported - true)) < 8.0
+
+
+def test_rotation_of_a_mirrored_body_is_read_from_the_feet():
+    """The SDK mirrors a user seen from behind (left and right labels swap, the torso normal
+    points at the sensor), but the feet still point away: the rotation reads ~180, not ~0."""
+    p = in_camera(turn_deg=180.0)
+    mirrored = p[MIRROR]
+    assert user_rotation_deg(mirrored) == pytest.approx(180.0, abs=3.0)
+    # a frontal body stays frontal: its feet agree with its torso
+    assert user_rotation_deg(in_camera(turn_deg=0.0)[MIRROR][MIRROR]) == pytest.approx(0, abs=3)
+    # on the simulator: mirrored frames' rotation follows the true rotation
+    spec = default_rig(n_sensors=1, n_people=1, motion="circle", seed=5)
+    chunk = RigSimulator(spec).step(12.0)
+    sc = chunk.sensors["kinect-0"]
+    out = sc.output
+    m = out.tracked[:, 0] & out.mirrored[:, 0]
+    assert m.sum() > 20
+    truth_cam = spec.sensors[0].cam2world.inverse().apply(sc.truth_world[m, 0])
+    err = np.abs(user_rotation_deg(out.positions[m, 0]) - user_rotation_deg(truth_cam))
+    assert np.median(err) < 15.0
