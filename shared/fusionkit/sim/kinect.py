@@ -55,6 +55,14 @@ __all__ = ["TrackerParams", "KinectTrackerSim", "TrackerOutput"]
 
 T_, I_ = int(TrackingState.Tracked), int(TrackingState.Inferred)
 
+# Body half-thickness at each joint relative to the torso's (surface bias, TrackerParams).
+_SURFACE_DEPTH = np.full(JOINT_COUNT, 0.6)
+for _j in (J.SpineBase, J.SpineMid, J.SpineShoulder, J.Neck, J.Head):
+    _SURFACE_DEPTH[_j] = 1.0
+for _j in (J.ShoulderLeft, J.ShoulderRight, J.HipLeft, J.HipRight):
+    _SURFACE_DEPTH[_j] = 0.8
+_SURFACE_DEPTH.setflags(write=False)
+
 # Base persistent error per joint (m, 1 sigma per axis) at the sweet spot, facing the sensor.
 _BASE_SIGMA = np.full(JOINT_COUNT, 0.012)
 for _j, _s in {
@@ -85,6 +93,10 @@ for _j, _s in {
     J.FootRight: 0.042,
 }.items():
     _BASE_SIGMA[_j] = _s
+# Halved in the error-model calibration (docs/simulator.md): with the table above as it was,
+# random drift made up too much of the error for the paper's share of systematic,
+# heuristic-explained error (31 % at the wrist to 80 % at the neck).
+_BASE_SIGMA *= 0.5
 
 # Joints at the end of a long limb bone, whose depth suffers when the bone is foreshortened.
 _FORESHORTENS = np.isin(
@@ -152,18 +164,19 @@ class TrackerParams:
     fov_power: float = 6.0
     bone_view_gain: float = 1.5  # noise factor added for a bone along the viewing ray
     drift_tau_s: float = 0.5  # correlation time of the persistent per-joint error
-    jitter_m: float = 0.004  # white noise per axis and frame at the sweet spot
+    jitter_m: float = 0.002  # white noise per axis and frame at the sweet spot
     jitter_distal_gain: float = 1.5  # extra jitter factor of limb joints
     inferred_sigma_m: float = 0.05  # extra persistent error of an occluded joint
     merge_mean: float = 0.6  # how far an occluded joint is pulled to its visible partner
-    merge_spread: float = 0.3
+    merge_spread: float = 0.05
     merge_tau_s: float = 2.0
-    mirror_on_deg: tuple[float, float] = (150.0, 172.0)  # per-episode threshold range
+    mirror_on_deg: tuple[float, float] = (160.0, 160.0)  # per-episode threshold range
     mirror_hysteresis_deg: float = 15.0
     mirror_noise_gain: float = 1.4
     lag_s: float = 0.03  # the tracker's temporal smoothing trails fast motion by this much
-    blur_sigma_s: float = 0.012  # extra noise per m/s of joint speed (motion blur), in seconds
-    bone_sigma: float = 0.035  # relative bone-length variation
+    blur_sigma_s: float = 0.006  # extra noise per m/s of joint speed (motion blur), in seconds
+    bone_sigma: float = 0.02  # relative bone-length variation
+    surface_bias_m: float = 0.025  # joints pulled toward the camera (ToF sees the body's surface)
     bone_tau_s: float = 1.5
     torso_occluder_radius_m: float = 0.16
     person_occluder_radius_m: float = 0.2
@@ -453,6 +466,10 @@ class KinectTrackerSim:
         )
         noise_gain = np.where(mirrored, p.mirror_noise_gain, 1.0)[..., None, None]
         reported = perceived + (drift + jit) * gain[..., None] * noise_gain
+        # The depth camera sees the body's surface, so the fitted joints sit in front of the
+        # true joint centres, by about the body's half-thickness there (torso more than limbs).
+        ray = C / np.maximum(np.linalg.norm(C, axis=-1, keepdims=True), 1e-9)
+        reported -= p.surface_bias_m * _SURFACE_DEPTH[:, None] * ray
         # Fast joints: the tracker's smoothing trails them and motion blur blurs them.
         # Backward differences, continued from the previous call, so that how frames are
         # batched (a 10 s chunk or one frame at a time) does not change the result.
