@@ -105,6 +105,19 @@ def _fmt(v) -> str:
     return "—" if v is None else f"{v:.2f}"
 
 
+def _dataset_text(d: dict) -> str:
+    if not d:
+        return ""
+    return (
+        f"Dataset: {len(d.get('participants', []))} simulated participants "
+        f"({', '.join(d.get('participants', []))}) doing {len(d.get('motions', []))} motion types "
+        f"({', '.join(d.get('motions', []))}), seen by {len(d.get('sensors', []))} sensors: "
+        f"{d.get('minutes', 0):g} simulated minutes, {d.get('frames', 0):,} sensor frames, "
+        f"{d.get('rows', 0):,} joint rows used for fitting (every {d.get('frame_stride', 1)}th "
+        "frame)."
+    )
+
+
 def model_card(report: dict, shipped: dict[str, dict], command: str) -> str:
     """The models/README.md text: what the models are, how good, how made, where they fail."""
     paper = report.get("paper", {})
@@ -132,8 +145,9 @@ def model_card(report: dict, shipped: dict[str, dict], command: str) -> str:
         "",
         "## Evaluation",
         "",
-        f"Made by `{command}`. Cross-validation leaves one participant out at a time (nobody",
-        "is in both the training and the test rows). Offset = mean |predicted - measured|",
+        f"Made by `{command}` (about 5 minutes here). Cross-validation leaves one",
+        "participant out at a time (nobody is in both the training and the test rows).",
+        "Offset = mean |predicted - measured|",
         f"error in cm; the mean measured error is {report['mean_error_cm']:.2f} cm "
         f"(paper: {paper.get('mean_error_cm', 12)}).",
         "",
@@ -164,15 +178,20 @@ def model_card(report: dict, shipped: dict[str, dict], command: str) -> str:
         "",
         "## How it was made",
         "",
-        f"Dataset: {report.get('dataset')}.",
+        _dataset_text(report.get("dataset") or {}),
+        "The full report (per joint, per state, the influence of each heuristic, PNGs) is",
+        "written beside the `--json` file; docs/error-model.md explains the method.",
         "",
         "## Limits",
         "",
         "- Trained on the simulated rig (docs/simulator.md), not on a real Kinect: the errors it",
         "  predicts are the simulator's error causes. Retrain on real recordings with truth",
         "  (an optical system, as the paper did) before trusting its figures on hardware.",
-        "- A skeleton the SDK mirrors (user facing away) looks frontal to the heuristics; its",
-        "  large errors are only partly predictable (see the rotation influence in the report).",
+        "- A skeleton the SDK mirrors (user facing away) is recognised by its feet pointing",
+        "  against its torso (docs/error-model.md), but which joints it swaps and by how much",
+        "  is only partly predictable: wrists and elbows keep the largest offsets.",
+        "- The gamma model can predict very large errors far outside the training range",
+        "  (its log link extrapolates); the boosting model saturates instead.",
         "",
     ]
     return "\n".join(lines)
