@@ -55,6 +55,17 @@ services:
   # The whole simulated rig in one process: 4 Kinect v2 around a 4 x 4 m area, one person in
   # natural movement, body frames on fusionkit/sensors/kinect-{0..3}/bodies, ground truth on
   # fusionkit/truth/world. The embedded default.
+  # Rates every joint of every body frame with the ONNX error model (models/ in the image:
+  # the shipped error-boosting.onnx). Scalable: instances can split the sensors with --sensors.
+  error-predict:
+    <<: *fusionkit-service
+    command: ["python", "-m", "fusionkit_services.error_predict"]
+    environment:
+      <<: *mesh-env
+      FUSIONKIT_MODELS_DIR: /opt/fusionkit/models
+    depends_on:
+      - mesh-clock
+
   kinect-capture:
     <<: *fusionkit-service
     command:
@@ -105,13 +116,6 @@ services:
   # ---------------------------------------------------------------------------------------
   # Services of later issues. Uncomment each once services/<module>/__main__.py exists
   # (tests/deploy/test_compose.py refuses a command whose module does not exist).
-  #
-  # error-predict:                      # issue 4: rates every joint with the ONNX error model
-  #   <<: *fusionkit-service
-  #   command: ["python", "-m", "fusionkit_services.error_predict"]
-  #   environment:
-  #     <<: *mesh-env
-  #   depends_on: [mesh-clock]
   #
   # registrar:                          # per-sensor transforms, persisted across restarts
   #   <<: *fusionkit-service

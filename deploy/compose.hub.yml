@@ -55,3 +55,10 @@ services:
   # registrar:      ... :7450
   # fuser:          ... :7451
   # exporter:       ... :7452  (its REST port is then the host's own)
+  error-predict:
+    network_mode: host
+    depends_on:
+      - mesh-clock
+    environment:
+      FUSIONKIT_LISTEN: tcp/${FUSIONKIT_HUB:?set FUSIONKIT_HUB to this hub machine's IP address on the network the camera PCs reach}:7449
+      FUSIONKIT_CONNECT: tcp/${FUSIONKIT_HUB:?set FUSIONKIT_HUB to this hub machine's IP address on the network the camera PCs reach}:7447

@@ -42,14 +42,14 @@ HOST_CLOCK = "host"
 class PredictConfig:
     """error-predict options (``--config`` JSON, ``FUSIONKIT_<NAME>`` env, flags)."""
 
-    sensors: str = "*"
+    sensor_filter: str = "*"  # which sensors to rate (env FUSIONKIT_SENSOR_FILTER)
     model: str = "error-boosting.onnx"
     models_dir: str | None = None
     clock_period_s: float = 10.0
 
     def __post_init__(self) -> None:
-        if self.sensors != "*":
-            validate_id("sensors", self.sensors)
+        if self.sensor_filter != "*":
+            validate_id("sensor_filter", self.sensor_filter)
 
 
 def _info(ctx: ServiceContext, model: ErrorModel, t_loaded_ns: int | None) -> ModelInfoMsg:
@@ -144,7 +144,7 @@ async def main(ctx: ServiceContext, cfg: PredictConfig) -> None:
                 "model": info.name,
                 "version": info.version,
                 "sha256": info.sha256[:12],
-                "sensors": cfg.sensors,
+                "sensors": cfg.sensor_filter,
             }
         },
     )
@@ -161,7 +161,7 @@ async def main(ctx: ServiceContext, cfg: PredictConfig) -> None:
 
     tracker = HeuristicsTracker()
     pubs: dict[str, object] = {}
-    sub = ctx.subscribe(ctx.keys.sensor_bodies(cfg.sensors))
+    sub = ctx.subscribe(ctx.keys.sensor_bodies(cfg.sensor_filter))
     async for r, msg in ctx.decoded(sub, BodyFrameMsg.decode):
         serving = slot.current  # once per frame: a frame is rated by exactly one model
         try:
@@ -199,7 +199,7 @@ def build(args) -> partial:
     from fusionkit.mesh.config import load_config
 
     flags = {
-        "sensors": args.sensors,
+        "sensor_filter": args.sensors,
         "model": args.model,
         "models_dir": args.models_dir,
         "clock_period_s": args.clock_period,

@@ -45,6 +45,9 @@ SERVICE_ENV = frozenset(
         "FUSIONKIT_SOURCE",
         "FUSIONKIT_SENSOR_ID",
         "FUSIONKIT_RECORDING",
+        "FUSIONKIT_MODELS_DIR",
+        "FUSIONKIT_MODEL",
+        "FUSIONKIT_SENSOR_FILTER",
     }
 )
 #: Variables only compose reads (interpolated into the files), documented in docs/deployment.md.
@@ -564,7 +567,7 @@ def test_compose_validates_the_single_host_mesh():
     mounts = re.findall(r"- (/\S+):/etc/fusionkit/zenoh\.json5:ro", out)
     assert mounts and all(Path(m).is_file() for m in mounts), out
     services = ok(compose("-f", "docker-compose.yml", "config", "--services")).split()
-    assert sorted(services) == ["kinect-capture", "kinect-capture-node", "mesh-clock"]
+    assert sorted(services) == ["error-predict", "kinect-capture", "kinect-capture-node", "mesh-clock"]
     assert ok(compose("-f", "docker-compose.yml", "config", "--profiles")).split() == ["per-sensor"]
     ok(compose("-f", "docker-compose.yml", "--profile", "per-sensor", "config", "-q"))
 
@@ -574,7 +577,7 @@ def test_compose_validates_the_hub_overlay_and_requires_the_hub_address():
     files = ("-f", "docker-compose.yml", "-f", "deploy/compose.hub.yml")
     out = ok(compose(*files, "config", FUSIONKIT_HUB="192.0.2.10"))
     assert "FUSIONKIT_LISTEN: tcp/192.0.2.10:7447" in out
-    assert out.count("network_mode: host") == 3, out
+    assert out.count("network_mode: host") == 4, out
     missing = compose(*files, "config")
     assert missing.returncode != 0
     assert "set FUSIONKIT_HUB" in missing.stderr, missing.stderr

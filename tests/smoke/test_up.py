@@ -5,6 +5,7 @@ from __future__ import annotations
 import subprocess
 import sys
 from collections import Counter
+from pathlib import Path
 
 import orjson
 import pytest
@@ -13,6 +14,8 @@ from tests.integration.meshutil import free_port
 from tests.smoke.procutil import fusionkit
 
 pytestmark = [pytest.mark.integration, pytest.mark.slow]
+
+ROOT = Path(__file__).resolve().parents[2]
 
 
 def _cli(*args: str, timeout: float = 60) -> subprocess.CompletedProcess:
@@ -57,7 +60,22 @@ def test_up_serves_four_sensors_at_30_fps_and_stops_cleanly():
         r = _cli("ps", *seed)
         assert r.returncode == 0, r.stderr.decode()
         table = r.stdout.decode()
-        assert "mesh-clock" in table and "kinect-capture" in table
+        assert "mesh-clock" in table and "kinect-capture" in table and "error-predict" in table
+
+        # error-predict rates every sensor's frames with the shipped default model
+        r = _cli("sub", "fusionkit/sensors/*/rated", *seed, "--count", "40", "--timeout", "20")
+        assert r.returncode == 0, r.stderr.decode()
+        rated = [orjson.loads(line)["payload"] for line in r.stdout.splitlines()]
+        assert len(rated) == 40 and {p["model"]["name"] for p in rated} == {"error-boosting"}
+        r = _cli("model", "show", *seed)
+        assert r.returncode == 0 and "error-boosting" in r.stdout.decode(), r.stderr.decode()
+        # hot-swap to the shipped gamma model from the command line, then back
+        for name in ("error-gamma", "error-boosting"):
+            r = _cli("model", "swap", f"{ROOT}/models/{name}.onnx", *seed)
+            assert r.returncode == 0, r.stdout.decode() + r.stderr.decode()
+            assert f"serving {name}" in r.stdout.decode()
+        r = _cli("model", "swap", __file__, *seed)  # not a model: refused, the old one stays
+        assert r.returncode == 1 and "refused" in r.stdout.decode()
         assert up.interrupt(30) == 0, up.output()
         assert "restarting" not in up.output()
     finally:
