@@ -567,7 +567,12 @@ def test_compose_validates_the_single_host_mesh():
     mounts = re.findall(r"- (/\S+):/etc/fusionkit/zenoh\.json5:ro", out)
     assert mounts and all(Path(m).is_file() for m in mounts), out
     services = ok(compose("-f", "docker-compose.yml", "config", "--services")).split()
-    assert sorted(services) == ["error-predict", "kinect-capture", "kinect-capture-node", "mesh-clock"]
+    assert sorted(services) == [
+        "error-predict",
+        "kinect-capture",
+        "kinect-capture-node",
+        "mesh-clock",
+    ]
     assert ok(compose("-f", "docker-compose.yml", "config", "--profiles")).split() == ["per-sensor"]
     ok(compose("-f", "docker-compose.yml", "--profile", "per-sensor", "config", "-q"))
 
