@@ -175,7 +175,7 @@ def test_metadata_round_trips(boosting_bytes):
 
 def test_feature_order_is_the_heuristics_module_s():
     heuristics = pytest.importorskip("fusionkit.heuristics")
-    assert tuple(heuristics.FEATURES) == onnx_model._SPEC_FEATURES == FEATURES
+    assert tuple(heuristics.FEATURES) == onnx_model._features() == FEATURES
 
 
 def test_predict_shapes_dtypes_and_width(boosting_bytes, data):

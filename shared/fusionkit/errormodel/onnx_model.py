@@ -43,6 +43,7 @@ import onnx
 import onnxruntime as ort
 import orjson
 
+from fusionkit.heuristics import FEATURES
 from fusionkit.skeleton import JOINT_NAMES
 
 __all__ = [
@@ -94,19 +95,6 @@ REQUIRED_KEYS = (
     K_PROBE_Y,
 )
 
-# The spec's feature order, used only until fusionkit.heuristics exists (a test checks they agree).
-_SPEC_FEATURES = (
-    "joint",
-    "state",
-    "distance_m",
-    "fov_x",
-    "fov_y",
-    "rotation_deg",
-    "jitter_cm",
-    "bone_length_dev_cm",
-    "bone_view_angle_deg",
-)
-
 # Edge rows every model must answer with a finite error: a nominal row (a tracked head 2.5 m
 # away), the same with one feature NaN in turn, all zeros, all NaN, and values far outside
 # any training data. Features not named here get 0 (nominal) and 1000 (large).
@@ -141,12 +129,6 @@ _SESSION_BUILD_LOCK = threading.Lock()
 
 def _features() -> tuple[str, ...]:
     """The feature order the library computes: ``fusionkit.heuristics.FEATURES``."""
-    try:
-        from fusionkit.heuristics import FEATURES
-    except ModuleNotFoundError as e:
-        if e.name != "fusionkit.heuristics":
-            raise
-        return _SPEC_FEATURES
     return tuple(FEATURES)
 
 

@@ -60,6 +60,7 @@ from sklearn.pipeline import Pipeline
 from sklearn.preprocessing import OneHotEncoder, PowerTransformer, StandardScaler
 
 from fusionkit.errormodel.dataset import StudyConfig, StudyData, build_study
+from fusionkit.heuristics import FEATURES
 from fusionkit.skeleton import JOINT_COUNT, JOINT_GROUPS, JOINT_NAMES, TrackingState
 from fusionkit.skeleton import JointType as J
 
@@ -84,18 +85,7 @@ __all__ = [
 
 MODEL_KINDS = ("state_linear", "linear", "gamma", "boosting")
 
-#: fusionkit.heuristics.FEATURES, repeated so that training does not import the runtime module.
-FEATURE_NAMES = (
-    "joint",
-    "state",
-    "distance_m",
-    "fov_x",
-    "fov_y",
-    "rotation_deg",
-    "jitter_cm",
-    "bone_length_dev_cm",
-    "bone_view_angle_deg",
-)
+FEATURE_NAMES = FEATURES  # the columns of every model's input
 JOINT_COL, STATE_COL = 0, 1
 NUMERIC_COLS = list(range(2, len(FEATURE_NAMES)))
 HEURISTICS = FEATURE_NAMES[1:]  # the paper's 8 heuristics (the joint is not one)
