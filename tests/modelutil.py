@@ -32,6 +32,7 @@ def synthetic(n: int, seed: int) -> tuple[np.ndarray, np.ndarray]:
             rng.gamma(2, 0.5, n),  # jitter_cm
             rng.gamma(2, 0.5, n),  # bone_length_dev_cm
             rng.uniform(0, 90, n),  # bone_view_angle_deg
+            rng.uniform(0, 60, n),  # partner_distance_cm
         ]
     ).astype(np.float32)
     joint_effect = np.sin(X[:, 0])  # not ordered by id: a categorical split pays off

@@ -35,7 +35,7 @@ from __future__ import annotations
 import numpy as np
 
 from fusionkit.frames import BodyFrame
-from fusionkit.skeleton import JOINT_COUNT, PARENTS, ROOT, TrackingState
+from fusionkit.skeleton import JOINT_COUNT, MIRROR, PARENTS, ROOT, TrackingState
 from fusionkit.skeleton import JointType as J
 
 __all__ = [
@@ -48,6 +48,7 @@ __all__ = [
     "user_rotation_deg",
     "bone_vectors",
     "bone_view_angle_deg",
+    "partner_distance_cm",
     "lagrange_weights",
     "predict_next",
     "RunningMedian",
@@ -64,9 +65,10 @@ FEATURES: tuple[str, ...] = (
     "jitter_cm",
     "bone_length_dev_cm",
     "bone_view_angle_deg",
+    "partner_distance_cm",
 )
 FEATURE_COUNT = len(FEATURES)
-(_F_JOINT, _F_STATE, _F_DIST, _F_FOVX, _F_FOVY, _F_ROT, _F_JIT, _F_BONE, _F_VIEW) = range(
+(_F_JOINT, _F_STATE, _F_DIST, _F_FOVX, _F_FOVY, _F_ROT, _F_JIT, _F_BONE, _F_VIEW, _F_PART) = range(
     FEATURE_COUNT
 )
 
@@ -203,6 +205,22 @@ def user_rotation_deg(positions, up=(0.0, 1.0, 0.0)) -> np.ndarray:
     0 = facing the sensor, 90 = side on, 180 = back to the sensor; 90 when undefined.
     """
     return _rotation(_check_skeletons(positions), _rotation_map(up), up)
+
+
+def _partner_distance_cm(p: np.ndarray) -> np.ndarray:
+    return 100.0 * np.sqrt(((p - p[..., MIRROR, :]) ** 2) @ _ONES3)
+
+
+def partner_distance_cm(positions) -> np.ndarray:
+    """Distance (cm) of each joint to its left/right partner, (..., 25, 3) -> (..., 25).
+
+    Not one of the paper's eight: it is how far the joint moves if the SDK swaps left and
+    right (a mirrored skeleton puts every joint at its partner's place) or merges an occluded
+    limb onto the visible one — the size of the two largest errors of the tracker, which the
+    other heuristics only say are likely, not how large. 0 for the spine and head (their own
+    partners). Symmetric, so a mirrored skeleton gives the same values.
+    """
+    return _partner_distance_cm(_check_skeletons(positions))
 
 
 def _bones(p: np.ndarray) -> np.ndarray:
@@ -485,7 +503,7 @@ class HeuristicsTracker:
 
     # -- features ------------------------------------------------------------------------------
     def features(self, frame: BodyFrame) -> np.ndarray:
-        """Feature rows of a frame: (len(frame.bodies) * 25, 9) float32, body-major then joint
+        """Feature rows of a frame: (len(frame.bodies) * 25, 10) float32, body-major then joint
         order, columns as :data:`FEATURES`. Updates the bodies' history."""
         nb = len(frame.bodies)
         if nb > self.max_bodies:
@@ -515,6 +533,7 @@ class HeuristicsTracker:
         out[..., _F_FOVX : _F_FOVY + 1] = _fov(P, self._half_rad)
         out[..., _F_ROT] = _rotation(P, _ROTATION_MAP_Y_UP)[:, None]
         out[..., _F_VIEW] = _view_angle(bp, bb, pp)
+        out[..., _F_PART] = _partner_distance_cm(P)
         slots = np.array([b.slot for b in states])
         out[..., _F_JIT] = self._jitter_cm(states, slots, P, st != _NOT_TRACKED, frame.t_capture_ns)
         tracked = st == _TRACKED

@@ -131,8 +131,9 @@ def test_features_are_named_in_the_contract_order():
         "jitter_cm",
         "bone_length_dev_cm",
         "bone_view_angle_deg",
+        "partner_distance_cm",
     )
-    assert FEATURE_COUNT == 9
+    assert FEATURE_COUNT == 10
     assert KINECT_V2_HALF_FOV_DEG == (35.3, 30.0)
 
 
@@ -632,3 +633,19 @@ def test_rotation_of_a_mirrored_body_is_read_from_the_feet():
     truth_cam = spec.sensors[0].cam2world.inverse().apply(sc.truth_world[m, 0])
     err = np.abs(user_rotation_deg(out.positions[m, 0]) - user_rotation_deg(truth_cam))
     assert np.median(err) < 15.0
+
+
+def test_partner_distance_is_the_size_of_a_left_right_swap():
+    from fusionkit.heuristics import partner_distance_cm
+
+    p = in_camera(turn_deg=0.0)
+    d = partner_distance_cm(p)
+    J_ = JointType
+    expected = 100 * np.linalg.norm(p[J_.ShoulderLeft] - p[J_.ShoulderRight])
+    assert d[J_.ShoulderLeft] == pytest.approx(expected) == d[J_.ShoulderRight]
+    assert d[J_.SpineMid] == 0.0 and d[J_.Head] == 0.0
+    # a mirrored skeleton (labels swapped) has the same distances
+    np.testing.assert_allclose(partner_distance_cm(p[MIRROR]), d)
+    # it is the tracker's column too
+    rows = HeuristicsTracker().features(frame(0, body(1, p)))
+    np.testing.assert_allclose(column(rows, "partner_distance_cm")[0], d, rtol=1e-6)

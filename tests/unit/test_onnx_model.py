@@ -164,7 +164,7 @@ def test_metadata_round_trips(boosting_bytes):
     assert (info.name, info.kind, info.version) == ("test-boosting", "boosting", "0.0.1")
     assert info.metrics == {"offset_cm": 1.25, "per_joint": {"3": 1.5}}
     assert info.training == {"rows": 4000, "synthetic": True}
-    assert info.feature_names == FEATURES and info.n_features == 9
+    assert info.feature_names == FEATURES and info.n_features == len(FEATURES)
     assert info.sha256 == hashlib.sha256(boosting_bytes).hexdigest()
     assert info.source == "models/boost.onnx"
     props = {p.key: p.value for p in onnx.load_from_string(boosting_bytes).metadata_props}
@@ -186,9 +186,9 @@ def test_predict_shapes_dtypes_and_width(boosting_bytes, data):
     # Other dtypes and layouts give the same answer (they are converted).
     np.testing.assert_array_equal(model.predict(np.asfortranarray(X_test[:150], np.float64)), y)
     assert model.predict(X_test[:0]).shape == (0,)
-    with pytest.raises(ValueError, match=r"expected shape \(N, 9\).*joint, state.*got \(10, 8\)"):
+    with pytest.raises(ValueError, match=r"expected shape \(N, 10\).*joint, state.*got \(10, 8\)"):
         model.predict(X_test[:10, :8])
-    with pytest.raises(ValueError, match=r"got \(9,\)"):
+    with pytest.raises(ValueError, match=rf"got \({N_FEATURES},\)"):
         model.predict(X_test[0])
 
 
@@ -239,7 +239,7 @@ def test_a_truncated_file_is_refused(boosting_bytes):
 
 def test_a_model_with_8_input_features_is_refused():
     message = _refusal(_handmade(0.1, width=8))
-    assert "input width 8, expected 9 features (joint, state, distance_m" in message
+    assert f"input width 8, expected {N_FEATURES} features (joint, state, distance_m" in message
 
 
 def test_a_model_that_outputs_nan_is_refused():

@@ -27,6 +27,7 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
+from fusionkit.heuristics import FEATURES
 from fusionkit.sim.body import DEFAULT_BUILDS, BodyBuild
 from fusionkit.sim.motion import MOTION_TYPES
 from fusionkit.sim.rig import PersonSpec, RigSimulator, RigSpec, SensorSpec, default_rig
@@ -34,7 +35,7 @@ from fusionkit.skeleton import JOINT_COUNT
 
 __all__ = ["StudyConfig", "StudyData", "build_study", "study_layout", "true_joint_error_cm"]
 
-N_FEATURES = 9  # len(fusionkit.heuristics.FEATURES); the joint id is column 0, the state column 1
+N_FEATURES = len(FEATURES)  # the joint id is column 0, the state column 1
 
 
 @dataclass(frozen=True)
@@ -105,7 +106,7 @@ class StudyConfig:
 class StudyData:
     """The labelled joint rows of the study.
 
-    X: (N, 9) float32 heuristics (``fusionkit.heuristics.FEATURES`` order); y: (N,) float64 true
+    X: (N, 10) float32 heuristics (``fusionkit.heuristics.FEATURES`` order); y: (N,) float64 true
     joint error (cm); participant, motion, sensor: (N,) int indices into ``participants``,
     ``motions``, ``sensor_ids``; joint: (N,) int JointType id (= X[:, 0]).
     frames: sensor frames simulated; body_frames: (frame, tracked body) pairs seen (each gives

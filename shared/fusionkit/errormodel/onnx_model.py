@@ -8,7 +8,7 @@ library and a model can be swapped while the mesh runs.
 
 File contract (schema 1):
 
-* one input ``features``, float32 ``[N, 9]`` with a dynamic batch ``N``: one row per joint per
+* one input ``features``, float32 ``[N, 10]`` with a dynamic batch ``N``: one row per joint per
   body, columns in the order of ``fusionkit.heuristics.FEATURES``;
 * one output, float32 ``[N, 1]``: the predicted joint error in cm;
 * metadata (``ModelProto.metadata_props``, JSON where structured): ``fusionkit.schema`` "1",
@@ -269,7 +269,7 @@ def embed_metadata(
 ) -> onnx.ModelProto:
     """Write the FusionKit metadata into ``proto`` (in place; replaces existing entries).
 
-    ``probe_x`` ``(k, 9)`` are golden input rows and ``probe_y`` ``(k,)`` what the native model
+    ``probe_x`` ``(k, 10)`` are golden input rows and ``probe_y`` ``(k,)`` what the native model
     predicted for them (cm). Both must be finite. Returns ``proto``.
     """
     features = _features()
@@ -426,7 +426,7 @@ def _has_zero_missing_splits(model_text: str) -> bool:
 def export_boosting(model: Any, *, meta: ModelMeta, probe_x: Any) -> onnx.ModelProto:
     """A LightGBM regressor (``LGBMRegressor`` or ``Booster``) as a validated ONNX model.
 
-    ``probe_x`` ``(k, 9)``: golden rows (25-150 held-out rows); their expected outputs come from
+    ``probe_x`` ``(k, 10)``: golden rows (25-150 held-out rows); their expected outputs come from
     the booster itself. The joint may be a categorical feature (exact integer ids). Log-link
     objectives (gamma, poisson, tweedie) export with their ``Exp``. Raises :class:`ExportError`
     for linear_tree, rf and zero_as_missing boosters, and when ONNX does not reproduce the
@@ -448,7 +448,7 @@ def export_boosting(model: Any, *, meta: ModelMeta, probe_x: Any) -> onnx.ModelP
 
 
 def export_sklearn(pipeline: Any, *, meta: ModelMeta, probe_x: Any) -> onnx.ModelProto:
-    """A fitted sklearn regressor / Pipeline over the ``(N, 9)`` features as a validated model.
+    """A fitted sklearn regressor / Pipeline over the ``(N, 10)`` features as a validated model.
 
     Meant for the linear, state_linear and gamma GLMs, e.g.
     ``ColumnTransformer([OneHotEncoder(joint, state; handle_unknown="ignore"),
@@ -515,7 +515,7 @@ class ErrorModel:
         self.info = info
 
     def predict(self, X: np.ndarray) -> np.ndarray:
-        """Predicted joint errors, cm, ``(N,)`` float32 ``>= 0`` for features ``(N, 9)``.
+        """Predicted joint errors, cm, ``(N,)`` float32 ``>= 0`` for features ``(N, 10)``.
 
         Pass float32 C-contiguous rows to avoid a copy; other dtypes / layouts are converted.
         """
@@ -577,7 +577,7 @@ def load_error_model(data: bytes, *, source: str, checked: bool = False) -> Erro
 
     ``source`` names where the bytes came from (a path, a key) for messages and ``info``.
     Checks, in order: ONNX parse + checker; onnxruntime session; metadata (schema, feature names
-    and order, joint set, units, kind, probe); one float input ``[N, 9]`` with dynamic ``N`` and
+    and order, joint set, units, kind, probe); one float input ``[N, 10]`` with dynamic ``N`` and
     one float output; batches of 1, 25 and 150 rows give ``(n, 1)`` finite outputs; the golden
     probe is reproduced within :data:`TOLERANCE`; edge rows (zeros, huge values, NaN in each
     feature) give finite outputs. Raises :class:`ModelRefused` at the first failure.

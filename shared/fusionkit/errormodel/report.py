@@ -26,6 +26,7 @@ _HEURISTIC_LABELS = {
     "jitter_cm": "jitter",
     "bone_length_dev_cm": "bone length",
     "bone_view_angle_deg": "bone angle",
+    "partner_distance_cm": "partner distance",
 }
 _COLORS = ("#8c8c8c", "#4a7ab5", "#e0a030", "#c0392b")
 #: PNG file names written by :func:`write_outputs`.
@@ -176,7 +177,14 @@ def plot_influence(r: dict, path: Path) -> None:
     bottom = np.zeros(len(names))
     for i, hname in enumerate(heur):
         vals = np.array([100 * r["influence"][n][hname] for n in names])
-        ax.bar(names, vals, 0.75, bottom=bottom, color=cmap(i), label=_HEURISTIC_LABELS[hname])
+        ax.bar(
+            names,
+            vals,
+            0.75,
+            bottom=bottom,
+            color=cmap(i),
+            label=_HEURISTIC_LABELS.get(hname, hname),
+        )
         bottom += vals
     ax.set_xticks(range(len(names)), names, rotation=60, ha="right", fontsize=8)
     ax.set_ylabel("influence (% of the error offset explained)")

@@ -197,7 +197,7 @@ class TrainConfig:
 
 
 def _design(state_only: bool, numeric_transform: str = "yeo-johnson") -> ColumnTransformer:
-    """The raw (N, 9) matrix -> the linear models' design: one-hot joint and state (fixed
+    """The raw (N, 10) matrix -> the linear models' design: one-hot joint and state (fixed
     categories, so every fold has the same columns; an unknown or NaN id gives all zeros), the
     other heuristics median-imputed (a NaN feature still gives a finite error) and standardised,
     after a Yeo-Johnson transform unless numeric_transform is "standard"."""
@@ -267,7 +267,7 @@ class PerJointBoosting(RegressorMixin, BaseEstimator):
 
 def make_model(kind: str, cfg: TrainConfig | None = None):
     """An unfitted estimator of ``kind`` (MODEL_KINDS or "boosting_per_joint") over the raw
-    (N, 9) float32 matrix."""
+    (N, 10) float32 matrix."""
     cfg = cfg or TrainConfig()
     if kind == "state_linear":
         return Pipeline([("design", _design(True)), ("regressor", LinearRegression())])
@@ -286,7 +286,7 @@ def make_model(kind: str, cfg: TrainConfig | None = None):
 
 
 def fit_model(kind: str, X: np.ndarray, y: np.ndarray, cfg: TrainConfig | None = None):
-    """Fit a fresh ``kind`` model on X (N, 9) float32 and measured errors y (N,) cm.
+    """Fit a fresh ``kind`` model on X (N, 10) float32 and measured errors y (N,) cm.
 
     The gamma fits (GLM and boosting) get y clipped to ``cfg.min_error_cm`` (they need y > 0);
     the boosting model gets the joint id (column 0) as a categorical feature.

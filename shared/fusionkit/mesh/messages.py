@@ -824,7 +824,7 @@ class ModelStatusMsg(_Wire):
     """The outcome of a model swap, on ``{p}/models/error/status`` (latched).
 
     accepted: True when ``candidate`` went live. message: what happened, in words a user can
-    act on (for a refusal: why, e.g. "input width 8, expected 9 features ..."). serving: the
+    act on (for a refusal: why, e.g. "input width 8, expected 10 features ..."). serving: the
     model serving after the attempt (the old one when refused), or None.
     """
 
