@@ -52,7 +52,8 @@ class PredictConfig:
             validate_id("sensor_filter", self.sensor_filter)
 
 
-def _info(ctx: ServiceContext, model: ErrorModel, t_loaded_ns: int | None) -> ModelInfoMsg:
+def _info(ctx: ServiceContext, model: ErrorModel) -> ModelInfoMsg:
+    """What the service answers about ``model``, going live now."""
     i = model.info
     return ModelInfoMsg(
         name=i.name,
@@ -62,7 +63,7 @@ def _info(ctx: ServiceContext, model: ErrorModel, t_loaded_ns: int | None) -> Mo
         feature_names=tuple(i.feature_names),
         metrics=dict(i.metrics),
         source=i.source[-200:],
-        t_loaded_ns=time.time_ns() if t_loaded_ns is None else t_loaded_ns,
+        t_loaded_ns=time.time_ns(),
         service=ctx.name,
         instance=ctx.instance,
     )
@@ -130,7 +131,7 @@ async def main(ctx: ServiceContext, cfg: PredictConfig) -> None:
     models_dir = models_dir_from(cfg.models_dir)
     first = await asyncio.to_thread(read_candidate, models_dir, cfg.model)
     model = await asyncio.to_thread(load_candidate, first)
-    describe = partial(_info, ctx, t_loaded_ns=None)
+    describe = partial(_info, ctx)
     slot = ModelSlot(Serving(model, describe(model)), describe)
     ctx.on_close(slot.close)
     status = LatchedPublisher(ctx.session, ctx.keys.model_status())
