@@ -147,6 +147,23 @@ def select_sensors(
     return wanted
 
 
+class OneStream:
+    """A source's single event stream: ``events()`` returns the same iterator on every call,
+    so the capture shell can keep calling ``next(source.events())`` and keep its place.
+    Subclasses provide ``_generate()``, the generator of their events."""
+
+    _events: Iterator[CapturedFrame | CapturedTruth] | None = None
+
+    def _generate(self) -> Iterator[CapturedFrame | CapturedTruth]:
+        raise NotImplementedError
+
+    def events(self) -> Iterator[CapturedFrame | CapturedTruth]:
+        """The event stream (one per source: every call returns the same iterator)."""
+        if self._events is None:
+            self._events = self._generate()
+        return self._events
+
+
 def unknown_sensor(sensor_id: str, available: Iterable[str]) -> ValueError:
     """The error for ``local_clock`` of a sensor the source does not publish."""
     return ValueError(f"sensor {sensor_id!r} is not published here; valid: {list(available)}")

@@ -37,6 +37,7 @@ from fusionkit.capture.base import (
     NOMINAL_KINECT2_SERIAL,
     CapturedFrame,
     CaptureSourceError,
+    OneStream,
     check_sensor_id,
     nominal_kinect2_intrinsics,
     unknown_sensor,
@@ -106,7 +107,7 @@ def bodies_from_pykinect2(bodies: Iterable[Any] | None) -> tuple[Body, ...]:
     return tuple(out)
 
 
-class KinectV2Source:
+class KinectV2Source(OneStream):
     """The body stream of a real Kinect v2 (the default sensor of this Windows host).
 
     sensor_id: the id to publish under. poll_s: how often to ask pykinect2 for a new body frame
@@ -138,7 +139,6 @@ class KinectV2Source:
         self._wall_clock = wall_clock
         self._closed = threading.Event()
         self._close_lock = threading.Lock()
-        self._events: Iterator[CapturedFrame] | None = None
         self._runtime = _open_runtime()
         self.sensors: tuple[SensorInfo, ...] = (
             SensorInfo(
@@ -162,12 +162,6 @@ class KinectV2Source:
         if sensor_id != self._sensor_id:
             raise unknown_sensor(sensor_id, [self._sensor_id])
         return self._wall_clock
-
-    def events(self) -> Iterator[CapturedFrame]:
-        """The event stream (one per source: every call returns the same iterator)."""
-        if self._events is None:
-            self._events = self._generate()
-        return self._events
 
     def close(self) -> None:
         """Stop the stream and release the sensor (idempotent, any thread)."""

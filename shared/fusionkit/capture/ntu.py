@@ -22,6 +22,7 @@ from pathlib import Path
 from fusionkit.capture.base import (
     NOMINAL_KINECT2_SERIAL,
     CapturedFrame,
+    OneStream,
     check_sensor_id,
     check_speed,
     nominal_kinect2_intrinsics,
@@ -34,7 +35,7 @@ from fusionkit.frames import SensorInfo
 __all__ = ["NtuSource"]
 
 
-class NtuSource:
+class NtuSource(OneStream):
     """NTU RGB+D skeleton files as the frames of one Kinect v2.
 
     paths: ``.skeleton`` files, played in this order (one path alone is accepted too).
@@ -73,7 +74,6 @@ class NtuSource:
         self._loop = bool(loop)
         self._wall_clock = wall_clock
         self._closed = False
-        self._events: Iterator[CapturedFrame] | None = None
         self.sensors: tuple[SensorInfo, ...] = (
             SensorInfo(
                 sensor_id,
@@ -98,12 +98,6 @@ class NtuSource:
         if sensor_id != self._sensor_id:
             raise unknown_sensor(sensor_id, [self._sensor_id])
         return self._wall_clock
-
-    def events(self) -> Iterator[CapturedFrame]:
-        """The event stream (one per source: every call returns the same iterator)."""
-        if self._events is None:
-            self._events = self._generate()
-        return self._events
 
     def close(self) -> None:
         self._closed = True

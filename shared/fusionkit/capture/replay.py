@@ -34,6 +34,7 @@ from pathlib import Path
 from fusionkit.capture.base import (
     CapturedFrame,
     CapturedTruth,
+    OneStream,
     check_sensor_id,
     check_speed,
     scale_ns,
@@ -46,7 +47,7 @@ from fusionkit.frames import SensorInfo, TruthFrame
 __all__ = ["ReplaySource"]
 
 
-class ReplaySource:
+class ReplaySource(OneStream):
     """Plays a FusionKit recording back, re-stamped onto the host's wall clock.
 
     path: the recording (``.jsonl`` or ``.jsonl.gz``); read and validated on construction, so
@@ -103,7 +104,6 @@ class ReplaySource:
         self._loop = bool(loop)
         self._wall_clock = wall_clock
         self._closed = False
-        self._events: Iterator[CapturedFrame | CapturedTruth] | None = None
 
         selected = set(self._ids)
         frames = [r for r in recording.body_records if r.frame.sensor_id in selected]
@@ -134,12 +134,6 @@ class ReplaySource:
         if sensor_id not in self._ids:
             raise unknown_sensor(sensor_id, self._ids)
         return self._wall_clock
-
-    def events(self) -> Iterator[CapturedFrame | CapturedTruth]:
-        """The event stream (one per source: every call returns the same iterator)."""
-        if self._events is None:
-            self._events = self._generate()
-        return self._events
 
     def close(self) -> None:
         self._closed = True

@@ -28,6 +28,7 @@ from dataclasses import replace
 from fusionkit.capture.base import (
     CapturedFrame,
     CapturedTruth,
+    OneStream,
     check_sensor_id,
     select_sensors,
     unknown_sensor,
@@ -38,7 +39,7 @@ from fusionkit.sim.rig import RigSimulator, RigSpec
 __all__ = ["SimulatedRigSource"]
 
 
-class SimulatedRigSource:
+class SimulatedRigSource(OneStream):
     """A :class:`~fusionkit.sim.rig.RigSimulator` run chunk after chunk, as a capture source.
 
     spec: the rig. start_wall_ns: host wall time (ns) that ``spec.epoch_ns`` maps to.
@@ -81,7 +82,6 @@ class SimulatedRigSource:
         self._publish_truth = bool(publish_truth)
         self._chunk_s = float(chunk_s)
         self._wall_clock = wall_clock
-        self._events: Iterator[CapturedFrame | CapturedTruth] | None = None
         self._closed = False
 
     def to_wall_ns(self, sim_ns: int) -> int:
@@ -102,12 +102,6 @@ class SimulatedRigSource:
             return self.to_wall_ns(clock.local_ns(self.to_sim_ns(self._wall_clock())))
 
         return read
-
-    def events(self) -> Iterator[CapturedFrame | CapturedTruth]:
-        """The event stream (one per source: every call returns the same iterator)."""
-        if self._events is None:
-            self._events = self._generate()
-        return self._events
 
     def close(self) -> None:
         self._closed = True
