@@ -67,6 +67,7 @@ from typing import Any
 
 import numpy as np
 import zenoh
+from benchutil import cpu_s, progress, system_busy_s
 
 from fusionkit.mesh.bridge import AsyncSubscriber, stream_publisher
 from fusionkit.mesh.keys import KeySpace
@@ -97,27 +98,6 @@ DEFAULT_PNG = ROOT / "docs" / "img" / "bench-mesh.png"
 
 class BenchError(RuntimeError):
     """A benchmark process failed, timed out or exited early."""
-
-
-def _progress(msg: str) -> None:
-    print(f"[{time.strftime('%H:%M:%S')}] {msg}", file=sys.stderr, flush=True)
-
-
-def _cpu_s() -> float:
-    """CPU seconds used by this process so far (all threads, Zenoh's included)."""
-    t = os.times()
-    return t.user + t.system
-
-
-def _system_busy_s() -> float:
-    """Busy CPU seconds of the whole machine since boot (all cores), from /proc/stat."""
-    try:
-        with open("/proc/stat") as f:
-            fields = [int(x) for x in f.readline().split()[1:]]
-    except OSError:
-        return float("nan")
-    user, nice, system, _idle, _iowait, irq, softirq, steal = (fields + [0] * 8)[:8]
-    return (user + nice + system + irq + softirq + steal) / os.sysconf("SC_CLK_TCK")
 
 
 def _free_port() -> int:
@@ -204,9 +184,9 @@ class _Control:
             except (EOFError, OSError):
                 msg = "stop"
             if msg == "mark":
-                self.cpu_mark = _cpu_s()
+                self.cpu_mark = cpu_s()
             elif msg == "stop":
-                self.cpu_stop = _cpu_s()
+                self.cpu_stop = cpu_s()
                 self._on_stop()
                 return
 
@@ -252,7 +232,7 @@ def _pub_result(late: array, encode: array, sent: int, cpu0: float) -> dict:
     enc_a = np.frombuffer(encode, dtype=np.int64)
     return {
         "sent": sent,
-        "cpu_s": _cpu_s() - cpu0,
+        "cpu_s": cpu_s() - cpu0,
         "late_p50_ms": _pct_ms(late_a, 50),
         "late_p99_ms": _pct_ms(late_a, 99),
         "encode_p50_ms": _pct_ms(enc_a, 50) if len(enc_a) else None,
@@ -271,7 +251,7 @@ def role_lat_pub_floor(a: dict, conn) -> None:
         _wait_matching_sync(pubs)
         time.sleep(0.2)
         conn.send(("ready", None))
-        cpu0 = _cpu_s()
+        cpu0 = cpu_s()
         late = array("q")
         t0 = time.time_ns() + 50_000_000
         for off, i, k in plan:
@@ -306,7 +286,7 @@ async def _lat_pub_ours(a: dict, conn) -> None:
         await _wait_matching(pubs)
         await asyncio.sleep(0.2)
         conn.send(("ready", None))
-        cpu0 = _cpu_s()
+        cpu0 = cpu_s()
         late, encode = array("q"), array("q")
         t0 = time.time_ns() + 50_000_000
         for off, i, k in plan:
@@ -491,7 +471,7 @@ def role_capture(a: dict, conn) -> None:
             ev = next(events)
             c1 = tt()
             if ev.due_ns >= warm_end and wall0 is None:
-                wall0, cpu0 = time.perf_counter(), _cpu_s()  # measure from this event on
+                wall0, cpu0 = time.perf_counter(), cpu_s()  # measure from this event on
             if ev.due_ns > end:
                 break
             frame = ev.frame
@@ -508,7 +488,7 @@ def role_capture(a: dict, conn) -> None:
                 frames += 1
                 bodies += len(frame.bodies)
         wall = time.perf_counter() - wall0
-        cpu = _cpu_s() - cpu0
+        cpu = cpu_s() - cpu0
         time.sleep(0.5)
         conn.send(
             (
@@ -570,7 +550,7 @@ def role_flood_pub(a: dict, conn) -> None:
         _wait_matching_sync(pubs)
         time.sleep(0.3)  # the subscriber's ack publisher sees our ack subscriber
         conn.send(("ready", None))
-        cpu0 = _cpu_s()
+        cpu0 = cpu_s()
         sent = 0
         t_end = time.monotonic() + a["seconds"]
         m = min(len(p) for p in payloads)
@@ -586,7 +566,7 @@ def role_flood_pub(a: dict, conn) -> None:
                 pubs[i].put(payloads[i][(sent // n) % m])
                 sent += 1
         time.sleep(0.5)
-        conn.send(("result", {"sent": sent, "cpu_s": _cpu_s() - cpu0}))
+        conn.send(("result", {"sent": sent, "cpu_s": cpu_s() - cpu0}))
     finally:
         _undeclare_all(pubs)
         if ack_sub is not None:
@@ -764,13 +744,13 @@ class _LoadMeter:
     """CPU used by processes other than ours over an interval, in cores (from /proc/stat)."""
 
     def start(self) -> None:
-        self.t0, self.busy0, self.cpu0 = time.monotonic(), _system_busy_s(), _cpu_s()
+        self.t0, self.busy0, self.cpu0 = time.monotonic(), system_busy_s(), cpu_s()
         self.load_before = os.getloadavg()
 
     def stop(self, children_cpu_s: float) -> dict:
         wall = time.monotonic() - self.t0
-        busy = _system_busy_s() - self.busy0
-        ours = children_cpu_s + (_cpu_s() - self.cpu0)
+        busy = system_busy_s() - self.busy0
+        ours = children_cpu_s + (cpu_s() - self.cpu0)
         return {
             "loadavg_before": [round(x, 2) for x in self.load_before],
             "loadavg_after": [round(x, 2) for x in os.getloadavg()],
@@ -1179,32 +1159,32 @@ def main(argv: list[str] | None = None) -> int:
     png_path = args.png or (tmp / "bench-mesh-quick.png" if quick else DEFAULT_PNG)
 
     load_start = os.getloadavg()
-    _progress(f"load average {load_start}; simulating the payloads")
+    progress(f"load average {load_start}; simulating the payloads")
     payloads = make_payloads(max(SENSOR_COUNTS), 300)
     try:
         runs = []
         plan = [(r, n, m) for r in range(rounds) for n in SENSOR_COUNTS for m in MODES]
         for k, (r, n, mode) in enumerate(plan, 1):
-            _progress(f"latency run {k}/{len(plan)}: round {r + 1}/{rounds}, {n} sensors, {mode}")
+            progress(f"latency run {k}/{len(plan)}: round {r + 1}/{rounds}, {n} sensors, {mode}")
             run = run_latency(mode, n, payloads, warm_s, dur_s)
             run["round"] = r + 1
             runs.append(run)
-            _progress(
+            progress(
                 f"  p50 {run['p50_ms']:.3f} ms, p99 {run['p99_ms']:.3f} ms, lost {run['lost']}, "
                 f"other load {run['other_load_cores']} cores"
             )
         capture = []
         for n in SENSOR_COUNTS:
-            _progress(f"capture capacity: {n} sensors, {cap_sim_s:g} simulated s")
+            progress(f"capture capacity: {n} sensors, {cap_sim_s:g} simulated s")
             c = run_capture(n, cap_sim_s, 1.0)
             capture.append(c)
-            _progress(f"  {c['realtime_factor']:.2f} x real time -> {c['sensors_sustained']:.0f}")
+            progress(f"  {c['realtime_factor']:.2f} x real time -> {c['sensors_sustained']:.0f}")
         decode = []
         for credit in (True, False):
-            _progress(f"decode capacity: {'credit' if credit else 'open'} flood, {flood_s:g} s")
+            progress(f"decode capacity: {'credit' if credit else 'open'} flood, {flood_s:g} s")
             d = run_decode(credit, payloads, 1.0, flood_s)
             decode.append(d)
-            _progress(f"  {d['decoded_per_s']:.0f} decoded/s, {d['bridge_dropped']} dropped")
+            progress(f"  {d['decoded_per_s']:.0f} decoded/s, {d['bridge_dropped']} dropped")
     except BenchError as exc:
         print(f"bench_mesh: FAILED: {exc}", file=sys.stderr)
         return 1
@@ -1247,7 +1227,7 @@ def main(argv: list[str] | None = None) -> int:
     json_path.parent.mkdir(parents=True, exist_ok=True)
     json_path.write_text(json.dumps(result, indent=1, default=float) + "\n")
     plot(result, png_path)
-    _progress(f"wrote {json_path} and {png_path}")
+    progress(f"wrote {json_path} and {png_path}")
     return 0
 
 

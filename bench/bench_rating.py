@@ -73,6 +73,7 @@ import numpy as np
 import onnx
 import onnxruntime as ort
 import uvloop
+from benchutil import cpu_s, progress, system_busy_s
 
 from fusionkit.errormodel import onnx_model as om
 from fusionkit.errormodel.onnx_model import ErrorModel, ModelMeta, load_error_model
@@ -113,37 +114,17 @@ STEPS = (
 )
 
 
-def _progress(msg: str) -> None:
-    print(f"[{time.strftime('%H:%M:%S')}] {msg}", file=sys.stderr, flush=True)
-
-
-def _cpu_s() -> float:
-    t = os.times()
-    return t.user + t.system
-
-
-def _system_busy_s() -> float:
-    """Busy CPU seconds of the whole machine since boot (all cores), from /proc/stat."""
-    try:
-        with open("/proc/stat") as f:
-            fields = [int(x) for x in f.readline().split()[1:]]
-    except OSError:
-        return float("nan")
-    user, nice, system, _idle, _iowait, irq, softirq, steal = (fields + [0] * 8)[:8]
-    return (user + nice + system + irq + softirq + steal) / os.sysconf("SC_CLK_TCK")
-
-
 class _LoadMeter:
     """CPU used by other processes over an interval, in cores (from /proc/stat)."""
 
     def __enter__(self) -> _LoadMeter:
-        self.t0, self.busy0, self.cpu0 = time.monotonic(), _system_busy_s(), _cpu_s()
+        self.t0, self.busy0, self.cpu0 = time.monotonic(), system_busy_s(), cpu_s()
         self.load_before = os.getloadavg()
         return self
 
     def __exit__(self, *exc) -> None:
         wall = time.monotonic() - self.t0
-        busy, ours = _system_busy_s() - self.busy0, _cpu_s() - self.cpu0
+        busy, ours = system_busy_s() - self.busy0, cpu_s() - self.cpu0
         self.result = {
             "wall_s": round(wall, 2),
             "loadavg_before": [round(x, 2) for x in self.load_before],
@@ -355,7 +336,7 @@ def run_latency(model: ErrorModel, bare: ort.InferenceSession, pools: dict, plan
             out[rows]["service"].extend(svc)
             out[rows]["bare"].extend(bar)
             out[rows]["round_p50"].append((_pct(svc, 50) / 1e3, _pct(bar, 50) / 1e3))
-        _progress(f"  latency round {r + 1}/{rounds} done")
+        progress(f"  latency round {r + 1}/{rounds} done")
     return out
 
 
@@ -573,7 +554,7 @@ async def _swap_run(models: list[bytes], frames: list[BodyFrame], plan: dict) ->
     ctx = types.SimpleNamespace(name="error-predict", instance="bench")
 
     def describe(m):
-        return _info(ctx, m, None)
+        return _info(ctx, m)
 
     first = await asyncio.to_thread(load_error_model, models[0], source="model-a")
     slot = ModelSlot(Serving(first, describe(first)), describe)
@@ -635,7 +616,7 @@ async def _swap_run(models: list[bytes], frames: list[BodyFrame], plan: dict) ->
             s1 = clock()
             runs[kind].append((s0, s1, marks))
             await asyncio.sleep(settle_s)
-        _progress(f"  swap round {r + 1}/{n_swaps} done")
+        progress(f"  swap round {r + 1}/{n_swaps} done")
     stop.set()
     await asyncio.gather(*tasks)
     return {
@@ -1076,7 +1057,7 @@ def main(argv: list[str] | None = None) -> int:
     if args.switch_interval is not None:
         sys.setswitchinterval(args.switch_interval / 1e3)
     load_start = os.getloadavg()
-    _progress(f"load average {load_start}; simulating 4-sensor streams (1 and 6 people)")
+    progress(f"load average {load_start}; simulating 4-sensor streams (1 and 6 people)")
     sim_s = 6.0 if quick else 20.0
     frames_1p = simulate_frames(1, sim_s, seed=0)
     frames_6p = simulate_frames(6, sim_s / 2, seed=1)
@@ -1086,13 +1067,13 @@ def main(argv: list[str] | None = None) -> int:
         data, source = model_path.read_bytes(), str(model_path)
     else:
         why = "--synthetic" if args.synthetic else f"{model_path} does not exist"
-        _progress(f"building the synthetic model ({why}): {SYN_TREES} trees x {SYN_LEAVES} leaves")
+        progress(f"building the synthetic model ({why}): {SYN_TREES} trees x {SYN_LEAVES} leaves")
         data = build_synthetic_model(frames_6p)
         source = f"synthetic, built by the benchmark ({why})"
     model = load_error_model(data, source=source)
     info = describe_model(data, model, source)
     data_b = second_model(data)
-    _progress(
+    progress(
         f"model {info['name']} {info['version']}: {info['trees']} trees, {info['bytes']:,} bytes, "
         f"sha256 {info['sha256'][:12]} ({source})"
     )
@@ -1102,17 +1083,17 @@ def main(argv: list[str] | None = None) -> int:
         "bare": session_options_of(bare),
     }
 
-    _progress("features of the simulated streams")
+    progress("features of the simulated streams")
     feats_1p, feats_6p = stream_features(frames_1p), stream_features(frames_6p)
     pools = batch_pools(feats_1p, feats_6p, plan["pool"])
-    _progress(f"1. latency: {plan['rounds']} rounds x {plan['calls']} paired calls")
+    progress(f"1. latency: {plan['rounds']} rounds x {plan['calls']} paired calls")
     with _LoadMeter() as lm_lat:
         lat = summarise_latency(run_latency(model, bare, pools, plan))
-    _progress("   per-frame breakdown (decode, features, predict, encode)")
+    progress("   per-frame breakdown (decode, features, predict, encode)")
     ctx = types.SimpleNamespace(name="error-predict", instance="bench")
     with _LoadMeter() as lm_bd:
-        breakdown = run_breakdown(model, _info(ctx, model, None), {1: frames_1p, 6: frames_6p})
-    _progress(f"2. swap stall: {plan['swaps']} rounds of 3 swaps (slot, staged, unchecked)")
+        breakdown = run_breakdown(model, _info(ctx, model), {1: frames_1p, 6: frames_6p})
+    progress(f"2. swap stall: {plan['swaps']} rounds of 3 swaps (slot, staged, unchecked)")
     with _LoadMeter() as lm_sw, asyncio.Runner(loop_factory=uvloop.new_event_loop) as runner:
         raw = runner.run(_swap_run([data, data_b], frames_1p, plan))
     swap = summarise_swaps(raw)
@@ -1159,7 +1140,7 @@ def main(argv: list[str] | None = None) -> int:
     json_path.parent.mkdir(parents=True, exist_ok=True)
     json_path.write_text(json.dumps(res, indent=1, default=float) + "\n")
     plot(res, png_path)
-    _progress(f"wrote {json_path} and {png_path}")
+    progress(f"wrote {json_path} and {png_path}")
     return 0
 
 
