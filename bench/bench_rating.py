@@ -13,7 +13,7 @@ feature rows of a simulated 6-person rig with a synthetic gamma-distributed erro
 Figures printed (and written to --json / --png):
 
 1. Rating latency per frame at 25, 150 and 1000 rows (1, 6 and 40 bodies): the service path,
-   ``ErrorModel.predict(features).reshape(bodies, 25)`` as ``rate()`` calls it, against a bare
+   ``ErrorModel.predict(features).reshape(bodies, 25)`` as ``rate_frame()`` calls it, against a bare
    ``InferenceSession.run`` of a session of its own with the same options (intra 1, inter 1,
    sequential, spinning off) on the same float32 batch. Both run in the same rounds, the calls
    alternating one by one (and which goes first), over a pool of real feature batches (the
@@ -24,7 +24,7 @@ Figures printed (and written to --json / --png):
    ``RatedFrameMsg(...).encode()``, for 1-body and 6-body frames.
 
 2. Event-loop stall during a swap. In a uvloop loop: a ticker task that sleeps 1 ms and records
-   how late it wakes; a workload that rates a 4-sensor, 30 fps stream (``rate()``: features +
+   how late it wakes; a workload that rates a 4-sensor, 30 fps stream (``rate_frame()``: features +
    predict, on the loop, each sensor with its own phase); and --swaps rounds of three swaps,
    each after a quiet window, alternating the two models so every swap changes the model:
 
@@ -77,12 +77,13 @@ from benchutil import cpu_s, progress, system_busy_s
 
 from fusionkit.errormodel import onnx_model as om
 from fusionkit.errormodel.onnx_model import ErrorModel, ModelMeta, load_error_model
+from fusionkit.errormodel.rating import rate_frame
 from fusionkit.frames import BodyFrame
 from fusionkit.heuristics import FEATURES, HeuristicsTracker
 from fusionkit.mesh.messages import BodyFrameMsg, RatedFrameMsg
 from fusionkit.skeleton import JOINT_COUNT
 from fusionkit_services.error_predict.models import Candidate, ModelSlot, Serving
-from fusionkit_services.error_predict.service import _info, rate
+from fusionkit_services.error_predict.service import _info
 
 ROOT = Path(__file__).resolve().parent.parent
 DEFAULT_MODEL = ROOT / "models" / "error-boosting.onnx"
@@ -583,7 +584,7 @@ async def _swap_run(models: list[bytes], frames: list[BodyFrame], plan: dict) ->
             if delay > 0:
                 await asyncio.sleep(delay)
             t0 = clock()
-            rate(tracker, slot.current.model, msg)
+            rate_frame(tracker, slot.current.model, msg.frame)
             fr_due.append(due)
             fr_start.append(t0)
             fr_end.append(clock())

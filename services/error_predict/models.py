@@ -17,19 +17,10 @@ from fusionkit.errormodel.onnx_model import (
     check_onnx,
     load_error_model,
 )
+from fusionkit.errormodel.rating import default_models_dir
 
 #: Uploaded models above this size are refused before validation.
 MAX_MODEL_BYTES = 64 * 1024 * 1024
-
-
-def default_models_dir() -> Path:
-    """``./models`` when it exists, else the checkout's ``models/`` beside ``shared/``."""
-    here = Path.cwd() / "models"
-    if here.is_dir():
-        return here
-    import fusionkit
-
-    return Path(fusionkit.__file__).resolve().parents[2] / "models"
 
 
 def resolve_model_path(models_dir: Path, name: str) -> Path:

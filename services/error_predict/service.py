@@ -7,9 +7,8 @@ import time
 from dataclasses import dataclass
 from functools import partial
 
-import numpy as np
-
 from fusionkit.errormodel.onnx_model import ErrorModel, ModelRefused
+from fusionkit.errormodel.rating import rate_frame
 from fusionkit.heuristics import HeuristicsTracker
 from fusionkit.mesh.bridge import LatchedPublisher
 from fusionkit.mesh.clock import ClockPoll, ClockSync
@@ -23,7 +22,6 @@ from fusionkit.mesh.messages import (
     RatedFrameMsg,
 )
 from fusionkit.mesh.service import ServiceContext
-from fusionkit.skeleton import JOINT_COUNT
 
 from .models import (
     Candidate,
@@ -67,14 +65,6 @@ def _info(ctx: ServiceContext, model: ErrorModel) -> ModelInfoMsg:
         service=ctx.name,
         instance=ctx.instance,
     )
-
-
-def rate(tracker: HeuristicsTracker, model: ErrorModel, msg: BodyFrameMsg) -> np.ndarray:
-    """Predicted error (cm) per joint of every body of the frame: (B, 25)."""
-    features = tracker.features(msg.frame)
-    if not len(features):
-        return np.zeros((0, JOINT_COUNT))
-    return model.predict(features).reshape(len(msg.frame.bodies), JOINT_COUNT)
 
 
 class Swapper:
@@ -166,7 +156,7 @@ async def main(ctx: ServiceContext, cfg: PredictConfig) -> None:
     async for r, msg in ctx.decoded(sub, BodyFrameMsg.decode):
         serving = slot.current  # once per frame: a frame is rated by exactly one model
         try:
-            errors = rate(tracker, serving.model, msg)
+            errors = rate_frame(tracker, serving.model, msg.frame)
         except ValueError as exc:
             ctx.stats.count("errors")
             ctx.log.warning("could not rate %s seq %d: %s", msg.frame.sensor_id, msg.frame.seq, exc)
