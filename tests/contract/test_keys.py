@@ -24,6 +24,8 @@ BUILDERS: dict[str, tuple[tuple[str, ...], str]] = {
     "stats": (("service", "instance"), "fusionkit/stats/*/*"),
     "alive": (("service", "instance"), "fusionkit/alive/*/*"),
     "registration": (("sensor",), "fusionkit/registration/*"),
+    "registrar_state": ((), "fusionkit/registrar/state"),
+    "registrar_command": ((), "fusionkit/registrar/command"),
     "fused_frame": ((), "fusionkit/fused/frame"),
     "fused_user": (("user",), "fusionkit/fused/users/*"),
     "model_active": ((), "fusionkit/models/error/active"),
@@ -105,6 +107,8 @@ def test_concrete_keys_have_the_ids_in_place() -> None:
     assert KS.error_model("joint_head.onnx") == "fusionkit/models/error/joint_head.onnx"
     assert KS.config("fuser") == "fusionkit/config/fuser"
     assert KS.registration("k2") == "fusionkit/registration/k2"
+    assert KeySpace("lab2/fk").registrar_state() == "lab2/fk/registrar/state"
+    assert KeySpace("lab2/fk").registrar_command() == "lab2/fk/registrar/command"
 
 
 @pytest.mark.parametrize("name", sorted(n for n, (a, _) in BUILDERS.items() if a))
@@ -300,6 +304,12 @@ def test_key_table_names_real_messages() -> None:
     assert by_template["{p}/clock"] == "ClockReplyMsg"
     assert by_template["{p}/stats/{service}/{instance}"] == "ServiceStatsMsg"
     assert by_template["{p}/alive/{service}/{instance}"] is None
+    assert by_template["{p}/registration/{sensor}"] == "RegistrationMsg"
+    assert by_template["{p}/registrar/state"] == "RegistrationStateMsg"
+    assert by_template["{p}/registrar/command"] == "RegistrationCommandMsg"
+    publishers = {row.template: row.publisher for row in KEY_TABLE}
+    for template in ("{p}/registration/{sensor}", "{p}/registrar/state", "{p}/registrar/command"):
+        assert publishers[template] == "registrar"
 
 
 def _placeholders(row: KeyRow) -> dict[str, str]:

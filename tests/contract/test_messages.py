@@ -13,10 +13,13 @@ import orjson
 import pytest
 
 from fusionkit.frames import Body, BodyFrame, Intrinsics, SensorInfo, TruthFrame
+from fusionkit.geometry import RigidTransform
 from fusionkit.mesh.messages import (
     MAX_BODIES,
+    MAX_NOTES,
     MAX_PAYLOAD_BYTES,
     MAX_PERSONS,
+    MAX_SENSORS,
     MAX_STATS_ENTRIES,
     MAX_TEXT_LENGTH,
     MESSAGE_TYPES,
@@ -24,12 +27,16 @@ from fusionkit.mesh.messages import (
     BodyFrameMsg,
     ClockReplyMsg,
     ClockStatus,
+    Diversity,
     MessageError,
     ModelInfoMsg,
     ModelRef,
     ModelStatusMsg,
     ModelSwapMsg,
     RatedFrameMsg,
+    RegistrationCommandMsg,
+    RegistrationMsg,
+    RegistrationStateMsg,
     SensorInfoMsg,
     ServiceStatsMsg,
     TruthFrameMsg,
@@ -101,6 +108,81 @@ def sample_model_info() -> ModelInfoMsg:
     )
 
 
+#: 90 degrees about +Y, (w, x, y, z); what the spec's example writes as [0.7071, 0, 0.7071, 0].
+Q90Y = (math.sqrt(0.5), 0.0, math.sqrt(0.5), 0.0)
+NOTE = "poor pose diversity: the user stood still; walk around the whole area"
+
+
+def sample_registration(
+    sensor: str = "kinect-1", status: str = "registered", **changes: Any
+) -> RegistrationMsg:
+    """kinect-1 registered to kinect-0 by skeletons (the spec's example, with a note)."""
+    unregistered = status == "unregistered"
+    msg = RegistrationMsg(
+        sensor_id=sensor,
+        main_sensor="kinect-0",
+        status=status,
+        transform=None
+        if unregistered
+        else RigidTransform.from_quat(Q90Y, (2.1, 0.05, 2.9), sensor, "kinect-0"),
+        source="none" if unregistered else "skeleton",
+        path=() if unregistered else (sensor, "kinect-0"),
+        rms_cm=None if unregistered else 2.4,
+        samples=0 if unregistered else 5230,
+        diversity=Diversity((1.1, 0.7, 0.5), 9, False),
+        frozen=False,
+        revision=7,
+        t_updated_ns=1_700_000_000_000_000_000,
+        notes=(NOTE,),
+    )
+    return dataclasses.replace(msg, **changes)
+
+
+def sample_main_registration() -> RegistrationMsg:
+    return sample_registration(
+        "kinect-0",
+        transform=RigidTransform.identity("kinect-0", "kinect-0"),
+        source="main",
+        path=("kinect-0",),
+        rms_cm=None,
+        samples=0,
+        diversity=Diversity((0.0, 0.0, 0.0), 0, True),
+        revision=0,
+        notes=(),
+    )
+
+
+def sample_state() -> RegistrationStateMsg:
+    """kinect-0 main, kinect-1 on it, kinect-2 through kinect-1, kinect-3 not yet registered."""
+    k2 = sample_registration(
+        "kinect-2",
+        "converging",
+        transform=RigidTransform.from_quat(
+            (0.5, 0.5, -0.5, 0.5), (-1.25, 0.1, 3.5), "kinect-2", "kinect-0"
+        ),
+        path=("kinect-2", "kinect-1", "kinect-0"),
+        rms_cm=3.75,
+        samples=812,
+        diversity=Diversity((0.4, 0.2, 0.1), 2, True),
+        frozen=True,
+        t_updated_ns=None,
+    )
+    return RegistrationStateMsg(
+        main_sensor="kinect-0",
+        user_mode="single",
+        frozen=False,
+        sensors=(
+            sample_main_registration(),
+            sample_registration(),
+            k2,
+            sample_registration("kinect-3", "unregistered", notes=()),
+        ),
+        t_ns=1_700_000_000_500_000_000,
+        service="registrar",
+        instance="host-1",
+    )
+
+
 SAMPLES: dict[type, Callable[[], Any]] = {
     BodyFrameMsg: lambda: BodyFrameMsg(
         BodyFrame("k1", 7, 1_000_000, (small_body(11), small_body(12))), 1_000_500
@@ -136,6 +218,11 @@ SAMPLES: dict[type, Callable[[], Any]] = {
         "host-1",
     ),
     ModelSwapMsg: lambda: ModelSwapMsg("error-gamma.onnx"),
+    RegistrationMsg: lambda: sample_registration(),
+    RegistrationStateMsg: lambda: sample_state(),
+    RegistrationCommandMsg: lambda: RegistrationCommandMsg(
+        "set", "kinect-1", RigidTransform.from_quat(Q90Y, (2.1, 0.05, 2.9), "kinect-1", "main")
+    ),
 }
 
 
@@ -154,6 +241,23 @@ def assert_frames_close(a: BodyFrame, b: BodyFrame) -> None:
         assert np.array_equal(x.states, y.states)
         assert y.states.dtype == np.int8
         assert np.abs(x.orientations - y.orientations).max() <= QUAT_TOL
+
+
+def assert_transforms_close(a: RigidTransform | None, b: RigidTransform | None) -> None:
+    if a is None or b is None:
+        assert a is None and b is None
+        return
+    assert (a.source, a.target) == (b.source, b.target)
+    assert np.abs(a.rotation - b.rotation).max() <= 1e-8  # quaternion rounded to 1e-9
+    assert np.abs(a.translation - b.translation).max() <= 0.5e-6 + 1e-12  # to 1 µm
+
+
+def assert_registrations_close(a: RegistrationMsg, b: RegistrationMsg) -> None:
+    """Equal but for the transform, which is equal within the wire's rounding."""
+    for f in dataclasses.fields(RegistrationMsg):
+        if f.name != "transform":
+            assert getattr(a, f.name) == getattr(b, f.name), f.name
+    assert_transforms_close(a.transform, b.transform)
 
 
 # --------------------------------------------------------------------------------------------
@@ -246,6 +350,9 @@ def test_type_tags_and_version() -> None:
         "model_info": "ModelInfoMsg",
         "model_status": "ModelStatusMsg",
         "model_swap": "ModelSwapMsg",
+        "registration": "RegistrationMsg",
+        "registration_state": "RegistrationStateMsg",
+        "registration_command": "RegistrationCommandMsg",
     }
     for cls in SAMPLES:
         assert wire(cls)["v"] == SCHEMA_VERSION
@@ -383,6 +490,195 @@ def test_integral_floats_are_accepted_where_numbers_are() -> None:
     assert p.dtype == np.float64 and p[0].tolist() == [1.0, 2.0, 3.0]
 
 
+def test_golden_registration() -> None:
+    assert wire(RegistrationMsg) == {
+        "type": "registration",
+        "v": 1,
+        "sensor_id": "kinect-1",
+        "main_sensor": "kinect-0",
+        "status": "registered",
+        "transform": {
+            "rotation": [0.707106781, 0.0, 0.707106781, 0.0],
+            "translation": [2.1, 0.05, 2.9],
+        },
+        "source": "skeleton",
+        "path": ["kinect-1", "kinect-0"],
+        "rms_cm": 2.4,
+        "samples": 5230,
+        "diversity": {"extent_m": [1.1, 0.7, 0.5], "floor_cells": 9, "poor": False},
+        "frozen": False,
+        "revision": 7,
+        "t_updated_ns": 1700000000000000000,
+        "notes": [NOTE],
+    }
+    assert wire(RegistrationCommandMsg) == {
+        "type": "registration_command",
+        "v": 1,
+        "command": "set",
+        "sensor": "kinect-1",
+        "transform": {
+            "rotation": [0.707106781, 0.0, 0.707106781, 0.0],
+            "translation": [2.1, 0.05, 2.9],
+        },
+    }
+    state = wire(RegistrationStateMsg)
+    assert list(state) == [
+        "type",
+        "v",
+        "main_sensor",
+        "user_mode",
+        "frozen",
+        "sensors",
+        "t_ns",
+        "service",
+        "instance",
+    ]
+    # nested registrations go without their own type and version
+    assert state["sensors"][1] == {
+        k: v for k, v in wire(RegistrationMsg).items() if k not in ("type", "v")
+    }
+    assert state["sensors"][0]["transform"] == {
+        "rotation": [1.0, 0.0, 0.0, 0.0],
+        "translation": [0.0, 0.0, 0.0],
+    }
+    assert state["sensors"][3]["transform"] is None and state["sensors"][3]["path"] == []
+
+
+def test_the_spec_example_decodes() -> None:
+    payload = (
+        b'{"type":"registration","v":1,"sensor_id":"kinect-1","main_sensor":"kinect-0",'
+        b'"status":"registered","transform":{"rotation":[0.7071,0,0.7071,0],'
+        b'"translation":[2.1,0.05,2.9]},"source":"skeleton","path":["kinect-1","kinect-0"],'
+        b'"rms_cm":2.4,"samples":5230,"diversity":{"extent_m":[1.1,0.7,0.5],"floor_cells":9,'
+        b'"poor":false},"frozen":false,"revision":7,"t_updated_ns":1700000000000000000,"notes":[]}'
+    )
+    msg = decode_message(payload)
+    assert isinstance(msg, RegistrationMsg)
+    assert_registrations_close(msg, sample_registration(notes=()))
+    assert (msg.transform.source, msg.transform.target) == ("kinect-1", "kinect-0")
+    assert np.allclose(msg.transform.apply([1.0, 0.0, 0.0]), [2.1, 0.05, 1.9], atol=1e-3)
+
+
+def test_transform_rounding() -> None:
+    q = np.array([1.0, 1e-4 + 3e-10, -2e-4, 1e-11])
+    q /= np.linalg.norm(q)
+    t = RigidTransform.from_quat(q, (1.23456789, -1e-9, 0.0000015), "kinect-1", "kinect-0")
+    d = orjson.loads(sample_registration(transform=t).encode())["transform"]
+    assert d["translation"] == [1.234568, 0.0, 0.000002]  # 1 µm; -0.0 written as 0.0
+    assert all(round(x, 9) == x for x in d["rotation"])
+    assert np.abs(np.array(d["rotation"]) - t.quat).max() <= 0.5e-9 + 1e-15
+
+
+@pytest.mark.parametrize(
+    "msg",
+    [
+        sample_registration(),
+        sample_registration(status="stale", source="restored", frozen=True),
+        sample_registration("kinect-3", "unregistered", notes=()),
+        sample_registration(status="converging", source="marker", rms_cm=0.0, t_updated_ns=None),
+        sample_registration(source="manual", notes=tuple(f"note {i}" for i in range(MAX_NOTES))),
+        sample_registration(
+            "kinect-5",
+            transform=RigidTransform.from_quat(
+                (0.0, 0.0, 1.0, 0.0), (0.0, 0.0, 6.0), "kinect-5", "kinect-0"
+            ),
+            path=tuple(f"k{i}" for i in range(MAX_SENSORS - 1)) + ("kinect-0",),
+        ),
+        sample_main_registration(),
+    ],
+    ids=["registered", "stale", "unregistered", "converging", "notes", "long-path", "main"],
+)
+def test_registrations_round_trip(msg: RegistrationMsg) -> None:
+    payload = msg.encode()
+    for decoded in (RegistrationMsg.decode(payload), decode_message(payload)):
+        assert isinstance(decoded, RegistrationMsg)
+        assert_registrations_close(msg, decoded)
+        assert type(decoded.path) is tuple and type(decoded.notes) is tuple
+        assert type(decoded.diversity.extent_m) is tuple
+        assert all(type(x) is float for x in decoded.diversity.extent_m)
+    again = RegistrationMsg.decode(payload)
+    assert RegistrationMsg.decode(again.encode()).encode() == again.encode()
+
+
+def test_registration_state_round_trips_with_nested_sensors() -> None:
+    msg = sample_state()
+    payload = msg.encode()
+    for decoded in (RegistrationStateMsg.decode(payload), decode_message(payload)):
+        assert isinstance(decoded, RegistrationStateMsg)
+        assert (decoded.main_sensor, decoded.user_mode, decoded.frozen) == (
+            "kinect-0",
+            "single",
+            False,
+        )
+        assert (decoded.t_ns, decoded.service, decoded.instance) == (
+            msg.t_ns,
+            "registrar",
+            "host-1",
+        )
+        assert type(decoded.sensors) is tuple and len(decoded.sensors) == 4
+        for a, b in zip(msg.sensors, decoded.sensors, strict=True):
+            assert_registrations_close(a, b)
+        assert decoded.sensors[2].transform.source == "kinect-2"
+        assert decoded.sensors[2].path == ("kinect-2", "kinect-1", "kinect-0")
+        assert decoded.sensors[3].transform is None
+
+
+def test_an_empty_registration_state_round_trips() -> None:
+    msg = RegistrationStateMsg(None, "pose", True, (), 0, "registrar", "i")
+    assert decode_message(msg.encode()) == msg
+    sensors = tuple(sample_registration(f"k{i}", "unregistered") for i in range(MAX_SENSORS))
+    full = dataclasses.replace(msg, sensors=sensors)
+    assert decode_message(full.encode()) == full  # no transforms: plain equality works
+
+
+@pytest.mark.parametrize(
+    "msg",
+    [
+        RegistrationCommandMsg("reset"),
+        RegistrationCommandMsg("reset", "kinect-2"),
+        RegistrationCommandMsg(
+            "set",
+            "kinect-2",
+            RigidTransform.from_quat((0.5, 0.5, -0.5, 0.5), (-1.25, 0.1, 3.5), "kinect-2", "main"),
+        ),
+        RegistrationCommandMsg("main", "kinect-3"),
+        RegistrationCommandMsg("freeze"),
+        RegistrationCommandMsg("freeze", "kinect-1"),
+        RegistrationCommandMsg("unfreeze"),
+        RegistrationCommandMsg("unfreeze", "kinect-1"),
+    ],
+    ids=lambda m: f"{m.command}-{m.sensor}",
+)
+def test_registration_commands_round_trip(msg: RegistrationCommandMsg) -> None:
+    payload = msg.encode()
+    for decoded in (RegistrationCommandMsg.decode(payload), decode_message(payload)):
+        assert isinstance(decoded, RegistrationCommandMsg)
+        assert (decoded.command, decoded.sensor) == (msg.command, msg.sensor)
+        assert_transforms_close(msg.transform, decoded.transform)
+
+
+def test_a_set_command_decodes_into_the_main_frame() -> None:
+    t = RigidTransform.from_quat(Q90Y, (1.0, 2.0, 3.0), "whatever", "kinect-0")
+    decoded = RegistrationCommandMsg.decode(RegistrationCommandMsg("set", "kinect-4", t).encode())
+    assert (decoded.transform.source, decoded.transform.target) == ("kinect-4", "main")
+    assert np.allclose(decoded.transform.matrix, t.matrix, atol=1e-6)
+
+
+def test_numpy_values_encode_in_a_registration() -> None:
+    extent = np.array([1.5, 0.25, 0.125])
+    msg = sample_registration(
+        rms_cm=np.float32(2.5),
+        samples=np.int64(12),
+        diversity=Diversity(tuple(extent), np.int32(3), extent[2] < 0.2),
+        revision=np.uint8(1),
+    )
+    d = orjson.loads(msg.encode())
+    assert d["diversity"] == {"extent_m": [1.5, 0.25, 0.125], "floor_cells": 3, "poor": True}
+    assert (d["rms_cm"], d["samples"], d["revision"]) == (2.5, 12, 1)
+    decoded = RegistrationMsg.decode(msg.encode())
+    assert decoded.diversity.poor is True and type(decoded.samples) is int
+
+
 # --------------------------------------------------------------------------------------------
 # Refusals: every field of every message
 # --------------------------------------------------------------------------------------------
@@ -427,10 +723,99 @@ R = RatedFrameMsg
 MI = ModelInfoMsg
 MS = ModelStatusMsg
 SW = ModelSwapMsg
+RG = RegistrationMsg
+RS = RegistrationStateMsg
+RC = RegistrationCommandMsg
 P0 = ("bodies", 0, "positions")
 Q0 = ("bodies", 0, "orientations")
 S0 = ("bodies", 0, "states")
 INTR = ("info", "intrinsics")
+TR = ("transform",)
+S2 = ("sensors", 2)
+
+
+def _many_sensors(d: dict) -> None:
+    s = d["sensors"][3]  # unregistered
+    d["sensors"] = [dict(s, sensor_id=f"k{i}") for i in range(MAX_SENSORS + 1)]
+
+
+def _registration_cases(cls: type, at: tuple, f: str) -> list[tuple[type, tuple, Any, str]]:
+    """A refusal for every field of a registration object at path ``at`` (field prefix ``f``)."""
+    return [
+        (cls, (*at, "sensor_id"), DELETE, f"{f}sensor_id"),
+        (cls, (*at, "sensor_id"), "a/b", f"{f}sensor_id"),
+        (cls, (*at, "sensor_id"), None, f"{f}sensor_id"),
+        (cls, (*at, "main_sensor"), DELETE, f"{f}main_sensor"),
+        (cls, (*at, "main_sensor"), "", f"{f}main_sensor"),
+        (cls, (*at, "main_sensor"), None, f"{f}main_sensor"),
+        (cls, (*at, "status"), DELETE, f"{f}status"),
+        (cls, (*at, "status"), "REGISTERED", f"{f}status"),
+        (cls, (*at, "status"), 1, f"{f}status"),
+        (cls, (*at, "status"), None, f"{f}status"),
+        (cls, (*at, "status"), "unregistered", f"{f}transform"),  # with a transform
+        (cls, (*at, "transform"), DELETE, f"{f}transform"),
+        (cls, (*at, "transform"), None, f"{f}transform"),  # registered without one
+        (cls, (*at, "transform"), [1, 0, 0, 0], f"{f}transform"),
+        (cls, (*at, "transform"), "identity", f"{f}transform"),
+        (cls, (*at, *TR, "rotation"), DELETE, f"{f}transform.rotation"),
+        (cls, (*at, *TR, "rotation"), [0.5, 0.0, 0.0, 0.0], f"{f}transform.rotation"),
+        (cls, (*at, *TR, "rotation"), [1.0, 1.0, 0.0, 0.0], f"{f}transform.rotation"),
+        (cls, (*at, *TR, "rotation"), [0.0, 0.0, 0.0, 0.0], f"{f}transform.rotation"),
+        (cls, (*at, *TR, "rotation"), [1.0, 0.0, 0.0], f"{f}transform.rotation"),
+        (cls, (*at, *TR, "rotation"), None, f"{f}transform.rotation"),
+        (cls, (*at, *TR, "rotation", 2), "0", f"{f}transform.rotation[2]"),
+        (cls, (*at, *TR, "rotation", 2), True, f"{f}transform.rotation[2]"),
+        (cls, (*at, *TR, "translation"), DELETE, f"{f}transform.translation"),
+        (cls, (*at, *TR, "translation"), [0.0, 0.0], f"{f}transform.translation"),
+        (cls, (*at, *TR, "translation"), 1.0, f"{f}transform.translation"),
+        (cls, (*at, *TR, "translation", 1), None, f"{f}transform.translation[1]"),
+        (cls, (*at, "source"), DELETE, f"{f}source"),
+        (cls, (*at, "source"), "guess", f"{f}source"),
+        (cls, (*at, "source"), None, f"{f}source"),
+        (cls, (*at, "path"), DELETE, f"{f}path"),
+        (cls, (*at, "path"), "kinect-1", f"{f}path"),
+        (cls, (*at, "path"), ["k"] * (MAX_SENSORS + 1), f"{f}path"),
+        (cls, (*at, "path", 0), "a/b", f"{f}path[0]"),
+        (cls, (*at, "path", 0), 5, f"{f}path[0]"),
+        (cls, (*at, "rms_cm"), DELETE, f"{f}rms_cm"),
+        (cls, (*at, "rms_cm"), -0.1, f"{f}rms_cm"),
+        (cls, (*at, "rms_cm"), "2", f"{f}rms_cm"),
+        (cls, (*at, "rms_cm"), True, f"{f}rms_cm"),
+        (cls, (*at, "samples"), DELETE, f"{f}samples"),
+        (cls, (*at, "samples"), -1, f"{f}samples"),
+        (cls, (*at, "samples"), 1.5, f"{f}samples"),
+        (cls, (*at, "samples"), None, f"{f}samples"),
+        (cls, (*at, "diversity"), DELETE, f"{f}diversity"),
+        (cls, (*at, "diversity"), None, f"{f}diversity"),
+        (cls, (*at, "diversity"), [1.0, 0.5, 0.2], f"{f}diversity"),
+        (cls, (*at, "diversity", "extent_m"), DELETE, f"{f}diversity.extent_m"),
+        (cls, (*at, "diversity", "extent_m"), [1.0, 0.5], f"{f}diversity.extent_m"),
+        (cls, (*at, "diversity", "extent_m"), [1.0, 0.5, 0.2, 0.1], f"{f}diversity.extent_m"),
+        (cls, (*at, "diversity", "extent_m"), 1.0, f"{f}diversity.extent_m"),
+        (cls, (*at, "diversity", "extent_m", 2), -0.5, f"{f}diversity.extent_m[2]"),
+        (cls, (*at, "diversity", "extent_m", 0), "1", f"{f}diversity.extent_m[0]"),
+        (cls, (*at, "diversity", "floor_cells"), DELETE, f"{f}diversity.floor_cells"),
+        (cls, (*at, "diversity", "floor_cells"), -1, f"{f}diversity.floor_cells"),
+        (cls, (*at, "diversity", "floor_cells"), 2.0, f"{f}diversity.floor_cells"),
+        (cls, (*at, "diversity", "poor"), DELETE, f"{f}diversity.poor"),
+        (cls, (*at, "diversity", "poor"), 0, f"{f}diversity.poor"),
+        (cls, (*at, "diversity", "poor"), "false", f"{f}diversity.poor"),
+        (cls, (*at, "frozen"), DELETE, f"{f}frozen"),
+        (cls, (*at, "frozen"), 1, f"{f}frozen"),
+        (cls, (*at, "frozen"), None, f"{f}frozen"),
+        (cls, (*at, "revision"), DELETE, f"{f}revision"),
+        (cls, (*at, "revision"), -1, f"{f}revision"),
+        (cls, (*at, "revision"), 7.0, f"{f}revision"),
+        (cls, (*at, "t_updated_ns"), DELETE, f"{f}t_updated_ns"),
+        (cls, (*at, "t_updated_ns"), 1.5, f"{f}t_updated_ns"),
+        (cls, (*at, "t_updated_ns"), 2**63, f"{f}t_updated_ns"),
+        (cls, (*at, "notes"), DELETE, f"{f}notes"),
+        (cls, (*at, "notes"), "a note", f"{f}notes"),
+        (cls, (*at, "notes"), ["n"] * (MAX_NOTES + 1), f"{f}notes"),
+        (cls, (*at, "notes"), [5], f"{f}notes[0]"),
+        (cls, (*at, "notes"), ["ok", "x" * (MAX_TEXT_LENGTH + 1)], f"{f}notes[1]"),
+    ]
+
 
 #: (message, path to change, new value or DELETE or a function of the dict, expected .field)
 CASES: list[tuple[type, tuple | None, Any, str]] = [
@@ -480,6 +865,68 @@ CASES: list[tuple[type, tuple | None, Any, str]] = [
     (MS, ("serving", "instance"), "", "serving.instance"),
     (SW, ("path",), "", "path"),
     (SW, ("path",), DELETE, "path"),
+    # registration
+    *_registration_cases(RG, (), ""),
+    (RG, ("path", 1), "kinect 0", "path[1]"),
+    (RG, ("path", 1), "", "path[1]"),
+    # registration_state: its own fields, then the nested registrations'
+    (RS, ("main_sensor",), DELETE, "main_sensor"),
+    (RS, ("main_sensor",), "a b", "main_sensor"),
+    (RS, ("main_sensor",), 0, "main_sensor"),
+    (RS, ("user_mode",), DELETE, "user_mode"),
+    (RS, ("user_mode",), "multi", "user_mode"),
+    (RS, ("user_mode",), None, "user_mode"),
+    (RS, ("frozen",), DELETE, "frozen"),
+    (RS, ("frozen",), "no", "frozen"),
+    (RS, ("sensors",), DELETE, "sensors"),
+    (RS, ("sensors",), {}, "sensors"),
+    (RS, ("sensors",), None, "sensors"),
+    (RS, None, _many_sensors, "sensors"),
+    (RS, ("sensors", 1), "kinect-1", "sensors[1]"),
+    (RS, ("sensors", 3), None, "sensors[3]"),
+    (RS, ("sensors", 2, "sensor_id"), "kinect-1", "sensors[2].sensor_id"),  # duplicate
+    *_registration_cases(RS, ("sensors", 0), "sensors[0]."),
+    (RS, (*S2, *TR, "rotation"), [1.0, 1.0, 0.0, 0.0], "sensors[2].transform.rotation"),
+    (RS, (*S2, *TR, "rotation", 3), None, "sensors[2].transform.rotation[3]"),
+    (RS, (*S2, "status"), "unregistered", "sensors[2].transform"),
+    (RS, (*S2, "rms_cm"), -1.0, "sensors[2].rms_cm"),
+    (RS, (*S2, "path", 2), "*", "sensors[2].path[2]"),
+    (
+        RS,
+        ("sensors", 3, "transform"),
+        {"rotation": [1, 0, 0, 0], "translation": [0, 0, 0]},
+        "sensors[3].transform",
+    ),
+    (RS, ("sensors", 3, "status"), "stale", "sensors[3].transform"),
+    (RS, ("t_ns",), DELETE, "t_ns"),
+    (RS, ("t_ns",), None, "t_ns"),
+    (RS, ("service",), DELETE, "service"),
+    (RS, ("service",), "", "service"),
+    (RS, ("instance",), DELETE, "instance"),
+    (RS, ("instance",), "h 1", "instance"),
+    # registration_command
+    (RC, ("command",), DELETE, "command"),
+    (RC, ("command",), "Set", "command"),
+    (RC, ("command",), "delete", "command"),
+    (RC, ("command",), None, "command"),
+    (RC, ("command",), "reset", "transform"),  # with a transform
+    (RC, ("command",), "main", "transform"),
+    (RC, ("command",), "freeze", "transform"),
+    (RC, ("command",), "unfreeze", "transform"),
+    (RC, ("sensor",), DELETE, "sensor"),
+    (RC, ("sensor",), None, "sensor"),  # set names a sensor
+    (RC, ("sensor",), "*", "sensor"),
+    (RC, ("sensor",), 3, "sensor"),
+    (RC, ("transform",), DELETE, "transform"),
+    (RC, ("transform",), None, "transform"),  # set without a transform
+    (RC, ("transform",), [], "transform"),
+    (RC, (*TR, "rotation"), DELETE, "transform.rotation"),
+    (RC, (*TR, "rotation"), [0.0, 0.0, 0.0, 0.0], "transform.rotation"),
+    (RC, (*TR, "rotation"), [0.9, 0.0, 0.0, 0.0], "transform.rotation"),
+    (RC, (*TR, "rotation", 0), "1", "transform.rotation[0]"),
+    (RC, (*TR, "translation"), DELETE, "transform.translation"),
+    (RC, (*TR, "translation"), [0.0] * 4, "transform.translation"),
+    (RC, (*TR, "translation", 2), False, "transform.translation[2]"),
     # bodies
     (B, ("sensor",), DELETE, "sensor"),
     (B, ("sensor",), 5, "sensor"),
@@ -874,6 +1321,80 @@ ENCODE_CASES: list[tuple[str, Callable[[], Any], str]] = [
     ("counter float", lambda: ServiceStatsMsg("s", "i", 0, 1.0, {"n": 1.5}, {}), "counters.n"),
     ("counter name", lambda: ServiceStatsMsg("s", "i", 0, 1.0, {3: 1}, {}), "counters"),
     ("service id", lambda: ServiceStatsMsg("s*", "i", 0, 1.0, {}, {}), "service"),
+    (
+        "unregistered with a transform",
+        lambda: dataclasses.replace(sample_registration(), status="unregistered"),
+        "transform",
+    ),
+    ("registered without a transform", lambda: sample_registration(transform=None), "transform"),
+    (
+        "transform in other frames",
+        lambda: sample_registration(transform=RigidTransform.identity("kinect-0", "kinect-1")),
+        "transform",
+    ),
+    ("negative rms", lambda: sample_registration(rms_cm=-0.5), "rms_cm"),
+    ("nan rms", lambda: sample_registration(rms_cm=math.nan), "rms_cm"),
+    ("bad id in path", lambda: sample_registration(path=("kinect-1", "k/0")), "path[1]"),
+    ("bad sensor_id", lambda: sample_registration("kinect 1"), "sensor_id"),
+    ("status", lambda: sample_registration(status="done"), "status"),
+    ("source", lambda: sample_registration(source="magic"), "source"),
+    (
+        "extent",
+        lambda: sample_registration(diversity=Diversity((1.0, -0.1, 0.0), 1, False)),
+        "diversity.extent_m[1]",
+    ),
+    (
+        "extent size",
+        lambda: sample_registration(diversity=Diversity((1.0, 0.1), 1, False)),
+        "diversity.extent_m",
+    ),
+    (
+        "poor",
+        lambda: sample_registration(diversity=Diversity((1.0, 0.1, 0.0), 1, 0)),
+        "diversity.poor",
+    ),
+    ("too many notes", lambda: sample_registration(notes=("n",) * (MAX_NOTES + 1)), "notes"),
+    (
+        "nested registration",
+        lambda: dataclasses.replace(
+            sample_state(),
+            sensors=(*sample_state().sensors[:2], sample_registration("kinect-2", rms_cm=-1.0)),
+        ),
+        "sensors[2].rms_cm",
+    ),
+    (
+        "nested frames",
+        lambda: dataclasses.replace(
+            sample_state(),
+            sensors=(sample_registration(transform=RigidTransform.identity("kinect-1", "x")),),
+        ),
+        "sensors[0].transform",
+    ),
+    (
+        "duplicate sensors",
+        lambda: dataclasses.replace(sample_state(), sensors=(sample_registration(),) * 2),
+        "sensors[1].sensor_id",
+    ),
+    ("user mode", lambda: dataclasses.replace(sample_state(), user_mode="many"), "user_mode"),
+    ("set without a transform", lambda: RegistrationCommandMsg("set", "kinect-1"), "transform"),
+    (
+        "set without a sensor",
+        lambda: RegistrationCommandMsg("set", None, RigidTransform.identity()),
+        "sensor",
+    ),
+    ("main without a sensor", lambda: RegistrationCommandMsg("main"), "sensor"),
+    (
+        "reset with a transform",
+        lambda: RegistrationCommandMsg("reset", "kinect-1", RigidTransform.identity()),
+        "transform",
+    ),
+    (
+        "freeze with a transform",
+        lambda: RegistrationCommandMsg("freeze", None, RigidTransform.identity()),
+        "transform",
+    ),
+    ("unknown command", lambda: RegistrationCommandMsg("undo"), "command"),
+    ("command sensor id", lambda: RegistrationCommandMsg("reset", "k*"), "sensor"),
 ]
 
 
@@ -904,6 +1425,14 @@ def test_encode_refuses_wrong_object_types() -> None:
         SensorInfoMsg(sample_info(), {"offset_ns": 0}).encode()  # type: ignore[arg-type]
     with pytest.raises(TypeError, match="^counters: expected a mapping"):
         ServiceStatsMsg("s", "i", 0, 0.0, [("n", 1)], {}).encode()  # type: ignore[arg-type]
+    with pytest.raises(TypeError, match="^transform: expected a RigidTransform"):
+        sample_registration(transform=np.eye(4)).encode()
+    with pytest.raises(TypeError, match="^diversity: expected a Diversity"):
+        sample_registration(diversity={"poor": True}).encode()
+    with pytest.raises(TypeError, match=r"^sensors\[1\]: expected a RegistrationMsg"):
+        dataclasses.replace(sample_state(), sensors=(sample_registration(), "k2")).encode()
+    with pytest.raises(TypeError, match="^transform: expected a RigidTransform"):
+        RegistrationCommandMsg("set", "k1", {"rotation": [1, 0, 0, 0]}).encode()  # type: ignore[arg-type]
 
 
 # --------------------------------------------------------------------------------------------

@@ -118,8 +118,22 @@ class KeySpace:
         return f"{self.prefix}/alive/{s}/{_id_or_wildcard('instance', instance)}"
 
     def registration(self, sensor: str = WILDCARD) -> str:
-        """``{p}/registration/{sensor}``: a sensor's estimated extrinsics (later issue)."""
+        """``{p}/registration/{sensor}``: a sensor's sensor2main transform (RegistrationMsg),
+        latched and queryable, by the registrar.
+        """
         return f"{self.prefix}/registration/{_id_or_wildcard('sensor', sensor)}"
+
+    def registrar_state(self) -> str:
+        """``{p}/registrar/state``: every sensor's registration (RegistrationStateMsg), latched
+        and queryable.
+        """
+        return f"{self.prefix}/registrar/state"
+
+    def registrar_command(self) -> str:
+        """``{p}/registrar/command``: queryable; the query payload is a RegistrationCommandMsg,
+        the reply the RegistrationStateMsg after it (or a reply error naming what is wrong).
+        """
+        return f"{self.prefix}/registrar/command"
 
     def fused_frame(self) -> str:
         """``{p}/fused/frame``: the fuser's output frame (later issue)."""
@@ -257,7 +271,19 @@ KEY_TABLE: tuple[KeyRow, ...] = (
         ("fusionkit get", "monitors"),
     ),
     KeyRow("{p}/alive/{service}/{instance}", None, "every service", ("fusionkit ps",)),
-    KeyRow("{p}/registration/{sensor}", None, "registrar", ("fuser",)),
+    KeyRow("{p}/registration/{sensor}", "RegistrationMsg", "registrar", ("fuser", "fusionkit CLI")),
+    KeyRow(
+        "{p}/registrar/state",
+        "RegistrationStateMsg",
+        "registrar",
+        ("fusionkit registration show", "fuser"),
+    ),
+    KeyRow(
+        "{p}/registrar/command",
+        "RegistrationCommandMsg",
+        "registrar",
+        ("fusionkit registration reset|set|main|freeze|unfreeze",),
+    ),
     KeyRow("{p}/fused/frame", None, "fuser", ("exporter",)),
     KeyRow("{p}/fused/users/{user}", None, "fuser", ("exporter",)),
     KeyRow("{p}/models/error/active", "ModelInfoMsg", "error-predict", ("fusionkit model show",)),

@@ -17,10 +17,23 @@ Wire format (all times are int nanoseconds of MESH time, positions metres)::
     clock        {"type":"clock","v":1,"t_ns":int}
     stats        {"type":"stats","v":1,"service":id,"instance":id,"t_ns":int,"uptime_s":float,
                   "counters":{name:int>=0},"latency_ms":{name:float>=0}}
+    registration {"type":"registration","v":1,"sensor_id":id,"main_sensor":id,"status":str,
+                  "transform":{"rotation":[w,x,y,z],"translation":[x,y,z]}|null,"source":str,
+                  "path":[id]*<=64,"rms_cm":float>=0|null,"samples":int>=0,
+                  "diversity":{"extent_m":[float>=0]*3,"floor_cells":int>=0,"poor":bool},
+                  "frozen":bool,"revision":int>=0,"t_updated_ns":int|null,"notes":[text]*<=8}
+    registration_state   {"type":"registration_state","v":1,"main_sensor":id|null,
+                  "user_mode":"single"|"pose","frozen":bool,"sensors":[registration]*<=64,
+                  "t_ns":int,"service":id,"instance":id}  (sensors without their type and v)
+    registration_command {"type":"registration_command","v":1,"command":str,"sensor":id|null,
+                  "transform":transform|null}
+
+(rated, model_info, model_status and model_swap: see their classes.)
 
 Precision: to keep payloads small, positions (body and truth) are rounded on encode to 4 decimals
-(0.1 mm) and quaternion components to 5 decimals (1e-5); every other number is exact. A decoded
-message therefore equals the encoded one within those roundings.
+(0.1 mm) and quaternion components to 5 decimals (1e-5); a registration's transform to 9
+decimals (rotation quaternion) and 6 decimals (translation, 1 µm); every other number is exact. A
+decoded message therefore equals the encoded one within those roundings.
 
 Validation: decoding checks everything before building a message, and encoding checks the same
 rules before sending, so a publisher fails at its end rather than every consumer dropping its
@@ -37,6 +50,9 @@ bad value (``bodies[1].positions[7][2]``), or ``payload`` for the payload as a w
 * each orientation is a unit quaternion within :data:`UNIT_QUATERNION_TOLERANCE` (1e-2, loose
   enough for the SDK's float32 output and our 1e-5 rounding) **or all zeros**: the Kinect SDK
   (and NTU RGB+D files) report ``0 0 0 0`` for the end joints, which have no orientation;
+  a transform's rotation is a unit quaternion within the same tolerance (never all zeros);
+* a registration's ``transform`` is null exactly when its ``status`` is ``unregistered``; a
+  command's ``transform`` is given exactly for ``set``, and ``set`` and ``main`` name a sensor;
 * ids (sensor, service, instance, stats names) follow :data:`fusionkit.mesh.keys.ID_RE`;
   free text (serial, source) is at most :data:`MAX_TEXT_LENGTH` characters; a stats message
   holds at most :data:`MAX_STATS_ENTRIES` counters and as many latencies.
@@ -65,23 +81,33 @@ from fusionkit.formats.recording import (
     sensor_info_to_dict,
 )
 from fusionkit.frames import Body, BodyFrame, SensorInfo, TruthFrame
+from fusionkit.geometry import RigidTransform
 from fusionkit.mesh.keys import ID_RE, ID_RULE
 from fusionkit.skeleton import JOINT_COUNT
 
 __all__ = [
     "MAX_BODIES",
+    "MAX_NOTES",
     "MAX_PAYLOAD_BYTES",
     "MAX_PERSONS",
+    "MAX_SENSORS",
     "MAX_STATS_ENTRIES",
     "MAX_TEXT_LENGTH",
     "MESSAGE_TYPES",
     "POSITION_DECIMALS",
     "QUAT_DECIMALS",
+    "REGISTRATION_COMMANDS",
+    "REGISTRATION_SOURCES",
+    "REGISTRATION_STATUSES",
     "SCHEMA_VERSION",
+    "TRANSFORM_QUAT_DECIMALS",
+    "TRANSLATION_DECIMALS",
     "UNIT_QUATERNION_TOLERANCE",
+    "USER_MODES",
     "BodyFrameMsg",
     "ClockReplyMsg",
     "ClockStatus",
+    "Diversity",
     "ERROR_DECIMALS",
     "Message",
     "MessageError",
@@ -90,6 +116,9 @@ __all__ = [
     "ModelStatusMsg",
     "ModelSwapMsg",
     "RatedFrameMsg",
+    "RegistrationCommandMsg",
+    "RegistrationMsg",
+    "RegistrationStateMsg",
     "SensorInfoMsg",
     "ServiceStatsMsg",
     "TruthFrameMsg",
@@ -111,6 +140,17 @@ MAX_METRICS_BYTES = 64 * 1024
 ERROR_DECIMALS = 2
 #: Allowed deviation of a quaternion's norm from 1 (all-zero quaternions are also allowed).
 UNIT_QUATERNION_TOLERANCE = 1e-2
+#: A registration's transform on the wire: quaternion to 1e-9, translation to 1 µm.
+TRANSFORM_QUAT_DECIMALS = 9
+TRANSLATION_DECIMALS = 6
+#: At most this many sensors in a registration state, and ids in a registration's path.
+MAX_SENSORS = 64
+#: At most this many notes (warnings) in a registration.
+MAX_NOTES = 8
+REGISTRATION_STATUSES = ("unregistered", "converging", "registered", "stale")
+REGISTRATION_SOURCES = ("main", "skeleton", "marker", "manual", "restored", "none")
+REGISTRATION_COMMANDS = ("reset", "set", "main", "freeze", "unfreeze")
+USER_MODES = ("single", "pose")
 
 _UNIT_NORM2_LO = (1.0 - UNIT_QUATERNION_TOLERANCE) ** 2
 _UNIT_NORM2_HI = (1.0 + UNIT_QUATERNION_TOLERANCE) ** 2
@@ -197,6 +237,20 @@ def _text(v: Any, field: str) -> str:
         raise MessageError(field, f"expected a string, got {_brief(v)}")
     if len(v) > MAX_TEXT_LENGTH:
         raise MessageError(field, f"at most {MAX_TEXT_LENGTH} characters, got {len(v)}")
+    return v
+
+
+def _bool(v: Any, field: str) -> bool:
+    if type(v) is not bool:
+        if not isinstance(v, np.bool_):
+            raise MessageError(field, f"expected true/false, got {_brief(v)}")
+        v = bool(v)
+    return v
+
+
+def _choice(v: Any, field: str, choices: tuple[str, ...]) -> str:
+    if type(v) is not str or v not in choices:
+        raise MessageError(field, f"expected one of {', '.join(choices)}; got {_brief(v)}")
     return v
 
 
@@ -303,6 +357,41 @@ def _orientations(v: Any, field: str) -> np.ndarray:
             f"{UNIT_QUATERNION_TOLERANCE} or all zeros (no orientation)",
         )
     return q
+
+
+def _quaternion(v: Any, field: str) -> np.ndarray:
+    """(4,) unit quaternion (w, x, y, z) within the orientations' tolerance; all zeros refused."""
+    q = _float_array(v, (4,), field)
+    norm2 = float(q @ q)
+    if not _UNIT_NORM2_LO <= norm2 <= _UNIT_NORM2_HI:
+        raise MessageError(
+            field,
+            f"not a unit quaternion (norm {math.sqrt(norm2):.6g}); expected norm 1 ± "
+            f"{UNIT_QUATERNION_TOLERANCE}",
+        )
+    return q
+
+
+def _transform_to_wire(t: Any, field: str) -> dict | None:
+    """A RigidTransform (or None) as the wire's transform object:
+    ``{"rotation": [w, x, y, z], "translation": [x, y, z]}`` (rounded), or None.
+    """
+    if t is None:
+        return None
+    if not isinstance(t, RigidTransform):
+        raise TypeError(f"{field}: expected a RigidTransform or None, got {_brief(t)}")
+    return {
+        "rotation": _round(t.quat, TRANSFORM_QUAT_DECIMALS),
+        "translation": _round(t.translation, TRANSLATION_DECIMALS),
+    }
+
+
+def _transform_from_wire(v: Any, field: str, source: str, target: str) -> RigidTransform:
+    """The wire transform object at ``field`` as ``source2target``."""
+    d = _obj(v, field)
+    q = _quaternion(_req(d, "rotation", field), f"{field}.rotation")
+    t = _float_array(_req(d, "translation", field), (3,), f"{field}.translation")
+    return RigidTransform.from_quat(q, t, source, target)
 
 
 def _name_map(v: Any, field: str, value: Callable[[Any, str], Any]) -> dict:
@@ -853,9 +942,7 @@ class ModelStatusMsg(_Wire):
 
     @classmethod
     def _from_wire(cls, d: dict) -> Self:
-        accepted = _req(d, "accepted")
-        if type(accepted) is not bool:
-            raise MessageError("accepted", f"expected true/false, got {_brief(accepted)}")
+        accepted = _bool(_req(d, "accepted"), "accepted")
         serving = _req(d, "serving")
         return cls(
             accepted=accepted,
@@ -894,6 +981,265 @@ class ModelSwapMsg(_Wire):
         return cls(path)
 
 
+@dataclass(frozen=True)
+class Diversity:
+    """How varied the poses behind a registration were (a part of :class:`RegistrationMsg`).
+
+    extent_m: principal standard deviations of the point cloud, metres, descending (each >= 0).
+    floor_cells: 0.5 m floor cells the user visited (>= 0). poor: too little variety to trust.
+    """
+
+    extent_m: tuple[float, float, float]
+    floor_cells: int
+    poor: bool
+
+    def _to_wire(self) -> dict:
+        return {
+            "extent_m": list(self.extent_m),
+            "floor_cells": self.floor_cells,
+            "poor": self.poor,
+        }
+
+    @classmethod
+    def _from_wire(cls, v: Any, field: str) -> Self:
+        d = _obj(v, field)
+        w = f"{field}.extent_m"
+        raw = _list(_req(d, "extent_m", field), w, 3, "numbers")
+        if len(raw) != 3:
+            raise MessageError(w, f"expected 3 numbers, got {len(raw)}")
+        extent = tuple(_float(x, f"{w}[{k}]", lo=0.0) for k, x in enumerate(raw))
+        return cls(
+            extent_m=extent,  # type: ignore[arg-type]
+            floor_cells=_int(_req(d, "floor_cells", field), f"{field}.floor_cells", lo=0),
+            poor=_bool(_req(d, "poor", field), f"{field}.poor"),
+        )
+
+
+@dataclass(frozen=True)
+class RegistrationMsg(_Wire):
+    """One sensor's registration on ``{p}/registration/{sensor}`` (latched and queryable).
+
+    transform: ``sensor2main`` (``p_main = R p_sensor + t``, metres) with ``source`` =
+    sensor_id and ``target`` = main_sensor (the encoder refuses other frames), or None exactly
+    when status is ``unregistered``. status: one of :data:`REGISTRATION_STATUSES`; source: one
+    of :data:`REGISTRATION_SOURCES` (how the transform was obtained). path: the sensor ids from
+    this sensor to the main sensor inclusive (``(main,)`` for the main sensor itself, ``()``
+    when unregistered; at most :data:`MAX_SENSORS`). rms_cm: residual of the last solve (cm,
+    >= 0) or None. samples: point pairs used in the last solve. frozen: this sensor's
+    registration is not being updated. revision: increments each time the published
+    registration changes. t_updated_ns: mesh time of the last change, or None. notes: at most
+    :data:`MAX_NOTES` human-readable warnings.
+    """
+
+    TYPE: ClassVar[str] = "registration"
+
+    sensor_id: str
+    main_sensor: str
+    status: str
+    transform: RigidTransform | None
+    source: str
+    path: tuple[str, ...]
+    rms_cm: float | None
+    samples: int
+    diversity: Diversity
+    frozen: bool
+    revision: int
+    t_updated_ns: int | None
+    notes: tuple[str, ...] = ()
+
+    def _to_wire(self, at: str = "") -> dict:
+        """``at``: the field path when embedded in another message (e.g. ``sensors[2]``)."""
+        f = f"{at}." if at else ""
+        t = self.transform
+        if isinstance(t, RigidTransform) and (t.source, t.target) != (
+            self.sensor_id,
+            self.main_sensor,
+        ):
+            raise MessageError(
+                f"{f}transform",
+                f"expected source {self.sensor_id!r} and target {self.main_sensor!r} "
+                f"(sensor2main), got source {t.source!r} and target {t.target!r}",
+            )
+        if not isinstance(self.diversity, Diversity):
+            raise TypeError(f"{f}diversity: expected a Diversity, got {_brief(self.diversity)}")
+        return {
+            "type": self.TYPE,
+            "v": SCHEMA_VERSION,
+            "sensor_id": self.sensor_id,
+            "main_sensor": self.main_sensor,
+            "status": self.status,
+            "transform": _transform_to_wire(t, f"{f}transform"),
+            "source": self.source,
+            "path": list(self.path),
+            "rms_cm": self.rms_cm,
+            "samples": self.samples,
+            "diversity": self.diversity._to_wire(),
+            "frozen": self.frozen,
+            "revision": self.revision,
+            "t_updated_ns": self.t_updated_ns,
+            "notes": list(self.notes),
+        }
+
+    @classmethod
+    def _from_wire(cls, d: dict, at: str = "") -> Self:
+        """``at``: the field path when embedded in another message (e.g. ``sensors[2]``)."""
+        f = f"{at}." if at else ""
+        sensor = _id(_req(d, "sensor_id", at), f"{f}sensor_id")
+        main = _id(_req(d, "main_sensor", at), f"{f}main_sensor")
+        status = _choice(_req(d, "status", at), f"{f}status", REGISTRATION_STATUSES)
+        raw_t = _req(d, "transform", at)
+        if status == "unregistered" and raw_t is not None:
+            raise MessageError(f"{f}transform", "must be null when status is 'unregistered'")
+        if status != "unregistered" and raw_t is None:
+            raise MessageError(f"{f}transform", f"required when status is {status!r}")
+        transform = (
+            None if raw_t is None else _transform_from_wire(raw_t, f"{f}transform", sensor, main)
+        )
+        source = _choice(_req(d, "source", at), f"{f}source", REGISTRATION_SOURCES)
+        raw_path = _list(_req(d, "path", at), f"{f}path", MAX_SENSORS, "sensor ids")
+        path = tuple(_id(s, f"{f}path[{i}]") for i, s in enumerate(raw_path))
+        rms = _req(d, "rms_cm", at)
+        rms = None if rms is None else _float(rms, f"{f}rms_cm", lo=0.0)
+        samples = _int(_req(d, "samples", at), f"{f}samples", lo=0)
+        diversity = Diversity._from_wire(_req(d, "diversity", at), f"{f}diversity")
+        frozen = _bool(_req(d, "frozen", at), f"{f}frozen")
+        revision = _int(_req(d, "revision", at), f"{f}revision", lo=0)
+        t_updated = _opt_int(_req(d, "t_updated_ns", at), f"{f}t_updated_ns")
+        raw_notes = _list(_req(d, "notes", at), f"{f}notes", MAX_NOTES, "notes")
+        notes = tuple(_text(n, f"{f}notes[{i}]") for i, n in enumerate(raw_notes))
+        return cls(
+            sensor_id=sensor,
+            main_sensor=main,
+            status=status,
+            transform=transform,
+            source=source,
+            path=path,
+            rms_cm=rms,
+            samples=samples,
+            diversity=diversity,
+            frozen=frozen,
+            revision=revision,
+            t_updated_ns=t_updated,
+            notes=notes,
+        )
+
+
+@dataclass(frozen=True)
+class RegistrationStateMsg(_Wire):
+    """The registrar's whole state on ``{p}/registrar/state`` (latched and queryable), also the
+    reply to a :class:`RegistrationCommandMsg` on ``{p}/registrar/command``.
+
+    main_sensor: the sensor every transform maps into, or None before there is one.
+    user_mode: one of :data:`USER_MODES`. frozen: the whole registrar is frozen.
+    sensors: every sensor's registration (at most :data:`MAX_SENSORS`, distinct sensor ids).
+    t_ns: mesh time of the snapshot. service / instance: who publishes it.
+    """
+
+    TYPE: ClassVar[str] = "registration_state"
+
+    main_sensor: str | None
+    user_mode: str
+    frozen: bool
+    sensors: tuple[RegistrationMsg, ...]
+    t_ns: int
+    service: str
+    instance: str
+
+    def _to_wire(self) -> dict:
+        sensors = []
+        for i, s in enumerate(self.sensors):
+            if not isinstance(s, RegistrationMsg):
+                raise TypeError(f"sensors[{i}]: expected a RegistrationMsg, got {_brief(s)}")
+            sensors.append(_nested(s._to_wire(f"sensors[{i}]")))
+        return {
+            "type": self.TYPE,
+            "v": SCHEMA_VERSION,
+            "main_sensor": self.main_sensor,
+            "user_mode": self.user_mode,
+            "frozen": self.frozen,
+            "sensors": sensors,
+            "t_ns": self.t_ns,
+            "service": self.service,
+            "instance": self.instance,
+        }
+
+    @classmethod
+    def _from_wire(cls, d: dict) -> Self:
+        main = _req(d, "main_sensor")
+        main = None if main is None else _id(main, "main_sensor")
+        user_mode = _choice(_req(d, "user_mode"), "user_mode", USER_MODES)
+        frozen = _bool(_req(d, "frozen"), "frozen")
+        raw = _list(_req(d, "sensors"), "sensors", MAX_SENSORS, "sensors")
+        sensors = []
+        seen: dict[str, int] = {}
+        for i, s in enumerate(raw):
+            w = f"sensors[{i}]"
+            reg = RegistrationMsg._from_wire(_obj(s, w), w)
+            if reg.sensor_id in seen:
+                raise MessageError(
+                    f"{w}.sensor_id",
+                    f"duplicate sensor id {reg.sensor_id!r} (also sensors[{seen[reg.sensor_id]}])",
+                )
+            seen[reg.sensor_id] = i
+            sensors.append(reg)
+        return cls(
+            main_sensor=main,
+            user_mode=user_mode,
+            frozen=frozen,
+            sensors=tuple(sensors),
+            t_ns=_int(_req(d, "t_ns"), "t_ns"),
+            service=_id(_req(d, "service"), "service"),
+            instance=_id(_req(d, "instance"), "instance"),
+        )
+
+
+@dataclass(frozen=True)
+class RegistrationCommandMsg(_Wire):
+    """A request to the registrar, the query payload on ``{p}/registrar/command``; the reply is
+    the :class:`RegistrationStateMsg` after the command, or a reply error naming what is wrong.
+
+    command: one of :data:`REGISTRATION_COMMANDS`. reset: forget ``sensor``'s registration (None:
+    every sensor's). set: use ``transform`` as ``sensor``'s sensor2main (both required).
+    main: make ``sensor`` the main sensor (required). freeze / unfreeze: stop / resume updating
+    ``sensor`` (None: the whole registrar). transform: only for ``set``; decoded with
+    ``source`` = sensor and ``target`` = ``"main"`` (the wire does not name the main sensor).
+    """
+
+    TYPE: ClassVar[str] = "registration_command"
+
+    command: str
+    sensor: str | None = None
+    transform: RigidTransform | None = None
+
+    def _to_wire(self) -> dict:
+        return {
+            "type": self.TYPE,
+            "v": SCHEMA_VERSION,
+            "command": self.command,
+            "sensor": self.sensor,
+            "transform": _transform_to_wire(self.transform, "transform"),
+        }
+
+    @classmethod
+    def _from_wire(cls, d: dict) -> Self:
+        command = _choice(_req(d, "command"), "command", REGISTRATION_COMMANDS)
+        sensor = _req(d, "sensor")
+        if sensor is None:
+            if command in ("set", "main"):
+                raise MessageError("sensor", f"required for the command {command!r}")
+        else:
+            sensor = _id(sensor, "sensor")
+        raw_t = _req(d, "transform")
+        if command == "set" and raw_t is None:
+            raise MessageError("transform", "required for the command 'set'")
+        if command != "set" and raw_t is not None:
+            raise MessageError("transform", f"must be null for the command {command!r}")
+        transform = (
+            None if raw_t is None else _transform_from_wire(raw_t, "transform", sensor, "main")
+        )
+        return cls(command, sensor, transform)
+
+
 Message = (
     BodyFrameMsg
     | SensorInfoMsg
@@ -904,6 +1250,9 @@ Message = (
     | ModelInfoMsg
     | ModelStatusMsg
     | ModelSwapMsg
+    | RegistrationMsg
+    | RegistrationStateMsg
+    | RegistrationCommandMsg
 )
 
 #: Wire ``"type"`` -> message class.
@@ -920,6 +1269,9 @@ MESSAGE_TYPES: Mapping[str, type[Message]] = MappingProxyType(
             ModelInfoMsg,
             ModelStatusMsg,
             ModelSwapMsg,
+            RegistrationMsg,
+            RegistrationStateMsg,
+            RegistrationCommandMsg,
         )
     }
 )
