@@ -113,19 +113,26 @@ services:
     depends_on:
       - mesh-clock
 
+  # Every sensor's transform to the main sensor (kinect-0), from the users' skeletons
+  # (docs: services/registrar/__init__.py). The registration persists in the named volume
+  # registrar-state (FUSIONKIT_STATE_DIR, the service user's home in the image, so the volume
+  # starts owned by it): a restarted container publishes it at once;
+  # `fusionkit registration reset` starts over.
+  registrar:
+    <<: *fusionkit-service
+    command: ["python", "-m", "fusionkit_services.registrar", "--main-sensor", "kinect-0"]
+    environment:
+      <<: *mesh-env
+      FUSIONKIT_STATE_DIR: /var/lib/fusionkit
+    volumes:
+      - ./deploy/zenoh/peer.json5:/etc/fusionkit/zenoh.json5:ro
+      - registrar-state:/var/lib/fusionkit
+    depends_on:
+      - mesh-clock
+
   # ---------------------------------------------------------------------------------------
   # Services of later issues. Uncomment each once services/<module>/__main__.py exists
   # (tests/deploy/test_compose.py refuses a command whose module does not exist).
-  #
-  # registrar:                          # per-sensor transforms, persisted across restarts
-  #   <<: *fusionkit-service
-  #   command: ["python", "-m", "fusionkit_services.registrar"]
-  #   environment:
-  #     <<: *mesh-env
-  #   volumes:
-  #     - ./deploy/zenoh/peer.json5:/etc/fusionkit/zenoh.json5:ro
-  #     - registrar-state:/var/lib/fusionkit
-  #   depends_on: [mesh-clock]
   #
   # fuser:                              # fused users, markers and rigid bodies
   #   <<: *fusionkit-service
@@ -144,7 +151,7 @@ services:
   #     - ./deploy/zenoh/peer.json5:/etc/fusionkit/zenoh.json5:ro
   #     - exporter-captures:/var/lib/fusionkit
   #   depends_on: [mesh-clock]
-#
-# volumes:
-#   registrar-state:
-#   exporter-captures:
+
+volumes:
+  registrar-state:
+  # exporter-captures:                # with the exporter

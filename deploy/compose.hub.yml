@@ -46,13 +46,8 @@ services:
       FUSIONKIT_LISTEN: tcp/${FUSIONKIT_HUB:?set FUSIONKIT_HUB to this hub machine's IP address on the network the camera PCs reach}:0
       FUSIONKIT_CONNECT: tcp/${FUSIONKIT_HUB:?set FUSIONKIT_HUB to this hub machine's IP address on the network the camera PCs reach}:7447
 
-  # Later issues, each on its own port (uncomment together with docker-compose.yml):
-  # error-predict:
-  #   network_mode: host
-  #   environment:
-  #     FUSIONKIT_LISTEN: tcp/${FUSIONKIT_HUB:?set FUSIONKIT_HUB ...}:7449
-  #     FUSIONKIT_CONNECT: tcp/${FUSIONKIT_HUB:?set FUSIONKIT_HUB ...}:7447
-  # registrar:      ... :7450
+  # The pipeline services, each on a port of its own. Later issues add, the same way (and
+  # uncommented together with docker-compose.yml):
   # fuser:          ... :7451
   # exporter:       ... :7452  (its REST port is then the host's own)
   error-predict:
@@ -61,4 +56,13 @@ services:
       - mesh-clock
     environment:
       FUSIONKIT_LISTEN: tcp/${FUSIONKIT_HUB:?set FUSIONKIT_HUB to this hub machine's IP address on the network the camera PCs reach}:7449
+      FUSIONKIT_CONNECT: tcp/${FUSIONKIT_HUB:?set FUSIONKIT_HUB to this hub machine's IP address on the network the camera PCs reach}:7447
+
+  # The registrar's state volume (registrar-state) comes from docker-compose.yml.
+  registrar:
+    network_mode: host
+    depends_on:
+      - mesh-clock
+    environment:
+      FUSIONKIT_LISTEN: tcp/${FUSIONKIT_HUB:?set FUSIONKIT_HUB to this hub machine's IP address on the network the camera PCs reach}:7450
       FUSIONKIT_CONNECT: tcp/${FUSIONKIT_HUB:?set FUSIONKIT_HUB to this hub machine's IP address on the network the camera PCs reach}:7447

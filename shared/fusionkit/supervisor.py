@@ -1,7 +1,9 @@
 """``fusionkit up``: every service of the mesh as a supervised child process on this machine.
 
 The embedded default: 4 simulated sensors, one person in natural movement, peer mode on
-loopback with multicast off. ``mesh-clock`` starts first and listens on
+loopback with multicast off; the registrar takes ``kinect-0`` as the main sensor and keeps
+its registration in its default state file (see ``fusionkit_services.registrar``), so a
+second ``fusionkit up`` starts registered. ``mesh-clock`` starts first and listens on
 ``tcp/127.0.0.1:{port}`` (the seed); every other service listens on a loopback port of its
 own and connects to the seed, and gossip links them to each other.
 
@@ -90,6 +92,10 @@ def embedded_default(
             "--seed",
             str(seed),
         ),
+        # The registration persists in the default state file ($FUSIONKIT_STATE_DIR, else
+        # $XDG_STATE_HOME/fusionkit, else ~/.local/state/fusionkit): a later `fusionkit up`
+        # restores it at once; `fusionkit registration reset` starts over.
+        "registrar": (*peer, "--main-sensor", "kinect-0"),
     }
     known = [name for name, _ in SERVICE_MODULES]
     if only:

@@ -48,6 +48,7 @@ SERVICE_ENV = frozenset(
         "FUSIONKIT_MODELS_DIR",
         "FUSIONKIT_MODEL",
         "FUSIONKIT_SENSOR_FILTER",
+        "FUSIONKIT_STATE_DIR",
     }
 )
 #: Variables only compose reads (interpolated into the files), documented in docs/deployment.md.
@@ -258,7 +259,27 @@ def test_every_command_runs_an_existing_service_module():
             "does not exist"
         )
         seen.add(match.group(1))
-    assert {"mesh_clock", "kinect_capture"} <= seen
+    assert {"mesh_clock", "kinect_capture", "error_predict", "registrar"} <= seen
+
+
+def test_the_registrar_keeps_its_state_in_a_named_volume_the_service_user_owns():
+    """FUSIONKIT_STATE_DIR is a named volume (declared at the top level) at the service user's
+    home in the image, so docker initialises the volume owned by that user."""
+    doc = load(SINGLE_HOST)
+    registrar = doc["services"]["registrar"]
+    state_dir = environment(registrar).get("FUSIONKIT_STATE_DIR")
+    assert state_dir == "/var/lib/fusionkit"
+    named = {}
+    for volume in registrar.get("volumes") or []:
+        source, _, rest = str(volume).partition(":")
+        if not source.startswith((".", "/", "~")):
+            named[source] = rest.split(":", 1)[0]
+    assert named == {"registrar-state": state_dir}, registrar.get("volumes")
+    assert "registrar-state" in (doc.get("volumes") or {}), "declare the volume at the top level"
+    # overriding `volumes` drops the anchor's: the Zenoh config must be mounted again
+    assert mounted_zenoh_config(SINGLE_HOST, registrar) is not None
+    useradd = next(a for w, a in dockerfile_instructions() if w == "RUN" and "useradd" in a)
+    assert f"--home-dir {state_dir}" in useradd and "--create-home" in useradd
 
 
 def test_overlay_services_exist_in_the_base_file():
@@ -509,8 +530,9 @@ def test_build_context_installs_every_service(tmp_path):
     assert run.returncode == 0, f"pip wheel failed on the build context:\n{run.stderr[-3000:]}"
     (wheel,) = wheels.glob("*.whl")
     names = set(zipfile.ZipFile(wheel).namelist())
-    for module in ("mesh_clock", "kinect_capture"):
+    for module in ("mesh_clock", "kinect_capture", "error_predict", "registrar"):
         assert f"fusionkit_services/{module}/__main__.py" in names
+    assert "fusionkit/registration/registrar.py" in names
     assert any(n.startswith("fusionkit/data/") for n in names)
 
 
@@ -572,8 +594,12 @@ def test_compose_validates_the_single_host_mesh():
         "kinect-capture",
         "kinect-capture-node",
         "mesh-clock",
+        "registrar",
     ]
     assert ok(compose("-f", "docker-compose.yml", "config", "--profiles")).split() == ["per-sensor"]
+    assert ok(compose("-f", "docker-compose.yml", "config", "--volumes")).split() == [
+        "registrar-state"
+    ]
     ok(compose("-f", "docker-compose.yml", "--profile", "per-sensor", "config", "-q"))
 
 
@@ -582,7 +608,8 @@ def test_compose_validates_the_hub_overlay_and_requires_the_hub_address():
     files = ("-f", "docker-compose.yml", "-f", "deploy/compose.hub.yml")
     out = ok(compose(*files, "config", FUSIONKIT_HUB="192.0.2.10"))
     assert "FUSIONKIT_LISTEN: tcp/192.0.2.10:7447" in out
-    assert out.count("network_mode: host") == 4, out
+    assert out.count("network_mode: host") == 5, out
+    assert "FUSIONKIT_LISTEN: tcp/192.0.2.10:7450" in out  # the registrar's port
     missing = compose(*files, "config")
     assert missing.returncode != 0
     assert "set FUSIONKIT_HUB" in missing.stderr, missing.stderr

@@ -50,6 +50,10 @@ def test_mesh_clock_and_kinect_capture_exit_0_on_sigint():
         ("kinect_capture", ["--speed", "-1", "--source", "replay", "--recording", "x"], "speed"),
         ("mesh_clock", ["--connect", "localhost"], "localhost"),
         ("mesh_clock", ["--instance", "a/b"], "instance"),
+        ("registrar", ["--user-mode", "crowd"], "user_mode"),
+        ("registrar", ["--solve-interval", "0"], "solve_interval_s"),
+        ("registrar", ["--main-sensor", "kinect/0"], "main_sensor"),
+        ("registrar", ["--sensors", "a b"], "sensor_filter"),
     ],
 )
 def test_bad_configuration_is_refused_with_a_message(module, args, message):
@@ -63,6 +67,25 @@ def test_bad_configuration_is_refused_with_a_message(module, args, message):
     assert message in r.stderr
 
 
+def test_registrar_exits_0_on_sigint_and_saves_its_state(state_dir):
+    seed = f"tcp/127.0.0.1:{free_port()}"
+    common = ("--no-multicast", "--instance", "smoke")
+    clock = service("mesh_clock", "--listen", seed, *common)
+    registrar = None
+    try:
+        clock.wait_for("started")
+        registrar = service("registrar", "--listen", "tcp/127.0.0.1:0", "--connect", seed, *common)
+        registrar.wait_for("serving")
+        assert registrar.interrupt() == 0, registrar.output()
+        assert "stopped" in registrar.output()
+        assert (state_dir / "registration.json").is_file()  # saved on the way out
+        assert clock.interrupt() == 0, clock.output()
+    finally:
+        clock.kill()
+        if registrar is not None:
+            registrar.kill()
+
+
 def test_bad_environment_is_refused_with_its_name():
     r = subprocess.run(
         [sys.executable, "-m", "fusionkit_services.kinect_capture"],
@@ -73,3 +96,15 @@ def test_bad_environment_is_refused_with_its_name():
     )
     assert r.returncode == 2
     assert "FUSIONKIT_SENSORS" in r.stderr
+
+
+def test_registrar_refuses_a_bad_environment_with_its_name():
+    r = subprocess.run(
+        [sys.executable, "-m", "fusionkit_services.registrar"],
+        capture_output=True,
+        text=True,
+        timeout=60,
+        env={**__import__("os").environ, "FUSIONKIT_SOLVE_INTERVAL_S": "soon"},
+    )
+    assert r.returncode == 2
+    assert "FUSIONKIT_SOLVE_INTERVAL_S" in r.stderr

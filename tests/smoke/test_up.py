@@ -82,6 +82,71 @@ def test_up_serves_four_sensors_at_30_fps_and_stops_cleanly():
         up.kill()
 
 
+def _registrations(seed: tuple[str, ...]) -> dict[str, dict]:
+    """``fusionkit get 'fusionkit/registration/**'``: sensor -> its registration message."""
+    r = _cli("get", "fusionkit/registration/**", *seed)
+    if r.returncode != 0:
+        return {}
+    msgs = [orjson.loads(line) for line in r.stdout.splitlines()]
+    return {m["payload"]["sensor_id"]: m["payload"] for m in msgs}
+
+
+SENSORS = [f"kinect-{i}" for i in range(4)]
+
+
+def test_up_registers_all_four_sensors_within_a_minute_and_a_restart_restores_them(
+    state_dir, record_property
+):
+    """The acceptance of the registrar: ``fusionkit up`` + ``fusionkit get
+    'fusionkit/registration/**'`` shows 4 registered sensors within 60 s; the next ``up``
+    (same state dir) has them registered at once, from the state file."""
+    import time
+
+    port = free_port()
+    seed = ("--connect", f"tcp/127.0.0.1:{port}")
+    t0 = time.monotonic()
+    up = fusionkit("up", "--port", str(port))
+    try:
+        up.wait_for("registrar/local serving", 30)
+        regs: dict[str, dict] = {}
+        while True:
+            regs = _registrations(seed)
+            if sorted(regs) == SENSORS and all(r["status"] == "registered" for r in regs.values()):
+                break
+            assert time.monotonic() - t0 < 60, (
+                f"not all registered after 60 s: "
+                f"{ {s: r['status'] for s, r in regs.items()} }\n" + up.output()[-4000:]
+            )
+            time.sleep(2)
+        took = time.monotonic() - t0
+        record_property("seconds_to_registered", round(took, 1))
+        print(f"fusionkit up: all 4 sensors registered after {took:.1f} s")
+        assert regs["kinect-0"]["source"] == "main"
+        assert all(regs[s]["source"] == "skeleton" for s in SENSORS[1:]), regs
+        r = _cli("registration", "show", *seed)
+        assert r.returncode == 0, r.stderr.decode()
+        rows = [ln.split() for ln in r.stdout.decode().splitlines() if ln.startswith("kinect-")]
+        assert [row[1] for row in rows] == ["registered"] * 4
+        assert up.interrupt(30) == 0, up.output()
+        assert "restarting" not in up.output()
+    finally:
+        up.kill()
+    assert (state_dir / "registration.json").is_file()
+
+    port = free_port()
+    seed = ("--connect", f"tcp/127.0.0.1:{port}")
+    up = fusionkit("up", "--port", str(port), "--only", "mesh-clock,registrar")
+    try:
+        up.wait_for("restored the registration of 4 sensor(s)", 30)
+        again = _registrations(seed)
+        assert sorted(again) == SENSORS
+        assert all(r["status"] == "registered" for r in again.values()), again
+        assert all(again[s]["source"] == "restored" for s in SENSORS[1:]), again
+        assert up.interrupt(30) == 0, up.output()
+    finally:
+        up.kill()
+
+
 def test_services_stop_when_the_supervisor_is_killed():
     """A killed `fusionkit up` leaves no services behind (they watch their supervisor)."""
     import os

@@ -1,0 +1,450 @@
+"""The registrar coroutine: rated frames -> the registration core -> latched registrations
+(see the package doc)."""
+
+from __future__ import annotations
+
+import asyncio
+import math
+import os
+import time
+from collections.abc import Iterable, Mapping
+from dataclasses import dataclass, replace
+from functools import partial
+from pathlib import Path
+
+import numpy as np
+import zenoh
+
+from fusionkit.mesh.bridge import LatchedPublisher, QueryRequest, put_blocking
+from fusionkit.mesh.keys import validate_id
+from fusionkit.mesh.messages import (
+    MAX_NOTES,
+    USER_MODES,
+    Diversity,
+    MessageError,
+    RatedFrameMsg,
+    RegistrationCommandMsg,
+    RegistrationMsg,
+    RegistrationStateMsg,
+)
+from fusionkit.mesh.service import ServiceContext
+from fusionkit.registration.registrar import (
+    Registrar,
+    RegistrarSettings,
+    SensorRegistration,
+)
+from fusionkit.registration.store import StateFileError, load_state, save_state
+
+SERVICE = "registrar"
+STATE_FILE_NAME = "registration.json"
+#: The subscriber's buffer: over 30 s of 4 sensors at 30 fps, so a solve never drops frames.
+FRAME_BUFFER = 4096
+
+
+def default_state_file(env: Mapping[str, str] | None = None) -> Path:
+    """Where the registration is kept when ``--state-file`` is not given:
+    ``$FUSIONKIT_STATE_DIR/registration.json``, else
+    ``$XDG_STATE_HOME/fusionkit/registration.json``, else
+    ``~/.local/state/fusionkit/registration.json``.
+    """
+    env = os.environ if env is None else env
+    if env.get("FUSIONKIT_STATE_DIR"):
+        return Path(env["FUSIONKIT_STATE_DIR"]) / STATE_FILE_NAME
+    if env.get("XDG_STATE_HOME"):
+        return Path(env["XDG_STATE_HOME"]) / "fusionkit" / STATE_FILE_NAME
+    return Path.home() / ".local" / "state" / "fusionkit" / STATE_FILE_NAME
+
+
+@dataclass(frozen=True)
+class RegistrarConfig:
+    """registrar options (``--config`` JSON, ``FUSIONKIT_<NAME>`` env, flags).
+
+    main_sensor: the sensor whose camera frame is the world (None: the first one heard).
+    user_mode: "single" (one user in the area) or "pose" (several users, told apart by their
+    bones and pose). solve_interval_s: wall seconds between solves. state_file: the
+    persistence file (None: :func:`default_state_file`). sensor_filter: which sensors ("*").
+    """
+
+    main_sensor: str | None = None
+    user_mode: str = "single"
+    solve_interval_s: float = 1.0
+    state_file: str | None = None
+    sensor_filter: str = "*"
+
+    def __post_init__(self) -> None:
+        if self.main_sensor is not None:
+            validate_id("main_sensor", self.main_sensor)
+        if self.user_mode not in USER_MODES:
+            raise ValueError(
+                f"user_mode: expected one of {', '.join(USER_MODES)}, got {self.user_mode!r}"
+            )
+        if not (math.isfinite(self.solve_interval_s) and self.solve_interval_s > 0):
+            raise ValueError(
+                f"solve_interval_s: must be a positive number of seconds, "
+                f"got {self.solve_interval_s!r}"
+            )
+        if self.state_file is not None and not self.state_file.strip():
+            raise ValueError("state_file: must not be empty")
+        if self.sensor_filter != "*":
+            validate_id("sensor_filter", self.sensor_filter)
+
+    def settings(self) -> RegistrarSettings:
+        return RegistrarSettings(
+            main_sensor=self.main_sensor,
+            user_mode=self.user_mode,
+            solve_interval_s=self.solve_interval_s,
+        )
+
+    def state_path(self) -> Path:
+        return Path(self.state_file) if self.state_file else default_state_file()
+
+
+def to_message(reg: SensorRegistration) -> RegistrationMsg:
+    """The core's registration as the wire message (the one converter, core -> message)."""
+    status, transform, notes = reg.status, reg.transform, tuple(reg.notes)
+    if status == "unregistered":
+        transform = None
+    elif transform is None:
+        # The wire requires a transform for every status but "unregistered"; a registration
+        # that lost its transform is reported as unregistered, saying why.
+        notes = (f"{status}: no transform to publish; re-registering", *notes)
+        status = "unregistered"
+    else:
+        transform = replace(transform, source=reg.sensor_id, target=reg.main_sensor)
+    d = reg.diversity
+    return RegistrationMsg(
+        sensor_id=reg.sensor_id,
+        main_sensor=reg.main_sensor,
+        status=status,
+        transform=transform,
+        source=reg.source,
+        path=tuple(reg.path),
+        rms_cm=None if reg.rms_cm is None else float(reg.rms_cm),
+        samples=int(reg.samples),
+        diversity=Diversity(tuple(float(x) for x in d.extent_m), int(d.floor_cells), bool(d.poor)),
+        frozen=bool(reg.frozen),
+        revision=int(reg.revision),
+        t_updated_ns=None if reg.t_updated_ns is None else int(reg.t_updated_ns),
+        notes=notes[:MAX_NOTES],
+    )
+
+
+def _utc_stamp() -> str:
+    return time.strftime("%Y%m%dT%H%M%SZ", time.gmtime())
+
+
+class RegistrarService:
+    """The core on the event loop, its latched publishers and its state file."""
+
+    def __init__(self, ctx: ServiceContext, cfg: RegistrarConfig, state_file: Path | None):
+        self.ctx, self.cfg = ctx, cfg
+        self.state_file = state_file
+        self.registrar = Registrar(cfg.settings())
+        self._pubs: dict[str, LatchedPublisher] = {}
+        self._state_pub = LatchedPublisher(ctx.session, ctx.keys.registrar_state())
+        ctx.on_close(self._close_publishers)
+        self._status: dict[str, str] = {}
+        self._newest_ns: int | None = None
+        self._save_failing = False
+        self._publishing = asyncio.Lock()
+        self.solve_ms_max = 0
+        ctx.stats.gauge("solve_ms_max", lambda: self.solve_ms_max)
+
+    def _close_publishers(self) -> None:
+        for pub in self._pubs.values():
+            pub.close()
+        self._state_pub.close()
+
+    def now_ns(self) -> int:
+        """Mesh time for the core: the newest frame's capture time; before any frame, this
+        host's clock (close to mesh time on the mesh-clock host; only stamps updates)."""
+        return self._newest_ns if self._newest_ns is not None else time.time_ns()
+
+    # -- persistence ------------------------------------------------------------------------
+
+    def _move_aside(self, reason: str) -> None:
+        path = self.state_file
+        aside = path.with_name(f"{path.name}.corrupt-{_utc_stamp()}")
+        try:
+            os.replace(path, aside)
+        except OSError as exc:
+            self.ctx.log.error(
+                "%s; could not move it aside (%s): not saving the registration, so as not to "
+                "overwrite it; move or delete it and restart",
+                reason,
+                exc.strerror,
+            )
+            self.state_file = None
+            return
+        self.ctx.log.error(
+            "%s; moved it to %s and starting with no registration (inspect it, or delete it)",
+            reason,
+            aside,
+        )
+
+    def restore(self) -> list[str]:
+        """Resume from the state file, if there is one; the sensors it restored."""
+        if self.state_file is None:
+            return []
+        try:
+            snap = load_state(self.state_file)
+        except StateFileError as exc:
+            self._move_aside(str(exc))
+            return []
+        if snap is None:
+            self.ctx.log.info("no registration file at %s yet: starting empty", self.state_file)
+            return []
+        try:
+            self.registrar.restore(snap, self.now_ns())
+        except ValueError as exc:
+            self.registrar = Registrar(self.cfg.settings())  # restore may have half-applied
+            self._move_aside(f"registration file {self.state_file}: cannot restore it: {exc}")
+            return []
+        restored = list(self.registrar.sensors)
+        self.ctx.log.info(
+            "restored the registration of %d sensor(s) from %s", len(restored), self.state_file
+        )
+        return restored
+
+    def save(self) -> None:
+        """Write the state file (atomically). A failure is logged once and counted."""
+        if self.state_file is None:
+            return
+        try:
+            save_state(self.state_file, self.registrar.snapshot())
+        except (OSError, TypeError, ValueError) as exc:
+            self.ctx.stats.count("errors")
+            if not self._save_failing:
+                self.ctx.log.error(
+                    "could not save the registration to %s: %s", self.state_file, exc
+                )
+            self._save_failing = True
+            return
+        if self._save_failing:
+            self.ctx.log.info("saving the registration to %s works again", self.state_file)
+        self._save_failing = False
+        self.ctx.stats.count("saves")
+
+    # -- publishing -------------------------------------------------------------------------
+
+    def messages(self) -> dict[str, RegistrationMsg]:
+        """Every sensor's message; one the wire refuses is logged, counted and left out."""
+        out = {}
+        for s, reg in self.registrar.registrations().items():
+            msg = to_message(reg)
+            try:
+                msg.encode()
+            except MessageError as exc:
+                self.ctx.stats.count("errors")
+                self.ctx.log.warning("registration of %s refused by its schema: %s", s, exc)
+                continue
+            out[s] = msg
+        return out
+
+    def state(self, messages: dict[str, RegistrationMsg] | None = None) -> RegistrationStateMsg:
+        messages = self.messages() if messages is None else messages
+        r = self.registrar
+        return RegistrationStateMsg(
+            main_sensor=r.main_sensor,
+            user_mode=r.user_mode,
+            frozen=bool(r.frozen),
+            sensors=tuple(messages.values()),
+            t_ns=self.now_ns(),
+            service=self.ctx.name,
+            instance=self.ctx.instance,
+        )
+
+    def _log_status(self, msg: RegistrationMsg) -> None:
+        if self._status.get(msg.sensor_id) == msg.status:
+            return
+        self._status[msg.sensor_id] = msg.status
+        rms = "" if msg.rms_cm is None else f", rms {msg.rms_cm:.2f} cm"
+        path = " > ".join(msg.path) or "-"
+        self.ctx.log.info(
+            "sensor %s: %s (%s%s, path %s)", msg.sensor_id, msg.status, msg.source, rms, path
+        )
+
+    async def publish(self, sensors: Iterable[str]) -> None:
+        """Put the current registration of ``sensors`` and then the whole state.
+
+        One publish at a time, the core read under the lock: what goes out is one consistent
+        state, and the last put on each key always carries the latest state.
+        """
+        async with self._publishing:
+            await self._publish(sensors)
+
+    async def _publish(self, sensors: Iterable[str]) -> None:
+        messages = self.messages()
+        state = self.state(messages).encode()
+        out = []
+        for s in sensors:
+            msg = messages.get(s)
+            if msg is None:
+                continue
+            pub = self._pubs.get(s)
+            if pub is None:
+                pub = self._pubs[s] = LatchedPublisher(
+                    self.ctx.session, self.ctx.keys.registration(s)
+                )
+            out.append((pub, msg.encode()))
+            self._log_status(msg)
+        for pub, payload in out:
+            await put_blocking(pub, payload)
+        await put_blocking(self._state_pub, state)
+        self.ctx.stats.count("messages_out", len(out) + 1)
+
+    # -- queries ----------------------------------------------------------------------------
+
+    async def answer_registration(self, q: QueryRequest) -> list[tuple[str, bytes]]:
+        asked = zenoh.KeyExpr(q.key_expr)
+        replies = []
+        for s, msg in self.messages().items():
+            key = self.ctx.keys.registration(s)
+            if zenoh.KeyExpr(key).intersects(asked):
+                replies.append((key, msg.encode()))
+        return replies
+
+    async def answer_state(self, _q: QueryRequest) -> list[tuple[str, bytes]]:
+        return [(self.ctx.keys.registrar_state(), self.state().encode())]
+
+    def apply(self, cmd: RegistrationCommandMsg) -> list[str]:
+        """Run one command on the core; CommandError (a ValueError) says why it is refused."""
+        r, t = self.registrar, self.now_ns()
+        if cmd.command == "reset":
+            return r.reset(cmd.sensor, t)
+        if cmd.command == "set":
+            return r.set_transform(cmd.sensor, cmd.transform, t)
+        if cmd.command == "main":
+            return r.set_main(cmd.sensor, t)
+        if cmd.command == "freeze":
+            return r.freeze(cmd.sensor, t)
+        if cmd.command == "unfreeze":
+            return r.unfreeze(cmd.sensor, t)
+        raise ValueError(f"command: {cmd.command!r} is not handled")  # the schema forbids it
+
+    async def answer_command(self, q: QueryRequest) -> list[tuple[str, bytes]]:
+        """Apply a ``RegistrationCommandMsg``; a bad one raises (the querier gets reply_err)."""
+        if not q.payload:
+            raise ValueError("empty query: the payload must be a RegistrationCommandMsg")
+        cmd = RegistrationCommandMsg.decode(q.payload)
+        changed = self.apply(cmd)
+        self.ctx.stats.count("commands")
+        self.ctx.log.info(
+            "command %s%s: %s",
+            cmd.command,
+            f" {cmd.sensor}" if cmd.sensor else "",
+            f"changed {', '.join(changed)}" if changed else "nothing changed",
+        )
+        await self.publish(changed)
+        self.save()
+        return [(self.ctx.keys.registrar_command(), self.state().encode())]
+
+    # -- the loops --------------------------------------------------------------------------
+
+    async def solve_periodically(self) -> None:
+        """Every ``solve_interval_s`` of wall time, solve if frames came in since the last."""
+        frames_at_last = -1
+        while True:
+            await asyncio.sleep(self.cfg.solve_interval_s)
+            r = self.registrar
+            if self._newest_ns is None or r.frames == frames_at_last:
+                continue
+            frames_at_last = r.frames
+            t0 = time.perf_counter()
+            changed = r.solve(self._newest_ns)
+            ms = (time.perf_counter() - t0) * 1e3
+            self.solve_ms_max = max(self.solve_ms_max, math.ceil(ms))
+            self.ctx.stats.count("solves")
+            self.ctx.log.debug("solve: %.1f ms, %d changed", ms, len(changed))
+            if changed:
+                await self.publish(changed)
+                self.save()
+
+    async def consume(self, sub) -> None:
+        async for rec, msg in self.ctx.decoded(sub, RatedFrameMsg.decode):
+            f = msg.frame
+            bodies = f.bodies
+            try:
+                self.registrar.add_frame(
+                    f.sensor_id,
+                    f.t_capture_ns,
+                    np.array([b.tracking_id for b in bodies], dtype=np.int64),
+                    np.array([b.positions for b in bodies]).reshape(-1, 25, 3),
+                    np.array([b.states for b in bodies]).reshape(-1, 25),
+                    msg.errors_cm,
+                )
+            except ValueError as exc:
+                self.ctx.stats.count("errors")
+                self.ctx.log.warning("could not use %s seq %d: %s", f.sensor_id, f.seq, exc)
+                continue
+            self.ctx.stats.count("frames_in")
+            if self._newest_ns is None or f.t_capture_ns > self._newest_ns:
+                self._newest_ns = f.t_capture_ns
+            if f.sensor_id not in self._pubs:  # first heard of: list it at once
+                await self.publish([f.sensor_id])
+            self.ctx.stats.latency.add_ns(time.time_ns() - rec.t_received_ns)
+
+
+async def main(ctx: ServiceContext, cfg: RegistrarConfig) -> None:
+    svc = RegistrarService(ctx, cfg, cfg.state_path())
+    restored = svc.restore()
+    # The registrar's own subscriber before anything is announced (no frame is missed).
+    sub = ctx.subscribe(ctx.keys.sensor_rated(cfg.sensor_filter), maxlen=FRAME_BUFFER)
+    # (marker frames, ctx.keys.sensor_markers(), go to registrar.add_markers once they have
+    # a message type)
+    # Every sensor known at start (the configured main sensor, those restored) at once.
+    await svc.publish(sorted({*restored, *svc.registrar.sensors}))
+    ctx.queryable(ctx.keys.registration("*"), svc.answer_registration)
+    ctx.queryable(ctx.keys.registrar_state(), svc.answer_state)
+    ctx.queryable(ctx.keys.registrar_command(), svc.answer_command)
+    ctx.on_close(svc.save)  # once more on the way out
+    ctx.spawn(svc.solve_periodically(), "solve")
+    ctx.log.info(
+        "serving",
+        extra={
+            "fields": {
+                "main_sensor": cfg.main_sensor or "(first heard)",
+                "user_mode": cfg.user_mode,
+                "sensors": cfg.sensor_filter,
+                "state_file": str(svc.state_file),
+                "restored": len(restored),
+            }
+        },
+    )
+    await svc.consume(sub)
+
+
+def build(args) -> partial:
+    from fusionkit.mesh.config import load_config
+
+    flags = {
+        "main_sensor": args.main_sensor,
+        "user_mode": args.user_mode,
+        "solve_interval_s": args.solve_interval,
+        "state_file": args.state_file,
+        "sensor_filter": args.sensors,
+    }
+    cfg = load_config(RegistrarConfig, file=args.config, env=os.environ, flags=flags)
+    return partial(main, cfg=cfg)
+
+
+def add_arguments(parser) -> None:
+    g = parser.add_argument_group("registrar")
+    g.add_argument("--config", metavar="FILE.json", help="options as a JSON object")
+    g.add_argument(
+        "--main-sensor", metavar="ID", help="the sensor defining the world frame (first heard)"
+    )
+    g.add_argument(
+        "--user-mode",
+        metavar="MODE",
+        help="single (one user; default) or pose (several users, matched by bones and pose)",
+    )
+    g.add_argument("--solve-interval", type=float, metavar="S", help="seconds between solves (1)")
+    g.add_argument(
+        "--state-file",
+        metavar="FILE",
+        help="where the registration persists ($FUSIONKIT_STATE_DIR/registration.json, else "
+        "$XDG_STATE_HOME/fusionkit/registration.json, else "
+        "~/.local/state/fusionkit/registration.json)",
+    )
+    g.add_argument("--sensors", help="which sensors: an id or '*' (all)")

@@ -1,0 +1,644 @@
+"""The registrar on real Zenoh sessions: rated frames in, latched registrations out, commands,
+persistence across a restart, and the ``fusionkit registration`` commands against it.
+
+The registrar runs in-process (``fusionkit.mesh.service.serve``) with its own session; the test's
+session is the seed. Its input is the simulated rig's frames rated with the shipped error model,
+stamped with their true capture time (what the mesh clock gives within ~1 ms) and published in
+the order they would arrive. The state file is always under the test's tmp dir.
+"""
+
+from __future__ import annotations
+
+import asyncio
+import contextlib
+import dataclasses
+import logging
+import threading
+from functools import partial
+
+import numpy as np
+import orjson
+import pytest
+
+from fusionkit.errormodel.rating import load_default_model, rate_frame
+from fusionkit.geometry import RigidTransform
+from fusionkit.heuristics import HeuristicsTracker
+from fusionkit.mesh.bridge import aget, control_publisher, latched_subscriber
+from fusionkit.mesh.keys import KeySpace
+from fusionkit.mesh.messages import (
+    ModelRef,
+    RatedFrameMsg,
+    RegistrationCommandMsg,
+    RegistrationMsg,
+    RegistrationStateMsg,
+    ServiceStatsMsg,
+)
+from fusionkit.mesh.service import serve
+from fusionkit.mesh.session import MeshSettings, close_session, open_session
+from fusionkit.registration.evaluate import transform_error, true_sensor2main
+from fusionkit.registration.store import load_state
+from fusionkit.sim.rig import RigSimulator, default_rig
+from fusionkit_services.registrar.service import SERVICE, RegistrarConfig
+from fusionkit_services.registrar.service import main as registrar_main
+from tests.integration.meshutil import async_wait_until, free_port, wait_subscribed
+
+pytestmark = [pytest.mark.integration, pytest.mark.slow]
+
+KEYS = KeySpace()
+SENSORS = [f"kinect-{i}" for i in range(4)]
+RIG_SEED = 3
+FEED_S = 20.0
+INSTANCE = "t"
+REG_ALL = f"{KEYS.prefix}/registration/**"
+
+
+@dataclasses.dataclass(frozen=True)
+class Feed:
+    """Rated frames of the simulated rig, in arrival order: (sensor, payload, t_capture_ns)."""
+
+    rig: object
+    frames: list[tuple[str, bytes, int]]
+
+    def first(self, seconds: float) -> list[tuple[str, bytes, int]]:
+        t0 = self.frames[0][2]
+        return [f for f in self.frames if f[2] - t0 < seconds * 1e9]
+
+
+@pytest.fixture(scope="module")
+def feed() -> Feed:
+    rig = default_rig(seed=RIG_SEED)
+    sim, model, tracker = RigSimulator(rig), load_default_model(), HeuristicsTracker()
+    ref = ModelRef(model.info.name, model.info.version, model.info.sha256)
+    frames = []
+    for _ in range(int(FEED_S)):
+        chunk = sim.step(1.0)
+        arrivals = []
+        for sc in chunk.sensors.values():
+            for k, frame in enumerate(sc.body_frames()):
+                stamped = dataclasses.replace(frame, t_capture_ns=int(sc.t_true_ns[k]))
+                arrivals.append((int(sc.t_arrival_ns[k]), stamped))
+        arrivals.sort(key=lambda a: a[0])
+        for _, frame in arrivals:
+            errors = rate_frame(tracker, model, frame)
+            payload = RatedFrameMsg(frame=frame, errors_cm=errors, model=ref).encode()
+            frames.append((frame.sensor_id, payload, frame.t_capture_ns))
+    return Feed(rig, frames)
+
+
+def _seed() -> tuple[str, MeshSettings, MeshSettings]:
+    seed = f"tcp/127.0.0.1:{free_port()}"
+    test = MeshSettings(listen=(seed,), multicast=False)
+    peer = MeshSettings(listen=("tcp/127.0.0.1:0",), connect=(seed,), multicast=False)
+    return seed, test, peer
+
+
+@contextlib.asynccontextmanager
+async def _registrar(peer: MeshSettings, cfg: RegistrarConfig):
+    stop = asyncio.Event()
+    task = asyncio.ensure_future(
+        serve(
+            SERVICE,
+            INSTANCE,
+            peer,
+            partial(registrar_main, cfg=cfg),
+            stats_period_s=0.5,
+            stop=stop,
+            handle_signals=False,
+        )
+    )
+    try:
+        yield task
+    finally:
+        stop.set()
+        code = await asyncio.wait_for(task, 15)
+        assert code == 0, f"registrar exited with {code}"
+
+
+async def _state(session, timeout_s: float = 1.0) -> RegistrationStateMsg | None:
+    for r in await aget(session, KEYS.registrar_state(), timeout_s=timeout_s):
+        if r.ok:
+            return RegistrationStateMsg.decode(r.payload)
+    return None
+
+
+async def _ready(session) -> RegistrationStateMsg:
+    return await async_wait_until(lambda: _state(session), 15, 0.05, what="the registrar")
+
+
+async def _command(session, cmd: RegistrationCommandMsg | bytes):
+    payload = cmd if isinstance(cmd, bytes) else cmd.encode()
+    (reply,) = await aget(session, KEYS.registrar_command(), payload=payload, timeout_s=5)
+    return reply
+
+
+async def _ok(session, cmd: RegistrationCommandMsg) -> RegistrationStateMsg:
+    reply = await _command(session, cmd)
+    assert reply.ok, reply.error
+    return RegistrationStateMsg.decode(reply.payload)
+
+
+async def _registrations(session, selector: str) -> dict[str, RegistrationMsg]:
+    out = {}
+    for r in await aget(session, selector, timeout_s=2):
+        assert r.ok, r.error
+        m = RegistrationMsg.decode(r.payload)
+        assert r.key == KEYS.registration(m.sensor_id)
+        out[m.sensor_id] = m
+    return out
+
+
+async def _counters(session) -> dict[str, int]:
+    (r,) = await aget(session, KEYS.stats(SERVICE, INSTANCE), timeout_s=2)
+    return ServiceStatsMsg.decode(r.payload).counters
+
+
+async def _publish(session, frames, *, burst: int = 120, pause_s: float = 0.25) -> None:
+    """Put the frames in order; ``burst`` frames (1 s of 4 sensors) every ``pause_s``."""
+    pubs = {}
+    for i, (sid, payload, _t) in enumerate(frames):
+        pub = pubs.get(sid)
+        if pub is None:
+            pub = pubs[sid] = control_publisher(session, KEYS.sensor_rated(sid))
+            await wait_subscribed(pub)
+        pub.put(payload)
+        if (i + 1) % burst == 0:
+            await asyncio.sleep(pause_s)
+    for pub in pubs.values():
+        pub.undeclare()
+
+
+async def _fed(session, frames) -> None:
+    """Publish and wait until the registrar has taken every frame."""
+    await _publish(session, frames)
+    await async_wait_until(
+        lambda: _frames_in_at_least(session, len(frames)), 10, 0.05, what="frames taken"
+    )
+
+
+async def _frames_in_at_least(session, n: int) -> bool:
+    return (await _counters(session)).get("frames_in", 0) >= n
+
+
+async def _latched(session, key_expr: str, n: int, timeout_s: float = 5.0):
+    """What a late latched subscriber gets: the first message per key, until n keys."""
+    sub = latched_subscriber(session, key_expr)
+    got = {}
+    try:
+        async with asyncio.timeout(timeout_s):
+            async for r in sub:
+                got.setdefault(r.key, r.payload)
+                if len(got) >= n:
+                    break
+    except TimeoutError:
+        pass
+    finally:
+        sub.close()
+    return got
+
+
+def _cfg(tmp_path, **kw) -> RegistrarConfig:
+    kw.setdefault("main_sensor", "kinect-0")
+    kw.setdefault("state_file", str(tmp_path / "state" / "registration.json"))
+    return RegistrarConfig(**kw)
+
+
+def _same_transform(a: RigidTransform, b: RigidTransform, tol: float = 1e-5) -> None:
+    np.testing.assert_allclose(a.rotation, b.rotation, atol=tol)
+    np.testing.assert_allclose(a.translation, b.translation, atol=tol)
+
+
+# -- from frames to registrations -------------------------------------------------------------
+
+
+def test_rated_frames_register_every_sensor_near_the_truth_and_a_restart_keeps_it(feed, tmp_path):
+    cfg = _cfg(tmp_path, solve_interval_s=0.2)
+
+    async def run():
+        _seed_ep, test, peer = _seed()
+        session = await open_session(test)
+        try:
+            async with _registrar(peer, cfg):
+                await _ready(session)
+                feeding = asyncio.ensure_future(_publish(session, feed.frames))
+                loop = asyncio.get_running_loop()
+                t0 = loop.time()
+
+                async def all_registered():
+                    s = await _state(session)
+                    ok = s and [r.status for r in s.sensors] == ["registered"] * 4
+                    return s if ok else None
+
+                state = await async_wait_until(all_registered, 60, 0.2, what="4 registered")
+                took = loop.time() - t0
+                await feeding
+                late = await _latched(session, KEYS.registration("*"), 4)
+                every = await _registrations(session, REG_ALL)
+                one = await _registrations(session, KEYS.registration("kinect-1"))
+                counters = await _counters(session)
+            # the same state file, no frames: registered at once
+            async with _registrar(peer, cfg):
+                restored = await _ready(session)
+            return state, took, late, every, one, counters, restored
+        finally:
+            await close_session(session)
+
+    state, took, late, every, one, counters, restored = asyncio.run(run())
+    assert state.main_sensor == "kinect-0" and state.service == SERVICE
+    by_id = {r.sensor_id: r for r in state.sensors}
+    assert by_id["kinect-0"].source == "main" and by_id["kinect-0"].path == ("kinect-0",)
+    for s in SENSORS[1:]:
+        r = by_id[s]
+        rot, trans = transform_error(r.transform, true_sensor2main(feed.rig, s, "kinect-0"))
+        assert rot < 2.0 and trans < 5.0, f"{s}: {rot:.2f} deg, {trans:.2f} cm off the truth"
+        assert r.source == "skeleton" and r.path[0] == s and r.path[-1] == "kinect-0"
+        assert r.revision >= 1 and r.samples >= 1500 and r.rms_cm is not None
+        assert not r.diversity.poor
+    assert took < 45, f"{took:.1f} s to register"
+    # a late subscriber gets every sensor's registration at once
+    assert sorted(late) == [KEYS.registration(s) for s in SENSORS]
+    assert sorted(every) == SENSORS and list(one) == ["kinect-1"]
+    assert counters["frames_in"] == len(feed.frames) and counters["dropped"] == 0
+    assert counters["solves"] >= 3 and counters["saves"] >= 1
+    # persisted, and restored by the next instance before any frame
+    assert set(load_state(cfg.state_file)["sensors"]) == set(SENSORS)
+    again = {r.sensor_id: r for r in restored.sensors}
+    assert [again[s].status for s in SENSORS] == ["registered"] * 4
+    for s in SENSORS[1:]:
+        assert again[s].source == "restored"
+        # the last published transform (the file may hold a later refinement)
+        rot, trans = transform_error(again[s].transform, every[s].transform)
+        assert rot < 0.5 and trans < 1.0, (s, rot, trans)
+
+
+def test_every_sensor_is_listed_as_soon_as_it_is_heard(feed, tmp_path):
+    cfg = _cfg(tmp_path, solve_interval_s=600)  # no solve: only the first publication
+
+    async def run():
+        _seed_ep, test, peer = _seed()
+        session = await open_session(test)
+        try:
+            async with _registrar(peer, cfg):
+                empty = await _ready(session)
+                await _fed(session, feed.first(1.0))
+                every = await _registrations(session, REG_ALL)
+                late = await _latched(session, KEYS.registration("*"), 4)
+                state = await _state(session)
+            return empty, every, late, state
+        finally:
+            await close_session(session)
+
+    empty, every, late, state = asyncio.run(run())
+    # The configured main sensor is listed (registered: it is the world) before any frame.
+    assert [r.sensor_id for r in empty.sensors] == ["kinect-0"]
+    assert empty.main_sensor == "kinect-0" and empty.sensors[0].status == "registered"
+    assert sorted(every) == SENSORS and sorted(late) == [KEYS.registration(s) for s in SENSORS]
+    main = every["kinect-0"]
+    assert (main.status, main.source, main.path) == ("registered", "main", ("kinect-0",))
+    _same_transform(main.transform, RigidTransform.identity())
+    for s in SENSORS[1:]:
+        m = every[s]
+        assert (m.status, m.transform, m.main_sensor) == ("unregistered", None, "kinect-0")
+        assert RegistrationMsg.decode(late[KEYS.registration(s)]) == m
+    assert [r.sensor_id for r in state.sensors] == SENSORS
+
+
+def test_malformed_rated_frames_are_counted_and_dropped(feed, tmp_path):
+    cfg = _cfg(tmp_path, solve_interval_s=600)
+    good = feed.first(0.5)
+    bad = [b"not json", b'{"type": "rated", "v": 1}', orjson.dumps({"type": "bodies", "v": 1})]
+
+    async def run():
+        _seed_ep, test, peer = _seed()
+        session = await open_session(test)
+        try:
+            async with _registrar(peer, cfg):
+                await _ready(session)
+                pub = control_publisher(session, KEYS.sensor_rated("kinect-1"))
+                await wait_subscribed(pub)
+                for payload in bad:
+                    pub.put(payload)
+                pub.undeclare()
+                await _fed(session, good)
+                await async_wait_until(lambda: _decode_errors_at_least(session, len(bad)), 5, 0.05)
+                return await _counters(session), await _state(session)
+        finally:
+            await close_session(session)
+
+    counters, state = asyncio.run(run())
+    assert counters["decode_errors"] == len(bad)
+    assert counters["frames_in"] == len(good)
+    assert counters["messages_in"] == len(good) + len(bad)
+    assert len(state.sensors) == 4
+
+
+async def _decode_errors_at_least(session, n: int) -> bool:
+    return (await _counters(session)).get("decode_errors", 0) >= n
+
+
+# -- commands ---------------------------------------------------------------------------------
+
+
+def _transform(yaw_deg: float, t) -> RigidTransform:
+    from scipy.spatial.transform import Rotation
+
+    R = Rotation.from_euler("y", yaw_deg, degrees=True).as_matrix()
+    return RigidTransform(R, np.asarray(t, float), "x", "main")
+
+
+def test_commands_set_reset_main_freeze_unfreeze(feed, tmp_path):
+    cfg = _cfg(tmp_path, solve_interval_s=600)
+    T1 = _transform(90, [3.0, 0.1, 3.0])
+
+    async def run():
+        _seed_ep, test, peer = _seed()
+        session = await open_session(test)
+        out = {}
+        try:
+            async with _registrar(peer, cfg):
+                await _ready(session)
+                await _fed(session, feed.first(0.5))
+                watch = latched_subscriber(session, KEYS.registration("kinect-1"))
+                out["set"] = await _ok(session, RegistrationCommandMsg("set", "kinect-1", T1))
+                async with asyncio.timeout(5):
+                    async for r in watch:
+                        m = RegistrationMsg.decode(r.payload)
+                        if m.status == "registered":
+                            out["published"] = m
+                            break
+                watch.close()
+                out["reset"] = await _ok(session, RegistrationCommandMsg("reset", "kinect-1"))
+                await _ok(session, RegistrationCommandMsg("set", "kinect-1", T1))
+                out["main"] = await _ok(session, RegistrationCommandMsg("main", "kinect-1"))
+                out["freeze"] = await _ok(session, RegistrationCommandMsg("freeze"))
+                out["unfreeze"] = await _ok(session, RegistrationCommandMsg("unfreeze"))
+                out["reset_all"] = await _ok(session, RegistrationCommandMsg("reset"))
+                out["unknown"] = await _command(session, RegistrationCommandMsg("main", "kinect-9"))
+                out["no_transform"] = await _command(
+                    session,
+                    orjson.dumps(
+                        {
+                            "type": "registration_command",
+                            "v": 1,
+                            "command": "set",
+                            "sensor": "kinect-1",
+                            "transform": None,
+                        }
+                    ),
+                )
+                out["garbage"] = await _command(session, b"\x00garbage")
+                out["empty"] = await _command(session, b"")
+                out["main_is_set"] = await _command(
+                    session, RegistrationCommandMsg("set", "kinect-1", T1)
+                )
+                out["after"] = await _state(session)
+                out["counters"] = await _counters(session)
+            return out
+        finally:
+            await close_session(session)
+
+    out = asyncio.run(run())
+    s1 = {r.sensor_id: r for r in out["set"].sensors}["kinect-1"]
+    assert (s1.status, s1.source, s1.frozen) == ("registered", "manual", True)
+    assert s1.path == ("kinect-1", "kinect-0")
+    _same_transform(s1.transform, T1)
+    assert out["published"].source == "manual" and out["published"].revision == s1.revision
+
+    r1 = {r.sensor_id: r for r in out["reset"].sensors}["kinect-1"]
+    assert (r1.status, r1.transform, r1.frozen) == ("unregistered", None, False)
+
+    main = out["main"]
+    assert main.main_sensor == "kinect-1"
+    by_id = {r.sensor_id: r for r in main.sensors}
+    assert all(r.main_sensor == "kinect-1" for r in main.sensors)
+    assert by_id["kinect-1"].source == "main"
+    _same_transform(by_id["kinect-1"].transform, RigidTransform.identity())
+    _same_transform(by_id["kinect-0"].transform, T1.inverse())  # kinect-0 -> kinect-1
+
+    assert out["freeze"].frozen and by_id["kinect-0"].status == "registered"
+    assert {r.sensor_id: r for r in out["freeze"].sensors}["kinect-0"].frozen
+    assert not out["unfreeze"].frozen
+    assert not {r.sensor_id: r for r in out["unfreeze"].sensors}["kinect-0"].frozen
+    assert [r.status for r in out["reset_all"].sensors if r.sensor_id != "kinect-1"] == [
+        "unregistered"
+    ] * 3
+
+    errors = {k: out[k] for k in ("unknown", "no_transform", "garbage", "empty", "main_is_set")}
+    assert not any(r.ok for r in errors.values())
+    assert "kinect-9" in errors["unknown"].error and "unknown" in errors["unknown"].error
+    assert "transform" in errors["no_transform"].error
+    assert "MessageError" in errors["garbage"].error
+    assert "RegistrationCommandMsg" in errors["empty"].error
+    assert "main sensor" in errors["main_is_set"].error
+    # the service kept running and answering
+    assert out["after"] is not None and out["after"].main_sensor == "kinect-1"
+    assert out["counters"]["commands"] == 7 and out["counters"]["errors"] >= 5
+
+
+# -- persistence ------------------------------------------------------------------------------
+
+
+def test_a_restarted_registrar_answers_its_registrations_at_once(feed, tmp_path):
+    cfg = _cfg(tmp_path, solve_interval_s=600)
+    T1, T2 = _transform(90, [3.0, 0.1, 3.0]), _transform(-90, [-3.0, 0.0, 3.0])
+
+    async def run():
+        _seed_ep, test, peer = _seed()
+        session = await open_session(test)
+        try:
+            async with _registrar(peer, cfg):
+                await _ready(session)
+                await _fed(session, feed.first(0.5))
+                await _ok(session, RegistrationCommandMsg("set", "kinect-1", T1))
+                await _ok(session, RegistrationCommandMsg("set", "kinect-2", T2))
+            async with _registrar(peer, cfg):
+                state = await _ready(session)
+                every = await _registrations(session, REG_ALL)
+                late = await _latched(session, KEYS.registration("*"), 4)
+                counters = await _counters(session)
+            return state, every, late, counters
+        finally:
+            await close_session(session)
+
+    state, every, late, counters = asyncio.run(run())
+    assert counters.get("frames_in", 0) == 0
+    assert sorted(every) == SENSORS and sorted(late) == [KEYS.registration(s) for s in SENSORS]
+    for s, T in (("kinect-1", T1), ("kinect-2", T2)):
+        m = every[s]
+        assert (m.status, m.source, m.frozen) == ("registered", "manual", True), m
+        _same_transform(m.transform, T)
+    assert every["kinect-3"].status == "unregistered"
+    assert every["kinect-0"].source == "main"
+    assert state.main_sensor == "kinect-0"
+
+
+@pytest.mark.parametrize(
+    ("content", "reason"),
+    [
+        (b'{"format": "fusionkit-registration", "version": 1, "sensors": {', "not valid JSON"),
+        (b'{"format": "something else"}', "not a fusionkit-registration document"),
+    ],
+    ids=["corrupt", "foreign"],
+)
+def test_an_unusable_state_file_is_moved_aside_and_the_registrar_starts_empty(
+    tmp_path, caplog, content, reason
+):
+    cfg = _cfg(tmp_path, solve_interval_s=600)
+    path = tmp_path / "state" / "registration.json"
+    path.parent.mkdir()
+    path.write_bytes(content)
+
+    async def run():
+        _seed_ep, test, peer = _seed()
+        session = await open_session(test)
+        try:
+            async with _registrar(peer, cfg):
+                return await _ready(session)
+        finally:
+            await close_session(session)
+
+    with caplog.at_level(logging.ERROR, logger=SERVICE):
+        state = asyncio.run(run())
+    assert [r.sensor_id for r in state.sensors] == ["kinect-0"]  # only the configured main
+    (aside,) = path.parent.glob("registration.json.corrupt-*")
+    assert aside.read_bytes() == content
+    (record,) = [r for r in caplog.records if r.name == SERVICE and r.levelno >= logging.ERROR]
+    message = record.getMessage()
+    assert str(path) in message and reason in message and str(aside) in message
+    assert list(load_state(path)["sensors"]) == ["kinect-0"]  # saved anew on the way out
+
+
+def test_the_state_files_main_sensor_wins_over_the_configured_one(tmp_path):
+    """`fusionkit registration main kinect-1` is more recent than `--main-sensor kinect-0`."""
+    cfg = _cfg(tmp_path, solve_interval_s=600)
+    path = tmp_path / "state" / "registration.json"
+    path.parent.mkdir()
+    snap = {
+        "format": "fusionkit-registration",
+        "version": 1,
+        "main_sensor": "kinect-1",
+        "user_mode": "single",
+        "frozen": False,
+        "sensors": {},
+    }
+    path.write_bytes(orjson.dumps(snap))
+
+    async def run():
+        _seed_ep, test, peer = _seed()
+        session = await open_session(test)
+        try:
+            async with _registrar(peer, cfg):
+                return await _ready(session)
+        finally:
+            await close_session(session)
+
+    state = asyncio.run(run())
+    assert state.main_sensor == "kinect-1"
+    assert [r.sensor_id for r in state.sensors] == ["kinect-1"]
+    assert not list(path.parent.glob("registration.json.corrupt-*"))
+
+
+# -- the command line -------------------------------------------------------------------------
+
+
+class _Background:
+    """A registrar (and a feeding session) on an event loop of their own, in a thread, so the
+    CLI's own ``asyncio.run`` can run in the test's thread."""
+
+    def __init__(self, cfg: RegistrarConfig, frames):
+        self.seed, self._test, self._peer = _seed()
+        self._cfg, self._frames = cfg, frames
+        self._ready = threading.Event()
+        self._error: BaseException | None = None
+        self._thread = threading.Thread(target=self._main, daemon=True)
+
+    def _main(self) -> None:
+        try:
+            asyncio.run(self._run())
+        except BaseException as exc:  # reported in __exit__
+            self._error = exc
+            self._ready.set()
+
+    async def _run(self) -> None:
+        self._loop, self._stop = asyncio.get_running_loop(), asyncio.Event()
+        session = await open_session(self._test)
+        try:
+            async with _registrar(self._peer, self._cfg):
+                await _ready(session)
+                await _fed(session, self._frames)
+                self._ready.set()
+                await self._stop.wait()
+        finally:
+            await close_session(session)
+
+    def __enter__(self):
+        self._thread.start()
+        assert self._ready.wait(60), "the background registrar did not start"
+        if self._error is not None:
+            raise self._error
+        return self
+
+    def __exit__(self, *_exc):
+        self._loop.call_soon_threadsafe(self._stop.set)
+        self._thread.join(30)
+        assert not self._thread.is_alive()
+        if self._error is not None:
+            raise self._error
+
+
+def test_cli_show_set_reset_and_refusals(feed, tmp_path, capsys):
+    from fusionkit.cli import main as cli
+
+    cfg = _cfg(tmp_path, solve_interval_s=600)
+    matrix = tmp_path / "kinect-3.txt"
+    matrix.write_text("0 0 -1 -3\n0 1 0 0\n1 0 0 3\n0 0 0 1\n")
+    with _Background(cfg, feed.first(0.5)) as bg:
+        at = ("--connect", bg.seed)
+        assert cli(["registration", "show", *at]) == 0
+        out = capsys.readouterr().out
+        assert "main sensor kinect-0" in out
+        rows = {ln.split()[0]: ln.split() for ln in out.splitlines() if ln.startswith("kinect-")}
+        assert sorted(rows) == SENSORS
+        assert rows["kinect-0"][1:3] == ["registered", "main"]
+        assert rows["kinect-1"][1] == "unregistered"
+
+        args = ["--translation", "3", "0.1", "3", "--ypr", "90", "-5", "2"]
+        assert cli(["registration", "set", "kinect-1", *args, *at]) == 0
+        out = capsys.readouterr().out
+        row = next(line.split() for line in out.splitlines() if line.startswith("kinect-1"))
+        assert row[1:4] == ["registered", "manual", "yes"]
+        assert row[5:11] == ["90.0", "-5.0", "2.0", "3.000", "0.100", "3.000"]
+        assert "set by hand" in out  # the core's note
+
+        assert cli(["registration", "set", "kinect-3", "--matrix-file", str(matrix), *at]) == 0
+        out = capsys.readouterr().out
+        row = next(line.split() for line in out.splitlines() if line.startswith("kinect-3"))
+        assert row[1:3] == ["registered", "manual"] and row[5] == "-90.0"
+
+        assert cli(["registration", "show", "--json", *at]) == 0
+        (line,) = capsys.readouterr().out.splitlines()
+        doc = orjson.loads(line)
+        assert doc["key"] == KEYS.registrar_state()
+        assert doc["payload"]["type"] == "registration_state"
+        k1 = next(s for s in doc["payload"]["sensors"] if s["sensor_id"] == "kinect-1")
+        assert k1["frozen"] and k1["transform"]["translation"] == [3.0, 0.1, 3.0]
+
+        assert cli(["registration", "reset", "kinect-1", *at]) == 0
+        out = capsys.readouterr().out
+        row = next(line.split() for line in out.splitlines() if line.startswith("kinect-1"))
+        assert row[1] == "unregistered"
+
+        assert cli(["registration", "freeze", *at]) == 0
+        assert capsys.readouterr().out.splitlines()[0].endswith(", FROZEN")
+        assert cli(["registration", "unfreeze", *at]) == 0
+        assert "FROZEN" not in capsys.readouterr().out.splitlines()[0]
+
+        assert cli(["registration", "main", "kinect-9", *at]) == 1
+        err = capsys.readouterr().err
+        assert "refused" in err and "kinect-9" in err
+        assert cli(["registration", "set", "kinect-1", "--quat", "2", "0", "0", "0", *at]) == 2
+        assert "--quat" in capsys.readouterr().err
+        assert cli(["registration", "set", "kinect-1", "--ypr", "0", "0", "0", *at]) == 2
+        assert "--translation" in capsys.readouterr().err
+    # nobody answers any more
+    assert cli(["registration", "show", "--connect", bg.seed, "--timeout", "0.5"]) == 1
+    assert "no registrar answered" in capsys.readouterr().err
