@@ -4,6 +4,8 @@ fusionkit sim report [--json PATH] [--png PATH] [--duration S] [--seed N]
 fusionkit simulate --out FILE [--duration S] [--sensors N] [--people N] [--motion TYPE]
 fusionkit up [--port P] [--sensors N] [--people N] [--motion TYPE] [--only SERVICE,...]
 fusionkit sub KEYEXPR [--count N] [--timeout S]     fusionkit get SELECTOR     fusionkit ps
+fusionkit registration show|reset|set|main|freeze|unfreeze ...
+fusionkit registration eval [--json PATH] [--png PATH] [--duration S] [--seed N] ...
 """
 
 from __future__ import annotations
@@ -51,6 +53,44 @@ def _cmd_sim_report(args: argparse.Namespace) -> int:
     if png:
         png.parent.mkdir(parents=True, exist_ok=True)
         plot_per_joint(report, png)
+        print(f"wrote {png}")
+    return 0
+
+
+def _cmd_registration_eval(args: argparse.Namespace) -> int:
+    import orjson
+
+    from fusionkit.errormodel.onnx_model import load_error_model_file
+    from fusionkit.errormodel.rating import load_default_model
+    from fusionkit.registration.evaluate import evaluate
+    from fusionkit.registration.registrar import RegistrarSettings
+    from fusionkit.registration.report import format_report, plot_convergence
+    from fusionkit.sim.rig import default_rig
+
+    rig = default_rig(
+        n_sensors=args.sensors, n_people=args.people, motion=args.motion, seed=args.seed
+    )
+    model = load_error_model_file(args.model) if args.model else load_default_model()
+    settings = RegistrarSettings(
+        main_sensor=rig.sensors[0].sensor_id,
+        user_mode=args.user_mode,
+        depth_bias=args.depth_bias,
+        joint_refinement=not args.no_joint_refinement,
+    )
+    bar, update = _progress_bar(args.duration, "registering")
+    with bar:
+        result = evaluate(rig, args.duration, model, settings, progress=update)
+    report = result.to_json()
+    print(format_report(report))
+    if args.json:
+        Path(args.json).parent.mkdir(parents=True, exist_ok=True)
+        Path(args.json).write_bytes(orjson.dumps(report, option=orjson.OPT_INDENT_2))
+        print(f"\nwrote {args.json}")
+    png = (
+        Path(args.png) if args.png else (Path(args.json).with_suffix(".png") if args.json else None)
+    )
+    if png:
+        plot_convergence(report, png)
         print(f"wrote {png}")
     return 0
 
@@ -206,7 +246,34 @@ def build_parser() -> argparse.ArgumentParser:
 
     from fusionkit.cli_mesh import add_mesh_commands
 
-    add_mesh_commands(sub)
+    reg = add_mesh_commands(sub)
+    ev = reg.add_parser(
+        "eval",
+        help="register the simulated rig offline and compare with its true extrinsics",
+    )
+    ev.add_argument("--json", help="write the report here (and the convergence PNG beside it)")
+    ev.add_argument("--png", help="write the convergence plot here")
+    ev.add_argument(
+        "--duration", type=_positive(float), default=30.0, help="simulated seconds (default 30)"
+    )
+    ev.add_argument("--sensors", type=_positive(int), default=4)
+    ev.add_argument("--people", type=_positive(int), default=1)
+    ev.add_argument("--motion", choices=(*MOTION_TYPES, "mocap"), default="natural")
+    ev.add_argument("--seed", type=int, default=0)
+    ev.add_argument("--user-mode", choices=("single", "pose"), default="single")
+    ev.add_argument(
+        "--depth-bias",
+        choices=("prior", "pooled", "per-pair", "off"),
+        default="prior",
+        help="how the joints' depth bias is corrected (default: the camera model's prior)",
+    )
+    ev.add_argument(
+        "--no-joint-refinement",
+        action="store_true",
+        help="keep each sensor's chained transform (no refinement over all pairs)",
+    )
+    ev.add_argument("--model", help="error model file (default: models/error-boosting.onnx)")
+    ev.set_defaults(func=_cmd_registration_eval)
     return parser
 
 

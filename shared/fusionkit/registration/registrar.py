@@ -41,7 +41,7 @@ from fusionkit.registration.solve import (
     residuals,
     solve_pair,
 )
-from fusionkit.skeleton import JOINT_COUNT, TrackingState
+from fusionkit.skeleton import JOINT_COUNT, MIRROR, TrackingState
 
 __all__ = [
     "STATUSES",
@@ -69,6 +69,7 @@ KINECT_V2_DEPTH_BIAS_M = (0.025, 0.02, 0.015)
 #: Joint id under which marker observations enter a pair cloud.
 MARKER_JOINT = JOINT_COUNT
 _NO_DIVERSITY = Diversity((0.0, 0.0, 0.0), 0, True)
+_MAIN_DIVERSITY = Diversity((0.0, 0.0, 0.0), 0, False)  # the world itself: nothing to constrain
 POOR_DIVERSITY_NOTE = (
     "poor pose diversity: the user stood still or stayed in one place, which constrains the "
     "rotation poorly; walk around the whole area"
@@ -186,6 +187,7 @@ class PairStats:
     compared: int = 0  # user matches put through the relative-skeleton filter
     accepted: int = 0  # ... that passed and fed the cloud
     ignored_multi_user: int = 0  # frames ignored: single-user mode and several skeletons
+    mirrored: int = 0  # matches left out: one skeleton mirrored relative to the other
     solves: int = 0
 
 
@@ -397,6 +399,9 @@ class Registrar:
             res = filtered(i, j)
             if not res.passed:
                 continue
+            if self._mirrored(src, dst, i, j, res):
+                pair.stats.mirrored += 1
+                continue
             keep = res.joints
             e_s, e_d = src.errors_cm[i][keep], dst.errors_cm[j][keep]
             w = 1.0 / (np.maximum(e_s, 0.5) ** 2 + np.maximum(e_d, 0.5) ** 2)
@@ -410,6 +415,30 @@ class Registrar:
                 known,
             )
             pair.stats.accepted += 1
+
+    def _mirrored(self, src: Observation, dst: Observation, i: int, j: int, res) -> bool:
+        """Whether one of the two skeletons is left-right mirrored relative to the other.
+
+        The SDK reports a user who faces away from a sensor mirrored (it assumes a frontal
+        user); against a sensor that sees them frontally the two disagree on every lateral
+        joint, and in a symmetric pose the relative-skeleton filter can let that through. When
+        swapping one skeleton's left and right labels fits clearly better, the frame is not
+        used.
+        """
+        st = self.settings
+        tracked = int(TrackingState.Tracked)
+        swapped = src.positions[i][MIRROR]
+        usable = (src.states[i][MIRROR] >= tracked) & (dst.states[j] >= tracked)
+        alt = relative_skeleton_filter(
+            swapped,
+            dst.positions[j],
+            usable,
+            bone_weights(src.errors_cm[i][MIRROR], dst.errors_cm[j]),
+            max_translation_m=st.max_translation_m,
+            min_bones=st.min_bones,
+            max_bone_residual_m=st.max_bone_residual_m,
+        )
+        return alt.passed and int(alt.joints.sum()) > int(res.joints.sum()) + 2
 
     def _compare_markers(self, s: str, obs_s: Observation, o: str, obs_o: Observation):
         if len(obs_s) != 1 or len(obs_o) != 1:
@@ -614,7 +643,13 @@ class Registrar:
         main = self.main_sensor
         if s == main:
             return SensorRegistration(
-                s, main, "registered", RigidTransform.identity(s, main), "main", (main,)
+                s,
+                main,
+                "registered",
+                RigidTransform.identity(s, main),
+                "main",
+                (main,),
+                diversity=_MAIN_DIVERSITY,
             )
         if s in self._fixed:
             return replace(self._fixed[s], main_sensor=main)
@@ -674,7 +709,13 @@ class Registrar:
         main = self.main_sensor or s
         if s == main:
             return SensorRegistration(
-                s, main, "registered", RigidTransform.identity(s, main), "main", (main,)
+                s,
+                main,
+                "registered",
+                RigidTransform.identity(s, main),
+                "main",
+                (main,),
+                diversity=_MAIN_DIVERSITY,
             )
         pairs = [p for p in self._pairs.values() if s in (p.a, p.b)]
         best = max(pairs, key=lambda p: len(p.cloud), default=None)

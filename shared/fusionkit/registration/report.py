@@ -24,8 +24,9 @@ def format_report(report: dict) -> str:
         "| --- | --- | --- | --- | --- | --- | --- | --- |",
     ]
     for s, v in report["sensors"].items():
+        poor = " (poor diversity)" if v["poor_diversity"] and v["path"] else ""
         lines.append(
-            f"| {s} | {v['status']}{' (poor diversity)' if v['poor_diversity'] else ''} "
+            f"| {s} | {v['status']}{poor} "
             f"| {' > '.join(v['path']) or '-'} | {_num(v['rotation_error_deg'], '.2f')} "
             f"| {_num(v['translation_error_cm'], '.2f')} "
             f"| {_num(v['seconds_to_registered'], '.0f')} | {_num(v['rms_cm'], '.2f')} "
