@@ -63,14 +63,14 @@ from pathlib import Path
 import numpy as np
 from benchutil import cpu_s, progress, system_busy_s
 
-from fusionkit.errormodel.rating import load_default_model, rate_frame
+from fusionkit.errormodel.rating import load_default_model
 from fusionkit.geometry import kabsch
-from fusionkit.heuristics import HeuristicsTracker
 from fusionkit.registration import relative as relative_module
-from fusionkit.registration.registrar import Registrar, RegistrarSettings
+from fusionkit.registration.evaluate import rated_arrivals
+from fusionkit.registration.registrar import Registrar, RegistrarSettings, body_arrays
 from fusionkit.registration.relative import BONE_CHILDREN, bone_weights
 from fusionkit.registration.solve import solve_pair
-from fusionkit.sim.rig import RigSimulator, default_rig
+from fusionkit.sim.rig import default_rig
 from fusionkit.skeleton import PARENTS
 
 ROOT = Path(__file__).resolve().parent.parent
@@ -145,30 +145,9 @@ def rated_stream(seconds: float, seed: int) -> list[tuple]:
     """``add_frame`` arguments (sensor, t_ns, ids, positions, states, errors_cm) of every body
     frame of the default rig, rated, in arrival order."""
     rig = default_rig(n_sensors=N_SENSORS, n_people=N_PEOPLE, seed=seed)
-    sim = RigSimulator(rig)
-    model = load_default_model()
-    tracker = HeuristicsTracker()
     out: list[tuple] = []
-    while sim.time_s < seconds - 1e-9:
-        chunk = sim.step(min(10.0, seconds - sim.time_s))
-        arrivals = []
-        for sc in chunk.sensors.values():
-            for k, frame in enumerate(sc.body_frames()):
-                arrivals.append((int(sc.t_arrival_ns[k]), int(sc.t_true_ns[k]), frame))
-        arrivals.sort(key=lambda a: a[0])
-        for _, t_true, frame in arrivals:
-            errors = rate_frame(tracker, model, frame)
-            bodies = frame.bodies
-            out.append(
-                (
-                    frame.sensor_id,
-                    t_true,
-                    np.array([b.tracking_id for b in bodies], dtype=np.int64),
-                    np.array([b.positions for b in bodies]).reshape(-1, 25, 3),
-                    np.array([b.states for b in bodies]).reshape(-1, 25),
-                    errors,
-                )
-            )
+    for t_true, frame, errors in rated_arrivals(rig, seconds, load_default_model(), 10.0):
+        out.append((frame.sensor_id, t_true, *body_arrays(frame), errors))
     return out
 
 

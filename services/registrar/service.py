@@ -12,7 +12,6 @@ from dataclasses import dataclass, replace
 from functools import partial
 from pathlib import Path
 
-import numpy as np
 import zenoh
 
 from fusionkit.mesh.bridge import LatchedPublisher, QueryRequest, put_blocking
@@ -363,16 +362,8 @@ class RegistrarService:
     async def consume(self, sub) -> None:
         async for rec, msg in self.ctx.decoded(sub, RatedFrameMsg.decode):
             f = msg.frame
-            bodies = f.bodies
             try:
-                self.registrar.add_frame(
-                    f.sensor_id,
-                    f.t_capture_ns,
-                    np.array([b.tracking_id for b in bodies], dtype=np.int64),
-                    np.array([b.positions for b in bodies]).reshape(-1, 25, 3),
-                    np.array([b.states for b in bodies]).reshape(-1, 25),
-                    msg.errors_cm,
-                )
+                self.registrar.add_body_frame(f, msg.errors_cm)
             except ValueError as exc:
                 self.ctx.stats.count("errors")
                 self.ctx.log.warning("could not use %s seq %d: %s", f.sensor_id, f.seq, exc)

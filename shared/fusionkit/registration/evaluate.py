@@ -9,19 +9,27 @@ with the synchronised mesh clock, which agrees to about 1 ms (docs/clock.md).
 
 from __future__ import annotations
 
-from collections.abc import Callable
+from collections.abc import Callable, Iterator
 from dataclasses import dataclass, field
 
 import numpy as np
 
 from fusionkit.errormodel.onnx_model import ErrorModel
 from fusionkit.errormodel.rating import rate_frame
+from fusionkit.frames import BodyFrame
 from fusionkit.geometry import RigidTransform, rotation_angle_deg
 from fusionkit.heuristics import HeuristicsTracker
 from fusionkit.registration.registrar import Registrar, RegistrarSettings
 from fusionkit.sim.rig import RigSimulator, RigSpec
 
-__all__ = ["EvalResult", "SensorTrace", "evaluate", "true_sensor2main", "transform_error"]
+__all__ = [
+    "EvalResult",
+    "SensorTrace",
+    "evaluate",
+    "rated_arrivals",
+    "true_sensor2main",
+    "transform_error",
+]
 
 
 def true_sensor2main(rig: RigSpec, sensor: str, main: str) -> RigidTransform:
@@ -105,6 +113,36 @@ def _worst(sensors: dict, key: str) -> float | None:
     return None if None in vals else max(vals)
 
 
+def rated_arrivals(
+    rig: RigSpec,
+    duration_s: float,
+    model: ErrorModel,
+    chunk_s: float = 0.5,
+    progress: Callable[[float], None] | None = None,
+) -> Iterator[tuple[int, BodyFrame, np.ndarray]]:
+    """(true capture time ns, frame, errors_cm (B, 25)) of every body frame of ``rig`` for
+    ``duration_s``, rated as error-predict rates them, in the order they would arrive.
+
+    progress: called with the simulated seconds done after every chunk.
+    """
+    sim = RigSimulator(rig)
+    tracker = HeuristicsTracker()
+    done = 0.0
+    while done < duration_s - 1e-9:
+        step = min(chunk_s, duration_s - done)
+        chunk = sim.step(step)
+        done += step
+        arrivals = []
+        for sc in chunk.sensors.values():
+            for k, frame in enumerate(sc.body_frames()):
+                arrivals.append((int(sc.t_arrival_ns[k]), int(sc.t_true_ns[k]), frame))
+        arrivals.sort(key=lambda a: a[0])
+        for _, t_true, frame in arrivals:
+            yield t_true, frame, rate_frame(tracker, model, frame)
+        if progress is not None:
+            progress(done)
+
+
 def evaluate(
     rig: RigSpec,
     duration_s: float,
@@ -121,38 +159,15 @@ def evaluate(
     settings = settings or RegistrarSettings(main_sensor=rig.sensors[0].sensor_id)
     registrar = Registrar(settings)
     main = registrar.main_sensor or rig.sensors[0].sensor_id
-    sim = RigSimulator(rig)
-    tracker = HeuristicsTracker()
     traces = {s.sensor_id: SensorTrace() for s in rig.sensors}
     t0_ns: int | None = None
-    done = 0.0
-    while done < duration_s - 1e-9:
-        step = min(chunk_s, duration_s - done)
-        chunk = sim.step(step)
-        done += step
-        arrivals = []
-        for sc in chunk.sensors.values():
-            for k, frame in enumerate(sc.body_frames()):
-                arrivals.append((int(sc.t_arrival_ns[k]), int(sc.t_true_ns[k]), frame))
-        arrivals.sort(key=lambda a: a[0])
-        for _, t_true, frame in arrivals:
-            if t0_ns is None:
-                t0_ns = t_true
-            errors = rate_frame(tracker, model, frame)
-            bodies = frame.bodies
-            registrar.add_frame(
-                frame.sensor_id,
-                t_true,
-                np.array([b.tracking_id for b in bodies], dtype=np.int64),
-                np.array([b.positions for b in bodies]).reshape(-1, 25, 3),
-                np.array([b.states for b in bodies]).reshape(-1, 25),
-                errors,
-            )
-            if registrar.due(t_true) and t_true - t0_ns >= settings.solve_interval_s * 1e9:
-                registrar.solve(t_true)
-                _trace(registrar, rig, traces, (t_true - t0_ns) / 1e9)
-        if progress is not None:
-            progress(done)
+    for t_true, frame, errors in rated_arrivals(rig, duration_s, model, chunk_s, progress):
+        if t0_ns is None:
+            t0_ns = t_true
+        registrar.add_body_frame(frame, errors, t_true)
+        if registrar.due(t_true) and t_true - t0_ns >= settings.solve_interval_s * 1e9:
+            registrar.solve(t_true)
+            _trace(registrar, rig, traces, (t_true - t0_ns) / 1e9)
     return EvalResult(rig, duration_s, registrar.main_sensor or main, traces, registrar)
 
 

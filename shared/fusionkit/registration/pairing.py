@@ -24,11 +24,7 @@ __all__ = [
     "match_single",
     "match_pose",
     "match_position",
-    "IGNORED",
 ]
-
-#: Returned by a matcher when the frame must be ignored (single-user mode, several users).
-IGNORED: list[tuple[int, int]] = []
 
 _CHILD = np.flatnonzero(PARENTS >= 0)
 
@@ -71,10 +67,11 @@ def interpolate(before: Observation, after: Observation, t_ns: int) -> Observati
 
 
 def match_single(src: Observation, dst: Observation) -> list[tuple[int, int]]:
-    """Single-user mode: the one skeleton of each, or IGNORED if either sees several."""
+    """Single-user mode: the one skeleton of each, or no match (the frame is ignored) if
+    either sees several."""
     if len(src) == 1 and len(dst) == 1:
         return [(0, 0)]
-    return IGNORED
+    return []
 
 
 def _bone_lengths(positions: np.ndarray) -> np.ndarray:

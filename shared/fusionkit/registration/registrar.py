@@ -22,6 +22,7 @@ import numpy as np
 from scipy.sparse import csr_matrix
 from scipy.sparse.csgraph import dijkstra
 
+from fusionkit.frames import BodyFrame
 from fusionkit.geometry import RigidTransform, rotation_angle_deg
 from fusionkit.registration.cloud import PairCloud
 from fusionkit.registration.pairing import (
@@ -52,6 +53,7 @@ __all__ = [
     "PairStats",
     "Registrar",
     "CommandError",
+    "body_arrays",
 ]
 
 STATUSES = ("unregistered", "converging", "registered", "stale")
@@ -80,6 +82,16 @@ STALE_NOTE = (
     "stale: new samples no longer fit this registration (was the sensor moved?); "
     "re-registering from new data"
 )
+
+
+def body_arrays(frame: BodyFrame) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """(ids (B,), positions (B, 25, 3), states (B, 25)) of a frame's bodies, for add_frame."""
+    bodies = frame.bodies
+    return (
+        np.array([b.tracking_id for b in bodies], dtype=np.int64),
+        np.array([b.positions for b in bodies]).reshape(-1, JOINT_COUNT, 3),
+        np.array([b.states for b in bodies]).reshape(-1, JOINT_COUNT),
+    )
 
 
 class CommandError(ValueError):
@@ -316,6 +328,13 @@ class Registrar:
         self._see(sensor)
         self.frames += 1
         self._ingest(sensor, obs, self._history, self._compare_skeletons)
+
+    def add_body_frame(
+        self, frame: BodyFrame, errors_cm: np.ndarray, t_ns: int | None = None
+    ) -> None:
+        """A rated frame; ``t_ns`` its mesh capture time (default ``frame.t_capture_ns``)."""
+        t = frame.t_capture_ns if t_ns is None else t_ns
+        self.add_frame(frame.sensor_id, t, *body_arrays(frame), errors_cm)
 
     def add_markers(self, sensor: str, t_ns: int, positions: np.ndarray) -> None:
         """One marker frame: positions (M, 3) m camera frame. Only a frame with exactly one
@@ -705,7 +724,7 @@ class Registrar:
             notes=notes,
         )
 
-    def _describe(self, s: str, status: str = "unregistered") -> SensorRegistration:
+    def _describe(self, s: str) -> SensorRegistration:
         main = self.main_sensor or s
         if s == main:
             return SensorRegistration(
@@ -723,7 +742,7 @@ class Registrar:
         if best is not None and best.solution is not None and best.solution.diversity.poor:
             notes = (POOR_DIVERSITY_NOTE,)
         return SensorRegistration(
-            s, main, status, samples=len(best.cloud) if best else 0, notes=notes
+            s, main, "unregistered", samples=len(best.cloud) if best else 0, notes=notes
         )
 
     def _differs(self, old: SensorRegistration, new: SensorRegistration) -> bool:
