@@ -1,0 +1,439 @@
+"""``fusionkit eval``: the fuser core on the simulated rig, against the truth.
+
+The protocol of the paper's system evaluation: 4 sensors around the area, 3 participants of
+different builds (1.68-1.88 m, like the paper's 1.69-1.88 m), about 2 minutes each of random
+natural movement within the tracking area of the multi-Kinect system. The sensors are first
+registered by the registrar core from a separate 40 s registration walk (its result, not the
+true extrinsics, places every sensor, for the fuser and the baselines alike); then each
+participant's session goes, frame by frame in arrival order, through the same rating and the
+same :class:`~fusionkit.fusion.fuser.Fuser` the service runs, ticking at its output rate.
+
+Only this module sees the truth: the true joints at the fused time, moved into the main sensor's
+frame (the world of the registration) with the main sensor's true pose, to score the output.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+from collections.abc import Callable
+from dataclasses import dataclass, field
+
+import numpy as np
+
+from fusionkit.errormodel.onnx_model import ErrorModel
+from fusionkit.errormodel.rating import rate_frame
+from fusionkit.fusion.baselines import BASELINES, RawObservation
+from fusionkit.fusion.fuser import Fuser
+from fusionkit.fusion.settings import FuserSettings
+from fusionkit.fusion.sync import SensorBuffer
+from fusionkit.geometry import RigidTransform
+from fusionkit.heuristics import HeuristicsTracker
+from fusionkit.registration.evaluate import evaluate as evaluate_registration
+from fusionkit.registration.evaluate import transform_error, true_sensor2main
+from fusionkit.sim.body import DEFAULT_BUILDS
+from fusionkit.sim.motion import CaptureArea
+from fusionkit.sim.rig import PersonSpec, RigSimulator, RigSpec, default_rig
+from fusionkit.skeleton import JOINT_COUNT
+
+__all__ = ["EvalSpec", "Session", "prepare", "run_config", "score_baselines"]
+
+#: The paper's participants were 1.69-1.88 m: the simulator's builds of 1.68, 1.78, 1.88 m.
+PARTICIPANT_BUILDS = (1, 2, 3)
+
+
+@dataclass(frozen=True)
+class EvalSpec:
+    """sensors: on a circle of 3 m; participants (1-5) x duration_s each; area_half_m: the
+    half-size of the square people move in (1.5: where all 4 default sensors see them; the
+    default rig of ``fusionkit up`` uses 2.0, with fringes fewer sensors cover);
+    registration: "registrar" (estimated from a ``registration_s`` walk) or "truth"."""
+
+    sensors: int = 4
+    participants: int = 3
+    duration_s: float = 120.0
+    seed: int = 0
+    area_half_m: float = 1.5
+    registration: str = "registrar"
+    registration_s: float = 40.0
+    motion: str = "natural"
+
+
+@dataclass
+class Session:
+    """One participant's rated frames in arrival order and the truth."""
+
+    rig: RigSpec
+    arrivals: list  # (t_arrival_ns, t_capture_ns, sensor_id, ids, P, S, Q, E)
+    truth_t_ns: np.ndarray  # (N,)
+    truth_world: np.ndarray  # (N, 25, 3)
+
+
+@dataclass
+class Prepared:
+    spec: EvalSpec
+    rig: RigSpec
+    main: str
+    registrations: dict[str, RigidTransform]
+    registration_errors: dict[str, tuple[float, float]]
+    world2main: RigidTransform
+    sessions: list[Session] = field(default_factory=list)
+
+
+def _rig(spec: EvalSpec) -> RigSpec:
+    rig = default_rig(spec.sensors, 1, spec.motion, spec.seed)
+    return dataclasses.replace(rig, area=CaptureArea(spec.area_half_m, spec.area_half_m))
+
+
+def _session_rig(rig: RigSpec, k: int, seed: int) -> RigSpec:
+    build = DEFAULT_BUILDS[PARTICIPANT_BUILDS[k % len(PARTICIPANT_BUILDS)]]
+    person = PersonSpec(0, build, rig.people[0].motion)
+    return dataclasses.replace(rig, people=(person,), seed=seed * 1000 + k + 1)
+
+
+def record_session(
+    rig: RigSpec,
+    duration_s: float,
+    model: ErrorModel,
+    progress: Callable[[float], None] | None = None,
+) -> Session:
+    """The rig's frames, rated as error-predict rates them, in arrival order, with the truth."""
+    sim = RigSimulator(rig)
+    tracker = HeuristicsTracker()
+    arrivals, tt, tx = [], [], []
+    done = 0.0
+    while done < duration_s - 1e-9:
+        step = min(1.0, duration_s - done)
+        chunk = sim.step(step)
+        done += step
+        tt.append(chunk.truth_t_ns)
+        tx.append(chunk.truth_positions[:, 0])
+        batch = []
+        for sid, sc in chunk.sensors.items():
+            for k, frame in enumerate(sc.body_frames()):
+                batch.append((int(sc.t_arrival_ns[k]), int(sc.t_true_ns[k]), sid, frame))
+        batch.sort(key=lambda a: a[0])
+        for t_arr, t_cap, sid, frame in batch:
+            E = rate_frame(tracker, model, frame)
+            bodies = frame.bodies
+            arrivals.append(
+                (
+                    t_arr,
+                    t_cap,
+                    sid,
+                    np.array([b.tracking_id for b in bodies], dtype=np.int64),
+                    np.array([b.positions for b in bodies]).reshape(-1, JOINT_COUNT, 3),
+                    np.array([b.states for b in bodies], dtype=np.int8).reshape(-1, JOINT_COUNT),
+                    np.array([b.orientations for b in bodies]).reshape(-1, JOINT_COUNT, 4),
+                    np.asarray(E, dtype=np.float64).reshape(-1, JOINT_COUNT),
+                )
+            )
+        if progress is not None:
+            progress(step)
+    return Session(rig, arrivals, np.concatenate(tt), np.concatenate(tx))
+
+
+def prepare(
+    spec: EvalSpec, model: ErrorModel, progress: Callable[[str, float], None] | None = None
+) -> Prepared:
+    """Register the rig, then record every participant's session."""
+    rig = _rig(spec)
+    main = rig.sensors[0].sensor_id
+    truth = {s.sensor_id: true_sensor2main(rig, s.sensor_id, main) for s in rig.sensors}
+    if spec.registration == "truth":
+        regs = truth
+    elif spec.registration == "registrar":
+        reg_rig = dataclasses.replace(_session_rig(rig, 0, spec.seed), seed=spec.seed * 1000)
+        result = evaluate_registration(
+            reg_rig,
+            spec.registration_s,
+            model,
+            progress=(lambda s: progress("registration", s)) if progress else None,
+        )
+        regs = {
+            s: r.transform
+            for s, r in ((s, result.registrar.registration(s)) for s in result.registrar.sensors)
+            if r.transform is not None and (r.status == "registered" or s == main)
+        }
+    else:
+        raise ValueError(f"registration: expected registrar or truth, got {spec.registration!r}")
+    errors = {s: transform_error(t, truth[s]) for s, t in regs.items()}
+    spec_main = next(s for s in rig.sensors if s.sensor_id == main)
+    prep = Prepared(spec, rig, main, regs, errors, spec_main.cam2world.inverse())
+    for k in range(spec.participants):
+        srig = _session_rig(rig, k, spec.seed)
+        cb = (lambda s, k=k: progress(f"participant {k + 1}", s)) if progress else None
+        prep.sessions.append(record_session(srig, spec.duration_s, model, cb))
+    return prep
+
+
+def _ticks(session: Session, rate_hz: float, warmup_s: float = 1.0) -> np.ndarray:
+    t0 = session.arrivals[0][0] + int(warmup_s * 1e9)
+    t1 = session.arrivals[-1][0]
+    return np.arange(t0, t1, int(1e9 / rate_hz), dtype=np.int64)
+
+
+def _truth_at(session: Session, t_ns: np.ndarray, world2main: RigidTransform) -> np.ndarray:
+    """True joints (N, 25, 3) at times t_ns, in the main sensor's frame."""
+    tt, tx = session.truth_t_ns, session.truth_world
+    i = np.clip(np.searchsorted(tt, t_ns) - 1, 0, len(tt) - 2)
+    a = ((t_ns - tt[i]) / (tt[i + 1] - tt[i]))[:, None, None]
+    X = tx[i] * (1 - a) + tx[i + 1] * a
+    return X @ world2main.rotation.T + world2main.translation
+
+
+def run_config(
+    prep: Prepared, settings: FuserSettings, progress: Callable[[], None] | None = None
+) -> dict:
+    """Every session through a fresh Fuser with ``settings``; per-tick errors (cm) of the user
+    nearest the truth, and how many ticks had a user and how many users."""
+    errs, ids_per_session, extra_users, ticks_total = [], [], 0, 0
+    for session in prep.sessions:
+        fuser = Fuser(settings)
+        for s, t in prep.registrations.items():
+            fuser.set_registration(s, t)
+        ticks = _ticks(session, settings.rate_hz)
+        delay = int(settings.delay_s * 1e9)
+        truth = _truth_at(session, ticks - delay, prep.world2main)
+        arr = session.arrivals
+        k = 0
+        ids = set()
+        for n, t in enumerate(ticks):
+            while k < len(arr) and arr[k][0] <= t:
+                _, t_cap, sid, i, P, S, Q, E = arr[k]
+                fuser.add_frame(sid, t_cap, i, P, S, Q, E)
+                k += 1
+            frame = fuser.fuse(int(t) - delay)
+            ticks_total += 1
+            if not frame.users:
+                continue
+            d = [
+                float(np.nanmedian(np.linalg.norm(u.positions - truth[n], axis=-1)))
+                for u in frame.users
+            ]
+            u = frame.users[int(np.argmin(d))]
+            errs.append(np.linalg.norm(u.positions - truth[n], axis=-1) * 100)
+            ids.add(u.user_id)
+            extra_users += len(frame.users) - 1
+        ids_per_session.append(len(ids))
+        if progress is not None:
+            progress()
+    E = np.array(errs).reshape(-1, JOINT_COUNT)
+    return {
+        "errors_cm": E,
+        "coverage": len(E) / max(ticks_total, 1),
+        "ids": ids_per_session,
+        "extra_users": extra_users,
+    }
+
+
+def score_baselines(prep: Prepared, rate_hz: float = 30.0) -> dict:
+    """The baselines on the same ticks: each sensor alone, and the peers' fusions, from the
+    sensors' bodies read at the tick (the same sync code) and placed by the same registration,
+    without the fuser's corrections (no depth-bias correction, no lag compensation)."""
+    per_sensor: dict[str, list] = {s: [] for s in prep.registrations}
+    per_method: dict[str, list] = {m: [] for m in BASELINES}
+    ticks_total = 0
+    for session in prep.sessions:
+        buffers = {s: SensorBuffer(s) for s in prep.registrations}
+        ticks = _ticks(session, rate_hz)
+        truth = _truth_at(session, ticks, prep.world2main)
+        arr = session.arrivals
+        k = 0
+        for n, t in enumerate(ticks):
+            while k < len(arr) and arr[k][0] <= t:
+                _, t_cap, sid, i, P, S, Q, E = arr[k]
+                if sid in buffers:
+                    buffers[sid].add(t_cap, i, P, S, Q, E)
+                k += 1
+            ticks_total += 1
+            obs = []
+            for s, buf in buffers.items():
+                if buf.newest_ns is None or t - buf.newest_ns > 500_000_000:
+                    continue
+                smp = buf.sample(int(t), 100_000_000)
+                if smp is None or not len(smp.ids):
+                    continue
+                reg = prep.registrations[s]
+                W = smp.positions @ reg.rotation.T + reg.translation
+                # the body of this sensor nearest the participant (scoring only)
+                d = np.nanmedian(np.linalg.norm(W - truth[n][None], axis=-1), axis=1)
+                b = int(np.argmin(d))
+                obs.append(RawObservation(s, W[b], smp.states[b], smp.errors_cm[b]))
+                per_sensor[s].append(np.linalg.norm(W[b] - truth[n], axis=-1) * 100)
+            for m, fn in BASELINES.items():
+                X = fn(obs)
+                if X is not None:
+                    per_method[m].append(np.linalg.norm(X - truth[n], axis=-1) * 100)
+    out = {f"sensor:{s}": np.array(v).reshape(-1, JOINT_COUNT) for s, v in per_sensor.items()}
+    out.update({m: np.array(v).reshape(-1, JOINT_COUNT) for m, v in per_method.items()})
+    out["_ticks"] = ticks_total
+    return out
+
+
+# -- the whole evaluation ---------------------------------------------------------------------
+
+#: The paper's Table 1 (cm): FusionKit (bone model, outlier fusion) and the tracked-joints mean.
+PAPER_TABLE1 = {
+    "Head": (2.66, 2.65, 2.79, 2.46),
+    "Neck": (1.43, 1.94, 2.795, 2.61),
+    "Spine Shoulder": (1.28, 1.71, 2.04, 2.59),
+    "Shoulder l/r": (1.27, 1.90, 5.51, 4.33),
+    "Elbow l/r": (3.32, 2.31, 12.70, 8.95),
+    "Wrist l/r": (4.37, 2.64, 16.13, 14.51),
+    "Spine Mid": (1.06, 1.92, 2.37, 2.40),
+    "Spine Base": (1.90, 1.74, 1.78, 2.52),
+    "Hip l/r": (2.54, 2.19, 6.13, 2.93),
+    "Knee l/r": (3.04, 2.14, 9.67, 4.49),
+    "Ankle l/r": (2.74, 2.74, 9.76, 6.12),
+    "Foot l/r": (3.60, 2.59, 13.87, 7.65),
+    "Mean": (2.64, 2.41, 8.38, 8.41),
+}
+DELAYS_MS = (0, 17, 35, 70)
+#: What the evaluation varies against the final configuration, beside the filters.
+VARIANTS = {
+    "paper weights (power 1)": {"weight_power": 1.0},
+    "bone model rebuilt from the root (paper)": {"data_model": "bone", "bone_anchor": "root"},
+    "no lag compensation": {"sensor_lag_s": 0.0},
+    "no depth-bias correction": {"depth_bias_m": [0.0, 0.0, 0.0]},
+}
+
+
+def _table1_joints() -> np.ndarray:
+    """The joints of Table 1's rows (the hands, hand tips and thumbs are not in the table)."""
+    from fusionkit.skeleton import JOINT_GROUPS
+
+    return np.array(sorted({int(j) for js in JOINT_GROUPS.values() for j in js}))
+
+
+def summarise(E: np.ndarray | None, coverage: float | None = None) -> dict | None:
+    """Errors (N, 25) cm -> the report's summary (mean / SD over Table 1's joints, per joint,
+    per group); None when there is nothing."""
+    from fusionkit.skeleton import JOINT_GROUPS, JOINT_NAMES
+
+    if E is None or len(E) == 0:
+        return None
+    E = np.asarray(E, dtype=np.float64)
+    t1 = E[:, _table1_joints()]
+
+    def ms(x):
+        x = x[np.isfinite(x)]
+        return {"mean_cm": float(x.mean()), "sd_cm": float(x.std())} if len(x) else None
+
+    out = ms(t1.ravel()) or {"mean_cm": float("nan"), "sd_cm": float("nan")}
+    out["coverage"] = coverage
+    out["per_joint"] = {JOINT_NAMES[j]: ms(E[:, j]) for j in range(JOINT_COUNT)}
+    out["per_group"] = {g: ms(E[:, [int(j) for j in js]].ravel()) for g, js in JOINT_GROUPS.items()}
+    return out
+
+
+def _run(prep: Prepared, settings: FuserSettings) -> dict | None:
+    r = run_config(prep, settings)
+    s = summarise(r["errors_cm"], r["coverage"])
+    if s is not None:
+        s["ids_per_session"] = r["ids"]
+        s["extra_users"] = r["extra_users"]
+    return s
+
+
+def evaluate(
+    spec: EvalSpec,
+    model: ErrorModel,
+    settings: FuserSettings | None = None,
+    *,
+    progress: Callable[[str, float], None] | None = None,
+) -> dict:
+    """The whole evaluation (see the module docstring); the report dict of docs/fusion.md.
+
+    progress(stage, fraction done) is called as it goes.
+    """
+    import time
+
+    t0 = time.monotonic()
+    final = settings or FuserSettings()
+    total_sim = spec.participants * spec.duration_s + (
+        spec.registration_s if spec.registration == "registrar" else 0.0
+    )
+    done = [0.0]
+
+    def sim_progress(stage: str, step_s: float) -> None:
+        if progress is not None:
+            done[0] += step_s
+            progress(stage, min(done[0] / total_sim, 1.0))
+
+    prep = prepare(spec, model, sim_progress if progress else None)
+    runs: list[tuple[str, str, FuserSettings]] = [("final", "", final)]
+    for dm in ("joint", "bone"):
+        for ap in ("best", "weighted", "outlier"):
+            runs.append(
+                ("combinations", f"{dm}/{ap}", final.updated({"data_model": dm, "approach": ap}))
+            )
+    for name in dataclasses.asdict(final.filters):
+        v = getattr(final.filters, name)
+        if isinstance(v, bool):
+            runs.append(("filters", name, final.updated({"filters": {name: not v}})))
+    for name, change in VARIANTS.items():
+        runs.append(("variants", name, final.updated(change)))
+    for ms in DELAYS_MS:
+        runs.append(("delays", str(ms), final.updated({"delay_s": ms / 1000.0})))
+    cache: dict[str, dict | None] = {}
+    report: dict = {
+        "spec": dataclasses.asdict(spec),
+        "registration": {
+            s: {"rotation_error_deg": r, "translation_error_cm": t}
+            for s, (r, t) in prep.registration_errors.items()
+        },
+        "settings": final.to_dict(),
+        "combinations": {},
+        "filters": {},
+        "variants": {},
+        "delays": {},
+    }
+    for k, (section, name, st) in enumerate(runs):
+        key = repr(st.to_dict())
+        if key not in cache:
+            cache[key] = _run(prep, st)
+        s = None if cache[key] is None else dict(cache[key])
+        if section == "final":
+            report["final"] = s
+        elif s is not None and section == "filters":
+            s["state"] = "on" if getattr(st.filters, name) else "off"
+        elif s is not None and section == "variants":
+            s["change"] = VARIANTS[name]
+        elif s is not None and section == "delays":
+            s["delay_ms"] = int(name)
+        if section != "final":
+            report[section][name] = s
+        if progress is not None:
+            progress("fusing", (k + 1) / len(runs))
+    base = score_baselines(prep, final.rate_hz)
+    n_ticks = base.pop("_ticks")
+    sensors = {
+        k.split(":", 1)[1]: summarise(v, len(v) / max(n_ticks, 1))
+        for k, v in base.items()
+        if k.startswith("sensor:")
+    }
+    report["sensors"] = sensors
+    best = min(
+        (s for s in sensors if sensors[s]), key=lambda s: sensors[s]["mean_cm"], default=None
+    )
+    report["best_single"] = None if best is None else {**sensors[best], "sensor": best}
+    for m in BASELINES:
+        report[m] = summarise(base[m], len(base[m]) / max(n_ticks, 1))
+    fm = report["final"]["mean_cm"] if report["final"] else float("nan")
+
+    def reduction(ref):
+        return None if not ref else float(1.0 - fm / ref["mean_cm"])
+
+    report["reduction_vs_best_single"] = reduction(report["best_single"])
+    report["reduction_vs_tracked_mean"] = reduction(report["tracked_mean"])
+    report["paper"] = {
+        "table1": {
+            g: {"fusionkit_cm": a, "fusionkit_sd_cm": b, "tracked_cm": c, "tracked_sd_cm": d}
+            for g, (a, b, c, d) in PAPER_TABLE1.items()
+        },
+        "reduction_vs_best_single": 0.78,
+        "reduction_vs_tracked_mean": 0.68,
+        "ranking": "bone > joint; outlier >= best > weighted",
+    }
+    report["seconds"] = time.monotonic() - t0
+    return report

@@ -1,0 +1,168 @@
+"""The fusion approaches over the two data models (paper, "Data Models", "Fusion Approaches").
+
+Every approach fuses K vectors (joints' positions or bones' direction vectors) observed by up to
+S sensors, vectorised over K:
+
+* ``best`` — the vector with the lowest predicted error;
+* ``weighted`` — the weighted middle of equation 2, ``V_f = sum(w_i V_i) / sum(w_i)``, with the
+  predicted errors normalised and inverted as weights, ``w_i = (e_i / sum e)^-p``;
+* ``outlier`` — first leave out vectors predicted worse than a threshold based on the average
+  (``factor x median``), take the weighted middle of the rest, leave out those farther from it
+  than the average distance (never nearer than a floor, so agreeing sensors all stay), and take
+  the weighted middle of what remains.
+
+The joint model fuses absolute positions; the bone model fuses the root and the bone vectors of
+the relative skeleton and rebuilds the skeleton from the fused root along the kinematic chain.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+
+from fusionkit.skeleton import PARENTS, ROOT, TOPOLOGICAL_ORDER
+
+__all__ = ["ERROR_FLOOR_CM", "fuse_bone_model", "fuse_joint_model", "fuse_vectors"]
+
+#: Predicted errors are floored here before inverting them (no sensor is perfect).
+ERROR_FLOOR_CM = 0.5
+_CHILD = np.array([j for j in range(len(PARENTS)) if PARENTS[j] >= 0])
+_PARENT = PARENTS[_CHILD]
+
+
+def _weighted(V, e, keep, power):
+    """Equation 2 over the kept vectors: V (S, K, 3), e (S, K) cm, keep (S, K) bool."""
+    w = np.where(keep, np.maximum(e, ERROR_FLOOR_CM) ** -power, 0.0)
+    total = w.sum(0)
+    F = np.einsum("sk,skc->kc", w, V) / np.maximum(total, 1e-300)[:, None]
+    return F, w
+
+
+def _fused_error(e, keep):
+    """The predicted error of an inverse-variance combination of the kept vectors (cm)."""
+    inv = np.where(keep, np.maximum(e, ERROR_FLOOR_CM) ** -2.0, 0.0).sum(0)
+    return np.where(inv > 0, 1.0 / np.sqrt(np.maximum(inv, 1e-300)), np.nan)
+
+
+def fuse_vectors(
+    V: np.ndarray,
+    e: np.ndarray,
+    valid: np.ndarray,
+    approach: str,
+    *,
+    power: float = 2.0,
+    error_factor: float = 2.0,
+    min_distance_m: float = 0.03,
+) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """Fuse V (S, K, 3) with predicted errors e (S, K) cm where valid (S, K).
+
+    Returns (fused (K, 3), fused predicted error (K,) cm, contributors (K,) int); a K with no
+    valid vector gets NaN and 0.
+    """
+    any_valid = valid.any(0)
+    masked = np.where(valid, e, np.inf)
+    best = np.argmin(masked, axis=0)
+    cols = np.arange(V.shape[1])
+    if approach == "best":
+        F = V[best, cols]
+        fe = np.where(any_valid, e[best, cols], np.nan)
+        n = any_valid.astype(np.int64)
+    else:
+        keep = valid
+        if approach == "outlier":
+            # 1) predicted errors: leave out those above factor x the median of the valid ones
+            med = np.nanmedian(np.where(valid, e, np.nan), axis=0) if valid.any() else None
+            if med is not None:
+                keep = valid & (e <= error_factor * np.nan_to_num(med, nan=np.inf))
+                keep[best, cols] |= any_valid  # the best stays
+            # 2) positions: leave out those farther from the weighted middle than the average
+            M, _ = _weighted(V, e, keep, power)
+            d = np.linalg.norm(V - M[None], axis=-1)
+            nk = np.maximum(keep.sum(0), 1)
+            avg = np.where(keep, d, 0.0).sum(0) / nk
+            near = keep & (d <= np.maximum(avg, min_distance_m))
+            # the nearest kept one stays, so a K never loses every vector here
+            nearest = np.argmin(np.where(keep, d, np.inf), axis=0)
+            near[nearest, cols] |= any_valid
+            keep = near
+        F, _ = _weighted(V, e, keep, power)
+        fe = _fused_error(e, keep)
+        n = keep.sum(0)
+    F = np.where(any_valid[:, None], F, np.nan)
+    return F, fe, n
+
+
+def fuse_joint_model(P, e, valid, approach, **kw):
+    """Joint model: absolute positions P (S, 25, 3) -> (25, 3), errors (25,), contributors."""
+    return fuse_vectors(P, e, valid, approach, **kw)
+
+
+def fuse_bone_model(
+    P, e, valid, approach, bone_lengths_m=None, anchor="all", bone_weight=1.0, **kw
+):
+    """Bone model: fuse the relative skeleton (the root and the 24 bone vectors).
+
+    A bone is valid where both its joints are, and is rated by the worse of its two joints'
+    predicted errors. bone_lengths_m: (25,) the length of the bone into each joint (root
+    ignored) to hold the fused bones to (None: keep the fused lengths).
+
+    anchor="root" rebuilds the skeleton from the fused root along the kinematic chain (the
+    paper's relative skeleton). anchor="all" places it by every joint: the least-squares
+    skeleton X minimising sum_j a_j |X_j - A_j|^2 + sum_b c_b |X_child - X_parent - B_b|^2 for
+    the fused joints A (weights a = fused error^-2) and fused bones B (weights c =
+    ``bone_weight`` x bone error^-2): the shape comes from the bones, which a sensor's offset
+    (registration, depth) does not move, and the place from all the joints, so errors do not
+    add up along the chain.
+
+    Returns (positions (25, 3), fused errors (25,) of each joint's own observations,
+    contributors (25,) to each joint's bone).
+    """
+    R = np.empty_like(P)
+    R[:, ROOT] = P[:, ROOT]
+    R[:, _CHILD] = P[:, _CHILD] - P[:, _PARENT]
+    ve = e.copy()
+    ve[:, _CHILD] = np.maximum(e[:, _CHILD], e[:, _PARENT])
+    vvalid = valid.copy()
+    vvalid[:, _CHILD] = valid[:, _CHILD] & valid[:, _PARENT]
+    F, bone_e, n = fuse_vectors(R, ve, vvalid, approach, **kw)
+    if bone_lengths_m is not None:
+        L = np.linalg.norm(F[_CHILD], axis=-1, keepdims=True)
+        target = bone_lengths_m[_CHILD, None]
+        ok = (L > 1e-6) & np.isfinite(target)
+        F[_CHILD] = np.where(
+            ok, F[_CHILD] * (np.where(ok, target, 1.0) / np.maximum(L, 1e-9)), F[_CHILD]
+        )
+    if anchor == "root":
+        X = np.empty_like(F)
+        X[ROOT] = F[ROOT]
+        for j in TOPOLOGICAL_ORDER[1:]:
+            X[j] = X[PARENTS[j]] + F[j]
+        return X, _fused_error(e, valid), n
+    A, joint_e, _ = fuse_vectors(P, e, valid, approach, **kw)
+    a = np.where(
+        np.isfinite(joint_e),
+        np.maximum(np.nan_to_num(joint_e, nan=1.0), ERROR_FLOOR_CM) ** -2.0,
+        0.0,
+    )
+    be = bone_e[_CHILD]
+    c = np.where(
+        np.isfinite(be),
+        bone_weight * np.maximum(np.nan_to_num(be, nan=1.0), ERROR_FLOOR_CM) ** -2.0,
+        0.0,
+    )
+    B = np.nan_to_num(F[_CHILD])
+    A0 = np.nan_to_num(A)
+    # normal equations (diag(a) + M^T diag(c) M) X = a A + M^T diag(c) B; M: bones x joints
+    N = np.diag(a)
+    np.add.at(N, (_CHILD, _CHILD), c)
+    np.add.at(N, (_PARENT, _PARENT), c)
+    np.add.at(N, (_CHILD, _PARENT), -c)
+    np.add.at(N, (_PARENT, _CHILD), -c)
+    rhs = a[:, None] * A0
+    np.add.at(rhs, _CHILD, c[:, None] * B)
+    np.add.at(rhs, _PARENT, -c[:, None] * B)
+    try:
+        X = np.linalg.solve(N + 1e-9 * np.eye(len(a)), rhs)
+    except np.linalg.LinAlgError:
+        X = A
+    X = np.where(np.isfinite(A), X, np.nan)
+    return X, _fused_error(e, valid), n

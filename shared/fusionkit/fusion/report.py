@@ -1,0 +1,719 @@
+"""``fusionkit eval`` output: the fusion evaluation as people read it, beside the paper.
+
+* the headline: the fused skeleton's error, the best single Kinect's and the mean of tracked
+  joints, and the reductions beside the paper's (78 %, 68 %, 2.64 cm);
+* the paper's Table 1 layout (12 joint groups + Mean) with the paper's columns beside ours;
+* the baselines (each sensor, tracked mean, Caon et al., Kitsikidis et al.);
+* the six combinations of data model x fusion approach, and their ranking against the paper's;
+* what each filter and variant changes, the error against the output delay, and the
+  registration errors the run started from;
+* PNGs (matplotlib, Agg) of the per-group errors, the combinations, the delays and the filters;
+* :func:`write_report`: the JSON (atomically), the Markdown and the PNGs.
+
+The report dict is the one of :func:`fusionkit.fusion.evaluate.evaluate`; any summary in it may
+be ``None`` (a method that produced no output), shown as "—".
+"""
+
+from __future__ import annotations
+
+import math
+import os
+import tempfile
+from pathlib import Path
+
+from fusionkit.skeleton import JOINT_GROUPS, JOINT_NAMES
+
+__all__ = [
+    "PAPER",
+    "PNG_SUFFIXES",
+    "format_report",
+    "plot_report",
+    "rank_combinations",
+    "table1_row",
+    "write_report",
+]
+
+#: The paper's figures (Table 1 and the "System" paragraph); used where a report lacks them.
+#: The paper's Table 1 (cm): FusionKit mean, SD; tracked joints mean, SD.
+_TABLE1 = {
+    "Head": (2.66, 2.65, 2.79, 2.46),
+    "Neck": (1.43, 1.94, 2.795, 2.61),
+    "Spine Shoulder": (1.28, 1.71, 2.04, 2.59),
+    "Shoulder l/r": (1.27, 1.90, 5.51, 4.33),
+    "Elbow l/r": (3.32, 2.31, 12.70, 8.95),
+    "Wrist l/r": (4.37, 2.64, 16.13, 14.51),
+    "Spine Mid": (1.06, 1.92, 2.37, 2.40),
+    "Spine Base": (1.90, 1.74, 1.78, 2.52),
+    "Hip l/r": (2.54, 2.19, 6.13, 2.93),
+    "Knee l/r": (3.04, 2.14, 9.67, 4.49),
+    "Ankle l/r": (2.74, 2.74, 9.76, 6.12),
+    "Foot l/r": (3.60, 2.59, 13.87, 7.65),
+    "Mean": (2.64, 2.41, 8.38, 8.41),
+}
+
+#: The paper's figures (Table 1 and the "System" paragraph); used where a report lacks them.
+PAPER: dict = {
+    "table1": {
+        g: dict(
+            zip(("fusionkit_cm", "fusionkit_sd_cm", "tracked_cm", "tracked_sd_cm"), v, strict=True)
+        )
+        for g, v in _TABLE1.items()
+    },
+    "reduction_vs_best_single": 0.78,
+    "reduction_vs_tracked_mean": 0.68,
+    "ranking": "bone > joint; outlier >= best > weighted",
+    # "reduced by 9.4 cm in mean (around 78%)" and "by 5.7 cm (around 68%)": the best single
+    # Kinect was about 2.64 + 9.4 cm; the text's 5.7 cm vs Table 1's 8.38 - 2.64 = 5.74 cm.
+    "best_single_reduction_cm": 9.4,
+    "tracked_reduction_cm": 5.7,
+    # "a mean error of around 2.6 cm compared to 3.3 cm using the joint model" (outlier fusion)
+    "combinations_cm": {"bone/outlier": 2.6, "joint/outlier": 3.3},
+}
+
+DATA_MODELS = ("joint", "bone")
+APPROACHES = ("best", "weighted", "outlier")
+DELAYS_MS = (0, 17, 35, 70)
+#: File name suffixes of the PNGs :func:`plot_report` writes (``{stem}-{suffix}.png``).
+PNG_SUFFIXES = ("groups", "combinations", "delays", "filters")
+#: Ranks within this many cm are reported as equal ("=").
+TIE_CM = 0.005
+
+_DASH = "—"
+_TABLE1_JOINTS = tuple(j for js in JOINT_GROUPS.values() for j in js)
+
+
+# --- numbers ---------------------------------------------------------------------------------
+
+
+def _ok(v) -> bool:
+    return v is not None and isinstance(v, (int, float)) and math.isfinite(v)
+
+
+def _f(v, digits: int = 2) -> str:
+    return f"{v:.{digits}f}" if _ok(v) else _DASH
+
+
+def _signed(v, digits: int = 2) -> str:
+    return f"{v:+.{digits}f}" if _ok(v) else _DASH
+
+
+def _pct(v, digits: int = 1) -> str:
+    return f"{100 * v:.{digits}f} %" if _ok(v) else _DASH
+
+
+def _mean(s: dict | None):
+    return s.get("mean_cm") if s else None
+
+
+def _sd(s: dict | None):
+    return s.get("sd_cm") if s else None
+
+
+def _cov(s: dict | None) -> str:
+    return _pct(s.get("coverage"), 0) if s else _DASH
+
+
+def _paper(report: dict) -> dict:
+    """The report's paper figures, completed with :data:`PAPER` where it lacks some."""
+    p = dict(PAPER)
+    p.update(report.get("paper") or {})
+    t = dict(PAPER["table1"])
+    t.update((report.get("paper") or {}).get("table1") or {})
+    p["table1"] = t
+    return p
+
+
+def _delta(a, b):
+    return a - b if _ok(a) and _ok(b) else None
+
+
+def table1_row(s: dict | None, group: str) -> tuple[float | None, float | None]:
+    """(mean, SD) in cm of summary ``s`` for a Table-1 row: a joint group or "Mean".
+
+    "Mean" is pooled over the joints of the 12 rows (as the paper's): the summary's
+    ``per_group["Mean"]`` if it has one, else from the per-joint means and SDs (equal samples per
+    joint, population SD), else the summary's overall mean and SD."""
+    if not s:
+        return None, None
+    g = (s.get("per_group") or {}).get(group)
+    if g is not None:
+        return g.get("mean_cm"), g.get("sd_cm")
+    if group != "Mean":
+        return None, None
+    pj = s.get("per_joint") or {}
+    rows = [pj.get(JOINT_NAMES[j]) for j in _TABLE1_JOINTS]
+    rows = [r for r in rows if r and _ok(r.get("mean_cm")) and _ok(r.get("sd_cm"))]
+    if not rows:
+        return s.get("mean_cm"), s.get("sd_cm")
+    m = sum(r["mean_cm"] for r in rows) / len(rows)
+    second = sum(r["sd_cm"] ** 2 + r["mean_cm"] ** 2 for r in rows) / len(rows)
+    return m, math.sqrt(max(second - m * m, 0.0))
+
+
+def _reduction(report: dict, key: str, baseline: dict | None):
+    v = report.get(key)
+    if _ok(v):
+        return v
+    f, b = _mean(report.get("final")), _mean(baseline)
+    return 1 - f / b if _ok(f) and _ok(b) and b > 0 else None
+
+
+# --- the ranking of the six combinations -----------------------------------------------------
+
+
+def _order(means: dict[str, float]) -> str:
+    """'a > b = c' from {name: mean}, best (lowest error) first."""
+    items = sorted(means.items(), key=lambda kv: kv[1])
+    out = items[0][0]
+    for (_, prev), (name, v) in zip(items, items[1:], strict=False):
+        out += f" {'=' if v - prev <= TIE_CM else '>'} {name}"
+    return out
+
+
+def rank_combinations(report: dict) -> dict:
+    """The ranking of data models and approaches from the six combinations' means.
+
+    Returns {"ranking": "bone > joint; outlier > best > weighted" or None, "data_models": {dm:
+    mean over the approaches}, "approaches": {ap: mean over the data models}, "best": the best
+    combination or None, "as_in_paper": bool or None, "differences": [plain sentences],
+    "sentence": the text for the report}. Data models are compared over the approaches both have,
+    approaches over the data models that have all three; "as in the paper" checks, per approach,
+    bone below joint and, per data model, weighted the worst and outlier at or below best."""
+    combos = report.get("combinations") or {}
+    m = {
+        (dm, ap): _mean(combos.get(f"{dm}/{ap}"))
+        for dm in DATA_MODELS
+        for ap in APPROACHES
+        if _ok(_mean(combos.get(f"{dm}/{ap}")))
+    }
+    paper = _paper(report)["ranking"]
+    out = {
+        "ranking": None,
+        "data_models": {},
+        "approaches": {},
+        "best": None,
+        "as_in_paper": None,
+        "differences": [],
+    }
+    if m:
+        out["best"] = "/".join(min(m, key=m.get))
+    both = [ap for ap in APPROACHES if all((dm, ap) in m for dm in DATA_MODELS)]
+    full = [dm for dm in DATA_MODELS if all((dm, ap) in m for ap in APPROACHES)]
+    if not both or not full:
+        out["sentence"] = (
+            "The data models and approaches cannot be ranked: "
+            f"{len(m)} of the 6 combinations produced output. The paper's ranking: {paper}."
+        )
+        return out
+    dms = {dm: sum(m[dm, ap] for ap in both) / len(both) for dm in DATA_MODELS}
+    aps = {ap: sum(m[dm, ap] for dm in full) / len(full) for ap in APPROACHES}
+    out["data_models"], out["approaches"] = dms, aps
+    out["ranking"] = f"{_order(dms)}; {_order(aps)}"
+
+    diffs = []
+    for ap in both:
+        b, j = m["bone", ap], m["joint", ap]
+        if b > j + TIE_CM:
+            diffs.append(
+                f"with the {ap} approach the joint model beats the bone model "
+                f"({j:.2f} vs {b:.2f} cm)"
+            )
+        elif abs(b - j) <= TIE_CM:
+            diffs.append(f"with the {ap} approach the bone and joint models tie ({b:.2f} cm)")
+    for dm in full:
+        w = m[dm, "weighted"]
+        worse = [ap for ap in ("best", "outlier") if m[dm, ap] >= w - TIE_CM]
+        if worse:
+            diffs.append(
+                f"with the {dm} model weighted ({w:.2f} cm) is not the worst: "
+                + ", ".join(f"{ap} {m[dm, ap]:.2f} cm" for ap in worse)
+            )
+        o, bst = m[dm, "outlier"], m[dm, "best"]
+        if o > bst + TIE_CM:
+            diffs.append(
+                f"with the {dm} model best beats outlier by {o - bst:.2f} cm "
+                f"({100 * (o - bst) / o:.0f} %; the paper found outlier a little more accurate, "
+                "not significantly)"
+            )
+    out["differences"] = diffs
+    out["as_in_paper"] = not diffs
+    best_dm = min(dms, key=dms.get)
+    sentence = (
+        f"Ranking here: {out['ranking']} (data models by their mean over the approaches: "
+        + ", ".join(f"{k} {v:.2f} cm" for k, v in dms.items())
+        + "; approaches by their mean over the data models: "
+        + ", ".join(f"{k} {v:.2f} cm" for k, v in aps.items())
+        + f"). The paper's: {paper}. "
+    )
+    if not diffs:
+        sentence += "The same ranking as the paper's."
+    else:
+        sentence += "It differs from the paper's: " + "; ".join(diffs) + "."
+        if best_dm != "bone":
+            sentence += " Overall the joint model is the more accurate one here, unlike the paper."
+    out["sentence"] = sentence
+    return out
+
+
+# --- Markdown --------------------------------------------------------------------------------
+
+
+def _spec_line(report: dict) -> str:
+    s = report.get("spec") or {}
+    reg = s.get("registration", "?")
+    reg_text = (
+        f"registration estimated by the registrar from a {s.get('registration_s', 0):.0f} s walk"
+        if reg == "registrar"
+        else f"registration: {reg}"
+    )
+    return (
+        f"Simulated rig: {s.get('sensors', '?')} sensors, {s.get('participants', '?')} "
+        f"participant(s) x {s.get('duration_s', 0):.0f} s of {s.get('motion', '?')} movement in "
+        f"a {2 * s.get('area_half_m', 0):.1f} m square, seed {s.get('seed', '?')}; {reg_text}. "
+        f"Evaluation took {_f(report.get('seconds'), 0)} s."
+    )
+
+
+def _settings_line(report: dict) -> str:
+    st = report.get("settings") or {}
+    if not st:
+        return ""
+    fl = st.get("filters") or {}
+    on = [k for k, v in fl.items() if v is True]
+    return (
+        f"Final settings: {st.get('data_model')} model, {st.get('approach')} approach, weight "
+        f"power {st.get('weight_power')}, {st.get('rate_hz')} Hz, delay "
+        f"{1000 * st.get('delay_s', 0):.0f} ms, sensor lag {1000 * st.get('sensor_lag_s', 0):.0f} "
+        f"ms; filters on: {', '.join(on) or 'none'}."
+    )
+
+
+def _headline(report: dict, p: dict) -> list[str]:
+    final, best, tm = report.get("final"), report.get("best_single"), report.get("tracked_mean")
+    pt = p["table1"]["Mean"]
+    red_b = _reduction(report, "reduction_vs_best_single", best)
+    red_t = _reduction(report, "reduction_vs_tracked_mean", tm)
+    paper_best = pt["fusionkit_cm"] + p["best_single_reduction_cm"]
+    sensor = best.get("sensor", "?") if best else "?"
+    lines = [
+        "## Headline",
+        "",
+        "| figure | here | paper |",
+        "| --- | ---: | ---: |",
+        f"| fused skeleton, mean ± SD (cm) | {_f(_mean(final))} ± {_f(_sd(final))} "
+        f"| {pt['fusionkit_cm']:.2f} ± {pt['fusionkit_sd_cm']:.2f} |",
+        f"| best single Kinect ({sensor}), mean (cm) | {_f(_mean(best))} "
+        f"| ≈ {paper_best:.1f} (2.64 + 9.4) |",
+        f"| mean of tracked joints, mean (cm) | {_f(_mean(tm))} | {pt['tracked_cm']:.2f} |",
+        f"| reduction vs the best single Kinect | {_pct(red_b)} "
+        f"({_f(_delta(_mean(best), _mean(final)))} cm) "
+        f"| {_pct(p['reduction_vs_best_single'], 0)} ({p['best_single_reduction_cm']:.1f} cm) |",
+        f"| reduction vs the mean of tracked joints | {_pct(red_t)} "
+        f"({_f(_delta(_mean(tm), _mean(final)))} cm) "
+        f"| {_pct(p['reduction_vs_tracked_mean'], 0)} ({p['tracked_reduction_cm']:.1f} cm) |",
+        f"| ticks with a fused user | {_cov(final)} | {_DASH} |",
+    ]
+    if final and final.get("ids_per_session") is not None:
+        ids = final["ids_per_session"]
+        lines.append(
+            f"| user ids per session (1: one id throughout) | {', '.join(map(str, ids))} "
+            f"| {_DASH} |"
+        )
+    if final and final.get("extra_users") is not None:
+        lines.append(
+            f"| extra users (user-ticks beyond the one person) | {final['extra_users']} | {_DASH} |"
+        )
+    return lines
+
+
+def _table1(report: dict, p: dict) -> list[str]:
+    final, tm, best = report.get("final"), report.get("tracked_mean"), report.get("best_single")
+    lines = [
+        "## Table 1: error per joint group (cm)",
+        "",
+        "| joint | fused | SD | tracked joints | SD | best single | paper FusionKit | SD "
+        "| paper tracked joints | SD |",
+        "| --- | ---: | ---: | ---: | ---: | ---: | ---: | ---: | ---: | ---: |",
+    ]
+    for g in (*JOINT_GROUPS, "Mean"):
+        fm, fs = table1_row(final, g)
+        tmm, tms = table1_row(tm, g)
+        bm, _ = table1_row(best, g)
+        pg = p["table1"].get(g, {})
+        name = f"**{g}**" if g == "Mean" else g
+        lines.append(
+            f"| {name} | {_f(fm)} | {_f(fs)} | {_f(tmm)} | {_f(tms)} | {_f(bm)} "
+            f"| {_f(pg.get('fusionkit_cm'))} | {_f(pg.get('fusionkit_sd_cm'))} "
+            f"| {_f(pg.get('tracked_cm'))} | {_f(pg.get('tracked_sd_cm'))} |"
+        )
+    fm, _ = table1_row(final, "Mean")
+    note = (
+        "Mean: pooled over the joints of the 12 rows, as the paper's (hands, thumbs and hand "
+        "tips are not in Table 1)."
+    )
+    if _ok(fm) and _ok(_mean(final)) and abs(fm - _mean(final)) > TIE_CM:
+        note += (
+            f" The fused skeleton's overall mean over all scored joints is {_mean(final):.2f} cm."
+        )
+    return [*lines, "", note]
+
+
+def _baselines(report: dict, p: dict) -> list[str]:
+    pt = p["table1"]["Mean"]
+    best = report.get("best_single")
+    rows = [(f"best single Kinect ({best.get('sensor', '?') if best else '?'})", best, None)]
+    rows += [(f"sensor {sid}", s, None) for sid, s in (report.get("sensors") or {}).items()]
+    rows += [
+        ("mean of tracked joints (paper's baseline)", report.get("tracked_mean"), pt["tracked_cm"]),
+        ("Caon et al. 2011", report.get("caon"), None),
+        ("Kitsikidis et al. 2014", report.get("kitsikidis"), None),
+        ("FusionKit, final settings", report.get("final"), pt["fusionkit_cm"]),
+    ]
+    lines = [
+        "## Baselines",
+        "",
+        "| method | mean (cm) | SD (cm) | coverage | paper mean (cm) |",
+        "| --- | ---: | ---: | ---: | ---: |",
+    ]
+    for name, s, pm in rows:
+        lines.append(f"| {name} | {_f(_mean(s))} | {_f(_sd(s))} | {_cov(s)} | {_f(pm)} |")
+    return lines
+
+
+def _combinations(report: dict, p: dict) -> list[str]:
+    combos = report.get("combinations") or {}
+    r = rank_combinations(report)
+    lines = [
+        "## Data models x fusion approaches (mean error, cm; best in bold)",
+        "",
+        "| data model | " + " | ".join(APPROACHES) + " |",
+        "| --- |" + " ---: |" * len(APPROACHES),
+    ]
+    pc = p.get("combinations_cm") or {}
+    for dm in DATA_MODELS:
+        cells = []
+        for ap in APPROACHES:
+            key = f"{dm}/{ap}"
+            text = _f(_mean(combos.get(key)))
+            if key == r["best"]:
+                text = f"**{text}**"
+            if key in pc:
+                text += f" (paper ≈ {pc[key]:.1f})"
+            cells.append(text)
+        lines.append(f"| {dm} | " + " | ".join(cells) + " |")
+    return [*lines, "", r["sentence"]]
+
+
+def _change_text(change) -> str:
+    if not isinstance(change, dict) or not change:
+        return _DASH
+
+    def flat(d, prefix=""):
+        for k, v in d.items():
+            if isinstance(v, dict):
+                yield from flat(v, f"{prefix}{k}.")
+            else:
+                yield f"{prefix}{k}={str(v).lower() if isinstance(v, bool) else v}"
+
+    return ", ".join(f"`{x}`" for x in flat(change))
+
+
+def _filters(report: dict) -> list[str]:
+    fm = _mean(report.get("final"))
+    lines = [
+        "## Filters and variants",
+        "",
+        "Each row is the final settings with one thing changed; change = its mean minus the "
+        f"final {_f(fm)} cm (positive: worse without the final setting).",
+        "",
+        "| filter | final | in this run | mean (cm) | SD (cm) | coverage | change (cm) |",
+        "| --- | --- | --- | ---: | ---: | ---: | ---: |",
+    ]
+    for name, s in (report.get("filters") or {}).items():
+        state = s.get("state") if s else None
+        final_state = {"on": "off", "off": "on"}.get(state, _DASH)
+        lines.append(
+            f"| {name} | {final_state} | {state or _DASH} | {_f(_mean(s))} | {_f(_sd(s))} "
+            f"| {_cov(s)} | {_signed(_delta(_mean(s), fm))} |"
+        )
+    lines += [
+        "",
+        "| variant | settings changed | mean (cm) | SD (cm) | coverage | change (cm) |",
+        "| --- | --- | ---: | ---: | ---: | ---: |",
+    ]
+    for name, s in (report.get("variants") or {}).items():
+        lines.append(
+            f"| {name} | {_change_text(s.get('change') if s else None)} | {_f(_mean(s))} "
+            f"| {_f(_sd(s))} | {_cov(s)} | {_signed(_delta(_mean(s), fm))} |"
+        )
+    return lines
+
+
+def _delay_items(report: dict) -> list[tuple[float, dict | None]]:
+    items = []
+    for k, s in (report.get("delays") or {}).items():
+        try:
+            d = float(s["delay_ms"]) if s and _ok(s.get("delay_ms")) else float(k)
+        except ValueError:
+            continue
+        items.append((d, s))
+    return sorted(items, key=lambda x: x[0])
+
+
+def _delays(report: dict) -> list[str]:
+    fm = _mean(report.get("final"))
+    st = report.get("settings") or {}
+    current = 1000 * st["delay_s"] if _ok(st.get("delay_s")) else None
+    lines = [
+        "## Error against the output delay",
+        "",
+        "The output is fused at t - delay (the paper's default: 35 ms).",
+        "",
+        "| delay (ms) | mean (cm) | SD (cm) | coverage | change (cm) |",
+        "| ---: | ---: | ---: | ---: | ---: |",
+    ]
+    for d, s in _delay_items(report):
+        mark = " (final)" if current is not None and abs(d - current) < 0.5 else ""
+        lines.append(
+            f"| {d:.0f}{mark} | {_f(_mean(s))} | {_f(_sd(s))} | {_cov(s)} "
+            f"| {_signed(_delta(_mean(s), fm))} |"
+        )
+    return lines
+
+
+def _registration(report: dict) -> list[str]:
+    lines = [
+        "## Registration the fusion ran on",
+        "",
+        "| sensor | rotation error (deg) | translation error (cm) |",
+        "| --- | ---: | ---: |",
+    ]
+    regs = report.get("registration") or {}
+    for sid, r in regs.items():
+        r = r or {}
+        lines.append(
+            f"| {sid} | {_f(r.get('rotation_error_deg'))} | {_f(r.get('translation_error_cm'))} |"
+        )
+    missing = [s for s in (report.get("sensors") or {}) if s not in regs]
+    if missing:
+        lines += ["", f"Not registered (left out of the fusion): {', '.join(missing)}."]
+    return lines
+
+
+def format_report(report: dict) -> str:
+    """The report as Markdown: headline, Table 1, baselines, combinations and their ranking,
+    filters and variants, delays, registration."""
+    p = _paper(report)
+    parts = [
+        [
+            "# FusionKit evaluation: the fused skeleton against the simulator's truth",
+            "",
+            _spec_line(report),
+            _settings_line(report),
+        ],
+        _headline(report, p),
+        _table1(report, p),
+        _baselines(report, p),
+        _combinations(report, p),
+        _filters(report),
+        _delays(report),
+        _registration(report),
+    ]
+    return "\n\n".join("\n".join(x for x in part if x is not None) for part in parts) + "\n"
+
+
+# --- PNGs ------------------------------------------------------------------------------------
+
+
+def _nan(v) -> float:
+    return float(v) if _ok(v) else float("nan")
+
+
+def _plot_groups(report: dict, p: dict, plt, path: Path) -> None:
+    import numpy as np
+
+    groups = (*JOINT_GROUPS, "Mean")
+    sensor = (report.get("best_single") or {}).get("sensor", "?")
+    paper_rows = p["table1"]
+    series = [
+        ("fused (final)", report.get("final"), "#c0392b"),
+        ("mean of tracked joints", report.get("tracked_mean"), "#e0a030"),
+        (f"best single Kinect ({sensor})", report.get("best_single"), "#8c8c8c"),
+    ]
+    series = [(label, [table1_row(s, g)[0] for g in groups], c) for label, s, c in series]
+    series.append(
+        ("paper FusionKit", [paper_rows.get(g, {}).get("fusionkit_cm") for g in groups], "#4a7ab5")
+    )
+    x = np.arange(len(groups))
+    w = 0.2
+    fig, ax = plt.subplots(figsize=(12, 4.5), dpi=110)
+    for k, (label, vals, color) in enumerate(series):
+        ax.bar(x + (k - 1.5) * w, [_nan(v) for v in vals], w, label=label, color=color)
+    ax.set_xticks(x, groups, rotation=30, ha="right", fontsize=8)
+    ax.set_ylabel("mean error (cm)")
+    ax.set_title("Error per joint group (the paper's Table 1 rows)")
+    ax.grid(axis="y", alpha=0.3)
+    ax.legend(fontsize=8)
+    fig.tight_layout()
+    fig.savefig(path)
+    plt.close(fig)
+
+
+def _plot_combinations(report: dict, p: dict, plt, path: Path) -> None:
+    import numpy as np
+
+    combos = report.get("combinations") or {}
+    pc = p.get("combinations_cm") or {}
+    x = np.arange(len(APPROACHES))
+    w = 0.36
+    fig, ax = plt.subplots(figsize=(6.5, 4), dpi=110)
+    for k, (dm, color) in enumerate(zip(DATA_MODELS, ("#8c8c8c", "#4a7ab5"), strict=True)):
+        vals = [_nan(_mean(combos.get(f"{dm}/{ap}"))) for ap in APPROACHES]
+        sds = [_nan(_sd(combos.get(f"{dm}/{ap}"))) for ap in APPROACHES]
+        ax.bar(x + (k - 0.5) * w, vals, w, yerr=sds, capsize=3, label=f"{dm} model", color=color)
+        for i, ap in enumerate(APPROACHES):
+            if f"{dm}/{ap}" in pc:
+                ax.plot(
+                    x[i] + (k - 0.5) * w,
+                    pc[f"{dm}/{ap}"],
+                    "k_",
+                    ms=18,
+                    mew=2,
+                    label="paper (approx.)" if k == 0 else None,
+                )
+    ax.set_xticks(x, APPROACHES)
+    ax.set_ylabel("mean error (cm), ± SD")
+    ax.set_title("Data models x fusion approaches")
+    ax.grid(axis="y", alpha=0.3)
+    ax.legend(fontsize=8)
+    fig.tight_layout()
+    fig.savefig(path)
+    plt.close(fig)
+
+
+def _plot_delays(report: dict, plt, path: Path) -> None:
+    items = _delay_items(report)
+    d = [x for x, _ in items]
+    m = [_nan(_mean(s)) for _, s in items]
+    sd = [_nan(_sd(s)) for _, s in items]
+    fig, ax = plt.subplots(figsize=(6.5, 4), dpi=110)
+    ax.errorbar(d, m, yerr=sd, marker="o", capsize=3, color="#c0392b", label="fused, mean ± SD")
+    ax.axvline(35, color="#555", ls="--", lw=1, label="paper's default delay (35 ms)")
+    ax.set_xlabel("output delay (ms)")
+    ax.set_ylabel("mean error (cm)")
+    ax.set_title("Error against the output delay")
+    ax.grid(alpha=0.3)
+    ax.legend(fontsize=8)
+    fig.tight_layout()
+    fig.savefig(path)
+    plt.close(fig)
+
+
+def _plot_filters(report: dict, plt, path: Path) -> None:
+    fm = _mean(report.get("final"))
+    rows = [
+        (f"{n} {s.get('state', '?') if s else '?'}", _delta(_mean(s), fm))
+        for n, s in (report.get("filters") or {}).items()
+    ]
+    rows += [(n, _delta(_mean(s), fm)) for n, s in (report.get("variants") or {}).items()]
+    fig, ax = plt.subplots(figsize=(8, 0.35 * max(len(rows), 1) + 1.4), dpi=110)
+    if rows:
+        vals = [_nan(v) for _, v in rows]
+        colors = ["#c0392b" if v > 0 else "#2e8b57" for v in vals]
+        ax.barh(range(len(rows)), vals, color=colors)
+        ax.set_yticks(range(len(rows)), [n for n, _ in rows], fontsize=8)
+        ax.invert_yaxis()
+    ax.axvline(0, color="k", lw=0.8)
+    ax.set_xlabel(f"change of the mean error vs the final settings ({_f(fm)} cm), cm")
+    ax.set_title("Filters and variants (positive: worse than final)")
+    ax.grid(axis="x", alpha=0.3)
+    fig.tight_layout()
+    fig.savefig(path)
+    plt.close(fig)
+
+
+def plot_report(report: dict, directory: str | Path, stem: str) -> list[Path]:
+    """Write ``{stem}-groups.png`` (per-group error: fused, tracked mean, best single, paper),
+    ``{stem}-combinations.png``, ``{stem}-delays.png`` and ``{stem}-filters.png`` into
+    ``directory`` (created). Returns their paths in that order."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    directory = Path(directory)
+    directory.mkdir(parents=True, exist_ok=True)
+    p = _paper(report)
+    paths = [directory / f"{stem}-{s}.png" for s in PNG_SUFFIXES]
+    _plot_groups(report, p, plt, paths[0])
+    _plot_combinations(report, p, plt, paths[1])
+    _plot_delays(report, plt, paths[2])
+    _plot_filters(report, plt, paths[3])
+    return paths
+
+
+# --- files -----------------------------------------------------------------------------------
+
+
+def _atomic_write(path: Path, data: bytes) -> Path:
+    """Write ``data`` to ``path`` through a temporary file in the same folder and a rename."""
+    path.parent.mkdir(parents=True, exist_ok=True)
+    fd, tmp = tempfile.mkstemp(prefix=f".{path.name}.", suffix=".tmp", dir=path.parent)
+    try:
+        with os.fdopen(fd, "wb") as f:
+            f.write(data)
+            f.flush()
+            os.fsync(f.fileno())
+        os.replace(tmp, path)
+    except BaseException:
+        Path(tmp).unlink(missing_ok=True)
+        raise
+    return path
+
+
+def _default(obj):
+    import numpy as np
+
+    if isinstance(obj, np.generic):
+        return obj.item()
+    if isinstance(obj, Path):
+        return str(obj)
+    if isinstance(obj, (set, frozenset, tuple)):
+        return list(obj)
+    raise TypeError(f"not JSON-serialisable: {type(obj).__name__}")
+
+
+def report_json(report: dict) -> bytes:
+    """The report as indented JSON (numpy arrays and scalars converted, NaN as null)."""
+    import orjson
+
+    return orjson.dumps(
+        report,
+        default=_default,
+        option=orjson.OPT_INDENT_2 | orjson.OPT_SERIALIZE_NUMPY | orjson.OPT_NON_STR_KEYS,
+    )
+
+
+def write_report(
+    report: dict,
+    json_path: str | Path | None = None,
+    md_path: str | Path | None = None,
+    png_dir: str | Path | None = None,
+    stem: str | None = None,
+) -> list[Path]:
+    """Write the JSON (atomically) to ``json_path``, the Markdown to ``md_path`` and the PNGs
+    into ``png_dir`` (default: beside the JSON, else beside the Markdown; none without any of
+    the three), named after ``stem`` (default: the JSON's or the Markdown's stem, else
+    "fusion-eval"). Returns the paths written."""
+    written = []
+    if json_path is not None:
+        written.append(_atomic_write(Path(json_path), report_json(report)))
+    if md_path is not None:
+        written.append(_atomic_write(Path(md_path), format_report(report).encode()))
+    first = next((Path(x) for x in (json_path, md_path) if x is not None), None)
+    if png_dir is None and first is not None:
+        png_dir = first.parent
+    if png_dir is not None:
+        stem = stem or (first.stem if first is not None else "fusion-eval")
+        written += plot_report(report, png_dir, stem)
+    return written

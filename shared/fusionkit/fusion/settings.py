@@ -1,0 +1,178 @@
+"""The fuser's settings: one frozen, validated object, changeable at run time as a whole.
+
+``FuserSettings.updated({"approach": "best", "filters": {"kalman_output": False}})`` returns a
+new object with those fields changed; an unknown field or a bad value raises ``ValueError``
+naming it, so a config put can be refused with a message a user can act on.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import asdict, dataclass, field, fields, replace
+from typing import Any
+
+__all__ = ["APPROACHES", "BONE_ANCHORS", "DATA_MODELS", "FilterSettings", "FuserSettings"]
+
+DATA_MODELS = ("joint", "bone")
+APPROACHES = ("best", "weighted", "outlier")
+BONE_ANCHORS = ("all", "root")
+#: Kinect v2 depth bias (trunk, girdle, limbs), metres: see fusionkit.registration.registrar.
+KINECT_V2_DEPTH_BIAS_M = (0.025, 0.02, 0.015)
+
+
+def _check_range(name: str, v: Any, lo: float, hi: float) -> None:
+    if isinstance(v, bool) or not isinstance(v, (int, float)) or not math.isfinite(v):
+        raise ValueError(f"{name}: expected a number, got {v!r}")
+    if not lo <= v <= hi:
+        raise ValueError(f"{name}: expected {lo} <= {name} <= {hi}, got {v!r}")
+
+
+@dataclass(frozen=True)
+class FilterSettings:
+    """Switches of the paper's filters ("Filtering and Optimization"), and ours.
+
+    drop_back_facing: leave out skeletons seen from behind (angle between the user's facing and
+        the direction to the sensor above ``back_facing_deg``) when another sensor sees the user.
+    unmirror: swap back the left/right labels of a skeleton the SDK mirrored (it assumes a frontal
+        user), judged against the user's track or, for a new user, the other sensors (ours).
+    kalman_input / kalman_errors / kalman_output: Kalman filters on each sensor's skeletons, on
+        the predicted errors used as weights, and on the fused skeleton.
+    bone_lengths: hold bones to the user's robust running lengths (Yeung et al.).
+    shoulders: align the shoulders through the spine-shoulder joint.
+    velocity_limit: no joint moves faster than ``max_speed_m_s``.
+    """
+
+    drop_back_facing: bool = False
+    unmirror: bool = True
+    kalman_input: bool = False
+    kalman_errors: bool = True
+    kalman_output: bool = True
+    bone_lengths: bool = True
+    shoulders: bool = False
+    velocity_limit: bool = True
+    back_facing_deg: float = 150.0
+    max_speed_m_s: float = 10.0
+
+    def __post_init__(self) -> None:
+        for f in fields(self):
+            v = getattr(self, f.name)
+            if f.type == "bool" and not isinstance(v, bool):
+                raise ValueError(f"filters.{f.name}: expected true or false, got {v!r}")
+        _check_range("filters.back_facing_deg", self.back_facing_deg, 90.0, 180.0)
+        _check_range("filters.max_speed_m_s", self.max_speed_m_s, 0.1, 100.0)
+
+
+@dataclass(frozen=True)
+class FuserSettings:
+    """Everything the fuser does, with the paper's defaults where it gives one.
+
+    rate_hz: output frames per second (paper: variable, default 30). delay_s: the output is
+    fused at t - delay (paper: 35 ms). sensor_timeout_s: a sensor silent this long drops out.
+    max_extrapolation_s: how far past its newest frame a sensor is extrapolated.
+    sensor_lag_s: how much older than its capture stamp a sensor's skeleton is (the Kinect SDK's
+    temporal smoothing trails motion); frames are read that much later. data_model, approach:
+    the paper's data models and fusion approaches. bone_anchor: how the bone model places the
+    fused relative skeleton: "root" (rebuilt from the fused root, the paper's) or "all" (least
+    squares over every fused joint, see :func:`~.fuse.fuse_bone_model`); bone_weight: the
+    bones' weight against the joints there. weight_power: weights are the normalised
+    predicted errors inverted, to this power (1: the paper's equation 2 literally; 2: inverse
+    variance). outlier_error_factor: the outlier approach leaves out joints predicted worse
+    than this times the median; outlier_min_distance_m: and then those farther from the
+    weighted middle than the average distance, but never nearer than this. match_threshold_m:
+    correspondence between sensors' users (paper: 10 cm). user_timeout_s: a user unseen this
+    long is forgotten (its id is kept through shorter occlusions). depth_bias_m: the depth
+    camera's bias toward itself (trunk, girdle, limbs), corrected before fusing.
+    """
+
+    rate_hz: float = 30.0
+    delay_s: float = 0.035
+    sensor_timeout_s: float = 0.5
+    max_extrapolation_s: float = 0.1
+    sensor_lag_s: float = 0.03
+    data_model: str = "bone"
+    bone_anchor: str = "all"
+    bone_weight: float = 4.0
+    approach: str = "weighted"
+    weight_power: float = 2.0
+    outlier_error_factor: float = 2.0
+    outlier_min_distance_m: float = 0.03
+    match_threshold_m: float = 0.10
+    user_timeout_s: float = 1.0
+    depth_bias_m: tuple[float, float, float] = KINECT_V2_DEPTH_BIAS_M
+    filters: FilterSettings = field(default_factory=FilterSettings)
+
+    def __post_init__(self) -> None:
+        _check_range("rate_hz", self.rate_hz, 1.0, 240.0)
+        _check_range("delay_s", self.delay_s, 0.0, 1.0)
+        _check_range("sensor_timeout_s", self.sensor_timeout_s, 0.05, 10.0)
+        _check_range("max_extrapolation_s", self.max_extrapolation_s, 0.0, 1.0)
+        _check_range("sensor_lag_s", self.sensor_lag_s, 0.0, 0.5)
+        _check_range("weight_power", self.weight_power, 0.0, 4.0)
+        _check_range("outlier_error_factor", self.outlier_error_factor, 1.0, 100.0)
+        _check_range("outlier_min_distance_m", self.outlier_min_distance_m, 0.0, 1.0)
+        _check_range("match_threshold_m", self.match_threshold_m, 0.01, 2.0)
+        _check_range("user_timeout_s", self.user_timeout_s, 0.0, 60.0)
+        if self.data_model not in DATA_MODELS:
+            raise ValueError(
+                f"data_model: expected one of {', '.join(DATA_MODELS)}, got {self.data_model!r}"
+            )
+        if self.bone_anchor not in BONE_ANCHORS:
+            raise ValueError(
+                f"bone_anchor: expected one of {', '.join(BONE_ANCHORS)}, got {self.bone_anchor!r}"
+            )
+        _check_range("bone_weight", self.bone_weight, 0.0, 1000.0)
+        if self.approach not in APPROACHES:
+            raise ValueError(
+                f"approach: expected one of {', '.join(APPROACHES)}, got {self.approach!r}"
+            )
+        bias = tuple(self.depth_bias_m) if isinstance(self.depth_bias_m, (list, tuple)) else ()
+        if len(bias) != 3:
+            raise ValueError(f"depth_bias_m: expected 3 numbers, got {self.depth_bias_m!r}")
+        for k, v in enumerate(bias):
+            _check_range(f"depth_bias_m[{k}]", v, 0.0, 0.2)
+        object.__setattr__(self, "depth_bias_m", tuple(float(v) for v in bias))
+        if not isinstance(self.filters, FilterSettings):
+            raise ValueError(f"filters: expected an object, got {self.filters!r}")
+
+    def to_dict(self) -> dict:
+        d = asdict(self)
+        d["depth_bias_m"] = list(self.depth_bias_m)
+        return d
+
+    @classmethod
+    def from_dict(cls, d: dict) -> FuserSettings:
+        return cls().updated(d)
+
+    def updated(self, d: dict) -> FuserSettings:
+        """A copy with the fields in ``d`` changed (``filters`` may be a partial dict)."""
+        if not isinstance(d, dict):
+            raise ValueError(f"fuser config: expected an object, got {d!r}")
+        known = {f.name for f in fields(self)}
+        changes = {}
+        for k, v in d.items():
+            if k not in known:
+                raise ValueError(
+                    f"fuser config: unknown field {k!r}; known: {', '.join(sorted(known))}"
+                )
+            if k == "filters":
+                v = _updated_filters(self.filters, v)
+            elif (
+                isinstance(v, int)
+                and not isinstance(v, bool)
+                and isinstance(getattr(self, k), float)
+            ):
+                v = float(v)
+            changes[k] = v
+        return replace(self, **changes)
+
+
+def _updated_filters(current: FilterSettings, d: Any) -> FilterSettings:
+    if isinstance(d, FilterSettings):
+        return d
+    if not isinstance(d, dict):
+        raise ValueError(f"filters: expected an object, got {d!r}")
+    known = {f.name for f in fields(current)}
+    for k in d:
+        if k not in known:
+            raise ValueError(f"filters: unknown field {k!r}; known: {', '.join(sorted(known))}")
+    return replace(current, **d)
