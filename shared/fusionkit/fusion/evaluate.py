@@ -132,6 +132,17 @@ def record_session(
     return Session(rig, arrivals, np.concatenate(tt), np.concatenate(tx))
 
 
+def _steps(callback: Callable[[float], None]) -> Callable[[float], None]:
+    """A progress callback of seconds done -> one of seconds per step."""
+    last = [0.0]
+
+    def step(done_s: float) -> None:
+        callback(done_s - last[0])
+        last[0] = done_s
+
+    return step
+
+
 def prepare(
     spec: EvalSpec, model: ErrorModel, progress: Callable[[str, float], None] | None = None
 ) -> Prepared:
@@ -147,7 +158,7 @@ def prepare(
             reg_rig,
             spec.registration_s,
             model,
-            progress=(lambda s: progress("registration", s)) if progress else None,
+            progress=_steps(lambda s: progress("registration", s)) if progress else None,
         )
         regs = {
             s: r.transform

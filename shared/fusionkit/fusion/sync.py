@@ -91,6 +91,7 @@ class SensorBuffer:
         return self._t[-1] if self._t else None
 
     def add(self, t_ns: int, ids, positions, states, orientations, errors_cm) -> None:
+        ids = np.asarray(ids, dtype=np.int64).reshape(-1)
         frame = _Frame(int(t_ns), ids, positions, states, orientations, errors_cm)
         k = bisect.bisect_left(self._t, frame.t_ns)
         if k < len(self._t) and self._t[k] == frame.t_ns:

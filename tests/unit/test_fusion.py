@@ -1,0 +1,392 @@
+"""The fusion core on constructed data: sync, users, filters, data models and approaches."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+
+from fusionkit.fusion.filters import BoneLengths, ConstantVelocityKalman, limit_velocity
+from fusionkit.fusion.fuse import fuse_bone_model, fuse_joint_model, fuse_vectors
+from fusionkit.fusion.fuser import Fuser, quat_multiply
+from fusionkit.fusion.settings import FuserSettings
+from fusionkit.fusion.sync import SensorBuffer
+from fusionkit.geometry import RigidTransform, look_at, matrix_to_quat
+from fusionkit.sim.body import DEFAULT_BUILDS, PoseControls, forward_kinematics
+from fusionkit.sim.motion import rest_state
+from fusionkit.skeleton import JOINT_COUNT, MIRROR, bone_lengths
+from fusionkit.skeleton import JointType as J
+
+MS = 1_000_000
+FRAME_NS = 33_333_333
+
+
+def _skeleton(x: float = 0.0, z: float = 0.0, heading: float = 0.0) -> np.ndarray:
+    """A true standing skeleton (25, 3) of the average build at (x, z), world y up."""
+    build = DEFAULT_BUILDS[2]
+    rest = rest_state(build)
+    ankle = np.array([0.0, -0.999 * build.leg_reach, 0.02])
+    zero = np.zeros(1)
+    controls = PoseControls(
+        root=np.array([[x, build.pelvis_height, z]]),
+        heading=np.full(1, heading),
+        lean_fwd=zero,
+        lean_side=zero,
+        twist=zero,
+        hand_l=rest.hand_l[None],
+        hand_r=rest.hand_r[None],
+        ankle_l=ankle[None],
+        ankle_r=ankle[None],
+        head_pitch=zero,
+    )
+    return forward_kinematics(build, controls)[0]
+
+
+def _cams(n: int = 4, radius: float = 3.0) -> list[RigidTransform]:
+    """n sensors on a circle facing the centre: camera -> world."""
+    out = []
+    for i in range(n):
+        a = 2 * np.pi * i / n
+        pos = np.array([radius * np.sin(a), 1.0, radius * np.cos(a)])
+        out.append(RigidTransform(look_at(pos, np.array([0.0, 1.0, 0.0])), pos, f"k{i}", "world"))
+    return out
+
+
+def _frame(cam: RigidTransform, worlds, ids, noise=0.0, rng=None, errors=5.0):
+    """A frame of bodies (world skeletons seen by cam), arrays as the fuser takes them."""
+    inv = cam.inverse()
+    P = np.array([w @ inv.rotation.T + inv.translation for w in worlds]).reshape(-1, JOINT_COUNT, 3)
+    if noise and rng is not None:
+        P = P + rng.normal(0, noise, P.shape)
+    B = len(P)
+    Q = np.tile([1.0, 0, 0, 0], (B, JOINT_COUNT, 1))
+    return (
+        np.array(ids, dtype=np.int64),
+        P,
+        np.full((B, JOINT_COUNT), 2, np.int8),
+        Q,
+        np.full((B, JOINT_COUNT), errors, float),
+    )
+
+
+def _plain(**kw) -> FuserSettings:
+    """Settings with every filter off and no sensor lag or depth bias (constructed data)."""
+    off = {
+        k: False
+        for k in (
+            "drop_back_facing",
+            "unmirror",
+            "kalman_input",
+            "kalman_errors",
+            "kalman_output",
+            "bone_lengths",
+            "shoulders",
+            "velocity_limit",
+        )
+    }
+    d = {"sensor_lag_s": 0.0, "depth_bias_m": [0.0, 0.0, 0.0], "filters": off}
+    d.update(kw)
+    return FuserSettings.from_dict(d)
+
+
+# -- settings ---------------------------------------------------------------------------------
+
+
+def test_settings_refuse_bad_values_naming_the_field():
+    with pytest.raises(ValueError, match="rate_hz"):
+        FuserSettings.from_dict({"rate_hz": 0})
+    with pytest.raises(ValueError, match="unknown field 'rate'"):
+        FuserSettings.from_dict({"rate": 30})
+    with pytest.raises(ValueError, match="filters.kalman_output"):
+        FuserSettings.from_dict({"filters": {"kalman_output": "yes"}})
+    with pytest.raises(ValueError, match="approach"):
+        FuserSettings.from_dict({"approach": "mean"})
+    s = FuserSettings().updated({"rate_hz": 120, "filters": {"kalman_output": False}})
+    assert s.rate_hz == 120.0 and not s.filters.kalman_output and s.filters.unmirror
+    assert FuserSettings.from_dict(s.to_dict()) == s
+
+
+# -- synchronisation --------------------------------------------------------------------------
+
+
+def _hand_buffer(speed: float = 3.0, period_s: float = 0.4):
+    """A hand waved left-right at ``speed`` m/s peak, sampled at 30 fps with a random phase."""
+    buf = SensorBuffer("k0")
+    amp = speed * period_s / (2 * np.pi)
+
+    def hand(t_s):
+        return amp * np.sin(2 * np.pi * t_s / period_s)
+
+    for k in range(40):
+        t = int(k * FRAME_NS + 7 * MS)
+        P = np.zeros((1, JOINT_COUNT, 3))
+        P[0, :, 0] = hand(t / 1e9)
+        buf.add(
+            t,
+            [1],
+            P,
+            np.full((1, JOINT_COUNT), 2),
+            np.tile([1.0, 0, 0, 0], (1, JOINT_COUNT, 1)),
+            np.full((1, JOINT_COUNT), 3.0),
+        )
+    return buf, hand
+
+
+def test_interpolation_beats_the_nearest_frame_for_a_hand_waved_at_3_m_s():
+    buf, hand = _hand_buffer()
+    ts = np.arange(850, 1290, 7) * MS  # within the buffer's last 16 frames
+    interp, nearest = [], []
+    frames = np.array([int(k * FRAME_NS + 7 * MS) for k in range(40)])
+    for t in ts:
+        s = buf.sample(int(t), 100 * MS)
+        interp.append(abs(s.positions[0, 0, 0] - hand(t / 1e9)))
+        near = frames[np.argmin(abs(frames - t))]
+        nearest.append(abs(hand(near / 1e9) - hand(t / 1e9)))
+    assert np.mean(interp) < 0.5 * np.mean(nearest)
+    assert np.mean(nearest) > 0.015  # the nearest frame is off by centimetres at this speed
+
+
+def test_extrapolation_is_bounded_and_raises_the_predicted_error():
+    buf, _ = _hand_buffer()
+    newest = buf.newest_ns
+    near = buf.sample(newest + 20 * MS, 100 * MS)
+    far = buf.sample(newest + 2000 * MS, 100 * MS)
+    capped = buf.sample(newest + 100 * MS, 100 * MS)
+    assert far.extrapolated_s == pytest.approx(0.1)
+    np.testing.assert_allclose(far.positions, capped.positions)  # no further than the cap
+    assert near.extrapolated_s == pytest.approx(0.02)
+    assert far.errors_cm.mean() > near.errors_cm.mean() >= 3.0
+
+
+def test_a_silent_sensor_drops_out_and_returns_by_itself():
+    fuser = Fuser(_plain(sensor_timeout_s=0.5))
+    cam = _cams(1)[0]
+    fuser.set_registration("k0", cam)
+    fuser.add_frame("k0", 0, *_frame(cam, [_skeleton()], [1]))
+    assert fuser.sensors_active(400 * MS) == ("k0",)
+    assert fuser.sensors_active(600 * MS) == ()
+    assert fuser.fuse(600 * MS).users == ()
+    fuser.add_frame("k0", 700 * MS, *_frame(cam, [_skeleton()], [1]))
+    assert len(fuser.fuse(710 * MS).users) == 1
+
+
+# -- users ------------------------------------------------------------------------------------
+
+
+def test_two_people_walking_past_each_other_keep_their_ids():
+    cams = _cams(2)
+    fuser = Fuser(_plain(user_timeout_s=1.0))
+    for i, c in enumerate(cams):
+        fuser.set_registration(f"k{i}", c)
+    rng = np.random.default_rng(1)
+    ids_seen = {}
+    for k in range(90):  # 3 s: A walks +x, B walks -x, 0.35 m apart in z, crossing at t = 1.5 s
+        t = k * FRAME_NS
+        xa, xb = -1.5 + k / 30, 1.5 - k / 30
+        worlds = [_skeleton(xa, -0.175), _skeleton(xb, 0.175)]
+        for i, c in enumerate(cams):
+            fuser.add_frame(f"k{i}", t, *_frame(c, worlds, [10 * i + 1, 10 * i + 2], 0.01, rng))
+        frame = fuser.fuse(t)
+        assert len(frame.users) == 2
+        for u in frame.users:
+            who = "A" if u.positions[J.SpineBase, 2] < 0 else "B"
+            ids_seen.setdefault(who, set()).add(u.user_id)
+    assert ids_seen["A"] != ids_seen["B"]
+    assert len(ids_seen["A"]) == 1 and len(ids_seen["B"]) == 1
+
+
+def test_a_user_keeps_its_id_through_a_short_occlusion_and_loses_it_after_the_timeout():
+    cams = _cams(2)
+    fuser = Fuser(_plain(user_timeout_s=1.0))
+    for i, c in enumerate(cams):
+        fuser.set_registration(f"k{i}", c)
+
+    def step(t, tid):
+        for i, c in enumerate(cams):
+            fuser.add_frame(f"k{i}", t, *_frame(c, [_skeleton()], [tid + i]))
+        return fuser.fuse(t)
+
+    first = step(0, 100).users[0].user_id
+    for i, c in enumerate(cams):  # nobody for 0.5 s
+        fuser.add_frame(f"k{i}", 500 * MS, *_frame(c, [], []))
+    assert fuser.fuse(500 * MS).users == ()
+    assert step(600 * MS, 200).users[0].user_id == first  # re-acquired with new SDK ids
+    for i, c in enumerate(cams):
+        fuser.add_frame(f"k{i}", 2000 * MS, *_frame(c, [], []))
+    fuser.fuse(2000 * MS)
+    assert step(2100 * MS, 300).users[0].user_id != first
+
+
+def test_single_user_mode_while_unregistered_ignores_a_sensor_with_two_bodies():
+    cam = _cams(1)[0]
+    fuser = Fuser(_plain())
+    fuser.set_registration("k0", cam)  # only the main sensor: not registered
+    fuser.add_frame("k0", 0, *_frame(cam, [_skeleton(-0.5), _skeleton(0.5)], [1, 2]))
+    frame = fuser.fuse(0)
+    assert not frame.registered and frame.users == ()
+    fuser.add_frame("k0", FRAME_NS, *_frame(cam, [_skeleton(-0.5)], [1]))
+    frame = fuser.fuse(FRAME_NS)
+    assert len(frame.users) == 1 and frame.users[0].sensors == ("k0",)
+
+
+def test_a_registration_update_takes_effect_at_the_next_frame():
+    cams = _cams(2)
+    fuser = Fuser(_plain())
+    for i, c in enumerate(cams):
+        fuser.set_registration(f"k{i}", c)
+    truth = _skeleton()
+    for k in range(3):
+        for i, c in enumerate(cams):
+            fuser.add_frame(f"k{i}", k * FRAME_NS, *_frame(c, [truth], [i + 1]))
+    before = fuser.fuse(2 * FRAME_NS).users[0]
+    shifted = RigidTransform(cams[1].rotation, cams[1].translation + [0.1, 0, 0], "k1", "world")
+    fuser.set_registration("k1", shifted)
+    after = fuser.fuse(2 * FRAME_NS + MS).users[0]
+    assert before.user_id == after.user_id
+    np.testing.assert_allclose(before.positions, truth, atol=1e-6)
+    shift = (after.positions - before.positions)[:, 0]
+    assert 0.04 < np.mean(shift) < 0.06  # half of k1's 10 cm: both weigh the same
+
+
+def test_malformed_frames_are_refused_naming_the_field():
+    fuser = Fuser()
+    ids, P, S, Q, E = _frame(_cams(1)[0], [_skeleton()], [1])
+    with pytest.raises(ValueError, match="positions"):
+        fuser.add_frame("k0", 0, ids, P[:, :20], S, Q, E)
+    P2 = P.copy()
+    P2[0, 3, 1] = np.nan
+    with pytest.raises(ValueError, match="positions: non-finite"):
+        fuser.add_frame("k0", 0, ids, P2, S, Q, E)
+    with pytest.raises(ValueError, match="errors_cm"):
+        fuser.add_frame("k0", 0, ids, P, S, Q, -E)
+
+
+# -- fusion approaches and data models ----------------------------------------------------------
+
+
+def test_weighted_middle_is_equation_2_with_normalised_inverted_errors():
+    V = np.array([[[0.0, 0, 0]], [[1.0, 0, 0]]])
+    e = np.array([[1.0], [3.0]])
+    valid = np.ones((2, 1), bool)
+    F, fe, n = fuse_vectors(V, e, valid, "weighted", power=1.0)
+    assert F[0, 0] == pytest.approx(0.25)  # w = (1/4)^-1 : (3/4)^-1 = 3 : 1
+    F2, fe2, _ = fuse_vectors(V, e, valid, "weighted", power=2.0)
+    assert F2[0, 0] == pytest.approx(0.1)  # inverse variance 9 : 1
+    assert fe2[0] == pytest.approx(1 / np.sqrt(1 + 1 / 9)) and n[0] == 2
+    Fb, feb, nb = fuse_vectors(V, e, valid, "best")
+    assert Fb[0, 0] == 0.0 and feb[0] == 1.0 and nb[0] == 1
+
+
+def test_outlier_leaves_out_bad_predictions_then_far_positions():
+    V = np.array([[[0.0, 0, 0]], [[0.01, 0, 0]], [[0.005, 0, 0]], [[0.5, 0, 0]], [[0.2, 0, 0]]])
+    e = np.array([[2.0], [2.0], [2.0], [2.5], [20.0]])  # the last is predicted bad
+    F, _, n = fuse_vectors(V, e, np.ones((5, 1), bool), "outlier", min_distance_m=0.03)
+    assert n[0] == 3 and F[0, 0] == pytest.approx(0.005, abs=1e-6)
+    Fw, _, _ = fuse_vectors(V, e, np.ones((5, 1), bool), "weighted")
+    assert Fw[0, 0] > 0.05  # the weighted middle is dragged by the 0.5 m outlier
+
+
+def test_bone_model_ignores_a_sensor_offset_that_moves_the_joint_model():
+    truth = _skeleton()
+    rng = np.random.default_rng(0)
+    P = np.stack([truth + rng.normal(0, 0.005, truth.shape) for _ in range(3)])
+    P[2, [J.WristLeft, J.HandLeft, J.HandTipLeft, J.ThumbLeft]] += [
+        0.0,
+        0.0,
+        0.12,
+    ]  # one bad limb end
+    e = np.full((3, JOINT_COUNT), 3.0)
+    valid = np.ones((3, JOINT_COUNT), bool)
+    lengths = np.zeros(JOINT_COUNT)
+    lengths[1:] = np.nan
+    from fusionkit.skeleton import PARENTS
+
+    lengths = np.where(
+        PARENTS >= 0, np.linalg.norm(truth - truth[np.maximum(PARENTS, 0)], axis=-1), np.nan
+    )
+    Xj, _, _ = fuse_joint_model(P, e, valid, "weighted")
+    Xb, _, _ = fuse_bone_model(P, e, valid, "weighted", bone_lengths_m=lengths)
+    err_j = np.linalg.norm(Xj - truth, axis=-1)[J.WristLeft]
+    err_b = np.linalg.norm(Xb - truth, axis=-1)[J.WristLeft]
+    assert err_b < err_j
+    np.testing.assert_allclose(bone_lengths(Xb[None])[0], bone_lengths(truth[None])[0], atol=0.03)
+
+
+def test_root_anchored_bone_model_rebuilds_the_chain_from_the_fused_root():
+    truth = _skeleton()
+    P = np.stack([truth, truth + [0.02, 0, 0]])
+    X, _, n = fuse_bone_model(
+        P,
+        np.full((2, JOINT_COUNT), 2.0),
+        np.ones((2, JOINT_COUNT), bool),
+        "weighted",
+        anchor="root",
+    )
+    np.testing.assert_allclose(X, truth + [0.01, 0, 0], atol=1e-9)
+    assert np.all(n[1:] == 2)
+
+
+# -- filters ----------------------------------------------------------------------------------
+
+
+def test_unmirror_swaps_back_a_skeleton_seen_from_behind():
+    cams = _cams(4)
+    truth = _skeleton(heading=0.0)
+    settings = _plain(filters={"unmirror": True})
+    fuser = Fuser(settings)
+    for i, c in enumerate(cams):
+        fuser.set_registration(f"k{i}", c)
+    for k in range(3):
+        for i, c in enumerate(cams):
+            w = truth[MIRROR] if i == 2 else truth  # k2 reports left and right swapped
+            fuser.add_frame(f"k{i}", k * FRAME_NS, *_frame(c, [w], [i + 1]))
+        u = fuser.fuse(k * FRAME_NS).users[0]
+        np.testing.assert_allclose(u.positions, truth, atol=1e-6)
+    plain = Fuser(_plain())
+    for i, c in enumerate(cams):
+        plain.set_registration(f"k{i}", c)
+        plain.add_frame(f"k{i}", 0, *_frame(c, [truth[MIRROR] if i == 2 else truth], [i + 1]))
+    assert np.abs(plain.fuse(0).users[0].positions - truth).max() > 0.03
+
+
+def test_kalman_smooths_noise_and_follows_constant_velocity():
+    rng = np.random.default_rng(2)
+    kf = ConstantVelocityKalman(q=0.5)
+    err_raw, err_kf = [], []
+    for k in range(300):
+        t = k / 30
+        x = np.array([[1.0 * t, 0, 0]])
+        z = x + rng.normal(0, 0.02, x.shape)
+        out = kf.update(z, np.array([0.02]), 1 / 30)
+        if k > 30:
+            err_raw.append(np.linalg.norm(z - x))
+            err_kf.append(np.linalg.norm(out - x))
+    assert np.mean(err_kf) < 0.7 * np.mean(err_raw)
+
+
+def test_bone_lengths_are_a_robust_running_estimate():
+    truth = _skeleton()
+    bl = BoneLengths(window=100)
+    rng = np.random.default_rng(3)
+    for k in range(100):
+        X = truth + rng.normal(0, 0.01, truth.shape)
+        if k % 5 == 0:
+            X[J.WristLeft] += 0.3  # gross outliers one frame in five
+        bl.add(X, np.full(JOINT_COUNT, 3.0))
+    L = bl.lengths()
+    true_l = np.linalg.norm(truth[J.WristLeft] - truth[J.ElbowLeft])
+    assert abs(L[J.WristLeft] - true_l) < 0.02
+
+
+def test_velocity_limit_clamps_a_jump():
+    a = np.zeros((JOINT_COUNT, 3))
+    b = a.copy()
+    b[5] = [1.0, 0, 0]
+    out = limit_velocity(b, a, 1 / 30, 3.0)
+    assert np.linalg.norm(out[5]) == pytest.approx(0.1) and np.all(out[:5] == 0)
+
+
+def test_orientations_are_rotated_into_the_world():
+    cam = _cams(4)[1]
+    q_cam = matrix_to_quat(cam.rotation)
+    q = quat_multiply(q_cam, np.array([1.0, 0, 0, 0]))
+    np.testing.assert_allclose(np.abs(q), np.abs(q_cam))
