@@ -6,6 +6,8 @@ fusionkit up [--port P] [--sensors N] [--people N] [--motion TYPE] [--only SERVI
 fusionkit sub KEYEXPR [--count N] [--timeout S]     fusionkit get SELECTOR     fusionkit ps
 fusionkit registration show|reset|set|main|freeze|unfreeze ...
 fusionkit registration eval [--json PATH] [--png PATH] [--duration S] [--seed N] ...
+fusionkit eval [--json PATH] [--md PATH] [--png-dir DIR] [--seed N] [--participants N]
+               [--duration S] [--rig default|wide] [--registration registrar|truth] [--quick]
 """
 
 from __future__ import annotations
@@ -30,6 +32,76 @@ def _progress_bar(total_s: float, desc: str):
         bar.update(round(done_s) - bar.n)
 
     return bar, update
+
+
+def _stage_bar(desc: str):
+    """A progress bar for callbacks ``progress(stage, fraction_done)`` (fraction in [0, 1]);
+    the bar shows the stage. A bare ``progress(fraction)`` is accepted too."""
+    from tqdm import tqdm
+
+    bar = tqdm(
+        total=100,
+        desc=desc,
+        file=sys.stderr,
+        disable=None,
+        leave=False,
+        bar_format="{desc}: {percentage:3.0f}%|{bar}| [{elapsed}<{remaining}]",
+    )
+
+    def update(stage, fraction: float | None = None) -> None:
+        if fraction is None and isinstance(stage, (int, float)):
+            stage, fraction = None, stage
+        if stage is not None:
+            bar.set_description_str(f"{desc}: {stage}", refresh=False)
+        if fraction is not None:
+            bar.n = round(100 * min(max(float(fraction), 0.0), 1.0), 1)
+        bar.refresh()
+
+    return bar, update
+
+
+#: ``fusionkit eval --quick``: 1 participant x 20 s.
+QUICK_EVAL = {"participants": 1, "duration_s": 20.0}
+#: ``fusionkit eval --rig``: the half-size of the square people move in (m).
+EVAL_RIGS = {"default": 1.5, "wide": 2.0}
+
+
+def _eval_spec(args: argparse.Namespace):
+    from fusionkit.fusion.evaluate import EvalSpec
+
+    if args.quick and (args.participants is not None or args.duration is not None):
+        raise ValueError(
+            "--quick means 1 participant x 20 s; leave out --participants and --duration"
+        )
+    default = EvalSpec()
+    participants = QUICK_EVAL["participants"] if args.quick else args.participants
+    duration = QUICK_EVAL["duration_s"] if args.quick else args.duration
+    return EvalSpec(
+        participants=participants if participants is not None else default.participants,
+        duration_s=duration if duration is not None else default.duration_s,
+        seed=args.seed,
+        area_half_m=EVAL_RIGS[args.rig],
+        registration=args.registration,
+    )
+
+
+def _cmd_eval(args: argparse.Namespace) -> int:
+    from fusionkit.errormodel.onnx_model import load_error_model_file
+    from fusionkit.errormodel.rating import load_default_model
+    from fusionkit.fusion.evaluate import evaluate
+    from fusionkit.fusion.report import format_report, write_report
+
+    spec = _eval_spec(args)  # refuses bad combinations before any work
+    model = load_error_model_file(args.model) if args.model else load_default_model()
+    bar, update = _stage_bar("evaluating")
+    with bar:
+        report = evaluate(spec, model, progress=update)
+    print(format_report(report))
+    md = Path(args.md) if args.md else (Path(args.json).with_suffix(".md") if args.json else None)
+    if args.json or args.md or args.png_dir:
+        for path in write_report(report, args.json, md, args.png_dir):
+            print(f"wrote {path}")
+    return 0
 
 
 def _cmd_sim_report(args: argparse.Namespace) -> int:
@@ -194,6 +266,13 @@ def _positive(kind):
     return parse
 
 
+def _participants(text: str) -> int:
+    value = int(text)
+    if not 1 <= value <= 5:
+        raise argparse.ArgumentTypeError(f"must be between 1 and 5, got {text}")
+    return value
+
+
 def build_parser() -> argparse.ArgumentParser:
     parser = argparse.ArgumentParser(prog="fusionkit", description=__doc__.split("\n")[0])
     sub = parser.add_subparsers(dest="command", required=True)
@@ -243,6 +322,39 @@ def build_parser() -> argparse.ArgumentParser:
     up.add_argument("--only", metavar="SERVICE,...", help="start only these services")
     up.add_argument("--log-format", choices=("text", "json"), default="text")
     up.set_defaults(func=_cmd_up)
+
+    fe = sub.add_parser(
+        "eval",
+        help="the fuser on the simulated rig against the truth, beside the paper's Table 1",
+    )
+    fe.add_argument("--json", help="write the report here (the Markdown and the PNGs beside it)")
+    fe.add_argument("--md", help="write the Markdown report here (default: beside the JSON)")
+    fe.add_argument("--png-dir", help="where the PNGs go (default: beside the JSON or Markdown)")
+    fe.add_argument("--seed", type=int, default=0)
+    fe.add_argument(
+        "--participants",
+        type=_participants,
+        help="participants of different builds, 1-5 (default 3)",
+    )
+    fe.add_argument(
+        "--duration", type=_positive(float), help="simulated seconds per participant (120)"
+    )
+    fe.add_argument(
+        "--rig",
+        choices=tuple(EVAL_RIGS),
+        default="default",
+        help="default: people within a 3 x 3 m square all 4 sensors see; wide: the 4 x 4 m "
+        "area of `fusionkit up`",
+    )
+    fe.add_argument(
+        "--registration",
+        choices=("registrar", "truth"),
+        default="registrar",
+        help="place the sensors by the registrar's estimate (default) or the true extrinsics",
+    )
+    fe.add_argument("--quick", action="store_true", help="1 participant x 20 s (a smoke check)")
+    fe.add_argument("--model", help="error model file (default: models/error-boosting.onnx)")
+    fe.set_defaults(func=_cmd_eval)
 
     from fusionkit.cli_mesh import add_mesh_commands
 

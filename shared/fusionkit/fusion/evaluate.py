@@ -24,6 +24,7 @@ from fusionkit.errormodel.onnx_model import ErrorModel
 from fusionkit.errormodel.rating import rate_frame
 from fusionkit.fusion.baselines import BASELINES, RawObservation
 from fusionkit.fusion.fuser import Fuser
+from fusionkit.fusion.report import PAPER
 from fusionkit.fusion.settings import FuserSettings
 from fusionkit.fusion.sync import SensorBuffer
 from fusionkit.geometry import RigidTransform
@@ -283,23 +284,7 @@ def score_baselines(prep: Prepared, rate_hz: float = 30.0) -> dict:
 
 # -- the whole evaluation ---------------------------------------------------------------------
 
-#: The paper's Table 1 (cm): FusionKit (bone model, outlier fusion) and the tracked-joints mean.
-PAPER_TABLE1 = {
-    "Head": (2.66, 2.65, 2.79, 2.46),
-    "Neck": (1.43, 1.94, 2.795, 2.61),
-    "Spine Shoulder": (1.28, 1.71, 2.04, 2.59),
-    "Shoulder l/r": (1.27, 1.90, 5.51, 4.33),
-    "Elbow l/r": (3.32, 2.31, 12.70, 8.95),
-    "Wrist l/r": (4.37, 2.64, 16.13, 14.51),
-    "Spine Mid": (1.06, 1.92, 2.37, 2.40),
-    "Spine Base": (1.90, 1.74, 1.78, 2.52),
-    "Hip l/r": (2.54, 2.19, 6.13, 2.93),
-    "Knee l/r": (3.04, 2.14, 9.67, 4.49),
-    "Ankle l/r": (2.74, 2.74, 9.76, 6.12),
-    "Foot l/r": (3.60, 2.59, 13.87, 7.65),
-    "Mean": (2.64, 2.41, 8.38, 8.41),
-}
-DELAYS_MS = (0, 17, 35, 70)
+DELAYS_MS = (0, 17, 35, 70)  # the output delays the evaluation compares
 #: What the evaluation varies against the final configuration, beside the filters.
 VARIANTS = {
     "paper weights (power 1)": {"weight_power": 1.0},
@@ -437,14 +422,6 @@ def evaluate(
 
     report["reduction_vs_best_single"] = reduction(report["best_single"])
     report["reduction_vs_tracked_mean"] = reduction(report["tracked_mean"])
-    report["paper"] = {
-        "table1": {
-            g: {"fusionkit_cm": a, "fusionkit_sd_cm": b, "tracked_cm": c, "tracked_sd_cm": d}
-            for g, (a, b, c, d) in PAPER_TABLE1.items()
-        },
-        "reduction_vs_best_single": 0.78,
-        "reduction_vs_tracked_mean": 0.68,
-        "ranking": "bone > joint; outlier >= best > weighted",
-    }
+    report["paper"] = PAPER
     report["seconds"] = time.monotonic() - t0
     return report

@@ -21,6 +21,7 @@ import os
 import tempfile
 from pathlib import Path
 
+from fusionkit.fusion.settings import APPROACHES, DATA_MODELS
 from fusionkit.skeleton import JOINT_GROUPS, JOINT_NAMES
 
 __all__ = [
@@ -70,9 +71,6 @@ PAPER: dict = {
     "combinations_cm": {"bone/outlier": 2.6, "joint/outlier": 3.3},
 }
 
-DATA_MODELS = ("joint", "bone")
-APPROACHES = ("best", "weighted", "outlier")
-DELAYS_MS = (0, 17, 35, 70)
 #: File name suffixes of the PNGs :func:`plot_report` writes (``{stem}-{suffix}.png``).
 PNG_SUFFIXES = ("groups", "combinations", "delays", "filters")
 #: Ranks within this many cm are reported as equal ("=").
@@ -130,9 +128,9 @@ def _delta(a, b):
 def table1_row(s: dict | None, group: str) -> tuple[float | None, float | None]:
     """(mean, SD) in cm of summary ``s`` for a Table-1 row: a joint group or "Mean".
 
-    "Mean" is pooled over the joints of the 12 rows (as the paper's): the summary's
-    ``per_group["Mean"]`` if it has one, else from the per-joint means and SDs (equal samples per
-    joint, population SD), else the summary's overall mean and SD."""
+    "Mean" is over the joints of the 12 rows, as the paper's: the summary's ``per_group["Mean"]``
+    if it has one, else its overall ``mean_cm`` / ``sd_cm`` (which evaluate() takes over those
+    joints), else pooled from the per-joint means and SDs (equal samples per joint)."""
     if not s:
         return None, None
     g = (s.get("per_group") or {}).get(group)
@@ -140,11 +138,13 @@ def table1_row(s: dict | None, group: str) -> tuple[float | None, float | None]:
         return g.get("mean_cm"), g.get("sd_cm")
     if group != "Mean":
         return None, None
+    if _ok(s.get("mean_cm")):
+        return s.get("mean_cm"), s.get("sd_cm")
     pj = s.get("per_joint") or {}
     rows = [pj.get(JOINT_NAMES[j]) for j in _TABLE1_JOINTS]
     rows = [r for r in rows if r and _ok(r.get("mean_cm")) and _ok(r.get("sd_cm"))]
     if not rows:
-        return s.get("mean_cm"), s.get("sd_cm")
+        return None, None
     m = sum(r["mean_cm"] for r in rows) / len(rows)
     second = sum(r["sd_cm"] ** 2 + r["mean_cm"] ** 2 for r in rows) / len(rows)
     return m, math.sqrt(max(second - m * m, 0.0))
@@ -346,15 +346,10 @@ def _table1(report: dict, p: dict) -> list[str]:
             f"| {_f(pg.get('fusionkit_cm'))} | {_f(pg.get('fusionkit_sd_cm'))} "
             f"| {_f(pg.get('tracked_cm'))} | {_f(pg.get('tracked_sd_cm'))} |"
         )
-    fm, _ = table1_row(final, "Mean")
     note = (
-        "Mean: pooled over the joints of the 12 rows, as the paper's (hands, thumbs and hand "
-        "tips are not in Table 1)."
+        "Mean: over the joints of the 12 rows, as the paper's (the hands, hand tips and thumbs "
+        "are not in Table 1)."
     )
-    if _ok(fm) and _ok(_mean(final)) and abs(fm - _mean(final)) > TIE_CM:
-        note += (
-            f" The fused skeleton's overall mean over all scored joints is {_mean(final):.2f} cm."
-        )
     return [*lines, "", note]
 
 
@@ -424,7 +419,7 @@ def _filters(report: dict) -> list[str]:
         "## Filters and variants",
         "",
         "Each row is the final settings with one thing changed; change = its mean minus the "
-        f"final {_f(fm)} cm (positive: worse without the final setting).",
+        f"final {_f(fm)} cm (positive: worse than the final settings).",
         "",
         "| filter | final | in this run | mean (cm) | SD (cm) | coverage | change (cm) |",
         "| --- | --- | --- | ---: | ---: | ---: | ---: |",
@@ -655,11 +650,18 @@ def plot_report(report: dict, directory: str | Path, stem: str) -> list[Path]:
 # --- files -----------------------------------------------------------------------------------
 
 
+def _umask() -> int:
+    mask = os.umask(0)
+    os.umask(mask)
+    return mask
+
+
 def _atomic_write(path: Path, data: bytes) -> Path:
     """Write ``data`` to ``path`` through a temporary file in the same folder and a rename."""
     path.parent.mkdir(parents=True, exist_ok=True)
     fd, tmp = tempfile.mkstemp(prefix=f".{path.name}.", suffix=".tmp", dir=path.parent)
     try:
+        os.fchmod(fd, 0o666 & ~_umask())  # as open() would create it, not mkstemp's 0600
         with os.fdopen(fd, "wb") as f:
             f.write(data)
             f.flush()
