@@ -32,6 +32,7 @@ __all__ = [
 _UP = np.array([0.0, 1.0, 0.0])
 #: Joints that change place when left and right labels are swapped (all but the spine and head).
 LATERAL = np.flatnonzero(np.arange(JOINT_COUNT) != MIRROR)
+_MIRRORED_LATERAL = MIRROR[LATERAL]
 
 
 class ConstantVelocityKalman:
@@ -122,8 +123,9 @@ class BoneLengths:
     _PARENT = np.array([p for p, _ in BONES])
     _CHILD = np.array([c for _, c in BONES])
 
-    def __init__(self, window: int = 300):
+    def __init__(self, window: int = 300, refresh: int = 10):
         self.window = window
+        self.refresh = refresh  # the median is recomputed every this many frames
         self._L = np.full((window, len(BONES)), np.nan)
         self._W = np.zeros((window, len(BONES)))
         self._n = 0
@@ -136,7 +138,8 @@ class BoneLengths:
         k = self._n % self.window
         self._L[k], self._W[k] = np.nan_to_num(L), w
         self._n += 1
-        self._cache = None
+        if self._n <= self.refresh or self._n % self.refresh == 0:
+            self._cache = None
 
     @property
     def frames(self) -> int:
@@ -209,6 +212,7 @@ def facing(X: np.ndarray) -> np.ndarray:
 def mirrored_better(X: np.ndarray, reference: np.ndarray, margin: float = 0.6) -> bool:
     """Whether X (25, 3) with left and right swapped fits ``reference`` (25, 3) clearly better
     (its mean distance over the lateral joints below ``margin`` times the unswapped one)."""
-    d_plain = np.nanmean(np.linalg.norm(X[LATERAL] - reference[LATERAL], axis=-1))
-    d_mirror = np.nanmean(np.linalg.norm(X[MIRROR][LATERAL] - reference[LATERAL], axis=-1))
+    ref = reference[LATERAL]
+    d_plain = np.sqrt(((X[LATERAL] - ref) ** 2).sum(-1)).mean()
+    d_mirror = np.sqrt(((X[_MIRRORED_LATERAL] - ref) ** 2).sum(-1)).mean()
     return bool(d_mirror < margin * d_plain)

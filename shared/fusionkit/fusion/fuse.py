@@ -27,6 +27,11 @@ __all__ = ["ERROR_FLOOR_CM", "fuse_bone_model", "fuse_joint_model", "fuse_vector
 ERROR_FLOOR_CM = 0.5
 _CHILD = np.array([j for j in range(len(PARENTS)) if PARENTS[j] >= 0])
 _PARENT = PARENTS[_CHILD]
+#: Bones x joints: +1 at each bone's child joint, -1 at its parent.
+_INCIDENCE = np.zeros((len(_CHILD), len(PARENTS)))
+_INCIDENCE[np.arange(len(_CHILD)), _CHILD] = 1.0
+_INCIDENCE[np.arange(len(_CHILD)), _PARENT] = -1.0
+_INCIDENCE.setflags(write=False)
 
 
 def _weighted(V, e, keep, power):
@@ -152,14 +157,8 @@ def fuse_bone_model(
     B = np.nan_to_num(F[_CHILD])
     A0 = np.nan_to_num(A)
     # normal equations (diag(a) + M^T diag(c) M) X = a A + M^T diag(c) B; M: bones x joints
-    N = np.diag(a)
-    np.add.at(N, (_CHILD, _CHILD), c)
-    np.add.at(N, (_PARENT, _PARENT), c)
-    np.add.at(N, (_CHILD, _PARENT), -c)
-    np.add.at(N, (_PARENT, _CHILD), -c)
-    rhs = a[:, None] * A0
-    np.add.at(rhs, _CHILD, c[:, None] * B)
-    np.add.at(rhs, _PARENT, -c[:, None] * B)
+    N = np.diag(a) + _INCIDENCE.T @ (c[:, None] * _INCIDENCE)
+    rhs = a[:, None] * A0 + _INCIDENCE.T @ (c[:, None] * B)
     try:
         X = np.linalg.solve(N + 1e-9 * np.eye(len(a)), rhs)
     except np.linalg.LinAlgError:

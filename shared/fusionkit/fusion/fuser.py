@@ -12,6 +12,7 @@ Per output frame (:meth:`Fuser.fuse`), in the paper's order:
 
 from __future__ import annotations
 
+import dataclasses
 from dataclasses import dataclass
 
 import numpy as np
@@ -218,7 +219,6 @@ class Fuser:
             n = np.linalg.norm(P, axis=-1, keepdims=True)
             P = P + shift[None, :, None] * P / np.maximum(n, 1e-9)
             W = P @ place.R.T + place.T
-            Q = quat_multiply(place.q, sample.orientations)
             for b, tid in enumerate(sample.ids):
                 out.append(
                     Observation(
@@ -227,8 +227,9 @@ class Fuser:
                         W[b],
                         sample.errors_cm[b].astype(np.float64),
                         sample.states[b],
-                        Q[b],
+                        sample.orientations[b],
                         place.T,
+                        place.q,
                     )
                 )
         return out
@@ -310,27 +311,24 @@ class Fuser:
         # continuity is by the sensors' own tracking ids, whether or not a filter dropped them
         track.members = {o.key for o in self.last_observations[-1][1]}
         best = np.argmin(np.where(valid, E, np.inf), axis=0)
-        Q = np.stack([o.orientations for o in obs])[best, np.arange(JOINT_COUNT)]
+        # orientation: the best-rated sensor's bone orientation, rotated into the world
+        Q = quat_multiply(
+            np.stack([o.sensor_rotation for o in obs])[best],
+            np.stack([o.orientations for o in obs])[best, np.arange(JOINT_COUNT)],
+        )
         return FusedUser(
             track.user_id,
             X,
             Q,
-            np.nan_to_num(fe, nan=float("nan")),
+            fe,
             n.astype(np.int64),
             tuple(sorted({o.sensor_id for o in obs})),
         )
 
 
 def _copy(o: Observation) -> Observation:
-    return Observation(
-        o.sensor_id,
-        o.tracking_id,
-        o.positions,
-        o.errors_cm,
-        o.states,
-        o.orientations,
-        o.sensor_position,
-    )
+    """A copy the filters may change (its arrays are replaced, never written to)."""
+    return dataclasses.replace(o)
 
 
 def _swap(o: Observation) -> None:

@@ -127,6 +127,14 @@ class SensorBuffer:
     def _blend(self, f0: _Frame, f1: _Frame, alpha: float, ahead_s: float) -> BodySample:
         """Bodies in both frames: P0 + alpha (P1 - P0); in one only: that one, if it is the
         nearer frame (a body lost or acquired between them)."""
+        if len(f0.ids) == len(f1.ids) and np.array_equal(f0.ids, f1.ids):  # the usual case
+            P = f0.positions + alpha * (f1.positions - f0.positions)
+            E = f0.errors_cm + min(max(alpha, 0.0), 1.0) * (f1.errors_cm - f0.errors_cm)
+            if ahead_s > 0:
+                dt = max((f1.t_ns - f0.t_ns) / 1e9, 1e-3)
+                E = E + 100.0 * ahead_s / dt * np.linalg.norm(f1.positions - f0.positions, axis=-1)
+            near = f1 if alpha >= 0.5 else f0
+            return BodySample(self.sensor_id, f0.ids, P, near.states, near.orientations, E, ahead_s)
         both0, both1 = _common(f0.ids, f1.ids)
         nearer = f1 if alpha >= 0.5 else f0
         only = ~np.isin(nearer.ids, f0.ids if nearer is f1 else f1.ids)

@@ -33,8 +33,9 @@ _FAR = 1e6
 class Observation:
     """One sensor's skeleton at the fused time, in the world frame.
 
-    positions (25, 3) m; errors_cm (25,); states (25,); orientations (25, 4) wxyz (world);
-    sensor_position (3,): the sensor's place in the world (for the back-facing test).
+    positions (25, 3) m; errors_cm (25,); states (25,); orientations (25, 4) wxyz in the
+    *camera* frame (rotated into the world only for the output, by ``sensor_rotation`` (4,)
+    wxyz); sensor_position (3,): the sensor's place in the world (for the back-facing test).
     """
 
     sensor_id: str
@@ -44,6 +45,7 @@ class Observation:
     states: np.ndarray
     orientations: np.ndarray
     sensor_position: np.ndarray
+    sensor_rotation: np.ndarray
     mirrored: bool = False  # set when the unmirror filter swapped its labels
     back_facing: bool = False
 
@@ -70,9 +72,12 @@ class Track:
 
 def torso_distance(A: np.ndarray, B: np.ndarray) -> float:
     """Median distance (m) of the spine joints of two skeletons (25, 3)."""
-    d = np.linalg.norm(A[_SPINE] - B[_SPINE], axis=-1)
-    d = d[np.isfinite(d)]
-    return float(np.median(d)) if len(d) else _FAR
+    d = np.sqrt(((A[_SPINE] - B[_SPINE]) ** 2).sum(-1))
+    if not np.all(np.isfinite(d)):
+        d = d[np.isfinite(d)]
+        return float(np.median(d)) if len(d) else _FAR
+    d.sort()
+    return float(0.5 * (d[1] + d[2]))  # the median of the four spine joints
 
 
 def assign(
