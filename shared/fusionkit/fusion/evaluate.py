@@ -331,15 +331,57 @@ def _run(prep: Prepared, settings: FuserSettings) -> dict | None:
     return s
 
 
+_WORKER_PREP: list[Prepared] = []  # the worker process's copy, set once by its initializer
+
+
+def _init_worker(prep: Prepared) -> None:
+    _WORKER_PREP[:] = [prep]
+
+
+def _run_in_worker(settings: FuserSettings) -> dict | None:
+    return _run(_WORKER_PREP[0], settings)
+
+
+def _run_all(
+    prep: Prepared,
+    configs: list[FuserSettings],
+    workers: int | None,
+    progress: Callable[[str, float], None] | None,
+) -> dict[str, dict | None]:
+    """Each distinct configuration run once: {repr(settings dict): summary}. With several
+    workers, child processes each get one copy of the recorded sessions."""
+    import os
+    from concurrent.futures import ProcessPoolExecutor, as_completed
+
+    unique = {repr(c.to_dict()): c for c in configs}
+    n = workers if workers is not None else min(os.cpu_count() or 1, 4)
+    out: dict[str, dict | None] = {}
+    if n <= 1:
+        for k, (key, c) in enumerate(unique.items()):
+            out[key] = _run(prep, c)
+            if progress is not None:
+                progress("fusing", (k + 1) / len(unique))
+        return out
+    with ProcessPoolExecutor(n, initializer=_init_worker, initargs=(prep,)) as pool:
+        futures = {pool.submit(_run_in_worker, c): key for key, c in unique.items()}
+        for k, fut in enumerate(as_completed(futures)):
+            out[futures[fut]] = fut.result()
+            if progress is not None:
+                progress("fusing", (k + 1) / len(unique))
+    return out
+
+
 def evaluate(
     spec: EvalSpec,
     model: ErrorModel,
     settings: FuserSettings | None = None,
     *,
+    workers: int | None = None,
     progress: Callable[[str, float], None] | None = None,
 ) -> dict:
     """The whole evaluation (see the module docstring); the report dict of docs/fusion.md.
 
+    workers: processes fusing configurations in parallel (None: one per CPU, at most 4).
     progress(stage, fraction done) is called as it goes.
     """
     import time
@@ -371,7 +413,6 @@ def evaluate(
         runs.append(("variants", name, final.updated(change)))
     for ms in DELAYS_MS:
         runs.append(("delays", str(ms), final.updated({"delay_s": ms / 1000.0})))
-    cache: dict[str, dict | None] = {}
     report: dict = {
         "spec": dataclasses.asdict(spec),
         "registration": {
@@ -384,10 +425,9 @@ def evaluate(
         "variants": {},
         "delays": {},
     }
-    for k, (section, name, st) in enumerate(runs):
+    cache = _run_all(prep, [st for _, _, st in runs], workers, progress)
+    for section, name, st in runs:
         key = repr(st.to_dict())
-        if key not in cache:
-            cache[key] = _run(prep, st)
         s = None if cache[key] is None else dict(cache[key])
         if section == "final":
             report["final"] = s
@@ -399,8 +439,6 @@ def evaluate(
             s["delay_ms"] = int(name)
         if section != "final":
             report[section][name] = s
-        if progress is not None:
-            progress("fusing", (k + 1) / len(runs))
     base = score_baselines(prep, final.rate_hz)
     n_ticks = base.pop("_ticks")
     sensors = {
