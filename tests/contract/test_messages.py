@@ -16,18 +16,23 @@ from fusionkit.frames import Body, BodyFrame, Intrinsics, SensorInfo, TruthFrame
 from fusionkit.geometry import RigidTransform
 from fusionkit.mesh.messages import (
     MAX_BODIES,
+    MAX_CONFIG_ENTRIES,
     MAX_NOTES,
     MAX_PAYLOAD_BYTES,
     MAX_PERSONS,
     MAX_SENSORS,
     MAX_STATS_ENTRIES,
     MAX_TEXT_LENGTH,
+    MAX_USERS,
     MESSAGE_TYPES,
     SCHEMA_VERSION,
     BodyFrameMsg,
     ClockReplyMsg,
     ClockStatus,
     Diversity,
+    FusedFrameMsg,
+    FusedUserMsg,
+    FuserConfigMsg,
     MessageError,
     ModelInfoMsg,
     ModelRef,
@@ -183,6 +188,53 @@ def sample_state() -> RegistrationStateMsg:
     )
 
 
+def sample_user(user_id: int = 3, t_ns: int = 1_700_000_000_000_000_000, seq: int = 42):
+    """A fused user seen by two sensors, one joint (the left foot) by one only."""
+    positions = np.array([[0.01 * j, 0.9 + 0.02 * j, 2.5] for j in range(JOINT_COUNT)])
+    orientations = np.array([[1.0, 0.0, 0.0, 0.0]] * JOINT_COUNT)
+    orientations[list(LEAF_JOINTS)] = 0.0
+    contributors = np.full(JOINT_COUNT, 2)
+    contributors[15] = 1
+    return FusedUserMsg(
+        user_id=user_id,
+        t_ns=t_ns,
+        seq=seq,
+        positions=positions,
+        orientations=orientations,
+        errors_cm=np.linspace(2.0, 14.0, JOINT_COUNT),
+        contributors=contributors,
+        sensors=("kinect-0", "kinect-2"),
+    )
+
+
+def sample_fused_frame() -> FusedFrameMsg:
+    t = 1_700_000_000_000_000_000
+    return FusedFrameMsg(
+        t_ns=t,
+        seq=42,
+        t_published_ns=t + 35_400_000,
+        delay_ns=35_000_000,
+        rate_hz=30.0,
+        data_model="bone",
+        approach="outlier",
+        registered=True,
+        sensors=("kinect-0", "kinect-1", "kinect-2"),
+        users=(sample_user(3, t, 42), sample_user(7, t, 42)),
+    )
+
+
+def sample_fuser_config() -> FuserConfigMsg:
+    return FuserConfigMsg(
+        {
+            "rate_hz": 60,
+            "approach": "weighted",
+            "delay_s": 0.05,
+            "depth_bias_m": [0.025, 0.02, 0.015],
+            "filters": {"kalman_output": False, "max_speed_m_s": 8.5},
+        }
+    )
+
+
 SAMPLES: dict[type, Callable[[], Any]] = {
     BodyFrameMsg: lambda: BodyFrameMsg(
         BodyFrame("k1", 7, 1_000_000, (small_body(11), small_body(12))), 1_000_500
@@ -223,6 +275,9 @@ SAMPLES: dict[type, Callable[[], Any]] = {
     RegistrationCommandMsg: lambda: RegistrationCommandMsg(
         "set", "kinect-1", RigidTransform.from_quat(Q90Y, (2.1, 0.05, 2.9), "kinect-1", "main")
     ),
+    FusedUserMsg: lambda: sample_user(),
+    FusedFrameMsg: lambda: sample_fused_frame(),
+    FuserConfigMsg: lambda: sample_fuser_config(),
 }
 
 
@@ -353,6 +408,9 @@ def test_type_tags_and_version() -> None:
         "registration": "RegistrationMsg",
         "registration_state": "RegistrationStateMsg",
         "registration_command": "RegistrationCommandMsg",
+        "fused_user": "FusedUserMsg",
+        "fused_frame": "FusedFrameMsg",
+        "fuser_config": "FuserConfigMsg",
     }
     for cls in SAMPLES:
         assert wire(cls)["v"] == SCHEMA_VERSION
@@ -679,6 +737,178 @@ def test_numpy_values_encode_in_a_registration() -> None:
     assert decoded.diversity.poor is True and type(decoded.samples) is int
 
 
+def assert_users_close(a: FusedUserMsg, b: FusedUserMsg) -> None:
+    assert (a.user_id, a.t_ns, a.seq, a.sensors) == (b.user_id, b.t_ns, b.seq, b.sensors)
+    assert type(b.user_id) is int and type(b.sensors) is tuple
+    assert np.abs(a.positions - b.positions).max() <= POS_TOL
+    assert np.abs(a.orientations - b.orientations).max() <= QUAT_TOL
+    assert np.abs(a.errors_cm - b.errors_cm).max() <= 0.005 + 1e-12  # rounded to 0.01 cm
+    assert np.array_equal(a.contributors, b.contributors) and b.contributors.dtype == np.int64
+
+
+def test_golden_fused_user_frame_and_config() -> None:
+    user = wire(FusedUserMsg)
+    assert list(user) == [
+        "type",
+        "v",
+        "user_id",
+        "t_ns",
+        "seq",
+        "positions",
+        "orientations",
+        "errors_cm",
+        "contributors",
+        "sensors",
+    ]
+    assert (user["type"], user["user_id"], user["t_ns"], user["seq"]) == (
+        "fused_user",
+        3,
+        1_700_000_000_000_000_000,
+        42,
+    )
+    assert user["positions"][2] == [0.02, 0.94, 2.5]
+    assert user["orientations"][3] == [0.0, 0.0, 0.0, 0.0]
+    assert user["errors_cm"][:2] == [2.0, 2.5]
+    assert user["contributors"][14:16] == [2, 1]
+    assert user["sensors"] == ["kinect-0", "kinect-2"]
+    frame = wire(FusedFrameMsg)
+    assert {k: v for k, v in frame.items() if k != "users"} == {
+        "type": "fused_frame",
+        "v": 1,
+        "t_ns": 1_700_000_000_000_000_000,
+        "seq": 42,
+        "t_published_ns": 1_700_000_000_035_400_000,
+        "delay_ns": 35_000_000,
+        "rate_hz": 30.0,
+        "data_model": "bone",
+        "approach": "outlier",
+        "registered": True,
+        "sensors": ["kinect-0", "kinect-1", "kinect-2"],
+    }
+    # each user is the per-user message without what the frame already says
+    assert frame["users"][0] == {
+        k: v for k, v in user.items() if k not in ("type", "v", "t_ns", "seq")
+    }
+    assert [u["user_id"] for u in frame["users"]] == [3, 7]
+    assert wire(FuserConfigMsg) == {
+        "type": "fuser_config",
+        "v": 1,
+        "settings": {
+            "rate_hz": 60,
+            "approach": "weighted",
+            "delay_s": 0.05,
+            "depth_bias_m": [0.025, 0.02, 0.015],
+            "filters": {"kalman_output": False, "max_speed_m_s": 8.5},
+        },
+    }
+
+
+def test_fused_users_round_trip() -> None:
+    msg = sample_user()
+    payload = msg.encode()
+    for decoded in (FusedUserMsg.decode(payload), decode_message(payload)):
+        assert isinstance(decoded, FusedUserMsg)
+        assert_users_close(msg, decoded)
+    again = FusedUserMsg.decode(payload)
+    assert again.encode() == payload  # the rounding is idempotent
+
+
+def test_fused_frames_round_trip_with_their_users() -> None:
+    msg = sample_fused_frame()
+    payload = msg.encode()
+    for decoded in (FusedFrameMsg.decode(payload), decode_message(payload)):
+        assert isinstance(decoded, FusedFrameMsg)
+        for name in ("t_ns", "seq", "t_published_ns", "delay_ns", "rate_hz", "data_model"):
+            assert getattr(decoded, name) == getattr(msg, name), name
+        assert (decoded.approach, decoded.registered, decoded.sensors) == (
+            "outlier",
+            True,
+            ("kinect-0", "kinect-1", "kinect-2"),
+        )
+        assert type(decoded.users) is tuple and len(decoded.users) == 2
+        for a, b in zip(msg.users, decoded.users, strict=True):
+            assert_users_close(a, b)  # t_ns and seq: the frame's
+    assert FusedFrameMsg.decode(payload).encode() == payload
+
+
+def test_a_joint_no_sensor_gave_is_null_on_the_wire_and_nan_once_decoded() -> None:
+    positions = sample_user().positions.copy()
+    errors = sample_user().errors_cm.copy()
+    positions[[19, 23]] = np.nan  # the left foot and the right hand tip: not fused
+    errors[[19, 23]] = np.nan
+    msg = dataclasses.replace(sample_user(), positions=positions, errors_cm=errors)
+    d = orjson.loads(msg.encode())
+    assert d["positions"][19] is None and d["positions"][23] is None
+    assert d["positions"][18] == [0.18, 1.26, 2.5]
+    assert d["errors_cm"][19] is None and d["errors_cm"][0] == 2.0
+    decoded = FusedUserMsg.decode(msg.encode())
+    assert np.isnan(decoded.positions[[19, 23]]).all() and np.isnan(decoded.errors_cm[19])
+    ok = np.isfinite(positions)
+    assert np.abs(decoded.positions[ok] - positions[ok]).max() <= POS_TOL
+    assert decoded.encode() == msg.encode()
+    partly = positions.copy()
+    partly[4, 1] = np.nan  # a joint is either known or not: one bad coordinate is refused
+    with pytest.raises(MessageError, match=r"^positions\[4\]\[1\]: not a finite number"):
+        dataclasses.replace(msg, positions=partly).encode()
+
+
+def test_an_empty_fused_frame_round_trips() -> None:
+    """Published at every tick, also before anyone is seen (or registered)."""
+    msg = FusedFrameMsg(-5, 0, 0, 0, 120.0, "joint", "best", False)
+    assert decode_message(msg.encode()) == msg
+    many = dataclasses.replace(
+        sample_fused_frame(),
+        users=tuple(sample_user(i) for i in range(MAX_USERS)),
+        sensors=tuple(f"k{i}" for i in range(MAX_SENSORS)),
+    )
+    assert len(FusedFrameMsg.decode(many.encode()).users) == MAX_USERS
+
+
+def test_numpy_values_encode_in_fused_messages() -> None:
+    u = dataclasses.replace(
+        sample_user(),
+        user_id=np.int64(9),
+        contributors=np.arange(JOINT_COUNT, dtype=np.int8) % 5,
+        errors_cm=np.full(JOINT_COUNT, 3.0, dtype=np.float32),
+    )
+    d = orjson.loads(u.encode())
+    assert d["user_id"] == 9 and d["contributors"][:6] == [0, 1, 2, 3, 4, 0]
+    f = dataclasses.replace(
+        sample_fused_frame(),
+        users=(dataclasses.replace(u, t_ns=sample_fused_frame().t_ns, seq=42),),
+        rate_hz=np.float64(120.0),
+        registered=np.bool_(False),
+    )
+    d = orjson.loads(f.encode())
+    assert (d["rate_hz"], d["registered"], d["users"][0]["user_id"]) == (120.0, False, 9)
+
+
+@pytest.mark.parametrize(
+    "settings",
+    [
+        {},
+        {"rate_hz": 120.0},
+        {"filters": {}},
+        {"approach": "best", "data_model": "joint", "sensor_timeout_s": None},
+        {f"n{i}": i for i in range(MAX_CONFIG_ENTRIES)},
+        {"filters": {f"f{i}": True for i in range(MAX_CONFIG_ENTRIES)}},
+    ],
+    ids=["empty", "rate", "empty-filters", "several", "many", "many-filters"],
+)
+def test_fuser_configs_round_trip(settings: dict) -> None:
+    msg = FuserConfigMsg(settings)
+    for decoded in (FuserConfigMsg.decode(msg.encode()), decode_message(msg.encode())):
+        assert decoded == msg
+
+
+def test_a_fuser_config_of_tuples_and_numpy_goes_as_json() -> None:
+    msg = FuserConfigMsg({"depth_bias_m": (0.1, np.float32(0.5), 0), "rate_hz": np.int64(60)})
+    assert orjson.loads(msg.encode())["settings"] == {
+        "depth_bias_m": [0.1, 0.5, 0.0],
+        "rate_hz": 60,
+    }
+
+
 # --------------------------------------------------------------------------------------------
 # Refusals: every field of every message
 # --------------------------------------------------------------------------------------------
@@ -732,6 +962,69 @@ S0 = ("bodies", 0, "states")
 INTR = ("info", "intrinsics")
 TR = ("transform",)
 S2 = ("sensors", 2)
+
+
+FU = FusedUserMsg
+FF = FusedFrameMsg
+FC = FuserConfigMsg
+
+
+def _many_users(d: dict) -> None:
+    u = d["users"][0]
+    d["users"] = [dict(u, user_id=i) for i in range(MAX_USERS + 1)]
+
+
+def _fused_user_cases(cls: type, at: tuple, f: str) -> list[tuple[type, tuple, Any, str]]:
+    """A refusal for every per-user field of a fused user at path ``at`` (prefix ``f``)."""
+    P, Q, E, N = (
+        (*at, "positions"),
+        (*at, "orientations"),
+        (*at, "errors_cm"),
+        (*at, "contributors"),
+    )
+    return [
+        (cls, (*at, "user_id"), DELETE, f"{f}user_id"),
+        (cls, (*at, "user_id"), -1, f"{f}user_id"),
+        (cls, (*at, "user_id"), "3", f"{f}user_id"),
+        (cls, (*at, "user_id"), 3.0, f"{f}user_id"),
+        (cls, (*at, "user_id"), True, f"{f}user_id"),
+        (cls, (*at, "user_id"), 2**63, f"{f}user_id"),
+        (cls, P, DELETE, f"{f}positions"),
+        (cls, P, [[0.0, 0.0, 0.0]] * 24, f"{f}positions"),
+        (cls, P, None, f"{f}positions"),
+        (cls, (*P, 5), [0.0, 0.0], f"{f}positions[5]"),
+        (cls, (*P, 5, 1), "1", f"{f}positions[5][1]"),
+        (cls, (*P, 5, 1), None, f"{f}positions[5][1]"),
+        (cls, Q, DELETE, f"{f}orientations"),
+        (cls, Q, [[1.0, 0.0, 0.0, 0.0]] * 26, f"{f}orientations"),
+        (cls, (*Q, 4), [0.5, 0.0, 0.0, 0.0], f"{f}orientations[4]"),
+        (cls, (*Q, 4), [1.0, 0.0, 0.0], f"{f}orientations[4]"),
+        (cls, (*Q, 4, 0), False, f"{f}orientations[4][0]"),
+        (cls, E, DELETE, f"{f}errors_cm"),
+        (cls, E, [1.0] * 24, f"{f}errors_cm"),
+        (cls, E, 2.5, f"{f}errors_cm"),
+        (cls, (*E, 7), -0.01, f"{f}errors_cm[7]"),
+        (cls, (*E, 7), "2", f"{f}errors_cm[7]"),
+        (cls, (*E, 7), True, f"{f}errors_cm[7]"),
+        (cls, E, [None] * 24, f"{f}errors_cm"),
+        (cls, E, [None] * 24 + [-1.0], f"{f}errors_cm[24]"),
+        (cls, P, [None] * 24 + [[0.0, 0.0]], f"{f}positions[24]"),
+        (cls, P, [None] * 24 + [[0.0, 0.0, "0"]], f"{f}positions[24][2]"),
+        (cls, N, DELETE, f"{f}contributors"),
+        (cls, N, [1] * 24, f"{f}contributors"),
+        (cls, N, 2, f"{f}contributors"),
+        (cls, (*N, 3), -1, f"{f}contributors[3]"),
+        (cls, (*N, 3), MAX_SENSORS + 1, f"{f}contributors[3]"),
+        (cls, (*N, 3), 1.5, f"{f}contributors[3]"),
+        (cls, (*N, 3), 2.0, f"{f}contributors[3]"),
+        (cls, (*N, 3), True, f"{f}contributors[3]"),
+        (cls, (*at, "sensors"), DELETE, f"{f}sensors"),
+        (cls, (*at, "sensors"), "kinect-0", f"{f}sensors"),
+        (cls, (*at, "sensors"), ["k"] * (MAX_SENSORS + 1), f"{f}sensors"),
+        (cls, (*at, "sensors", 0), "a/b", f"{f}sensors[0]"),
+        (cls, (*at, "sensors", 1), "kinect-0", f"{f}sensors[1]"),  # duplicate
+        (cls, (*at, "sensors", 1), 2, f"{f}sensors[1]"),
+    ]
 
 
 def _many_sensors(d: dict) -> None:
@@ -927,6 +1220,83 @@ CASES: list[tuple[type, tuple | None, Any, str]] = [
     (RC, (*TR, "translation"), DELETE, "transform.translation"),
     (RC, (*TR, "translation"), [0.0] * 4, "transform.translation"),
     (RC, (*TR, "translation", 2), False, "transform.translation[2]"),
+    # fused_user
+    *_fused_user_cases(FU, (), ""),
+    (FU, ("t_ns",), DELETE, "t_ns"),
+    (FU, ("t_ns",), 1.5, "t_ns"),
+    (FU, ("t_ns",), None, "t_ns"),
+    (FU, ("t_ns",), 2**63, "t_ns"),
+    (FU, ("seq",), DELETE, "seq"),
+    (FU, ("seq",), -1, "seq"),
+    (FU, ("seq",), "42", "seq"),
+    # fused_frame: its own fields, then the nested users'
+    (FF, ("t_ns",), DELETE, "t_ns"),
+    (FF, ("t_ns",), 1e18, "t_ns"),
+    (FF, ("t_ns",), True, "t_ns"),
+    (FF, ("seq",), DELETE, "seq"),
+    (FF, ("seq",), -1, "seq"),
+    (FF, ("seq",), 1.0, "seq"),
+    (FF, ("t_published_ns",), DELETE, "t_published_ns"),
+    (FF, ("t_published_ns",), None, "t_published_ns"),
+    (FF, ("t_published_ns",), "now", "t_published_ns"),
+    (FF, ("delay_ns",), DELETE, "delay_ns"),
+    (FF, ("delay_ns",), -1, "delay_ns"),
+    (FF, ("delay_ns",), 0.035, "delay_ns"),
+    (FF, ("rate_hz",), DELETE, "rate_hz"),
+    (FF, ("rate_hz",), 0, "rate_hz"),
+    (FF, ("rate_hz",), -30.0, "rate_hz"),
+    (FF, ("rate_hz",), "30", "rate_hz"),
+    (FF, ("rate_hz",), None, "rate_hz"),
+    (FF, ("data_model",), DELETE, "data_model"),
+    (FF, ("data_model",), "skeleton", "data_model"),
+    (FF, ("data_model",), None, "data_model"),
+    (FF, ("approach",), DELETE, "approach"),
+    (FF, ("approach",), "average", "approach"),
+    (FF, ("approach",), 1, "approach"),
+    (FF, ("registered",), DELETE, "registered"),
+    (FF, ("registered",), 1, "registered"),
+    (FF, ("registered",), "yes", "registered"),
+    (FF, ("sensors",), DELETE, "sensors"),
+    (FF, ("sensors",), "kinect-0", "sensors"),
+    (FF, ("sensors",), [f"k{i}" for i in range(MAX_SENSORS + 1)], "sensors"),
+    (FF, ("sensors", 1), "a b", "sensors[1]"),
+    (FF, ("sensors", 2), "kinect-0", "sensors[2]"),  # duplicate
+    (FF, ("users",), DELETE, "users"),
+    (FF, ("users",), {}, "users"),
+    (FF, ("users",), None, "users"),
+    (FF, None, _many_users, "users"),
+    (FF, ("users", 1), [], "users[1]"),
+    (FF, ("users", 1), None, "users[1]"),
+    (FF, ("users", 1, "user_id"), 3, "users[1].user_id"),  # duplicate of users[0]
+    *_fused_user_cases(FF, ("users", 0), "users[0]."),
+    (FF, ("users", 1, "positions", 24, 2), None, "users[1].positions[24][2]"),
+    (FF, ("users", 1, "sensors", 0), "", "users[1].sensors[0]"),
+    # fuser_config
+    (FC, ("settings",), DELETE, "settings"),
+    (FC, ("settings",), None, "settings"),
+    (FC, ("settings",), [["rate_hz", 60]], "settings"),
+    (FC, ("settings",), "rate_hz=60", "settings"),
+    (FC, ("settings",), {"Rate": 60}, "settings"),
+    (FC, ("settings",), {"rate-hz": 60}, "settings"),
+    (FC, ("settings",), {"_x": 60}, "settings"),
+    (FC, ("settings",), {f"n{i}": 1 for i in range(MAX_CONFIG_ENTRIES + 1)}, "settings"),
+    (FC, ("settings", "rate_hz"), {"a": {"b": 1}}, "settings.rate_hz.a"),
+    (FC, ("settings", "rate_hz"), Raw(str(2**63)), "settings.rate_hz"),
+    (FC, ("settings", "approach"), "x" * (MAX_TEXT_LENGTH + 1), "settings.approach"),
+    (FC, ("settings", "approach"), ["best"], "settings.approach[0]"),
+    (FC, ("settings", "delay_s"), [[0.1]], "settings.delay_s[0]"),
+    (FC, ("settings", "depth_bias_m"), [0.1] * 17, "settings.depth_bias_m"),
+    (FC, ("settings", "depth_bias_m", 1), "0.02", "settings.depth_bias_m[1]"),
+    (FC, ("settings", "depth_bias_m", 2), True, "settings.depth_bias_m[2]"),
+    (FC, ("settings", "filters"), {"Kalman": True}, "settings.filters"),
+    (
+        FC,
+        ("settings", "filters"),
+        {f"f{i}": True for i in range(MAX_CONFIG_ENTRIES + 1)},
+        "settings.filters",
+    ),
+    (FC, ("settings", "filters", "kalman_output"), {"on": True}, "settings.filters.kalman_output"),
+    (FC, ("settings", "filters", "max_speed_m_s"), [{}], "settings.filters.max_speed_m_s[0]"),
     # bodies
     (B, ("sensor",), DELETE, "sensor"),
     (B, ("sensor",), 5, "sensor"),
@@ -1394,6 +1764,62 @@ ENCODE_CASES: list[tuple[str, Callable[[], Any], str]] = [
         "transform",
     ),
     ("unknown command", lambda: RegistrationCommandMsg("undo"), "command"),
+    ("negative user id", lambda: sample_user(-1), "user_id"),
+    (
+        "nan fused position",
+        lambda: dataclasses.replace(sample_user(), positions=_positions_with(2, 1, math.nan)),
+        "positions[2][1]",
+    ),
+    (
+        "negative fused error",
+        lambda: dataclasses.replace(sample_user(), errors_cm=np.full(JOINT_COUNT, -1.0)),
+        "errors_cm[0]",
+    ),
+    (
+        "contributors shape",
+        lambda: dataclasses.replace(sample_user(), contributors=np.ones(24, dtype=int)),
+        "contributors",
+    ),
+    (
+        "contributors over the limit",
+        lambda: dataclasses.replace(sample_user(), contributors=np.full(JOINT_COUNT, 65)),
+        "contributors[0]",
+    ),
+    (
+        "user in another frame",
+        lambda: dataclasses.replace(sample_fused_frame(), users=(sample_user(t_ns=1),)),
+        "users[0].t_ns",
+    ),
+    (
+        "user of another seq",
+        lambda: dataclasses.replace(
+            sample_fused_frame(), users=(sample_user(t_ns=sample_fused_frame().t_ns, seq=1),)
+        ),
+        "users[0].seq",
+    ),
+    (
+        "duplicate users",
+        lambda: dataclasses.replace(
+            sample_fused_frame(), users=(sample_fused_frame().users[0],) * 2
+        ),
+        "users[1].user_id",
+    ),
+    ("zero rate", lambda: dataclasses.replace(sample_fused_frame(), rate_hz=0.0), "rate_hz"),
+    ("nan rate", lambda: dataclasses.replace(sample_fused_frame(), rate_hz=math.nan), "rate_hz"),
+    ("approach", lambda: dataclasses.replace(sample_fused_frame(), approach="mean"), "approach"),
+    (
+        "sensors twice",
+        lambda: dataclasses.replace(sample_fused_frame(), sensors=("k1", "k1")),
+        "sensors[1]",
+    ),
+    ("config name", lambda: FuserConfigMsg({"Rate": 1}), "settings"),
+    ("config nan", lambda: FuserConfigMsg({"rate_hz": math.nan}), "settings.rate_hz"),
+    ("config set", lambda: FuserConfigMsg({"rate_hz": {1}}), "settings.rate_hz"),
+    (
+        "config nested twice",
+        lambda: FuserConfigMsg({"filters": {"a": {"b": 1}}}),
+        "settings.filters.a",
+    ),
     ("command sensor id", lambda: RegistrationCommandMsg("reset", "k*"), "sensor"),
 ]
 
@@ -1433,6 +1859,10 @@ def test_encode_refuses_wrong_object_types() -> None:
         dataclasses.replace(sample_state(), sensors=(sample_registration(), "k2")).encode()
     with pytest.raises(TypeError, match="^transform: expected a RigidTransform"):
         RegistrationCommandMsg("set", "k1", {"rotation": [1, 0, 0, 0]}).encode()  # type: ignore[arg-type]
+    with pytest.raises(TypeError, match=r"^users\[0\]: expected a FusedUserMsg"):
+        dataclasses.replace(sample_fused_frame(), users=({"user_id": 1},)).encode()
+    with pytest.raises(TypeError, match="^settings: expected a mapping"):
+        FuserConfigMsg([("rate_hz", 60)]).encode()  # type: ignore[arg-type]
 
 
 # --------------------------------------------------------------------------------------------

@@ -104,7 +104,9 @@ class KeySpace:
         return f"{self.prefix}/truth/world"
 
     def clock(self) -> str:
-        """``{p}/clock``: the mesh clock's queryable (ClockReplyMsg)."""
+        """``{p}/clock``: the mesh clock's queryable (ClockReplyMsg): mesh-clock, or a fuser
+        started without ``--no-clock``; exactly one host per mesh.
+        """
         return f"{self.prefix}/clock"
 
     def stats(self, service: str = WILDCARD, instance: str = WILDCARD) -> str:
@@ -136,11 +138,14 @@ class KeySpace:
         return f"{self.prefix}/registrar/command"
 
     def fused_frame(self) -> str:
-        """``{p}/fused/frame``: the fuser's output frame (later issue)."""
+        """``{p}/fused/frame``: the fuser's output at every tick (FusedFrameMsg), queryable."""
         return f"{self.prefix}/fused/frame"
 
     def fused_user(self, user: str = WILDCARD) -> str:
-        """``{p}/fused/users/{user}``: one fused user's track (later issue)."""
+        """``{p}/fused/users/{user}``: one fused user (FusedUserMsg), latched and queryable.
+
+        user: the fuser's user id as a decimal string (``"3"``), or ``"*"``.
+        """
         return f"{self.prefix}/fused/users/{_id_or_wildcard('user', user)}"
 
     def error_model(self, leaf: str = WILDCARD) -> str:
@@ -164,7 +169,9 @@ class KeySpace:
         return self.error_model("upload")
 
     def config(self, service: str = WILDCARD) -> str:
-        """``{p}/config/{service}``: a service's configuration (later issue)."""
+        """``{p}/config/{service}``: a service's run-time settings, put to change them and
+        queryable for the current ones (the fuser's: FuserConfigMsg, ``config("fuser")``).
+        """
         return f"{self.prefix}/config/{_id_or_wildcard('service', service)}"
 
     # -- parsers --------------------------------------------------------------------------------
@@ -263,7 +270,12 @@ KEY_TABLE: tuple[KeyRow, ...] = (
     KeyRow("{p}/sensors/{sensor}/rated", "RatedFrameMsg", "error-predict", ("registrar", "fuser")),
     KeyRow("{p}/sensors/{sensor}/markers", None, "marker-extract", ("registrar", "fuser")),
     KeyRow("{p}/truth/world", "TruthFrameMsg", "kinect-capture", ("evaluation", "training")),
-    KeyRow("{p}/clock", "ClockReplyMsg", "mesh-clock", ("kinect-capture",)),
+    KeyRow(
+        "{p}/clock",
+        "ClockReplyMsg",
+        "mesh-clock or fuser",
+        ("kinect-capture", "error-predict", "fuser --no-clock"),
+    ),
     KeyRow(
         "{p}/stats/{service}/{instance}",
         "ServiceStatsMsg",
@@ -276,7 +288,7 @@ KEY_TABLE: tuple[KeyRow, ...] = (
         "{p}/registrar/state",
         "RegistrationStateMsg",
         "registrar",
-        ("fusionkit registration show", "fuser"),
+        ("fusionkit registration show", "monitors"),
     ),
     KeyRow(
         "{p}/registrar/command",
@@ -284,11 +296,11 @@ KEY_TABLE: tuple[KeyRow, ...] = (
         "registrar",
         ("fusionkit registration reset|set|main|freeze|unfreeze",),
     ),
-    KeyRow("{p}/fused/frame", None, "fuser", ("exporter",)),
-    KeyRow("{p}/fused/users/{user}", None, "fuser", ("exporter",)),
+    KeyRow("{p}/fused/frame", "FusedFrameMsg", "fuser", ("exporter", "user programs")),
+    KeyRow("{p}/fused/users/{user}", "FusedUserMsg", "fuser", ("exporter", "user programs")),
     KeyRow("{p}/models/error/active", "ModelInfoMsg", "error-predict", ("fusionkit model show",)),
     KeyRow("{p}/models/error/status", "ModelStatusMsg", "error-predict", ("fusionkit model swap",)),
     KeyRow("{p}/models/error/swap", "ModelSwapMsg", "fusionkit model swap", ("error-predict",)),
     KeyRow("{p}/models/error/upload", None, "fusionkit model swap", ("error-predict",)),
-    KeyRow("{p}/config/{service}", None, "fusionkit CLI", ("every service",)),
+    KeyRow("{p}/config/{service}", "FuserConfigMsg", "fusionkit fuser config", ("fuser",)),
 )
