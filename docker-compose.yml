@@ -130,16 +130,24 @@ services:
     depends_on:
       - mesh-clock
 
+  # One skeleton per person from every sensor's rated skeletons, on fusionkit/fused/frame
+  # (every tick, 30 Hz by default) and fusionkit/fused/users/<id> (latched); docs:
+  # services/fuser/__init__.py. --no-clock: mesh-clock stays the one clock host and the seed
+  # (a restarted fuser, e.g. with other options, must not take the seed or a second clock with
+  # it); the fuser polls the clock like a capture node. Start-time options as flags here or
+  # FUSIONKIT_RATE_HZ, FUSIONKIT_DELAY_S, ... in `environment`; at run time
+  # `fusionkit fuser config --set rate_hz=60`.
+  fuser:
+    <<: *fusionkit-service
+    command: ["python", "-m", "fusionkit_services.fuser", "--no-clock"]
+    environment:
+      <<: *mesh-env
+    depends_on:
+      - mesh-clock
+
   # ---------------------------------------------------------------------------------------
   # Services of later issues. Uncomment each once services/<module>/__main__.py exists
   # (tests/deploy/test_compose.py refuses a command whose module does not exist).
-  #
-  # fuser:                              # fused users, markers and rigid bodies
-  #   <<: *fusionkit-service
-  #   command: ["python", "-m", "fusionkit_services.fuser"]
-  #   environment:
-  #     <<: *mesh-env
-  #   depends_on: [mesh-clock]
   #
   # exporter:                           # REST /frame, UDP streaming, JSON/BVH captures
   #   <<: *fusionkit-service

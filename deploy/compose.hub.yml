@@ -3,14 +3,15 @@
 #   FUSIONKIT_HUB=192.168.1.10 \
 #     docker compose -f docker-compose.yml -f deploy/compose.hub.yml up -d --build
 #
-# The hub runs the seed (mesh-clock) and, in later issues, the pipeline services; the
-# cameras are on other machines (deploy/compose.capture-node.yml, one per camera PC).
+# The hub runs the seed (mesh-clock) and the pipeline services (error-predict, the registrar,
+# the fuser); the cameras are on other machines (deploy/compose.capture-node.yml, one per camera PC).
 #
 # Host networking: container addresses on a compose bridge are not reachable from other
 # machines, and Zenoh peers gossip the addresses they listen on, so the hub's services listen
 # on the hub's own LAN address instead. They share the host's ports, so each one gets a port
-# of its own: 7447 is the seed; the others take the next ones (open 7447-7457/tcp on the
-# hub). Camera PCs need only 7447/tcp open.
+# of its own: 7447 is the seed; the others take the next ones (7448 the simulated rig,
+# 7449 error-predict, 7450 the registrar, 7451 the fuser; open 7447-7457/tcp on the hub).
+# Camera PCs need only 7447/tcp open.
 #
 # Paths in an overlay are relative to the project directory (the first file's), so this file
 # mounts nothing new; the configuration mount comes from docker-compose.yml.
@@ -48,7 +49,6 @@ services:
 
   # The pipeline services, each on a port of its own. Later issues add, the same way (and
   # uncommented together with docker-compose.yml):
-  # fuser:          ... :7451
   # exporter:       ... :7452  (its REST port is then the host's own)
   error-predict:
     network_mode: host
@@ -65,4 +65,14 @@ services:
       - mesh-clock
     environment:
       FUSIONKIT_LISTEN: tcp/${FUSIONKIT_HUB:?set FUSIONKIT_HUB to this hub machine's IP address on the network the camera PCs reach}:7450
+      FUSIONKIT_CONNECT: tcp/${FUSIONKIT_HUB:?set FUSIONKIT_HUB to this hub machine's IP address on the network the camera PCs reach}:7447
+
+  # The fuser polls mesh-clock (--no-clock in docker-compose.yml) and publishes the fused
+  # users to every node, e.g. user programs on other machines.
+  fuser:
+    network_mode: host
+    depends_on:
+      - mesh-clock
+    environment:
+      FUSIONKIT_LISTEN: tcp/${FUSIONKIT_HUB:?set FUSIONKIT_HUB to this hub machine's IP address on the network the camera PCs reach}:7451
       FUSIONKIT_CONNECT: tcp/${FUSIONKIT_HUB:?set FUSIONKIT_HUB to this hub machine's IP address on the network the camera PCs reach}:7447

@@ -3,7 +3,8 @@
 The embedded default: 4 simulated sensors, one person in natural movement, peer mode on
 loopback with multicast off; the registrar takes ``kinect-0`` as the main sensor and keeps
 its registration in its default state file (see ``fusionkit_services.registrar``), so a
-second ``fusionkit up`` starts registered. ``mesh-clock`` starts first and listens on
+second ``fusionkit up`` starts registered; the fuser runs with ``--no-clock`` (mesh-clock
+hosts the mesh clock). ``mesh-clock`` starts first and listens on
 ``tcp/127.0.0.1:{port}`` (the seed); every other service listens on a loopback port of its
 own and connects to the seed, and gossip links them to each other.
 
@@ -96,6 +97,9 @@ def embedded_default(
         # $XDG_STATE_HOME/fusionkit, else ~/.local/state/fusionkit): a later `fusionkit up`
         # restores it at once; `fusionkit registration reset` starts over.
         "registrar": (*peer, "--main-sensor", "kinect-0"),
+        # mesh-clock stays the one clock host (and the seed, which must not restart when the
+        # fuser does): the fuser polls the clock like a capture node.
+        "fuser": (*peer, "--no-clock"),
     }
     known = [name for name, _ in SERVICE_MODULES]
     if only:

@@ -259,7 +259,20 @@ def test_every_command_runs_an_existing_service_module():
             "does not exist"
         )
         seen.add(match.group(1))
-    assert {"mesh_clock", "kinect_capture", "error_predict", "registrar"} <= seen
+    assert {"mesh_clock", "kinect_capture", "error_predict", "registrar", "fuser"} <= seen
+
+
+def test_mesh_clock_is_the_one_clock_host_and_the_fuser_polls_it():
+    """A fuser hosts the mesh clock unless told not to; next to mesh-clock (the seed, which
+    must not restart with the fuser) that would make two clock hosts."""
+    services = load(SINGLE_HOST)["services"]
+    assert "--no-clock" in services["fuser"]["command"]
+    assert services["mesh-clock"]["command"][2] == "fusionkit_services.mesh_clock"
+    assert "fuser" in merged_hub_services()
+    from fusionkit.supervisor import embedded_default
+
+    procs = {p.name: p for p in embedded_default()}
+    assert "--no-clock" in procs["fuser"].args and "mesh-clock" in procs
 
 
 def test_the_registrar_keeps_its_state_in_a_named_volume_the_service_user_owns():
@@ -591,6 +604,7 @@ def test_compose_validates_the_single_host_mesh():
     services = ok(compose("-f", "docker-compose.yml", "config", "--services")).split()
     assert sorted(services) == [
         "error-predict",
+        "fuser",
         "kinect-capture",
         "kinect-capture-node",
         "mesh-clock",
@@ -608,8 +622,9 @@ def test_compose_validates_the_hub_overlay_and_requires_the_hub_address():
     files = ("-f", "docker-compose.yml", "-f", "deploy/compose.hub.yml")
     out = ok(compose(*files, "config", FUSIONKIT_HUB="192.0.2.10"))
     assert "FUSIONKIT_LISTEN: tcp/192.0.2.10:7447" in out
-    assert out.count("network_mode: host") == 5, out
+    assert out.count("network_mode: host") == 6, out
     assert "FUSIONKIT_LISTEN: tcp/192.0.2.10:7450" in out  # the registrar's port
+    assert "FUSIONKIT_LISTEN: tcp/192.0.2.10:7451" in out  # the fuser's
     missing = compose(*files, "config")
     assert missing.returncode != 0
     assert "set FUSIONKIT_HUB" in missing.stderr, missing.stderr

@@ -54,6 +54,10 @@ def test_mesh_clock_and_kinect_capture_exit_0_on_sigint():
         ("registrar", ["--solve-interval", "0"], "solve_interval_s"),
         ("registrar", ["--main-sensor", "kinect/0"], "main_sensor"),
         ("registrar", ["--sensors", "a b"], "sensor_filter"),
+        ("fuser", ["--rate", "0"], "rate_hz"),
+        ("fuser", ["--approach", "mean"], "approach"),
+        ("fuser", ["--max-speed-m-s", "0"], "filters.max_speed_m_s"),
+        ("fuser", ["--sensors", "a/b"], "sensor_filter"),
     ],
 )
 def test_bad_configuration_is_refused_with_a_message(module, args, message):
@@ -84,6 +88,30 @@ def test_registrar_exits_0_on_sigint_and_saves_its_state(state_dir):
         clock.kill()
         if registrar is not None:
             registrar.kill()
+
+
+def test_fuser_hosts_the_clock_or_polls_it_and_exits_0_on_sigint():
+    """Alone it is the clock host (and here the seed); beside mesh-clock, with --no-clock,
+    it waits for the clock before it starts fusing."""
+    seed = f"tcp/127.0.0.1:{free_port()}"
+    common = ("--no-multicast", "--instance", "smoke")
+    fuser = service("fuser", "--listen", seed, *common)
+    polling = None
+    try:
+        line = fuser.wait_for("serving")
+        assert "clock=hosting" in line
+        polling = service(
+            "fuser", "--listen", "tcp/127.0.0.1:0", "--connect", seed, "--no-clock", *common
+        )
+        polling.wait_for("waiting for the mesh clock")
+        assert "clock=polling" in polling.wait_for("serving")
+        assert polling.interrupt() == 0, polling.output()
+        assert fuser.interrupt() == 0, fuser.output()
+        assert "stopped" in fuser.output()
+    finally:
+        fuser.kill()
+        if polling is not None:
+            polling.kill()
 
 
 def test_bad_environment_is_refused_with_its_name():

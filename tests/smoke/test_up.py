@@ -127,6 +127,22 @@ def test_up_registers_all_four_sensors_within_a_minute_and_a_restart_restores_th
         assert r.returncode == 0, r.stderr.decode()
         rows = [ln.split() for ln in r.stdout.decode().splitlines() if ln.startswith("kinect-")]
         assert [row[1] for row in rows] == ["registered"] * 4
+        # the fuser (polling mesh-clock's clock): the fused frame and the fused user, registered
+        r = _cli("sub", "fusionkit/fused/**", *seed, "--count", "60", "--timeout", "20")
+        assert r.returncode == 0, r.stderr.decode()
+        fused = [orjson.loads(line) for line in r.stdout.splitlines()]
+        frames = [m["payload"] for m in fused if m["key"] == "fusionkit/fused/frame"]
+        users = [m for m in fused if m["key"].startswith("fusionkit/fused/users/")]
+        assert len(frames) >= 20 and all(f["type"] == "fused_frame" for f in frames)
+        assert all(f["registered"] for f in frames) and sum(bool(f["users"]) for f in frames) > 10
+        assert users and all(m["payload"]["type"] == "fused_user" for m in users)
+        assert {m["key"] for m in users} <= {
+            f"fusionkit/fused/users/{u['user_id']}" for f in frames for u in f["users"]
+        }
+        assert len({s for f in frames for s in f["sensors"]}) >= 2
+        r = _cli("fuser", "config", *seed)
+        assert r.returncode == 0 and "rate_hz" in r.stdout.decode(), r.stderr.decode()
+        assert "fuser/local" in up.output() and "clock=polling" in up.output()
         assert up.interrupt(30) == 0, up.output()
         assert "restarting" not in up.output()
     finally:

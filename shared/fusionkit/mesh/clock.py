@@ -4,8 +4,9 @@ Protocol (docs/clock.md): one queryable on ``{p}/clock`` replies ``ClockReplyMsg
 from its host clock when the query arrives. A capture node polls it every ``period_s``
 (default 10 s) with ``samples`` queries ``spacing_s`` apart, keeps the sample with the lowest
 round trip and maps its local capture times to mesh time with the estimated offset
-(:mod:`fusionkit.timesync`). The clock host is the fuser in the full mesh; ``mesh-clock`` is
-a standalone host until then.
+(:mod:`fusionkit.timesync`). The clock host is ``mesh-clock`` in ``fusionkit up`` and compose
+(the seed; the fuser runs there with ``--no-clock`` and polls too), or a fuser started without
+``--no-clock``; exactly one per mesh.
 """
 
 from __future__ import annotations

@@ -3,7 +3,10 @@
 Each service declares one frozen dataclass of its options. ``load_config`` reads them in the
 order of the design rules — file, then ``FUSIONKIT_<FIELD>`` environment variables, then
 command-line flags (flags win) — converts each value to the field's type and refuses anything
-it cannot use with a message that names the option and where it came from. This is called
+it cannot use with a message that names the option and where it came from. Field types:
+``str``, ``int``, ``float``, ``bool``, ``tuple[X, ...]`` (comma-separated in the environment),
+``X | None``, and ``Mapping[str, Any]`` / ``dict`` (a JSON object; its JSON text in the
+environment), whose values the dataclass checks itself. This is called
 in ``__main__`` only; the service code receives the finished object.
 
 The Zenoh side (:class:`~fusionkit.mesh.session.MeshSettings`) is configured the same way by
@@ -48,6 +51,19 @@ def _convert(value: Any, typ: Any, where: str) -> Any:
         if value is None or (isinstance(value, str) and value.strip().lower() in ("", "none")):
             return None
         return _convert(value, args[0], where)
+    if origin in (dict, Mapping) or typ in (dict, Mapping):
+        # An object of options (e.g. the fuser's filters): a JSON object in a file, or its
+        # JSON text in the environment or a flag. Its values are the dataclass's to check.
+        if isinstance(value, str):
+            try:
+                value = orjson.loads(value)
+            except orjson.JSONDecodeError as exc:
+                raise ConfigError(
+                    f"{where}: expected a JSON object, got {value!r} ({exc})"
+                ) from None
+        if not isinstance(value, Mapping) or not all(isinstance(k, str) for k in value):
+            raise ConfigError(f"{where}: expected an object of named options, got {value!r}")
+        return dict(value)
     if origin is tuple:
         item = typing.get_args(typ)[0]
         if isinstance(value, str):

@@ -1,0 +1,587 @@
+"""The fuser coroutine: rated frames and registrations -> the fusion core -> fused frames and
+users at a steady rate (see the package doc)."""
+
+from __future__ import annotations
+
+import asyncio
+import dataclasses
+import math
+import os
+import time
+from collections.abc import Callable, Mapping
+from dataclasses import dataclass
+from functools import partial
+from typing import Any
+
+import numpy as np
+import zenoh
+
+from fusionkit.fusion.fuser import FusedFrame, Fuser, FuserSettings
+from fusionkit.fusion.settings import FilterSettings
+from fusionkit.geometry import RigidTransform
+from fusionkit.mesh.bridge import (
+    AsyncSubscriber,
+    LatchedPublisher,
+    QueryRequest,
+    aget,
+)
+from fusionkit.mesh.clock import ClockPoll, ClockSync, clock_handler
+from fusionkit.mesh.keys import validate_id
+from fusionkit.mesh.messages import (
+    FusedFrameMsg,
+    FusedUserMsg,
+    FuserConfigMsg,
+    MessageError,
+    RatedFrameMsg,
+    RegistrationMsg,
+)
+from fusionkit.mesh.service import ServiceContext
+from fusionkit.skeleton import JOINT_COUNT
+
+SERVICE = "fuser"
+HOST_CLOCK = "host"
+#: Rated frames buffered while a tick runs: over 2 s of 4 sensors at 30 fps.
+FRAME_BUFFER = 256
+#: FuserSettings fields a FuserConfig can set at start (the rest: ``fusionkit fuser config``).
+START_FIELDS = (
+    "rate_hz",
+    "delay_s",
+    "data_model",
+    "approach",
+    "sensor_timeout_s",
+    "max_extrapolation_s",
+    "user_timeout_s",
+    "match_threshold_m",
+)
+#: How often the service logs its output rate.
+REPORT_PERIOD_S = 10.0
+#: Refusals / failures of one kind logged in full before they are only counted.
+_LOGGED = 5
+
+
+@dataclass(frozen=True)
+class FuserConfig:
+    """fuser options (``--config`` JSON, ``FUSIONKIT_<NAME>`` env, flags).
+
+    The settings of the core at start: rate_hz, delay_s, data_model, approach,
+    sensor_timeout_s, max_extrapolation_s, user_timeout_s, match_threshold_m (None: the core's
+    default, ``FuserSettings``) and filters (a partial ``FilterSettings`` dict: a JSON object in
+    the file, its JSON text in ``FUSIONKIT_FILTERS``, or flags such as ``--no-kalman-output``).
+    Every setting can also be changed at run time (``fusionkit fuser config``).
+    sensor_filter: which sensors' rated frames to fuse (``*``). clock: host the mesh clock on
+    ``{p}/clock`` (False: poll it every clock_period_s like a capture node).
+    """
+
+    rate_hz: float | None = None
+    delay_s: float | None = None
+    data_model: str | None = None
+    approach: str | None = None
+    sensor_timeout_s: float | None = None
+    max_extrapolation_s: float | None = None
+    user_timeout_s: float | None = None
+    match_threshold_m: float | None = None
+    filters: Mapping[str, Any] | None = None
+    sensor_filter: str = "*"
+    clock: bool = True
+    clock_period_s: float = 10.0
+
+    def __post_init__(self) -> None:
+        if self.sensor_filter != "*":
+            validate_id("sensor_filter", self.sensor_filter)
+        if not (math.isfinite(self.clock_period_s) and self.clock_period_s > 0):
+            raise ValueError(
+                f"clock_period_s: must be a positive number of seconds, got {self.clock_period_s!r}"
+            )
+        self.settings()  # the core's checks: a ValueError naming the field
+
+    def overrides(self) -> dict[str, Any]:
+        """The settings given (a partial ``FuserSettings`` dict)."""
+        d = {name: getattr(self, name) for name in START_FIELDS if getattr(self, name) is not None}
+        if self.filters:
+            d["filters"] = dict(self.filters)
+        return d
+
+    def settings(self) -> FuserSettings:
+        return FuserSettings().updated(self.overrides())
+
+
+def frame_arrays(msg: RatedFrameMsg) -> tuple[np.ndarray, ...]:
+    """(tracking ids (B,) int64, positions (B, 25, 3), states (B, 25), orientations (B, 25, 4),
+    errors_cm (B, 25)) of a rated frame, for ``Fuser.add_frame``.
+
+    Tracking ids are the SDK's unsigned 64-bit ids, reinterpreted as int64 (a bijection: the
+    same body keeps the same id).
+    """
+    bodies = msg.frame.bodies
+    return (
+        np.array([b.tracking_id for b in bodies], dtype=np.uint64).view(np.int64),
+        np.array([b.positions for b in bodies]).reshape(-1, JOINT_COUNT, 3),
+        np.array([b.states for b in bodies], dtype=np.int8).reshape(-1, JOINT_COUNT),
+        np.array([b.orientations for b in bodies]).reshape(-1, JOINT_COUNT, 4),
+        np.asarray(msg.errors_cm, dtype=np.float64).reshape(-1, JOINT_COUNT),
+    )
+
+
+def registration_transform(msg: RegistrationMsg) -> RigidTransform | None:
+    """The transform the core gets for a registration: its sensor2main when ``registered``,
+    the identity for the main sensor, None otherwise (converging, stale, unregistered)."""
+    if msg.sensor_id == msg.main_sensor:
+        return RigidTransform.identity(msg.sensor_id, msg.main_sensor)
+    if msg.status == "registered" and msg.transform is not None:
+        return msg.transform
+    return None
+
+
+def to_message(
+    frame: FusedFrame, settings: FuserSettings, t_published_ns: int
+) -> tuple[FusedFrameMsg, tuple[FusedUserMsg, ...]]:
+    """The core's fused frame as the wire's frame and per-user messages (the one converter)."""
+    users = tuple(
+        FusedUserMsg(
+            user_id=int(u.user_id),
+            t_ns=int(frame.t_ns),
+            seq=int(frame.seq),
+            positions=u.positions,
+            orientations=u.orientations,
+            errors_cm=u.errors_cm,
+            contributors=np.asarray(u.contributors),
+            sensors=tuple(u.sensors),
+        )
+        for u in frame.users
+    )
+    msg = FusedFrameMsg(
+        t_ns=int(frame.t_ns),
+        seq=int(frame.seq),
+        t_published_ns=int(t_published_ns),
+        delay_ns=round(settings.delay_s * 1e9),
+        rate_hz=float(settings.rate_hz),
+        data_model=settings.data_model,
+        approach=settings.approach,
+        registered=bool(frame.registered),
+        sensors=tuple(frame.sensors),
+        users=users,
+    )
+    return msg, users
+
+
+def _changes(old: dict, new: dict, at: str = "") -> list[str]:
+    out = []
+    for k, v in new.items():
+        if isinstance(v, dict):
+            out += _changes(old.get(k, {}), v, f"{at}{k}.")
+        elif old.get(k) != v:
+            out.append(f"{at}{k} {old.get(k)!r} -> {v!r}")
+    return out
+
+
+class Limited:
+    """Log the first few occurrences of something in full, then every thousandth."""
+
+    def __init__(self, log: Callable[..., None], first: int = _LOGGED):
+        self._log, self._first, self.n = log, first, 0
+
+    def __call__(self, msg: str, *args: Any, **kw: Any) -> None:
+        self.n += 1
+        if self.n <= self._first or self.n % 1000 == 0:
+            more = " (further ones are only counted)" if self.n == self._first else ""
+            self._log(msg + more, *args, **kw)
+
+
+class FuserService:
+    """The core on the event loop, its publishers, queryables and schedule."""
+
+    def __init__(self, ctx: ServiceContext, cfg: FuserConfig, now_ns: Callable[[], int]):
+        self.ctx, self.cfg = ctx, cfg
+        self.now_ns = now_ns
+        self.fuser = Fuser(cfg.settings())
+        self.frame_pub = ctx.publisher(ctx.keys.fused_frame())
+        self._user_pubs: dict[int, LatchedPublisher] = {}
+        self._user_payloads: dict[int, bytes] = {}
+        self._user_seen: dict[int, float] = {}  # user id -> loop time last fused
+        self._frame_payload: bytes | None = None
+        self._registrations: dict[str, tuple] = {}  # sensor -> what was applied last
+        self._refused = Limited(ctx.log.warning)
+        self._failed = Limited(ctx.log.error)
+        self.fuse_ms_max = 0
+        self.ticks = 0
+        ctx.stats.gauge("fuse_ms_max", lambda: self.fuse_ms_max)
+        ctx.on_close(self._close_publishers)
+
+    def _close_publishers(self) -> None:
+        for pub in self._user_pubs.values():
+            pub.close()
+        self._user_pubs.clear()
+
+    # -- input ------------------------------------------------------------------------------
+
+    def add(self, msg: RatedFrameMsg) -> bool:
+        """One rated frame into the core; a frame it refuses is counted and dropped."""
+        f = msg.frame
+        try:
+            self.fuser.add_frame(f.sensor_id, f.t_capture_ns, *frame_arrays(msg))
+        except ValueError as exc:
+            self.ctx.stats.count("frames_refused")
+            self._refused("refused %s seq %d: %s", f.sensor_id, f.seq, exc)
+            return False
+        self.ctx.stats.count("frames_in")
+        return True
+
+    async def consume(self, sub: AsyncSubscriber) -> None:
+        async for _r, msg in self.ctx.decoded(sub, RatedFrameMsg.decode):
+            self.add(msg)
+
+    def set_registration(self, msg: RegistrationMsg) -> None:
+        """Hand a sensor's registration to the core (the same one seen again is skipped)."""
+        self.ctx.stats.count("registrations_in")
+        transform = registration_transform(msg)
+        matrix = None if transform is None else transform.matrix.tobytes()
+        seen = (msg.main_sensor, msg.status, msg.revision, matrix)
+        old = self._registrations.get(msg.sensor_id)
+        if old == seen:
+            return  # e.g. both the start query's reply and the latched history
+        self._registrations[msg.sensor_id] = seen
+        self.fuser.set_registration(msg.sensor_id, transform)
+        if old is None or old[:2] != seen[:2] or (old[3] is None) != (matrix is None):
+            if msg.sensor_id == msg.main_sensor:
+                use = "the main sensor: its camera frame is the world"
+            elif transform is not None:
+                use = f"fused in {msg.main_sensor}'s frame"
+            else:
+                use = "not fused in the world frame until registered"
+            self.ctx.log.info("sensor %s: %s, %s", msg.sensor_id, msg.status, use)
+
+    async def registrations(self, sub: AsyncSubscriber) -> None:
+        async for _r, msg in self.ctx.decoded(sub, RegistrationMsg.decode):
+            self.set_registration(msg)
+
+    async def query_registrations(self) -> int:
+        """Ask the registrar once for every registration (the latched ones follow anyway)."""
+        n = 0
+        for r in await aget(self.ctx.session, self.ctx.keys.registration("*"), timeout_s=2.0):
+            if not r.ok:
+                continue
+            try:
+                msg = RegistrationMsg.decode(r.payload)
+            except MessageError as exc:
+                self.ctx.stats.count("decode_errors")
+                self.ctx.log.warning("dropped a malformed registration from %s: %s", r.key, exc)
+                continue
+            self.set_registration(msg)
+            n += 1
+        return n
+
+    # -- configuration ----------------------------------------------------------------------
+
+    def configure(self, changes: Mapping[str, Any], origin: str) -> FuserSettings:
+        """Apply a partial settings dict; ValueError (logged, counted) keeps the old ones."""
+        old = self.fuser.settings
+        try:
+            new = old.updated(dict(changes))
+        except (TypeError, ValueError) as exc:
+            self.ctx.stats.count("config_errors")
+            self.ctx.log.error(
+                "config from %s refused: %s; keeping the current settings", origin, exc
+            )
+            raise ValueError(str(exc)) from None
+        self.fuser.configure(new)
+        self.ctx.stats.count("config_changes")
+        what = _changes(old.to_dict(), new.to_dict())
+        self.ctx.log.info("config from %s: %s", origin, ", ".join(what) or "nothing changed")
+        return new
+
+    def settings_message(self) -> FuserConfigMsg:
+        return FuserConfigMsg(self.fuser.settings.to_dict())
+
+    async def config_puts(self, sub: AsyncSubscriber) -> None:
+        async for r in sub:
+            self.ctx.stats.count("messages_in")
+            try:
+                msg = FuserConfigMsg.decode(r.payload)
+            except MessageError as exc:
+                self.ctx.stats.count("decode_errors")
+                self.ctx.stats.count("config_errors")
+                self.ctx.log.error("config put refused: %s; keeping the current settings", exc)
+                continue
+            try:
+                self.configure(msg.settings, "a put")
+            except ValueError:
+                continue
+
+    async def answer_config(self, q: QueryRequest) -> list[tuple[str, bytes]]:
+        """The current settings; a FuserConfigMsg payload is applied first (a refusal raises:
+        the querier gets a reply error naming the field)."""
+        if q.payload:
+            try:
+                msg = FuserConfigMsg.decode(q.payload)
+            except MessageError as exc:
+                self.ctx.stats.count("config_errors")
+                self.ctx.log.error("config query refused: %s; keeping the current settings", exc)
+                raise
+            self.configure(msg.settings, "a query")
+        return [(self.ctx.keys.config(SERVICE), self.settings_message().encode())]
+
+    # -- output -----------------------------------------------------------------------------
+
+    def tick(self, loop_now: float) -> None:
+        """Fuse at the tick's mesh time minus the delay and publish."""
+        settings = self.fuser.settings
+        t_fuse = self.now_ns() - round(settings.delay_s * 1e9)
+        t0 = time.perf_counter_ns()
+        try:
+            frame = self.fuser.fuse(t_fuse)
+        except Exception as exc:  # a core failure costs this tick, not the service
+            self.ctx.stats.count("errors")
+            self._failed("fuse(%d) failed: %r", t_fuse, exc, exc_info=True)
+            return
+        took = time.perf_counter_ns() - t0
+        self.ctx.stats.latency.add_ns(took)
+        self.fuse_ms_max = max(self.fuse_ms_max, math.ceil(took / 1e6))
+        msg, users = to_message(frame, settings, self.now_ns())
+        try:
+            payload = msg.encode()
+            user_payloads = [(u, u.encode()) for u in users]
+        except MessageError as exc:
+            self.ctx.stats.count("errors")
+            self._failed("fused frame %d refused by its schema: %s", frame.seq, exc)
+            return
+        self.frame_pub.put(payload)
+        self._frame_payload = payload
+        for user, p in user_payloads:
+            uid = user.user_id
+            pub = self._user_pubs.get(uid)
+            if pub is None:  # a new user: its own latched key
+                pub = self._user_pubs[uid] = LatchedPublisher(
+                    self.ctx.session,
+                    self.ctx.keys.fused_user(str(uid)),
+                    congestion_control=zenoh.CongestionControl.DROP,
+                )
+                self.ctx.log.info("user %d: fused (sensors %s)", uid, ",".join(user.sensors))
+            pub.put(p)
+            self._user_payloads[uid] = p
+            self._user_seen[uid] = loop_now
+        self._forget_users(loop_now, settings.user_timeout_s)
+        self.ticks += 1
+        self.ctx.stats.count("frames_out")
+        self.ctx.stats.count("users_out", len(users))
+        self.ctx.stats.count("messages_out", 1 + len(users))
+
+    def _forget_users(self, loop_now: float, timeout_s: float) -> None:
+        """Withdraw the keys of users gone longer than the core keeps them."""
+        for uid, seen in list(self._user_seen.items()):
+            if loop_now - seen > max(timeout_s, 0.5):
+                del self._user_seen[uid]
+                self._user_payloads.pop(uid, None)
+                pub = self._user_pubs.pop(uid, None)
+                if pub is not None:
+                    pub.close()
+                self.ctx.log.info("user %d: gone", uid)
+
+    async def output(self) -> None:
+        """Tick k at anchor + k * period (loop time, monotonic); missed ticks are skipped and
+        counted. A new rate takes effect at the next tick: the schedule is re-anchored there."""
+        loop = asyncio.get_running_loop()
+        period = 1.0 / self.fuser.settings.rate_hz
+        anchor, k = loop.time(), 0
+        while True:
+            due = anchor + k * period
+            while (wait := due - loop.time()) > 0:
+                await asyncio.sleep(wait)
+            late = loop.time() - due
+            if late >= period:
+                skipped = int(late // period)
+                self.ctx.stats.count("ticks_missed", skipped)
+                k += skipped
+                due = anchor + k * period
+            self.tick(loop.time())
+            k += 1
+            new_period = 1.0 / self.fuser.settings.rate_hz
+            if new_period != period:
+                anchor, k, period = due + new_period, 0, new_period
+            await asyncio.sleep(0)  # frames get their turn even when a tick was late
+
+    async def report(self) -> None:
+        """Every REPORT_PERIOD_S: the output rate, users and sensors (what `fusionkit up` shows)."""
+        last = self.ticks
+        while True:
+            await asyncio.sleep(REPORT_PERIOD_S)
+            n, last = self.ticks - last, self.ticks
+            lat = self.ctx.stats.latency.summary()
+            self.ctx.log.info(
+                "fusing",
+                extra={
+                    "fields": {
+                        "rate_hz": round(n / REPORT_PERIOD_S, 1),
+                        "users": ",".join(str(u) for u in sorted(self._user_pubs)) or "-",
+                        "registered": self.fuser.registered,
+                        "fuse_p99_ms": round(lat.get("p99", 0.0), 2),
+                    }
+                },
+            )
+
+    # -- queries ----------------------------------------------------------------------------
+
+    async def answer_frame(self, _q: QueryRequest) -> list[tuple[str, bytes]]:
+        if self._frame_payload is None:
+            return []
+        return [(self.ctx.keys.fused_frame(), self._frame_payload)]
+
+    async def answer_users(self, q: QueryRequest) -> list[tuple[str, bytes]]:
+        asked = zenoh.KeyExpr(q.key_expr)
+        replies = []
+        for uid, payload in sorted(self._user_payloads.items()):
+            key = self.ctx.keys.fused_user(str(uid))
+            if zenoh.KeyExpr(key).intersects(asked):
+                replies.append((key, payload))
+        return replies
+
+
+async def _mesh_clock(ctx: ServiceContext, cfg: FuserConfig) -> Callable[[], int]:
+    """Mesh time: this host's clock when hosting the mesh clock, else the polled offset."""
+    if cfg.clock:
+        ctx.queryable(ctx.keys.clock(), clock_handler(ctx.keys))
+        return time.time_ns
+    sync = ClockSync(ctx.session, ctx.keys, ClockPoll(period_s=cfg.clock_period_s, samples=8))
+    sync.add_clock(HOST_CLOCK, time.time_ns)
+    ctx.spawn(sync.run(), "clock-sync")
+    ctx.log.info("waiting for the mesh clock", extra={"fields": {"key": ctx.keys.clock()}})
+    await sync.synced.wait()
+    return lambda: sync.to_mesh(HOST_CLOCK, time.time_ns())
+
+
+async def main(ctx: ServiceContext, cfg: FuserConfig) -> None:
+    # Subscribers first, so nothing published while the rest starts is missed.
+    frames = ctx.subscribe(ctx.keys.sensor_rated(cfg.sensor_filter), maxlen=FRAME_BUFFER)
+    regs = AsyncSubscriber(ctx.session, ctx.keys.registration("*"), maxlen=256, latched=True)
+    ctx.on_close(regs.close)
+    ctx.stats.gauge("dropped", lambda: regs.dropped)
+    configs = ctx.subscribe(ctx.keys.config(SERVICE), maxlen=16)
+    now_ns = await _mesh_clock(ctx, cfg)
+    svc = FuserService(ctx, cfg, now_ns)
+    ctx.queryable(ctx.keys.config(SERVICE), svc.answer_config)
+    ctx.queryable(ctx.keys.fused_frame(), svc.answer_frame)
+    ctx.queryable(ctx.keys.fused_user("*"), svc.answer_users)
+    known = await svc.query_registrations()
+    ctx.spawn(svc.registrations(regs), "registrations")
+    ctx.spawn(svc.config_puts(configs), "config")
+    ctx.spawn(svc.output(), "output")
+    ctx.spawn(svc.report(), "report")
+    s = svc.fuser.settings
+    ctx.log.info(
+        "serving",
+        extra={
+            "fields": {
+                "rate_hz": s.rate_hz,
+                "delay_ms": round(s.delay_s * 1e3, 1),
+                "data_model": s.data_model,
+                "approach": s.approach,
+                "sensors": cfg.sensor_filter,
+                "clock": "hosting" if cfg.clock else "polling",
+                "registrations": known,
+            }
+        },
+    )
+    await svc.consume(frames)
+
+
+# -- configuration from the command line ------------------------------------------------------
+
+
+def _filter_fields() -> list[dataclasses.Field]:
+    return list(dataclasses.fields(FilterSettings))
+
+
+def _is_bool(f: dataclasses.Field) -> bool:
+    return f.type in (bool, "bool")
+
+
+def build(args) -> partial:
+    from fusionkit.mesh.config import ConfigError, load_config
+
+    flags = {
+        "rate_hz": args.rate,
+        "delay_s": args.delay,
+        "data_model": args.data_model,
+        "approach": args.approach,
+        "sensor_timeout_s": args.sensor_timeout,
+        "max_extrapolation_s": args.max_extrapolation,
+        "user_timeout_s": args.user_timeout,
+        "match_threshold_m": args.match_threshold,
+        "sensor_filter": args.sensors,
+        "clock": args.clock,
+        "clock_period_s": args.clock_period,
+    }
+    given = {
+        f.name: getattr(args, f"filter_{f.name}")
+        for f in _filter_fields()
+        if getattr(args, f"filter_{f.name}", None) is not None
+    }
+    cfg = load_config(FuserConfig, file=args.config, env=os.environ, flags=flags)
+    if given:  # filter flags win over the file's and the environment's, one by one
+        try:
+            cfg = dataclasses.replace(cfg, filters={**(cfg.filters or {}), **given})
+        except ValueError as exc:
+            raise ConfigError(f"FuserConfig: {exc}") from None
+    return partial(main, cfg=cfg)
+
+
+def add_arguments(parser) -> None:
+    import argparse
+
+    d = FuserSettings()
+    g = parser.add_argument_group("fuser (defaults: the fusion core's)")
+    g.add_argument("--config", metavar="FILE.json", help="options as a JSON object")
+    g.add_argument("--rate", type=float, metavar="HZ", help=f"output rate ({d.rate_hz:g})")
+    g.add_argument(
+        "--delay", type=float, metavar="S", help=f"fuse at tick time - delay ({d.delay_s:g})"
+    )
+    g.add_argument("--data-model", metavar="M", help=f"joint or bone ({d.data_model})")
+    g.add_argument("--approach", metavar="A", help=f"best, weighted or outlier ({d.approach})")
+    g.add_argument(
+        "--sensor-timeout",
+        type=float,
+        metavar="S",
+        help=f"a sensor silent this long drops out ({d.sensor_timeout_s:g})",
+    )
+    g.add_argument(
+        "--max-extrapolation",
+        type=float,
+        metavar="S",
+        help=f"how far past its newest frame a sensor is extrapolated ({d.max_extrapolation_s:g})",
+    )
+    g.add_argument(
+        "--user-timeout",
+        type=float,
+        metavar="S",
+        help=f"a user unseen this long is forgotten ({d.user_timeout_s:g})",
+    )
+    g.add_argument(
+        "--match-threshold",
+        type=float,
+        metavar="M",
+        help=f"correspondence of users between sensors ({d.match_threshold_m:g})",
+    )
+    g.add_argument("--sensors", help="which sensors: an id or '*' (all)")
+    g.add_argument(
+        "--no-clock",
+        dest="clock",
+        action="store_const",
+        const=False,
+        help="do not host the mesh clock; poll it (fusionkit up, compose: mesh-clock hosts it)",
+    )
+    g.add_argument("--clock-period", type=float, metavar="S", help="clock poll period (10)")
+    f = parser.add_argument_group("fuser filters (FilterSettings; also `filters` in --config)")
+    for field in _filter_fields():
+        flag = "--" + field.name.replace("_", "-")
+        default = getattr(d.filters, field.name)
+        if _is_bool(field):
+            f.add_argument(
+                flag,
+                dest=f"filter_{field.name}",
+                action=argparse.BooleanOptionalAction,
+                default=None,
+                help=f"({'on' if default else 'off'})",
+            )
+        else:
+            f.add_argument(
+                flag, dest=f"filter_{field.name}", type=float, metavar="X", help=f"({default:g})"
+            )
