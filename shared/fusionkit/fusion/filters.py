@@ -8,8 +8,7 @@
 * :class:`BoneLengths` — the user's bone lengths as a robust running estimate (the median of the
   recent fused lengths, each frame weighted in by its predicted error), after Yeung et al.
 * :func:`align_shoulders`, :func:`limit_velocity` — kinematic corrections.
-* :func:`facing`, :func:`mirrored_better` — the user's facing direction, and whether a sensor's
-  skeleton fits a reference better with its left and right labels swapped.
+* :func:`facing` — the user's facing direction (for mirroring and back-facing skeletons).
 """
 
 from __future__ import annotations
@@ -26,13 +25,24 @@ __all__ = [
     "align_shoulders",
     "facing",
     "limit_velocity",
-    "mirrored_better",
 ]
 
 _UP = np.array([0.0, 1.0, 0.0])
 #: Joints that change place when left and right labels are swapped (all but the spine and head).
 LATERAL = np.flatnonzero(np.arange(JOINT_COUNT) != MIRROR)
-_MIRRORED_LATERAL = MIRROR[LATERAL]
+#: The joints that take the lateral joints' places when left and right are swapped.
+MIRRORED_LATERAL = MIRROR[LATERAL]
+
+
+_LEFT_ARM = [J.ShoulderLeft, J.ElbowLeft, J.WristLeft, J.HandLeft, J.HandTipLeft, J.ThumbLeft]
+_RIGHT_ARM = [
+    J.ShoulderRight,
+    J.ElbowRight,
+    J.WristRight,
+    J.HandRight,
+    J.HandTipRight,
+    J.ThumbRight,
+]
 
 
 class ConstantVelocityKalman:
@@ -57,39 +67,57 @@ class ConstantVelocityKalman:
 
     def update(self, z: np.ndarray, r: np.ndarray, dt: float) -> np.ndarray:
         """One predict + update with measurements z (K, 3), sd r (K,) m; returns positions."""
+        return ConstantVelocityKalman.update_many([self], z[None], np.asarray(r)[None], [dt])[0]
+
+    @staticmethod
+    def update_many(filters, z: np.ndarray, r: np.ndarray, dt) -> np.ndarray:
+        """``update`` of several filters at once: z (U, K, 3), r (U, K), dt (U,) -> (U, K, 3)
+        (one vectorised step over all of them; each keeps its own state and ``q``)."""
         z = np.asarray(z, dtype=np.float64)
         r2 = np.asarray(r, dtype=np.float64) ** 2
-        ok = np.all(np.isfinite(z), axis=-1)
-        if self.x is None:
-            self.x, self.v = np.where(ok[:, None], z, 0.0), np.zeros_like(z)
-            self.P = np.zeros((len(z), 2, 2))
-            self.P[:, 0, 0], self.P[:, 1, 1] = r2, 1.0
-            return np.where(ok[:, None], self.x, np.nan)
-        dt = max(dt, 1e-4)
-        q = self.q
-        P = self.P
-        # predict: F P F^T + Q
-        p00 = P[:, 0, 0] + 2 * dt * P[:, 0, 1] + dt * dt * P[:, 1, 1] + q * dt**3 / 3
-        p01 = P[:, 0, 1] + dt * P[:, 1, 1] + q * dt**2 / 2
-        p11 = P[:, 1, 1] + q * dt
-        x = self.x + self.v * dt
-        v = self.v
+        ok = np.all(np.isfinite(z), axis=-1)  # (U, K)
+        out = np.empty_like(z)
+        live = []
+        for u, f in enumerate(filters):
+            if f.x is None or f.x.shape != z[u].shape:  # first measurement: the state is it
+                f.x, f.v = np.where(ok[u][:, None], z[u], 0.0), np.zeros_like(z[u])
+                f.P = np.zeros((z.shape[1], 2, 2))
+                f.P[:, 0, 0], f.P[:, 1, 1] = r2[u], 1.0
+                out[u] = np.where(ok[u][:, None], f.x, np.nan)
+            else:
+                live.append(u)
+        if not live:
+            return out
+        fl = [filters[u] for u in live]
+        x = np.stack([f.x for f in fl])
+        v = np.stack([f.v for f in fl])
+        P = np.stack([f.P for f in fl])
+        q = np.array([f.q for f in fl])[:, None]
+        t = np.maximum(np.asarray(dt, dtype=np.float64)[live], 1e-4)[:, None]  # (M, 1)
+        # predict: F P F^T + Q (white acceleration)
+        p00 = P[..., 0, 0] + 2 * t * P[..., 0, 1] + t * t * P[..., 1, 1] + q * t**3 / 3
+        p01 = P[..., 0, 1] + t * P[..., 1, 1] + q * t**2 / 2
+        p11 = P[..., 1, 1] + q * t
+        x = x + v * t[..., None]
         # update where measured
-        s = p00 + r2
-        k0, k1 = p00 / s, p01 / s
-        innov = np.where(ok[:, None], z - x, 0.0)
-        k0m, k1m = np.where(ok, k0, 0.0)[:, None], np.where(ok, k1, 0.0)[:, None]
-        self.x = x + k0m * innov
-        self.v = v + k1m * innov
-        k0u, k1u = np.where(ok, k0, 0.0), np.where(ok, k1, 0.0)
-        self.P = np.stack(
+        m = ok[live]
+        s = p00 + r2[live]
+        k0 = np.where(m, p00 / s, 0.0)
+        k1 = np.where(m, p01 / s, 0.0)
+        innov = np.where(m[..., None], z[live] - x, 0.0)
+        x = x + k0[..., None] * innov
+        v = v + k1[..., None] * innov
+        P = np.stack(
             [
-                np.stack([(1 - k0u) * p00, (1 - k0u) * p01], -1),
-                np.stack([p01 - k1u * p00, p11 - k1u * p01], -1),
+                np.stack([(1 - k0) * p00, (1 - k0) * p01], -1),
+                np.stack([p01 - k1 * p00, p11 - k1 * p01], -1),
             ],
             -2,
         )
-        return self.x.copy()
+        for n, f in enumerate(fl):
+            f.x, f.v, f.P = x[n], v[n], P[n]
+        out[live] = x
+        return out
 
 
 class RandomWalkKalman:
@@ -132,11 +160,24 @@ class BoneLengths:
         self._cache: np.ndarray | None = None
 
     def add(self, X: np.ndarray, errors_cm: np.ndarray) -> None:
-        L = np.linalg.norm(X[self._CHILD] - X[self._PARENT], axis=-1)
-        e = np.maximum(errors_cm[self._CHILD], errors_cm[self._PARENT])
-        w = np.where(np.isfinite(L) & np.isfinite(e), 1.0 / np.maximum(e, 0.5) ** 2, 0.0)
+        """One fused skeleton X (25, 3) with its predicted errors (25,) cm."""
+        L, w = BoneLengths.samples(X[None], errors_cm[None])
+        self.add_sample(L[0], w[0])
+
+    @staticmethod
+    def samples(X: np.ndarray, errors_cm: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """Bone lengths (U, 24) and their weights of skeletons X (U, 25, 3) with errors (U, 25)."""
+        P, C = BoneLengths._PARENT, BoneLengths._CHILD
+        L = np.sqrt(((X[:, C] - X[:, P]) ** 2).sum(-1))
+        e = np.maximum(errors_cm[:, C], errors_cm[:, P])
+        ok = np.isfinite(L) & np.isfinite(e)
+        w = np.where(ok, 1.0 / np.maximum(np.where(ok, e, 1.0), 0.5) ** 2, 0.0)
+        return np.where(ok, L, 0.0), w
+
+    def add_sample(self, L: np.ndarray, w: np.ndarray) -> None:
+        """One frame's bone lengths (24,) m and weights (24,) (see :meth:`samples`)."""
         k = self._n % self.window
-        self._L[k], self._W[k] = np.nan_to_num(L), w
+        self._L[k], self._W[k] = L, w
         self._n += 1
         if self._n <= self.refresh or self._n % self.refresh == 0:
             self._cache = None
@@ -165,34 +206,33 @@ class BoneLengths:
 
 
 def align_shoulders(X: np.ndarray) -> np.ndarray:
-    """Shoulders (25, 3) moved along the shoulder line so that the spine-shoulder joint lies
-    midway between them, the arms with them: the spine shoulder is centred between the
-    shoulders on a real body (only the left-right placement is corrected; the shoulders may
-    sit lower or further back than the spine shoulder)."""
-    X = X.copy()
-    line = X[J.ShoulderLeft] - X[J.ShoulderRight]
-    n = np.linalg.norm(line)
-    if not (np.isfinite(n) and n > 1e-6):
-        return X
-    u = line / n
-    mid = 0.5 * (X[J.ShoulderLeft] + X[J.ShoulderRight])
-    shift = u * float((X[J.SpineShoulder] - mid) @ u)
-    for side in (
-        (J.ShoulderLeft, J.ElbowLeft, J.WristLeft, J.HandLeft, J.HandTipLeft, J.ThumbLeft),
-        (J.ShoulderRight, J.ElbowRight, J.WristRight, J.HandRight, J.HandTipRight, J.ThumbRight),
-    ):
-        X[list(side)] += shift
+    """Shoulders of skeletons X (..., 25, 3) moved along the shoulder line so that the spine
+    shoulder lies midway between them, the arms with them: the spine shoulder is centred
+    between the shoulders on a real body (only the left-right placement is corrected; the
+    shoulders may sit lower or further back than the spine shoulder)."""
+    X = np.array(X, dtype=np.float64)
+    line = X[..., J.ShoulderLeft, :] - X[..., J.ShoulderRight, :]
+    n = np.linalg.norm(line, axis=-1, keepdims=True)
+    ok = np.isfinite(n) & (n > 1e-6)
+    u = np.where(ok, line / np.where(ok, n, 1.0), 0.0)
+    mid = 0.5 * (X[..., J.ShoulderLeft, :] + X[..., J.ShoulderRight, :])
+    along = np.nan_to_num(((X[..., J.SpineShoulder, :] - mid) * u).sum(-1, keepdims=True))
+    shift = u * along
+    X[..., _LEFT_ARM, :] += shift[..., None, :]
+    X[..., _RIGHT_ARM, :] += shift[..., None, :]
     return X
 
 
-def limit_velocity(X: np.ndarray, X_prev: np.ndarray | None, dt: float, max_speed: float):
-    """X (25, 3) with every joint's step from X_prev clamped to max_speed * dt."""
-    if X_prev is None or dt <= 0:
+def limit_velocity(X: np.ndarray, X_prev: np.ndarray | None, dt, max_speed: float):
+    """X (..., 25, 3) with every joint's step from X_prev clamped to max_speed * dt (dt: s,
+    a number or an array broadcasting against X)."""
+    if X_prev is None:
         return X
+    dt = np.asarray(dt, dtype=np.float64)
     step = X - X_prev
     d = np.linalg.norm(step, axis=-1, keepdims=True)
     lim = max_speed * dt
-    scale = np.where(d > lim, lim / np.maximum(d, 1e-12), 1.0)
+    scale = np.where((d > lim) & (dt > 0), lim / np.maximum(d, 1e-12), 1.0)
     out = X_prev + step * scale
     return np.where(np.isfinite(out), out, X)
 
@@ -207,12 +247,3 @@ def facing(X: np.ndarray) -> np.ndarray:
     f[..., 1] = 0.0
     n = np.linalg.norm(f, axis=-1, keepdims=True)
     return np.where(n > 1e-9, f / np.maximum(n, 1e-9), 0.0)
-
-
-def mirrored_better(X: np.ndarray, reference: np.ndarray, margin: float = 0.6) -> bool:
-    """Whether X (25, 3) with left and right swapped fits ``reference`` (25, 3) clearly better
-    (its mean distance over the lateral joints below ``margin`` times the unswapped one)."""
-    ref = reference[LATERAL]
-    d_plain = np.sqrt(((X[LATERAL] - ref) ** 2).sum(-1)).mean()
-    d_mirror = np.sqrt(((X[_MIRRORED_LATERAL] - ref) ** 2).sum(-1)).mean()
-    return bool(d_mirror < margin * d_plain)

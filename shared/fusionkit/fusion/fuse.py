@@ -19,7 +19,7 @@ from __future__ import annotations
 
 import numpy as np
 
-from fusionkit.skeleton import PARENTS, ROOT, TOPOLOGICAL_ORDER
+from fusionkit.skeleton import JOINT_COUNT, PARENTS, ROOT, TOPOLOGICAL_ORDER
 
 __all__ = ["ERROR_FLOOR_CM", "fuse_bone_model", "fuse_joint_model", "fuse_vectors"]
 
@@ -32,6 +32,20 @@ _INCIDENCE = np.zeros((len(_CHILD), len(PARENTS)))
 _INCIDENCE[np.arange(len(_CHILD)), _CHILD] = 1.0
 _INCIDENCE[np.arange(len(_CHILD)), _PARENT] = -1.0
 _INCIDENCE.setflags(write=False)
+#: (24, 25 * 25): each bone's outer product M_b^T M_b, flattened (the bone model's normal matrix).
+_BONE_OUTER = np.einsum("bj,bk->bjk", _INCIDENCE, _INCIDENCE).reshape(len(_CHILD), -1)
+_BONE_OUTER.setflags(write=False)
+_DIAG = np.arange(len(PARENTS))
+
+
+def _zero_nan(x: np.ndarray) -> np.ndarray:
+    return np.where(np.isnan(x), 0.0, x)
+
+
+def _inverse_square(err_cm: np.ndarray, scale: float) -> np.ndarray:
+    """scale / max(err, floor)^2 where err is finite, else 0 (weights of the bone model)."""
+    ok = np.isfinite(err_cm)
+    return np.where(ok, scale / np.maximum(np.where(ok, err_cm, 1.0), ERROR_FLOOR_CM) ** 2, 0.0)
 
 
 def _weighted(V, e, keep, power):
@@ -96,9 +110,27 @@ def fuse_vectors(
     return F, fe, n
 
 
+def _flat(P, e, valid):
+    """(S, U, 25, ...) -> (S, U * 25, ...); (S, 25, ...) is one user."""
+    S, U = P.shape[0], P.shape[1]
+    return P.reshape(S, U * JOINT_COUNT, 3), e.reshape(S, -1), valid.reshape(S, -1)
+
+
+def _users(P, e, valid):
+    """Add the user axis to single-user input (S, 25, ...) -> (S, 1, 25, ...)."""
+    if P.ndim == 3:
+        return P[:, None], e[:, None], valid[:, None], True
+    return P, e, valid, False
+
+
 def fuse_joint_model(P, e, valid, approach, **kw):
-    """Joint model: absolute positions P (S, 25, 3) -> (25, 3), errors (25,), contributors."""
-    return fuse_vectors(P, e, valid, approach, **kw)
+    """Joint model: absolute positions P (S, [U,] 25, 3) with errors e and valid (S, [U,] 25)
+    -> positions ([U,] 25, 3), fused errors ([U,] 25), contributors ([U,] 25)."""
+    P, e, valid, single = _users(P, e, valid)
+    U = P.shape[1]
+    F, fe, n = fuse_vectors(*_flat(P, e, valid), approach, **kw)
+    out = F.reshape(U, JOINT_COUNT, 3), fe.reshape(U, JOINT_COUNT), n.reshape(U, JOINT_COUNT)
+    return tuple(a[0] for a in out) if single else out
 
 
 def fuse_bone_model(
@@ -106,9 +138,10 @@ def fuse_bone_model(
 ):
     """Bone model: fuse the relative skeleton (the root and the 24 bone vectors).
 
-    A bone is valid where both its joints are, and is rated by the worse of its two joints'
-    predicted errors. bone_lengths_m: (25,) the length of the bone into each joint (root
-    ignored) to hold the fused bones to (None: keep the fused lengths).
+    P (S, [U,] 25, 3): S sensors' skeletons of U users; e, valid (S, [U,] 25). A bone is valid
+    where both its joints are, and is rated by the worse of its two joints' predicted errors.
+    bone_lengths_m: ([U,] 25) the length of the bone into each joint (root ignored, NaN:
+    unknown) to hold the fused bones to (None: keep the fused lengths).
 
     anchor="root" rebuilds the skeleton from the fused root along the kinematic chain (the
     paper's relative skeleton). anchor="all" places it by every joint: the least-squares
@@ -118,50 +151,50 @@ def fuse_bone_model(
     (registration, depth) does not move, and the place from all the joints, so errors do not
     add up along the chain.
 
-    Returns (positions (25, 3), fused errors (25,) of each joint's own observations,
-    contributors (25,) to each joint's bone).
+    Returns (positions ([U,] 25, 3), fused errors ([U,] 25) of each joint's own observations,
+    contributors ([U,] 25) to each joint's bone).
     """
+    P, e, valid, single = _users(P, e, valid)
+    S, U = P.shape[:2]
     R = np.empty_like(P)
-    R[:, ROOT] = P[:, ROOT]
-    R[:, _CHILD] = P[:, _CHILD] - P[:, _PARENT]
+    R[:, :, ROOT] = P[:, :, ROOT]
+    R[:, :, _CHILD] = P[:, :, _CHILD] - P[:, :, _PARENT]
     ve = e.copy()
-    ve[:, _CHILD] = np.maximum(e[:, _CHILD], e[:, _PARENT])
+    ve[:, :, _CHILD] = np.maximum(e[:, :, _CHILD], e[:, :, _PARENT])
     vvalid = valid.copy()
-    vvalid[:, _CHILD] = valid[:, _CHILD] & valid[:, _PARENT]
-    F, bone_e, n = fuse_vectors(R, ve, vvalid, approach, **kw)
+    vvalid[:, :, _CHILD] = valid[:, :, _CHILD] & valid[:, :, _PARENT]
+    F, bone_e, n = fuse_vectors(*_flat(R, ve, vvalid), approach, **kw)
+    F = F.reshape(U, JOINT_COUNT, 3)
+    bone_e, n = bone_e.reshape(U, JOINT_COUNT), n.reshape(U, JOINT_COUNT)
     if bone_lengths_m is not None:
-        L = np.linalg.norm(F[_CHILD], axis=-1, keepdims=True)
-        target = bone_lengths_m[_CHILD, None]
+        target = np.asarray(bone_lengths_m, dtype=np.float64).reshape(U, JOINT_COUNT)
+        target = target[:, _CHILD, None]
+        L = np.linalg.norm(F[:, _CHILD], axis=-1, keepdims=True)
         ok = (L > 1e-6) & np.isfinite(target)
-        F[_CHILD] = np.where(
-            ok, F[_CHILD] * (np.where(ok, target, 1.0) / np.maximum(L, 1e-9)), F[_CHILD]
+        F[:, _CHILD] = np.where(
+            ok, F[:, _CHILD] * (np.where(ok, target, 1.0) / np.maximum(L, 1e-9)), F[:, _CHILD]
         )
+    fe = _fused_error(e.reshape(S, -1), valid.reshape(S, -1)).reshape(U, JOINT_COUNT)
     if anchor == "root":
         X = np.empty_like(F)
-        X[ROOT] = F[ROOT]
+        X[:, ROOT] = F[:, ROOT]
         for j in TOPOLOGICAL_ORDER[1:]:
-            X[j] = X[PARENTS[j]] + F[j]
-        return X, _fused_error(e, valid), n
-    A, joint_e, _ = fuse_vectors(P, e, valid, approach, **kw)
-    a = np.where(
-        np.isfinite(joint_e),
-        np.maximum(np.nan_to_num(joint_e, nan=1.0), ERROR_FLOOR_CM) ** -2.0,
-        0.0,
-    )
-    be = bone_e[_CHILD]
-    c = np.where(
-        np.isfinite(be),
-        bone_weight * np.maximum(np.nan_to_num(be, nan=1.0), ERROR_FLOOR_CM) ** -2.0,
-        0.0,
-    )
-    B = np.nan_to_num(F[_CHILD])
-    A0 = np.nan_to_num(A)
-    # normal equations (diag(a) + M^T diag(c) M) X = a A + M^T diag(c) B; M: bones x joints
-    N = np.diag(a) + _INCIDENCE.T @ (c[:, None] * _INCIDENCE)
-    rhs = a[:, None] * A0 + _INCIDENCE.T @ (c[:, None] * B)
-    try:
-        X = np.linalg.solve(N + 1e-9 * np.eye(len(a)), rhs)
-    except np.linalg.LinAlgError:
-        X = A
-    X = np.where(np.isfinite(A), X, np.nan)
-    return X, _fused_error(e, valid), n
+            X[:, j] = X[:, PARENTS[j]] + F[:, j]
+    else:
+        A, joint_e, _ = fuse_vectors(*_flat(P, e, valid), approach, **kw)
+        A = A.reshape(U, JOINT_COUNT, 3)
+        joint_e = joint_e.reshape(U, JOINT_COUNT)
+        a = _inverse_square(joint_e, 1.0)
+        c = _inverse_square(bone_e[:, _CHILD], bone_weight)
+        B = _zero_nan(F[:, _CHILD])
+        # normal equations (diag(a) + M^T diag(c) M) X = a A + M^T diag(c) B, per user;
+        # M: bones x joints (M^T diag(c) M = sum over bones of c_b times the bone's outer product)
+        N = (c @ _BONE_OUTER).reshape(U, JOINT_COUNT, JOINT_COUNT)
+        N[:, _DIAG, _DIAG] += a + 1e-9
+        rhs = a[:, :, None] * _zero_nan(A) + _INCIDENCE.T @ (c[:, :, None] * B)
+        try:
+            X = np.linalg.solve(N, rhs)
+        except np.linalg.LinAlgError:
+            X = A
+        X = np.where(np.isfinite(A), X, np.nan)
+    return (X[0], fe[0], n[0]) if single else (X, fe, n)

@@ -12,19 +12,19 @@ Per output frame (:meth:`Fuser.fuse`), in the paper's order:
 
 from __future__ import annotations
 
-import dataclasses
 from dataclasses import dataclass
 
 import numpy as np
 
 from fusionkit.fusion.filters import (
+    LATERAL,
+    MIRRORED_LATERAL,
     BoneLengths,
     ConstantVelocityKalman,
     RandomWalkKalman,
     align_shoulders,
     facing,
     limit_velocity,
-    mirrored_better,
 )
 from fusionkit.fusion.fuse import fuse_bone_model, fuse_joint_model
 from fusionkit.fusion.settings import FuserSettings
@@ -169,25 +169,22 @@ class Fuser:
         st = self.settings
         t_ns = int(t_ns)
         self._prune(t_ns)
-        observations = self._observe(t_ns)
+        observations, stack = self._observe(t_ns)
         registered = self.registered
         if registered:
             seen, new_groups = assign(observations, self._tracks, t_ns, st.match_threshold_m)
         else:
             seen, new_groups = self._single_user(observations)
-        users = []
-        self.last_observations = []
-        for track, obs in seen:
-            users.append(self._fuse_user(track, obs, t_ns))
+        groups = [(track, obs, False) for track, obs in seen]
         for obs in new_groups:
             track = Track(
                 self._next_user, t_ns, np.full((JOINT_COUNT, 3), np.nan), np.zeros((JOINT_COUNT, 3))
             )
             self._next_user += 1
             self._tracks.append(track)
-            users.append(self._fuse_user(track, obs, t_ns, new=True))
+            groups.append((track, obs, True))
+        users = self._fuse_users(groups, stack, t_ns) if groups else []
         self._seq += 1
-        self._last_t = t_ns
         users.sort(key=lambda u: u.user_id)
         sensors = tuple(sorted({s for u in users for s in u.sensors}))
         return FusedFrame(t_ns, self._seq, tuple(users), sensors, registered)
@@ -199,14 +196,15 @@ class Fuser:
             for k in [k for k, (_, t) in d.items() if t_ns - t > 2_000_000_000]:
                 del d[k]
 
-    def _observe(self, t_ns: int) -> list[Observation]:
+    def _observe(self, t_ns: int) -> tuple[list[Observation], _Stack]:
+        """Every placed, active sensor's bodies at t_ns in the world, as Observations over one
+        stack of arrays (the last row of each array is padding: NaN positions, invalid)."""
         st = self.settings
         t_read = t_ns + int(st.sensor_lag_s * 1e9)
         beta = np.asarray(st.depth_bias_m)
-        shift = np.where(
-            DEPTH_GROUPS[:JOINT_COUNT] >= 0, beta[np.maximum(DEPTH_GROUPS[:JOINT_COUNT], 0)], 0.0
-        )
-        out = []
+        groups = DEPTH_GROUPS[:JOINT_COUNT]
+        shift = np.where(groups >= 0, beta[np.maximum(groups, 0)], 0.0)[None, :, None]
+        samples, places, sensors = [], [], []
         for sensor in self.sensors_active(t_ns):
             place = self._placements.get(sensor)
             if place is None:
@@ -214,25 +212,29 @@ class Fuser:
             sample = self._buffers[sensor].sample(t_read, int(st.max_extrapolation_s * 1e9))
             if sample is None or not len(sample.ids):
                 continue
-            P = sample.positions
-            # depth bias: the camera sees the body's surface, in front of the joint centres
-            n = np.linalg.norm(P, axis=-1, keepdims=True)
-            P = P + shift[None, :, None] * P / np.maximum(n, 1e-9)
-            W = P @ place.R.T + place.T
-            for b, tid in enumerate(sample.ids):
+            samples.append(sample)
+            places.append(place)
+            sensors.append(sensor)
+        stack = _Stack.build(samples, places, shift)
+        out = []
+        k = 0
+        for sensor, place, sample in zip(sensors, places, samples, strict=True):
+            for tid in sample.ids:
                 out.append(
                     Observation(
                         sensor,
                         int(tid),
-                        W[b],
-                        sample.errors_cm[b].astype(np.float64),
-                        sample.states[b],
-                        sample.orientations[b],
+                        stack.positions[k],
+                        stack.errors[k],
+                        stack.states[k],
+                        stack.orientations[k],
                         place.T,
                         place.q,
+                        k,
                     )
                 )
-        return out
+                k += 1
+        return out, stack
 
     def _single_user(self, observations):
         """Unregistered: sensors with exactly one skeleton make the one user."""
@@ -246,34 +248,62 @@ class Fuser:
             return [(self._tracks[0], obs)], []
         return [], [obs]
 
-    def _fuse_user(
-        self, track: Track, obs: list[Observation], t_ns: int, new: bool = False
-    ) -> FusedUser:
+    def _fuse_users(self, groups, stack: _Stack, t_ns: int) -> list[FusedUser]:
+        """Every user of this frame at once: arrays (S, U, 25, ...) over the users' up to S
+        observations (padded)."""
         st = self.settings
         f = st.filters
-        self.last_observations.append((track.user_id, obs))
-        has_ref = (
-            not new and np.all(np.isfinite(track.positions)) and t_ns - track.t_ns < 300_000_000
+        U = len(groups)
+        S = max(len(obs) for _, obs, _ in groups)
+        idx = np.full((S, U), stack.pad, dtype=np.int64)
+        for u, (_, obs, _) in enumerate(groups):
+            idx[: len(obs), u] = [o.index for o in obs]
+        real = idx != stack.pad
+        P = stack.positions[idx]  # (S, U, 25, 3)
+        E = stack.errors[idx]
+        states = stack.states[idx]
+        Q = stack.orientations[idx]
+        has_ref = np.array(
+            [
+                not new and t_ns - tr.t_ns < 300_000_000 and bool(np.all(np.isfinite(tr.positions)))
+                for tr, _, new in groups
+            ]
         )
-        ref = track.predict(t_ns) if has_ref else None
-        obs = [_copy(o) for o in obs]
+        ref = np.stack(
+            [
+                tr.predict(t_ns) if h else tr.positions
+                for (tr, _, _), h in zip(groups, has_ref, strict=True)
+            ]
+        )
         if f.unmirror:
-            _unmirror(obs, ref)
-        if f.drop_back_facing and len(obs) > 1:
-            _mark_back_facing(obs, ref, f.back_facing_deg)
-            front = [o for o in obs if not o.back_facing]
-            if front:
-                obs = front
-        P = np.stack([o.positions for o in obs])
-        E = np.stack([o.errors_cm for o in obs])
-        valid = np.stack([o.states > 0 for o in obs]) & np.all(np.isfinite(P), axis=-1)
+            swap = _mirrored(P, E, real, ref, has_ref)
+            if swap.any():
+                m = swap[:, :, None]
+                P = np.where(m[..., None], P[:, :, MIRROR], P)
+                E = np.where(m, E[:, :, MIRROR], E)
+                states = np.where(m, states[:, :, MIRROR], states)
+                Q = np.where(m[..., None], Q[:, :, MIRROR], Q)
+        valid = real[:, :, None] & (states > 0) & np.all(np.isfinite(P), axis=-1)
+        if f.drop_back_facing:
+            back = _back_facing(
+                P, real, ref, has_ref, stack.sensor_positions[idx], f.back_facing_deg
+            )
+            front = real & ~back
+            valid &= ~(back & front.any(0, keepdims=True))[:, :, None]
         kw = dict(
             power=st.weight_power,
             error_factor=st.outlier_error_factor,
             min_distance_m=st.outlier_min_distance_m,
         )
-        bones: BoneLengths = track.state.setdefault("bones", BoneLengths())
-        lengths = bones.lengths() if f.bone_lengths and bones.frames >= _MIN_BONE_FRAMES else None
+        bones = [
+            tr.state.get("bones") or tr.state.setdefault("bones", BoneLengths())
+            for tr, _, _ in groups
+        ]
+        lengths = None
+        if f.bone_lengths:
+            lengths = np.stack(
+                [b.lengths() if b.frames >= _MIN_BONE_FRAMES else _NO_LENGTHS for b in bones]
+            )
         if st.data_model == "bone":
             X, fe, n = fuse_bone_model(
                 P,
@@ -287,88 +317,143 @@ class Fuser:
             )
         else:
             X, fe, n = fuse_joint_model(P, E, valid, st.approach, **kw)
-        raw = X
+        L, w = BoneLengths.samples(X, fe)
+        for u in range(U):
+            bones[u].add_sample(L[u], w[u])
         if f.shoulders:
             X = align_shoulders(X)
         if st.data_model == "joint" and lengths is not None:
-            X = _hold_lengths(X, lengths)
-        bones.add(raw, fe)
-        dt = (t_ns - track.t_ns) / 1e9 if has_ref else 0.0
-        if f.velocity_limit and has_ref:
-            X = limit_velocity(X, track.positions, dt, f.max_speed_m_s)
-        if f.kalman_output:
-            kf: ConstantVelocityKalman = track.state.setdefault(
-                "kalman", ConstantVelocityKalman(q=400.0)
-            )
-            if not has_ref:
-                kf.reset()
-            X = kf.update(X, np.nan_to_num(fe, nan=50.0) / 100.0, dt)
-        if has_ref and dt > 0:
-            track.velocity = 0.5 * track.velocity + 0.5 * (X - track.positions) / dt
-        elif not has_ref:
-            track.velocity = np.zeros_like(X)
-        track.positions, track.t_ns = X, t_ns
-        # continuity is by the sensors' own tracking ids, whether or not a filter dropped them
-        track.members = {o.key for o in self.last_observations[-1][1]}
-        best = np.argmin(np.where(valid, E, np.inf), axis=0)
+            X = np.stack([_hold_lengths(X[u], lengths[u]) for u in range(U)])
+        dt = np.array(
+            [
+                (t_ns - tr.t_ns) / 1e9 if h else 0.0
+                for (tr, _, _), h in zip(groups, has_ref, strict=True)
+            ]
+        )
+        prev = np.stack([tr.positions for tr, _, _ in groups])
+        if f.velocity_limit and has_ref.any():
+            limited = limit_velocity(X, prev, dt[:, None, None], f.max_speed_m_s)
+            X = np.where(has_ref[:, None, None], limited, X)
         # orientation: the best-rated sensor's bone orientation, rotated into the world
-        Q = quat_multiply(
-            np.stack([o.sensor_rotation for o in obs])[best],
-            np.stack([o.orientations for o in obs])[best, np.arange(JOINT_COUNT)],
+        best = np.argmin(np.where(valid, E, np.inf), axis=0)  # (U, 25)
+        cols = np.arange(U)[:, None]
+        orient = quat_multiply(
+            stack.sensor_rotations[idx[best, cols]], Q[best, cols, np.arange(JOINT_COUNT)]
         )
-        return FusedUser(
-            track.user_id,
-            X,
-            Q,
-            fe,
-            n.astype(np.int64),
-            tuple(sorted({o.sensor_id for o in obs})),
+        if f.kalman_output:
+            kfs = []
+            for (track, _, _), h in zip(groups, has_ref, strict=True):
+                kf = track.state.get("kalman")
+                if kf is None or not h:
+                    kf = track.state["kalman"] = ConstantVelocityKalman(q=400.0)
+                kfs.append(kf)
+            X = ConstantVelocityKalman.update_many(
+                kfs, X, np.where(np.isnan(fe), 50.0, fe) / 100.0, dt
+            )
+        users = []
+        for u, (track, obs, _) in enumerate(groups):
+            Xu = X[u]
+            if has_ref[u] and dt[u] > 0:
+                track.velocity = 0.5 * track.velocity + 0.5 * (Xu - track.positions) / dt[u]
+            elif not has_ref[u]:
+                track.velocity = np.zeros_like(Xu)
+            track.positions, track.t_ns = Xu, t_ns
+            # continuity is by the sensors' own tracking ids, whether or not a filter dropped them
+            track.members = {o.key for o in obs}
+            users.append(
+                FusedUser(
+                    track.user_id,
+                    Xu,
+                    orient[u],
+                    fe[u],
+                    n[u].astype(np.int64),
+                    tuple(sorted({o.sensor_id for o in obs})),
+                )
+            )
+        return users
+
+
+_NO_LENGTHS = np.full(JOINT_COUNT, np.nan)
+_NO_LENGTHS.setflags(write=False)
+
+
+@dataclass(frozen=True)
+class _Stack:
+    """The frame's observations as arrays, one row each plus a padding row (index ``pad``):
+    positions (N+1, 25, 3) world; errors (N+1, 25); states (N+1, 25); orientations
+    (N+1, 25, 4) camera frame; sensor_positions (N+1, 3); sensor_rotations (N+1, 4)."""
+
+    positions: np.ndarray
+    errors: np.ndarray
+    states: np.ndarray
+    orientations: np.ndarray
+    sensor_positions: np.ndarray
+    sensor_rotations: np.ndarray
+
+    @property
+    def pad(self) -> int:
+        return len(self.positions) - 1
+
+    @classmethod
+    def build(cls, samples, places, shift: np.ndarray) -> _Stack:
+        """The samples' bodies moved to the world: the depth bias ``shift`` (1, 25, 1) m
+        corrected along each joint's viewing ray (the camera sees the body's surface, in front
+        of the joint centres), then each sensor's placement applied."""
+        n = [len(s.ids) for s in samples]
+        pad_p = np.full((1, JOINT_COUNT, 3), np.nan)
+        if samples:
+            P = np.concatenate([s.positions for s in samples])
+            P = P + shift * P / np.maximum(np.linalg.norm(P, axis=-1, keepdims=True), 1e-9)
+            R = np.repeat(np.stack([p.R for p in places]), n, axis=0)  # (N, 3, 3)
+            T = np.repeat(np.stack([p.T for p in places]), n, axis=0)  # (N, 3)
+            q = np.repeat(np.stack([p.q for p in places]), n, axis=0)  # (N, 4)
+            W = P @ R.transpose(0, 2, 1) + T[:, None]
+        else:
+            W, T, q = pad_p[:0], np.zeros((0, 3)), np.zeros((0, 4))
+        return cls(
+            np.concatenate([W, pad_p]),
+            np.concatenate([*(s.errors_cm for s in samples), np.full((1, JOINT_COUNT), np.inf)]),
+            np.concatenate([*(s.states for s in samples), np.zeros((1, JOINT_COUNT), np.int8)]),
+            np.concatenate([*(s.orientations for s in samples), np.zeros((1, JOINT_COUNT, 4))]),
+            np.concatenate([T, np.zeros((1, 3))]),
+            np.concatenate([q, np.array([[1.0, 0, 0, 0]])]),
         )
 
 
-def _copy(o: Observation) -> Observation:
-    """A copy the filters may change (its arrays are replaced, never written to)."""
-    return dataclasses.replace(o)
+def _mirrored(P, E, real, ref, has_ref, margin: float = 0.6) -> np.ndarray:
+    """(S, U) which observations the SDK mirrored: for a user with a prediction, those that fit
+    it clearly better with left and right swapped (mean distance over the lateral joints below
+    ``margin`` times the unswapped one); for a new user seen by several sensors, those whose
+    facing is against the facing the sensors agree on (weighted by their predicted errors)."""
+    r = ref[None, :, LATERAL]
+    d_plain = np.sqrt(((P[:, :, LATERAL] - r) ** 2).sum(-1)).mean(-1)
+    d_mirror = np.sqrt(((P[:, :, MIRRORED_LATERAL] - r) ** 2).sum(-1)).mean(-1)
+    swap = real & has_ref[None] & (d_mirror < margin * d_plain)
+    new = ~has_ref & (real.sum(0) >= 2)
+    if new.any():
+        F = facing(np.nan_to_num(P))  # (S, U, 3)
+        w = np.where(
+            real, 1.0 / np.maximum(np.where(real[..., None], E, 1.0).mean(-1), 0.5) ** 2, 0.0
+        )
+        consensus = (F * w[..., None]).sum(0)
+        against = np.einsum("suk,uk->su", F, consensus) < 0
+        swap |= real & new[None] & against
+    return swap
 
 
-def _swap(o: Observation) -> None:
-    o.positions, o.errors_cm = o.positions[MIRROR], o.errors_cm[MIRROR]
-    o.states, o.orientations = o.states[MIRROR], o.orientations[MIRROR]
-    o.mirrored = True
-
-
-def _unmirror(obs: list[Observation], ref: np.ndarray | None) -> None:
-    """Swap back skeletons the SDK mirrored: against the user's prediction when there is one,
-    else against the facing the sensors agree on (weighted by their predicted errors)."""
-    if ref is not None:
-        for o in obs:
-            if mirrored_better(o.positions, ref):
-                _swap(o)
-        return
-    if len(obs) < 2:
-        return
-    F = facing(np.stack([o.positions for o in obs]))
-    w = 1.0 / np.maximum(np.array([o.errors_cm.mean() for o in obs]), 0.5) ** 2
-    consensus = (F * w[:, None]).sum(0)
-    for o, fo in zip(obs, F, strict=True):
-        if float(fo @ consensus) < 0:
-            _swap(o)
-
-
-def _mark_back_facing(obs: list[Observation], ref: np.ndarray | None, limit_deg: float) -> None:
-    """Mark skeletons whose sensor sees the user from behind (angle between the user's facing
-    and the direction to the sensor above ``limit_deg``)."""
-    X = ref if ref is not None else np.nanmean(np.stack([o.positions for o in obs]), axis=0)
-    f = facing(X)
-    if not np.any(f):
-        return
-    centre = np.nanmean(X[_TORSO], axis=0)
-    cos_limit = np.cos(np.radians(limit_deg))
-    for o in obs:
-        d = o.sensor_position - centre
-        d[1] = 0.0
-        n = np.linalg.norm(d)
-        o.back_facing = bool(n > 1e-6 and (f @ d) / n < cos_limit)
+def _back_facing(P, real, ref, has_ref, sensor_pos, limit_deg: float) -> np.ndarray:
+    """(S, U) observations whose sensor sees the user from behind: the angle between the
+    user's facing and the direction to the sensor above ``limit_deg``."""
+    with np.errstate(invalid="ignore"):
+        mean = np.nanmean(np.where(real[..., None, None], P, np.nan), axis=0)
+    X = np.where(has_ref[:, None, None], ref, mean)  # (U, 25, 3)
+    f = facing(np.nan_to_num(X))
+    centre = np.nan_to_num(X[:, _TORSO].mean(1))
+    d = sensor_pos - centre[None]
+    d[..., 1] = 0.0
+    n = np.linalg.norm(d, axis=-1)
+    cos = np.einsum("suk,uk->su", d, f) / np.maximum(n, 1e-9)
+    return real & (n > 1e-6) & np.any(f != 0, axis=-1)[None] & (cos < np.cos(np.radians(limit_deg)))
 
 
 _BONE_PARENT = np.array([p for p, _ in BONES])

@@ -23,7 +23,7 @@ from scipy.optimize import linear_sum_assignment
 
 from fusionkit.skeleton import JointType as J
 
-__all__ = ["Observation", "Track", "assign", "torso_distance"]
+__all__ = ["Observation", "Track", "assign", "torso_distances"]
 
 _SPINE = np.array([J.SpineBase, J.SpineMid, J.SpineShoulder, J.Neck])
 _FAR = 1e6
@@ -46,8 +46,7 @@ class Observation:
     orientations: np.ndarray
     sensor_position: np.ndarray
     sensor_rotation: np.ndarray
-    mirrored: bool = False  # set when the unmirror filter swapped its labels
-    back_facing: bool = False
+    index: int = -1  # its row in the frame's stacked arrays (the fuser's)
 
     @property
     def key(self) -> tuple[str, int]:
@@ -70,14 +69,18 @@ class Track:
         return self.positions + self.velocity * dt
 
 
-def torso_distance(A: np.ndarray, B: np.ndarray) -> float:
-    """Median distance (m) of the spine joints of two skeletons (25, 3)."""
-    d = np.sqrt(((A[_SPINE] - B[_SPINE]) ** 2).sum(-1))
-    if not np.all(np.isfinite(d)):
-        d = d[np.isfinite(d)]
-        return float(np.median(d)) if len(d) else _FAR
-    d.sort()
-    return float(0.5 * (d[1] + d[2]))  # the median of the four spine joints
+def torso_distances(A: np.ndarray, B: np.ndarray) -> np.ndarray:
+    """(N, M) median distances (m) of the spine joints between skeletons A (N, 25, 3) and
+    B (M, 25, 3); far where they share no finite spine joint."""
+    if not len(A) or not len(B):
+        return np.full((len(A), len(B)), _FAR)
+    d = np.sqrt(((A[:, None, _SPINE] - B[None, :, _SPINE]) ** 2).sum(-1))  # (N, M, 4)
+    if np.all(np.isfinite(d)):
+        d.sort(axis=-1)
+        return 0.5 * (d[..., 1] + d[..., 2])  # the median of the four spine joints
+    with np.errstate(all="ignore"):
+        med = np.nanmedian(np.where(np.isfinite(d), d, np.nan), axis=-1)
+    return np.where(np.isfinite(med), med, _FAR)
 
 
 def assign(
@@ -91,58 +94,64 @@ def assign(
     Returns ([(track, its observations)] for tracks seen now, [groups of observations that are
     new users]). Each track gets at most one observation per sensor.
     """
-    taken: dict[int, list[Observation]] = {id(t): [] for t in tracks}
-    by_id = {id(t): t for t in tracks}
-    preds = {id(t): t.predict(t_ns) for t in tracks}
-    free: list[Observation] = []
+    taken: list[list[Observation]] = [[] for _ in tracks]
+    if observations and tracks:
+        xyz = np.stack([o.positions for o in observations])
+        D = torso_distances(xyz, np.stack([t.predict(t_ns) for t in tracks]))  # (N, T)
+    else:
+        D = np.full((len(observations), len(tracks)), _FAR)
+    gates = np.array([_track_gate(t, t_ns, match_threshold_m) for t in tracks])
+    owner_of = {key: k for k, t in enumerate(tracks) for key in t.members}
+    free: list[int] = []
     # 1) continuity: the same sensor's same tracking id, still near the user's prediction
-    for o in observations:
-        owner = next((t for t in tracks if o.key in t.members), None)
-        gate = _track_gate(owner, t_ns, match_threshold_m) if owner else 0.0
+    for i, o in enumerate(observations):
+        k = owner_of.get(o.key)
         if (
-            owner is not None
-            and torso_distance(o.positions, preds[id(owner)]) <= gate
-            and all(m.sensor_id != o.sensor_id for m in taken[id(owner)])
+            k is not None
+            and D[i, k] <= gates[k]
+            and all(m.sensor_id != o.sensor_id for m in taken[k])
         ):
-            taken[id(owner)].append(o)
-            continue
-        free.append(o)
+            taken[k].append(o)
+        else:
+            free.append(i)
     # 2) the rest, per sensor, to the predicted users (an assignment)
-    rest: list[Observation] = []
-    for sensor in sorted({o.sensor_id for o in free}):
-        obs = [o for o in free if o.sensor_id == sensor]
-        cands = [t for t in tracks if all(m.sensor_id != sensor for m in taken[id(t)])]
+    rest: list[int] = []
+    for sensor in sorted({observations[i].sensor_id for i in free}):
+        rows_i = [i for i in free if observations[i].sensor_id == sensor]
+        cands = [k for k in range(len(tracks)) if all(m.sensor_id != sensor for m in taken[k])]
         if not cands:
-            rest.extend(obs)
+            rest.extend(rows_i)
             continue
-        C = np.array([[torso_distance(o.positions, preds[id(t)]) for t in cands] for o in obs])
-        gates = np.array([_track_gate(t, t_ns, match_threshold_m) for t in cands])
-        C = np.where(gates[None] >= C, C, _FAR)
-        rows, cols = linear_sum_assignment(C)
+        C = D[np.ix_(rows_i, cands)]
+        C = np.where(gates[cands][None] >= C, C, _FAR)
         matched = set()
-        for r, c in zip(rows, cols, strict=True):
+        for r, c in zip(*linear_sum_assignment(C), strict=True):
             if C[r, c] < _FAR:
-                taken[id(cands[c])].append(obs[r])
+                taken[cands[c]].append(observations[rows_i[r]])
                 matched.add(r)
-        rest.extend(o for k, o in enumerate(obs) if k not in matched)
+        rest.extend(i for r, i in enumerate(rows_i) if r not in matched)
     # 3) what is left: grouped across sensors within the threshold (new users)
     groups: list[list[Observation]] = []
-    for sensor in sorted({o.sensor_id for o in rest}):
-        obs = [o for o in rest if o.sensor_id == sensor]
-        if groups:
-            C = np.array(
-                [[torso_distance(o.positions, g[0].positions) for g in groups] for o in obs]
-            )
-            C = np.where(match_threshold_m >= C, C, _FAR)
-            rows, cols = linear_sum_assignment(C)
-            matched = set()
-            for r, c in zip(rows, cols, strict=True):
-                if C[r, c] < _FAR:
-                    groups[c].append(obs[r])
-                    matched.add(r)
-            obs = [o for k, o in enumerate(obs) if k not in matched]
-        groups.extend([o] for o in obs)
-    seen = [(by_id[k], v) for k, v in taken.items() if v]
+    if rest:
+        R = np.stack([observations[i].positions for i in rest])
+        DR = torso_distances(R, R)
+        firsts: list[int] = []  # each group's first observation, as a row of R
+        for sensor in sorted({observations[i].sensor_id for i in rest}):
+            rows_r = [r for r, i in enumerate(rest) if observations[i].sensor_id == sensor]
+            left = rows_r
+            if groups:
+                C = DR[np.ix_(rows_r, firsts)]
+                C = np.where(match_threshold_m >= C, C, _FAR)
+                matched = set()
+                for r, c in zip(*linear_sum_assignment(C), strict=True):
+                    if C[r, c] < _FAR:
+                        groups[c].append(observations[rest[rows_r[r]]])
+                        matched.add(r)
+                left = [row for r, row in enumerate(rows_r) if r not in matched]
+            for row in left:
+                groups.append([observations[rest[row]]])
+                firsts.append(row)
+    seen = [(tracks[k], v) for k, v in enumerate(taken) if v]
     return seen, groups
 
 
