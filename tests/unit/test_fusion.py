@@ -228,6 +228,19 @@ def test_single_user_mode_while_unregistered_ignores_a_sensor_with_two_bodies():
     assert len(frame.users) == 1 and frame.users[0].sensors == ("k0",)
 
 
+def test_before_any_registration_the_first_sensor_is_the_world_in_single_user_mode():
+    cams = _cams(2)
+    fuser = Fuser(_plain())
+    truth = _skeleton()
+    for i, c in enumerate(cams):
+        fuser.add_frame(f"k{i}", 0, *_frame(c, [truth], [i + 1]))
+    frame = fuser.fuse(0)
+    assert not frame.registered and len(frame.users) == 1
+    assert frame.users[0].sensors == ("k0",)  # k1 cannot be placed yet
+    k0_view = truth @ cams[0].inverse().rotation.T + cams[0].inverse().translation
+    np.testing.assert_allclose(frame.users[0].positions, k0_view, atol=1e-6)
+
+
 def test_a_registration_update_takes_effect_at_the_next_frame():
     cams = _cams(2)
     fuser = Fuser(_plain())

@@ -205,8 +205,14 @@ class Fuser:
         groups = DEPTH_GROUPS[:JOINT_COUNT]
         shift = np.where(groups >= 0, beta[np.maximum(groups, 0)], 0.0)[None, :, None]
         samples, places, sensors = [], [], []
-        for sensor in self.sensors_active(t_ns):
-            place = self._placements.get(sensor)
+        active = self.sensors_active(t_ns)
+        placements = self._placements
+        if not placements and active:
+            # nothing registered yet (not even the main sensor): the first active sensor's
+            # camera stands for the world, so a lone sensor's user is output at once
+            placements = {active[0]: _IDENTITY}
+        for sensor in active:
+            place = placements.get(sensor)
             if place is None:
                 continue
             sample = self._buffers[sensor].sample(t_read, int(st.max_extrapolation_s * 1e9))
@@ -373,6 +379,7 @@ class Fuser:
         return users
 
 
+_IDENTITY = _Placement(np.eye(3), np.zeros(3), np.array([1.0, 0.0, 0.0, 0.0]))
 _NO_LENGTHS = np.full(JOINT_COUNT, np.nan)
 _NO_LENGTHS.setflags(write=False)
 
