@@ -8,6 +8,7 @@ fusionkit registration show|reset|set|main|freeze|unfreeze ...
 fusionkit registration eval [--json PATH] [--png PATH] [--duration S] [--seed N] ...
 fusionkit eval [--json PATH] [--md PATH] [--png-dir DIR] [--seed N] [--participants N]
                [--duration S] [--rig default|wide] [--registration registrar|truth] [--quick]
+fusionkit eval --online [--duration S] [--seed N] [--json PATH] [--md PATH]
 """
 
 from __future__ import annotations
@@ -85,12 +86,72 @@ def _eval_spec(args: argparse.Namespace):
     )
 
 
+#: Options of the offline evaluation that ``eval --online`` does not take: (flag, its default).
+_NOT_ONLINE = {
+    "quick": ("--quick", False),
+    "participants": ("--participants", None),
+    "rig": ("--rig", "default"),
+    "registration": ("--registration", "registrar"),
+    "png_dir": ("--png-dir", None),
+    "model": ("--model", None),
+}
+
+
+def _cmd_eval_online(args: argparse.Namespace) -> int:
+    import os
+
+    import orjson
+
+    from fusionkit.errormodel.rating import load_default_model
+    from fusionkit.fusion.online import OnlineSpec, evaluate_online, format_online
+
+    given = [
+        flag for name, (flag, default) in _NOT_ONLINE.items() if getattr(args, name) != default
+    ]
+    if given:
+        raise ValueError(
+            f"--online runs the mesh of `fusionkit up` (its rig, its registrar, the model "
+            f"error-predict serves); leave out {', '.join(given)}"
+        )
+    spec = OnlineSpec(duration_s=args.duration or OnlineSpec.duration_s, seed=args.seed)
+    model = load_default_model()  # what error-predict serves by default
+    log = Path(args.json).with_suffix(".mesh.log") if args.json else None
+    bar, update = _stage_bar("eval --online")
+    try:
+        with bar:
+            report = evaluate_online(spec, model, progress=update, log_path=log)
+    except KeyboardInterrupt:
+        print("fusionkit eval --online: interrupted; the mesh is stopped", file=sys.stderr)
+        return 130
+    except RuntimeError as e:
+        print(f"fusionkit: error: {e}", file=sys.stderr)
+        return 1
+    table = format_online(report)
+    print(table)
+    for path, data in (
+        (args.json, orjson.dumps(report, option=orjson.OPT_INDENT_2 | orjson.OPT_SERIALIZE_NUMPY)),
+        (args.md, (table + "\n").encode()),
+    ):
+        if path:
+            out = Path(path)
+            out.parent.mkdir(parents=True, exist_ok=True)
+            tmp = out.with_name(out.name + ".tmp")
+            tmp.write_bytes(data)
+            os.replace(tmp, out)
+            print(f"wrote {out}")
+    if log:
+        print(f"wrote {log}")
+    return 0 if report["agrees"] else 1
+
+
 def _cmd_eval(args: argparse.Namespace) -> int:
     from fusionkit.errormodel.onnx_model import load_error_model_file
     from fusionkit.errormodel.rating import load_default_model
     from fusionkit.fusion.evaluate import evaluate
     from fusionkit.fusion.report import format_report, write_report
 
+    if args.online:
+        return _cmd_eval_online(args)
     spec = _eval_spec(args)  # refuses bad combinations before any work
     model = load_error_model_file(args.model) if args.model else load_default_model()
     bar, update = _stage_bar("evaluating")
@@ -337,7 +398,10 @@ def build_parser() -> argparse.ArgumentParser:
         help="participants of different builds, 1-5 (default 3)",
     )
     fe.add_argument(
-        "--duration", type=_positive(float), help="simulated seconds per participant (120)"
+        "--duration",
+        type=_positive(float),
+        help="simulated seconds per participant (120); with --online: seconds scored after "
+        "every sensor is registered (30)",
     )
     fe.add_argument(
         "--rig",
@@ -354,6 +418,12 @@ def build_parser() -> argparse.ArgumentParser:
     )
     fe.add_argument("--quick", action="store_true", help="1 participant x 20 s (a smoke check)")
     fe.add_argument("--model", help="error model file (default: models/error-boosting.onnx)")
+    fe.add_argument(
+        "--online",
+        action="store_true",
+        help="run the mesh of `fusionkit up` (fresh state, free loopback port), score its fused "
+        "frames after registration, and compare with the same run offline",
+    )
     fe.set_defaults(func=_cmd_eval)
 
     from fusionkit.cli_mesh import add_mesh_commands

@@ -184,7 +184,7 @@ def _ticks(session: Session, rate_hz: float, warmup_s: float = 1.0) -> np.ndarra
     return np.arange(t0, t1, int(1e9 / rate_hz), dtype=np.int64)
 
 
-def _truth_at(session: Session, t_ns: np.ndarray, world2main: RigidTransform) -> np.ndarray:
+def truth_at(session: Session, t_ns: np.ndarray, world2main: RigidTransform) -> np.ndarray:
     """True joints (N, 25, 3) at times t_ns, in the main sensor's frame."""
     tt, tx = session.truth_t_ns, session.truth_world
     i = np.clip(np.searchsorted(tt, t_ns) - 1, 0, len(tt) - 2)
@@ -205,7 +205,7 @@ def run_config(
             fuser.set_registration(s, t)
         ticks = _ticks(session, settings.rate_hz)
         delay = int(settings.delay_s * 1e9)
-        truth = _truth_at(session, ticks - delay, prep.world2main)
+        truth = truth_at(session, ticks - delay, prep.world2main)
         arr = session.arrivals
         k = 0
         ids = set()
@@ -248,7 +248,7 @@ def score_baselines(prep: Prepared, rate_hz: float = 30.0) -> dict:
     for session in prep.sessions:
         buffers = {s: SensorBuffer(s) for s in prep.registrations}
         ticks = _ticks(session, rate_hz)
-        truth = _truth_at(session, ticks, prep.world2main)
+        truth = truth_at(session, ticks, prep.world2main)
         arr = session.arrivals
         k = 0
         for n, t in enumerate(ticks):
@@ -294,7 +294,7 @@ VARIANTS = {
 }
 
 
-def _table1_joints() -> np.ndarray:
+def table1_joints() -> np.ndarray:
     """The joints of Table 1's rows (the hands, hand tips and thumbs are not in the table)."""
     from fusionkit.skeleton import JOINT_GROUPS
 
@@ -309,7 +309,7 @@ def summarise(E: np.ndarray | None, coverage: float | None = None) -> dict | Non
     if E is None or len(E) == 0:
         return None
     E = np.asarray(E, dtype=np.float64)
-    t1 = E[:, _table1_joints()]
+    t1 = E[:, table1_joints()]
 
     def ms(x):
         x = x[np.isfinite(x)]
