@@ -38,6 +38,9 @@ from fusionkit.skeleton import JointType as J
 __all__ = ["FusedFrame", "FusedUser", "Fuser", "FuserSettings", "quat_multiply"]
 
 _MIN_BONE_FRAMES = 30  # frames of a user before its bone lengths are trusted
+#: White-acceleration density (m^2/s^3) of the output Kalman filter: human limbs reach tens of
+#: m/s^2, so it smooths jitter without trailing motion.
+_OUTPUT_Q = 400.0
 _TORSO = np.array([J.SpineBase, J.SpineMid, J.SpineShoulder])
 
 
@@ -351,7 +354,7 @@ class Fuser:
             for (track, _, _), h in zip(groups, has_ref, strict=True):
                 kf = track.state.get("kalman")
                 if kf is None or not h:
-                    kf = track.state["kalman"] = ConstantVelocityKalman(q=400.0)
+                    kf = track.state["kalman"] = ConstantVelocityKalman(q=_OUTPUT_Q)
                 kfs.append(kf)
             X = ConstantVelocityKalman.update_many(
                 kfs, X, np.where(np.isnan(fe), 50.0, fe) / 100.0, dt
