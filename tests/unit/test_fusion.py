@@ -11,10 +11,9 @@ from fusionkit.fusion.fuser import Fuser, quat_multiply
 from fusionkit.fusion.settings import FuserSettings
 from fusionkit.fusion.sync import SensorBuffer
 from fusionkit.geometry import RigidTransform, look_at, matrix_to_quat
-from fusionkit.sim.body import DEFAULT_BUILDS, PoseControls, forward_kinematics
-from fusionkit.sim.motion import rest_state
 from fusionkit.skeleton import JOINT_COUNT, MIRROR, bone_lengths
 from fusionkit.skeleton import JointType as J
+from tests.bodyutil import standing
 
 MS = 1_000_000
 FRAME_NS = 33_333_333
@@ -22,23 +21,7 @@ FRAME_NS = 33_333_333
 
 def _skeleton(x: float = 0.0, z: float = 0.0, heading: float = 0.0) -> np.ndarray:
     """A true standing skeleton (25, 3) of the average build at (x, z), world y up."""
-    build = DEFAULT_BUILDS[2]
-    rest = rest_state(build)
-    ankle = np.array([0.0, -0.999 * build.leg_reach, 0.02])
-    zero = np.zeros(1)
-    controls = PoseControls(
-        root=np.array([[x, build.pelvis_height, z]]),
-        heading=np.full(1, heading),
-        lean_fwd=zero,
-        lean_side=zero,
-        twist=zero,
-        hand_l=rest.hand_l[None],
-        hand_r=rest.hand_r[None],
-        ankle_l=ankle[None],
-        ankle_r=ankle[None],
-        head_pitch=zero,
-    )
-    return forward_kinematics(build, controls)[0]
+    return standing((x, z), heading)
 
 
 def _cams(n: int = 4, radius: float = 3.0) -> list[RigidTransform]:

@@ -25,15 +25,14 @@ from fusionkit.heuristics import (
     predict_next,
     user_rotation_deg,
 )
-from fusionkit.sim.body import DEFAULT_BUILDS, BodyBuild, PoseControls, forward_kinematics
+from fusionkit.sim.body import DEFAULT_BUILDS
 from fusionkit.sim.clock import SIM_EPOCH_NS
 from fusionkit.sim.intrinsics import DEFAULT_SERIALS
-from fusionkit.sim.motion import rest_state
 from fusionkit.sim.rig import RigSimulator, SensorSpec, default_rig
 from fusionkit.skeleton import JOINT_COUNT, MIRROR, PARENTS, JointType, TrackingState
+from tests.bodyutil import standing
 
 J = JointType
-BUILD = DEFAULT_BUILDS[2]
 TRACKED, INFERRED, NOT_TRACKED = (
     int(TrackingState.Tracked),
     int(TrackingState.Inferred),
@@ -44,26 +43,6 @@ FRAME_NS = 33_333_333
 
 
 # --- helpers ---------------------------------------------------------------------------------
-
-
-def standing(xz, heading: float, build: BodyBuild = BUILD) -> np.ndarray:
-    """(25, 3) joints of a person standing at floor point xz (x, z), facing (sin h, 0, cos h)."""
-    rest = rest_state(build)
-    ankle = np.array([0.0, -0.999 * build.leg_reach, 0.02])
-    z = np.zeros(1)
-    controls = PoseControls(
-        root=np.array([[xz[0], build.pelvis_height, xz[1]]]),
-        heading=np.full(1, heading),
-        lean_fwd=z,
-        lean_side=z,
-        twist=z,
-        hand_l=rest.hand_l[None],
-        hand_r=rest.hand_r[None],
-        ankle_l=ankle[None],
-        ankle_r=ankle[None],
-        head_pitch=z,
-    )
-    return forward_kinematics(build, controls)[0]
 
 
 def heading_towards(xz, target_xz) -> float:

@@ -30,10 +30,8 @@ from __future__ import annotations
 
 import hashlib
 import os
-import tempfile
 import threading
 from collections.abc import Callable, Mapping
-from contextlib import suppress
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
@@ -43,6 +41,7 @@ import onnx
 import onnxruntime as ort
 import orjson
 
+from fusionkit.atomic import write_atomic
 from fusionkit.heuristics import FEATURES
 from fusionkit.skeleton import JOINT_NAMES
 
@@ -479,21 +478,7 @@ def export_sklearn(pipeline: Any, *, meta: ModelMeta, probe_x: Any) -> onnx.Mode
 def save_model(proto: onnx.ModelProto, path: str | os.PathLike) -> Path:
     """Write ``proto`` to ``path`` atomically (temporary file in the same folder, then rename),
     so a watcher never sees half a model. Returns the path."""
-    path = Path(path)
-    data = proto.SerializeToString()
-    fd, tmp = tempfile.mkstemp(prefix=f".{path.name}.", suffix=".tmp", dir=path.parent)
-    try:
-        with os.fdopen(fd, "wb") as f:
-            f.write(data)
-            f.flush()
-            os.fsync(f.fileno())
-        os.chmod(tmp, 0o644)
-        os.replace(tmp, path)
-    except BaseException:
-        with suppress(FileNotFoundError):
-            os.unlink(tmp)
-        raise
-    return path
+    return write_atomic(path, proto.SerializeToString())
 
 
 # --------------------------------------------------------------------------------------------

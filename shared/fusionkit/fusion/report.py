@@ -17,10 +17,9 @@ be ``None`` (a method that produced no output), shown as "—".
 from __future__ import annotations
 
 import math
-import os
-import tempfile
 from pathlib import Path
 
+from fusionkit.atomic import write_atomic
 from fusionkit.fusion.settings import APPROACHES, DATA_MODELS
 from fusionkit.skeleton import JOINT_GROUPS, JOINT_NAMES
 
@@ -650,29 +649,6 @@ def plot_report(report: dict, directory: str | Path, stem: str) -> list[Path]:
 # --- files -----------------------------------------------------------------------------------
 
 
-def _umask() -> int:
-    mask = os.umask(0)
-    os.umask(mask)
-    return mask
-
-
-def _atomic_write(path: Path, data: bytes) -> Path:
-    """Write ``data`` to ``path`` through a temporary file in the same folder and a rename."""
-    path.parent.mkdir(parents=True, exist_ok=True)
-    fd, tmp = tempfile.mkstemp(prefix=f".{path.name}.", suffix=".tmp", dir=path.parent)
-    try:
-        os.fchmod(fd, 0o666 & ~_umask())  # as open() would create it, not mkstemp's 0600
-        with os.fdopen(fd, "wb") as f:
-            f.write(data)
-            f.flush()
-            os.fsync(f.fileno())
-        os.replace(tmp, path)
-    except BaseException:
-        Path(tmp).unlink(missing_ok=True)
-        raise
-    return path
-
-
 def _default(obj):
     import numpy as np
 
@@ -709,9 +685,9 @@ def write_report(
     "fusion-eval"). Returns the paths written."""
     written = []
     if json_path is not None:
-        written.append(_atomic_write(Path(json_path), report_json(report)))
+        written.append(write_atomic(Path(json_path), report_json(report)))
     if md_path is not None:
-        written.append(_atomic_write(Path(md_path), format_report(report).encode()))
+        written.append(write_atomic(Path(md_path), format_report(report).encode()))
     first = next((Path(x) for x in (json_path, md_path) if x is not None), None)
     if png_dir is None and first is not None:
         png_dir = first.parent

@@ -4,10 +4,11 @@ same directory, fsync, rename over the old one), so a crash never leaves half a 
 from __future__ import annotations
 
 import os
-import tempfile
 from pathlib import Path
 
 import orjson
+
+from fusionkit.atomic import write_atomic
 
 __all__ = ["StateFileError", "save_state", "load_state"]
 
@@ -18,28 +19,8 @@ class StateFileError(ValueError):
 
 def save_state(path: str | os.PathLike, snapshot: dict) -> Path:
     """Write ``snapshot`` (JSON-able) to ``path`` atomically; creates the directory."""
-    path = Path(path)
-    path.parent.mkdir(parents=True, exist_ok=True)
     data = orjson.dumps(snapshot, option=orjson.OPT_INDENT_2 | orjson.OPT_SERIALIZE_NUMPY)
-    fd, tmp = tempfile.mkstemp(prefix=f".{path.name}.", suffix=".tmp", dir=path.parent)
-    try:
-        with os.fdopen(fd, "wb") as f:
-            f.write(data)
-            f.flush()
-            os.fsync(f.fileno())
-        os.replace(tmp, path)
-    except BaseException:
-        Path(tmp).unlink(missing_ok=True)
-        raise
-    try:  # make the rename itself durable
-        dir_fd = os.open(path.parent, os.O_RDONLY)
-        try:
-            os.fsync(dir_fd)
-        finally:
-            os.close(dir_fd)
-    except OSError:
-        pass
-    return path
+    return write_atomic(path, data)
 
 
 def load_state(path: str | os.PathLike) -> dict | None:
