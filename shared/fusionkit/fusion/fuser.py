@@ -103,9 +103,6 @@ class Fuser:
         self._input_filters: dict[tuple[str, int], tuple[ConstantVelocityKalman, int]] = {}
         self._next_user = 1
         self._seq = 0
-        self._last_t: int | None = None
-        #: The observations of each user of the last frame, before the filters (evaluation).
-        self.last_observations: list[tuple[int, list[Observation]]] = []
 
     # -- input ------------------------------------------------------------------------------
 

@@ -1418,7 +1418,8 @@ class FusedFrameMsg(_Wire):
     per fused frame (>= 0). t_published_ns: the mesh time of publication. delay_ns: the
     fuser's delay (>= 0). rate_hz: its output rate (> 0). data_model: one of
     :data:`FUSION_DATA_MODELS`; approach: one of :data:`FUSION_APPROACHES`. registered: at
-    least one sensor has a transform (False: single-user mode, before a registration).
+    least two sensors are placed in the world (False: the single-user mode of an unregistered
+    mesh).
     sensors: the sensors that contributed to this frame (distinct). users: at most
     :data:`MAX_USERS` :class:`FusedUserMsg` with distinct ids; on the wire without their
     ``type``, ``v``, ``t_ns`` and ``seq`` (the frame's), decoded with the frame's.
