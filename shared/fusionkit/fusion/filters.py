@@ -107,13 +107,11 @@ class ConstantVelocityKalman:
         innov = np.where(m[..., None], z[live] - x, 0.0)
         x = x + k0[..., None] * innov
         v = v + k1[..., None] * innov
-        P = np.stack(
-            [
-                np.stack([(1 - k0) * p00, (1 - k0) * p01], -1),
-                np.stack([p01 - k1 * p00, p11 - k1 * p01], -1),
-            ],
-            -2,
-        )
+        P = np.empty(p00.shape + (2, 2))
+        P[..., 0, 0] = (1 - k0) * p00
+        P[..., 0, 1] = (1 - k0) * p01
+        P[..., 1, 0] = p01 - k1 * p00
+        P[..., 1, 1] = p11 - k1 * p01
         for n, f in enumerate(fl):
             f.x, f.v, f.P = x[n], v[n], P[n]
         out[live] = x
