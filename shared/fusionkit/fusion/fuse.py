@@ -36,6 +36,8 @@ _INCIDENCE.setflags(write=False)
 _BONE_OUTER = np.einsum("bj,bk->bjk", _INCIDENCE, _INCIDENCE).reshape(len(_CHILD), -1)
 _BONE_OUTER.setflags(write=False)
 _DIAG = np.arange(len(PARENTS))
+#: Each joint's parent, the root its own (so the root's "bone" is the root itself).
+_PARENT_OR_SELF = np.where(PARENTS >= 0, PARENTS, np.arange(len(PARENTS)))
 
 
 def _zero_nan(x: np.ndarray) -> np.ndarray:
@@ -156,40 +158,43 @@ def fuse_bone_model(
     """
     P, e, valid, single = _users(P, e, valid)
     S, U = P.shape[:2]
-    R = np.empty_like(P)
-    R[:, :, ROOT] = P[:, :, ROOT]
-    R[:, :, _CHILD] = P[:, :, _CHILD] - P[:, :, _PARENT]
-    ve = e.copy()
-    ve[:, :, _CHILD] = np.maximum(e[:, :, _CHILD], e[:, :, _PARENT])
-    vvalid = valid.copy()
-    vvalid[:, :, _CHILD] = valid[:, :, _CHILD] & valid[:, :, _PARENT]
-    F, bone_e, n = fuse_vectors(*_flat(R, ve, vvalid), approach, **kw)
-    F = F.reshape(U, JOINT_COUNT, 3)
-    bone_e, n = bone_e.reshape(U, JOINT_COUNT), n.reshape(U, JOINT_COUNT)
+    J = JOINT_COUNT
+    # the relative skeleton: the root as it is, every other joint minus its parent
+    R = P.copy()
+    R[:, :, _CHILD] -= P[:, :, _PARENT]
+    ve = np.maximum(e, e[:, :, _PARENT_OR_SELF])
+    vvalid = valid & valid[:, :, _PARENT_OR_SELF]
+    fe = _fused_error(e.reshape(S, -1), valid.reshape(S, -1)).reshape(U, J)
+    if anchor == "root":
+        F, bone_e, n = fuse_vectors(*_flat(R, ve, vvalid), approach, **kw)
+        F, n = F.reshape(U, J, 3), n.reshape(U, J)
+    else:  # bones and joints in one call: (S, U, 2 * 25, ...)
+        V = np.concatenate([R, P], axis=2).reshape(S, U * 2 * J, 3)
+        Ve = np.concatenate([ve, e], axis=2).reshape(S, -1)
+        Vv = np.concatenate([vvalid, valid], axis=2).reshape(S, -1)
+        F2, e2, n2 = fuse_vectors(V, Ve, Vv, approach, **kw)
+        F2, e2 = F2.reshape(U, 2 * J, 3), e2.reshape(U, 2 * J)
+        F, A = F2[:, :J], F2[:, J:]
+        bone_e, joint_e = e2[:, :J], e2[:, J:]
+        n = n2.reshape(U, 2 * J)[:, :J]
     if bone_lengths_m is not None:
-        target = np.asarray(bone_lengths_m, dtype=np.float64).reshape(U, JOINT_COUNT)
-        target = target[:, _CHILD, None]
-        L = np.linalg.norm(F[:, _CHILD], axis=-1, keepdims=True)
+        target = np.asarray(bone_lengths_m, dtype=np.float64).reshape(U, J)[:, _CHILD, None]
+        Fc = F[:, _CHILD]
+        L = np.sqrt((Fc * Fc).sum(-1, keepdims=True))
         ok = (L > 1e-6) & np.isfinite(target)
-        F[:, _CHILD] = np.where(
-            ok, F[:, _CHILD] * (np.where(ok, target, 1.0) / np.maximum(L, 1e-9)), F[:, _CHILD]
-        )
-    fe = _fused_error(e.reshape(S, -1), valid.reshape(S, -1)).reshape(U, JOINT_COUNT)
+        F[:, _CHILD] = np.where(ok, Fc * (np.where(ok, target, 1.0) / np.maximum(L, 1e-9)), Fc)
     if anchor == "root":
         X = np.empty_like(F)
         X[:, ROOT] = F[:, ROOT]
         for j in TOPOLOGICAL_ORDER[1:]:
             X[:, j] = X[:, PARENTS[j]] + F[:, j]
     else:
-        A, joint_e, _ = fuse_vectors(*_flat(P, e, valid), approach, **kw)
-        A = A.reshape(U, JOINT_COUNT, 3)
-        joint_e = joint_e.reshape(U, JOINT_COUNT)
         a = _inverse_square(joint_e, 1.0)
         c = _inverse_square(bone_e[:, _CHILD], bone_weight)
         B = _zero_nan(F[:, _CHILD])
         # normal equations (diag(a) + M^T diag(c) M) X = a A + M^T diag(c) B, per user;
         # M: bones x joints (M^T diag(c) M = sum over bones of c_b times the bone's outer product)
-        N = (c @ _BONE_OUTER).reshape(U, JOINT_COUNT, JOINT_COUNT)
+        N = (c @ _BONE_OUTER).reshape(U, J, J)
         N[:, _DIAG, _DIAG] += a + 1e-9
         rhs = a[:, :, None] * _zero_nan(A) + _INCIDENCE.T @ (c[:, :, None] * B)
         try:
