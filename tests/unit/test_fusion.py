@@ -177,6 +177,30 @@ def test_two_people_walking_past_each_other_keep_their_ids():
     assert len(ids_seen["A"]) == 1 and len(ids_seen["B"]) == 1
 
 
+def test_users_seen_by_different_numbers_of_sensors_are_fused_apart():
+    """One user seen by four sensors, another far away by one: the second is padded in the
+    batched arrays and must come out whole, in one user whose id stays."""
+    cams = _cams(4)
+    fuser = Fuser(_plain())
+    for i, c in enumerate(cams):
+        fuser.set_registration(f"k{i}", c)
+    near, far = _skeleton(0.0, 0.0), _skeleton(1.2, 1.2)
+    ids = set()
+    for k in range(5):
+        for i, c in enumerate(cams):
+            fuser.add_frame(
+                f"k{i}",
+                k * FRAME_NS,
+                *_frame(c, [near, far] if i == 0 else [near], [1, 2][: 2 if i == 0 else 1]),
+            )
+        frame = fuser.fuse(k * FRAME_NS)
+        assert len(frame.users) == 2
+        lone = next(u for u in frame.users if u.sensors == ("k0",))
+        np.testing.assert_allclose(lone.positions, far, atol=1e-6)
+        ids.add(lone.user_id)
+    assert len(ids) == 1
+
+
 def test_a_user_keeps_its_id_through_a_short_occlusion_and_loses_it_after_the_timeout():
     cams = _cams(2)
     fuser = Fuser(_plain(user_timeout_s=1.0))

@@ -54,6 +54,8 @@ def _weighted(V, e, keep, power):
     """Equation 2 over the kept vectors: V (S, K, 3), e (S, K) cm, keep (S, K) bool."""
     w = np.where(keep, np.maximum(e, ERROR_FLOOR_CM) ** -power, 0.0)
     total = w.sum(0)
+    # vectors left out may be NaN (padding, joints no sensor gave): 0 x NaN would poison the sum
+    V = np.where(keep[..., None], V, 0.0)
     F = np.einsum("sk,skc->kc", w, V) / np.maximum(total, 1e-300)[:, None]
     return F, w
 

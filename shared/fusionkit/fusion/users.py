@@ -11,7 +11,9 @@ Unregistered state (fewer than two sensors placed in the world): a single-user s
 the paper: a sensor that sees more than one skeleton is ignored, the others are the one user.
 
 Distances between skeletons are the median over the spine joints, which mirroring and limbs
-do not move.
+do not move. Every gate is widened by twice the skeleton's predicted spine error: a body the
+error model rates as poor (at the edge of the view, far away) may lie further off and still be
+the same person, while a well-rated body that far off is somebody else.
 """
 
 from __future__ import annotations
@@ -101,6 +103,8 @@ def assign(
     else:
         D = np.full((len(observations), len(tracks)), _FAR)
     gates = np.array([_track_gate(t, t_ns, match_threshold_m) for t in tracks])
+    # a skeleton rated as poor at the spine may lie further off: widen by 2 x its prediction
+    slack = np.array([_spine_error_m(o) for o in observations])
     owner_of = {key: k for k, t in enumerate(tracks) for key in t.members}
     free: list[int] = []
     # 1) continuity: the same sensor's same tracking id, still near the user's prediction
@@ -108,7 +112,7 @@ def assign(
         k = owner_of.get(o.key)
         if (
             k is not None
-            and D[i, k] <= gates[k]
+            and D[i, k] <= gates[k] + slack[i]
             and all(m.sensor_id != o.sensor_id for m in taken[k])
         ):
             taken[k].append(o)
@@ -123,7 +127,7 @@ def assign(
             rest.extend(rows_i)
             continue
         C = D[np.ix_(rows_i, cands)]
-        C = np.where(gates[cands][None] >= C, C, _FAR)
+        C = np.where(gates[cands][None] + slack[rows_i][:, None] >= C, C, _FAR)
         matched = set()
         for r, c in zip(*linear_sum_assignment(C), strict=True):
             if C[r, c] < _FAR:
@@ -141,7 +145,8 @@ def assign(
             left = rows_r
             if groups:
                 C = DR[np.ix_(rows_r, firsts)]
-                C = np.where(match_threshold_m >= C, C, _FAR)
+                limit = match_threshold_m + slack[rest][rows_r][:, None] + slack[rest][firsts][None]
+                C = np.where(limit >= C, C, _FAR)
                 matched = set()
                 for r, c in zip(*linear_sum_assignment(C), strict=True):
                     if C[r, c] < _FAR:
@@ -153,6 +158,14 @@ def assign(
                 firsts.append(row)
     seen = [(tracks[k], v) for k, v in enumerate(taken) if v]
     return seen, groups
+
+
+def _spine_error_m(o: Observation) -> float:
+    """Twice the median predicted error (m) of an observation's spine joints: how much further
+    off than a good one it may be and still be the same person."""
+    e = o.errors_cm[_SPINE]
+    e = e[np.isfinite(e)]
+    return 2.0 * float(np.median(e)) / 100.0 if len(e) else 0.0
 
 
 def _track_gate(track: Track, t_ns: int, threshold: float) -> float:
