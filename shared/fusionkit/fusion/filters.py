@@ -15,7 +15,7 @@ from __future__ import annotations
 
 import numpy as np
 
-from fusionkit.skeleton import BONES, JOINT_COUNT, MIRROR
+from fusionkit.skeleton import BONES, JOINT_COUNT, MIRROR, PARENTS, TOPOLOGICAL_ORDER
 from fusionkit.skeleton import JointType as J
 
 __all__ = [
@@ -34,15 +34,17 @@ LATERAL = np.flatnonzero(np.arange(JOINT_COUNT) != MIRROR)
 MIRRORED_LATERAL = MIRROR[LATERAL]
 
 
-_LEFT_ARM = [J.ShoulderLeft, J.ElbowLeft, J.WristLeft, J.HandLeft, J.HandTipLeft, J.ThumbLeft]
-_RIGHT_ARM = [
-    J.ShoulderRight,
-    J.ElbowRight,
-    J.WristRight,
-    J.HandRight,
-    J.HandTipRight,
-    J.ThumbRight,
-]
+def _subtree(root: int) -> list[int]:
+    """A joint and every joint below it in the kinematic tree (an arm from its shoulder)."""
+    out = [root]
+    for j in TOPOLOGICAL_ORDER:
+        if PARENTS[j] in out:
+            out.append(j)
+    return out
+
+
+_LEFT_ARM = _subtree(J.ShoulderLeft)
+_RIGHT_ARM = _subtree(J.ShoulderRight)
 
 
 class ConstantVelocityKalman:

@@ -31,7 +31,7 @@ from fusionkit.fusion.settings import FuserSettings
 from fusionkit.fusion.sync import SensorBuffer, check_frame
 from fusionkit.fusion.users import Observation, Track, assign
 from fusionkit.geometry import RigidTransform, matrix_to_quat
-from fusionkit.registration.solve import DEPTH_GROUPS
+from fusionkit.registration.solve import correct_depth
 from fusionkit.skeleton import BONES, JOINT_COUNT, MIRROR, PARENTS, ROOT, TOPOLOGICAL_ORDER
 from fusionkit.skeleton import JointType as J
 
@@ -198,9 +198,6 @@ class Fuser:
         stack of arrays (the last row of each array is padding: NaN positions, invalid)."""
         st = self.settings
         t_read = t_ns + int(st.sensor_lag_s * 1e9)
-        beta = np.asarray(st.depth_bias_m)
-        groups = DEPTH_GROUPS[:JOINT_COUNT]
-        shift = np.where(groups >= 0, beta[np.maximum(groups, 0)], 0.0)[None, :, None]
         samples, places, sensors = [], [], []
         active = self.sensors_active(t_ns)
         placements = self._placements
@@ -218,7 +215,7 @@ class Fuser:
             samples.append(sample)
             places.append(place)
             sensors.append(sensor)
-        stack = _Stack.build(samples, places, shift)
+        stack = _Stack.build(samples, places, st.depth_bias_m)
         out = []
         k = 0
         for sensor, place, sample in zip(sensors, places, samples, strict=True):
@@ -399,15 +396,16 @@ class _Stack:
         return len(self.positions) - 1
 
     @classmethod
-    def build(cls, samples, places, shift: np.ndarray) -> _Stack:
-        """The samples' bodies moved to the world: the depth bias ``shift`` (1, 25, 1) m
-        corrected along each joint's viewing ray (the camera sees the body's surface, in front
-        of the joint centres), then each sensor's placement applied."""
+    def build(cls, samples, places, depth_bias_m) -> _Stack:
+        """The samples' bodies moved to the world: the depth bias (trunk, girdle, limbs; m)
+        corrected as the registration corrects it (the camera sees the body's surface, in
+        front of the joint centres), then each sensor's placement applied."""
         n = [len(s.ids) for s in samples]
         pad_p = np.full((1, JOINT_COUNT, 3), np.nan)
         if samples:
             P = np.concatenate([s.positions for s in samples])
-            P = P + shift * P / np.maximum(np.linalg.norm(P, axis=-1, keepdims=True), 1e-9)
+            joints = np.tile(np.arange(JOINT_COUNT), len(P))
+            P = correct_depth(P.reshape(-1, 3), joints, depth_bias_m).reshape(P.shape)
             R = np.repeat(np.stack([p.R for p in places]), n, axis=0)  # (N, 3, 3)
             T = np.repeat(np.stack([p.T for p in places]), n, axis=0)  # (N, 3)
             q = np.repeat(np.stack([p.q for p in places]), n, axis=0)  # (N, 4)

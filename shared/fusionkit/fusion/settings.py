@@ -11,13 +11,13 @@ import math
 from dataclasses import asdict, dataclass, field, fields, replace
 from typing import Any
 
+from fusionkit.registration.registrar import KINECT_V2_DEPTH_BIAS_M
+
 __all__ = ["APPROACHES", "BONE_ANCHORS", "DATA_MODELS", "FilterSettings", "FuserSettings"]
 
 DATA_MODELS = ("joint", "bone")
 APPROACHES = ("best", "weighted", "outlier")
 BONE_ANCHORS = ("all", "root")
-#: Kinect v2 depth bias (trunk, girdle, limbs), metres: see fusionkit.registration.registrar.
-KINECT_V2_DEPTH_BIAS_M = (0.025, 0.02, 0.015)
 
 
 def _check_range(name: str, v: Any, lo: float, hi: float) -> None:
