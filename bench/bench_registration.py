@@ -64,10 +64,11 @@ import numpy as np
 from benchutil import cpu_s, progress, system_busy_s
 
 from fusionkit.errormodel.rating import load_default_model
+from fusionkit.frames import body_arrays
 from fusionkit.geometry import kabsch
 from fusionkit.registration import relative as relative_module
 from fusionkit.registration.evaluate import rated_arrivals
-from fusionkit.registration.registrar import Registrar, RegistrarSettings, body_arrays
+from fusionkit.registration.registrar import Registrar, RegistrarSettings
 from fusionkit.registration.relative import BONE_CHILDREN, bone_weights
 from fusionkit.registration.solve import solve_pair
 from fusionkit.sim.rig import default_rig
@@ -147,7 +148,7 @@ def rated_stream(seconds: float, seed: int) -> list[tuple]:
     rig = default_rig(n_sensors=N_SENSORS, n_people=N_PEOPLE, seed=seed)
     out: list[tuple] = []
     for t_true, frame, errors in rated_arrivals(rig, seconds, load_default_model(), 10.0):
-        out.append((frame.sensor_id, t_true, *body_arrays(frame), errors))
+        out.append((frame.sensor_id, t_true, *body_arrays(frame)[:3], errors))
     return out
 
 

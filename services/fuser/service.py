@@ -16,6 +16,7 @@ from typing import Any
 import numpy as np
 import zenoh
 
+from fusionkit.frames import body_arrays
 from fusionkit.fusion.fuser import FusedFrame, Fuser, FuserSettings
 from fusionkit.fusion.settings import FilterSettings
 from fusionkit.geometry import RigidTransform
@@ -112,14 +113,8 @@ def frame_arrays(msg: RatedFrameMsg) -> tuple[np.ndarray, ...]:
     Tracking ids are the SDK's unsigned 64-bit ids, reinterpreted as int64 (a bijection: the
     same body keeps the same id).
     """
-    bodies = msg.frame.bodies
-    return (
-        np.array([b.tracking_id for b in bodies], dtype=np.uint64).view(np.int64),
-        np.array([b.positions for b in bodies]).reshape(-1, JOINT_COUNT, 3),
-        np.array([b.states for b in bodies], dtype=np.int8).reshape(-1, JOINT_COUNT),
-        np.array([b.orientations for b in bodies]).reshape(-1, JOINT_COUNT, 4),
-        np.asarray(msg.errors_cm, dtype=np.float64).reshape(-1, JOINT_COUNT),
-    )
+    errors = np.asarray(msg.errors_cm, dtype=np.float64).reshape(-1, JOINT_COUNT)
+    return (*body_arrays(msg.frame), errors)
 
 
 def registration_transform(msg: RegistrationMsg) -> RigidTransform | None:

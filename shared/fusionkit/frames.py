@@ -16,7 +16,7 @@ import numpy as np
 
 from fusionkit.skeleton import JOINT_COUNT
 
-__all__ = ["Body", "BodyFrame", "Intrinsics", "SensorInfo", "TruthFrame"]
+__all__ = ["Body", "BodyFrame", "Intrinsics", "SensorInfo", "TruthFrame", "body_arrays"]
 
 
 def _frozen(a: np.ndarray) -> np.ndarray:
@@ -62,6 +62,22 @@ class BodyFrame:
     seq: int
     t_capture_ns: int
     bodies: tuple[Body, ...] = ()
+
+
+def body_arrays(frame: BodyFrame) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+    """A frame's bodies as arrays: (tracking ids (B,) int64, positions (B, 25, 3), states
+    (B, 25) int8, orientations (B, 25, 4)), for the registrar's and the fuser's ``add_frame``.
+
+    Tracking ids are the SDK's unsigned 64-bit ids, reinterpreted as int64 (a bijection: the
+    same body keeps the same id).
+    """
+    bodies = frame.bodies
+    return (
+        np.array([b.tracking_id for b in bodies], dtype=np.uint64).view(np.int64),
+        np.array([b.positions for b in bodies]).reshape(-1, JOINT_COUNT, 3),
+        np.array([b.states for b in bodies], dtype=np.int8).reshape(-1, JOINT_COUNT),
+        np.array([b.orientations for b in bodies]).reshape(-1, JOINT_COUNT, 4),
+    )
 
 
 @dataclass(frozen=True)

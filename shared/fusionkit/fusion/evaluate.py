@@ -22,6 +22,7 @@ import numpy as np
 
 from fusionkit.errormodel.onnx_model import ErrorModel
 from fusionkit.errormodel.rating import rate_frame
+from fusionkit.frames import body_arrays
 from fusionkit.fusion.baselines import BASELINES, RawObservation
 from fusionkit.fusion.fuser import Fuser
 from fusionkit.fusion.report import PAPER
@@ -114,20 +115,8 @@ def record_session(
                 batch.append((int(sc.t_arrival_ns[k]), int(sc.t_true_ns[k]), sid, frame))
         batch.sort(key=lambda a: a[0])
         for t_arr, t_cap, sid, frame in batch:
-            E = rate_frame(tracker, model, frame)
-            bodies = frame.bodies
-            arrivals.append(
-                (
-                    t_arr,
-                    t_cap,
-                    sid,
-                    np.array([b.tracking_id for b in bodies], dtype=np.int64),
-                    np.array([b.positions for b in bodies]).reshape(-1, JOINT_COUNT, 3),
-                    np.array([b.states for b in bodies], dtype=np.int8).reshape(-1, JOINT_COUNT),
-                    np.array([b.orientations for b in bodies]).reshape(-1, JOINT_COUNT, 4),
-                    np.asarray(E, dtype=np.float64).reshape(-1, JOINT_COUNT),
-                )
-            )
+            E = np.asarray(rate_frame(tracker, model, frame), dtype=np.float64)
+            arrivals.append((t_arr, t_cap, sid, *body_arrays(frame), E.reshape(-1, JOINT_COUNT)))
         if progress is not None:
             progress(step)
     return Session(rig, arrivals, np.concatenate(tt), np.concatenate(tx))

@@ -539,8 +539,9 @@ def run_offline(
     from fusionkit.capture.base import CapturedTruth
     from fusionkit.capture.sim import SimulatedRigSource
     from fusionkit.errormodel.rating import rate_frame
+    from fusionkit.frames import body_arrays
     from fusionkit.heuristics import HeuristicsTracker
-    from fusionkit.registration.registrar import Registrar, RegistrarSettings, body_arrays
+    from fusionkit.registration.registrar import Registrar, RegistrarSettings
 
     main = rig.sensors[0].sensor_id
     clocks = {x.sensor_id: x.clock for x in rig.sensors}
@@ -590,9 +591,7 @@ def run_offline(
         t0 = t_cap if t0 is None else t0
         n_known = len(registrar.sensors)
         registrar.add_body_frame(frame, errors, t_cap)
-        ids, P, S = body_arrays(frame)
-        Q = np.array([body.orientations for body in frame.bodies]).reshape(-1, JOINT_COUNT, 4)
-        fuser.add_frame(frame.sensor_id, t_cap, ids, P, S.astype(np.int8), Q, errors)
+        fuser.add_frame(frame.sensor_id, t_cap, *body_arrays(frame), errors)
         if registrar.due(t_cap) and t_cap - t0 >= reg_settings.solve_interval_s * 1e9:
             registrar.solve(t_cap)
             place()

@@ -22,7 +22,7 @@ import numpy as np
 from scipy.sparse import csr_matrix
 from scipy.sparse.csgraph import dijkstra
 
-from fusionkit.frames import BodyFrame
+from fusionkit.frames import BodyFrame, body_arrays
 from fusionkit.geometry import RigidTransform, rotation_angle_deg
 from fusionkit.registration.cloud import PairCloud
 from fusionkit.registration.pairing import (
@@ -53,7 +53,6 @@ __all__ = [
     "PairStats",
     "Registrar",
     "CommandError",
-    "body_arrays",
 ]
 
 STATUSES = ("unregistered", "converging", "registered", "stale")
@@ -82,16 +81,6 @@ STALE_NOTE = (
     "stale: new samples no longer fit this registration (was the sensor moved?); "
     "re-registering from new data"
 )
-
-
-def body_arrays(frame: BodyFrame) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-    """(ids (B,), positions (B, 25, 3), states (B, 25)) of a frame's bodies, for add_frame."""
-    bodies = frame.bodies
-    return (
-        np.array([b.tracking_id for b in bodies], dtype=np.int64),
-        np.array([b.positions for b in bodies]).reshape(-1, JOINT_COUNT, 3),
-        np.array([b.states for b in bodies]).reshape(-1, JOINT_COUNT),
-    )
 
 
 class CommandError(ValueError):
@@ -334,7 +323,8 @@ class Registrar:
     ) -> None:
         """A rated frame; ``t_ns`` its mesh capture time (default ``frame.t_capture_ns``)."""
         t = frame.t_capture_ns if t_ns is None else t_ns
-        self.add_frame(frame.sensor_id, t, *body_arrays(frame), errors_cm)
+        ids, positions, states, _ = body_arrays(frame)
+        self.add_frame(frame.sensor_id, t, ids, positions, states, errors_cm)
 
     def add_markers(self, sensor: str, t_ns: int, positions: np.ndarray) -> None:
         """One marker frame: positions (M, 3) m camera frame. Only a frame with exactly one
