@@ -21,7 +21,6 @@ from dataclasses import dataclass, field
 import numpy as np
 
 from fusionkit.errormodel.onnx_model import ErrorModel
-from fusionkit.errormodel.rating import rate_frame
 from fusionkit.frames import body_arrays
 from fusionkit.fusion.baselines import BASELINES, RawObservation
 from fusionkit.fusion.fuser import Fuser
@@ -29,12 +28,11 @@ from fusionkit.fusion.report import PAPER
 from fusionkit.fusion.settings import FuserSettings
 from fusionkit.fusion.sync import SensorBuffer
 from fusionkit.geometry import RigidTransform
-from fusionkit.heuristics import HeuristicsTracker
 from fusionkit.registration.evaluate import evaluate as evaluate_registration
-from fusionkit.registration.evaluate import transform_error, true_sensor2main
+from fusionkit.registration.evaluate import rated_chunks, transform_error, true_sensor2main
 from fusionkit.sim.body import DEFAULT_BUILDS
 from fusionkit.sim.motion import CaptureArea
-from fusionkit.sim.rig import PersonSpec, RigSimulator, RigSpec, default_rig
+from fusionkit.sim.rig import PersonSpec, RigSpec, default_rig
 from fusionkit.skeleton import JOINT_COUNT
 
 __all__ = ["EvalSpec", "Session", "prepare", "run_config", "score_baselines"]
@@ -99,24 +97,16 @@ def record_session(
     progress: Callable[[float], None] | None = None,
 ) -> Session:
     """The rig's frames, rated as error-predict rates them, in arrival order, with the truth."""
-    sim = RigSimulator(rig)
-    tracker = HeuristicsTracker()
     arrivals, tt, tx = [], [], []
     done = 0.0
-    while done < duration_s - 1e-9:
-        step = min(1.0, duration_s - done)
-        chunk = sim.step(step)
-        done += step
+    for chunk, rated in rated_chunks(rig, duration_s, model, chunk_s=1.0):
         tt.append(chunk.truth_t_ns)
         tx.append(chunk.truth_positions[:, 0])
-        batch = []
-        for sid, sc in chunk.sensors.items():
-            for k, frame in enumerate(sc.body_frames()):
-                batch.append((int(sc.t_arrival_ns[k]), int(sc.t_true_ns[k]), sid, frame))
-        batch.sort(key=lambda a: a[0])
-        for t_arr, t_cap, sid, frame in batch:
-            E = np.asarray(rate_frame(tracker, model, frame), dtype=np.float64)
-            arrivals.append((t_arr, t_cap, sid, *body_arrays(frame), E.reshape(-1, JOINT_COUNT)))
+        for t_arr, t_cap, frame, E in rated:
+            E = np.asarray(E, dtype=np.float64).reshape(-1, JOINT_COUNT)
+            arrivals.append((t_arr, t_cap, frame.sensor_id, *body_arrays(frame), E))
+        step = min(1.0, duration_s - done)  # the generator's own steps
+        done += step
         if progress is not None:
             progress(step)
     return Session(rig, arrivals, np.concatenate(tt), np.concatenate(tx))

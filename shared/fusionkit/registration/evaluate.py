@@ -20,13 +20,14 @@ from fusionkit.frames import BodyFrame
 from fusionkit.geometry import RigidTransform, rotation_angle_deg
 from fusionkit.heuristics import HeuristicsTracker
 from fusionkit.registration.registrar import Registrar, RegistrarSettings
-from fusionkit.sim.rig import RigSimulator, RigSpec
+from fusionkit.sim.rig import RigSimulator, RigSpec, SimChunk
 
 __all__ = [
     "EvalResult",
     "SensorTrace",
     "evaluate",
     "rated_arrivals",
+    "rated_chunks",
     "true_sensor2main",
     "transform_error",
 ]
@@ -113,18 +114,12 @@ def _worst(sensors: dict, key: str) -> float | None:
     return None if None in vals else max(vals)
 
 
-def rated_arrivals(
-    rig: RigSpec,
-    duration_s: float,
-    model: ErrorModel,
-    chunk_s: float = 0.5,
-    progress: Callable[[float], None] | None = None,
-) -> Iterator[tuple[int, BodyFrame, np.ndarray]]:
-    """(true capture time ns, frame, errors_cm (B, 25)) of every body frame of ``rig`` for
-    ``duration_s``, rated as error-predict rates them, in the order they would arrive.
-
-    progress: called with the simulated seconds done after every chunk.
-    """
+def rated_chunks(
+    rig: RigSpec, duration_s: float, model: ErrorModel, chunk_s: float = 0.5
+) -> Iterator[tuple[SimChunk, list[tuple[int, int, BodyFrame, np.ndarray]]]]:
+    """The rig simulated chunk by chunk for ``duration_s``: (the chunk, its body frames rated
+    as error-predict rates them, as (true arrival ns, true capture ns, frame, errors_cm (B, 25))
+    in the order they would arrive)."""
     sim = RigSimulator(rig)
     tracker = HeuristicsTracker()
     done = 0.0
@@ -137,8 +132,26 @@ def rated_arrivals(
             for k, frame in enumerate(sc.body_frames()):
                 arrivals.append((int(sc.t_arrival_ns[k]), int(sc.t_true_ns[k]), frame))
         arrivals.sort(key=lambda a: a[0])
-        for _, t_true, frame in arrivals:
-            yield t_true, frame, rate_frame(tracker, model, frame)
+        yield chunk, [(t_arr, t, f, rate_frame(tracker, model, f)) for t_arr, t, f in arrivals]
+
+
+def rated_arrivals(
+    rig: RigSpec,
+    duration_s: float,
+    model: ErrorModel,
+    chunk_s: float = 0.5,
+    progress: Callable[[float], None] | None = None,
+) -> Iterator[tuple[int, BodyFrame, np.ndarray]]:
+    """(true capture time ns, frame, errors_cm (B, 25)) of every body frame of ``rig`` for
+    ``duration_s``, rated as error-predict rates them, in the order they would arrive.
+
+    progress: called with the simulated seconds done after every chunk.
+    """
+    done = 0.0
+    for _, rated in rated_chunks(rig, duration_s, model, chunk_s):
+        for _, t_true, frame, errors in rated:
+            yield t_true, frame, errors
+        done = min(done + chunk_s, duration_s)  # the generator's own steps
         if progress is not None:
             progress(done)
 
