@@ -172,6 +172,18 @@ def truth_at(session: Session, t_ns: np.ndarray, world2main: RigidTransform) -> 
     return X @ world2main.rotation.T + world2main.translation
 
 
+def _by_tick(session: Session, ticks: np.ndarray):
+    """(tick index, tick ns, the arrivals since the previous tick) for every tick."""
+    arr = session.arrivals
+    k = 0
+    for n, t in enumerate(ticks):
+        j = k
+        while j < len(arr) and arr[j][0] <= t:
+            j += 1
+        yield n, int(t), arr[k:j]
+        k = j
+
+
 def run_config(
     prep: Prepared, settings: FuserSettings, progress: Callable[[], None] | None = None
 ) -> dict:
@@ -185,15 +197,11 @@ def run_config(
         ticks = _ticks(session, settings.rate_hz)
         delay = int(settings.delay_s * 1e9)
         truth = truth_at(session, ticks - delay, prep.world2main)
-        arr = session.arrivals
-        k = 0
         ids = set()
-        for n, t in enumerate(ticks):
-            while k < len(arr) and arr[k][0] <= t:
-                _, t_cap, sid, i, P, S, Q, E = arr[k]
+        for n, t, arrived in _by_tick(session, ticks):
+            for _, t_cap, sid, i, P, S, Q, E in arrived:
                 fuser.add_frame(sid, t_cap, i, P, S, Q, E)
-                k += 1
-            frame = fuser.fuse(int(t) - delay)
+            frame = fuser.fuse(t - delay)
             ticks_total += 1
             if not frame.users:
                 continue
@@ -224,24 +232,23 @@ def score_baselines(prep: Prepared, rate_hz: float = 30.0) -> dict:
     per_sensor: dict[str, list] = {s: [] for s in prep.registrations}
     per_method: dict[str, list] = {m: [] for m in BASELINES}
     ticks_total = 0
+    sync = FuserSettings()  # the fuser's sync defaults: a sensor's timeout, its extrapolation
+    timeout_ns = int(sync.sensor_timeout_s * 1e9)
+    extrapolation_ns = int(sync.max_extrapolation_s * 1e9)
     for session in prep.sessions:
         buffers = {s: SensorBuffer(s) for s in prep.registrations}
         ticks = _ticks(session, rate_hz)
         truth = truth_at(session, ticks, prep.world2main)
-        arr = session.arrivals
-        k = 0
-        for n, t in enumerate(ticks):
-            while k < len(arr) and arr[k][0] <= t:
-                _, t_cap, sid, i, P, S, Q, E = arr[k]
+        for n, t, arrived in _by_tick(session, ticks):
+            for _, t_cap, sid, i, P, S, Q, E in arrived:
                 if sid in buffers:
                     buffers[sid].add(t_cap, i, P, S, Q, E)
-                k += 1
             ticks_total += 1
             obs = []
             for s, buf in buffers.items():
-                if buf.newest_ns is None or t - buf.newest_ns > 500_000_000:
+                if buf.newest_ns is None or t - buf.newest_ns > timeout_ns:
                     continue
-                smp = buf.sample(int(t), 100_000_000)
+                smp = buf.sample(t, extrapolation_ns)
                 if smp is None or not len(smp.ids):
                     continue
                 reg = prep.registrations[s]
