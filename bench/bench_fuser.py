@@ -45,11 +45,9 @@ same-run ratios. Progress goes to stderr. --quick: a short smoke run, outputs in
 from __future__ import annotations
 
 import argparse
-import contextlib
 import cProfile
 import dataclasses
 import datetime
-import importlib.metadata
 import json
 import os
 import platform
@@ -61,7 +59,7 @@ from array import array
 from pathlib import Path
 
 import numpy as np
-from benchutil import cpu_s, progress, system_busy_s
+from benchutil import cpu_s, positive_ints, progress, system_busy_s, versions
 
 from fusionkit.fusion.fuser import Fuser, quat_multiply
 from fusionkit.fusion.settings import FilterSettings, FuserSettings
@@ -625,31 +623,13 @@ def _load_summary(meters: dict) -> dict:
     }
 
 
-def _versions() -> dict:
-    out = {"python": platform.python_version()}
-    for dist in ("numpy", "scipy"):
-        with contextlib.suppress(importlib.metadata.PackageNotFoundError):
-            out[dist] = importlib.metadata.version(dist)
-    return out
-
-
-def _ints(text: str) -> tuple[int, ...]:
-    try:
-        v = tuple(int(s) for s in text.split(",") if s.strip())
-    except ValueError:
-        raise argparse.ArgumentTypeError(f"expected numbers like 2,4,8, got {text!r}") from None
-    if not v or min(v) < 1:
-        raise argparse.ArgumentTypeError("expected positive numbers")
-    return v
-
-
 def main(argv: list[str] | None = None) -> int:
     parser = argparse.ArgumentParser(description=__doc__.split("\n")[0])
     parser.add_argument(
-        "--sensors", type=_ints, help=f"sensor counts ({','.join(map(str, SENSORS))})"
+        "--sensors", type=positive_ints, help=f"sensor counts ({','.join(map(str, SENSORS))})"
     )
     parser.add_argument(
-        "--people", type=_ints, help=f"people counts ({','.join(map(str, PEOPLE))})"
+        "--people", type=positive_ints, help=f"people counts ({','.join(map(str, PEOPLE))})"
     )
     parser.add_argument("--frames", type=int, help=f"timed output frames per run ({FRAMES})")
     parser.add_argument(
@@ -729,7 +709,7 @@ def main(argv: list[str] | None = None) -> int:
             "platform": platform.platform(),
             "processor": platform.processor() or platform.machine(),
         },
-        "versions": _versions(),
+        "versions": versions("numpy", "scipy"),
         "fusion_sources": sources,
         "fusion_changed_during_run": fusion_sources() != sources,
         "config": {

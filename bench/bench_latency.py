@@ -49,7 +49,6 @@ from __future__ import annotations
 import argparse
 import contextlib
 import datetime
-import importlib.metadata
 import json
 import multiprocessing as mp
 import os
@@ -69,7 +68,7 @@ from pathlib import Path
 import numpy as np
 import zenoh
 from bench_fuser import fusion_sources, make_scene
-from benchutil import cpu_s, progress, system_busy_s
+from benchutil import cpu_s, positive_ints, progress, system_busy_s, versions
 
 from fusionkit.frames import Body, BodyFrame
 from fusionkit.mesh.bridge import LatchedPublisher, stream_publisher
@@ -645,28 +644,10 @@ def _service_sha() -> str:
     return hashlib.sha256(path.read_bytes()).hexdigest()[:12]
 
 
-def _versions() -> dict:
-    out = {"python": platform.python_version()}
-    for dist in ("numpy", "scipy", "eclipse-zenoh", "orjson", "uvloop"):
-        with contextlib.suppress(importlib.metadata.PackageNotFoundError):
-            out[dist] = importlib.metadata.version(dist)
-    return out
-
-
-def _ints(text: str) -> tuple[int, ...]:
-    try:
-        v = tuple(int(s) for s in text.split(",") if s.strip())
-    except ValueError:
-        raise argparse.ArgumentTypeError(f"expected numbers like 1,6, got {text!r}") from None
-    if not v or min(v) < 1:
-        raise argparse.ArgumentTypeError("expected positive numbers")
-    return v
-
-
 def main(argv: list[str] | None = None) -> int:
     parser = argparse.ArgumentParser(description=__doc__.split("\n")[0])
     parser.add_argument(
-        "--people", type=_ints, help=f"people counts ({','.join(map(str, PEOPLE))})"
+        "--people", type=positive_ints, help=f"people counts ({','.join(map(str, PEOPLE))})"
     )
     parser.add_argument("--duration", type=float, help=f"measured seconds per run ({DURATION_S:g})")
     parser.add_argument("--warmup", type=float, help=f"seconds before measuring ({WARMUP_S:g})")
@@ -707,7 +688,7 @@ def main(argv: list[str] | None = None) -> int:
             "platform": platform.platform(),
             "processor": platform.processor() or platform.machine(),
         },
-        "versions": _versions(),
+        "versions": versions("numpy", "scipy", "eclipse-zenoh", "orjson", "uvloop"),
         "fusion_sources": sources,
         "fusion_changed_during_run": {**fusion_sources(), "fuser service.py": _service_sha()}
         != sources,

@@ -49,7 +49,6 @@ import asyncio
 import contextlib
 import dataclasses
 import datetime
-import importlib.metadata
 import json
 import multiprocessing as mp
 import os
@@ -67,7 +66,7 @@ from typing import Any
 
 import numpy as np
 import zenoh
-from benchutil import cpu_s, progress, system_busy_s
+from benchutil import cpu_s, progress, system_busy_s, versions
 
 from fusionkit.mesh.bridge import AsyncSubscriber, stream_publisher
 from fusionkit.mesh.keys import KeySpace
@@ -1129,14 +1128,6 @@ def plot(result: dict, path: Path) -> None:
     plt.close(fig)
 
 
-def _versions() -> dict:
-    out = {"python": platform.python_version()}
-    for dist in ("eclipse-zenoh", "uvloop", "orjson", "numpy"):
-        with contextlib.suppress(importlib.metadata.PackageNotFoundError):
-            out[dist] = importlib.metadata.version(dist)
-    return out
-
-
 def main(argv: list[str] | None = None) -> int:
     parser = argparse.ArgumentParser(description=__doc__.split("\n")[0])
     parser.add_argument("--rounds", type=int, help="latency rounds per mode and count (5)")
@@ -1199,7 +1190,7 @@ def main(argv: list[str] | None = None) -> int:
             "platform": platform.platform(),
             "processor": platform.processor() or platform.machine(),
         },
-        "versions": _versions(),
+        "versions": versions("eclipse-zenoh", "uvloop", "orjson", "numpy"),
         "config": {
             "quick": quick,
             "rounds": rounds,

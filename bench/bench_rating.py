@@ -54,11 +54,9 @@ from __future__ import annotations
 
 import argparse
 import asyncio
-import contextlib
 import dataclasses
 import datetime
 import hashlib
-import importlib.metadata
 import json
 import os
 import platform
@@ -73,7 +71,7 @@ import numpy as np
 import onnx
 import onnxruntime as ort
 import uvloop
-from benchutil import cpu_s, progress, system_busy_s
+from benchutil import cpu_s, progress, system_busy_s, versions
 
 from fusionkit.errormodel import onnx_model as om
 from fusionkit.errormodel.onnx_model import ErrorModel, ModelMeta, load_error_model
@@ -1016,14 +1014,6 @@ def plot(res: dict, path: Path) -> None:
     plt.close(fig)
 
 
-def _versions() -> dict:
-    out = {"python": platform.python_version()}
-    for dist in ("onnxruntime", "onnx", "onnxmltools", "lightgbm", "uvloop", "orjson", "numpy"):
-        with contextlib.suppress(importlib.metadata.PackageNotFoundError):
-            out[dist] = importlib.metadata.version(dist)
-    return out
-
-
 def main(argv: list[str] | None = None) -> int:
     parser = argparse.ArgumentParser(description=__doc__.split("\n")[0])
     parser.add_argument("--rounds", type=int, help="latency rounds (10)")
@@ -1110,7 +1100,9 @@ def main(argv: list[str] | None = None) -> int:
             "platform": platform.platform(),
             "processor": platform.processor() or platform.machine(),
         },
-        "versions": _versions(),
+        "versions": versions(
+            "onnxruntime", "onnx", "onnxmltools", "lightgbm", "uvloop", "orjson", "numpy"
+        ),
         "config": {
             "quick": quick,
             **{k: v for k, v in plan.items() if k != "calls"},

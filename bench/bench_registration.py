@@ -46,10 +46,8 @@ same-run ratios. Progress goes to stderr. --quick: a short smoke run, outputs in
 from __future__ import annotations
 
 import argparse
-import contextlib
 import dataclasses
 import datetime
-import importlib.metadata
 import itertools
 import json
 import os
@@ -61,7 +59,7 @@ from array import array
 from pathlib import Path
 
 import numpy as np
-from benchutil import cpu_s, progress, system_busy_s
+from benchutil import cpu_s, progress, system_busy_s, versions
 
 from fusionkit.errormodel.rating import load_default_model
 from fusionkit.frames import body_arrays
@@ -617,14 +615,6 @@ def plot(res: dict, path: Path) -> None:
     plt.close(fig)
 
 
-def _versions() -> dict:
-    out = {"python": platform.python_version()}
-    for dist in ("numpy", "scipy", "onnxruntime"):
-        with contextlib.suppress(importlib.metadata.PackageNotFoundError):
-            out[dist] = importlib.metadata.version(dist)
-    return out
-
-
 def _sizes(text: str) -> tuple[int, ...]:
     try:
         sizes = tuple(int(float(s)) for s in text.split(",") if s.strip())
@@ -682,7 +672,7 @@ def main(argv: list[str] | None = None) -> int:
             "platform": platform.platform(),
             "processor": platform.processor() or platform.machine(),
         },
-        "versions": _versions(),
+        "versions": versions("numpy", "scipy", "onnxruntime"),
         "config": {
             "quick": quick,
             "seconds": seconds,
