@@ -295,10 +295,7 @@ class Fuser:
             error_factor=st.outlier_error_factor,
             min_distance_m=st.outlier_min_distance_m,
         )
-        bones = [
-            tr.state.get("bones") or tr.state.setdefault("bones", BoneLengths())
-            for tr, _, _ in groups
-        ]
+        bones = [tr.bone_lengths for tr, _, _ in groups]
         lengths = None
         if f.bone_lengths:
             lengths = np.stack(
@@ -343,10 +340,9 @@ class Fuser:
         if f.kalman_output:
             kfs = []
             for (track, _, _), h in zip(groups, has_ref, strict=True):
-                kf = track.state.get("kalman")
-                if kf is None or not h:
-                    kf = track.state["kalman"] = ConstantVelocityKalman(q=_OUTPUT_Q)
-                kfs.append(kf)
+                if track.kalman is None or not h:
+                    track.kalman = ConstantVelocityKalman(q=_OUTPUT_Q)
+                kfs.append(track.kalman)
             X = ConstantVelocityKalman.update_many(
                 kfs, X, np.where(np.isnan(fe), 50.0, fe) / 100.0, dt
             )

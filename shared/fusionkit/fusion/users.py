@@ -23,6 +23,7 @@ from dataclasses import dataclass, field
 import numpy as np
 from scipy.optimize import linear_sum_assignment
 
+from fusionkit.fusion.filters import BoneLengths, ConstantVelocityKalman
 from fusionkit.skeleton import JointType as J
 
 __all__ = ["Observation", "Track", "assign", "torso_distances"]
@@ -64,7 +65,8 @@ class Track:
     positions: np.ndarray  # (25, 3) last fused output
     velocity: np.ndarray  # (25, 3) m/s
     members: set[tuple[str, int]] = field(default_factory=set)
-    state: dict = field(default_factory=dict)  # per-user filter state (fuser's)
+    bone_lengths: BoneLengths = field(default_factory=BoneLengths)  # the user's bones
+    kalman: ConstantVelocityKalman | None = None  # the output filter, while one runs
 
     def predict(self, t_ns: int, horizon_s: float = 0.3) -> np.ndarray:
         dt = min(max((t_ns - self.t_ns) / 1e9, 0.0), horizon_s)
