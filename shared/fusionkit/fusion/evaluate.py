@@ -172,6 +172,14 @@ def truth_at(session: Session, t_ns: np.ndarray, world2main: RigidTransform) -> 
     return X @ world2main.rotation.T + world2main.translation
 
 
+def nearest_user(users: list[np.ndarray], truth: np.ndarray) -> tuple[int, np.ndarray]:
+    """(index, per-joint errors (25,) cm) of the user among ``users`` (each (25, 3)) nearest
+    the truth (25, 3) by the median joint distance: who the participant is (scoring only)."""
+    d = [float(np.nanmedian(np.linalg.norm(P - truth, axis=-1))) for P in users]
+    k = int(np.argmin(d))
+    return k, np.linalg.norm(users[k] - truth, axis=-1) * 100
+
+
 def _by_tick(session: Session, ticks: np.ndarray):
     """(tick index, tick ns, the arrivals since the previous tick) for every tick."""
     arr = session.arrivals
@@ -205,13 +213,9 @@ def run_config(
             ticks_total += 1
             if not frame.users:
                 continue
-            d = [
-                float(np.nanmedian(np.linalg.norm(u.positions - truth[n], axis=-1)))
-                for u in frame.users
-            ]
-            u = frame.users[int(np.argmin(d))]
-            errs.append(np.linalg.norm(u.positions - truth[n], axis=-1) * 100)
-            ids.add(u.user_id)
+            k, e = nearest_user([u.positions for u in frame.users], truth[n])
+            errs.append(e)
+            ids.add(frame.users[k].user_id)
             extra_users += len(frame.users) - 1
         ids_per_session.append(len(ids))
         if progress is not None:

@@ -50,6 +50,7 @@ import numpy as np
 from fusionkit.errormodel.onnx_model import ErrorModel
 from fusionkit.fusion.evaluate import (
     Session,
+    nearest_user,
     summarise,
     table1_joints,
     truth_at,
@@ -149,10 +150,7 @@ class LiveRun:
 
 def _nearest_user_errors(users: list[np.ndarray], truth: np.ndarray) -> np.ndarray | None:
     """Per-joint errors (25,) cm of the user nearest the truth (as run_config picks it)."""
-    if not users:
-        return None
-    d = [float(np.nanmedian(np.linalg.norm(P - truth, axis=-1))) for P in users]
-    return np.linalg.norm(users[int(np.argmin(d))] - truth, axis=-1) * 100
+    return nearest_user(users, truth)[1] if users else None
 
 
 def _block_se(t_ns: np.ndarray, E: np.ndarray, t0_ns: int) -> tuple[float, int]:
