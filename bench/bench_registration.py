@@ -6,7 +6,7 @@ Run: python bench/bench_registration.py [--seconds S] [--sizes N,N,...] [--round
 Data: the simulated default rig (``default_rig``: 4 sensors on a 3 m circle, 1 person, natural
 movement), stepped with ``RigSimulator`` for --seconds, every body frame rated as the services
 rate it (``rate_frame`` with one ``HeuristicsTracker`` and ``load_default_model()``), in arrival
-order and stamped with the true capture time (as ``fusionkit.registration.evaluate`` does). The
+order and stamped with the true capture time (as ``fusionkit.evaluation.registration`` does). The
 rated frames are generated once, before anything is timed.
 
 Figures printed (and written to --json / --png):
@@ -62,10 +62,10 @@ import numpy as np
 from benchutil import cpu_s, progress, system_busy_s, versions
 
 from fusionkit.errormodel.rating import load_default_model
+from fusionkit.evaluation.registration import rated_arrivals
 from fusionkit.frames import body_arrays
 from fusionkit.geometry import kabsch
 from fusionkit.registration import relative as relative_module
-from fusionkit.registration.evaluate import rated_arrivals
 from fusionkit.registration.registrar import Registrar, RegistrarSettings
 from fusionkit.registration.relative import BONE_CHILDREN, bone_weights
 from fusionkit.registration.solve import solve_pair

@@ -68,7 +68,7 @@ EVAL_RIGS = {"default": 1.5, "wide": 2.0}
 
 
 def _eval_spec(args: argparse.Namespace):
-    from fusionkit.fusion.evaluate import EvalSpec
+    from fusionkit.evaluation.fusion import EvalSpec
 
     if args.quick and (args.participants is not None or args.duration is not None):
         raise ValueError(
@@ -103,7 +103,7 @@ def _cmd_eval_online(args: argparse.Namespace) -> int:
     import orjson
 
     from fusionkit.errormodel.rating import load_default_model
-    from fusionkit.fusion.online import OnlineSpec, evaluate_online, format_online
+    from fusionkit.evaluation.online import OnlineSpec, evaluate_online, format_online
 
     given = [
         flag for name, (flag, default) in _NOT_ONLINE.items() if getattr(args, name) != default
@@ -147,8 +147,8 @@ def _cmd_eval_online(args: argparse.Namespace) -> int:
 def _cmd_eval(args: argparse.Namespace) -> int:
     from fusionkit.errormodel.onnx_model import load_error_model_file
     from fusionkit.errormodel.rating import load_default_model
-    from fusionkit.fusion.evaluate import evaluate
-    from fusionkit.fusion.report import format_report, write_report
+    from fusionkit.evaluation.fusion import evaluate
+    from fusionkit.evaluation.fusion_report import format_report, write_report
 
     if args.online:
         return _cmd_eval_online(args)
@@ -168,7 +168,7 @@ def _cmd_eval(args: argparse.Namespace) -> int:
 def _cmd_sim_report(args: argparse.Namespace) -> int:
     import orjson
 
-    from fusionkit.sim.report import calibration_report, format_report, plot_per_joint
+    from fusionkit.evaluation.sim_report import calibration_report, format_report, plot_per_joint
     from fusionkit.sim.rig import default_rig
 
     spec = default_rig(n_sensors=args.sensors, seed=args.seed)
@@ -195,9 +195,9 @@ def _cmd_registration_eval(args: argparse.Namespace) -> int:
 
     from fusionkit.errormodel.onnx_model import load_error_model_file
     from fusionkit.errormodel.rating import load_default_model
-    from fusionkit.registration.evaluate import evaluate
+    from fusionkit.evaluation.registration import evaluate
+    from fusionkit.evaluation.registration_report import format_report, plot_convergence
     from fusionkit.registration.registrar import RegistrarSettings
-    from fusionkit.registration.report import format_report, plot_convergence
     from fusionkit.sim.rig import default_rig
 
     rig = default_rig(
@@ -276,7 +276,8 @@ def _cmd_train(args: argparse.Namespace) -> int:
     import orjson
 
     from fusionkit.errormodel.dataset import StudyConfig
-    from fusionkit.errormodel.train import TrainConfig, train, write_outputs
+    from fusionkit.errormodel.train import TrainConfig, train
+    from fusionkit.evaluation.errormodel_report import write_outputs
 
     study = StudyConfig(seed=args.seed)
     if args.minutes is not None:

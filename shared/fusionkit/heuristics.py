@@ -34,6 +34,7 @@ from __future__ import annotations
 
 import numpy as np
 
+from fusionkit.camera_model import KINECT_V2_HALF_FOV_DEG
 from fusionkit.frames import BodyFrame
 from fusionkit.skeleton import JOINT_COUNT, MIRROR, PARENTS, ROOT, TrackingState
 from fusionkit.skeleton import JointType as J
@@ -72,8 +73,6 @@ FEATURE_COUNT = len(FEATURES)
     FEATURE_COUNT
 )
 
-#: Half of the Kinect v2 depth camera's field of view (70.6 x 60 degrees), horizontal, vertical.
-KINECT_V2_HALF_FOV_DEG: tuple[float, float] = (35.3, 30.0)
 
 #: Coordinates are clipped to +- this many metres (the Kinect sees to ~8 m): keeps squares finite.
 POSITION_LIMIT_M = 100.0

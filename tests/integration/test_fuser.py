@@ -26,6 +26,7 @@ import orjson
 import pytest
 
 from fusionkit.errormodel.rating import load_default_model, rate_frame
+from fusionkit.evaluation.registration import true_sensor2main
 from fusionkit.fusion.fuser import FuserSettings
 from fusionkit.geometry import RigidTransform
 from fusionkit.heuristics import HeuristicsTracker
@@ -49,7 +50,6 @@ from fusionkit.mesh.messages import (
 )
 from fusionkit.mesh.service import serve
 from fusionkit.mesh.session import MeshSettings, close_session, open_session
-from fusionkit.registration.evaluate import true_sensor2main
 from fusionkit.sim.rig import RigSimulator, default_rig
 from fusionkit_services.fuser.service import SERVICE, FuserConfig
 from fusionkit_services.fuser.service import main as fuser_main

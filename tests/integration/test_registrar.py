@@ -21,6 +21,7 @@ import orjson
 import pytest
 
 from fusionkit.errormodel.rating import load_default_model, rate_frame
+from fusionkit.evaluation.registration import transform_error, true_sensor2main
 from fusionkit.geometry import RigidTransform
 from fusionkit.heuristics import HeuristicsTracker
 from fusionkit.mesh.bridge import aget, control_publisher, latched_subscriber
@@ -35,7 +36,6 @@ from fusionkit.mesh.messages import (
 )
 from fusionkit.mesh.service import serve
 from fusionkit.mesh.session import MeshSettings, close_session, open_session
-from fusionkit.registration.evaluate import transform_error, true_sensor2main
 from fusionkit.registration.store import load_state
 from fusionkit.sim.rig import RigSimulator, default_rig
 from fusionkit_services.registrar.service import SERVICE, RegistrarConfig

@@ -17,7 +17,6 @@ from fusionkit.errormodel.dataset import (
     build_study,
     study_layout,
 )
-from fusionkit.errormodel.report import PNG_NAMES, format_report, write_outputs
 from fusionkit.errormodel.train import (
     FEATURE_NAMES,
     HEURISTICS,
@@ -34,6 +33,7 @@ from fusionkit.errormodel.train import (
     run_training,
     train,
 )
+from fusionkit.evaluation.errormodel_report import PNG_NAMES, format_report, write_outputs
 from fusionkit.heuristics import FEATURES
 from fusionkit.sim.body import DEFAULT_BUILDS
 from fusionkit.sim.rig import PersonSpec, RigSimulator, RigSpec

@@ -1,11 +1,10 @@
-"""``fusionkit eval``'s report (fusionkit.fusion.report) on synthetic report dicts built to the
-spec of fusionkit.fusion.evaluate.evaluate, the ``eval`` arguments, and (slow) the command end to
-end when the evaluation exists."""
+"""``fusionkit eval``'s report (fusionkit.evaluation.fusion_report) on synthetic report dicts
+built to the spec of fusionkit.evaluation.fusion.evaluate, the ``eval`` arguments, and (slow)
+the command end to end."""
 
 from __future__ import annotations
 
 import copy
-import importlib
 import json
 import os
 
@@ -13,7 +12,7 @@ import numpy as np
 import pytest
 
 from fusionkit.cli import build_parser, main
-from fusionkit.fusion.report import (
+from fusionkit.evaluation.fusion_report import (
     PAPER,
     format_report,
     plot_report,
@@ -349,12 +348,7 @@ def test_eval_progress_bar_shows_the_stage_and_clamps_the_fraction():
         assert (bar.n, bar.desc) == (25.0, "evaluating: fusing")
 
 
-def _has_evaluate() -> bool:
-    return hasattr(importlib.import_module("fusionkit.fusion.evaluate"), "evaluate")
-
-
 @pytest.mark.slow
-@pytest.mark.skipif(not _has_evaluate(), reason="fusionkit.fusion.evaluate.evaluate not there yet")
 def test_eval_quick_end_to_end(tmp_path, capsys):
     out = tmp_path / "x.json"
     assert main(["eval", "--quick", "--json", str(out)]) == 0

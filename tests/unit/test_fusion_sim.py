@@ -7,7 +7,7 @@ import numpy as np
 import pytest
 
 from fusionkit.errormodel.rating import load_default_model
-from fusionkit.fusion.evaluate import EvalSpec, prepare, run_config, score_baselines, summarise
+from fusionkit.evaluation.fusion import EvalSpec, prepare, run_config, score_baselines, summarise
 from fusionkit.fusion.settings import FuserSettings
 
 

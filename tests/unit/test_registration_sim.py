@@ -6,7 +6,7 @@ from __future__ import annotations
 import pytest
 
 from fusionkit.errormodel.rating import load_default_model
-from fusionkit.registration.evaluate import evaluate
+from fusionkit.evaluation.registration import evaluate
 from fusionkit.registration.registrar import POOR_DIVERSITY_NOTE
 from fusionkit.sim.rig import default_rig
 

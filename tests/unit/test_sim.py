@@ -12,6 +12,7 @@ import dataclasses
 import numpy as np
 import pytest
 
+from fusionkit.evaluation.sim_report import calibration_report
 from fusionkit.geometry import RigidTransform
 from fusionkit.sim.body import DEFAULT_BUILDS, BodyBuild, PoseControls, forward_kinematics
 from fusionkit.sim.clock import SIM_EPOCH_NS, NodeClock
@@ -25,7 +26,6 @@ from fusionkit.sim.motion import (
     _Scripter,
     rest_state,
 )
-from fusionkit.sim.report import calibration_report
 from fusionkit.sim.rig import (
     GRID_HZ,
     PersonSpec,

@@ -80,7 +80,6 @@ __all__ = [
     "fit_final_models",
     "train",
     "run_training",
-    "write_outputs",
 ]
 
 MODEL_KINDS = ("state_linear", "linear", "gamma", "boosting")
@@ -691,11 +690,3 @@ def train(cfg: TrainConfig | None = None, *, progress: bool = False, study=None)
 def run_training(cfg: TrainConfig | None = None, *, progress: bool = False) -> dict:
     """`fusionkit train`: the JSON-ready report (:func:`train` keeps the fitted models)."""
     return train(cfg, progress=progress).report
-
-
-def write_outputs(report: dict, json_path, png_dir=None) -> list:
-    """Write the report as JSON (plus the markdown tables beside it) and the PNGs; see
-    :func:`fusionkit.errormodel.report.write_outputs`."""
-    from fusionkit.errormodel.report import write_outputs as _write
-
-    return _write(report, json_path, png_dir)

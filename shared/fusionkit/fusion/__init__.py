@@ -8,7 +8,7 @@ Pure numpy cores, no I/O; the fuser service and ``fusionkit eval`` run the same 
 * :mod:`.filters` — Kalman filters, bone lengths, shoulder alignment, velocity limit, mirroring.
 * :mod:`.fuse` — the joint and bone data models x best / weighted / outlier (equation 2).
 * :mod:`.fuser` — :class:`~.fuser.Fuser`, the whole per-frame pipeline.
-* :mod:`.baselines` — the comparisons of the evaluation (tracked mean, Caon, Kitsikidis).
-* :mod:`.evaluate`, :mod:`.report` — ``fusionkit eval`` (offline, against the simulator's truth);
-  :mod:`.online` — ``fusionkit eval --online`` (the live mesh against the same cores offline).
+
+Its evaluation against the simulator's truth (``fusionkit eval``, the baselines, the online
+comparison) lives in :mod:`fusionkit.evaluation`.
 """

@@ -11,7 +11,7 @@ import math
 from dataclasses import asdict, dataclass, field, fields, replace
 from typing import Any
 
-from fusionkit.registration.registrar import KINECT_V2_DEPTH_BIAS_M
+from fusionkit.camera_model import KINECT_V2_DEPTH_BIAS_M, KINECT_V2_SENSOR_LAG_S
 
 __all__ = ["APPROACHES", "BONE_ANCHORS", "DATA_MODELS", "FilterSettings", "FuserSettings"]
 
@@ -88,7 +88,7 @@ class FuserSettings:
     delay_s: float = 0.035
     sensor_timeout_s: float = 0.5
     max_extrapolation_s: float = 0.1
-    sensor_lag_s: float = 0.03
+    sensor_lag_s: float = KINECT_V2_SENSOR_LAG_S
     data_model: str = "bone"
     bone_anchor: str = "all"
     bone_weight: float = 4.0

@@ -22,6 +22,7 @@ import numpy as np
 from scipy.sparse import csr_matrix
 from scipy.sparse.csgraph import dijkstra
 
+from fusionkit.camera_model import KINECT_V2_DEPTH_BIAS_M
 from fusionkit.frames import BodyFrame, body_arrays
 from fusionkit.geometry import RigidTransform, rotation_angle_deg
 from fusionkit.registration.cloud import PairCloud
@@ -61,12 +62,9 @@ USER_MODES = ("single", "pose")
 #: model's prior; estimated per pair and pooled with the prior by inverse variance (all
 #: sensors are the same camera model); estimated per pair; or not corrected.
 DEPTH_BIAS_MODES = ("prior", "pooled", "per-pair", "off")
-#: Prior of the Kinect v2 joints' depth bias (m) for trunk, girdle and limb joints: how much
-#: nearer the camera than the joint centre the skeleton tracker places a joint, about the
-#: body's half-thickness there seen by a time-of-flight camera. This is the value the
-#: simulator models (docs/simulator.md); 30 s of one user rarely determine it to better than
-#: 1-2 cm (docs/registration.md), so the data refine it only when they are informative.
-KINECT_V2_DEPTH_BIAS_M = (0.025, 0.02, 0.015)
+# The depth-bias prior is the camera model's (fusionkit.camera_model); 30 s of one user rarely
+# determine it to better than 1-2 cm (docs/registration.md), so the data refine it only when
+# they are informative.
 #: Joint id under which marker observations enter a pair cloud.
 MARKER_JOINT = JOINT_COUNT
 _NO_DIVERSITY = Diversity((0.0, 0.0, 0.0), 0, True)

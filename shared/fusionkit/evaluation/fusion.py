@@ -21,15 +21,15 @@ from dataclasses import dataclass, field
 import numpy as np
 
 from fusionkit.errormodel.onnx_model import ErrorModel
+from fusionkit.evaluation.baselines import BASELINES, RawObservation
+from fusionkit.evaluation.fusion_report import PAPER
+from fusionkit.evaluation.registration import evaluate as evaluate_registration
+from fusionkit.evaluation.registration import rated_chunks, transform_error, true_sensor2main
 from fusionkit.frames import body_arrays
-from fusionkit.fusion.baselines import BASELINES, RawObservation
 from fusionkit.fusion.fuser import Fuser
-from fusionkit.fusion.report import PAPER
 from fusionkit.fusion.settings import FuserSettings
 from fusionkit.fusion.sync import SensorBuffer
 from fusionkit.geometry import RigidTransform
-from fusionkit.registration.evaluate import evaluate as evaluate_registration
-from fusionkit.registration.evaluate import rated_chunks, transform_error, true_sensor2main
 from fusionkit.sim.body import DEFAULT_BUILDS
 from fusionkit.sim.motion import CaptureArea
 from fusionkit.sim.rig import PersonSpec, RigSpec, default_rig

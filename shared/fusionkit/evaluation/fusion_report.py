@@ -10,7 +10,7 @@
 * PNGs (matplotlib, Agg) of the per-group errors, the combinations, the delays and the filters;
 * :func:`write_report`: the JSON (atomically), the Markdown and the PNGs.
 
-The report dict is the one of :func:`fusionkit.fusion.evaluate.evaluate`; any summary in it may
+The report dict is the one of :func:`fusionkit.evaluation.fusion.evaluate`; any summary in it may
 be ``None`` (a method that produced no output), shown as "—".
 """
 

@@ -48,17 +48,17 @@ from pathlib import Path
 import numpy as np
 
 from fusionkit.errormodel.onnx_model import ErrorModel
-from fusionkit.fusion.evaluate import (
+from fusionkit.evaluation.fusion import (
     Session,
     nearest_user,
     summarise,
     table1_joints,
     truth_at,
 )
+from fusionkit.evaluation.registration import transform_error, true_sensor2main
 from fusionkit.fusion.fuser import Fuser
 from fusionkit.fusion.settings import FuserSettings
 from fusionkit.geometry import RigidTransform
-from fusionkit.registration.evaluate import transform_error, true_sensor2main
 from fusionkit.sim.rig import RigSpec, default_rig
 from fusionkit.skeleton import JOINT_COUNT
 

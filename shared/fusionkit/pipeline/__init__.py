@@ -1,0 +1,14 @@
+"""The pipeline (layer 2 of DESIGN.md): *when* the cores run, written once.
+
+The fuser service, ``fusionkit eval`` (offline) and ``fusionkit eval --online`` all drive these
+with a clock they own (the event loop's, or simulated time), so a stage added later is
+scheduled in one place:
+
+* :mod:`.schedule` — :class:`~.schedule.TickSchedule`, the output ticks (rate, missed ticks,
+  re-anchoring on a new rate), :func:`~.schedule.fuse_time_ns` (a tick's fused time, the delay
+  behind it) and :class:`~.schedule.SolveSchedule`, when the registrar solves.
+* :mod:`.placement` — :func:`~.placement.usable_transform`, which registrations place a sensor
+  in the world (registered -> its transform, the main sensor -> the identity, else none).
+
+Pure and synchronous: no I/O, no mesh, no environment (``tests/unit/test_architecture.py``).
+"""
