@@ -10,18 +10,17 @@ only when the last of them goes.
 
 from __future__ import annotations
 
-import logging
 import threading
 from dataclasses import dataclass
-from typing import Literal, Self
+from typing import Literal
 
 import zenoh
 
-from .bridge import BufferClosed, DropOldestBuffer, _check_timeout, _collect_replies, _key_expr
+from .buffer import DropOldestBuffer
+from .entity import BufferedStream, _key_expr
+from .queries import _check_timeout, _collect_replies
 
 __all__ = ["AliveEvent", "AliveWatcher", "declare_alive", "list_alive"]
-
-log = logging.getLogger(__name__)
 
 
 def declare_alive(session: zenoh.Session, key: str) -> zenoh.LivelinessToken:
@@ -44,7 +43,7 @@ class AliveEvent:
     key: str
 
 
-class AliveWatcher:
+class AliveWatcher(BufferedStream[AliveEvent]):
     """Track the liveliness tokens matching `key_expr`.
 
     Construct, iterate and close on the event loop thread. The liveliness subscriber is declared
@@ -52,8 +51,11 @@ class AliveWatcher:
     construction. `alive` (a frozenset of keys) is updated as events arrive on Zenoh's callback
     thread, so it is current even if nobody iterates; ``async for ev in watcher`` yields
     `AliveEvent`s in arrival order from a drop-oldest buffer of `maxlen` events
-    (`dropped` counts overflow). Also an async context manager.
+    (`dropped` counts overflow; the `alive` set is unaffected by it). Also an async context
+    manager.
     """
+
+    _kind = "liveliness subscriber"
 
     def __init__(self, session: zenoh.Session, key_expr: str, *, maxlen: int = 1024) -> None:
         ke = _key_expr(key_expr, "key_expr")
@@ -62,9 +64,7 @@ class AliveWatcher:
         self._lock = threading.Lock()
         self._alive: frozenset[str] = frozenset()
         self._closed = False
-        self._subscriber = session.liveliness().declare_subscriber(
-            ke, self._on_sample, history=True
-        )
+        self._entity = session.liveliness().declare_subscriber(ke, self._on_sample, history=True)
 
     def _on_sample(self, sample: zenoh.Sample) -> None:
         """Zenoh callback thread: update the live set and enqueue the event (no Zenoh calls)."""
@@ -79,37 +79,6 @@ class AliveWatcher:
     def alive(self) -> frozenset[str]:
         """Keys whose token is currently alive (any thread may read)."""
         return self._alive
-
-    @property
-    def dropped(self) -> int:
-        """Events lost because the buffer was full (the `alive` set is unaffected)."""
-        return self._buffer.dropped
-
-    def __aiter__(self) -> Self:
-        return self
-
-    async def __anext__(self) -> AliveEvent:
-        try:
-            return await self._buffer.get()
-        except BufferClosed:
-            raise StopAsyncIteration from None
-
-    def close(self) -> None:
-        """Undeclare the liveliness subscriber and end iteration; idempotent; loop thread."""
-        if self._closed:
-            return
-        self._closed = True
-        try:
-            self._subscriber.undeclare()
-        except zenoh.ZError as exc:  # session already closed
-            log.debug("undeclare liveliness subscriber %s: %s", self.key_expr, exc)
-        self._buffer.close()
-
-    async def __aenter__(self) -> Self:
-        return self
-
-    async def __aexit__(self, *_exc: object) -> None:
-        self.close()
 
 
 async def list_alive(session: zenoh.Session, key_expr: str, timeout_s: float = 1.0) -> list[str]:
