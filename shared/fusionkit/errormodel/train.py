@@ -45,28 +45,40 @@ split gain cannot be split by joint; the split-gain shares of the 25 per-joint m
 from __future__ import annotations
 
 import copy
-import sys
 import time
 from collections.abc import Iterable
-from dataclasses import asdict, dataclass, field, replace
+from dataclasses import dataclass
 
 import numpy as np
-from sklearn.base import BaseEstimator, RegressorMixin
-from sklearn.compose import ColumnTransformer
-from sklearn.impute import SimpleImputer
-from sklearn.linear_model import GammaRegressor, LinearRegression
-from sklearn.model_selection import LeaveOneGroupOut
-from sklearn.pipeline import Pipeline
-from sklearn.preprocessing import OneHotEncoder, PowerTransformer, StandardScaler
 
-from fusionkit.errormodel.dataset import StudyConfig, StudyData, build_study
-from fusionkit.heuristics import FEATURES
-from fusionkit.skeleton import JOINT_COUNT, JOINT_GROUPS, JOINT_NAMES, TrackingState
+from fusionkit.errormodel.dataset import StudyData, build_study
+from fusionkit.errormodel.estimators import (
+    FEATURE_NAMES,
+    HEURISTICS,
+    MODEL_KINDS,
+    BoostingParams,
+    PerJointBoosting,
+    TrainConfig,
+    fit_model,
+    make_model,
+)
+from fusionkit.errormodel.validation import (  # noqa: F401 (_permute_within_joint: tests)
+    _bar,
+    _gain_shares,
+    _influence,
+    _joint_mean_oof,
+    _permute_within_joint,
+    cross_validate,
+    offsets,
+    participant_folds,
+)
+from fusionkit.skeleton import JOINT_NAMES
 from fusionkit.skeleton import JointType as J
 
 __all__ = [
     "MODEL_KINDS",
     "FEATURE_NAMES",
+    "HEURISTICS",
     "PAPER",
     "BoostingParams",
     "TrainConfig",
@@ -82,13 +94,6 @@ __all__ = [
     "run_training",
 ]
 
-MODEL_KINDS = ("state_linear", "linear", "gamma", "boosting")
-
-FEATURE_NAMES = FEATURES  # the columns of every model's input
-JOINT_COL, STATE_COL = 0, 1
-NUMERIC_COLS = list(range(2, len(FEATURE_NAMES)))
-HEURISTICS = FEATURE_NAMES[1:]  # the paper's 8 heuristics (the joint is not one)
-STATES = tuple(float(s) for s in TrackingState)  # 0 not tracked, 1 inferred, 2 tracked
 
 #: The paper's figures (cm unless a share).
 PAPER = {
@@ -109,355 +114,6 @@ PAPER = {
 _CENTRAL = (J.SpineBase, J.SpineMid, J.SpineShoulder, J.Neck)
 _WRISTS = (J.WristLeft, J.WristRight)
 _FEET = (J.FootLeft, J.FootRight)
-
-
-@dataclass(frozen=True)
-class BoostingParams:
-    """LightGBM parameters of the boosting models (per-joint ones: see TrainConfig).
-    subsample < 1 makes it *stochastic* gradient boosting (Friedman 2002, the paper's [6]).
-    n_jobs 1: on the 2 shared cores LightGBM's spinning OpenMP threads collapse when anything
-    else runs (measured here: 100 trees on 100k rows 6.5 s with 1 thread, 42 s with 2)."""
-
-    n_estimators: int = 500
-    num_leaves: int = 31
-    learning_rate: float = 0.05
-    min_child_samples: int = 200
-    subsample: float = 0.8
-    n_jobs: int = 1  # OpenMP threads (see above)
-
-    def __post_init__(self) -> None:
-        for name in ("n_estimators", "num_leaves", "min_child_samples", "n_jobs"):
-            if getattr(self, name) < 1:
-                raise ValueError(f"boosting.{name}: must be >= 1, got {getattr(self, name)}")
-        if not 0 < self.learning_rate <= 1 or not 0 < self.subsample <= 1:
-            raise ValueError(
-                f"boosting: learning_rate and subsample must be in (0, 1], got "
-                f"{self.learning_rate}, {self.subsample}"
-            )
-
-
-@dataclass(frozen=True)
-class TrainConfig:
-    """The study to simulate and how to fit and compare the models.
-
-    seed: for the models (bagging) and the permutations (the study has its own seed);
-    gamma_alpha: L2 penalty of the gamma GLM (tiny: it only fixes the one-hot collinearity);
-    min_error_cm: the gamma fits need y > 0, so y is clipped to this below (offsets use the
-    measured y); per_joint_margin: the 25 per-joint models replace the categorical one only if
-    their offset is lower by more than this fraction; compare_per_joint: fit them at all;
-    per_joint_n_estimators: trees of each per-joint model (it sees 1/25 of the rows; onnx-notes
-    §4 measured 25 x 150 trees better than 25 x 500; 25 x 200 is still 10 times the trees of
-    the one model);
-    influence_rows_per_fold: the permutations are scored on a random sample of at most this many
-    held-out rows per fold (prediction is the cost; the explained error uses every row);
-    numeric_transform: "yeo-johnson" or "standard", the linear models' numeric heuristics.
-    """
-
-    study: StudyConfig = field(default_factory=StudyConfig)
-    seed: int = 0
-    boosting: BoostingParams = field(default_factory=BoostingParams)
-    gamma_alpha: float = 1e-4
-    min_error_cm: float = 0.1
-    per_joint_margin: float = 0.05
-    compare_per_joint: bool = True
-    per_joint_n_estimators: int = 200
-    influence_rows_per_fold: int = 40_000
-    numeric_transform: str = "yeo-johnson"
-
-    def __post_init__(self) -> None:
-        if not self.min_error_cm > 0:
-            raise ValueError(f"min_error_cm: must be positive, got {self.min_error_cm}")
-        if self.numeric_transform not in ("yeo-johnson", "standard"):
-            raise ValueError(
-                f"numeric_transform: 'yeo-johnson' or 'standard', got {self.numeric_transform!r}"
-            )
-        if self.per_joint_n_estimators < 1:
-            raise ValueError(
-                f"per_joint_n_estimators: must be >= 1, got {self.per_joint_n_estimators}"
-            )
-        if self.influence_rows_per_fold < JOINT_COUNT:
-            raise ValueError(
-                f"influence_rows_per_fold: must be >= {JOINT_COUNT}, "
-                f"got {self.influence_rows_per_fold}"
-            )
-        if self.gamma_alpha < 0 or self.per_joint_margin < 0:
-            raise ValueError(
-                f"gamma_alpha and per_joint_margin: must be >= 0, got {self.gamma_alpha}, "
-                f"{self.per_joint_margin}"
-            )
-
-    def to_dict(self) -> dict:
-        d = {k: v for k, v in asdict(self).items() if k != "study"}
-        d["study"] = self.study.to_dict()
-        return d
-
-
-# --- the models ----------------------------------------------------------------------------------
-
-
-def _design(state_only: bool, numeric_transform: str = "yeo-johnson") -> ColumnTransformer:
-    """The raw (N, 10) matrix -> the linear models' design: one-hot joint and state (fixed
-    categories, so every fold has the same columns; an unknown or NaN id gives all zeros), the
-    other heuristics median-imputed (a NaN feature still gives a finite error) and standardised,
-    after a Yeo-Johnson transform unless numeric_transform is "standard"."""
-    onehot = {"categories": [list(STATES)], "handle_unknown": "ignore", "sparse_output": False}
-    if state_only:
-        return ColumnTransformer([("state", OneHotEncoder(**onehot), [STATE_COL])])
-    onehot["categories"] = [[float(j) for j in range(JOINT_COUNT)], list(STATES)]
-    scale = StandardScaler() if numeric_transform == "standard" else PowerTransformer()
-    numeric = Pipeline([("impute", SimpleImputer(strategy="median")), ("scale", scale)])
-    return ColumnTransformer(
-        [
-            ("joint_state", OneHotEncoder(**onehot), [JOINT_COL, STATE_COL]),
-            ("heuristics", numeric, NUMERIC_COLS),
-        ]
-    )
-
-
-def _lgbm(p: BoostingParams, seed: int):
-    from lightgbm import LGBMRegressor
-
-    return LGBMRegressor(
-        objective="gamma",
-        n_estimators=p.n_estimators,
-        num_leaves=p.num_leaves,
-        learning_rate=p.learning_rate,
-        min_child_samples=p.min_child_samples,
-        subsample=p.subsample,
-        subsample_freq=1 if p.subsample < 1 else 0,
-        n_jobs=p.n_jobs,
-        random_state=seed,
-        deterministic=True,
-        force_row_wise=True,
-        verbose=-1,
-    )
-
-
-class PerJointBoosting(RegressorMixin, BaseEstimator):
-    """25 gamma boosting models, one per joint, routed by the joint id in column 0 (the
-    alternative to one model with a categorical joint feature). models_: {joint id: model}."""
-
-    def __init__(self, params: BoostingParams | None = None, seed: int = 0):
-        self.params = params
-        self.seed = seed
-
-    def fit(self, X: np.ndarray, y: np.ndarray):
-        joints = X[:, JOINT_COL].astype(np.int64)
-        self.models_ = {}
-        for j in np.unique(joints):
-            rows = joints == j
-            self.models_[int(j)] = _lgbm(self.params or BoostingParams(), self.seed).fit(
-                X[rows], y[rows]
-            )
-        return self
-
-    def predict(self, X: np.ndarray) -> np.ndarray:
-        joints = X[:, JOINT_COL].astype(np.int64)
-        missing = sorted(set(np.unique(joints).tolist()) - set(self.models_))
-        if missing:
-            raise ValueError(f"PerJointBoosting: no model for joint ids {missing}")
-        out = np.empty(len(X))
-        for j, model in self.models_.items():
-            rows = joints == j
-            if rows.any():
-                out[rows] = model.predict(X[rows])
-        return out
-
-
-def make_model(kind: str, cfg: TrainConfig | None = None):
-    """An unfitted estimator of ``kind`` (MODEL_KINDS or "boosting_per_joint") over the raw
-    (N, 10) float32 matrix."""
-    cfg = cfg or TrainConfig()
-    if kind == "state_linear":
-        return Pipeline([("design", _design(True)), ("regressor", LinearRegression())])
-    if kind == "linear":
-        design = _design(False, cfg.numeric_transform)
-        return Pipeline([("design", design), ("regressor", LinearRegression())])
-    if kind == "gamma":
-        glm = GammaRegressor(alpha=cfg.gamma_alpha, solver="newton-cholesky", max_iter=300)
-        return Pipeline([("design", _design(False, cfg.numeric_transform)), ("regressor", glm)])
-    if kind == "boosting":
-        return _lgbm(cfg.boosting, cfg.seed)
-    if kind == "boosting_per_joint":
-        params = replace(cfg.boosting, n_estimators=cfg.per_joint_n_estimators)
-        return PerJointBoosting(params, cfg.seed)
-    raise ValueError(f"model kind: unknown {kind!r}; choose one of {MODEL_KINDS}")
-
-
-def fit_model(kind: str, X: np.ndarray, y: np.ndarray, cfg: TrainConfig | None = None):
-    """Fit a fresh ``kind`` model on X (N, 10) float32 and measured errors y (N,) cm.
-
-    The gamma fits (GLM and boosting) get y clipped to ``cfg.min_error_cm`` (they need y > 0);
-    the boosting model gets the joint id (column 0) as a categorical feature.
-    """
-    cfg = cfg or TrainConfig()
-    model = make_model(kind, cfg)
-    if kind in ("gamma", "boosting", "boosting_per_joint"):
-        y = np.maximum(y, cfg.min_error_cm)
-    if kind == "boosting":
-        return model.fit(X, y, categorical_feature=[JOINT_COL])
-    return model.fit(X, y)
-
-
-def participant_folds(participant: np.ndarray) -> list[tuple[np.ndarray, np.ndarray]]:
-    """Leave-one-participant-out folds: (train rows, test rows), one per participant."""
-    participant = np.asarray(participant)
-    if len(np.unique(participant)) < 2:
-        raise ValueError("participant_folds: need rows of at least 2 participants")
-    dummy = np.zeros((len(participant), 1))
-    return list(LeaveOneGroupOut().split(dummy, groups=participant))
-
-
-def _bar(total: int, desc: str, unit: str, enabled: bool):
-    from tqdm import tqdm
-
-    return tqdm(
-        total=total,
-        desc=desc,
-        unit=unit,
-        file=sys.stderr,
-        disable=None if enabled else True,
-        leave=False,
-    )
-
-
-def cross_validate(
-    kind: str,
-    study: StudyData,
-    folds: list[tuple[np.ndarray, np.ndarray]],
-    cfg: TrainConfig | None = None,
-    *,
-    progress: bool = False,
-) -> tuple[np.ndarray, list]:
-    """Out-of-fold predictions (N,) cm of ``kind`` and the fold models."""
-    cfg = cfg or TrainConfig()
-    oof = np.full(study.rows, np.nan)
-    models = []
-    with _bar(len(folds), f"CV {kind}", "fold", progress) as bar:
-        for train_rows, test_rows in folds:
-            model = fit_model(kind, study.X[train_rows], study.y[train_rows], cfg)
-            oof[test_rows] = model.predict(study.X[test_rows])
-            models.append(model)
-            bar.update()
-    return oof, models
-
-
-# --- metrics -------------------------------------------------------------------------------------
-
-
-def _per_joint(values: np.ndarray, joint: np.ndarray) -> np.ndarray:
-    """Mean of values (N,) per joint id -> (25,) (NaN for a joint without rows)."""
-    s = np.bincount(joint, weights=values, minlength=JOINT_COUNT)
-    n = np.bincount(joint, minlength=JOINT_COUNT)
-    return np.where(n > 0, s / np.maximum(n, 1), np.nan)
-
-
-def _clean(v: float) -> float | None:
-    return None if not np.isfinite(v) else float(v)
-
-
-def offsets(pred: np.ndarray, study: StudyData) -> dict:
-    """The offset mean |pred - measured| (cm): overall, per joint, per Table-1 group, per state."""
-    a = np.abs(pred - study.y)
-    pj = _per_joint(a, study.joint)
-    state = study.X[:, STATE_COL].astype(np.int64)
-    return {
-        "offset_cm": float(a.mean()),
-        "per_joint_offset_cm": {n: _clean(v) for n, v in zip(JOINT_NAMES, pj, strict=True)},
-        "per_group_offset_cm": {
-            g: _clean(np.nanmean(pj[list(js)])) for g, js in JOINT_GROUPS.items()
-        },
-        "per_state_offset_cm": {
-            TrackingState(s).name: float(a[state == s].mean()) for s in np.unique(state)
-        },
-        "per_state_rows": {
-            TrackingState(s).name: int(np.sum(state == s)) for s in np.unique(state)
-        },
-        # The runtime clamps predictions to >= 0; the offsets are of the model as fitted.
-        "negative_fraction": float(np.mean(pred < 0)),
-    }
-
-
-def _joint_mean_oof(study: StudyData, folds) -> np.ndarray:
-    """Out-of-fold prediction of a model that knows only the joint: its training-fold mean."""
-    oof = np.empty(study.rows)
-    for train_rows, test_rows in folds:
-        means = _per_joint(study.y[train_rows], study.joint[train_rows])
-        oof[test_rows] = means[study.joint[test_rows]]
-    return oof
-
-
-def _permute_within_joint(
-    X: np.ndarray, col: int, joint: np.ndarray, rng: np.random.Generator
-) -> np.ndarray:
-    """X with column ``col`` shuffled among the rows of each joint (its own distribution)."""
-    by_joint = np.argsort(joint, kind="stable")
-    shuffled = np.lexsort((rng.random(len(joint)), joint))  # same joint blocks, random inside
-    Xp = X.copy()
-    Xp[by_joint, col] = X[shuffled, col]
-    return Xp
-
-
-def _influence(
-    study: StudyData,
-    folds,
-    fold_models: list,
-    oof: np.ndarray,
-    baseline_oof: np.ndarray,
-    seed: int,
-    max_rows: int,
-    progress: bool,
-) -> tuple[dict, dict, dict, dict]:
-    """Permutation influence per joint and heuristic (see the module docstring).
-
-    Returns (explained {joint: fraction}, influence {joint: {h: fraction of the error}},
-    share {joint: {h: fraction of the explained error}}, delta {joint: {h: cm}})."""
-    rng = np.random.default_rng(np.random.SeedSequence([seed, 0xF163]))
-    a_model = _per_joint(np.abs(oof - study.y), study.joint)
-    a_base = _per_joint(np.abs(baseline_oof - study.y), study.joint)
-    explained = np.clip(1.0 - a_model / a_base, 0.0, 1.0)
-    delta = np.zeros((JOINT_COUNT, len(HEURISTICS)))
-    n = np.zeros(JOINT_COUNT)
-    with _bar(len(folds) * len(HEURISTICS), "influence", "perm", progress) as bar:
-        for (_, test_rows), model in zip(folds, fold_models, strict=True):
-            if len(test_rows) > max_rows:
-                test_rows = np.sort(rng.choice(test_rows, max_rows, replace=False))
-            X, y, joint = study.X[test_rows], study.y[test_rows], study.joint[test_rows]
-            n += np.bincount(joint, minlength=JOINT_COUNT)
-            a_ref = np.abs(oof[test_rows] - y)
-            for hi, name in enumerate(HEURISTICS):
-                Xp = _permute_within_joint(X, FEATURE_NAMES.index(name), joint, rng)
-                a_perm = np.abs(model.predict(Xp) - y)
-                # Summed per joint over folds, then divided by the joint's rows below.
-                delta[:, hi] += np.bincount(joint, a_perm - a_ref, minlength=JOINT_COUNT)
-                bar.update()
-    delta /= np.maximum(n, 1)[:, None]
-    pos = np.clip(delta, 0.0, None)
-    share = pos / np.maximum(pos.sum(axis=1, keepdims=True), 1e-12)
-    influence = share * explained[:, None]
-
-    def table(M):
-        return {
-            jn: {h: float(v) for h, v in zip(HEURISTICS, row, strict=True)}
-            for jn, row in zip(JOINT_NAMES, M, strict=True)
-        }
-
-    explained_d = {jn: _clean(v) for jn, v in zip(JOINT_NAMES, explained, strict=True)}
-    return explained_d, table(influence), table(share), table(delta)
-
-
-def _gain_shares(per_joint_fold_models: list[PerJointBoosting]) -> dict:
-    """Split-gain shares of the heuristics per joint, averaged over the per-joint fold models."""
-    gain = np.zeros((JOINT_COUNT, len(HEURISTICS)))
-    for pj in per_joint_fold_models:
-        for j, m in pj.models_.items():
-            g = m.booster_.feature_importance(importance_type="gain")[1:]  # drop the joint
-            gain[j] += g / max(g.sum(), 1e-12)
-    gain /= max(len(per_joint_fold_models), 1)
-    return {
-        jn: {h: float(v) for h, v in zip(HEURISTICS, row, strict=True)}
-        for jn, row in zip(JOINT_NAMES, gain, strict=True)
-    }
 
 
 def _ranking(report_models: dict) -> tuple[bool, list[str], str]:
