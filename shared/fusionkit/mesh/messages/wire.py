@@ -19,6 +19,7 @@ uses the messages, not these.
 from __future__ import annotations
 
 import math
+from collections.abc import Iterable
 from itertools import chain
 from typing import Any, ClassVar, NoReturn, Self
 
@@ -190,7 +191,8 @@ def float_array(v: Any, shape: tuple[int, ...], field: str) -> np.ndarray:
 
 
 def _numbers_only(v: list, ndim: int) -> bool:
-    flat = v
+    """Every element of the ``ndim``-deep nested lists ``v`` is a JSON number."""
+    flat: Iterable[Any] = v
     for _ in range(ndim - 1):
         flat = chain.from_iterable(flat)
     return set(map(type, flat)) <= NUMBER_TYPES
