@@ -13,14 +13,8 @@ clock to mesh time.
 * :func:`open_source`: any of them by name and options.
 """
 
-from fusionkit.capture.base import (
-    CapturedFrame,
-    CapturedTruth,
-    CaptureEvent,
-    CaptureSource,
-    CaptureSourceError,
-    nominal_kinect2_intrinsics,
-)
+from fusionkit.capture import base
+from fusionkit.capture.base import *  # noqa: F403 - its __all__, extended below
 from fusionkit.capture.factory import SOURCE_KINDS, SOURCE_OPTIONS, open_source
 from fusionkit.capture.kinect_v2 import KinectV2Source
 from fusionkit.capture.ntu import NtuSource
@@ -28,12 +22,6 @@ from fusionkit.capture.replay import ReplaySource
 from fusionkit.capture.sim import SimulatedRigSource
 
 __all__ = [
-    "CapturedFrame",
-    "CapturedTruth",
-    "CaptureEvent",
-    "CaptureSource",
-    "CaptureSourceError",
-    "nominal_kinect2_intrinsics",
     "SimulatedRigSource",
     "ReplaySource",
     "NtuSource",
@@ -42,3 +30,5 @@ __all__ = [
     "SOURCE_KINDS",
     "SOURCE_OPTIONS",
 ]
+#: ...and what every source shares: `fusionkit.capture.base`'s surface, listed there once.
+__all__ += base.__all__

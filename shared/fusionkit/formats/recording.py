@@ -26,10 +26,11 @@ the end record, fsyncs and renames it to ``<path>``. A file without its end reco
 Reading validates every line and raises :class:`RecordingError` naming the file, the line and the
 field of the first problem.
 
-The code is split along the format's seams and re-exported here (import from
-``fusionkit.formats.recording``): `.recording_types` (constants, the error, the record types),
-`.recording_fields` (field validation, the SensorInfo / Intrinsics codecs), `.recording_codec`
-(each record to and from JSON), `.recording_writer` and `.recording_reader`.
+The code is split along the format's seams and re-exported here: import from
+``fusionkit.formats.recording``, whose ``__all__`` is the one list of the public names.
+`.recording_types` holds the constants, the error and the record types; `.recording_fields` the
+field validation and the SensorInfo / Intrinsics codecs; `.recording_codec` each record to and
+from JSON; then `.recording_writer` and `.recording_reader`.
 """
 
 from __future__ import annotations

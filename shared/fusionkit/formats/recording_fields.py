@@ -15,13 +15,6 @@ import numpy as np
 from fusionkit.frames import Intrinsics, SensorInfo
 from fusionkit.skeleton import JOINT_COUNT
 
-__all__ = [
-    "intrinsics_to_dict",
-    "intrinsics_from_dict",
-    "sensor_info_to_dict",
-    "sensor_info_from_dict",
-]
-
 
 class _FieldError(ValueError):
     """A value failed validation; ``field`` is its dotted path inside the JSON object."""

@@ -38,8 +38,6 @@ from .recording_types import (
     TruthExtrinsics,
 )
 
-__all__ = ["Recording", "iter_records", "read_recording"]
-
 log = logging.getLogger(__name__)
 
 

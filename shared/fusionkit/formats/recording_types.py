@@ -10,21 +10,6 @@ from pathlib import Path
 from fusionkit.frames import BodyFrame, SensorInfo, TruthFrame
 from fusionkit.geometry import RigidTransform
 
-__all__ = [
-    "FORMAT_NAME",
-    "FORMAT_VERSION",
-    "POSITION_DECIMALS",
-    "QUAT_DECIMALS",
-    "TRUTH_RECORD_TYPES",
-    "RecordingError",
-    "RecordingHeader",
-    "BodyRecord",
-    "SensorTruth",
-    "TruthExtrinsics",
-    "RecordingEnd",
-    "Record",
-]
-
 FORMAT_NAME = "fusionkit-recording"
 #: The version this module writes, and the only one it reads (see the versioning policy in docs).
 FORMAT_VERSION = 1

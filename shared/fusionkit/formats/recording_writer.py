@@ -25,8 +25,6 @@ from .recording_types import (
     SensorTruth,
 )
 
-__all__ = ["RecordingWriter"]
-
 log = logging.getLogger(__name__)
 
 _DUMPS_OPTIONS = orjson.OPT_SERIALIZE_NUMPY | orjson.OPT_APPEND_NEWLINE
