@@ -26,8 +26,9 @@ RUN apt-get update \
     && apt-get install -y --no-install-recommends libgomp1 \
     && rm -rf /var/lib/apt/lists/*
 
-# The project stays in /opt/fusionkit (read-only to the service user): models/ and deploy/
-# are found there by relative path from the working directory.
+# The project stays in /opt/fusionkit (read-only to the service user): deploy/ is found there
+# by relative path from the working directory. The shipped models are also package data of the
+# wheel `pip install .` builds (fusionkit/data/models), so they are found from any directory.
 WORKDIR /opt/fusionkit
 
 # The dependencies first, in a layer of their own (read from pyproject.toml): a change to the

@@ -111,5 +111,6 @@ def load_candidate(candidate: Candidate, checked: bool = False) -> ErrorModel:
 
 
 def models_dir_from(option: str | None) -> Path:
-    """The models directory from ``--models-dir`` or ``FUSIONKIT_MODELS_DIR``, or the default."""
+    """The models directory from ``--models-dir`` or ``FUSIONKIT_MODELS_DIR``, or the shipped
+    models (``default_models_dir``: the same whatever the current directory)."""
     return Path(option) if option else default_models_dir()

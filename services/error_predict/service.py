@@ -204,5 +204,5 @@ def add_arguments(parser) -> None:
     g.add_argument("--config", metavar="FILE.json", help="options as a JSON object")
     g.add_argument("--sensors", help="which sensors: an id or '*' (all)")
     g.add_argument("--model", help="model file in the models directory (error-boosting.onnx)")
-    g.add_argument("--models-dir", help="the models directory (./models or the checkout's)")
+    g.add_argument("--models-dir", help="the models directory (default: the shipped models)")
     g.add_argument("--clock-period", type=float, metavar="S", help="clock poll period (10)")

@@ -9,6 +9,7 @@ fusionkit registration eval [--json PATH] [--png PATH] [--duration S] [--seed N]
 fusionkit eval [--json PATH] [--md PATH] [--png-dir DIR] [--seed N] [--participants N]
                [--duration S] [--rig default|wide] [--registration registrar|truth] [--quick]
 fusionkit eval --online [--duration S] [--seed N] [--json PATH] [--md PATH]
+fusionkit train [--out DIR] [--json PATH] ...       fusionkit model ship DIR_OR_FILE
 """
 
 from __future__ import annotations
@@ -165,9 +166,25 @@ def _cmd_eval(args: argparse.Namespace) -> int:
     return 0
 
 
-def _cmd_sim_report(args: argparse.Namespace) -> int:
+def _write_json_and_png(report: dict, json_path: str | None, png_path: str | None, plot) -> None:
+    """The report as JSON at ``json_path`` and ``plot(report, png)`` at ``png_path`` (default:
+    beside the JSON), each only when it has a path."""
     import orjson
 
+    if json_path:
+        Path(json_path).parent.mkdir(parents=True, exist_ok=True)
+        Path(json_path).write_bytes(orjson.dumps(report, option=orjson.OPT_INDENT_2))
+        print(f"\nwrote {json_path}")
+    png = (
+        Path(png_path) if png_path else (Path(json_path).with_suffix(".png") if json_path else None)
+    )
+    if png:
+        png.parent.mkdir(parents=True, exist_ok=True)
+        plot(report, png)
+        print(f"wrote {png}")
+
+
+def _cmd_sim_report(args: argparse.Namespace) -> int:
     from fusionkit.evaluation.sim_report import calibration_report, format_report, plot_per_joint
     from fusionkit.sim.rig import default_rig
 
@@ -176,23 +193,11 @@ def _cmd_sim_report(args: argparse.Namespace) -> int:
     with bar:
         report = calibration_report(spec, args.duration, progress=update)
     print(format_report(report))
-    if args.json:
-        Path(args.json).parent.mkdir(parents=True, exist_ok=True)
-        Path(args.json).write_bytes(orjson.dumps(report, option=orjson.OPT_INDENT_2))
-        print(f"\nwrote {args.json}")
-    png = (
-        Path(args.png) if args.png else (Path(args.json).with_suffix(".png") if args.json else None)
-    )
-    if png:
-        png.parent.mkdir(parents=True, exist_ok=True)
-        plot_per_joint(report, png)
-        print(f"wrote {png}")
+    _write_json_and_png(report, args.json, args.png, plot_per_joint)
     return 0
 
 
 def _cmd_registration_eval(args: argparse.Namespace) -> int:
-    import orjson
-
     from fusionkit.errormodel.onnx_model import load_error_model_file
     from fusionkit.errormodel.rating import load_default_model
     from fusionkit.evaluation.registration import evaluate
@@ -215,16 +220,7 @@ def _cmd_registration_eval(args: argparse.Namespace) -> int:
         result = evaluate(rig, args.duration, model, settings, progress=update)
     report = result.to_json()
     print(format_report(report))
-    if args.json:
-        Path(args.json).parent.mkdir(parents=True, exist_ok=True)
-        Path(args.json).write_bytes(orjson.dumps(report, option=orjson.OPT_INDENT_2))
-        print(f"\nwrote {args.json}")
-    png = (
-        Path(args.png) if args.png else (Path(args.json).with_suffix(".png") if args.json else None)
-    )
-    if png:
-        plot_convergence(report, png)
-        print(f"wrote {png}")
+    _write_json_and_png(report, args.json, args.png, plot_convergence)
     return 0
 
 
@@ -276,6 +272,7 @@ def _cmd_train(args: argparse.Namespace) -> int:
     import orjson
 
     from fusionkit.errormodel.dataset import StudyConfig
+    from fusionkit.errormodel.rating import default_models_dir
     from fusionkit.errormodel.train import TrainConfig, train
     from fusionkit.evaluation.errormodel_report import write_outputs
 
@@ -284,22 +281,31 @@ def _cmd_train(args: argparse.Namespace) -> int:
         per = args.minutes * 60 / (len(study.participants) * len(study.motions))
         study = dataclasses.replace(study, seconds_per_motion=per)
     cfg = TrainConfig(study=study, seed=args.seed)
+    out = None if args.out == "none" else Path(args.out)
+    if out is not None and out.resolve() == default_models_dir().resolve():
+        raise ValueError(
+            f"--out {args.out} is the shipped models folder; train into another folder, then "
+            "`fusionkit model ship DIR` (it validates the models before it replaces them)"
+        )
     result = train(cfg, progress=True)
     report = result.report
-    if args.models_dir != "none":
-        from fusionkit.errormodel.ship import export_models, model_card
+    if out is not None:
+        from fusionkit.atomic import write_atomic
+        from fusionkit.errormodel.ship import MODEL_CARD, export_models, model_card
 
-        shipped = export_models(result, args.models_dir)
+        shipped = export_models(result, out)
         report["shipped"] = shipped
         command = " ".join(["fusionkit train", *map(shlex.quote, args.argv_rest)])
-        card = Path(args.models_dir) / "README.md"
-        card.write_text(model_card(report, shipped, command.strip()))
+        card = write_atomic(out / MODEL_CARD, model_card(report, shipped, command.strip()).encode())
         for kind, s in shipped.items():
             print(
                 f"wrote {s['path']} ({kind}, sha256 {s['sha256'][:12]}, "
                 f"ONNX vs native max {s['max_abs_diff_cm']:.1e} cm)"
             )
-        print(f"wrote {card}")
+        print(
+            f"wrote {card}; `fusionkit model ship {shlex.quote(str(out))}` makes them the "
+            "shipped default"
+        )
     m = report["models"]
     print(
         f"mean error {report['mean_error_cm']:.2f} cm; offsets (cm): "
@@ -316,6 +322,40 @@ def _cmd_train(args: argparse.Namespace) -> int:
             orjson.dumps(report["models"]["boosting"], option=orjson.OPT_INDENT_2).decode()[:2000]
         )
     return 0
+
+
+def _cmd_model_ship(args: argparse.Namespace) -> int:
+    from fusionkit.errormodel.rating import default_models_dir
+    from fusionkit.errormodel.ship import ship_models
+
+    target = Path(args.models_dir) if args.models_dir else default_models_dir()
+    for s in ship_models(args.source, target):
+        was = f"replaces {s['replaced_sha256'][:12]}" if s["replaced_sha256"] else "new"
+        what = "model card" if s["kind"] == "card" else f"{s['kind']} {s['version']}"
+        print(f"shipped {s['path']} ({what}, sha256 {s['sha256'][:12]}, {was})")
+    print("running error-predict instances keep their model: `fusionkit model swap` changes it")
+    return 0
+
+
+def _add_model_ship(model: argparse.ArgumentParser) -> None:
+    """``fusionkit model ship``, beside ``model show|swap`` (which cli_mesh adds)."""
+    commands = next(a for a in model._actions if isinstance(a, argparse._SubParsersAction))
+    ship = commands.add_parser(
+        "ship",
+        help="replace the shipped models (models/) with trained ones, validated first",
+        description="The one way to replace the shipped models: each error-{kind}.onnx at "
+        "SOURCE is validated (file contract, golden probe, edge rows) and must hold the kind "
+        "its name says; only when all pass is each written atomically into the models folder, "
+        "with SOURCE's model card (README.md) when SOURCE is a folder.",
+    )
+    ship.add_argument(
+        "source", metavar="DIR_OR_FILE", help="a `fusionkit train --out` folder, or one file"
+    )
+    ship.add_argument(
+        "--models-dir",
+        help="the shipped models folder to replace (default: the package's, models/ in a checkout)",
+    )
+    ship.set_defaults(func=_cmd_model_ship)
 
 
 def _positive(kind):
@@ -366,10 +406,13 @@ def build_parser() -> argparse.ArgumentParser:
     tr.add_argument("--json", help="write the report here (tables and PNGs beside it)")
     tr.add_argument("--png-dir", help="where the PNGs go (default: beside the JSON)")
     tr.add_argument(
-        "--models-dir",
-        default="models",
-        help="write error-boosting.onnx, error-gamma.onnx and the model card here "
-        "('none': do not export; default: ./models)",
+        "--out",
+        metavar="DIR",
+        default="out/models",
+        help="write error-boosting.onnx, error-gamma.onnx and their model card here ('none': "
+        "do not export). Default: out/models under the current directory, a scratch folder "
+        "(git ignores out/ in a checkout) that is never the shipped models/: a run changes no "
+        "shipped file; `fusionkit model ship DIR` puts validated models in service",
     )
     tr.add_argument("--minutes", type=_positive(float), help="simulated study minutes (21)")
     tr.add_argument("--seed", type=int, default=0)
@@ -430,6 +473,7 @@ def build_parser() -> argparse.ArgumentParser:
     from fusionkit.cli_mesh import add_mesh_commands
 
     reg = add_mesh_commands(sub)
+    _add_model_ship(sub.choices["model"])
     ev = reg.add_parser(
         "eval",
         help="register the simulated rig offline and compare with its true extrinsics",

@@ -18,19 +18,9 @@ import numpy as np
 import onnx
 
 from fusionkit.atomic import write_atomic
+from fusionkit.errormodel import contract as c
 from fusionkit.errormodel.contract import (
     INPUT_NAME,
-    K_FEATURES,
-    K_JOINTS,
-    K_KIND,
-    K_METRICS,
-    K_NAME,
-    K_PROBE_X,
-    K_PROBE_Y,
-    K_SCHEMA,
-    K_TRAINING,
-    K_UNITS,
-    K_VERSION,
     SCHEMA_VERSION,
     TOLERANCE,
     UNITS,
@@ -71,18 +61,18 @@ def embed_metadata(
     onnx.helper.set_model_props(
         proto,
         {
-            K_SCHEMA: SCHEMA_VERSION,
-            K_FEATURES: _json(list(features), "feature names"),
-            K_JOINTS: _json(list(JOINT_NAMES), "joint set"),
-            K_UNITS: UNITS,
-            K_KIND: meta.kind,
-            K_NAME: meta.name,
-            K_VERSION: meta.version,
-            K_TRAINING: _json(dict(meta.training), "ModelMeta.training"),
-            K_METRICS: _json(dict(meta.metrics), "ModelMeta.metrics"),
+            c.K_SCHEMA: SCHEMA_VERSION,
+            c.K_FEATURES: _json(list(features), "feature names"),
+            c.K_JOINTS: _json(list(JOINT_NAMES), "joint set"),
+            c.K_UNITS: UNITS,
+            c.K_KIND: meta.kind,
+            c.K_NAME: meta.name,
+            c.K_VERSION: meta.version,
+            c.K_TRAINING: _json(dict(meta.training), "ModelMeta.training"),
+            c.K_METRICS: _json(dict(meta.metrics), "ModelMeta.metrics"),
             # float32 -> Python float is exact, so the rows round-trip bit for bit.
-            K_PROBE_X: _json(probe_x.tolist(), "probe_x"),
-            K_PROBE_Y: _json(probe_y.tolist(), "probe_y"),
+            c.K_PROBE_X: _json(probe_x.tolist(), "probe_x"),
+            c.K_PROBE_Y: _json(probe_y.tolist(), "probe_y"),
         },
     )
     from fusionkit import __version__

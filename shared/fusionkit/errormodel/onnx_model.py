@@ -32,57 +32,26 @@ the validated :class:`ErrorModel`).
 from __future__ import annotations
 
 from fusionkit.errormodel import contract, export, loader
+from fusionkit.errormodel.contract import *  # noqa: F403
 
-# The bench and tests reach a few private helpers through this module (bench_rating times the
-# loader's steps one by one), so they are re-exported here too.
+# bench_rating times the loader's steps one by one with the private helpers below, and the
+# tests read the metadata keys: those are re-exported too.
 from fusionkit.errormodel.contract import (  # noqa: F401
     _BATCH_SIZES,
-    _SESSION_BUILD_LOCK,
-    INPUT_NAME,
-    K_FEATURES,
-    K_JOINTS,
-    K_KIND,
-    K_METRICS,
-    K_NAME,
-    K_PROBE_X,
-    K_PROBE_Y,
-    K_SCHEMA,
-    K_TRAINING,
-    K_UNITS,
     K_VERSION,
-    MODEL_KINDS,
-    REQUIRED_KEYS,
-    SCHEMA_VERSION,
-    TOLERANCE,
-    UNITS,
-    ExportError,
-    ModelInfo,
-    ModelMeta,
-    ModelRefused,
-    _as_features,
     _close,
     _edge_rows,
     _features,
     _session,
 )
-from fusionkit.errormodel.export import (  # noqa: F401
-    embed_metadata,
-    export_boosting,
-    export_sklearn,
-    save_model,
-    verify_export,
-)
+from fusionkit.errormodel.export import *  # noqa: F403
+from fusionkit.errormodel.loader import *  # noqa: F403
 from fusionkit.errormodel.loader import (  # noqa: F401
-    ErrorModel,
     _check_metadata,
-    _check_onnx,
     _check_signature,
     _require_finite,
     _runner,
     _validate,
-    check_onnx,
-    load_error_model,
-    load_error_model_file,
 )
 
 #: The public names: each part's own surface.

@@ -19,11 +19,18 @@ DEFAULT_MODEL = "error-boosting.onnx"
 
 
 def default_models_dir() -> Path:
-    """``./models`` when it exists, else the checkout's ``models/`` beside ``shared/``."""
-    here = Path.cwd() / "models"
-    if here.is_dir():
-        return here
-    return Path(__file__).resolve().parents[3] / "models"
+    """The shipped models, wherever the current directory is: ``fusionkit/data/models``.
+
+    In the source tree that is a link to the checkout's ``models/`` (so an editable install
+    reads them there); a wheel (``pip install .``, the Docker image) carries a copy of them as
+    package data. Where links are not checked out (core.symlinks false), the checkout's
+    ``models/`` beside ``shared/``. Only ``fusionkit model ship`` writes into this folder.
+    """
+    package = Path(__file__).resolve().parents[1]
+    shipped = package / "data" / "models"
+    if shipped.is_dir():
+        return shipped.resolve()
+    return package.parents[1] / "models"
 
 
 def load_default_model() -> ErrorModel:

@@ -1,21 +1,28 @@
-"""Export trained error models to ONNX files with their metadata, and write the model card.
+"""Export trained error models to ONNX files with their metadata, write the model card, and
+ship them (replace the models in ``models/``).
 
-``fusionkit train`` ends here: the models refitted on the whole study are converted (the
-boosting model with onnxmltools, the linear models with skl2onnx), checked against the native
-models on held-out rows, and written atomically with the cross-validated metrics, the training
-description and a golden probe inside (``fusionkit.errormodel.onnx_model``).
+``fusionkit train`` ends in :func:`export_models`: the models refitted on the whole study are
+converted (the boosting model with onnxmltools, the linear models with skl2onnx), checked
+against the native models on held-out rows, and written atomically with the cross-validated
+metrics, the training description and a golden probe inside (``fusionkit.errormodel.onnx_model``)
+into a folder the user chose, never into the shipped ``models/``. ``fusionkit model ship`` is
+:func:`ship_models`, the one way to replace the shipped files: each is validated by the loader
+first, and nothing is replaced unless all pass.
 """
 
 from __future__ import annotations
 
 import datetime as _dt
+import hashlib
 from collections.abc import Iterable
 from pathlib import Path
 
 import numpy as np
 
+from fusionkit.atomic import write_atomic
 from fusionkit.errormodel.onnx_model import (
     ModelMeta,
+    ModelRefused,
     export_boosting,
     export_sklearn,
     load_error_model,
@@ -24,10 +31,21 @@ from fusionkit.errormodel.onnx_model import (
 )
 from fusionkit.skeleton import JOINT_COUNT, JOINT_GROUPS, JOINT_NAMES
 
-__all__ = ["SHIPPED_KINDS", "export_models", "model_card"]
+__all__ = [
+    "SHIPPED_KINDS",
+    "SHIPPED_FILES",
+    "MODEL_CARD",
+    "export_models",
+    "model_card",
+    "ship_models",
+]
 
 #: The models shipped in models/: the default (boosting) and the paper's linear alternative.
 SHIPPED_KINDS = ("boosting", "gamma")
+#: Their file names (what export_models writes and ship_models accepts) -> the kind inside.
+SHIPPED_FILES = {f"error-{kind}.onnx": kind for kind in SHIPPED_KINDS}
+#: The model card beside them.
+MODEL_CARD = "README.md"
 
 
 def _probe(X: np.ndarray, joint: np.ndarray, rng: np.random.Generator) -> np.ndarray:
@@ -89,7 +107,7 @@ def export_models(
         else:
             proto = export_sklearn(native, meta=meta, probe_x=probe_x)
         diff = verify_export(proto, native.predict, study.X[rows])
-        path = save_model(proto, out / f"error-{kind}.onnx")
+        path = save_model(proto, out / f"error-{kind}.onnx")  # a SHIPPED_FILES name
         info = load_error_model(path.read_bytes(), source=str(path)).info
         shipped[kind] = {
             "path": str(path),
@@ -196,3 +214,77 @@ def model_card(report: dict, shipped: dict[str, dict], command: str) -> str:
         "",
     ]
     return "\n".join(lines)
+
+
+def _ship_sources(source: Path) -> list[Path]:
+    """The model files at ``source`` (a folder of them, or one file), names checked."""
+    if source.is_dir():
+        files = sorted(source.glob("*.onnx"))
+        if not files:
+            raise ValueError(f"{source}: no .onnx model files to ship")
+    elif source.is_file():
+        files = [source]
+    else:
+        raise ValueError(f"{source}: no such file or folder")
+    for f in files:
+        if f.name not in SHIPPED_FILES:
+            raise ValueError(
+                f"{f}: not a shipped model name; ship {' or '.join(SHIPPED_FILES)} "
+                "(the names `fusionkit train --out` writes)"
+            )
+    return files
+
+
+def ship_models(source: str | Path, models_dir: str | Path) -> list[dict]:
+    """Replace the shipped models in ``models_dir`` with those at ``source``.
+
+    source: the folder ``fusionkit train --out`` wrote (its ``error-{kind}.onnx`` files, and
+    its model card README.md, which replaces the shipped card), or one such file (the card is
+    then left as it is). Every file is first validated by the loader
+    (:func:`~fusionkit.errormodel.onnx_model.load_error_model`: the file contract, its golden
+    probe, the edge rows) and must hold the kind its name says; nothing is replaced unless all
+    pass (:class:`ModelRefused` or ``ValueError`` otherwise). Then each file is written with
+    :func:`~fusionkit.atomic.write_atomic`, so error-predict or a reader never sees half a model.
+    Returns, per file shipped: path, kind, version, sha256 and the replaced file's sha256 (None
+    when there was none); the card, when shipped, as a last row of kind "card".
+    """
+    source, models_dir = Path(source), Path(models_dir)
+    folder = source if source.is_dir() else source.parent
+    if folder.resolve() == models_dir.resolve():
+        raise ValueError(f"{source} is already in the shipped models folder {models_dir}")
+    checked = []
+    for f in _ship_sources(source):
+        data = f.read_bytes()
+        model = load_error_model(data, source=str(f))
+        if model.info.kind != SHIPPED_FILES[f.name]:
+            raise ModelRefused(f"named {f.name} but holds a {model.info.kind} model", source=str(f))
+        checked.append((f.name, data, model.info))
+    card = source / MODEL_CARD if source.is_dir() else None
+    card_text = card.read_bytes() if card is not None and card.is_file() else None
+    shipped = []
+    for name, data, info in checked:
+        target = models_dir / name
+        before = hashlib.sha256(target.read_bytes()).hexdigest() if target.is_file() else None
+        write_atomic(target, data)
+        shipped.append(
+            {
+                "path": str(target),
+                "kind": info.kind,
+                "version": info.version,
+                "sha256": info.sha256,
+                "replaced_sha256": before,
+            }
+        )
+    if card_text is not None:
+        path = write_atomic(models_dir / MODEL_CARD, card_text)
+        digest = hashlib.sha256(card_text).hexdigest()
+        shipped.append(
+            {
+                "path": str(path),
+                "kind": "card",
+                "version": "",
+                "sha256": digest,
+                "replaced_sha256": None,
+            }
+        )
+    return shipped
