@@ -77,6 +77,8 @@ def residuals(R: np.ndarray, t: np.ndarray, P: np.ndarray, Q: np.ndarray) -> np.
 
 
 def _weighted_median(x: np.ndarray, w: np.ndarray) -> float:
+    """The weighted median of x (n,) with weights w (n,) >= 0: the first sorted x_(k) whose
+    cumulative weight C_k = sum_{i <= k} w_(i) reaches half the total, C_k >= C_n / 2."""
     order = np.argsort(x)
     c = np.cumsum(w[order])
     return float(x[order][np.searchsorted(c, 0.5 * c[-1])])
@@ -108,8 +110,8 @@ def diversity(
 
 
 def correct_depth(P: np.ndarray, joints: np.ndarray, beta) -> np.ndarray:
-    """Points P (n, 3) of joints (n,) moved away from the camera by the depth bias beta (3,)
-    of their group (markers stay)."""
+    """Points P (n, 3) m of joints (n,) moved away from the camera by the depth bias beta (3,)
+    m of their group (markers stay): p' = p + beta_g p / |p|, along the viewing ray."""
     groups = DEPTH_GROUPS[np.asarray(joints, dtype=np.int64)]
     beta = np.asarray(beta, dtype=np.float64)
     shift = np.where(groups >= 0, beta[np.maximum(groups, 0)], 0.0)[:, None]
@@ -128,7 +130,10 @@ def inliers(
     """Pairs whose residual r (n,) is within ``reject_k`` robust standard deviations of the
     inliers ``current`` (all if None), the bound clamped to [reject_floor_m, reject_cap_m]."""
     cur = np.ones(len(r), dtype=bool) if current is None else current
+    # robust standard deviation: sigma = 1.4826 median(r) (1.4826 x the median absolute
+    # deviation is a normal distribution's sigma; residuals are distances, deviations from 0)
     sigma = 1.4826 * _weighted_median(r[cur], w[cur])
+    # inlier where r_i <= clip(k sigma, floor, cap)
     return r <= np.clip(reject_k * sigma, reject_floor_m, reject_cap_m)
 
 
@@ -200,6 +205,11 @@ def _depth_bias(R, P, Q, w, groups, rays_p, rays_q, blocks, steps: int = 6) -> t
     if (counts < 50).any() or len(ids) < 5:
         return None
     rows = np.flatnonzero(ok)
+    # Each Gauss-Newton step linearises the model at the current R: with the rotation
+    # increment exp([d]x) R ~ (I + [d]x) R and d x (R p) = -[R p]x d,
+    #   q - R p = -[R p]x d + beta_g (R rp - rq) + t
+    # i.e. A x = b per joint, x = (d (3,), beta (3,), t (3,)), A (3, 9), b = q - R p, solved by
+    # the weighted normal equations (sum_i w_i A_i^T A_i) x = sum_i w_i A_i^T b_i
     x = np.zeros(9)
     for _ in range(steps):
         RP = P @ R.T
@@ -217,9 +227,12 @@ def _depth_bias(R, P, Q, w, groups, rays_p, rays_q, blocks, steps: int = 6) -> t
             x = np.linalg.solve(AtA, Atb)
         except np.linalg.LinAlgError:
             return None
+        # R = exp([d]x) R
         R = Rotation.from_rotvec(x[:3]).as_matrix() @ R
         if np.linalg.norm(x[:3]) < 1e-7:
             break
+    # delete-one-block jackknife: the normal equations without block i's sums give x_(-i),
+    #   var(beta) = (k - 1) / k sum_i (beta_(-i) - mean beta_(-.))^2
     try:
         loo = np.linalg.solve(AtA[None] - AtA_b, (Atb[None] - Atb_b)[..., None])[..., 0]
     except np.linalg.LinAlgError:
@@ -304,6 +317,7 @@ def solve_pair(
         if new.sum() < 3 or np.array_equal(new, inl):
             break
         inl = new
+    # rms = sqrt(sum w_i r_i^2 / sum w_i) over the inliers
     r = residuals(R, t, P[inl], Q[inl])
     rms = float(np.sqrt(np.average(r**2, weights=w[inl])))
     return PairSolution(
