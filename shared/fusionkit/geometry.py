@@ -10,6 +10,7 @@ from __future__ import annotations
 from dataclasses import dataclass, field
 
 import numpy as np
+import numpy.typing as npt
 from scipy.spatial.transform import Rotation
 
 __all__ = [
@@ -23,7 +24,8 @@ __all__ = [
 ]
 
 
-def _check_rotation(R: np.ndarray) -> np.ndarray:
+def _check_rotation(R: npt.ArrayLike) -> np.ndarray:
+    """R as a (3, 3) float64 proper rotation; ValueError otherwise."""
     R = np.asarray(R, dtype=np.float64)
     if R.shape != (3, 3):
         raise ValueError(f"rotation: expected shape (3, 3), got {R.shape}")
@@ -61,18 +63,30 @@ class RigidTransform:
 
     @classmethod
     def identity(cls, source: str = "source", target: str = "target") -> RigidTransform:
+        """The transform that leaves every point where it is."""
         return cls(np.eye(3), np.zeros(3), source, target)
 
     @classmethod
-    def from_matrix(cls, M: np.ndarray, source: str = "source", target: str = "target"):
+    def from_matrix(
+        cls, M: npt.ArrayLike, source: str = "source", target: str = "target"
+    ) -> RigidTransform:
+        """From a (4, 4) homogeneous matrix [[R, t], [0, 0, 0, 1]] (t in metres)."""
         M = np.asarray(M, dtype=np.float64)
         if M.shape != (4, 4) or not np.allclose(M[3], [0, 0, 0, 1]):
             raise ValueError(f"matrix: expected a 4x4 homogeneous transform, got shape {M.shape}")
         return cls(M[:3, :3], M[:3, 3], source, target)
 
     @classmethod
-    def from_quat(cls, quat_wxyz, translation, source: str = "source", target: str = "target"):
-        return cls(quat_to_matrix(quat_wxyz), translation, source, target)
+    def from_quat(
+        cls,
+        quat_wxyz: npt.ArrayLike,
+        translation: npt.ArrayLike,
+        source: str = "source",
+        target: str = "target",
+    ) -> RigidTransform:
+        """From a unit quaternion (4,) (w, x, y, z) and a translation (3,) m."""
+        t = np.asarray(translation, dtype=np.float64)  # as __post_init__ reads it
+        return cls(quat_to_matrix(quat_wxyz), t, source, target)
 
     @property
     def matrix(self) -> np.ndarray:
@@ -94,6 +108,7 @@ class RigidTransform:
         return np.asarray(vectors, dtype=np.float64) @ self.rotation.T
 
     def inverse(self) -> RigidTransform:
+        """``target2source``: p_source = R^T p_target - R^T t."""
         R_inv = self.rotation.T
         return RigidTransform(R_inv, -R_inv @ self.translation, self.target, self.source)
 
@@ -111,6 +126,7 @@ class RigidTransform:
         )
 
     def to_dict(self) -> dict:
+        """A JSON-ready dict: source, target, rotation (3 x 3 lists), translation (3,) m."""
         return {
             "source": self.source,
             "target": self.target,
@@ -120,19 +136,20 @@ class RigidTransform:
 
     @classmethod
     def from_dict(cls, d: dict) -> RigidTransform:
+        """The inverse of :meth:`to_dict`; ValueError naming a missing or bad field."""
         try:
             return cls(d["rotation"], d["translation"], d["source"], d["target"])
         except KeyError as e:
             raise ValueError(f"transform: missing field {e.args[0]!r}") from None
 
 
-def quat_to_matrix(quat_wxyz) -> np.ndarray:
+def quat_to_matrix(quat_wxyz: npt.ArrayLike) -> np.ndarray:
     """Unit quaternion(s) (..., 4) scalar-first -> rotation matrices (..., 3, 3)."""
     q = np.asarray(quat_wxyz, dtype=np.float64)
     return Rotation.from_quat(q[..., [1, 2, 3, 0]]).as_matrix()
 
 
-def matrix_to_quat(R) -> np.ndarray:
+def matrix_to_quat(R: npt.ArrayLike) -> np.ndarray:
     """Rotation matrices (..., 3, 3) -> unit quaternions (..., 4) scalar-first, w >= 0."""
     q = Rotation.from_matrix(np.asarray(R, dtype=np.float64)).as_quat()[..., [3, 0, 1, 2]]
     return np.where(q[..., :1] < 0, -q, q)
@@ -144,11 +161,16 @@ def rotation_about_y(angle_rad: float) -> np.ndarray:
     return np.array([[c, 0.0, s], [0.0, 1.0, 0.0], [-s, 0.0, c]])
 
 
-def look_at(position, target, up=(0.0, 1.0, 0.0)) -> np.ndarray:
+def look_at(
+    position: npt.ArrayLike,
+    target: npt.ArrayLike,
+    up: npt.ArrayLike = (0.0, 1.0, 0.0),
+) -> np.ndarray:
     """Rotation cam2world of a Kinect at ``position`` looking at ``target``.
 
     Kinect camera axes: +Z forward, +Y up, +X to the sensor's left. Returns the (3, 3) matrix
-    whose columns are the camera axes expressed in world coordinates.
+    whose columns are the camera axes expressed in world coordinates. position, target: (3,)
+    m in the world; up: (3,) the world's up direction.
     """
     z = np.asarray(target, float) - np.asarray(position, float)
     if np.linalg.norm(z) < 1e-12:
@@ -163,20 +185,26 @@ def look_at(position, target, up=(0.0, 1.0, 0.0)) -> np.ndarray:
 
 
 def rotation_angle_deg(R_a: np.ndarray, R_b: np.ndarray) -> float:
-    """Angle in degrees of the rotation that takes R_a to R_b (geodesic distance)."""
+    """Angle in degrees of the rotation that takes R_a to R_b (geodesic distance), both (3, 3).
+
+    theta = arccos((trace(R_a^T R_b) - 1) / 2), the cosine clipped to [-1, 1] against rounding.
+    """
     c = (np.trace(np.asarray(R_a).T @ np.asarray(R_b)) - 1.0) / 2.0
     return float(np.degrees(np.arccos(np.clip(c, -1.0, 1.0))))
 
 
-def kabsch(P: np.ndarray, Q: np.ndarray, weights: np.ndarray | None = None):
+def kabsch(
+    P: npt.ArrayLike, Q: npt.ArrayLike, weights: npt.ArrayLike | None = None
+) -> tuple[np.ndarray, np.ndarray]:
     """Weighted least-squares rigid fit: R, t minimising ``sum w_i |R p_i + t - q_i|^2``.
 
     The paper's equation (1): the covariance ``H = sum w (p - c_P)(q - c_Q)^T`` is decomposed by
     SVD, ``H = U S V^T``, and ``R = V diag(1, 1, d) U^T`` with ``d = sign(det(V U^T))`` so that a
     reflection is never returned; ``t = c_Q - R c_P``.
 
-    P, Q: (N, 3) corresponding points, N >= 3 not collinear. weights: (N,) >= 0 or None.
-    Returns (R (3, 3), t (3,)).
+    P, Q: (N, 3) corresponding points (m), N >= 3 not collinear. weights: (N,) >= 0 or None
+    (all equal). Returns (R (3, 3), t (3,) m), the transform P's frame -> Q's frame:
+    q ~ R p + t.
     """
     P = np.asarray(P, dtype=np.float64)
     Q = np.asarray(Q, dtype=np.float64)
@@ -187,13 +215,20 @@ def kabsch(P: np.ndarray, Q: np.ndarray, weights: np.ndarray | None = None):
     w = np.ones(len(P)) if weights is None else np.asarray(weights, dtype=np.float64).reshape(-1)
     if w.shape != (len(P),) or np.any(w < 0) or not np.all(np.isfinite(w)) or w.sum() <= 0:
         raise ValueError("kabsch: weights must be N finite non-negative values with a positive sum")
+    # weights normalised, sum w_i = 1, so the centroids are plain weighted sums:
+    #   c_P = sum w_i p_i,  c_Q = sum w_i q_i
     w = w / w.sum()
     c_P, c_Q = w @ P, w @ Q
     used = w > 0
     if np.linalg.matrix_rank(P[used] - c_P, tol=1e-9) < 2:
         raise ValueError("kabsch: the weighted points of P are collinear; rotation is undefined")
+    # cross-covariance (3, 3): H = sum w_i (p_i - c_P)(q_i - c_Q)^T
     H = (P - c_P).T @ ((Q - c_Q) * w[:, None])
+    # H = U S V^T (numpy returns V^T)
     U, _, Vt = np.linalg.svd(H)
+    # reflection guard: d = sign(det(V U^T)), and d = 1 where the determinant is exactly 0
     d = np.sign(np.linalg.det(Vt.T @ U.T)) or 1.0
+    # R = V diag(1, 1, d) U^T
     R = Vt.T @ np.diag([1.0, 1.0, d]) @ U.T
+    # t = c_Q - R c_P
     return R, c_Q - R @ c_P

@@ -13,6 +13,8 @@
 
 from __future__ import annotations
 
+from collections.abc import Sequence
+
 import numpy as np
 
 from fusionkit.skeleton import BONES, JOINT_COUNT, MIRROR, PARENTS, TOPOLOGICAL_ORDER
@@ -51,20 +53,30 @@ class ConstantVelocityKalman:
     """x' = x + v dt, v' = v + a dt with white acceleration of spectral density ``q``
     (m^2/s^3); measurements of position with standard deviation r (m), per joint.
 
-    Shapes: positions (K, 3); the covariance (K, 2, 2) is shared by the three axes.
+    Per joint and axis the state is s = [x, v]^T (m, m/s) and, over a step dt,
+
+        F = [[1, dt],       Q = q [[dt^3/3, dt^2/2],       H = [1, 0],   R = r^2
+             [0,  1]]              [dt^2/2, dt    ]]
+
+    Shapes: positions (K, 3); the covariance (K, 2, 2) is shared by the three axes (F, Q, H
+    and R are the same for x, y and z, so P evolves the same way for each).
     """
 
     def __init__(self, q: float = 50.0):
         self.q = q
-        self.x: np.ndarray | None = None
-        self.v: np.ndarray | None = None
-        self.P: np.ndarray | None = None
+        self.x: np.ndarray | None = None  # (K, 3) positions, m
+        self.v: np.ndarray | None = None  # (K, 3) velocities, m/s
+        self.P: np.ndarray | None = None  # (K, 2, 2) covariance of [x, v] per joint
 
     def reset(self) -> None:
+        """Forget the state: the next update starts from its measurement."""
         self.x = self.v = self.P = None
 
     def predict(self, dt: float) -> np.ndarray:
-        """The predicted positions dt after the last update (no state change)."""
+        """The predicted positions (K, 3) m dt s after the last update (no state change):
+        x = x + v dt, the position row of F s."""
+        if self.x is None or self.v is None:
+            raise RuntimeError("ConstantVelocityKalman.predict before the first update")
         return self.x + self.v * dt
 
     def update(self, z: np.ndarray, r: np.ndarray, dt: float) -> np.ndarray:
@@ -72,43 +84,65 @@ class ConstantVelocityKalman:
         return ConstantVelocityKalman.update_many([self], z[None], np.asarray(r)[None], [dt])[0]
 
     @staticmethod
-    def update_many(filters, z: np.ndarray, r: np.ndarray, dt) -> np.ndarray:
-        """``update`` of several filters at once: z (U, K, 3), r (U, K), dt (U,) -> (U, K, 3)
-        (one vectorised step over all of them; each keeps its own state and ``q``)."""
+    def update_many(
+        filters: Sequence[ConstantVelocityKalman],
+        z: np.ndarray,
+        r: np.ndarray,
+        dt: Sequence[float] | np.ndarray,
+    ) -> np.ndarray:
+        """``update`` of several filters at once: z (U, K, 3) m, r (U, K) m, dt (U,) s ->
+        (U, K, 3) m (one vectorised step over all of them; each keeps its own state and ``q``).
+
+        A joint not measured (z not finite) is only predicted. A filter's first measurement
+        (or one of another K) becomes its state: x = z, v = 0, P = diag(r^2, 1 m^2/s^2)."""
         z = np.asarray(z, dtype=np.float64)
         r2 = np.asarray(r, dtype=np.float64) ** 2
         ok = np.all(np.isfinite(z), axis=-1)  # (U, K)
         out = np.empty_like(z)
         live = []
+        states: list[tuple[np.ndarray, np.ndarray, np.ndarray]] = []  # (x, v, P) of the live
         for u, f in enumerate(filters):
-            if f.x is None or f.x.shape != z[u].shape:  # first measurement: the state is it
+            # x, v and P are set (and reset) together: one None means all are
+            if f.x is None or f.v is None or f.P is None or f.x.shape != z[u].shape:
+                # first measurement: the state is it
                 f.x, f.v = np.where(ok[u][:, None], z[u], 0.0), np.zeros_like(z[u])
                 f.P = np.zeros((z.shape[1], 2, 2))
                 f.P[:, 0, 0], f.P[:, 1, 1] = r2[u], 1.0
                 out[u] = np.where(ok[u][:, None], f.x, np.nan)
             else:
                 live.append(u)
+                states.append((f.x, f.v, f.P))
         if not live:
             return out
         fl = [filters[u] for u in live]
-        x = np.stack([f.x for f in fl])
-        v = np.stack([f.v for f in fl])
-        P = np.stack([f.P for f in fl])
+        x = np.stack([sx for sx, _, _ in states])
+        v = np.stack([sv for _, sv, _ in states])
+        P = np.stack([sP for _, _, sP in states])
         q = np.array([f.q for f in fl])[:, None]
         t = np.maximum(np.asarray(dt, dtype=np.float64)[live], 1e-4)[:, None]  # (M, 1)
-        # predict: F P F^T + Q (white acceleration)
+        # Predict, element by element of the symmetric P (p01 = p10):
+        #   P = F P F^T + Q
+        #   p00 = P00 + 2 dt P01 + dt^2 P11 + q dt^3/3
+        #   p01 = P01 + dt P11 + q dt^2/2
+        #   p11 = P11 + q dt
         p00 = P[..., 0, 0] + 2 * t * P[..., 0, 1] + t * t * P[..., 1, 1] + q * t**3 / 3
         p01 = P[..., 0, 1] + t * P[..., 1, 1] + q * t**2 / 2
         p11 = P[..., 1, 1] + q * t
+        #   x = F x:  x = x + v dt  (v unchanged)
         x = x + v * t[..., None]
-        # update where measured
+        # Update where measured (K = 0 elsewhere, which leaves the prediction):
+        #   y = z - H x                  (innovation)
+        #   S = H P H^T + R = p00 + r^2  (innovation variance)
+        #   K = P H^T S^-1 = [p00, p01]^T / S
         m = ok[live]
         s = p00 + r2[live]
         k0 = np.where(m, p00 / s, 0.0)
         k1 = np.where(m, p01 / s, 0.0)
         innov = np.where(m[..., None], z[live] - x, 0.0)
+        #   x = x + K y
         x = x + k0[..., None] * innov
         v = v + k1[..., None] * innov
+        #   P = (I - K H) P,  I - K H = [[1 - k0, 0], [-k1, 1]]
         P = np.empty(p00.shape + (2, 2))
         P[..., 0, 0] = (1 - k0) * p00
         P[..., 0, 1] = (1 - k0) * p01
@@ -121,19 +155,29 @@ class ConstantVelocityKalman:
 
 
 class RandomWalkKalman:
-    """x' = x + w, w ~ N(0, q dt); z = x + n, n ~ N(0, r^2): per value, vectorised."""
+    """x' = x + w, w ~ N(0, q dt); z = x + n, n ~ N(0, r^2): per value, vectorised.
+
+    The Kalman filter with F = H = 1, Q = q dt and R = r^2, on predicted errors: q in cm^2/s,
+    r in cm (the values themselves are in cm).
+    """
 
     def __init__(self, q: float = 400.0, r: float = 2.0):
         self.q, self.r = q, r
-        self.x: np.ndarray | None = None
-        self.P: np.ndarray | None = None
+        self.x: np.ndarray | None = None  # the filtered values, any shape
+        self.P: np.ndarray | None = None  # their variances, the same shape
 
     def update(self, z: np.ndarray, dt: float) -> np.ndarray:
+        """One predict + update with values z (any shape; cm) dt s after the last; returns
+        the filtered values (a copy). The first z (or one of another shape) becomes the
+        state, with variance r^2."""
         z = np.asarray(z, dtype=np.float64)
-        if self.x is None or self.x.shape != z.shape:
+        # P is None exactly when x is (both are set together)
+        if self.x is None or self.P is None or self.x.shape != z.shape:
             self.x, self.P = z.copy(), np.full(z.shape, self.r**2)
             return self.x.copy()
+        # predict: x = x, P = P + q dt
         P = self.P + self.q * max(dt, 0.0)
+        # update: K = P / (P + r^2), x = x + K (z - x), P = (1 - K) P
         k = P / (P + self.r**2)
         self.x = self.x + k * (z - self.x)
         self.P = (1 - k) * P
@@ -168,9 +212,11 @@ class BoneLengths:
     def samples(X: np.ndarray, errors_cm: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         """Bone lengths (U, 24) and their weights of skeletons X (U, 25, 3) with errors (U, 25)."""
         P, C = BoneLengths._PARENT, BoneLengths._CHILD
+        # L_b = |X_child - X_parent|, rated by the worse of its two joints' predicted errors
         L = np.sqrt(((X[:, C] - X[:, P]) ** 2).sum(-1))
         e = np.maximum(errors_cm[:, C], errors_cm[:, P])
         ok = np.isfinite(L) & np.isfinite(e)
+        # w_b = 1 / max(e_b, 0.5 cm)^2, and 0 where L_b or e_b is unknown
         w = np.where(ok, 1.0 / np.maximum(np.where(ok, e, 1.0), 0.5) ** 2, 0.0)
         return np.where(ok, L, 0.0), w
 
@@ -184,18 +230,30 @@ class BoneLengths:
 
     @property
     def frames(self) -> int:
+        """How many frames the estimate holds (at most ``window``)."""
         return min(self._n, self.window)
 
     def lengths(self) -> np.ndarray:
+        """(25,) m: the length of the bone into each joint (see the class docstring).
+
+        Per bone, the weighted median of its n lengths: with the lengths sorted,
+        L_(1) <= ... <= L_(n), and C_k = sum_{i <= k} w_(i) their cumulative weights,
+
+            median = L_(k*),  k* = min{k : C_k >= C_n / 2}
+
+        (NaN where C_n = 0: no frame measured the bone).
+        """
         if self._cache is not None:
             return self._cache
         out = np.full(JOINT_COUNT, np.nan)
         n = self.frames
         if n:
             L, W = self._L[:n], self._W[:n]
+            # sort each bone's lengths, carrying their weights along
             order = np.argsort(L, axis=0)
             Ls = np.take_along_axis(L, order, 0)
             Ws = np.take_along_axis(W, order, 0)
+            # C_k, and k*: the first k whose C_k reaches half the total C_n
             c = np.cumsum(Ws, axis=0)
             half = c[-1] / 2
             idx = np.argmax(c >= half[None], axis=0)
@@ -223,9 +281,11 @@ def align_shoulders(X: np.ndarray) -> np.ndarray:
     return X
 
 
-def limit_velocity(X: np.ndarray, X_prev: np.ndarray | None, dt, max_speed: float):
-    """X (..., 25, 3) with every joint's step from X_prev clamped to max_speed * dt (dt: s,
-    a number or an array broadcasting against X)."""
+def limit_velocity(
+    X: np.ndarray, X_prev: np.ndarray | None, dt: float | np.ndarray, max_speed: float
+) -> np.ndarray:
+    """X (..., 25, 3) m with every joint's step from X_prev clamped to max_speed (m/s) * dt
+    (dt: s, a number or an array broadcasting against X); X itself without X_prev."""
     if X_prev is None:
         return X
     dt = np.asarray(dt, dtype=np.float64)

@@ -17,6 +17,8 @@ the relative skeleton and rebuilds the skeleton from the fused root along the ki
 
 from __future__ import annotations
 
+from typing import Any
+
 import numpy as np
 
 from fusionkit.skeleton import JOINT_COUNT, PARENTS, ROOT, TOPOLOGICAL_ORDER
@@ -50,18 +52,29 @@ def _inverse_square(err_cm: np.ndarray, scale: float) -> np.ndarray:
     return np.where(ok, scale / np.maximum(np.where(ok, err_cm, 1.0), ERROR_FLOOR_CM) ** 2, 0.0)
 
 
-def _weighted(V, e, keep, power):
-    """Equation 2 over the kept vectors: V (S, K, 3), e (S, K) cm, keep (S, K) bool."""
+def _weighted(
+    V: np.ndarray, e: np.ndarray, keep: np.ndarray, power: float
+) -> tuple[np.ndarray, np.ndarray]:
+    """Equation 2 over the kept vectors: V (S, K, 3), e (S, K) cm, keep (S, K) bool ->
+    (fused (K, 3), weights (S, K)).
+
+        w_i = (e_i / sum_j e_j)^-p,   V_f = sum_i w_i V_i / sum_i w_i
+
+    The normalisation by sum_j e_j scales every w_i of a K by the same factor, (sum_j e_j)^p,
+    which cancels in V_f: the weights used are w_i = max(e_i, floor)^-p, the same V_f.
+    """
     w = np.where(keep, np.maximum(e, ERROR_FLOOR_CM) ** -power, 0.0)
     total = w.sum(0)
     # vectors left out may be NaN (padding, joints no sensor gave): 0 x NaN would poison the sum
     V = np.where(keep[..., None], V, 0.0)
+    # V_f = sum_i w_i V_i / sum_i w_i
     F = np.einsum("sk,skc->kc", w, V) / np.maximum(total, 1e-300)[:, None]
     return F, w
 
 
-def _fused_error(e, keep):
-    """The predicted error of an inverse-variance combination of the kept vectors (cm)."""
+def _fused_error(e: np.ndarray, keep: np.ndarray) -> np.ndarray:
+    """The predicted error (K,) cm of an inverse-variance combination of the kept vectors,
+    e (S, K) cm, keep (S, K): e_f = (sum_i e_i^-2)^-1/2 (NaN where none is kept)."""
     inv = np.where(keep, np.maximum(e, ERROR_FLOOR_CM) ** -2.0, 0.0).sum(0)
     return np.where(inv > 0, 1.0 / np.sqrt(np.maximum(inv, 1e-300)), np.nan)
 
@@ -81,7 +94,9 @@ def fuse_vectors(
     Returns (fused (K, 3), fused predicted error (K,) cm, contributors (K,) int); a K with no
     valid vector gets NaN and 0.
     """
-    any_valid = valid.any(0)
+    # np.any (not valid.any) for its array result type: numpy's stubs type a method reduction
+    # over one axis as a scalar or an array
+    any_valid = np.any(valid, axis=0)
     masked = np.where(valid, e, np.inf)
     best = np.argmin(masked, axis=0)
     cols = np.arange(V.shape[1])
@@ -114,22 +129,30 @@ def fuse_vectors(
     return F, fe, n
 
 
-def _flat(P, e, valid):
+def _flat(
+    P: np.ndarray, e: np.ndarray, valid: np.ndarray
+) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     """(S, U, 25, ...) -> (S, U * 25, ...); (S, 25, ...) is one user."""
     S, U = P.shape[0], P.shape[1]
     return P.reshape(S, U * JOINT_COUNT, 3), e.reshape(S, -1), valid.reshape(S, -1)
 
 
-def _users(P, e, valid):
-    """Add the user axis to single-user input (S, 25, ...) -> (S, 1, 25, ...)."""
+def _users(
+    P: np.ndarray, e: np.ndarray, valid: np.ndarray
+) -> tuple[np.ndarray, np.ndarray, np.ndarray, bool]:
+    """Add the user axis to single-user input (S, 25, ...) -> (S, 1, 25, ...); the last value
+    says whether it was added."""
     if P.ndim == 3:
         return P[:, None], e[:, None], valid[:, None], True
     return P, e, valid, False
 
 
-def fuse_joint_model(P, e, valid, approach, **kw):
-    """Joint model: absolute positions P (S, [U,] 25, 3) with errors e and valid (S, [U,] 25)
-    -> positions ([U,] 25, 3), fused errors ([U,] 25), contributors ([U,] 25)."""
+def fuse_joint_model(
+    P: np.ndarray, e: np.ndarray, valid: np.ndarray, approach: str, **kw: Any
+) -> tuple[np.ndarray, ...]:
+    """Joint model: absolute positions P (S, [U,] 25, 3) m with errors e (cm) and valid
+    (S, [U,] 25) -> positions ([U,] 25, 3) m, fused errors ([U,] 25) cm, contributors
+    ([U,] 25); ``kw``: :func:`fuse_vectors`' parameters."""
     P, e, valid, single = _users(P, e, valid)
     U = P.shape[1]
     F, fe, n = fuse_vectors(*_flat(P, e, valid), approach, **kw)
@@ -138,8 +161,15 @@ def fuse_joint_model(P, e, valid, approach, **kw):
 
 
 def fuse_bone_model(
-    P, e, valid, approach, bone_lengths_m=None, anchor="all", bone_weight=1.0, **kw
-):
+    P: np.ndarray,
+    e: np.ndarray,
+    valid: np.ndarray,
+    approach: str,
+    bone_lengths_m: np.ndarray | None = None,
+    anchor: str = "all",
+    bone_weight: float = 1.0,
+    **kw: Any,
+) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     """Bone model: fuse the relative skeleton (the root and the 24 bone vectors).
 
     P (S, [U,] 25, 3): S sensors' skeletons of U users; e, valid (S, [U,] 25). A bone is valid
@@ -161,7 +191,8 @@ def fuse_bone_model(
     P, e, valid, single = _users(P, e, valid)
     S, U = P.shape[:2]
     J = JOINT_COUNT
-    # the relative skeleton: the root as it is, every other joint minus its parent
+    # the relative skeleton: the root as it is, every other joint minus its parent,
+    # B_b = X_child - X_parent
     R = P.copy()
     R[:, :, _CHILD] -= P[:, :, _PARENT]
     ve = np.maximum(e, e[:, :, _PARENT_OR_SELF])
@@ -184,9 +215,11 @@ def fuse_bone_model(
         Fc = F[:, _CHILD]
         L = np.sqrt((Fc * Fc).sum(-1, keepdims=True))
         ok = (L > 1e-6) & np.isfinite(target)
+        # B_b = B_b * l_b / |B_b|: the fused direction at the user's length
         F[:, _CHILD] = np.where(ok, Fc * (np.where(ok, target, 1.0) / np.maximum(L, 1e-9)), Fc)
     if anchor == "root":
         X = np.empty_like(F)
+        # X_root = A_root, then X_child = X_parent + B_b down the tree
         X[:, ROOT] = F[:, ROOT]
         for j in TOPOLOGICAL_ORDER[1:]:
             X[:, j] = X[:, PARENTS[j]] + F[:, j]
@@ -194,8 +227,13 @@ def fuse_bone_model(
         a = _inverse_square(joint_e, 1.0)
         c = _inverse_square(bone_e[:, _CHILD], bone_weight)
         B = _zero_nan(F[:, _CHILD])
-        # normal equations (diag(a) + M^T diag(c) M) X = a A + M^T diag(c) B, per user;
-        # M: bones x joints (M^T diag(c) M = sum over bones of c_b times the bone's outer product)
+        # Least squares, per user: X (25, 3) minimising
+        #   sum_j a_j |X_j - A_j|^2 + sum_b c_b |(M X)_b - B_b|^2
+        # with M (24, 25) the incidence matrix (+1 at a bone's child, -1 at its parent), so
+        # (M X)_b = X_child - X_parent. Setting the gradient to zero, the normal equations
+        #   (diag(a) + M^T diag(c) M) X = diag(a) A + M^T diag(c) B
+        # (M^T diag(c) M = sum over bones of c_b times the bone's outer product M_b^T M_b;
+        # 1e-9 on the diagonal keeps N invertible where a joint has no weight at all)
         N = (c @ _BONE_OUTER).reshape(U, J, J)
         N[:, _DIAG, _DIAG] += a + 1e-9
         rhs = a[:, :, None] * _zero_nan(A) + _INCIDENCE.T @ (c[:, :, None] * B)

@@ -16,6 +16,7 @@ import bisect
 from dataclasses import dataclass
 
 import numpy as np
+import numpy.typing as npt
 
 from fusionkit.skeleton import JOINT_COUNT
 
@@ -50,12 +51,22 @@ class BodySample:
     extrapolated_s: float = 0.0
 
 
-def check_frame(ids, positions, states, orientations, errors_cm):
+def check_frame(
+    ids: npt.ArrayLike,
+    positions: npt.ArrayLike,
+    states: npt.ArrayLike,
+    orientations: npt.ArrayLike,
+    errors_cm: npt.ArrayLike,
+) -> tuple[np.ndarray, ...]:
     """Arrays of one frame as float64/int arrays of consistent shapes; ValueError naming the
-    field otherwise."""
+    field otherwise.
+
+    Returns (ids (B,) int64, positions (B, 25, 3) float64 m, states (B, 25) int8,
+    orientations (B, 25, 4) float64 wxyz, errors_cm (B, 25) float64 cm, finite and >= 0).
+    """
     ids = np.asarray(ids, dtype=np.int64).reshape(-1)
     B = len(ids)
-    out = [ids]
+    out: list[np.ndarray] = [ids]
     for name, a, shape, dtype in (
         ("positions", positions, (B, JOINT_COUNT, 3), np.float64),
         ("states", states, (B, JOINT_COUNT), np.int8),
@@ -88,9 +99,19 @@ class SensorBuffer:
 
     @property
     def newest_ns(self) -> int | None:
+        """The capture time (mesh ns) of the newest frame; None while empty."""
         return self._t[-1] if self._t else None
 
-    def add(self, t_ns: int, ids, positions, states, orientations, errors_cm) -> None:
+    def add(
+        self,
+        t_ns: int,
+        ids: np.ndarray,
+        positions: np.ndarray,
+        states: np.ndarray,
+        orientations: np.ndarray,
+        errors_cm: np.ndarray,
+    ) -> None:
+        """One frame captured at ``t_ns`` (mesh ns), arrays as :func:`check_frame` returns."""
         ids = np.asarray(ids, dtype=np.int64).reshape(-1)
         frame = _Frame(int(t_ns), ids, positions, states, orientations, errors_cm)
         k = bisect.bisect_left(self._t, frame.t_ns)
@@ -103,7 +124,13 @@ class SensorBuffer:
             del self._t[0], self._frames[0]
 
     def sample(self, t_ns: int, max_extrapolation_ns: int) -> BodySample | None:
-        """Every body at ``t_ns``; None if the buffer is empty."""
+        """Every body at ``t_ns`` (mesh ns); None if the buffer is empty.
+
+        With frames at t0 <= t < t1, interpolated: P(t) = P0 + alpha (P1 - P0),
+        alpha = (t - t0) / (t1 - t0) in [0, 1). Past the newest frame t1 (the one before it
+        t0), extrapolated at the same velocity: alpha = 1 + min(t - t1, max_extrapolation_ns)
+        / (t1 - t0) > 1. Before the oldest frame, or with one frame only: that frame as it is.
+        """
         if not self._frames:
             return None
         k = bisect.bisect_right(self._t, t_ns) - 1
@@ -112,11 +139,14 @@ class SensorBuffer:
         f0 = self._frames[k]
         if k + 1 < len(self._frames):
             f1 = self._frames[k + 1]
+            # interpolation: alpha = (t - t0) / (t1 - t0)
             alpha = (t_ns - f0.t_ns) / (f1.t_ns - f0.t_ns)
             return self._blend(f0, f1, alpha, 0.0)
         if k == 0:
             return self._as_sample(f0)
         fp = self._frames[k - 1]
+        # extrapolation from the newest two (fp at t0, f0 at t1):
+        #   alpha = 1 + (t - t1) / (t1 - t0), the time ahead t - t1 capped at max_extrapolation_ns
         ahead_ns = min(t_ns - f0.t_ns, max_extrapolation_ns)
         alpha = 1.0 + ahead_ns / (f0.t_ns - fp.t_ns)
         return self._blend(fp, f0, alpha, ahead_ns / 1e9)
@@ -128,8 +158,10 @@ class SensorBuffer:
         """Bodies in both frames: P0 + alpha (P1 - P0); in one only: that one, if it is the
         nearer frame (a body lost or acquired between them)."""
         if len(f0.ids) == len(f1.ids) and np.array_equal(f0.ids, f1.ids):  # the usual case
+            # P = P0 + alpha (P1 - P0); the errors interpolated only (alpha clipped to [0, 1])
             P = f0.positions + alpha * (f1.positions - f0.positions)
             E = f0.errors_cm + min(max(alpha, 0.0), 1.0) * (f1.errors_cm - f0.errors_cm)
+            # extrapolated: E += 100 cm/m x |P1 - P0| / (t1 - t0) x time ahead (speed x time)
             if ahead_s > 0:
                 dt = max((f1.t_ns - f0.t_ns) / 1e9, 1e-3)
                 E = E + 100.0 * ahead_s / dt * np.linalg.norm(f1.positions - f0.positions, axis=-1)
