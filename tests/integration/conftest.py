@@ -25,7 +25,8 @@ def free_port_fixture():
 
 @pytest.fixture(name="wait_until")
 def wait_until_fixture():
-    """The `wait_until(predicate, timeout_s=5.0, interval_s=0.01, *, what=None)` deadline loop."""
+    """The `wait_until(predicate, timeout_s=5.0, interval_s=0.01, *, what=None, progress=None)`
+    deadline loop."""
     return wait_until
 
 

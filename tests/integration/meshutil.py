@@ -1,6 +1,9 @@
 """Helpers for tests that run real Zenoh sessions on 127.0.0.1 (multicast scouting off).
 
-Synchronise with deadline loops (`wait_until` / `async_wait_until`), never fixed sleeps.
+Synchronise with deadline loops (`wait_until` / `async_wait_until`), never fixed sleeps; where a
+machine's speed sets how long a wait takes (frames to arrive, a service to get ready), give them
+a `progress` function so the deadline follows measured progress instead of guessing the machine.
+Run a service in the test's event loop with `run_service`.
 Importable as ``tests.integration.meshutil``; conftest.py exposes them as fixtures too.
 """
 
@@ -16,6 +19,7 @@ from dataclasses import dataclass
 
 import zenoh
 
+from fusionkit.mesh.service import ServiceContext, serve
 from fusionkit.mesh.session import MeshSettings, close_session, open_session
 
 __all__ = [
@@ -24,6 +28,7 @@ __all__ = [
     "free_port",
     "loopback_pair",
     "open_sessions",
+    "run_service",
     "wait_subscribed",
     "wait_until",
 ]
@@ -42,28 +47,52 @@ def _describe(predicate: Callable[[], object], what: str | None) -> str:
     return getattr(predicate, "__qualname__", None) or repr(predicate)
 
 
+class _Deadline:
+    """`timeout_s` from now, pushed back to `timeout_s` from now whenever `progress()` (if
+    given) returns a new value: the wait then fails only after `timeout_s` s without progress,
+    however slow a loaded machine makes the whole."""
+
+    def __init__(self, now: float, timeout_s: float, progress: Callable[[], object] | None):
+        self._timeout_s, self._progress = timeout_s, progress
+        self._at = now + timeout_s
+        self._last = progress() if progress is not None else None
+
+    def passed(self, now: float) -> bool:
+        if self._progress is not None:
+            value = self._progress()
+            if value != self._last:
+                self._last, self._at = value, now + self._timeout_s
+        return now >= self._at
+
+    def failure(self, predicate: Callable[[], object], what: str | None, value: object) -> str:
+        stalled = f" (progress stuck at {self._last!r})" if self._progress is not None else ""
+        return (
+            f"timed out after {self._timeout_s:.2f} s{' without progress' if stalled else ''} "
+            f"waiting for {_describe(predicate, what)}{stalled} (last value: {value!r})"
+        )
+
+
 def wait_until(
     predicate: Callable[[], object],
     timeout_s: float = 5.0,
     interval_s: float = 0.01,
     *,
     what: str | None = None,
+    progress: Callable[[], object] | None = None,
 ) -> object:
     """Poll `predicate()` every `interval_s` s until truthy; return its value.
 
     Raises AssertionError naming `what` (or the predicate) and the last value after
-    `timeout_s` seconds.
+    `timeout_s` seconds, or, with `progress` (e.g. ``lambda: len(frames)``), after `timeout_s`
+    seconds in which its value did not change.
     """
-    deadline = time.monotonic() + timeout_s
+    deadline = _Deadline(time.monotonic(), timeout_s, progress)
     while True:
         value = predicate()
         if value:
             return value
-        if time.monotonic() >= deadline:
-            raise AssertionError(
-                f"timed out after {timeout_s:.2f} s waiting for {_describe(predicate, what)} "
-                f"(last value: {value!r})"
-            )
+        if deadline.passed(time.monotonic()):
+            raise AssertionError(deadline.failure(predicate, what, value))
         time.sleep(interval_s)
 
 
@@ -73,24 +102,23 @@ async def async_wait_until(
     interval_s: float = 0.01,
     *,
     what: str | None = None,
+    progress: Callable[[], object] | None = None,
 ) -> object:
     """The asyncio twin of `wait_until`: the loop keeps running between polls.
 
-    `predicate` may be a plain function or return an awaitable (e.g. an `aget` call).
+    `predicate` may be a plain function or return an awaitable (e.g. an `aget` call);
+    `progress` is a plain function.
     """
     loop = asyncio.get_running_loop()
-    deadline = loop.time() + timeout_s
+    deadline = _Deadline(loop.time(), timeout_s, progress)
     while True:
         value = predicate()
         if inspect.isawaitable(value):
             value = await value
         if value:
             return value
-        if loop.time() >= deadline:
-            raise AssertionError(
-                f"timed out after {timeout_s:.2f} s waiting for {_describe(predicate, what)} "
-                f"(last value: {value!r})"
-            )
+        if deadline.passed(loop.time()):
+            raise AssertionError(deadline.failure(predicate, what, value))
         await asyncio.sleep(interval_s)
 
 
@@ -138,6 +166,41 @@ async def open_sessions(
             await close_session(session)
 
 
+@asynccontextmanager
+async def run_service(
+    name: str,
+    settings: MeshSettings,
+    main: Callable[[ServiceContext], Awaitable[None]],
+    *,
+    instance: str = "t",
+    stats_period_s: float = 0.2,
+    stop_timeout_s: float = 15.0,
+) -> AsyncIterator[asyncio.Task[int]]:
+    """Run service ``name/instance`` in this event loop, as its ``__main__`` would (``serve``:
+    its own session on `settings`, liveliness token, stats every `stats_period_s` s); yield
+    its task. On exit stop it and assert that it exited 0 within `stop_timeout_s` s (a guard
+    against a hang, not a speed claim). Nest several in one ``async with`` to run a mesh.
+    """
+    stop = asyncio.Event()
+    task = asyncio.ensure_future(
+        serve(
+            name,
+            instance,
+            settings,
+            main,
+            stats_period_s=stats_period_s,
+            stop=stop,
+            handle_signals=False,
+        )
+    )
+    try:
+        yield task
+    finally:
+        stop.set()
+        code = await asyncio.wait_for(task, stop_timeout_s)
+        assert code == 0, f"{name}/{instance} exited with {code}"
+
+
 @dataclass(frozen=True)
 class MeshPair:
     """Two loopback peers: `a` is the seed (explicit free port), `b` connects to it.
@@ -148,6 +211,12 @@ class MeshPair:
 
     a: MeshSettings
     b: MeshSettings
+
+    @property
+    def seed(self) -> str:
+        """The endpoint `a` listens on and `b` connects to (``tcp/127.0.0.1:<port>``), e.g.
+        for ``--connect`` of a command-line client."""
+        return self.a.listen[0]
 
     def __iter__(self) -> Iterator[MeshSettings]:
         return iter((self.a, self.b))

@@ -40,8 +40,16 @@ pytestmark = pytest.mark.integration
 ROOT = Path(__file__).resolve().parents[2]
 P = "fusionkit/test"
 
+#: Seconds to wait for something that arrives in milliseconds on loopback: a guard against a
+#: hang, not a claim about this machine's speed.
+HANG_S = 15.0
+#: A query timeout far beyond any loopback round trip. "Answered promptly, not at the timeout"
+#: is checked as "within half of it", so neither a loaded machine nor a broken finalisation
+#: (which would wait the whole timeout) can be mistaken for the other.
+QUERY_TIMEOUT_S = 20.0
 
-async def _next(stream, timeout_s: float = 5.0):
+
+async def _next(stream, timeout_s: float = HANG_S):
     """The next item of an async iterator, or fail after `timeout_s` seconds."""
     return await asyncio.wait_for(anext(stream), timeout_s)
 
@@ -219,7 +227,9 @@ def test_aget_gets_the_replies_of_an_async_queryable(mesh_pair: MeshPair):
             await _wait_queryable(sb, f"{P}/info/s1")
             before = qbl.answered
             t0 = time.monotonic()
-            replies = await aget(sb, f"{P}/info/s1?fmt=json;v=1", payload=b'"ping"', timeout_s=5)
+            replies = await aget(
+                sb, f"{P}/info/s1?fmt=json;v=1", payload=b'"ping"', timeout_s=QUERY_TIMEOUT_S
+            )
             elapsed = time.monotonic() - t0
             answered = qbl.answered - before
             await qbl.aclose()
@@ -227,7 +237,7 @@ def test_aget_gets_the_replies_of_an_async_queryable(mesh_pair: MeshPair):
 
     replies, elapsed, answered, errors = asyncio.run(main())
     assert replies == [Reply(f"{P}/info/s1", b'{"echo": "ping"}', True, None)]
-    assert elapsed < 1.0  # done when the queryable finalises, not at the 5 s timeout
+    assert elapsed < QUERY_TIMEOUT_S / 2  # done when the queryable finalises, not at the timeout
     assert (answered, errors) == (1, 0)
     assert seen[-1] == QueryRequest(f"{P}/info/s1", {"fmt": "json", "v": "1"}, b'"ping"')
 
@@ -243,15 +253,15 @@ def test_a_handler_that_raises_gives_an_error_reply_promptly(mesh_pair: MeshPair
             qbl = AsyncQueryable(sa, f"{P}/fragile", handler)
             await _wait_queryable(sb, f"{P}/fragile")
             t0 = time.monotonic()
-            replies = await aget(sb, f"{P}/fragile?fail=1", timeout_s=5.0)
+            replies = await aget(sb, f"{P}/fragile?fail=1", timeout_s=QUERY_TIMEOUT_S)
             elapsed = time.monotonic() - t0
-            after = await aget(sb, f"{P}/fragile", timeout_s=5.0)  # still serving
+            after = await aget(sb, f"{P}/fragile", timeout_s=QUERY_TIMEOUT_S)  # still serving
             qbl.close()
             return replies, elapsed, after, qbl.errors
 
     replies, elapsed, after, errors = asyncio.run(main())
     assert replies == [Reply(f"{P}/fragile", b"ValueError: boom", False, "ValueError: boom")]
-    assert elapsed < 1.0
+    assert elapsed < QUERY_TIMEOUT_S / 2
     assert errors == 1
     assert [r.payload for r in after] == [b"fine"]
 
@@ -300,7 +310,7 @@ def test_a_query_evicted_from_a_full_queryable_is_finalised_at_once(mesh_pair: M
             base = qbl.received
 
             def ask(n: int):
-                return asyncio.create_task(aget(sb, f"{P}/busy?n={n}", timeout_s=10.0))
+                return asyncio.create_task(aget(sb, f"{P}/busy?n={n}", timeout_s=QUERY_TIMEOUT_S))
 
             first = ask(1)
             await async_wait_until(lambda: entered[-1] == "1", what="handler busy with query 1")
@@ -309,16 +319,16 @@ def test_a_query_evicted_from_a_full_queryable_is_finalised_at_once(mesh_pair: M
             third = ask(3)  # evicts query 2
             await async_wait_until(lambda: qbl.dropped == 1, what="query 2 evicted")
             t0 = time.monotonic()
-            evicted = await asyncio.wait_for(second, 2.0)  # well before its 10 s timeout
+            evicted = await asyncio.wait_for(second, QUERY_TIMEOUT_S)
             evicted_after = time.monotonic() - t0
             gate.set()
-            answers = await asyncio.wait_for(asyncio.gather(first, third), 5.0)
+            answers = await asyncio.wait_for(asyncio.gather(first, third), HANG_S)
             qbl.close()
             return evicted, evicted_after, answers
 
     evicted, evicted_after, (first, third) = asyncio.run(main())
     assert evicted == []
-    assert evicted_after < 1.0
+    assert evicted_after < QUERY_TIMEOUT_S / 2  # finalised at eviction, not at its timeout
     assert [r.payload for r in first] == [b"1"]
     assert [r.payload for r in third] == [b"3"]
 
@@ -327,12 +337,12 @@ def test_aget_with_no_queryable_returns_empty_without_waiting(mesh_pair: MeshPai
     async def main():
         async with mesh_pair.open() as (_, sb):
             t0 = time.monotonic()
-            replies = await aget(sb, f"{P}/nobody/home", timeout_s=5.0)
+            replies = await aget(sb, f"{P}/nobody/home", timeout_s=QUERY_TIMEOUT_S)
             return replies, time.monotonic() - t0
 
     replies, elapsed = asyncio.run(main())
     assert replies == []
-    assert elapsed < 1.0
+    assert elapsed < QUERY_TIMEOUT_S / 2
 
 
 def test_aget_rejects_a_bad_selector_by_name(mesh_pair: MeshPair):
@@ -353,18 +363,16 @@ def test_a_latched_value_reaches_a_subscriber_declared_after_the_put(mesh_pair: 
             with LatchedPublisher(sa, f"{P}/state/registration") as pub:
                 pub.put(b'{"v":1}')
                 pub.put(b'{"v":2}')
-                t0 = time.monotonic()
+                # no put follows until it has arrived: only the latched value can bring it
                 async with latched_subscriber(sb, f"{P}/state/**") as sub:
-                    first = await _next(sub, 3.0)
-                    latency = time.monotonic() - t0
+                    first = await _next(sub)
                     await put_blocking(pub, b'{"v":3}')
-                    live = await _next(sub, 3.0)
-                    return first, latency, live, sub.pending
+                    live = await _next(sub)
+                    return first, live, sub.pending
 
-    first, latency, live, pending = asyncio.run(main())
+    first, live, pending = asyncio.run(main())
     assert (first.key, first.payload) == (f"{P}/state/registration", b'{"v":2}')  # last only
     assert first.encoding == "application/json"
-    assert latency < 2.0
     assert live.payload == b'{"v":3}'
     assert pending == 0
 
@@ -374,7 +382,7 @@ def test_a_latched_subscriber_fetches_a_publisher_that_appears_later(mesh_pair: 
         async with mesh_pair.open() as (sa, sb), latched_subscriber(sb, f"{P}/late/**") as sub:
             with LatchedPublisher(sa, f"{P}/late/model") as pub:
                 pub.put(b'"m1"')
-                got = await _next(sub, 3.0)
+                got = await _next(sub)
                 return got.payload
 
     assert asyncio.run(main()) == b'"m1"'
@@ -502,7 +510,7 @@ def test_closing_sessions_with_open_subscribers_does_not_hang():
         cwd=ROOT,
         capture_output=True,
         text=True,
-        timeout=30,  # a hang (zenoh-notes pitfall 2) fails here instead of blocking the suite
+        timeout=120,  # a hang (zenoh-notes pitfall 2) fails here instead of blocking the suite
     )
     assert proc.returncode == 0, proc.stderr
     assert proc.stdout.split("\n") == [

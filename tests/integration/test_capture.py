@@ -7,7 +7,6 @@ in one event loop with the test's own subscriber session — the same code ``__m
 from __future__ import annotations
 
 import asyncio
-import contextlib
 import time
 from functools import partial
 
@@ -16,7 +15,7 @@ import pytest
 
 from fusionkit.mesh.bridge import AsyncSubscriber, aget
 from fusionkit.mesh.keys import KeySpace
-from fusionkit.mesh.liveliness import AliveWatcher
+from fusionkit.mesh.liveliness import AliveEvent, AliveWatcher
 from fusionkit.mesh.messages import (
     BodyFrameMsg,
     MessageError,
@@ -24,49 +23,25 @@ from fusionkit.mesh.messages import (
     ServiceStatsMsg,
     TruthFrameMsg,
 )
-from fusionkit.mesh.service import serve
-from fusionkit.mesh.session import MeshSettings, close_session, open_session
+from fusionkit.mesh.session import close_session, open_session
 from fusionkit.sim.rig import default_rig
 from fusionkit_services.kinect_capture.service import CaptureConfig
 from fusionkit_services.kinect_capture.service import main as capture_main
 from fusionkit_services.mesh_clock.service import main as clock_main
-from tests.integration.meshutil import async_wait_until, free_port
+from tests.integration.meshutil import async_wait_until, loopback_pair, run_service
 
 pytestmark = pytest.mark.integration
 
 KEYS = KeySpace()
 
-
-def _mesh():
-    seed = f"tcp/127.0.0.1:{free_port()}"
-    clock = MeshSettings(listen=(seed,), multicast=False)
-    peer = MeshSettings(listen=("tcp/127.0.0.1:0",), connect=(seed,), multicast=False)
-    return clock, peer
-
-
-@contextlib.asynccontextmanager
-async def _running(name, instance, settings, main, stats_period_s=0.2):
-    stop = asyncio.Event()
-    task = asyncio.ensure_future(
-        serve(
-            name,
-            instance,
-            settings,
-            main,
-            stats_period_s=stats_period_s,
-            stop=stop,
-            handle_signals=False,
-        )
-    )
-    try:
-        yield task
-    finally:
-        stop.set()
-        code = await asyncio.wait_for(task, 10)
-        assert code == 0, f"{name} exited with {code}"
+#: Seconds a wait may go without progress (no new frame, no answer) before it fails: a guard
+#: against a hang, not a claim about this machine's speed.
+STALL_S = 15.0
 
 
 def _collect(sub: AsyncSubscriber, out: list, decode):
+    """A task appending ``(key, message)`` for each sample of `sub` to `out`."""
+
     async def run():
         async for r in sub:
             out.append((r.key, decode(r.payload)))
@@ -77,11 +52,13 @@ def _collect(sub: AsyncSubscriber, out: list, decode):
 def test_capture_publishes_ordered_gap_free_frames_in_mesh_time():
     cfg = CaptureConfig(sensors=2, seed=3, clock_samples=8)
 
+    t_start = time.time_ns()
+
     async def run():
-        clock_settings, peer = _mesh()
+        clock_settings, peer = loopback_pair()
         async with (
-            _running("mesh-clock", "t", clock_settings, clock_main),
-            _running("kinect-capture", "t", peer, partial(capture_main, cfg=cfg)),
+            run_service("mesh-clock", clock_settings, clock_main),
+            run_service("kinect-capture", peer, partial(capture_main, cfg=cfg)),
         ):
             session = await open_session(peer)
             try:
@@ -93,7 +70,12 @@ def test_capture_publishes_ordered_gap_free_frames_in_mesh_time():
                     _collect(sub, frames, BodyFrameMsg.decode),
                     _collect(tsub, truths, TruthFrameMsg.decode),
                 ]
-                await async_wait_until(lambda: len(frames) >= 100, 15, what="100 body frames")
+                await async_wait_until(
+                    lambda: len(frames) >= 100,
+                    STALL_S,
+                    what="100 body frames",
+                    progress=lambda: len(frames),
+                )
                 infos = await aget(session, KEYS.sensor_info("*"))
                 for t in tasks:
                     t.cancel()
@@ -119,12 +101,14 @@ def test_capture_publishes_ordered_gap_free_frames_in_mesh_time():
         assert (np.diff(t) > 0).all()
         # 30 fps on the mesh axis (the sensor's crystal drifts at most 50 ppm)
         assert np.median(np.diff(t)) == pytest.approx(1e9 / 30, rel=1e-3)
-        # mesh time here is this machine's clock: capture times are recent and in the past,
+        # mesh time here is this machine's clock: capture times fall within this test's run,
         # although the simulated sensor clocks are offset by up to 50 ms
-        assert (t < t_now).all() and (t > t_now - 30e9).all()
+        assert (t > t_start).all() and (t < t_now).all()
         sent = np.array([m.t_sent_ns for m in msgs])
         delay_ms = (sent - t) / 1e6
-        assert 0 < np.median(delay_ms) < 40, f"{sid}: capture-to-send {np.median(delay_ms)} ms"
+        # stamped at capture, not when sent: the simulated delivery delay (3 +- 1.5 ms) lies
+        # between (a loaded machine only adds to it)
+        assert np.median(delay_ms) > 1.0, f"{sid}: capture-to-send {np.median(delay_ms)} ms"
     assert truths, "the sim source publishes truth on the truth key"
     assert {r.key for r in infos if r.ok} == {
         KEYS.sensor_info("kinect-0"),
@@ -137,17 +121,18 @@ def test_capture_publishes_ordered_gap_free_frames_in_mesh_time():
 
 
 def test_capture_recovers_each_simulated_sensor_clock_offset():
-    """The offsets in sensor info are the negated simulated node-clock offsets (within 1 ms)."""
+    """The offsets in sensor info are the negated simulated node-clock offsets, each within
+    what the protocol guarantees: half the round trip of the sample it came from, plus the
+    clock's drift since the capture started (the estimate is that sample's midpoint offset)."""
     cfg = CaptureConfig(sensors=4, seed=5, clock_samples=8)
-    true_offsets = {
-        s.sensor_id: s.clock.offset_ns for s in default_rig(n_sensors=4, seed=5).sensors
-    }
+    clocks = {s.sensor_id: s.clock for s in default_rig(n_sensors=4, seed=5).sensors}
+    t_start = time.time_ns()  # before the capture maps the rig's epoch to its start
 
     async def run():
-        clock_settings, peer = _mesh()
+        clock_settings, peer = loopback_pair()
         async with (
-            _running("mesh-clock", "t", clock_settings, clock_main),
-            _running("kinect-capture", "t", peer, partial(capture_main, cfg=cfg)),
+            run_service("mesh-clock", clock_settings, clock_main),
+            run_service("kinect-capture", peer, partial(capture_main, cfg=cfg)),
         ):
             session = await open_session(peer)
             try:
@@ -157,15 +142,21 @@ def test_capture_recovers_each_simulated_sensor_clock_offset():
                     msgs = [SensorInfoMsg.decode(r.payload) for r in replies if r.ok]
                     return msgs if len(msgs) == 4 and all(m.clock for m in msgs) else None
 
-                return await async_wait_until(all_synced, 15, interval_s=0.2)
+                return await async_wait_until(all_synced, STALL_S, interval_s=0.2)
             finally:
                 await close_session(session)
 
     for m in asyncio.run(run()):
         # offset = mesh - local = -(local - true): the node clock runs offset_ns ahead of true
-        err_ms = (m.clock.offset_ns + true_offsets[m.info.sensor_id]) / 1e6
-        assert abs(err_ms) < 1.0, f"{m.info.sensor_id}: offset error {err_ms:.3f} ms"
-    assert max(abs(v) for v in true_offsets.values()) > 5e6  # the offsets are not trivially 0
+        clock = clocks[m.info.sensor_id]
+        err_ms = (m.clock.offset_ns + clock.offset_ns) / 1e6
+        drift_ms = abs(clock.drift_ppm) * 1e-6 * (m.clock.t_sync_ns - t_start) / 1e6
+        bound_ms = m.clock.rtt_ns / 2e6 + drift_ms
+        assert abs(err_ms) <= bound_ms, (
+            f"{m.info.sensor_id}: offset error {err_ms:.3f} ms > {bound_ms:.3f} ms "
+            f"(rtt {m.clock.rtt_ns / 1e6:.3f} ms, drift {drift_ms:.3f} ms)"
+        )
+    assert max(abs(c.offset_ns) for c in clocks.values()) > 5e6  # the offsets are not trivially 0
 
 
 def test_malformed_messages_are_counted_and_dropped_while_good_ones_flow():
@@ -187,15 +178,20 @@ def test_malformed_messages_are_counted_and_dropped_while_good_ones_flow():
     ]
 
     async def run():
-        clock_settings, peer = _mesh()
+        clock_settings, peer = loopback_pair()
         async with (
-            _running("mesh-clock", "t", clock_settings, clock_main),
-            _running("kinect-capture", "t", peer, partial(capture_main, cfg=cfg)),
-            _running("consumer", "t", peer, consumer, stats_period_s=0.1),
+            run_service("mesh-clock", clock_settings, clock_main),
+            run_service("kinect-capture", peer, partial(capture_main, cfg=cfg)),
+            run_service("consumer", peer, consumer, stats_period_s=0.1),
         ):
             session = await open_session(peer)
             try:
-                await async_wait_until(lambda: len(received) >= 5, 15, what="good frames")
+                await async_wait_until(
+                    lambda: len(received) >= 5,
+                    STALL_S,
+                    what="good frames",
+                    progress=lambda: len(received),
+                )
                 for p in bad_payloads:
                     session.put(KEYS.sensor_bodies("kinect-0"), p)
                     session.put(KEYS.sensor_bodies("rogue"), p)
@@ -206,8 +202,13 @@ def test_malformed_messages_are_counted_and_dropped_while_good_ones_flow():
                     m = ServiceStatsMsg.decode(replies[0].payload) if replies else None
                     return m if m and m.counters["decode_errors"] >= 10 else None
 
-                m = await async_wait_until(stats, 10, interval_s=0.1)
-                await async_wait_until(lambda: len(received) >= n_before + 10, 10)
+                m = await async_wait_until(stats, STALL_S, interval_s=0.1)
+                await async_wait_until(
+                    lambda: len(received) >= n_before + 10,
+                    STALL_S,
+                    what="good frames after the bad ones",
+                    progress=lambda: len(received),
+                )
                 return m
             finally:
                 await close_session(session)
@@ -219,22 +220,29 @@ def test_malformed_messages_are_counted_and_dropped_while_good_ones_flow():
 
 
 def test_liveliness_shows_a_service_appear_and_disappear():
+    """A service's token (``serve`` declares it) joins while it runs and leaves when it stops:
+    one join, then one leave, as events and in the live set. (The watcher's own semantics,
+    history and listing are tested on bare tokens in test_bridge.py.)"""
+    key = KEYS.alive("mesh-clock", "live")
+
     async def run():
-        clock_settings, peer = _mesh()
+        clock_settings, peer = loopback_pair()
         session = await open_session(peer)
         try:
-            watcher = AliveWatcher(session, KEYS.alive())
-            key = KEYS.alive("mesh-clock", "live")
-            async with _running("mesh-clock", "live", clock_settings, clock_main):
-                await async_wait_until(lambda: key in watcher.alive, 10, what="join")
-            await async_wait_until(lambda: key not in watcher.alive, 10, what="leave")
-            events = watcher.drain_nowait() if hasattr(watcher, "drain_nowait") else []
-            watcher.close()
-            return events
+            async with AliveWatcher(session, KEYS.alive()) as watcher:
+                async with run_service("mesh-clock", clock_settings, clock_main, instance="live"):
+                    joined = await asyncio.wait_for(anext(watcher), STALL_S)
+                    alive_while = watcher.alive
+                left = await asyncio.wait_for(anext(watcher), STALL_S)
+                return joined, alive_while, left, watcher.alive, watcher.dropped
         finally:
             await close_session(session)
 
-    asyncio.run(run())
+    joined, alive_while, left, alive_after, dropped = asyncio.run(run())
+    assert joined == AliveEvent("join", key)
+    assert alive_while == {key}
+    assert left == AliveEvent("leave", key)
+    assert alive_after == frozenset() and dropped == 0
 
 
 def test_clock_replies_are_validated():
@@ -243,7 +251,7 @@ def test_clock_replies_are_validated():
     from fusionkit.mesh.clock import ClockPoll, poll_clock
 
     async def run():
-        a, b = _mesh()
+        a, b = loopback_pair()
         sa, sb = await open_session(a), await open_session(b)
         try:
 
@@ -252,7 +260,7 @@ def test_clock_replies_are_validated():
 
             qbl = AsyncQueryable(sa, KEYS.clock(), rogue)
             await async_wait_until(
-                lambda: aget(sb, KEYS.clock(), timeout_s=0.5), 5, what="rogue clock reachable"
+                lambda: aget(sb, KEYS.clock(), timeout_s=0.5), STALL_S, what="rogue clock reachable"
             )
             samples = await poll_clock(sb, KEYS, time.time_ns, ClockPoll(samples=3, spacing_s=0))
             qbl.close()

@@ -4,6 +4,13 @@ Each leg of every exchange is delayed by 5 ms +- 2 ms (a 3 ms floor plus exponen
 with a 2 ms mean, drawn independently per leg): the request leg before the clock host reads
 its clock, the reply leg before the node reads its local clock. The delays are slept in a
 thread because the event loop's timers round to whole milliseconds.
+
+The bound is the protocol's guarantee, measured in the same run: a sample's offset error is
+half the difference of its two legs, and each leg is at least the 3 ms floor, so the error of
+the best sample is at most half its round trip beyond the two floors. A loaded machine stretches
+the round trips and the bound with them; an estimator that kept a worse sample, got the sign or
+the midpoint wrong, or missed the offset fails it. (The statistical claim, within 1 ms for
+these delays, is tested on simulated time in tests/unit/test_timesync.py.)
 """
 
 from __future__ import annotations
@@ -25,16 +32,19 @@ pytestmark = pytest.mark.integration
 
 KEYS = KeySpace()
 
+#: The fixed part of each simulated leg (s): the same in both directions.
+LEG_FLOOR_S = 3e-3
+
 
 def _leg(rng: np.random.Generator):
     async def sleep_leg() -> None:
-        await asyncio.to_thread(time.sleep, (3e-3 + rng.exponential(2e-3)))
+        await asyncio.to_thread(time.sleep, (LEG_FLOOR_S + rng.exponential(2e-3)))
 
     return sleep_leg
 
 
 @pytest.mark.parametrize("offset_ms", [37.5, -12.25])
-def test_offset_estimated_within_1ms_under_5ms_delay(offset_ms):
+def test_offset_estimated_within_half_the_best_round_trip_beyond_the_floor(offset_ms):
     offset_ns = int(offset_ms * 1e6)
     rng = np.random.default_rng(abs(int(offset_ms * 100)))
 
@@ -47,10 +57,10 @@ def test_offset_estimated_within_1ms_under_5ms_delay(offset_ms):
         try:
             qbl = AsyncQueryable(host, KEYS.clock(), clock_handler(KEYS, delay=_leg(rng)))
             await async_wait_until(
-                lambda: aget(node, KEYS.clock(), timeout_s=0.5), 5, what="the clock host to answer"
+                lambda: aget(node, KEYS.clock(), timeout_s=0.5), 15, what="the clock host to answer"
             )
             est = OffsetEstimator()
-            errors = []
+            polls = []
             for _ in range(3):
                 samples = await poll_clock(
                     node,
@@ -60,15 +70,21 @@ def test_offset_estimated_within_1ms_under_5ms_delay(offset_ms):
                     after_reply=_leg(rng),
                 )
                 assert len(samples) == 16
-                rtts_ms = [s.rtt_ns / 1e6 for s in samples]
-                assert min(rtts_ms) > 6.0  # the simulated delay really is on the path
                 est.add_poll(samples)
-                errors.append((est.estimate.offset_ns - offset_ns) / 1e6)
+                error_ms = (est.estimate.offset_ns - offset_ns) / 1e6
+                polls.append((error_ms, [s.rtt_ns / 1e6 for s in samples]))
             qbl.close()
-            return errors, float(np.median(rtts_ms))
+            return polls
         finally:
             await close_session(node)
             await close_session(host)
 
-    errors, rtt_ms = asyncio.run(run())
-    assert max(abs(e) for e in errors) < 1.0, f"offset errors {errors} ms (median rtt {rtt_ms})"
+    floors_ms = 2 * LEG_FLOOR_S * 1e3
+    for error_ms, rtts_ms in asyncio.run(run()):
+        best_ms = min(rtts_ms)
+        assert best_ms > floors_ms  # the simulated delay really is on the path
+        bound_ms = (best_ms - floors_ms) / 2
+        assert abs(error_ms) <= bound_ms, (
+            f"offset error {error_ms:.3f} ms > {bound_ms:.3f} ms, half the best round trip "
+            f"{best_ms:.3f} ms beyond the floors (median {np.median(rtts_ms):.3f} ms)"
+        )

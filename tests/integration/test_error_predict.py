@@ -10,6 +10,7 @@ from __future__ import annotations
 import asyncio
 import contextlib
 import hashlib
+from collections.abc import Callable
 from functools import partial
 
 import numpy as np
@@ -26,19 +27,22 @@ from fusionkit.mesh.messages import (
     ModelSwapMsg,
     RatedFrameMsg,
 )
-from fusionkit.mesh.service import serve
-from fusionkit.mesh.session import MeshSettings, close_session, open_session
+from fusionkit.mesh.session import close_session, open_session
 from fusionkit_services.error_predict.service import PredictConfig
 from fusionkit_services.error_predict.service import main as predict_main
 from fusionkit_services.kinect_capture.service import CaptureConfig
 from fusionkit_services.kinect_capture.service import main as capture_main
 from fusionkit_services.mesh_clock.service import main as clock_main
-from tests.integration.meshutil import async_wait_until, free_port
+from tests.integration.meshutil import async_wait_until, loopback_pair, run_service
 from tests.modelutil import boosting_bytes, handmade
 
 pytestmark = [pytest.mark.integration, pytest.mark.slow]
 
 KEYS = KeySpace()
+
+#: Seconds a wait may go without progress (no new rated frame, no status) before it fails: a
+#: guard against a hang, not a claim about this machine's speed.
+STALL_S = 20.0
 
 
 @pytest.fixture(scope="module")
@@ -56,31 +60,15 @@ def _sha(data: bytes) -> str:
 
 
 @contextlib.asynccontextmanager
-async def _running(name, settings, main):
-    stop = asyncio.Event()
-    task = asyncio.ensure_future(
-        serve(name, "t", settings, main, stats_period_s=0.2, stop=stop, handle_signals=False)
-    )
-    try:
-        yield task
-    finally:
-        stop.set()
-        code = await asyncio.wait_for(task, 15)
-        assert code == 0, f"{name} exited with {code}"
-
-
-@contextlib.asynccontextmanager
 async def _mesh(models_dir, sensors=2):
     """mesh-clock, kinect-capture (sim) and error-predict, and a session for the test."""
-    seed = f"tcp/127.0.0.1:{free_port()}"
-    clock = MeshSettings(listen=(seed,), multicast=False)
-    peer = MeshSettings(listen=("tcp/127.0.0.1:0",), connect=(seed,), multicast=False)
+    clock, peer = loopback_pair()
     cap = CaptureConfig(sensors=sensors, seed=2, clock_samples=4, truth=False)
     pred = PredictConfig(model="a.onnx", models_dir=str(models_dir))
     async with (
-        _running("mesh-clock", clock, clock_main),
-        _running("error-predict", peer, partial(predict_main, cfg=pred)),
-        _running("kinect-capture", peer, partial(capture_main, cfg=cap)),
+        run_service("mesh-clock", clock, clock_main),
+        run_service("error-predict", peer, partial(predict_main, cfg=pred)),
+        run_service("kinect-capture", peer, partial(capture_main, cfg=cap)),
     ):
         session = await open_session(peer)
         try:
@@ -116,11 +104,33 @@ class _Recorder:
         async for r in sub:
             self.rated.append(RatedFrameMsg.decode(r.payload))
 
+    async def rated_at_least(self, n: int) -> None:
+        """Wait for `n` rated frames in all; fails only after STALL_S s without a new one."""
+        await async_wait_until(
+            lambda: len(self.rated) >= n,
+            STALL_S,
+            what=f"{n} rated frames",
+            progress=lambda: len(self.rated),
+        )
+
     def close(self):
         for t in self._tasks:
             t.cancel()
         for s in self._subs:
             s.close()
+
+
+async def _status(status, about: Callable[[ModelStatusMsg], bool]) -> ModelStatusMsg:
+    """The first model status on the latched subscriber `status` that is `about` something."""
+
+    async def first() -> ModelStatusMsg:
+        async for r in status:
+            m = ModelStatusMsg.decode(r.payload)
+            if about(m):
+                return m
+        raise AssertionError("the model status subscriber closed")
+
+    return await asyncio.wait_for(first(), STALL_S)
 
 
 def _check_against_recomputation(rec: _Recorder, models: dict[str, bytes]) -> dict[str, int]:
@@ -168,7 +178,7 @@ def test_capture_to_rated_frames_rated_by_the_served_model(models):
     async def run():
         async with _mesh(models_dir) as session:
             rec = _Recorder(session)
-            await async_wait_until(lambda: len(rec.rated) >= 90, 20, what="90 rated frames")
+            await rec.rated_at_least(90)
             replies = await aget(session, KEYS.model_active())
             rec.close()
             return rec, replies
@@ -190,15 +200,11 @@ def test_a_swap_during_the_stream_loses_no_frame_and_never_mixes_models(models):
         async with _mesh(models_dir, sensors=4) as session:
             rec = _Recorder(session)
             status = latched_subscriber(session, KEYS.model_status())
-            await async_wait_until(lambda: len(rec.rated) >= 120, 20, what="rated frames")
+            await rec.rated_at_least(120)
             pub = control_publisher(session, KEYS.model_upload())
             pub.put(b, attachment=b"b.onnx")
-            async for r in status:
-                m = ModelStatusMsg.decode(r.payload)
-                if _sha(b)[:12] in m.candidate:
-                    break
-            n = len(rec.rated)
-            await async_wait_until(lambda: len(rec.rated) >= n + 120, 20, what="more frames")
+            m = await _status(status, lambda m: _sha(b)[:12] in m.candidate)
+            await rec.rated_at_least(len(rec.rated) + 120)
             pub.undeclare()
             status.close()
             rec.close()
@@ -231,25 +237,16 @@ def test_bad_models_are_refused_and_the_old_one_keeps_serving(models, tmp_path):
         async with _mesh(models_dir, sensors=1) as session:
             rec = _Recorder(session)
             status = latched_subscriber(session, KEYS.model_status())
-            await async_wait_until(lambda: len(rec.rated) >= 30, 20, what="rated frames")
+            await rec.rated_at_least(30)
             pub = control_publisher(session, KEYS.model_upload())
             outcomes = {}
             for name, data in bad.items():
                 pub.put(data, attachment=name.encode())
-                async for r in status:
-                    m = ModelStatusMsg.decode(r.payload)
-                    if name in m.candidate:
-                        outcomes[name] = m
-                        break
+                outcomes[name] = await _status(status, lambda m, name=name: name in m.candidate)
             swap = control_publisher(session, KEYS.model_swap())
             swap.put(ModelSwapMsg("../outside.onnx").encode())
-            async for r in status:
-                m = ModelStatusMsg.decode(r.payload)
-                if "outside" in m.candidate:
-                    outcomes["escape"] = m
-                    break
-            n = len(rec.rated)
-            await async_wait_until(lambda: len(rec.rated) >= n + 30, 20, what="frames after")
+            outcomes["escape"] = await _status(status, lambda m: "outside" in m.candidate)
+            await rec.rated_at_least(len(rec.rated) + 30)
             pub.undeclare()
             swap.undeclare()
             status.close()

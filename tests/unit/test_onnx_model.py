@@ -174,7 +174,8 @@ def test_metadata_round_trips(boosting_bytes):
 
 
 def test_feature_order_is_the_heuristics_module_s():
-    heuristics = pytest.importorskip("fusionkit.heuristics")
+    from fusionkit import heuristics
+
     assert tuple(heuristics.FEATURES) == onnx_model._features() == FEATURES
 
 
