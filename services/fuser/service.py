@@ -37,6 +37,8 @@ from fusionkit.mesh.messages import (
     RegistrationMsg,
 )
 from fusionkit.mesh.service import ServiceContext
+from fusionkit.pipeline.placement import usable_transform
+from fusionkit.pipeline.schedule import TickSchedule, fuse_time_ns
 from fusionkit.skeleton import JOINT_COUNT
 
 SERVICE = "fuser"
@@ -118,13 +120,9 @@ def frame_arrays(msg: RatedFrameMsg) -> tuple[np.ndarray, ...]:
 
 
 def registration_transform(msg: RegistrationMsg) -> RigidTransform | None:
-    """The transform the core gets for a registration: its sensor2main when ``registered``,
-    the identity for the main sensor, None otherwise (converging, stale, unregistered)."""
-    if msg.sensor_id == msg.main_sensor:
-        return RigidTransform.identity(msg.sensor_id, msg.main_sensor)
-    if msg.status == "registered" and msg.transform is not None:
-        return msg.transform
-    return None
+    """The transform the core gets for a registration (the pipeline's placement rule: its
+    sensor2main when ``registered``, the identity for the main sensor, else None)."""
+    return usable_transform(msg.sensor_id, msg.main_sensor, msg.status, msg.transform)
 
 
 def to_message(
@@ -320,7 +318,7 @@ class FuserService:
     def tick(self, loop_now: float) -> None:
         """Fuse at the tick's mesh time minus the delay and publish."""
         settings = self.fuser.settings
-        t_fuse = self.now_ns() - round(settings.delay_s * 1e9)
+        t_fuse = fuse_time_ns(self.now_ns(), settings.delay_s)
         t0 = time.perf_counter_ns()
         try:
             frame = self.fuser.fuse(t_fuse)
@@ -372,26 +370,24 @@ class FuserService:
                 self.ctx.log.info("user %d: gone", uid)
 
     async def output(self) -> None:
-        """Tick k at anchor + k * period (loop time, monotonic); missed ticks are skipped and
-        counted. A new rate takes effect at the next tick: the schedule is re-anchored there."""
+        """Tick on the pipeline's :class:`TickSchedule` in loop time (monotonic ns): tick k at
+        anchor + k * period, missed ticks skipped and counted; a new rate takes effect one new
+        period after the next tick (the schedule is re-anchored there)."""
         loop = asyncio.get_running_loop()
-        period = 1.0 / self.fuser.settings.rate_hz
-        anchor, k = loop.time(), 0
+
+        def loop_ns() -> int:
+            return round(loop.time() * 1e9)
+
+        schedule = TickSchedule(self.fuser.settings.rate_hz, loop_ns())
         while True:
-            due = anchor + k * period
-            while (wait := due - loop.time()) > 0:
-                await asyncio.sleep(wait)
-            late = loop.time() - due
-            if late >= period:
-                skipped = int(late // period)
-                self.ctx.stats.count("ticks_missed", skipped)
-                k += skipped
-                due = anchor + k * period
+            schedule.set_rate(self.fuser.settings.rate_hz)
+            tick = schedule.poll(loop_ns())
+            if tick is None:
+                await asyncio.sleep((schedule.next_due_ns - loop_ns()) / 1e9)
+                continue
+            if tick.missed:
+                self.ctx.stats.count("ticks_missed", tick.missed)
             self.tick(loop.time())
-            k += 1
-            new_period = 1.0 / self.fuser.settings.rate_hz
-            if new_period != period:
-                anchor, k, period = due + new_period, 0, new_period
             await asyncio.sleep(0)  # frames get their turn even when a tick was late
 
     async def report(self) -> None:

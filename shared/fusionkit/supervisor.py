@@ -23,7 +23,7 @@ import os
 import signal
 import sys
 import time
-from collections.abc import Sequence
+from collections.abc import Mapping, Sequence
 from dataclasses import dataclass
 
 from fusionkit.mesh.service import SUPERVISOR_PID_ENV
@@ -119,8 +119,12 @@ def embedded_default(
 class Supervisor:
     """Start, watch, restart and stop a set of service processes."""
 
-    def __init__(self, procs: Sequence[ServiceProcess], out=None):
+    def __init__(
+        self, procs: Sequence[ServiceProcess], out=None, env: Mapping[str, str] | None = None
+    ):
+        """env: the children's environment (None: this process's, read at each start)."""
         self.procs = list(procs)
+        self._env = None if env is None else dict(env)
         self._out = out or sys.stdout
         self._children: dict[str, asyncio.subprocess.Process] = {}
         self._stopping = asyncio.Event()
@@ -145,7 +149,11 @@ class Supervisor:
                 stderr=asyncio.subprocess.STDOUT,
                 start_new_session=True,  # Ctrl-C goes to the supervisor, which forwards it
                 # the child stops by itself if this process dies (mesh.service)
-                env={**os.environ, "PYTHONUNBUFFERED": "1", SUPERVISOR_PID_ENV: str(os.getpid())},
+                env={
+                    **(os.environ if self._env is None else self._env),
+                    "PYTHONUNBUFFERED": "1",
+                    SUPERVISOR_PID_ENV: str(os.getpid()),
+                },
             )
             self._children[proc.name] = child
             await asyncio.gather(self._pump(proc.name, child.stdout), child.wait())

@@ -7,7 +7,16 @@ import pytest
 
 from fusionkit.geometry import RigidTransform
 from fusionkit.pipeline.placement import usable_transform
-from fusionkit.pipeline.schedule import SolveSchedule, TickSchedule, fuse_time_ns, period_ns
+from fusionkit.pipeline.schedule import (
+    SolveSchedule,
+    Tick,
+    TickSchedule,
+    delay_ns,
+    fuse_time_ns,
+    in_arrival_order,
+    period_ns,
+    ticks_with_arrivals,
+)
 
 MS = 1_000_000
 
@@ -74,3 +83,43 @@ def test_only_registered_sensors_and_the_main_one_are_placed():
     for status in ("converging", "stale", "unregistered"):
         assert usable_transform("k1", "k0", status, T) is None
     assert usable_transform("k1", "k0", "registered", None) is None
+
+
+def test_offline_ticks_come_after_what_had_arrived_by_them_and_the_stream_is_read_lazily():
+    arrivals = [0, 5 * MS, 10 * MS, 11 * MS, 35 * MS, 36 * MS, 90 * MS]
+    read = []
+
+    def stream():
+        for t in arrivals:
+            read.append(t)
+            yield t
+
+    s = TickSchedule(100.0, anchor_ns=10 * MS)  # ticks at 10, 20, 30, 40 ms
+    out = [
+        ("tick", x.due_ns) if isinstance(x, Tick) else ("event", x)
+        for x in in_arrival_order(s, stream(), lambda t: t, until_ns=45 * MS)
+    ]
+    assert out == [
+        ("event", 0),
+        ("event", 5 * MS),
+        ("event", 10 * MS),  # arrived at the tick's due time: fused by it
+        ("tick", 10 * MS),
+        ("event", 11 * MS),
+        ("tick", 20 * MS),
+        ("tick", 30 * MS),  # nothing arrived: the tick still runs
+        ("event", 35 * MS),
+        ("event", 36 * MS),
+        ("tick", 40 * MS),
+    ]
+    assert read == arrivals  # 90 ms read ahead once, never yielded
+    by_tick = ticks_with_arrivals(TickSchedule(100.0, 10 * MS), arrivals, lambda t: t, 45 * MS)
+    assert [(t.index, batch) for t, batch in by_tick] == [
+        (0, [0, 5 * MS, 10 * MS]),
+        (1, [11 * MS]),
+        (2, []),
+        (3, [35 * MS, 36 * MS]),
+    ]
+
+
+def test_the_delay_in_whole_nanoseconds():
+    assert delay_ns(0.035) == 35 * MS and delay_ns(0.017) == 17 * MS and delay_ns(0.0) == 0

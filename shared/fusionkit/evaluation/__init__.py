@@ -6,8 +6,10 @@ evaluation does); nothing below it imports it.
 * :mod:`.errormodel_report` — ``fusionkit train``'s report: the four error models' offsets.
 * :mod:`.registration`, :mod:`.registration_report` — ``fusionkit registration eval``.
 * :mod:`.baselines` — the comparisons of the fusion evaluation (tracked mean, Caon, Kitsikidis).
-* :mod:`.fusion`, :mod:`.fusion_report` — ``fusionkit eval``, beside the paper's Table 1.
-* :mod:`.online` — ``fusionkit eval --online``: the live mesh against the same cores offline.
+* :mod:`.fusion`, :mod:`.fusion_report` — ``fusionkit eval``, beside the paper's Table 1
+  (its plots in :mod:`.fusion_plots`, the paper's figures in :mod:`.fusion_paper`).
+* :mod:`.online` — ``fusionkit eval --online``: the live mesh (:mod:`.online_live`) against the
+  same cores offline, scored alike (:mod:`.online_scoring`).
 
 Ground truth is read here (and in training) only, never by a service.
 """

@@ -22,7 +22,7 @@ import numpy as np
 
 from fusionkit.errormodel.onnx_model import ErrorModel
 from fusionkit.evaluation.baselines import BASELINES, RawObservation
-from fusionkit.evaluation.fusion_report import PAPER
+from fusionkit.evaluation.fusion_paper import PAPER
 from fusionkit.evaluation.registration import evaluate as evaluate_registration
 from fusionkit.evaluation.registration import rated_chunks, transform_error, true_sensor2main
 from fusionkit.frames import body_arrays
@@ -30,6 +30,8 @@ from fusionkit.fusion.fuser import Fuser
 from fusionkit.fusion.settings import FuserSettings
 from fusionkit.fusion.sync import SensorBuffer
 from fusionkit.geometry import RigidTransform
+from fusionkit.pipeline.placement import usable_transform
+from fusionkit.pipeline.schedule import TickSchedule, fuse_time_ns, ticks_with_arrivals
 from fusionkit.sim.body import DEFAULT_BUILDS
 from fusionkit.sim.motion import CaptureArea
 from fusionkit.sim.rig import PersonSpec, RigSpec, default_rig
@@ -140,11 +142,12 @@ def prepare(
             model,
             progress=_steps(lambda s: progress("registration", s)) if progress else None,
         )
-        regs = {
-            s: r.transform
-            for s, r in ((s, result.registrar.registration(s)) for s in result.registrar.sensors)
-            if r.transform is not None and (r.status == "registered" or s == main)
+        registrar = result.registrar
+        placed = {
+            s: usable_transform(s, main, r.status, r.transform)
+            for s, r in ((s, registrar.registration(s)) for s in registrar.sensors)
         }
+        regs = {s: t for s, t in placed.items() if t is not None}
     else:
         raise ValueError(f"registration: expected registrar or truth, got {spec.registration!r}")
     errors = {s: transform_error(t, truth[s]) for s, t in regs.items()}
@@ -157,10 +160,17 @@ def prepare(
     return prep
 
 
-def _ticks(session: Session, rate_hz: float, warmup_s: float = 1.0) -> np.ndarray:
-    t0 = session.arrivals[0][0] + int(warmup_s * 1e9)
-    t1 = session.arrivals[-1][0]
-    return np.arange(t0, t1, int(1e9 / rate_hz), dtype=np.int64)
+def _ticked(session: Session, rate_hz: float, warmup_s: float = 1.0):
+    """[(tick, the arrivals since the previous tick)] of the output schedule at ``rate_hz`` over
+    the session: from ``warmup_s`` after its first arrival up to its last."""
+    schedule = TickSchedule(rate_hz, session.arrivals[0][0] + int(warmup_s * 1e9))
+    return list(
+        ticks_with_arrivals(schedule, session.arrivals, _arrival_ns, session.arrivals[-1][0])
+    )
+
+
+def _arrival_ns(arrival: tuple) -> int:
+    return arrival[0]
 
 
 def truth_at(session: Session, t_ns: np.ndarray, world2main: RigidTransform) -> np.ndarray:
@@ -180,18 +190,6 @@ def nearest_user(users: list[np.ndarray], truth: np.ndarray) -> tuple[int, np.nd
     return k, np.linalg.norm(users[k] - truth, axis=-1) * 100
 
 
-def _by_tick(session: Session, ticks: np.ndarray):
-    """(tick index, tick ns, the arrivals since the previous tick) for every tick."""
-    arr = session.arrivals
-    k = 0
-    for n, t in enumerate(ticks):
-        j = k
-        while j < len(arr) and arr[j][0] <= t:
-            j += 1
-        yield n, int(t), arr[k:j]
-        k = j
-
-
 def run_config(
     prep: Prepared, settings: FuserSettings, progress: Callable[[], None] | None = None
 ) -> dict:
@@ -202,18 +200,18 @@ def run_config(
         fuser = Fuser(settings)
         for s, t in prep.registrations.items():
             fuser.set_registration(s, t)
-        ticks = _ticks(session, settings.rate_hz)
-        delay = int(settings.delay_s * 1e9)
-        truth = truth_at(session, ticks - delay, prep.world2main)
+        ticked = _ticked(session, settings.rate_hz)
+        t_fuse = [fuse_time_ns(tick.due_ns, settings.delay_s) for tick, _ in ticked]
+        truth = truth_at(session, np.array(t_fuse, dtype=np.int64), prep.world2main)
         ids = set()
-        for n, t, arrived in _by_tick(session, ticks):
+        for (_, arrived), t, X in zip(ticked, t_fuse, truth, strict=True):
             for _, t_cap, sid, i, P, S, Q, E in arrived:
                 fuser.add_frame(sid, t_cap, i, P, S, Q, E)
-            frame = fuser.fuse(t - delay)
+            frame = fuser.fuse(t)
             ticks_total += 1
             if not frame.users:
                 continue
-            k, e = nearest_user([u.positions for u in frame.users], truth[n])
+            k, e = nearest_user([u.positions for u in frame.users], X)
             errs.append(e)
             ids.add(frame.users[k].user_id)
             extra_users += len(frame.users) - 1
@@ -241,9 +239,11 @@ def score_baselines(prep: Prepared, rate_hz: float = 30.0) -> dict:
     extrapolation_ns = int(sync.max_extrapolation_s * 1e9)
     for session in prep.sessions:
         buffers = {s: SensorBuffer(s) for s in prep.registrations}
-        ticks = _ticks(session, rate_hz)
-        truth = truth_at(session, ticks, prep.world2main)
-        for n, t, arrived in _by_tick(session, ticks):
+        ticked = _ticked(session, rate_hz)
+        t_read = np.array([tick.due_ns for tick, _ in ticked], dtype=np.int64)  # no delay
+        truth = truth_at(session, t_read, prep.world2main)
+        for (tick, arrived), X in zip(ticked, truth, strict=True):
+            t = tick.due_ns
             for _, t_cap, sid, i, P, S, Q, E in arrived:
                 if sid in buffers:
                     buffers[sid].add(t_cap, i, P, S, Q, E)
@@ -258,14 +258,14 @@ def score_baselines(prep: Prepared, rate_hz: float = 30.0) -> dict:
                 reg = prep.registrations[s]
                 W = smp.positions @ reg.rotation.T + reg.translation
                 # the body of this sensor nearest the participant (scoring only)
-                d = np.nanmedian(np.linalg.norm(W - truth[n][None], axis=-1), axis=1)
+                d = np.nanmedian(np.linalg.norm(W - X[None], axis=-1), axis=1)
                 b = int(np.argmin(d))
                 obs.append(RawObservation(s, W[b], smp.states[b], smp.errors_cm[b]))
-                per_sensor[s].append(np.linalg.norm(W[b] - truth[n], axis=-1) * 100)
+                per_sensor[s].append(np.linalg.norm(W[b] - X, axis=-1) * 100)
             for m, fn in BASELINES.items():
-                X = fn(obs)
-                if X is not None:
-                    per_method[m].append(np.linalg.norm(X - truth[n], axis=-1) * 100)
+                fused = fn(obs)
+                if fused is not None:
+                    per_method[m].append(np.linalg.norm(fused - X, axis=-1) * 100)
     out = {f"sensor:{s}": np.array(v).reshape(-1, JOINT_COUNT) for s, v in per_sensor.items()}
     out.update({m: np.array(v).reshape(-1, JOINT_COUNT) for m, v in per_method.items()})
     out["_ticks"] = ticks_total

@@ -7,7 +7,9 @@
 * the six combinations of data model x fusion approach, and their ranking against the paper's;
 * what each filter and variant changes, the error against the output delay, and the
   registration errors the run started from;
-* PNGs (matplotlib, Agg) of the per-group errors, the combinations, the delays and the filters;
+* PNGs (matplotlib, Agg) of the per-group errors, the combinations, the delays and the filters
+  (:mod:`.fusion_plots`; the paper's figures and the shared number formatting:
+  :mod:`.fusion_paper`);
 * :func:`write_report`: the JSON (atomically), the Markdown and the PNGs.
 
 The report dict is the one of :func:`fusionkit.evaluation.fusion.evaluate`; any summary in it may
@@ -16,12 +18,28 @@ be ``None`` (a method that produced no output), shown as "—".
 
 from __future__ import annotations
 
-import math
 from pathlib import Path
 
 from fusionkit.atomic import write_atomic
+from fusionkit.evaluation.fusion_paper import (
+    _DASH,
+    PAPER,
+    _cov,
+    _delay_items,
+    _delta,
+    _f,
+    _mean,
+    _ok,
+    _paper,
+    _pct,
+    _reduction,
+    _sd,
+    _signed,
+    table1_row,
+)
+from fusionkit.evaluation.fusion_plots import PNG_SUFFIXES, plot_report
 from fusionkit.fusion.settings import APPROACHES, DATA_MODELS
-from fusionkit.skeleton import JOINT_GROUPS, JOINT_NAMES
+from fusionkit.skeleton import JOINT_GROUPS
 
 __all__ = [
     "PAPER",
@@ -33,128 +51,8 @@ __all__ = [
     "write_report",
 ]
 
-#: The paper's figures (Table 1 and the "System" paragraph); used where a report lacks them.
-#: The paper's Table 1 (cm): FusionKit mean, SD; tracked joints mean, SD.
-_TABLE1 = {
-    "Head": (2.66, 2.65, 2.79, 2.46),
-    "Neck": (1.43, 1.94, 2.795, 2.61),
-    "Spine Shoulder": (1.28, 1.71, 2.04, 2.59),
-    "Shoulder l/r": (1.27, 1.90, 5.51, 4.33),
-    "Elbow l/r": (3.32, 2.31, 12.70, 8.95),
-    "Wrist l/r": (4.37, 2.64, 16.13, 14.51),
-    "Spine Mid": (1.06, 1.92, 2.37, 2.40),
-    "Spine Base": (1.90, 1.74, 1.78, 2.52),
-    "Hip l/r": (2.54, 2.19, 6.13, 2.93),
-    "Knee l/r": (3.04, 2.14, 9.67, 4.49),
-    "Ankle l/r": (2.74, 2.74, 9.76, 6.12),
-    "Foot l/r": (3.60, 2.59, 13.87, 7.65),
-    "Mean": (2.64, 2.41, 8.38, 8.41),
-}
-
-#: The paper's figures (Table 1 and the "System" paragraph); used where a report lacks them.
-PAPER: dict = {
-    "table1": {
-        g: dict(
-            zip(("fusionkit_cm", "fusionkit_sd_cm", "tracked_cm", "tracked_sd_cm"), v, strict=True)
-        )
-        for g, v in _TABLE1.items()
-    },
-    "reduction_vs_best_single": 0.78,
-    "reduction_vs_tracked_mean": 0.68,
-    "ranking": "bone > joint; outlier >= best > weighted",
-    # "reduced by 9.4 cm in mean (around 78%)" and "by 5.7 cm (around 68%)": the best single
-    # Kinect was about 2.64 + 9.4 cm; the text's 5.7 cm vs Table 1's 8.38 - 2.64 = 5.74 cm.
-    "best_single_reduction_cm": 9.4,
-    "tracked_reduction_cm": 5.7,
-    # "a mean error of around 2.6 cm compared to 3.3 cm using the joint model" (outlier fusion)
-    "combinations_cm": {"bone/outlier": 2.6, "joint/outlier": 3.3},
-}
-
-#: File name suffixes of the PNGs :func:`plot_report` writes (``{stem}-{suffix}.png``).
-PNG_SUFFIXES = ("groups", "combinations", "delays", "filters")
 #: Ranks within this many cm are reported as equal ("=").
 TIE_CM = 0.005
-
-_DASH = "—"
-_TABLE1_JOINTS = tuple(j for js in JOINT_GROUPS.values() for j in js)
-
-
-# --- numbers ---------------------------------------------------------------------------------
-
-
-def _ok(v) -> bool:
-    return v is not None and isinstance(v, (int, float)) and math.isfinite(v)
-
-
-def _f(v, digits: int = 2) -> str:
-    return f"{v:.{digits}f}" if _ok(v) else _DASH
-
-
-def _signed(v, digits: int = 2) -> str:
-    return f"{v:+.{digits}f}" if _ok(v) else _DASH
-
-
-def _pct(v, digits: int = 1) -> str:
-    return f"{100 * v:.{digits}f} %" if _ok(v) else _DASH
-
-
-def _mean(s: dict | None):
-    return s.get("mean_cm") if s else None
-
-
-def _sd(s: dict | None):
-    return s.get("sd_cm") if s else None
-
-
-def _cov(s: dict | None) -> str:
-    return _pct(s.get("coverage"), 0) if s else _DASH
-
-
-def _paper(report: dict) -> dict:
-    """The report's paper figures, completed with :data:`PAPER` where it lacks some."""
-    p = dict(PAPER)
-    p.update(report.get("paper") or {})
-    t = dict(PAPER["table1"])
-    t.update((report.get("paper") or {}).get("table1") or {})
-    p["table1"] = t
-    return p
-
-
-def _delta(a, b):
-    return a - b if _ok(a) and _ok(b) else None
-
-
-def table1_row(s: dict | None, group: str) -> tuple[float | None, float | None]:
-    """(mean, SD) in cm of summary ``s`` for a Table-1 row: a joint group or "Mean".
-
-    "Mean" is over the joints of the 12 rows, as the paper's: the summary's ``per_group["Mean"]``
-    if it has one, else its overall ``mean_cm`` / ``sd_cm`` (which evaluate() takes over those
-    joints), else pooled from the per-joint means and SDs (equal samples per joint)."""
-    if not s:
-        return None, None
-    g = (s.get("per_group") or {}).get(group)
-    if g is not None:
-        return g.get("mean_cm"), g.get("sd_cm")
-    if group != "Mean":
-        return None, None
-    if _ok(s.get("mean_cm")):
-        return s.get("mean_cm"), s.get("sd_cm")
-    pj = s.get("per_joint") or {}
-    rows = [pj.get(JOINT_NAMES[j]) for j in _TABLE1_JOINTS]
-    rows = [r for r in rows if r and _ok(r.get("mean_cm")) and _ok(r.get("sd_cm"))]
-    if not rows:
-        return None, None
-    m = sum(r["mean_cm"] for r in rows) / len(rows)
-    second = sum(r["sd_cm"] ** 2 + r["mean_cm"] ** 2 for r in rows) / len(rows)
-    return m, math.sqrt(max(second - m * m, 0.0))
-
-
-def _reduction(report: dict, key: str, baseline: dict | None):
-    v = report.get(key)
-    if _ok(v):
-        return v
-    f, b = _mean(report.get("final")), _mean(baseline)
-    return 1 - f / b if _ok(f) and _ok(b) and b > 0 else None
 
 
 # --- the ranking of the six combinations -----------------------------------------------------
@@ -443,17 +341,6 @@ def _filters(report: dict) -> list[str]:
     return lines
 
 
-def _delay_items(report: dict) -> list[tuple[float, dict | None]]:
-    items = []
-    for k, s in (report.get("delays") or {}).items():
-        try:
-            d = float(s["delay_ms"]) if s and _ok(s.get("delay_ms")) else float(k)
-        except ValueError:
-            continue
-        items.append((d, s))
-    return sorted(items, key=lambda x: x[0])
-
-
 def _delays(report: dict) -> list[str]:
     fm = _mean(report.get("final"))
     st = report.get("settings") or {}
@@ -514,136 +401,6 @@ def format_report(report: dict) -> str:
         _registration(report),
     ]
     return "\n\n".join("\n".join(x for x in part if x is not None) for part in parts) + "\n"
-
-
-# --- PNGs ------------------------------------------------------------------------------------
-
-
-def _nan(v) -> float:
-    return float(v) if _ok(v) else float("nan")
-
-
-def _plot_groups(report: dict, p: dict, plt, path: Path) -> None:
-    import numpy as np
-
-    groups = (*JOINT_GROUPS, "Mean")
-    sensor = (report.get("best_single") or {}).get("sensor", "?")
-    paper_rows = p["table1"]
-    series = [
-        ("fused (final)", report.get("final"), "#c0392b"),
-        ("mean of tracked joints", report.get("tracked_mean"), "#e0a030"),
-        (f"best single Kinect ({sensor})", report.get("best_single"), "#8c8c8c"),
-    ]
-    series = [(label, [table1_row(s, g)[0] for g in groups], c) for label, s, c in series]
-    series.append(
-        ("paper FusionKit", [paper_rows.get(g, {}).get("fusionkit_cm") for g in groups], "#4a7ab5")
-    )
-    x = np.arange(len(groups))
-    w = 0.2
-    fig, ax = plt.subplots(figsize=(12, 4.5), dpi=110)
-    for k, (label, vals, color) in enumerate(series):
-        ax.bar(x + (k - 1.5) * w, [_nan(v) for v in vals], w, label=label, color=color)
-    ax.set_xticks(x, groups, rotation=30, ha="right", fontsize=8)
-    ax.set_ylabel("mean error (cm)")
-    ax.set_title("Error per joint group (the paper's Table 1 rows)")
-    ax.grid(axis="y", alpha=0.3)
-    ax.legend(fontsize=8)
-    fig.tight_layout()
-    fig.savefig(path)
-    plt.close(fig)
-
-
-def _plot_combinations(report: dict, p: dict, plt, path: Path) -> None:
-    import numpy as np
-
-    combos = report.get("combinations") or {}
-    pc = p.get("combinations_cm") or {}
-    x = np.arange(len(APPROACHES))
-    w = 0.36
-    fig, ax = plt.subplots(figsize=(6.5, 4), dpi=110)
-    for k, (dm, color) in enumerate(zip(DATA_MODELS, ("#8c8c8c", "#4a7ab5"), strict=True)):
-        vals = [_nan(_mean(combos.get(f"{dm}/{ap}"))) for ap in APPROACHES]
-        sds = [_nan(_sd(combos.get(f"{dm}/{ap}"))) for ap in APPROACHES]
-        ax.bar(x + (k - 0.5) * w, vals, w, yerr=sds, capsize=3, label=f"{dm} model", color=color)
-        for i, ap in enumerate(APPROACHES):
-            if f"{dm}/{ap}" in pc:
-                ax.plot(
-                    x[i] + (k - 0.5) * w,
-                    pc[f"{dm}/{ap}"],
-                    "k_",
-                    ms=18,
-                    mew=2,
-                    label="paper (approx.)" if k == 0 else None,
-                )
-    ax.set_xticks(x, APPROACHES)
-    ax.set_ylabel("mean error (cm), ± SD")
-    ax.set_title("Data models x fusion approaches")
-    ax.grid(axis="y", alpha=0.3)
-    ax.legend(fontsize=8)
-    fig.tight_layout()
-    fig.savefig(path)
-    plt.close(fig)
-
-
-def _plot_delays(report: dict, plt, path: Path) -> None:
-    items = _delay_items(report)
-    d = [x for x, _ in items]
-    m = [_nan(_mean(s)) for _, s in items]
-    sd = [_nan(_sd(s)) for _, s in items]
-    fig, ax = plt.subplots(figsize=(6.5, 4), dpi=110)
-    ax.errorbar(d, m, yerr=sd, marker="o", capsize=3, color="#c0392b", label="fused, mean ± SD")
-    ax.axvline(35, color="#555", ls="--", lw=1, label="paper's default delay (35 ms)")
-    ax.set_xlabel("output delay (ms)")
-    ax.set_ylabel("mean error (cm)")
-    ax.set_title("Error against the output delay")
-    ax.grid(alpha=0.3)
-    ax.legend(fontsize=8)
-    fig.tight_layout()
-    fig.savefig(path)
-    plt.close(fig)
-
-
-def _plot_filters(report: dict, plt, path: Path) -> None:
-    fm = _mean(report.get("final"))
-    rows = [
-        (f"{n} {s.get('state', '?') if s else '?'}", _delta(_mean(s), fm))
-        for n, s in (report.get("filters") or {}).items()
-    ]
-    rows += [(n, _delta(_mean(s), fm)) for n, s in (report.get("variants") or {}).items()]
-    fig, ax = plt.subplots(figsize=(8, 0.35 * max(len(rows), 1) + 1.4), dpi=110)
-    if rows:
-        vals = [_nan(v) for _, v in rows]
-        colors = ["#c0392b" if v > 0 else "#2e8b57" for v in vals]
-        ax.barh(range(len(rows)), vals, color=colors)
-        ax.set_yticks(range(len(rows)), [n for n, _ in rows], fontsize=8)
-        ax.invert_yaxis()
-    ax.axvline(0, color="k", lw=0.8)
-    ax.set_xlabel(f"change of the mean error vs the final settings ({_f(fm)} cm), cm")
-    ax.set_title("Filters and variants (positive: worse than final)")
-    ax.grid(axis="x", alpha=0.3)
-    fig.tight_layout()
-    fig.savefig(path)
-    plt.close(fig)
-
-
-def plot_report(report: dict, directory: str | Path, stem: str) -> list[Path]:
-    """Write ``{stem}-groups.png`` (per-group error: fused, tracked mean, best single, paper),
-    ``{stem}-combinations.png``, ``{stem}-delays.png`` and ``{stem}-filters.png`` into
-    ``directory`` (created). Returns their paths in that order."""
-    import matplotlib
-
-    matplotlib.use("Agg")
-    import matplotlib.pyplot as plt
-
-    directory = Path(directory)
-    directory.mkdir(parents=True, exist_ok=True)
-    p = _paper(report)
-    paths = [directory / f"{stem}-{s}.png" for s in PNG_SUFFIXES]
-    _plot_groups(report, p, plt, paths[0])
-    _plot_combinations(report, p, plt, paths[1])
-    _plot_delays(report, plt, paths[2])
-    _plot_filters(report, plt, paths[3])
-    return paths
 
 
 # --- files -----------------------------------------------------------------------------------

@@ -6,7 +6,9 @@ scheduled in one place:
 
 * :mod:`.schedule` — :class:`~.schedule.TickSchedule`, the output ticks (rate, missed ticks,
   re-anchoring on a new rate), :func:`~.schedule.fuse_time_ns` (a tick's fused time, the delay
-  behind it) and :class:`~.schedule.SolveSchedule`, when the registrar solves.
+  behind it), :func:`~.schedule.in_arrival_order` / :func:`~.schedule.ticks_with_arrivals`
+  (an offline run: the ticks among the events, each after what had arrived by it) and
+  :class:`~.schedule.SolveSchedule`, when the registrar solves.
 * :mod:`.placement` — :func:`~.placement.usable_transform`, which registrations place a sensor
   in the world (registered -> its transform, the main sensor -> the identity, else none).
 

@@ -16,10 +16,23 @@ tick and solve by the same rules:
 
 from __future__ import annotations
 
-from collections.abc import Iterator
+from collections.abc import Callable, Iterable, Iterator
 from dataclasses import dataclass
+from itertools import islice
+from typing import TypeVar
 
-__all__ = ["Tick", "TickSchedule", "SolveSchedule", "fuse_time_ns", "period_ns"]
+__all__ = [
+    "Tick",
+    "TickSchedule",
+    "SolveSchedule",
+    "delay_ns",
+    "fuse_time_ns",
+    "in_arrival_order",
+    "period_ns",
+    "ticks_with_arrivals",
+]
+
+Event = TypeVar("Event")
 
 
 def period_ns(rate_hz: float) -> int:
@@ -29,12 +42,17 @@ def period_ns(rate_hz: float) -> int:
     return int(1e9 / rate_hz)
 
 
+def delay_ns(delay_s: float) -> int:
+    """The output delay ``delay_s`` (s) in whole nanoseconds (rounded)."""
+    return round(delay_s * 1e9)
+
+
 def fuse_time_ns(tick_ns: int, delay_s: float) -> int:
     """The time a tick fuses at (ns): its mesh time ``tick_ns`` minus the output delay.
 
     t_fuse = t_tick - delay
     """
-    return int(tick_ns) - round(delay_s * 1e9)
+    return int(tick_ns) - delay_ns(delay_s)
 
 
 @dataclass(frozen=True)
@@ -132,3 +150,42 @@ class SolveSchedule:
 
     def solved(self, now_ns: int) -> None:
         self._since, self._fresh = int(now_ns), False
+
+
+def in_arrival_order(
+    schedule: TickSchedule,
+    events: Iterable[Event],
+    arrival_ns: Callable[[Event], int],
+    until_ns: int,
+) -> Iterator[Tick | Event]:
+    """Drive ``schedule`` offline over an event stream sorted by arrival time: the events and
+    every tick due before ``until_ns`` in one time order, an event that arrived by a tick's due
+    time (``arrival_ns(event) <= tick.due_ns``) before that tick; it ends with the last tick.
+
+    What a service sees on its clock: a tick fuses what had arrived by then. The stream is read
+    lazily, at most one event ahead, so a caller feeds each event to the cores as it comes.
+    """
+    stream = iter(events)
+    ahead = list(islice(stream, 1))  # the next event, read ahead: at most one
+    for tick in schedule.ticks(until_ns):
+        while ahead and arrival_ns(ahead[0]) <= tick.due_ns:
+            yield ahead.pop()
+            ahead.extend(islice(stream, 1))
+        yield tick
+
+
+def ticks_with_arrivals(
+    schedule: TickSchedule,
+    events: Iterable[Event],
+    arrival_ns: Callable[[Event], int],
+    until_ns: int,
+) -> Iterator[tuple[Tick, list[Event]]]:
+    """:func:`in_arrival_order` by tick: every tick due before ``until_ns`` with the events
+    that arrived since the previous one (``previous.due_ns < arrival <= tick.due_ns``)."""
+    arrived: list[Event] = []
+    for item in in_arrival_order(schedule, events, arrival_ns, until_ns):
+        if isinstance(item, Tick):
+            yield item, arrived
+            arrived = []
+        else:
+            arrived.append(item)
