@@ -8,6 +8,7 @@ import dataclasses
 import math
 import os
 import time
+import typing
 from collections.abc import Callable, Mapping
 from dataclasses import dataclass
 from functools import partial
@@ -18,7 +19,7 @@ import zenoh
 
 from fusionkit.frames import body_arrays
 from fusionkit.fusion.fuser import FusedFrame, Fuser, FuserSettings
-from fusionkit.fusion.settings import FilterSettings
+from fusionkit.fusion.settings import FilterSettings, setting_help, setting_unit
 from fusionkit.geometry import RigidTransform
 from fusionkit.mesh.bridge import (
     AsyncSubscriber,
@@ -38,52 +39,50 @@ from fusionkit.mesh.messages import (
 )
 from fusionkit.mesh.service import ServiceContext
 from fusionkit.pipeline.placement import usable_transform
-from fusionkit.pipeline.schedule import TickSchedule, fuse_time_ns
+from fusionkit.pipeline.schedule import TickSchedule, delay_ns, fuse_time_ns
 from fusionkit.skeleton import JOINT_COUNT
 
 SERVICE = "fuser"
 HOST_CLOCK = "host"
 #: Rated frames buffered while a tick runs: over 2 s of 4 sensors at 30 fps.
 FRAME_BUFFER = 256
-#: FuserSettings fields a FuserConfig can set at start (the rest: ``fusionkit fuser config``).
-START_FIELDS = (
-    "rate_hz",
-    "delay_s",
-    "data_model",
-    "approach",
-    "sensor_timeout_s",
-    "max_extrapolation_s",
-    "user_timeout_s",
-    "match_threshold_m",
-)
 #: How often the service logs its output rate.
 REPORT_PERIOD_S = 10.0
 #: Refusals / failures of one kind logged in full before they are only counted.
 _LOGGED = 5
 
 
+def _start_field(f: dataclasses.Field, hint: Any) -> tuple[str, Any, dataclasses.Field]:
+    """A ``FuserSettings`` field as an optional start option (None: the core's default)."""
+    typ = Mapping[str, Any] if f.name == "filters" else hint  # filters: a partial dict
+    return f.name, typ | None, dataclasses.field(default=None, metadata=f.metadata)
+
+
+#: Every ``FuserSettings`` field as an optional option of the same name, derived from the
+#: dataclass, so a setting added to the core is in the file, the environment and the flags.
+_HINTS = typing.get_type_hints(FuserSettings)
+_StartSettings = dataclasses.make_dataclass(
+    "_StartSettings",
+    [_start_field(f, _HINTS[f.name]) for f in dataclasses.fields(FuserSettings)],
+    frozen=True,
+    namespace={"__module__": __name__},
+)
+SETTINGS_FIELDS = dataclasses.fields(_StartSettings)
+
+
 @dataclass(frozen=True)
-class FuserConfig:
+class FuserConfig(_StartSettings):
     """fuser options (``--config`` JSON, ``FUSIONKIT_<NAME>`` env, flags).
 
-    The settings of the core at start: rate_hz, delay_s, data_model, approach,
-    sensor_timeout_s, max_extrapolation_s, user_timeout_s, match_threshold_m (None: the core's
-    default, ``FuserSettings``) and filters (a partial ``FilterSettings`` dict: a JSON object in
-    the file, its JSON text in ``FUSIONKIT_FILTERS``, or flags such as ``--no-kalman-output``).
-    Every setting can also be changed at run time (``fusionkit fuser config``).
+    The settings of the core at start: every ``FuserSettings`` field under its own name
+    (None: the core's default), e.g. rate_hz (``--rate``, ``FUSIONKIT_RATE_HZ``), delay_s
+    (``--delay``), and filters (a partial ``FilterSettings`` dict: a JSON object in the file,
+    its JSON text in ``FUSIONKIT_FILTERS``, or flags such as ``--no-kalman-output``). Every
+    setting can also be changed at run time (``fusionkit fuser config``).
     sensor_filter: which sensors' rated frames to fuse (``*``). clock: host the mesh clock on
     ``{p}/clock`` (False: poll it every clock_period_s like a capture node).
     """
 
-    rate_hz: float | None = None
-    delay_s: float | None = None
-    data_model: str | None = None
-    approach: str | None = None
-    sensor_timeout_s: float | None = None
-    max_extrapolation_s: float | None = None
-    user_timeout_s: float | None = None
-    match_threshold_m: float | None = None
-    filters: Mapping[str, Any] | None = None
     sensor_filter: str = "*"
     clock: bool = True
     clock_period_s: float = 10.0
@@ -95,17 +94,20 @@ class FuserConfig:
             raise ValueError(
                 f"clock_period_s: must be a positive number of seconds, got {self.clock_period_s!r}"
             )
-        self.settings()  # the core's checks: a ValueError naming the field
+        # the core's checks (a ValueError naming the field), run once: settings() keeps them
+        object.__setattr__(self, "_settings", FuserSettings().updated(self.overrides()))
 
     def overrides(self) -> dict[str, Any]:
         """The settings given (a partial ``FuserSettings`` dict)."""
-        d = {name: getattr(self, name) for name in START_FIELDS if getattr(self, name) is not None}
-        if self.filters:
-            d["filters"] = dict(self.filters)
+        d = {f.name: getattr(self, f.name) for f in SETTINGS_FIELDS}
+        d = {k: v for k, v in d.items() if v is not None}
+        if d.get("filters") is not None:
+            d["filters"] = dict(d["filters"])
         return d
 
     def settings(self) -> FuserSettings:
-        return FuserSettings().updated(self.overrides())
+        """The core's settings at start (checked once, when the config was made)."""
+        return self._settings
 
 
 def frame_arrays(msg: RatedFrameMsg) -> tuple[np.ndarray, ...]:
@@ -146,7 +148,7 @@ def to_message(
         t_ns=int(frame.t_ns),
         seq=int(frame.seq),
         t_published_ns=int(t_published_ns),
-        delay_ns=round(settings.delay_s * 1e9),
+        delay_ns=delay_ns(settings.delay_s),
         rate_hz=float(settings.rate_hz),
         data_model=settings.data_model,
         approach=settings.approach,
@@ -477,33 +479,57 @@ async def main(ctx: ServiceContext, cfg: FuserConfig) -> None:
 # -- configuration from the command line ------------------------------------------------------
 
 
-def _filter_fields() -> list[dataclasses.Field]:
-    return list(dataclasses.fields(FilterSettings))
+#: A settings unit -> the flag's metavar (a flag drops the unit from the name: ``--rate``).
+_METAVARS = {"hz": "HZ", "s": "S", "m": "M"}
 
 
-def _is_bool(f: dataclasses.Field) -> bool:
-    return f.type in (bool, "bool")
+def _flag(f: dataclasses.Field) -> str:
+    """``rate_hz`` -> ``--rate``, ``data_model`` -> ``--data-model``, ``max_speed_m_s`` (a
+    filter, no unit declared) -> ``--max-speed-m-s``."""
+    unit = setting_unit(f)
+    name = f.name.removesuffix(f"_{unit}") if unit else f.name
+    return "--" + name.replace("_", "-")
+
+
+def _shown(v: Any) -> str:
+    """A default as the help shows it: numbers with %g, tuples comma-separated."""
+    if isinstance(v, bool):
+        return "on" if v else "off"
+    if isinstance(v, float):
+        return f"{v:g}"
+    if isinstance(v, tuple):
+        return ",".join(_shown(x) for x in v)
+    return str(v)
+
+
+def _add_setting(group, f: dataclasses.Field, default: Any, dest: str) -> None:
+    """One flag of a settings field: its type from the default, its help from the field."""
+    import argparse
+
+    help = f"{setting_help(f)} ({_shown(default)})".lstrip()
+    if isinstance(default, bool):
+        group.add_argument(
+            _flag(f), dest=dest, action=argparse.BooleanOptionalAction, default=None, help=help
+        )
+        return
+    metavar = _METAVARS.get(setting_unit(f), "X")
+    if isinstance(default, tuple):
+        typ, metavar = str, ",".join([metavar] * len(default))  # comma-separated
+    elif isinstance(default, str):
+        typ, metavar = str, None
+    else:
+        typ = type(default)
+    group.add_argument(_flag(f), dest=dest, type=typ, metavar=metavar, help=help)
 
 
 def build(args) -> partial:
     from fusionkit.mesh.config import ConfigError, load_config
 
-    flags = {
-        "rate_hz": args.rate,
-        "delay_s": args.delay,
-        "data_model": args.data_model,
-        "approach": args.approach,
-        "sensor_timeout_s": args.sensor_timeout,
-        "max_extrapolation_s": args.max_extrapolation,
-        "user_timeout_s": args.user_timeout,
-        "match_threshold_m": args.match_threshold,
-        "sensor_filter": args.sensors,
-        "clock": args.clock,
-        "clock_period_s": args.clock_period,
-    }
+    flags = {f.name: getattr(args, f.name, None) for f in SETTINGS_FIELDS if f.name != "filters"}
+    flags.update(sensor_filter=args.sensors, clock=args.clock, clock_period_s=args.clock_period)
     given = {
         f.name: getattr(args, f"filter_{f.name}")
-        for f in _filter_fields()
+        for f in dataclasses.fields(FilterSettings)
         if getattr(args, f"filter_{f.name}", None) is not None
     }
     cfg = load_config(FuserConfig, file=args.config, env=os.environ, flags=flags)
@@ -516,41 +542,12 @@ def build(args) -> partial:
 
 
 def add_arguments(parser) -> None:
-    import argparse
-
     d = FuserSettings()
     g = parser.add_argument_group("fuser (defaults: the fusion core's)")
     g.add_argument("--config", metavar="FILE.json", help="options as a JSON object")
-    g.add_argument("--rate", type=float, metavar="HZ", help=f"output rate ({d.rate_hz:g})")
-    g.add_argument(
-        "--delay", type=float, metavar="S", help=f"fuse at tick time - delay ({d.delay_s:g})"
-    )
-    g.add_argument("--data-model", metavar="M", help=f"joint or bone ({d.data_model})")
-    g.add_argument("--approach", metavar="A", help=f"best, weighted or outlier ({d.approach})")
-    g.add_argument(
-        "--sensor-timeout",
-        type=float,
-        metavar="S",
-        help=f"a sensor silent this long drops out ({d.sensor_timeout_s:g})",
-    )
-    g.add_argument(
-        "--max-extrapolation",
-        type=float,
-        metavar="S",
-        help=f"how far past its newest frame a sensor is extrapolated ({d.max_extrapolation_s:g})",
-    )
-    g.add_argument(
-        "--user-timeout",
-        type=float,
-        metavar="S",
-        help=f"a user unseen this long is forgotten ({d.user_timeout_s:g})",
-    )
-    g.add_argument(
-        "--match-threshold",
-        type=float,
-        metavar="M",
-        help=f"correspondence of users between sensors ({d.match_threshold_m:g})",
-    )
+    for f in dataclasses.fields(FuserSettings):
+        if f.name != "filters":
+            _add_setting(g, f, getattr(d, f.name), f.name)
     g.add_argument("--sensors", help="which sensors: an id or '*' (all)")
     g.add_argument(
         "--no-clock",
@@ -561,18 +558,5 @@ def add_arguments(parser) -> None:
     )
     g.add_argument("--clock-period", type=float, metavar="S", help="clock poll period (10)")
     f = parser.add_argument_group("fuser filters (FilterSettings; also `filters` in --config)")
-    for field in _filter_fields():
-        flag = "--" + field.name.replace("_", "-")
-        default = getattr(d.filters, field.name)
-        if _is_bool(field):
-            f.add_argument(
-                flag,
-                dest=f"filter_{field.name}",
-                action=argparse.BooleanOptionalAction,
-                default=None,
-                help=f"({'on' if default else 'off'})",
-            )
-        else:
-            f.add_argument(
-                flag, dest=f"filter_{field.name}", type=float, metavar="X", help=f"({default:g})"
-            )
+    for field in dataclasses.fields(FilterSettings):
+        _add_setting(f, field, getattr(d.filters, field.name), f"filter_{field.name}")

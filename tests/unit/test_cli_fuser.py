@@ -4,6 +4,7 @@ converters. Against a running fuser: tests/integration/test_fuser.py."""
 from __future__ import annotations
 
 import argparse
+import dataclasses
 
 import numpy as np
 import orjson
@@ -13,7 +14,7 @@ from fusionkit.cli import build_parser
 from fusionkit.cli_mesh import fuser_config_lines, parse_assignments
 from fusionkit.frames import Body, BodyFrame
 from fusionkit.fusion.fuser import FusedFrame, FusedUser, FuserSettings
-from fusionkit.fusion.settings import APPROACHES, DATA_MODELS
+from fusionkit.fusion.settings import APPROACHES, BONE_ANCHORS, DATA_MODELS
 from fusionkit.geometry import RigidTransform
 from fusionkit.mesh.config import ConfigError, load_config
 from fusionkit.mesh.messages import (
@@ -186,6 +187,51 @@ def test_filter_flags_add_to_the_files_filters(tmp_path, monkeypatch):
     assert build(_args()).keywords["cfg"] == FuserConfig()
 
 
+def test_every_core_setting_is_a_file_key_an_environment_variable_and_a_flag(tmp_path):
+    """Derived from FuserSettings: a setting added to the core needs no edit in the service."""
+    enums = (APPROACHES, DATA_MODELS, BONE_ANCHORS)
+
+    def other(v):  # a valid value other than the default
+        if isinstance(v, str):
+            return next(x for x in next(e for e in enums if v in e) if x != v)
+        return v * 0.5 if v else 0.01
+
+    d = FuserSettings()
+    parser = argparse.ArgumentParser()
+    add_arguments(parser)
+    flags = {a.dest: a.option_strings[0] for a in parser._actions if a.option_strings}
+    for f in dataclasses.fields(FuserSettings):
+        if f.name == "filters":
+            continue
+        default = getattr(d, f.name)
+        if isinstance(default, tuple):
+            value, text = tuple(v / 2 for v in default), ",".join(str(v / 2) for v in default)
+        else:
+            value = other(default)
+            text = str(value)
+        assert f.name in flags, f"no flag for {f.name}"
+        by_flag = build(parser.parse_args([flags[f.name], text])).keywords["cfg"].settings()
+        by_env = load_config(FuserConfig, env={f"FUSIONKIT_{f.name.upper()}": text}).settings()
+        cfg_file = tmp_path / f"{f.name}.json"
+        cfg_file.write_text(orjson.dumps({f.name: value}).decode())
+        by_file = load_config(FuserConfig, file=cfg_file).settings()
+        for s in (by_flag, by_env, by_file):
+            assert getattr(s, f.name) == value, f.name
+
+
+def test_the_flags_keep_their_names():
+    args = _args(
+        "--rate", "60", "--delay", "0.05", "--data-model", "joint", "--approach", "best",
+        "--sensor-timeout", "1", "--max-extrapolation", "0.2", "--user-timeout", "2",
+        "--match-threshold", "0.2", "--clock-period", "5",
+    )  # fmt: skip
+    cfg = build(args).keywords["cfg"]
+    s = cfg.settings()
+    assert (s.rate_hz, s.delay_s, s.data_model, s.approach) == (60.0, 0.05, "joint", "best")
+    assert (s.sensor_timeout_s, s.max_extrapolation_s, s.user_timeout_s) == (1.0, 0.2, 2.0)
+    assert s.match_threshold_m == 0.2 and cfg.clock_period_s == 5.0
+
+
 # -- the converters ---------------------------------------------------------------------------
 
 
@@ -228,8 +274,6 @@ def test_frame_arrays_keep_the_sdks_64_bit_tracking_ids():
 
 
 def dataclass_replace(msg: RatedFrameMsg) -> RatedFrameMsg:
-    import dataclasses
-
     return dataclasses.replace(
         msg, frame=dataclasses.replace(msg.frame, bodies=()), errors_cm=np.zeros((0, JOINT_COUNT))
     )

@@ -3,21 +3,58 @@
 ``FuserSettings.updated({"approach": "best", "filters": {"kalman_output": False}})`` returns a
 new object with those fields changed; an unknown field or a bad value raises ``ValueError``
 naming it, so a config put can be refused with a message a user can act on.
+
+Each field is declared once, here, with what a service shows of it in its metadata
+(:func:`setting`: a one-line ``help`` and the ``unit`` its name ends with): the fuser service
+derives its config-file keys, ``FUSIONKIT_<NAME>`` variables, flags and ``fusionkit fuser
+config`` from these dataclasses, so a setting added here is configurable everywhere.
 """
 
 from __future__ import annotations
 
 import math
-from dataclasses import asdict, dataclass, field, fields, replace
+from dataclasses import Field, asdict, dataclass, field, fields, replace
 from typing import Any
 
 from fusionkit.camera_model import KINECT_V2_DEPTH_BIAS_M, KINECT_V2_SENSOR_LAG_S
 
-__all__ = ["APPROACHES", "BONE_ANCHORS", "DATA_MODELS", "FilterSettings", "FuserSettings"]
+__all__ = [
+    "APPROACHES",
+    "BONE_ANCHORS",
+    "DATA_MODELS",
+    "FilterSettings",
+    "FuserSettings",
+    "setting",
+    "setting_help",
+    "setting_unit",
+]
 
 DATA_MODELS = ("joint", "bone")
 APPROACHES = ("best", "weighted", "outlier")
 BONE_ANCHORS = ("all", "root")
+
+
+def setting(default: Any, help: str, unit: str = "", **kw: Any) -> Any:
+    """A settings field with its ``help`` (one line, for flags and docs) and its ``unit``, the
+    suffix of its name (``rate_hz``: "hz"; a flag drops it: ``--rate``); ``kw`` as for
+    :func:`dataclasses.field` (e.g. ``default_factory`` instead of ``default``)."""
+    if "default_factory" not in kw:
+        kw["default"] = default
+    return field(metadata={"help": help, "unit": unit}, **kw)
+
+
+def setting_help(f: Field) -> str:
+    """The one-line help of a settings field ("" when it has none)."""
+    return f.metadata.get("help", "")
+
+
+def setting_unit(f: Field) -> str:
+    """The unit a settings field's name ends with ("" when none), e.g. "s" for ``delay_s``."""
+    return f.metadata.get("unit", "")
+
+
+def _one_of(options: tuple[str, ...]) -> str:
+    return ", ".join(options[:-1]) + " or " + options[-1]
 
 
 def _check_range(name: str, v: Any, lo: float, hi: float) -> None:
@@ -42,16 +79,16 @@ class FilterSettings:
     velocity_limit: no joint moves faster than ``max_speed_m_s``.
     """
 
-    drop_back_facing: bool = False
-    unmirror: bool = True
-    kalman_input: bool = False
-    kalman_errors: bool = True
-    kalman_output: bool = True
-    bone_lengths: bool = True
-    shoulders: bool = False
-    velocity_limit: bool = True
-    back_facing_deg: float = 150.0
-    max_speed_m_s: float = 10.0
+    drop_back_facing: bool = setting(False, "leave out skeletons seen from behind")
+    unmirror: bool = setting(True, "swap back the labels of a skeleton the SDK mirrored")
+    kalman_input: bool = setting(False, "Kalman filter on each sensor's skeletons")
+    kalman_errors: bool = setting(True, "Kalman filter on the predicted errors")
+    kalman_output: bool = setting(True, "Kalman filter on the fused skeleton")
+    bone_lengths: bool = setting(True, "hold bones to the user's running lengths")
+    shoulders: bool = setting(False, "align the shoulders through the spine-shoulder joint")
+    velocity_limit: bool = setting(True, "no joint faster than max_speed_m_s")
+    back_facing_deg: float = setting(150.0, "facing angle from which a skeleton is from behind")
+    max_speed_m_s: float = setting(10.0, "the velocity limit")
 
     def __post_init__(self) -> None:
         for f in fields(self):
@@ -84,22 +121,34 @@ class FuserSettings:
     camera's bias toward itself (trunk, girdle, limbs), corrected before fusing.
     """
 
-    rate_hz: float = 30.0
-    delay_s: float = 0.035
-    sensor_timeout_s: float = 0.5
-    max_extrapolation_s: float = 0.1
-    sensor_lag_s: float = KINECT_V2_SENSOR_LAG_S
-    data_model: str = "bone"
-    bone_anchor: str = "all"
-    bone_weight: float = 4.0
-    approach: str = "weighted"
-    weight_power: float = 2.0
-    outlier_error_factor: float = 2.0
-    outlier_min_distance_m: float = 0.03
-    match_threshold_m: float = 0.10
-    user_timeout_s: float = 1.0
-    depth_bias_m: tuple[float, float, float] = KINECT_V2_DEPTH_BIAS_M
-    filters: FilterSettings = field(default_factory=FilterSettings)
+    rate_hz: float = setting(30.0, "output rate", "hz")
+    delay_s: float = setting(0.035, "fuse at tick time - delay", "s")
+    sensor_timeout_s: float = setting(0.5, "a sensor silent this long drops out", "s")
+    max_extrapolation_s: float = setting(
+        0.1, "how far past its newest frame a sensor is extrapolated", "s"
+    )
+    sensor_lag_s: float = setting(
+        KINECT_V2_SENSOR_LAG_S, "how much older than its stamp a skeleton is", "s"
+    )
+    data_model: str = setting("bone", _one_of(DATA_MODELS))
+    bone_anchor: str = setting("all", f"how the bone model is placed: {_one_of(BONE_ANCHORS)}")
+    bone_weight: float = setting(4.0, "the bones' weight against the joints (bone_anchor all)")
+    approach: str = setting("weighted", _one_of(APPROACHES))
+    weight_power: float = setting(2.0, "power of the inverted normalised errors (weights)")
+    outlier_error_factor: float = setting(
+        2.0, "outliers: joints predicted worse than this times the median"
+    )
+    outlier_min_distance_m: float = setting(
+        0.03, "outliers: never nearer the weighted middle than this", "m"
+    )
+    match_threshold_m: float = setting(0.10, "correspondence of users between sensors", "m")
+    user_timeout_s: float = setting(1.0, "a user unseen this long is forgotten", "s")
+    depth_bias_m: tuple[float, float, float] = setting(
+        KINECT_V2_DEPTH_BIAS_M, "depth bias toward the camera: trunk, girdle, limbs", "m"
+    )
+    filters: FilterSettings = setting(
+        None, "the filters' switches (FilterSettings)", default_factory=FilterSettings
+    )
 
     def __post_init__(self) -> None:
         _check_range("rate_hz", self.rate_hz, 1.0, 240.0)
