@@ -406,7 +406,20 @@ def test_velocity_limit_clamps_a_jump():
 
 
 def test_orientations_are_rotated_into_the_world():
-    cam = _cams(4)[1]
-    q_cam = matrix_to_quat(cam.rotation)
-    q = quat_multiply(q_cam, np.array([1.0, 0, 0, 0]))
-    np.testing.assert_allclose(np.abs(q), np.abs(q_cam))
+    """A joint's fused orientation is the best-rated sensor's, turned by its sensor2main."""
+    cams = _cams(4)[:2]  # k1 looks along another axis than k0: a 90 degree turn
+    fuser = Fuser(_plain(approach="best"))
+    for i, c in enumerate(cams):
+        fuser.set_registration(f"k{i}", c)
+    a = np.deg2rad(30.0)
+    q_local = np.array([np.cos(a / 2), np.sin(a / 2), 0.0, 0.0])  # 30 degrees about camera x
+    for i, c in enumerate(cams):
+        ids, P, S, Q, E = _frame(c, [_skeleton()], [1], errors=2.0 if i == 1 else 8.0)
+        Q[:] = q_local
+        fuser.add_frame(f"k{i}", 100 * MS, ids, P, S, Q, E)
+    (user,) = fuser.fuse(100 * MS).users
+    expected = quat_multiply(matrix_to_quat(cams[1].rotation), q_local)  # k1's: rated best
+    sign = np.sign(np.sum(user.orientations * expected, axis=-1, keepdims=True))
+    np.testing.assert_allclose(user.orientations * sign, np.tile(expected, (JOINT_COUNT, 1)))
+    # the camera's own orientation is not the world's: the turn is really applied
+    assert np.min(np.abs(user.orientations @ q_local)) < 0.9
