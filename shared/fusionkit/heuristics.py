@@ -153,7 +153,7 @@ def _rotation_map(up) -> np.ndarray:
     e2 = np.cross(u, e1)  # e1 x e2 = up
     # facing = left x up has components (left . e2, -left . e1) in (e1, e2); its conjugate:
     conj_facing_of_left = e2 + 1j * e1
-    m = np.zeros((JOINT_COUNT, 3, 2), dtype=np.complex128)
+    m: np.ndarray = np.zeros((JOINT_COUNT, 3, 2), dtype=np.complex128)  # flattened below
     for joint, sign in (
         (J.ShoulderLeft, 1.0),
         (J.ShoulderRight, -1.0),
@@ -490,14 +490,15 @@ class HeuristicsTracker:
         ids = [int(b.tracking_id) for b in frame.bodies]
         if len(ids) > 1 and len(set(ids)) != len(ids):
             raise ValueError(f"frame {sensor_id}#{frame.seq}: repeated tracking ids {ids}")
-        states = [known.get(i) for i in ids] if known else [None] * len(ids)
-        for b in states:  # mark this frame's known bodies first: eviction must spare them
-            if b is not None:
-                b.recency = self._tick
-        for k, b in enumerate(states):
-            if b is None:
-                b = states[k] = self._allocate((sensor_id, ids[k]))
+        found: list[_BodyState | None] = [known.get(i) for i in ids] if known else [None] * len(ids)
+        for f in found:  # mark this frame's known bodies first: eviction must spare them
+            if f is not None:
+                f.recency = self._tick
+        states: list[_BodyState] = []
+        for k, f in enumerate(found):
+            b = self._allocate((sensor_id, ids[k])) if f is None else f
             b.recency, b.last_seen_ns = self._tick, t
+            states.append(b)
         return states
 
     # -- features ------------------------------------------------------------------------------

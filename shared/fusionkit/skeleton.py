@@ -112,7 +112,7 @@ _PARENT_OF = {
     J.FootRight: J.AnkleRight,
 }
 PARENTS: np.ndarray = np.array(
-    [-1 if _PARENT_OF[j] is None else int(_PARENT_OF[j]) for j in JointType], dtype=np.int64
+    [-1 if (p := _PARENT_OF[j]) is None else int(p) for j in JointType], dtype=np.int64
 )
 PARENTS.setflags(write=False)
 

@@ -156,6 +156,7 @@ class Supervisor:
                 },
             )
             self._children[proc.name] = child
+            assert child.stdout is not None  # stdout=PIPE above
             await asyncio.gather(self._pump(proc.name, child.stdout), child.wait())
             if self._stopping.is_set():
                 self._print(proc.name, f"[exited with code {child.returncode}]")

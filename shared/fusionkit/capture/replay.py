@@ -113,7 +113,10 @@ class ReplaySource(OneStream):
         def key(item: BodyRecord | TruthFrame) -> int:
             if isinstance(item, TruthFrame):
                 return item.t_ns
-            return item.t_arrival_ns if self.by_arrival else item.frame.t_capture_ns
+            # by_arrival: every record has its arrival time
+            if self.by_arrival and item.t_arrival_ns is not None:
+                return item.t_arrival_ns
+            return item.frame.t_capture_ns
 
         # Stable sort: items with equal keys keep file order.
         items: list[BodyRecord | TruthFrame] = [*frames, *recording.truth] if frames else []

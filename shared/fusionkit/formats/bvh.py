@@ -318,7 +318,8 @@ def parse_bvh(text: str, source: str = "<string>") -> BvhMotion:
             f"got {n_frames} and {frame_time}"
         )
 
-    rows, row_lines = [], []
+    rows: list[list[str]] = []  # each frame's values as written
+    row_lines: list[int] = []  # and its line number
     for n, line in enumerate(lines[motion_at + 3 :], motion_at + 4):
         values = line.split()
         if not values:

@@ -264,8 +264,8 @@ def _read_body(lines: _Lines, where: str) -> tuple[Body, NtuBodyInfo]:
     body_id = _as_int(lines, n, vals[0], f"bodyID ({where})")
     if not 0 <= body_id <= _UINT64_MAX:
         raise lines.error(n, f"bodyID {body_id} is not an unsigned 64-bit integer ({where})")
-    names = ("clipedEdges", "handLeftConfidence", "handLeftState", "handRightConfidence")
-    names += ("handRightState", "isResticted")
+    names: tuple[str, ...] = ("clipedEdges", "handLeftConfidence", "handLeftState")
+    names += ("handRightConfidence", "handRightState", "isResticted")
     ints = [_as_int(lines, n, s, f"{k} ({where})") for s, k in zip(vals[1:7], names, strict=True)]
     lean = np.array([_as_float(lines, n, vals[i], f"lean ({where})") for i in (7, 8)])
     body_state = _as_int(lines, n, vals[9], f"trackingState ({where})")

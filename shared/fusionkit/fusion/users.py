@@ -53,6 +53,7 @@ class Observation:
 
     @property
     def key(self) -> tuple[str, int]:
+        """(sensor id, tracking id): the skeleton's identity across frames."""
         return (self.sensor_id, self.tracking_id)
 
 
@@ -69,6 +70,8 @@ class Track:
     kalman: ConstantVelocityKalman | None = None  # the output filter, while one runs
 
     def predict(self, t_ns: int, horizon_s: float = 0.3) -> np.ndarray:
+        """The user's positions (25, 3) m at ``t_ns`` (mesh ns), at constant velocity:
+        X + v dt, dt = t - t_last clamped to [0, horizon_s] s."""
         dt = min(max((t_ns - self.t_ns) / 1e9, 0.0), horizon_s)
         return self.positions + self.velocity * dt
 

@@ -193,7 +193,9 @@ def add_common_arguments(parser: argparse.ArgumentParser) -> None:
 
 def common_options(args: argparse.Namespace, env: Mapping[str, str] | None = None) -> CommonOptions:
     env = os.environ if env is None else env
-    flags = {f.name: getattr(args, f.name, None) for f in dataclasses.fields(CommonOptions)}
+    flags: dict[str, Any] = {
+        f.name: getattr(args, f.name, None) for f in dataclasses.fields(CommonOptions)
+    }
     for name in ("listen", "connect"):
         if flags[name] is not None:
             flags[name] = tuple(flags[name])

@@ -29,7 +29,7 @@ import signal
 import socket
 import sys
 import time
-from collections.abc import AsyncIterator, Awaitable, Callable
+from collections.abc import AsyncIterator, Awaitable, Callable, Coroutine
 from dataclasses import dataclass, field
 from typing import Any
 
@@ -282,11 +282,13 @@ def run_service(
     """Run one service instance to completion; returns the process exit code."""
     validate_id("service", name)
     validate_id("instance", instance)
+    runner: Callable[[Coroutine[Any, Any, int]], int]
     try:
         import uvloop
+
+        runner = uvloop.run
     except ImportError:  # not on Windows; the default loop works, a little slower
-        uvloop = None
-    runner = uvloop.run if uvloop is not None else asyncio.run
+        runner = asyncio.run
     try:
         return runner(serve(name, instance, settings, main, stats_period_s=stats_period_s))
     except Exception as exc:  # startup failed (bad Zenoh config, unreachable mesh...)

@@ -390,10 +390,10 @@ class KinectTrackerSim:
         other_occ = np.zeros_like(self_occ)
         if P > 1:
             torsos = np.concatenate([_torso_samples(C), C[..., [J.Head], :]], axis=-2)
-            for q in range(P):
-                others = [o for o in range(P) if o != q]
+            for person in range(P):
+                others = [o for o in range(P) if o != person]
                 occ = torsos[:, others].reshape(K, -1, 3)
-                other_occ[:, q] = _occluded_by(C[:, q], occ, p.person_occluder_radius_m)
+                other_occ[:, person] = _occluded_by(C[:, person], occ, p.person_occluder_radius_m)
         occluded = self_occ | other_occ
         core = C[..., J.SpineMid, :]
         trackable = (

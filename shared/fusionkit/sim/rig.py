@@ -122,12 +122,16 @@ def default_rig(
     sensors = []
     for i in range(n_sensors):
         a = 2 * np.pi * i / n_sensors
-        pos = (radius_m * np.sin(a), 1.0 + rng.uniform(-0.15, 0.15), radius_m * np.cos(a))
+        pos = (
+            float(radius_m * np.sin(a)),
+            float(1.0 + rng.uniform(-0.15, 0.15)),
+            float(radius_m * np.cos(a)),
+        )
         sensors.append(
             SensorSpec(
                 sensor_id=f"kinect-{i}",
                 serial=DEFAULT_SERIALS[i % len(DEFAULT_SERIALS)],
-                position=tuple(float(v) for v in pos),
+                position=pos,
                 yaw_deg=float(np.degrees(a + np.pi) + rng.uniform(-4, 4)),
                 pitch_deg=float(-rng.uniform(5, 10)),
                 clock=NodeClock(
@@ -202,7 +206,8 @@ class RigSimulator:
         ]
         self._delay_rng = np.random.default_rng(delay_seq)
         self._grid_i = 0  # next grid sample index
-        self._last = None  # (t_ns, joints) of the previous chunk's last grid sample
+        # (t_ns, joints (1, P, 25, 3)) of the previous chunk's last grid sample
+        self._last: tuple[int, np.ndarray] | None = None
         self._next_frame = [0] * len(spec.sensors)
 
     def _motion_source(self, person: PersonSpec, rng: np.random.Generator):
