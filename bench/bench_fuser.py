@@ -40,6 +40,9 @@ Unless --no-profile, a last untimed pass at 8 x 6 runs ``fuse()`` under cProfile
 functions with the most cumulative time. The machine load (os.getloadavg, and the CPU other
 processes used, from /proc/stat) is recorded: other agents share these 2 cores, so read the
 same-run ratios. Progress goes to stderr. --quick: a short smoke run, outputs in the temp dir.
+
+Code: the synthetic scene in ``fuser_scene`` (``bench_latency`` plays it too); the timed run,
+the profile, the report and chart here.
 """
 
 from __future__ import annotations
@@ -47,183 +50,27 @@ from __future__ import annotations
 import argparse
 import cProfile
 import dataclasses
-import datetime
-import json
 import os
-import platform
 import pstats
 import sys
-import tempfile
 import time
 from array import array
 from pathlib import Path
 
+import benchutil
 import numpy as np
-from benchutil import cpu_s, positive_ints, progress, system_busy_s, versions
+from benchutil import LoadMeter, pct, positive_ints, progress, pyplot, save_figure, stats
+from fuser_scene import DELIVERY_MS, ERRORS_CM, FPS, NOISE_M, Scene, fusion_sources, make_scene
 
-from fusionkit.fusion.fuser import Fuser, quat_multiply
+from fusionkit.fusion.fuser import Fuser
 from fusionkit.fusion.settings import FilterSettings, FuserSettings
-from fusionkit.geometry import RigidTransform, look_at
-from fusionkit.registration.solve import DEPTH_GROUPS
-from fusionkit.sim.body import DEFAULT_BUILDS, forward_kinematics
-from fusionkit.sim.motion import MotionGenerator
-from fusionkit.skeleton import JOINT_COUNT, ROOT
-
-ROOT_DIR = Path(__file__).resolve().parent.parent
-DEFAULT_JSON = ROOT_DIR / "docs" / "bench-fuser.json"
-DEFAULT_PNG = ROOT_DIR / "docs" / "img" / "bench-fuser.png"
+from fusionkit.skeleton import JOINT_COUNT
 
 SENSORS = (2, 4, 8, 16, 32)
 PEOPLE = (1, 3, 6)
 FRAMES = 300
 WARMUP_S = 1.5
-FPS = 30.0
 TARGET = (8, 6, 1.0)  # sensors, people, ms per frame (default settings)
-
-SENSOR_RADIUS_M = 3.0
-SENSOR_HEIGHT_M = 1.0
-SENSOR_PITCH_DEG = 7.0
-PEOPLE_RADIUS_M = 1.3
-WALK_RADIUS_M = 0.25
-WALK_SPEED_M_S = 0.3
-SWAY_M = 0.05
-MIN_APART_M = 0.6
-NOISE_M = 0.015
-ERRORS_CM = (2.0, 10.0)
-DELIVERY_MS = (6.0, 2.0)  # capture -> add_frame (capture + rating): mean, sd (gamma)
-GRID_HZ = 120
-#: The Kinect v2 depth bias the synthetic frames carry (what the fuser corrects by default).
-DEPTH_BIAS_M = np.asarray(FuserSettings().depth_bias_m)
-
-
-# ============================================================================ the scene
-
-
-@dataclasses.dataclass
-class Scene:
-    """A synthetic rig: sensors, people's truth, and every frame in arrival order."""
-
-    sensors: list[str]
-    sensor2main: dict[str, RigidTransform]
-    truth_t: np.ndarray  # (N,) ns, the grid
-    truth_main: np.ndarray  # (N, P, 25, 3) in the world (kinect-0's camera frame)
-    frames: list[tuple]  # (arrival ns, sensor index, add_frame args)
-    ticks: np.ndarray  # (M,) tick times, ns
-    min_apart_m: float
-
-    def truth_at(self, t_ns: int) -> np.ndarray:
-        k = int(np.clip(np.searchsorted(self.truth_t, t_ns), 1, len(self.truth_t) - 1))
-        t0, t1 = self.truth_t[k - 1], self.truth_t[k]
-        a = float(np.clip((t_ns - t0) / (t1 - t0), 0.0, 1.0))
-        return self.truth_main[k - 1] * (1 - a) + self.truth_main[k] * a
-
-
-def _cam2world(i: int, n: int) -> RigidTransform:
-    a = 2 * np.pi * i / n
-    pos = np.array([SENSOR_RADIUS_M * np.sin(a), SENSOR_HEIGHT_M, SENSOR_RADIUS_M * np.cos(a)])
-    drop = SENSOR_RADIUS_M * np.tan(np.radians(SENSOR_PITCH_DEG))
-    return RigidTransform(
-        look_at(pos, (0.0, SENSOR_HEIGHT_M - drop, 0.0)), pos, f"kinect-{i}", "world"
-    )
-
-
-def people_motion(n_people: int, seconds: float, rng: np.random.Generator) -> np.ndarray:
-    """(N, P, 25, 3) world joints on the GRID_HZ grid: each person's own natural motion, moved
-    to its place (a walking loop or a sway around it)."""
-    n = int(np.ceil(seconds * GRID_HZ)) + 2
-    t = np.arange(n) / GRID_HZ
-    out = np.empty((n, n_people, JOINT_COUNT, 3))
-    for p in range(n_people):
-        build = DEFAULT_BUILDS[p % len(DEFAULT_BUILDS)]
-        gen = MotionGenerator("natural", build, rng, fs=GRID_HZ)
-        X = forward_kinematics(build, gen.take(n))
-        X[:, :, [0, 2]] -= X[:, ROOT, None, :][:, :, [0, 2]]  # in place: floor position removed
-        if n_people == 1:
-            place = np.array([0.3, 0.2])
-        else:
-            a = 2 * np.pi * p / n_people + 0.3
-            place = PEOPLE_RADIUS_M * np.array([np.sin(a), np.cos(a)])
-        r = WALK_RADIUS_M if p % 2 == 0 else SWAY_M
-        w = (WALK_SPEED_M_S / WALK_RADIUS_M) * t + rng.uniform(0, 2 * np.pi)
-        path = place + r * np.stack([np.cos(w), np.sin(w)], -1)
-        X[:, :, 0] += path[:, None, 0]
-        X[:, :, 2] += path[:, None, 1]
-        out[:, p] = X
-    return out
-
-
-def _min_apart(W: np.ndarray) -> float:
-    P = W.shape[1]
-    if P < 2:
-        return float("inf")
-    xz = W[:, :, ROOT][..., [0, 2]]
-    d = np.linalg.norm(xz[:, :, None] - xz[:, None, :], axis=-1)
-    d[:, np.arange(P), np.arange(P)] = np.inf
-    return float(d.min())
-
-
-def _unit_quats(rng: np.random.Generator, shape: tuple) -> np.ndarray:
-    q = rng.normal(size=(*shape, 4))
-    return q / np.linalg.norm(q, axis=-1, keepdims=True)
-
-
-def make_scene(n_sensors: int, n_people: int, seconds: float, seed: int) -> Scene:
-    rng = np.random.default_rng(np.random.SeedSequence([seed, n_sensors, n_people]))
-    period_ns = 1e9 / FPS
-    t0 = 1_000_000_000_000  # simulated mesh time of the first grid sample
-    W_room = people_motion(n_people, seconds + 0.5, rng)
-    apart = _min_apart(W_room)
-    if apart < MIN_APART_M:
-        raise AssertionError(f"people {apart:.2f} m apart, fewer than {MIN_APART_M} m")
-    grid_t = t0 + np.round(np.arange(len(W_room)) * 1e9 / GRID_HZ).astype(np.int64)
-    cams = [_cam2world(i, n_sensors) for i in range(n_sensors)]
-    room2main = cams[0].inverse()
-    sensors = [c.source for c in cams]
-    sensor2main = {
-        c.source: RigidTransform(
-            room2main.compose(c).rotation, room2main.compose(c).translation, c.source, "kinect-0"
-        )
-        for c in cams
-    }
-    truth_main = room2main.apply(W_room)
-    q_world = _unit_quats(rng, (n_people, JOINT_COUNT))  # each joint's orientation
-    shift = DEPTH_BIAS_M[np.maximum(DEPTH_GROUPS[:JOINT_COUNT], 0)]
-    states = np.full((n_people, JOINT_COUNT), 2, dtype=np.int8)
-    frames = []
-    for i, cam in enumerate(cams):
-        phase = rng.uniform(0, period_ns)
-        k = np.arange(int((seconds * 1e9 - phase) / period_ns))
-        t_cap = t0 + np.round(phase + k * period_ns).astype(np.int64)
-        gi = np.clip(np.searchsorted(grid_t, t_cap, side="right") - 1, 0, len(grid_t) - 2)
-        a = ((t_cap - grid_t[gi]) / (1e9 / GRID_HZ))[:, None, None, None]
-        Xw = W_room[gi] * (1 - a) + W_room[gi + 1] * a  # (K, P, 25, 3)
-        Xc = (Xw - cam.translation) @ cam.rotation  # room -> camera
-        Xc -= shift[None, None, :, None] * Xc / np.linalg.norm(Xc, axis=-1, keepdims=True)
-        Xc += rng.normal(0, NOISE_M, Xc.shape)
-        conj = np.array([1.0, -1.0, -1.0, -1.0]) * cam.quat
-        Qc = quat_multiply(conj, q_world)  # (P, 25, 4), the same every frame
-        base = rng.uniform(*ERRORS_CM, (n_people, JOINT_COUNT))
-        E = np.clip(base + rng.uniform(-0.5, 0.5, (len(k), n_people, JOINT_COUNT)), *ERRORS_CM)
-        ids = rng.integers(1, 2**62, n_people)
-        order = rng.permutation(n_people)  # this sensor's order of the bodies
-        mean, sd = DELIVERY_MS
-        delay = np.round(rng.gamma((mean / sd) ** 2, sd**2 / mean, len(k)) * 1e6).astype(np.int64)
-        for j in range(len(k)):
-            args = (
-                cam.source,
-                int(t_cap[j]),
-                ids[order],
-                np.ascontiguousarray(Xc[j][order]),
-                states,
-                Qc[order],
-                np.ascontiguousarray(E[j][order]),
-            )
-            frames.append((int(t_cap[j] + delay[j]), i, args))
-    frames.sort(key=lambda f: f[0])
-    tick_phase = rng.uniform(0, period_ns)
-    n_ticks = int((seconds * 1e9 - tick_phase) / period_ns)
-    ticks = t0 + np.round(tick_phase + np.arange(n_ticks) * period_ns).astype(np.int64)
-    return Scene(sensors, sensor2main, grid_t, truth_main, frames, ticks, apart)
 
 
 # ============================================================================ the run
@@ -234,21 +81,8 @@ def all_filters_off() -> FuserSettings:
     return FuserSettings().updated({"filters": off})
 
 
-def _pct(v, q: float) -> float:
-    v = np.asarray(v, dtype=np.float64)
-    return float(np.percentile(v, q)) if v.size else float("nan")
-
-
 def _stats_us(values_ns) -> dict:
-    v = np.asarray(values_ns, dtype=np.float64) / 1e3
-    nan = float("nan")
-    return {
-        "n": int(v.size),
-        "mean_us": float(v.mean()) if v.size else nan,
-        "p50_us": _pct(v, 50),
-        "p99_us": _pct(v, 99),
-        "max_us": float(v.max()) if v.size else nan,
-    }
+    return stats(values_ns, 1e3, "us")
 
 
 def _floor(X: np.ndarray, w: np.ndarray) -> np.ndarray:
@@ -262,23 +96,6 @@ def _user_errors_cm(frame, truth: np.ndarray) -> list[float]:
         d = np.linalg.norm(truth - u.positions[None], axis=-1)  # (P, 25)
         out.append(float(np.nanmean(d, axis=1).min() * 100))
     return out
-
-
-class _LoadMeter:
-    """CPU used by other processes over an interval, in cores (from /proc/stat)."""
-
-    def __enter__(self) -> _LoadMeter:
-        self.t0, self.busy0, self.cpu0 = time.monotonic(), system_busy_s(), cpu_s()
-        return self
-
-    def __exit__(self, *exc) -> None:
-        wall = time.monotonic() - self.t0
-        busy, ours = system_busy_s() - self.busy0, cpu_s() - self.cpu0
-        self.result = {
-            "wall_s": round(wall, 2),
-            "other_cores": round(max(busy - ours, 0.0) / wall, 3) if wall > 0 else None,
-            "bench_cores": round(ours / wall, 3) if wall > 0 else None,
-        }
 
 
 class _Timed:
@@ -315,8 +132,8 @@ class _Timed:
             "core_share": float((f.sum() + at.sum()) / 1e9 / span_s),
             "users": n_people,
             "user_ids": len(self.user_ids),
-            "error_cm_median": _pct(self.errors, 50),
-            "error_cm_p99": _pct(self.errors, 99),
+            "error_cm_median": pct(self.errors, 50),
+            "error_cm_p99": pct(self.errors, 99),
             "contributors_mean": float(np.mean(self.contributors)),
         }
 
@@ -544,20 +361,18 @@ def print_report(res: dict) -> None:
                 f"{r['calls_per_frame']:9.1f}  {r['function']} ({r['where']})"
             )
     ld = res["load"]
-    print()
-    print(
-        f"Load average (1/5/15 min) before {ld['loadavg_start']}, after {ld['loadavg_end']}; "
-        f"CPU of other processes during the runs: median {ld['other_cores_median']} cores, "
+    benchutil.print_load(
+        ld,
+        f"; CPU of other processes during the runs: median {ld['other_cores_median']} cores, "
         f"{ld['other_cores_min']}-{ld['other_cores_max']} (of {os.cpu_count()}); this process "
-        f"got {ld['bench_cores_median']} cores (median)"
+        f"got {ld['bench_cores_median']} cores (median)",
     )
+    if res["fusion_changed_during_run"]:
+        print("WARNING: the fusion core's files changed during the run (fusion_sources: at start)")
 
 
 def plot(res: dict, path: Path) -> None:
-    import matplotlib
-
-    matplotlib.use("Agg")
-    import matplotlib.pyplot as plt
+    plt = pyplot()
 
     c = res["config"]
     fig, axes = plt.subplots(1, 2, figsize=(12, 4.8), sharey=True)
@@ -596,20 +411,7 @@ def plot(res: dict, path: Path) -> None:
         f"FusionKit fuser core, {res['date'][:10]}, load {res['load']['loadavg_start'][0]:.1f}",
         fontsize=9,
     )
-    fig.tight_layout()
-    path.parent.mkdir(parents=True, exist_ok=True)
-    fig.savefig(path, dpi=110)
-    plt.close(fig)
-
-
-def fusion_sources() -> dict:
-    """sha256 (12 hex digits) of each fusion core file: which version of the core ran."""
-    import hashlib
-
-    core = ROOT_DIR / "shared" / "fusionkit" / "fusion"
-    return {
-        p.name: hashlib.sha256(p.read_bytes()).hexdigest()[:12] for p in sorted(core.glob("*.py"))
-    }
+    save_figure(fig, path)
 
 
 def _load_summary(meters: dict) -> dict:
@@ -637,16 +439,10 @@ def main(argv: list[str] | None = None) -> int:
     )
     parser.add_argument("--seed", type=int, default=0, help="scene seed (0)")
     parser.add_argument("--no-profile", action="store_true", help="skip the cProfile pass")
-    parser.add_argument("--quick", action="store_true", help="smoke run, outputs in the temp dir")
-    parser.add_argument(
-        "--json", type=Path, help=f"result file ({DEFAULT_JSON.relative_to(ROOT_DIR)})"
-    )
-    parser.add_argument("--png", type=Path, help=f"chart ({DEFAULT_PNG.relative_to(ROOT_DIR)})")
+    benchutil.add_output_args(parser, "fuser")
     args = parser.parse_args(argv)
     quick = args.quick
-    tmp = Path(tempfile.gettempdir())
-    json_path = args.json or (tmp / "bench-fuser-quick.json" if quick else DEFAULT_JSON)
-    png_path = args.png or (tmp / "bench-fuser-quick.png" if quick else DEFAULT_PNG)
+    json_path, png_path = benchutil.output_paths(args, "fuser")
     sensors = args.sensors or ((2, 8) if quick else SENSORS)
     people = args.people or ((1, 6) if quick else PEOPLE)
     frames = args.frames or (60 if quick else FRAMES)
@@ -671,7 +467,7 @@ def main(argv: list[str] | None = None) -> int:
             scene = make_scene(s, p, seconds, args.seed)
             gen_s += time.monotonic() - g0
             scene_info[key] = {"frames_in": len(scene.frames), "min_apart_m": scene.min_apart_m}
-            with _LoadMeter() as lm:
+            with LoadMeter() as lm:
                 both = run_scene(scene, plans, p, warmup, frames)
             meters[key] = lm.result
             for name, d in both.items():
@@ -701,15 +497,7 @@ def main(argv: list[str] | None = None) -> int:
     }
     d0 = FuserSettings()
     res = {
-        "benchmark": "bench/bench_fuser.py",
-        "command": "python bench/bench_fuser.py" + "".join(f" {a}" for a in sys.argv[1:]),
-        "date": datetime.datetime.now().astimezone().isoformat(timespec="seconds"),
-        "machine": {
-            "cpus": os.cpu_count(),
-            "platform": platform.platform(),
-            "processor": platform.processor() or platform.machine(),
-        },
-        "versions": versions("numpy", "scipy"),
+        **benchutil.result_header("bench_fuser.py", "numpy", "scipy"),
         "fusion_sources": sources,
         "fusion_changed_during_run": fusion_sources() != sources,
         "config": {
@@ -732,8 +520,8 @@ def main(argv: list[str] | None = None) -> int:
             "scenes": scene_info,
         },
         "load": {
-            "loadavg_start": [round(x, 2) for x in load_start],
-            "loadavg_end": [round(x, 2) for x in load_end],
+            "loadavg_start": benchutil.rounded_loadavg(load_start),
+            "loadavg_end": benchutil.rounded_loadavg(load_end),
             "runs": meters,
             **_load_summary(meters),
         },
@@ -742,12 +530,7 @@ def main(argv: list[str] | None = None) -> int:
         "profile": profile,
     }
     print_report(res)
-    if res["fusion_changed_during_run"]:
-        print("WARNING: the fusion core's files changed during the run (fusion_sources: at start)")
-    json_path.parent.mkdir(parents=True, exist_ok=True)
-    json_path.write_text(json.dumps(res, indent=1, default=float) + "\n")
-    plot(res, png_path)
-    progress(f"wrote {json_path} and {png_path}")
+    benchutil.write_results(res, json_path, png_path, plot)
     return 0
 
 

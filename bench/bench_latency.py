@@ -42,217 +42,60 @@ person (reported; the run fails below 95 %). --people runs one fuser + publisher
 (--warmup s once the fuser fuses everyone, then --duration s measured). The fuser's counters
 (``{p}/stats/fuser/...``: frames in, ticks missed, drops) and the CPU of each process are
 recorded, with the machine load. --quick: 1 person, 5 s, outputs in the temp dir.
+
+Code: the publisher process in ``latency_publisher``, the scene in ``fuser_scene``, the process
+helpers in ``meshprocs``; the seed process, the analysis, report and chart here.
 """
 
 from __future__ import annotations
 
 import argparse
 import contextlib
-import datetime
-import json
 import multiprocessing as mp
 import os
-import platform
 import signal
-import socket
-import struct
 import subprocess
 import sys
 import tempfile
 import threading
 import time
-import traceback
 from array import array
 from pathlib import Path
 
+import benchutil
 import numpy as np
 import zenoh
-from bench_fuser import fusion_sources, make_scene
-from benchutil import cpu_s, positive_ints, progress, system_busy_s, versions
+from benchutil import LoadMeter, file_digests, positive_ints, progress, pyplot, save_figure, stats
+from fuser_scene import FPS, fusion_sources, make_scene
+from latency_publisher import FLOOR_KEY, HEADER, KEYS, N_SENSORS, RATE_HZ, publish
+from meshprocs import BenchError, child_main, free_port, peer_settings
 
-from fusionkit.frames import Body, BodyFrame
-from fusionkit.mesh.bridge import LatchedPublisher, stream_publisher
-from fusionkit.mesh.keys import KeySpace
+from fusionkit.mesh.bridge import LatchedPublisher
 from fusionkit.mesh.messages import (
     Diversity,
     FusedFrameMsg,
-    ModelRef,
-    RatedFrameMsg,
     RegistrationMsg,
     ServiceStatsMsg,
 )
-from fusionkit.mesh.session import MeshSettings, zenoh_config
+from fusionkit.mesh.session import zenoh_config
 
-ROOT_DIR = Path(__file__).resolve().parent.parent
-DEFAULT_JSON = ROOT_DIR / "docs" / "bench-latency.json"
-DEFAULT_PNG = ROOT_DIR / "docs" / "img" / "bench-latency.png"
-
-N_SENSORS = 8
 PEOPLE = (1, 6)
-FPS = 30.0
-RATE_HZ = 30.0
 DELAY_S = 0.035
 DURATION_S = 20.0
 WARMUP_S = 3.0
 TARGET_P99_MS = 5.0
 MIN_USERS_OK = 0.95
-KEYS = KeySpace()
-FLOOR_KEY = f"{KEYS.prefix}/bench/latency-floor"
 INSTANCE = "bench-latency"
-HEADER = struct.Struct("<q")
-MODEL = ModelRef("bench-synthetic", "0", "0" * 64)
-#: Scene length the publisher plays (cycled if the run is longer; startup waits included).
-SCENE_S = 45.0
-
-
-class BenchError(RuntimeError):
-    """A process failed, timed out or produced too little."""
-
-
-def _free_port() -> int:
-    with socket.socket() as s:
-        s.bind(("127.0.0.1", 0))
-        return s.getsockname()[1]
-
-
-def _pct_ms(v_ns, q: float) -> float:
-    v = np.asarray(v_ns, dtype=np.float64)
-    return float(np.percentile(v, q) / 1e6) if v.size else float("nan")
+FUSER_SERVICE = benchutil.ROOT / "services" / "fuser" / "service.py"
 
 
 def _stats_ms(v_ns) -> dict:
-    v = np.asarray(v_ns, dtype=np.float64)
-    nan = float("nan")
-    return {
-        "n": int(v.size),
-        "mean_ms": float(v.mean() / 1e6) if v.size else nan,
-        "p50_ms": _pct_ms(v, 50),
-        "p90_ms": _pct_ms(v, 90),
-        "p99_ms": _pct_ms(v, 99),
-        "max_ms": float(v.max() / 1e6) if v.size else nan,
-    }
+    return stats(v_ns, 1e6, "ms", (50, 90, 99))
 
 
-def _proc_cpu_s(pid: int) -> float:
-    """CPU seconds (user + system) of process ``pid`` so far, from /proc."""
-    try:
-        with open(f"/proc/{pid}/stat") as f:
-            fields = f.read().rsplit(")", 1)[1].split()
-    except OSError:
-        return float("nan")
-    return (int(fields[11]) + int(fields[12])) / os.sysconf("SC_CLK_TCK")
-
-
-# ============================================================================ the publisher
-
-
-def _publisher_main(args: dict, conn) -> None:
-    try:
-        _publish(args, conn)
-    except BaseException:
-        with contextlib.suppress(Exception):
-            conn.send(("error", traceback.format_exc()))
-        raise SystemExit(1) from None
-    finally:
-        conn.close()
-
-
-def _publish(a: dict, conn) -> None:
-    scene = make_scene(N_SENSORS, a["people"], SCENE_S, a["seed"])
-    t0 = min(f[2][1] for f in scene.frames)
-    span = max(f[2][1] for f in scene.frames) - t0 + round(1e9 / FPS)
-    plan = sorted((f[2][1] - t0, f[1], f[2]) for f in scene.frames)  # capture order
-    keys = [KEYS.sensor_rated(s) for s in scene.sensors]
-    session = zenoh.open(zenoh_config(_settings(connect=a["endpoint"])))
-    pubs: list = []
-    try:
-        pubs = [stream_publisher(session, k) for k in keys]
-        floor = stream_publisher(session, FLOOR_KEY)
-        deadline = time.monotonic() + 60
-        while not all(p.matching_status.matching for p in [*pubs, floor]):
-            if time.monotonic() > deadline:
-                raise BenchError("the fuser and the floor subscriber did not match in 60 s")
-            time.sleep(0.01)
-        conn.send(("ready", None))
-        seqs = [0] * N_SENSORS
-        captures, sensor_of = array("q"), array("b")
-        encode_ns = array("q")
-        floor_sent = 0
-        floor_size = 0
-        floor_next = None
-        period_ns = round(1e9 / RATE_HZ)
-        stop = False
-        cpu0 = cpu_s()
-        base = time.time_ns() + 50_000_000
-        cycle = 0
-        while not stop:
-            for off, i, args in plan:
-                due = base + cycle * span + off
-                # floor probes between the frames, at 30 Hz, once the parent gave a size
-                while floor_next is not None and floor_next <= due:
-                    wait = floor_next - time.time_ns()
-                    if wait > 0:
-                        time.sleep(wait / 1e9)
-                    now = time.time_ns()
-                    floor.put(HEADER.pack(now) + bytes(floor_size - HEADER.size))
-                    floor_sent += 1
-                    floor_next += period_ns
-                wait = due - time.time_ns()
-                if wait > 0:
-                    time.sleep(wait / 1e9)
-                sensor, _t, ids, X, states, Q, E = args
-                bodies = tuple(Body(int(ids[b]), X[b], states[b], Q[b]) for b in range(len(ids)))
-                now = time.time_ns()
-                frame = BodyFrame(sensor, seqs[i], now, bodies)
-                payload = RatedFrameMsg(frame, E, MODEL, t_sent_ns=now, t_rated_ns=now).encode()
-                t_enc = time.time_ns()
-                pubs[i].put(payload)
-                seqs[i] += 1
-                captures.append(now)
-                sensor_of.append(i)
-                encode_ns.append(t_enc - now)
-                if conn.poll():
-                    msg = conn.recv()
-                    if msg[0] == "floor":
-                        floor_size = max(int(msg[1]), HEADER.size)
-                        floor_next = time.time_ns() + period_ns // 2
-                    elif msg[0] == "stop":
-                        stop = True
-                        break
-            cycle += 1
-        cpu = cpu_s() - cpu0
-        conn.send(
-            (
-                "result",
-                {
-                    "captures": np.frombuffer(captures, np.int64).copy(),
-                    "sensor": np.frombuffer(sensor_of, np.int8).copy(),
-                    "encode_ns": np.frombuffer(encode_ns, np.int64).copy(),
-                    "floor_sent": floor_sent,
-                    "floor_size": floor_size,
-                    "cycles": cycle,
-                    "cpu_s": cpu,
-                    "sensor2main": {
-                        s: (T.rotation.tolist(), T.translation.tolist())
-                        for s, T in scene.sensor2main.items()
-                    },
-                },
-            )
-        )
-    finally:
-        for p in pubs:
-            with contextlib.suppress(Exception):
-                p.undeclare()
-        session.close()
-
-
-def _settings(*, listen: str | None = None, connect: str | None = None) -> MeshSettings:
-    return MeshSettings(
-        mode="peer",
-        listen=(listen,) if listen else ("tcp/127.0.0.1:0",),
-        connect=(connect,) if connect else (),
-        multicast=False,
-    )
+def _sources() -> dict:
+    """The fusion core's and the fuser service's digests (which versions ran)."""
+    return {**fusion_sources(), "fuser service.py": file_digests([FUSER_SERVICE])["service.py"]}
 
 
 # ============================================================================ this process
@@ -329,9 +172,9 @@ def _fuser_stats(session) -> dict | None:
 
 
 def run_people(people: int, warmup_s: float, duration_s: float, seed: int, log_dir: Path) -> dict:
-    port = _free_port()
+    port = free_port()
     endpoint = f"tcp/127.0.0.1:{port}"
-    session = zenoh.open(zenoh_config(_settings(listen=endpoint)))
+    session = zenoh.open(zenoh_config(peer_settings(listen=endpoint)))
     fused, floor = _Recorder(), _Recorder(floor=True)
     subs = [
         session.declare_subscriber(KEYS.fused_frame(), fused),
@@ -340,8 +183,8 @@ def run_people(people: int, warmup_s: float, duration_s: float, seed: int, log_d
     ctx = mp.get_context("spawn")
     parent, child = ctx.Pipe()
     pub = ctx.Process(
-        target=_publisher_main,
-        args=({"people": people, "seed": seed, "endpoint": endpoint}, child),
+        target=child_main,
+        args=(publish, {"people": people, "seed": seed, "endpoint": endpoint}, child),
         name="bench-latency-publisher",
     )
     regs: list[LatchedPublisher] = []
@@ -400,11 +243,11 @@ def run_people(people: int, warmup_s: float, duration_s: float, seed: int, log_d
         time.sleep(0.5)
         k_fused, k_floor = len(fused), len(floor)
         stats0 = _fuser_stats(session)
-        lm = _LoadMeter(fuser.pid, pub.pid).__enter__()
+        lm = LoadMeter({"fuser": fuser.pid, "publisher": pub.pid}, name="subscriber").start()
         t_start = time.time_ns()
         time.sleep(duration_s)
         t_end = time.time_ns()
-        lm.__exit__()
+        lm.stop()
         stats1 = _fuser_stats(session)
         parent.send(("stop",))
         result = child_msg("result", 30)
@@ -445,34 +288,6 @@ def _scene_registrations(people: int, seed: int) -> dict:
     """The sensors' sensor2main of the publisher's scene (generated alike: same seed)."""
     scene = make_scene(N_SENSORS, people, 1.0, seed)
     return {s: (T.rotation, T.translation) for s, T in scene.sensor2main.items()}
-
-
-class _LoadMeter:
-    """CPU of the fuser and the publisher processes, this one, and everything else."""
-
-    def __init__(self, fuser_pid: int, pub_pid: int):
-        self.pids = {"fuser": fuser_pid, "publisher": pub_pid}
-
-    def __enter__(self) -> _LoadMeter:
-        self.t0, self.busy0, self.cpu0 = time.monotonic(), system_busy_s(), cpu_s()
-        self.proc0 = {k: _proc_cpu_s(p) for k, p in self.pids.items()}
-        self.load0 = os.getloadavg()
-        return self
-
-    def __exit__(self, *exc) -> None:
-        wall = time.monotonic() - self.t0
-        busy, ours = system_busy_s() - self.busy0, cpu_s() - self.cpu0
-        procs = {k: _proc_cpu_s(p) - self.proc0[k] for k, p in self.pids.items()}
-        mine = ours + sum(procs.values())
-        self.result = {
-            "wall_s": round(wall, 2),
-            "loadavg_before": [round(x, 2) for x in self.load0],
-            "loadavg_after": [round(x, 2) for x in os.getloadavg()],
-            "fuser_cores": round(procs["fuser"] / wall, 3),
-            "publisher_cores": round(procs["publisher"] / wall, 3),
-            "subscriber_cores": round(ours / wall, 3),
-            "other_cores": round(max(busy - mine, 0.0) / wall, 3),
-        }
 
 
 def analyse(people, t_recv, payloads, floor_lat, pub, stats0, stats1, load, size) -> dict:
@@ -518,7 +333,7 @@ def analyse(people, t_recv, payloads, floor_lat, pub, stats0, stats1, load, size
         if len(floor_lat)
         else None,
         "target_p99_ms": TARGET_P99_MS,
-        "pass": bool(_pct_ms(beyond, 99) <= TARGET_P99_MS),
+        "pass": bool(_stats_ms(beyond)["p99_ms"] <= TARGET_P99_MS),
         "decode_ms_per_frame": decode_ms,
         "publisher": {
             "frames_put": len(pub["captures"]),
@@ -593,18 +408,13 @@ def print_report(res: dict) -> None:
             f"publisher encode p50 {d['publisher']['encode']['p50_ms']:.2f} ms; a consumer's "
             f"FusedFrameMsg.decode {d['decode_ms_per_frame']:.2f} ms"
         )
-    print()
-    print(
-        f"Load average (1/5/15 min) before {res['load']['loadavg_start']}, after "
-        f"{res['load']['loadavg_end']} (of {os.cpu_count()} cores)"
-    )
+    benchutil.print_load(res["load"], f" (of {os.cpu_count()} cores)")
+    if res["fusion_changed_during_run"]:
+        print("WARNING: the fuser's or the core's files changed during the run")
 
 
 def plot(res: dict, path: Path) -> None:
-    import matplotlib
-
-    matplotlib.use("Agg")
-    import matplotlib.pyplot as plt
+    plt = pyplot()
 
     fig, ax = plt.subplots(figsize=(8, 4.8))
     colors = ["#3182bd", "#e6550d", "#31a354", "#756bb1"]
@@ -631,17 +441,7 @@ def plot(res: dict, path: Path) -> None:
     )
     ax.grid(alpha=0.3, which="both")
     ax.legend(fontsize=7)
-    fig.tight_layout()
-    path.parent.mkdir(parents=True, exist_ok=True)
-    fig.savefig(path, dpi=110)
-    plt.close(fig)
-
-
-def _service_sha() -> str:
-    import hashlib
-
-    path = ROOT_DIR / "services" / "fuser" / "service.py"
-    return hashlib.sha256(path.read_bytes()).hexdigest()[:12]
+    save_figure(fig, path)
 
 
 def main(argv: list[str] | None = None) -> int:
@@ -652,21 +452,16 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--duration", type=float, help=f"measured seconds per run ({DURATION_S:g})")
     parser.add_argument("--warmup", type=float, help=f"seconds before measuring ({WARMUP_S:g})")
     parser.add_argument("--seed", type=int, default=0, help="scene seed (0)")
-    parser.add_argument("--quick", action="store_true", help="smoke run, outputs in the temp dir")
-    parser.add_argument(
-        "--json", type=Path, help=f"result file ({DEFAULT_JSON.relative_to(ROOT_DIR)})"
-    )
-    parser.add_argument("--png", type=Path, help=f"chart ({DEFAULT_PNG.relative_to(ROOT_DIR)})")
+    benchutil.add_output_args(parser, "latency")
     args = parser.parse_args(argv)
     quick = args.quick
     tmp = Path(tempfile.gettempdir())
-    json_path = args.json or (tmp / "bench-latency-quick.json" if quick else DEFAULT_JSON)
-    png_path = args.png or (tmp / "bench-latency-quick.png" if quick else DEFAULT_PNG)
+    json_path, png_path = benchutil.output_paths(args, "latency")
     people = args.people or ((1,) if quick else PEOPLE)
     duration = args.duration or (5.0 if quick else DURATION_S)
     warmup = args.warmup if args.warmup is not None else (1.0 if quick else WARMUP_S)
 
-    sources = {**fusion_sources(), "fuser service.py": _service_sha()}
+    sources = _sources()
     load_start = os.getloadavg()
     progress(
         f"load average {load_start}; {N_SENSORS} sensors, people {people}, {duration:g} s each"
@@ -680,18 +475,11 @@ def main(argv: list[str] | None = None) -> int:
         )
     load_end = os.getloadavg()
     res = {
-        "benchmark": "bench/bench_latency.py",
-        "command": "python bench/bench_latency.py" + "".join(f" {a}" for a in sys.argv[1:]),
-        "date": datetime.datetime.now().astimezone().isoformat(timespec="seconds"),
-        "machine": {
-            "cpus": os.cpu_count(),
-            "platform": platform.platform(),
-            "processor": platform.processor() or platform.machine(),
-        },
-        "versions": versions("numpy", "scipy", "eclipse-zenoh", "orjson", "uvloop"),
+        **benchutil.result_header(
+            "bench_latency.py", "numpy", "scipy", "eclipse-zenoh", "orjson", "uvloop"
+        ),
         "fusion_sources": sources,
-        "fusion_changed_during_run": {**fusion_sources(), "fuser service.py": _service_sha()}
-        != sources,
+        "fusion_changed_during_run": _sources() != sources,
         "config": {
             "quick": quick,
             "sensors": N_SENSORS,
@@ -706,18 +494,13 @@ def main(argv: list[str] | None = None) -> int:
             "--connect tcp/127.0.0.1:<port> --listen tcp/127.0.0.1:0 --no-multicast",
         },
         "load": {
-            "loadavg_start": [round(x, 2) for x in load_start],
-            "loadavg_end": [round(x, 2) for x in load_end],
+            "loadavg_start": benchutil.rounded_loadavg(load_start),
+            "loadavg_end": benchutil.rounded_loadavg(load_end),
         },
         "runs": runs,
     }
     print_report(res)
-    if res["fusion_changed_during_run"]:
-        print("WARNING: the fuser's or the core's files changed during the run")
-    json_path.parent.mkdir(parents=True, exist_ok=True)
-    json_path.write_text(json.dumps(res, indent=1, default=float) + "\n")
-    plot(res, png_path)
-    progress(f"wrote {json_path} and {png_path}")
+    benchutil.write_results(res, json_path, png_path, plot)
     return 0
 
 
