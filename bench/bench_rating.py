@@ -48,726 +48,58 @@ Figures printed (and written to --json / --png):
 The machine load (os.getloadavg, and the CPU other processes used during each part, from
 /proc/stat) is recorded: other agents run tests and training on these 2 cores, so read the
 same-run ratios. Progress goes to stderr. --quick: a short smoke run, outputs in the temp dir.
+
+Code: streams, models and part 1 in ``rating_latency``, part 2 in ``rating_swap``; the report
+and chart here.
 """
 
 from __future__ import annotations
 
 import argparse
 import asyncio
-import dataclasses
-import datetime
-import hashlib
-import json
 import os
-import platform
 import sys
-import tempfile
-import time
 import types
-from array import array
 from pathlib import Path
 
+import benchutil
 import numpy as np
-import onnx
-import onnxruntime as ort
 import uvloop
-from benchutil import cpu_s, progress, system_busy_s, versions
-
-from fusionkit.errormodel import onnx_model as om
-from fusionkit.errormodel.onnx_model import ErrorModel, ModelMeta, load_error_model
-from fusionkit.errormodel.rating import rate_frame
-from fusionkit.frames import BodyFrame
-from fusionkit.heuristics import FEATURES, HeuristicsTracker
-from fusionkit.mesh.messages import BodyFrameMsg, RatedFrameMsg
-from fusionkit.skeleton import JOINT_COUNT
-from fusionkit_services.error_predict.models import Candidate, ModelSlot, Serving
-from fusionkit_services.error_predict.service import _info
-
-ROOT = Path(__file__).resolve().parent.parent
-DEFAULT_MODEL = ROOT / "models" / "error-boosting.onnx"
-DEFAULT_JSON = ROOT / "docs" / "bench-rating.json"
-DEFAULT_PNG = ROOT / "docs" / "img" / "bench-rating.png"
-
-#: (rows, bodies) of the latency batches.
-BATCHES = ((25, 1), (150, 6), (1000, 40))
-RATIO_LIMIT = 1.5
-STALL_LIMIT_MS = 5.0
-FPS = 30
-N_SENSORS = 4
-TICK_S = 0.001
-#: The synthetic model (the shape of the shipped one: train.BoostingParams has 31 leaves).
-SYN_TREES, SYN_LEAVES, SYN_ROWS = 300, 31, 60_000
-#: A ticker sample counts as "during a swap" when its late interval overlaps the swap widened by
-#: this much on each side (the thread hop and the Serving assignment on the loop).
-SWAP_MARGIN_S = 0.002
-STEPS = (
-    "onnx.load_from_string",
-    "checker: SerializeToString",
-    "checker: C check, full_check",
-    "InferenceSession: Python setup",
-    "InferenceSession: C++ constructor",
-    "InferenceSession: initialize",
-    "metadata + signature",
-    "validation batches",
-    "sha256 + ErrorModel",
+from benchutil import LoadMeter, progress, pyplot, save_figure
+from rating_latency import (
+    BATCHES,
+    FPS,
+    N_SENSORS,
+    RATIO_LIMIT,
+    SYN_LEAVES,
+    SYN_TREES,
+    bare_session,
+    batch_pools,
+    build_synthetic_model,
+    describe_model,
+    run_breakdown,
+    run_latency,
+    second_model,
+    session_options_of,
+    simulate_frames,
+    stream_features,
+    summarise_latency,
+)
+from rating_swap import (
+    STALL_LIMIT_MS,
+    SWAP_MARGIN_S,
+    TICK_S,
+    standalone_costs,
+    summarise_swaps,
+    swap_run,
+    timeline,
 )
 
-
-class _LoadMeter:
-    """CPU used by other processes over an interval, in cores (from /proc/stat)."""
-
-    def __enter__(self) -> _LoadMeter:
-        self.t0, self.busy0, self.cpu0 = time.monotonic(), system_busy_s(), cpu_s()
-        self.load_before = os.getloadavg()
-        return self
-
-    def __exit__(self, *exc) -> None:
-        wall = time.monotonic() - self.t0
-        busy, ours = system_busy_s() - self.busy0, cpu_s() - self.cpu0
-        self.result = {
-            "wall_s": round(wall, 2),
-            "loadavg_before": [round(x, 2) for x in self.load_before],
-            "loadavg_after": [round(x, 2) for x in os.getloadavg()],
-            "other_cores": round(max(busy - ours, 0.0) / wall, 3) if wall > 0 else None,
-            "bench_cores": round(ours / wall, 3) if wall > 0 else None,
-        }
-
-
-def _pct(values, q: float) -> float:
-    v = np.asarray(values, dtype=np.float64)
-    return float(np.percentile(v, q)) if v.size else float("nan")
-
-
-def _stats_us(values_ns) -> dict:
-    v = np.asarray(values_ns, dtype=np.float64) / 1e3
-    return {
-        "n": int(v.size),
-        "p50_us": _pct(v, 50),
-        "p99_us": _pct(v, 99),
-        "max_us": float(v.max()) if v.size else float("nan"),
-    }
-
-
-# ============================================================================ simulated frames
-
-
-def simulate_frames(n_people: int, seconds: float, seed: int = 0) -> list[BodyFrame]:
-    """Body frames of a 4-sensor default rig with ``n_people``, in capture order."""
-    from fusionkit.sim.rig import RigSimulator, default_rig
-
-    sim = RigSimulator(default_rig(n_sensors=N_SENSORS, n_people=n_people, seed=seed))
-    frames: list[BodyFrame] = []
-    while sim.time_s < seconds - 1e-9:
-        chunk = sim.step(min(10.0, seconds - sim.time_s))
-        frames += [f for s in chunk.sensors.values() for f in s.body_frames()]
-    return sorted(frames, key=lambda f: (f.t_capture_ns, f.sensor_id))
-
-
-def stream_features(frames: list[BodyFrame]) -> list[np.ndarray]:
-    """What a fresh tracker computes for each frame of the stream, in order."""
-    tracker = HeuristicsTracker()
-    return [tracker.features(f) for f in frames]
-
-
-# ============================================================================ models
-
-
-def build_synthetic_model(frames: list[BodyFrame], seed: int = 0) -> bytes:
-    """A representative boosting model (see the module doc), as validated ONNX bytes."""
-    import lightgbm as lgb
-
-    rng = np.random.default_rng(seed)
-    X = np.concatenate([x for x in stream_features(frames) if len(x)])
-    X = X[rng.permutation(len(X))[:SYN_ROWS]]
-    joint = X[:, 0].astype(np.int64)
-    # A plausible error in cm: joint-dependent, worse when inferred, far, off-axis, jittery.
-    mu = (
-        1.0
-        + 0.35 * (joint % 7)
-        + 0.8 * (X[:, 1] < 2)
-        + 0.4 * X[:, 2]
-        + 1.5 * np.maximum(X[:, 3] - 0.8, 0.0)
-        + 0.01 * X[:, 5]
-        + 0.02 * X[:, 6]
-        + 0.05 * X[:, 7]
-    )
-    y = rng.gamma(4.0, mu / 4.0)
-    model = lgb.LGBMRegressor(
-        objective="gamma",
-        n_estimators=SYN_TREES,
-        num_leaves=SYN_LEAVES,
-        learning_rate=0.05,
-        min_child_samples=20,
-        n_jobs=1,
-        random_state=seed,
-        deterministic=True,
-        force_row_wise=True,
-        verbose=-1,
-    ).fit(X, y, categorical_feature=[0])
-    meta = ModelMeta(
-        name="bench-synthetic-boosting",
-        kind="boosting",
-        version="bench.1",
-        training={"synthetic": True, "rows": int(len(X)), "source": "bench/bench_rating.py"},
-        metrics={},
-    )
-    proto = om.export_boosting(model, meta=meta, probe_x=X[:50])
-    return proto.SerializeToString()
-
-
-def second_model(data: bytes) -> bytes:
-    """The same model under another version: same graph and size, another sha256."""
-    proto = onnx.load_from_string(data)
-    for p in proto.metadata_props:
-        if p.key == om.K_VERSION:
-            p.value = f"{p.value}+swap-b"
-    return proto.SerializeToString()
-
-
-def describe_model(data: bytes, model: ErrorModel, source: str) -> dict:
-    proto = onnx.load_from_string(data)
-    trees = leaves = 0
-    ops = []
-    for node in proto.graph.node:
-        ops.append(node.op_type)
-        attrs = {a.name: a for a in node.attribute}
-        if node.op_type == "TreeEnsembleRegressor":
-            trees += len(set(attrs["nodes_treeids"].ints))
-            leaves += sum(m == b"LEAF" for m in attrs["nodes_modes"].strings)
-        elif node.op_type == "TreeEnsemble":  # ai.onnx.ml opset 5
-            trees += len(attrs["tree_roots"].ints)
-            leaves += len(attrs["leaf_targetids"].ints)
-    i = model.info
-    return {
-        "source": source,
-        "name": i.name,
-        "kind": i.kind,
-        "version": i.version,
-        "trees": trees,
-        "leaves": leaves,
-        "leaves_per_tree": round(leaves / trees, 1) if trees else None,
-        "ops": ops,
-        "bytes": len(data),
-        "sha256": i.sha256,
-    }
-
-
-def session_options_of(sess: ort.InferenceSession) -> dict:
-    so = sess.get_session_options()
-    return {
-        "intra_op_num_threads": so.intra_op_num_threads,
-        "inter_op_num_threads": so.inter_op_num_threads,
-        "execution_mode": str(so.execution_mode).rsplit(".", 1)[-1],
-        "allow_spinning": so.get_session_config_entry("session.intra_op.allow_spinning"),
-        "graph_optimization_level": str(so.graph_optimization_level).rsplit(".", 1)[-1],
-    }
-
-
-def bare_session(data: bytes) -> ort.InferenceSession:
-    """A plain session with the service's options (notes §3), built here, not by the library."""
-    so = ort.SessionOptions()
-    so.intra_op_num_threads = 1
-    so.inter_op_num_threads = 1
-    so.execution_mode = ort.ExecutionMode.ORT_SEQUENTIAL
-    so.add_session_config_entry("session.intra_op.allow_spinning", "0")
-    so.log_severity_level = 3
-    return ort.InferenceSession(data, sess_options=so, providers=["CPUExecutionProvider"])
-
-
-# ============================================================================ 1. latency
-
-
-def batch_pools(feats_1p: list[np.ndarray], feats_6p: list[np.ndarray], size: int) -> dict:
-    """Up to ``size`` distinct real feature batches per row count (float32, C-contiguous)."""
-    skip = 2 * FPS * N_SENSORS  # the first 2 s: let the tracker build its history
-    one = [x for x in feats_1p[skip:] if len(x) == 25]
-    six = [x for x in feats_6p[skip:] if len(x) == 150]
-    bodies = np.concatenate([x for x in feats_6p[skip:] if len(x)])
-    forty = [
-        np.ascontiguousarray(bodies[k * 1000 : (k + 1) * 1000])
-        for k in range(min(size, len(bodies) // 1000))
-    ]
-    step1, step6 = max(len(one) // size, 1), max(len(six) // size, 1)
-    pools = {25: one[::step1][:size], 150: six[::step6][:size], 1000: forty}
-    for rows, pool in pools.items():
-        if not pool:
-            raise RuntimeError(f"no {rows}-row feature batches in the simulated stream")
-        assert all(x.dtype == np.float32 and x.flags.c_contiguous for x in pool)
-    return pools
-
-
-def run_latency(model: ErrorModel, bare: ort.InferenceSession, pools: dict, plan: dict) -> dict:
-    """Rounds of paired calls; per size the per-call times (ns) of both variants."""
-    in_name, out_names = bare.get_inputs()[0].name, [bare.get_outputs()[0].name]
-    predict, run = model.predict, bare.run
-    clock = time.perf_counter_ns
-    rounds = plan["rounds"]
-    out = {
-        rows: {"service": array("q"), "bare": array("q"), "round_p50": []} for rows, _ in BATCHES
-    }
-    for rows, bodies in BATCHES:  # warm-up: both sessions, every batch of the pool
-        for X in pools[rows]:
-            predict(X).reshape(bodies, JOINT_COUNT)
-            run(out_names, {in_name: X})
-    for r in range(rounds):
-        order = BATCHES if r % 2 == 0 else BATCHES[::-1]
-        for rows, bodies in order:
-            pool, calls = pools[rows], plan["calls"][rows]
-            svc, bar = array("q"), array("q")
-            for k in range(calls):
-                X = pool[k % len(pool)]
-                if k % 2 == 0:
-                    t0 = clock()
-                    predict(X).reshape(bodies, JOINT_COUNT)
-                    t1 = clock()
-                    run(out_names, {in_name: X})
-                    t2 = clock()
-                    svc.append(t1 - t0)
-                    bar.append(t2 - t1)
-                else:
-                    t0 = clock()
-                    run(out_names, {in_name: X})
-                    t1 = clock()
-                    predict(X).reshape(bodies, JOINT_COUNT)
-                    t2 = clock()
-                    bar.append(t1 - t0)
-                    svc.append(t2 - t1)
-            out[rows]["service"].extend(svc)
-            out[rows]["bare"].extend(bar)
-            out[rows]["round_p50"].append((_pct(svc, 50) / 1e3, _pct(bar, 50) / 1e3))
-        progress(f"  latency round {r + 1}/{rounds} done")
-    return out
-
-
-def summarise_latency(raw: dict) -> dict:
-    res = {}
-    for rows, bodies in BATCHES:
-        d = raw[rows]
-        svc = np.frombuffer(d["service"], dtype=np.int64)
-        bar = np.frombuffer(d["bare"], dtype=np.int64)
-        s, b = _stats_us(svc), _stats_us(bar)
-        ratio_p50, ratio_p99 = s["p50_us"] / b["p50_us"], s["p99_us"] / b["p99_us"]
-        round_ratios = [sv / bv for sv, bv in d["round_p50"]]
-        res[str(rows)] = {
-            "rows": rows,
-            "bodies": bodies,
-            "service": s,
-            "bare": b,
-            "ratio_p50": ratio_p50,
-            "ratio_p99": ratio_p99,
-            "round_ratio_p50_range": [min(round_ratios), max(round_ratios)],
-            "paired_overhead_p50_us": float(np.median(svc - bar) / 1e3),
-            "per_row_us_bare_p50": b["p50_us"] / rows,
-            "check": {
-                "limit": RATIO_LIMIT,
-                "passed": bool(ratio_p50 <= RATIO_LIMIT and ratio_p99 <= RATIO_LIMIT),
-            },
-        }
-    return res
-
-
-def run_breakdown(model: ErrorModel, serving_info, streams: dict[int, list[BodyFrame]]) -> dict:
-    """decode -> features -> predict -> encode per frame of each stream, timed per step."""
-    clock = time.perf_counter_ns
-    ref = serving_info.ref()
-    res = {}
-    for n_people, frames in streams.items():
-        payloads = [BodyFrameMsg(f, t_sent_ns=time.time_ns()).encode() for f in frames]
-        tracker = HeuristicsTracker()
-        skip = 2 * FPS * N_SENSORS
-        steps = {k: array("q") for k in ("decode", "features", "predict", "encode", "total")}
-        sizes = array("q")
-        for i, payload in enumerate(payloads):
-            t0 = clock()
-            msg = BodyFrameMsg.decode(payload)
-            t1 = clock()
-            feats = tracker.features(msg.frame)
-            t2 = clock()
-            nb = len(msg.frame.bodies)
-            if nb:
-                errors = model.predict(feats).reshape(nb, JOINT_COUNT)
-            else:
-                errors = np.zeros((0, JOINT_COUNT))
-            t3 = clock()
-            RatedFrameMsg(
-                frame=msg.frame,
-                errors_cm=errors,
-                model=ref,
-                t_sent_ns=msg.t_sent_ns,
-                t_rated_ns=time.time_ns(),
-            ).encode()
-            t4 = clock()
-            if i < skip or nb != n_people:
-                continue
-            for k, v in zip(steps, (t1 - t0, t2 - t1, t3 - t2, t4 - t3, t4 - t0), strict=True):
-                steps[k].append(v)
-            sizes.append(len(payload))
-        res[str(n_people)] = {
-            "bodies": n_people,
-            "frames_in_stream": len(frames),
-            "frames_measured": len(sizes),
-            "payload_bytes_median": float(np.median(sizes)) if len(sizes) else None,
-            "steps": {k: _stats_us(v) for k, v in steps.items()},
-        }
-    return res
-
-
-# ============================================================================ 2. swap stall
-
-
-def _timed_session(data: bytes, marks: list):
-    """``onnx_model._session(data)``, split with a profile hook on this thread (hence a little
-    slower) where ``InferenceSession.__init__`` calls into C++: the Python side up to the end of
-    ``_register_ep_custom_ops``, then the C++ constructor (it parses the model bytes), then the
-    C++ ``initialize_session`` (graph transforms, kernels; a pybind method, so a C call event)."""
-    clock = time.perf_counter
-    seen: dict[str, float] = {}
-
-    def hook(frame, event, arg):
-        if event == "return" and frame.f_code.co_name == "_register_ep_custom_ops":
-            seen["constructor"] = clock()
-        elif event.startswith("c_") and getattr(arg, "__name__", "") == "initialize_session":
-            seen["initialize" if event == "c_call" else "initialized"] = clock()
-
-    t0 = clock()
-    sys.setprofile(hook)  # this thread only
-    try:
-        session = om._session(data)
-    finally:
-        sys.setprofile(None)
-    t1 = clock()
-    if {"constructor", "initialize", "initialized"} <= seen.keys():
-        marks.append((STEPS[3], t0, seen["constructor"]))
-        marks.append((STEPS[4], seen["constructor"], seen["initialize"]))
-        marks.append((STEPS[5], seen["initialize"], seen["initialized"]))
-        marks.append((STEPS[3], seen["initialized"], t1))  # binding the session: Python again
-    else:  # another onnxruntime: no split
-        marks.append((STEPS[3], t0, t1))
-    return session
-
-
-def staged_load(data: bytes, source: str, marks: list, *, check: bool = True) -> ErrorModel:
-    """``load_error_model``'s steps one by one (``onnx_model._validate``'s order), each timed:
-    ``marks`` gets (step, t_start, t_end) in perf_counter seconds. ``check=False``: without
-    step 1 (onnx.load + onnx.checker), the what-if of a swap that leaves the graph checks to
-    onnxruntime."""
-    clock = time.perf_counter
-
-    def step(name, fn):
-        t0 = clock()
-        r = fn()
-        marks.append((name, t0, clock()))
-        return r
-
-    features = om._features()
-    if check:
-        proto = step(STEPS[0], lambda: onnx.load_from_string(data))
-        # onnx.checker.check_model(proto) = serialise the proto again, then the C++ check.
-        blob = step(STEPS[1], proto.SerializeToString)
-        step(STEPS[2], lambda: onnx.checker.check_model(blob, full_check=True))
-    session = _timed_session(data, marks)
-
-    def meta_and_signature():
-        md = dict(session.get_modelmeta().custom_metadata_map)
-        meta = om._check_metadata(md, features)
-        return meta, om._check_signature(session, features)
-
-    meta, (in_name, out_name) = step(STEPS[6], meta_and_signature)
-
-    def batches():
-        run = om._runner(session, in_name, out_name)
-        probe_x, probe_y = meta.pop("probe_x"), meta.pop("probe_y")
-        for b in om._BATCH_SIZES:
-            om._require_finite(run(probe_x[np.arange(b) % probe_x.shape[0]], f"{b} rows"), "")
-        got = run(probe_x, "the golden probe").reshape(-1).astype(np.float64)
-        if not om._close(got, probe_y).all():
-            raise om.ModelRefused("golden probe differs")
-        edge, _ = om._edge_rows(features)
-        om._require_finite(run(edge, "edge rows"), "")
-
-    step(STEPS[7], batches)
-
-    def finish():
-        info = om.ModelInfo(
-            name=meta["name"],
-            kind=meta["kind"],
-            version=meta["version"],
-            sha256=hashlib.sha256(data).hexdigest(),
-            feature_names=features,
-            metrics=meta["metrics"],
-            source=source,
-            n_features=len(features),
-            training=meta["training"],
-        )
-        return ErrorModel(session, in_name, out_name, info)
-
-    return step(STEPS[8], finish)
-
-
-def standalone_costs(data: bytes, repeat: int) -> dict:
-    """Median ms of the swap's parts run alone in the main thread (no loop), and of the
-    checker without full_check (shape inference) for comparison."""
-    proto = onnx.load_from_string(data)
-    parts = {
-        "load_error_model": lambda: load_error_model(data, source="standalone"),
-        "onnx.load_from_string": lambda: onnx.load_from_string(data),
-        "SerializeToString": proto.SerializeToString,
-        "check_model(bytes, full_check=True)": lambda: onnx.checker.check_model(data, True),
-        "check_model(bytes, full_check=False)": lambda: onnx.checker.check_model(data, False),
-        "InferenceSession": lambda: om._session(data),
-    }
-    out = {}
-    for name, fn in parts.items():
-        times = []
-        for _ in range(repeat):
-            t0 = time.perf_counter()
-            fn()
-            times.append((time.perf_counter() - t0) * 1e3)
-        out[name] = float(np.median(times))
-    return out
-
-
-def _schedule(frames: list[BodyFrame], seconds: float) -> list[tuple[float, BodyFrameMsg]]:
-    """(due offset s, message) for ``seconds`` of a 30 fps stream per sensor, sensor i at phase
-    i / N of the period; the recording repeats (capture times shifted) if it is too short."""
-    by_sensor: dict[str, list[BodyFrame]] = {}
-    for f in frames:
-        by_sensor.setdefault(f.sensor_id, []).append(f)
-    span_ns = max(f.t_capture_ns for f in frames) - min(f.t_capture_ns for f in frames)
-    shift = span_ns + round(1e9 / FPS)
-    n_frames = int(seconds * FPS) + 1
-    out = []
-    for i, (_sid, fs) in enumerate(sorted(by_sensor.items())):
-        for k in range(n_frames):
-            f = fs[k % len(fs)]
-            if k >= len(fs):
-                f = dataclasses.replace(f, t_capture_ns=f.t_capture_ns + (k // len(fs)) * shift)
-            out.append(((k + i / len(by_sensor)) / FPS, BodyFrameMsg(f)))
-    out.sort(key=lambda x: x[0])
-    return out
-
-
-async def _swap_run(models: list[bytes], frames: list[BodyFrame], plan: dict) -> dict:
-    loop = asyncio.get_running_loop()
-    clock = time.perf_counter
-    ctx = types.SimpleNamespace(name="error-predict", instance="bench")
-
-    def describe(m):
-        return _info(ctx, m)
-
-    first = await asyncio.to_thread(load_error_model, models[0], source="model-a")
-    slot = ModelSlot(Serving(first, describe(first)), describe)
-    candidates = [Candidate(data, f"model-{'ab'[k]}") for k, data in enumerate(models)]
-    n_swaps, quiet_s, settle_s = plan["swaps"], plan["quiet_s"], plan["settle_s"]
-    total_s = 1.0 + 3 * (n_swaps + 1) * (quiet_s + settle_s + 0.2) + 2.0
-    schedule = _schedule(frames, total_s)
-    stop = asyncio.Event()
-    tick_a, tick_b = array("d"), array("d")
-    fr_due, fr_start, fr_end = array("d"), array("d"), array("d")
-    tracker = HeuristicsTracker()
-
-    async def ticker():
-        while not stop.is_set():
-            t0 = clock()
-            await asyncio.sleep(TICK_S)
-            tick_a.append(t0)
-            tick_b.append(clock())
-
-    async def workload(t_start: float):
-        for due_off, msg in schedule:
-            if stop.is_set():
-                return
-            due = t_start + due_off
-            delay = due - clock()
-            if delay > 0:
-                await asyncio.sleep(delay)
-            t0 = clock()
-            rate_frame(tracker, slot.current.model, msg.frame)
-            fr_due.append(due)
-            fr_start.append(t0)
-            fr_end.append(clock())
-
-    t_start = clock()
-    tasks = [loop.create_task(ticker()), loop.create_task(workload(t_start))]
-    await asyncio.sleep(1.0)  # warm-up: the tracker's history, the loop's timers
-    # One swap not counted: the first worker thread, first imports.
-    await slot.swap(candidates[1])
-    await asyncio.sleep(settle_s)
-    quiet: list = []
-    runs: dict[str, list] = {"swaps": [], "staged": [], "unchecked": []}
-    n = 0  # swaps so far: the candidate alternates, so every swap changes the model
-    for r in range(n_swaps):  # rounds: one swap of each kind, after a quiet window each
-        for kind in runs:
-            q0 = clock()
-            await asyncio.sleep(quiet_s)
-            quiet.append((q0, clock()))
-            cand = candidates[n % 2]  # the warm-up swap left model b serving
-            n += 1
-            marks: list = []
-            s0 = clock()
-            if kind == "swaps":
-                await slot.swap(cand)
-            else:
-                model = await asyncio.to_thread(
-                    staged_load, cand.data, cand.source, marks, check=kind == "staged"
-                )
-                slot.current = Serving(model, describe(model))
-            s1 = clock()
-            runs[kind].append((s0, s1, marks))
-            await asyncio.sleep(settle_s)
-        progress(f"  swap round {r + 1}/{n_swaps} done")
-    stop.set()
-    await asyncio.gather(*tasks)
-    return {
-        "t0": t_start,
-        "tick": (np.frombuffer(tick_a), np.frombuffer(tick_b)),
-        "frames": (np.frombuffer(fr_due), np.frombuffer(fr_start), np.frombuffer(fr_end)),
-        "quiet": quiet,
-        **runs,
-        "frames_rated": len(fr_due),
-        "final_version": slot.current.info.version,
-    }
-
-
-def _overlaps(a: np.ndarray, b: np.ndarray, lo: float, hi: float) -> np.ndarray:
-    return (a < hi) & (b > lo)
-
-
-def _within(a: np.ndarray, b: np.ndarray, windows) -> np.ndarray:
-    m = np.zeros(a.shape, dtype=bool)
-    for lo, hi in windows:
-        m |= (a >= lo) & (b <= hi)
-    return m
-
-
-def _lat_stats_ms(late_s: np.ndarray) -> dict:
-    v = late_s * 1e3
-    return {
-        "n": int(v.size),
-        "p50_ms": _pct(v, 50),
-        "p99_ms": _pct(v, 99),
-        "max_ms": float(v.max()) if v.size else float("nan"),
-    }
-
-
-def summarise_swaps(raw: dict) -> dict:
-    a, b = raw["tick"]
-    late = b - a - TICK_S  # how late each wake-up was
-    late_lo = a + TICK_S  # the late interval of a sample: [due, woke]
-    due, start, end = raw["frames"]
-    fr_delay, fr_cost = start - due, end - start
-    quiet_m = _within(a, b, raw["quiet"])
-    quiet_fm = _within(due, end, raw["quiet"])
-
-    def during(windows):
-        m, fm, per = np.zeros(a.shape, bool), np.zeros(due.shape, bool), []
-        for lo, hi in windows:
-            lo, hi = lo - SWAP_MARGIN_S, hi + SWAP_MARGIN_S
-            mk = _overlaps(a, b, lo, hi)
-            m |= mk
-            fm |= _overlaps(due, end, lo, hi)
-            per.append(float(late[mk].max() * 1e3) if mk.any() else float("nan"))
-        return m, fm, per
-
-    kinds = {}
-    for kind in ("swaps", "staged", "unchecked"):
-        windows = [(s0, s1) for s0, s1, _ in raw[kind]]
-        m, fm, per = during(windows)
-        dur = [(s1 - s0) * 1e3 for s0, s1 in windows]
-        kinds[kind] = {
-            "n": len(windows),
-            "ticker": _lat_stats_ms(late[m]),
-            "per_swap_max_ms": per,
-            "per_swap_max_ms_p50": float(np.nanmedian(per)),
-            "per_swap_max_ms_max": float(np.nanmax(per)),
-            "frame_start_delay": _lat_stats_ms(fr_delay[fm]),
-            "frame_rate_cost": _lat_stats_ms(fr_cost[fm]),
-            "duration_ms_p50": float(np.median(dur)),
-            "duration_ms_max": float(np.max(dur)),
-            "duration_ms": dur,
-        }
-    quiet = {
-        "ticker": _lat_stats_ms(late[quiet_m]),
-        "frame_start_delay": _lat_stats_ms(fr_delay[quiet_fm]),
-        "frame_rate_cost": _lat_stats_ms(fr_cost[quiet_fm]),
-    }
-
-    # Steps: how long the loop was blocked inside each step of the staged swaps: the overlap of
-    # the ticker's late intervals [due, woke] with the step, summed, over the step's duration
-    # (~1 when the loop could not run at all during the step, i.e. the step holds the GIL),
-    # and the largest lateness of a wake-up whose late interval overlaps the step.
-    def blocked(t0: float, t1: float) -> tuple[float, float]:
-        ov = np.clip(np.minimum(b, t1) - np.maximum(late_lo, t0), 0.0, None)
-        hit = ov > 0
-        return float(ov.sum()), float(late[hit].max()) if hit.any() else 0.0
-
-    def step_table(runs) -> dict:
-        per_step: dict[str, dict[str, list]] = {}
-        for s0, s1, marks in runs:
-            # the thread hop there and back, with the Serving assignment on the loop
-            hop = "thread hop + assignment"
-            spans = [*marks, (hop, s0, marks[0][1]), (hop, marks[-1][2], s1)]
-            this: dict[str, list[float]] = {}  # name -> [duration, blocked, max late], one swap
-            for name, t0, t1 in spans:
-                blk, mx = blocked(t0, t1)
-                acc = this.setdefault(name, [0.0, 0.0, 0.0])
-                acc[0], acc[1], acc[2] = acc[0] + (t1 - t0), acc[1] + blk, max(acc[2], mx)
-            for name, (dur, blk, mx) in this.items():
-                d = per_step.setdefault(
-                    name, {"duration_ms": [], "blocked_ms": [], "max_late_ms": []}
-                )
-                d["duration_ms"].append(dur * 1e3)
-                d["blocked_ms"].append(blk * 1e3)
-                d["max_late_ms"].append(mx * 1e3)
-        steps = {}
-        for name, d in per_step.items():
-            dur, blk, mx = (np.array(d[k]) for k in ("duration_ms", "blocked_ms", "max_late_ms"))
-            steps[name] = {
-                "duration_ms_p50": float(np.median(dur)),
-                "duration_ms_max": float(dur.max()),
-                "blocked_ms_p50": float(np.median(blk)),
-                "blocked_share": float(blk.sum() / dur.sum()) if dur.sum() > 0 else None,
-                "max_late_ms_p50": float(np.median(mx)),
-                "max_late_ms_max": float(mx.max()),
-            }
-        return steps
-
-    steps = step_table(raw["staged"])
-    steps_unchecked = step_table(raw["unchecked"])
-    # The same share in the quiet windows: what a free loop shows (timer granularity).
-    quiet_blk = sum(blocked(lo, hi)[0] for lo, hi in raw["quiet"])
-    quiet_len = sum(hi - lo for lo, hi in raw["quiet"])
-    sw = kinds["swaps"]
-    return {
-        "quiet": quiet,
-        **kinds,
-        "steps": steps,
-        "steps_unchecked": steps_unchecked,
-        "quiet_blocked_share": quiet_blk / quiet_len if quiet_len > 0 else None,
-        "check": {
-            "limit_ms": STALL_LIMIT_MS,
-            "worst_swap_max_ms": sw["per_swap_max_ms_max"],
-            "median_swap_max_ms": sw["per_swap_max_ms_p50"],
-            "passed": bool(sw["per_swap_max_ms_max"] < STALL_LIMIT_MS),
-        },
-        "switch_interval_ms": sys.getswitchinterval() * 1e3,
-        "final_version": raw["final_version"],
-    }
-
-
-def timeline(raw: dict) -> dict:
-    """Ticker lateness over the swap run, for the chart (thinned to what can be seen)."""
-    a, b = raw["tick"]
-    late = (b - a - TICK_S) * 1e3
-    t = a - raw["t0"]
-    keep = (late > 1.5) | (np.arange(late.size) % 25 == 0)
-    return {
-        "t_s": t[keep].round(4).tolist(),
-        "late_ms": late[keep].round(3).tolist(),
-        "swaps": [(s0 - raw["t0"], s1 - raw["t0"]) for s0, s1, _ in raw["swaps"]],
-        "staged": [(s0 - raw["t0"], s1 - raw["t0"]) for s0, s1, _ in raw["staged"]],
-        "unchecked": [(s0 - raw["t0"], s1 - raw["t0"]) for s0, s1, _ in raw["unchecked"]],
-    }
+from fusionkit.errormodel.onnx_model import load_error_model
+from fusionkit.heuristics import FEATURES
+from fusionkit_services.error_predict.service import _info
+
+DEFAULT_MODEL = benchutil.ROOT / "models" / "error-boosting.onnx"
 
 
 # ============================================================================ report
@@ -904,19 +236,16 @@ def print_report(res: dict) -> None:
         + ", ".join(f"{k} {v:.1f}" for k, v in alone.items())
     )
     ld = res["load"]
-    print()
-    print(
-        f"Load average (1/5/15 min) before {ld['loadavg_start']}, after {ld['loadavg_end']}; "
-        f"CPU of other processes: latency {ld['latency']['other_cores']} cores, breakdown "
-        f"{ld['breakdown']['other_cores']}, swaps {ld['swap']['other_cores']} (of {os.cpu_count()})"
+    benchutil.print_load(
+        ld,
+        f"; CPU of other processes: latency {ld['latency']['other_cores']} cores, breakdown "
+        f"{ld['breakdown']['other_cores']}, swaps {ld['swap']['other_cores']} "
+        f"(of {os.cpu_count()})",
     )
 
 
 def plot(res: dict, path: Path) -> None:
-    import matplotlib
-
-    matplotlib.use("Agg")
-    import matplotlib.pyplot as plt
+    plt = pyplot()
 
     fig, axes = plt.subplots(2, 2, figsize=(12, 8))
     (ax1, ax2), (ax3, ax4) = axes
@@ -1008,17 +337,14 @@ def plot(res: dict, path: Path) -> None:
         f"{res['date'][:10]}, load {res['load']['loadavg_start'][0]:.1f}",
         fontsize=9,
     )
-    fig.tight_layout()
-    path.parent.mkdir(parents=True, exist_ok=True)
-    fig.savefig(path, dpi=110)
-    plt.close(fig)
+    save_figure(fig, path)
 
 
 def main(argv: list[str] | None = None) -> int:
     parser = argparse.ArgumentParser(description=__doc__.split("\n")[0])
     parser.add_argument("--rounds", type=int, help="latency rounds (10)")
     parser.add_argument("--swaps", type=int, help="swap rounds (10; 3 swaps each)")
-    default_model = DEFAULT_MODEL.relative_to(ROOT)
+    default_model = DEFAULT_MODEL.relative_to(benchutil.ROOT)
     parser.add_argument("--model", type=Path, help=f"model file ({default_model})")
     parser.add_argument("--synthetic", action="store_true", help="build the synthetic model")
     parser.add_argument(
@@ -1027,14 +353,10 @@ def main(argv: list[str] | None = None) -> int:
         metavar="MS",
         help="sys.setswitchinterval for the run, ms (Python's default: 5)",
     )
-    parser.add_argument("--quick", action="store_true", help="smoke run, outputs in the temp dir")
-    parser.add_argument("--json", type=Path, help=f"result file ({DEFAULT_JSON.relative_to(ROOT)})")
-    parser.add_argument("--png", type=Path, help=f"chart ({DEFAULT_PNG.relative_to(ROOT)})")
+    benchutil.add_output_args(parser, "rating")
     args = parser.parse_args(argv)
     quick = args.quick
-    tmp = Path(tempfile.gettempdir())
-    json_path = args.json or (tmp / "bench-rating-quick.json" if quick else DEFAULT_JSON)
-    png_path = args.png or (tmp / "bench-rating-quick.png" if quick else DEFAULT_PNG)
+    json_path, png_path = benchutil.output_paths(args, "rating")
     scale = 0.2 if quick else 1.0
     plan = {
         "rounds": args.rounds or (2 if quick else 10),
@@ -1078,30 +400,29 @@ def main(argv: list[str] | None = None) -> int:
     feats_1p, feats_6p = stream_features(frames_1p), stream_features(frames_6p)
     pools = batch_pools(feats_1p, feats_6p, plan["pool"])
     progress(f"1. latency: {plan['rounds']} rounds x {plan['calls']} paired calls")
-    with _LoadMeter() as lm_lat:
+    with LoadMeter() as lm_lat:
         lat = summarise_latency(run_latency(model, bare, pools, plan))
     progress("   per-frame breakdown (decode, features, predict, encode)")
     ctx = types.SimpleNamespace(name="error-predict", instance="bench")
-    with _LoadMeter() as lm_bd:
+    with LoadMeter() as lm_bd:
         breakdown = run_breakdown(model, _info(ctx, model), {1: frames_1p, 6: frames_6p})
     progress(f"2. swap stall: {plan['swaps']} rounds of 3 swaps (slot, staged, unchecked)")
-    with _LoadMeter() as lm_sw, asyncio.Runner(loop_factory=uvloop.new_event_loop) as runner:
-        raw = runner.run(_swap_run([data, data_b], frames_1p, plan))
+    with LoadMeter() as lm_sw, asyncio.Runner(loop_factory=uvloop.new_event_loop) as runner:
+        raw = runner.run(swap_run([data, data_b], frames_1p, plan))
     swap = summarise_swaps(raw)
     swap["standalone_ms"] = standalone_costs(data, 5 if quick else 15)
     load_end = os.getloadavg()
 
     res = {
-        "benchmark": "bench/bench_rating.py",
-        "command": "python bench/bench_rating.py" + "".join(f" {a}" for a in sys.argv[1:]),
-        "date": datetime.datetime.now().astimezone().isoformat(timespec="seconds"),
-        "machine": {
-            "cpus": os.cpu_count(),
-            "platform": platform.platform(),
-            "processor": platform.processor() or platform.machine(),
-        },
-        "versions": versions(
-            "onnxruntime", "onnx", "onnxmltools", "lightgbm", "uvloop", "orjson", "numpy"
+        **benchutil.result_header(
+            "bench_rating.py",
+            "onnxruntime",
+            "onnx",
+            "onnxmltools",
+            "lightgbm",
+            "uvloop",
+            "orjson",
+            "numpy",
         ),
         "config": {
             "quick": quick,
@@ -1118,8 +439,8 @@ def main(argv: list[str] | None = None) -> int:
         "model": info,
         "session_options": options,
         "load": {
-            "loadavg_start": [round(x, 2) for x in load_start],
-            "loadavg_end": [round(x, 2) for x in load_end],
+            "loadavg_start": benchutil.rounded_loadavg(load_start),
+            "loadavg_end": benchutil.rounded_loadavg(load_end),
             "latency": lm_lat.result,
             "breakdown": lm_bd.result,
             "swap": lm_sw.result,
@@ -1130,10 +451,7 @@ def main(argv: list[str] | None = None) -> int:
         "swap_timeline": timeline(raw),
     }
     print_report(res)
-    json_path.parent.mkdir(parents=True, exist_ok=True)
-    json_path.write_text(json.dumps(res, indent=1, default=float) + "\n")
-    plot(res, png_path)
-    progress(f"wrote {json_path} and {png_path}")
+    benchutil.write_results(res, json_path, png_path, plot)
     return 0
 
 
