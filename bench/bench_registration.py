@@ -41,420 +41,36 @@ Figures printed (and written to --json / --png):
 The machine load (os.getloadavg, and the CPU other processes used during each part, from
 /proc/stat) is recorded: other agents run tests and training on these 2 cores, so read the
 same-run ratios. Progress goes to stderr. --quick: a short smoke run, outputs in the temp dir.
+
+Code: the rated stream and part 1 in ``registration_frames``, part 2 in
+``registration_solve``; the report and chart here.
 """
 
 from __future__ import annotations
 
 import argparse
-import dataclasses
-import datetime
-import itertools
-import json
 import os
-import platform
 import sys
-import tempfile
 import time
-from array import array
 from pathlib import Path
 
+import benchutil
 import numpy as np
-from benchutil import cpu_s, progress, system_busy_s, versions
+from benchutil import LoadMeter, progress, pyplot, save_figure
+from registration_frames import (
+    FPS,
+    MAIN,
+    N_PEOPLE,
+    N_SENSORS,
+    bone_pool,
+    rated_stream,
+    run_frames,
+)
+from registration_solve import SEED_FRAMES, WARMUP_SOLVES, run_solves
 
-from fusionkit.errormodel.rating import load_default_model
-from fusionkit.evaluation.registration import rated_arrivals
-from fusionkit.frames import body_arrays
-from fusionkit.geometry import kabsch
-from fusionkit.registration import relative as relative_module
-from fusionkit.registration.registrar import Registrar, RegistrarSettings
-from fusionkit.registration.relative import BONE_CHILDREN, bone_weights
-from fusionkit.registration.solve import solve_pair
-from fusionkit.sim.rig import default_rig
-from fusionkit.skeleton import PARENTS
+from fusionkit.registration.registrar import RegistrarSettings
 
-ROOT = Path(__file__).resolve().parent.parent
-DEFAULT_JSON = ROOT / "docs" / "bench-registration.json"
-DEFAULT_PNG = ROOT / "docs" / "img" / "bench-registration.png"
-
-N_SENSORS = 4
-N_PEOPLE = 1
-FPS = 30
-MAIN = "kinect-0"
 SIZES = (1_000, 2_000, 5_000, 10_000, 20_000, 40_000)
-#: cloud_per_cell for part 2 and the recording registrar: no per-cell bound.
-UNBOUNDED = 10**9
-#: Capacity of the recording registrar's clouds (a 60 s walk gives at most ~35k per pair).
-RECORD_CAPACITY = 200_000
-#: Stream frames part 2's registrars see through add_frame (sensors and pairs created).
-SEED_FRAMES = 2 * N_SENSORS * FPS
-WARMUP_SOLVES = 2
-#: The bone vectors (24) as the relative-skeleton filter builds them.
-_BONE_PARENTS = PARENTS[BONE_CHILDREN]
-
-
-class _LoadMeter:
-    """CPU used by other processes over an interval, in cores (from /proc/stat)."""
-
-    def __enter__(self) -> _LoadMeter:
-        self.t0, self.busy0, self.cpu0 = time.monotonic(), system_busy_s(), cpu_s()
-        self.load_before = os.getloadavg()
-        return self
-
-    def __exit__(self, *exc) -> None:
-        wall = time.monotonic() - self.t0
-        busy, ours = system_busy_s() - self.busy0, cpu_s() - self.cpu0
-        self.result = {
-            "wall_s": round(wall, 2),
-            "loadavg_before": [round(x, 2) for x in self.load_before],
-            "loadavg_after": [round(x, 2) for x in os.getloadavg()],
-            "other_cores": round(max(busy - ours, 0.0) / wall, 3) if wall > 0 else None,
-            "bench_cores": round(ours / wall, 3) if wall > 0 else None,
-        }
-
-
-def _pct(values, q: float) -> float:
-    v = np.asarray(values, dtype=np.float64)
-    return float(np.percentile(v, q)) if v.size else float("nan")
-
-
-def _stats(values_ns, unit: float, suffix: str) -> dict:
-    v = np.asarray(values_ns, dtype=np.float64) / unit
-    nan = float("nan")
-    return {
-        "n": int(v.size),
-        f"mean_{suffix}": float(v.mean()) if v.size else nan,
-        f"p50_{suffix}": _pct(v, 50),
-        f"p99_{suffix}": _pct(v, 99),
-        f"max_{suffix}": float(v.max()) if v.size else nan,
-    }
-
-
-def _stats_us(values_ns) -> dict:
-    return _stats(values_ns, 1e3, "us")
-
-
-def _stats_ms(values_ns) -> dict:
-    return _stats(values_ns, 1e6, "ms")
-
-
-# ============================================================================ rated frames
-
-
-def rated_stream(seconds: float, seed: int) -> list[tuple]:
-    """``add_frame`` arguments (sensor, t_ns, ids, positions, states, errors_cm) of every body
-    frame of the default rig, rated, in arrival order."""
-    rig = default_rig(n_sensors=N_SENSORS, n_people=N_PEOPLE, seed=seed)
-    out: list[tuple] = []
-    for t_true, frame, errors in rated_arrivals(rig, seconds, load_default_model(), 10.0):
-        out.append((frame.sensor_id, t_true, *body_arrays(frame)[:3], errors))
-    return out
-
-
-def bone_pool(stream: list[tuple], size: int) -> list[tuple]:
-    """(p, q, w) of up to ``size`` comparisons: the 24 bone vectors of one sensor's skeleton and
-    the next frame's of another sensor, weighted by ``bone_weights`` of their errors."""
-    pool, last = [], None
-    for sensor, _t, ids, pos, _states, err in stream:
-        if len(ids) != 1:
-            continue
-        if last is not None and last[0] != sensor:
-            p = last[1][BONE_CHILDREN] - last[1][_BONE_PARENTS]
-            q = pos[0][BONE_CHILDREN] - pos[0][_BONE_PARENTS]
-            pool.append((p, q, bone_weights(last[2], err[0])))
-        last = (sensor, pos[0], err[0])
-    step = max(len(pool) // size, 1)
-    return pool[::step][:size]
-
-
-# ============================================================================ private access
-
-
-def _clouds(reg: Registrar) -> dict:
-    """(a, b) -> the pair's ``PairCloud`` (the registrar keeps them in private ``_pairs``; no
-    public accessor exists, so the benchmark reads it)."""
-    return {key: pair.cloud for key, pair in sorted(reg._pairs.items())}
-
-
-def _all_registered(reg: Registrar) -> bool:
-    regs = reg.registrations()
-    return len(regs) == N_SENSORS and all(r.status == "registered" for r in regs.values())
-
-
-# ============================================================================ 1. add_frame
-
-
-class _CountingKabsch:
-    """``kabsch`` that counts its calls (put in the relative-skeleton filter's module only
-    around the untimed recording registrar's frames)."""
-
-    def __init__(self):
-        self.calls = 0
-
-    def __call__(self, *args, **kwargs):
-        self.calls += 1
-        return kabsch(*args, **kwargs)
-
-
-def run_frames(stream: list[tuple], pool: list[tuple]) -> tuple[dict, dict]:
-    """Part 1; also returns every pair's accepted samples (the recording registrar's clouds)."""
-    settings = RegistrarSettings(main_sensor=MAIN)
-    reg = Registrar(settings)
-    rec = Registrar(
-        RegistrarSettings(
-            main_sensor=MAIN, cloud_capacity=RECORD_CAPACITY, cloud_per_cell=UNBOUNDED
-        )
-    )
-    clock = time.perf_counter_ns
-    add, solve, due = reg.add_frame, reg.solve, reg.due
-    t_frame, t_kabsch, registered, bodies = array("q"), array("q"), array("b"), array("b")
-    solves = []
-    all_reg, t_all_reg = False, None
-    t0 = stream[0][1]
-    counter = _CountingKabsch()
-    for k, args in enumerate(stream):
-        p, q, w = pool[k % len(pool)]
-        if k % 2:
-            a = clock()
-            kabsch(p, q, w)
-            b = clock()
-            add(*args)
-            c = clock()
-            t_kabsch.append(b - a)
-            t_frame.append(c - b)
-        else:
-            a = clock()
-            add(*args)
-            b = clock()
-            kabsch(p, q, w)
-            c = clock()
-            t_frame.append(b - a)
-            t_kabsch.append(c - b)
-        registered.append(all_reg)
-        bodies.append(len(args[2]))
-        relative_module.kabsch = counter  # untimed: records what each pair accepts
-        try:
-            rec.add_frame(*args)
-        finally:
-            relative_module.kabsch = kabsch
-        t = args[1]
-        if due(t) and t - t0 >= settings.solve_interval_s * 1e9:
-            sizes = [len(c) for c in _clouds(reg).values()]
-            s0 = clock()
-            solve(t)
-            s1 = clock()
-            if not all_reg and _all_registered(reg):
-                all_reg, t_all_reg = True, (t - t0) / 1e9
-            solves.append(
-                {
-                    "t_s": round((t - t0) / 1e9, 3),
-                    "ms": (s1 - s0) / 1e6,
-                    "pairs": len(sizes),
-                    "cloud_min": min(sizes, default=0),
-                    "cloud_max": max(sizes, default=0),
-                    "cloud_sum": sum(sizes),
-                }
-            )
-    tf, tk = np.frombuffer(t_frame, dtype=np.int64), np.frombuffer(t_kabsch, dtype=np.int64)
-    regm = np.frombuffer(registered, dtype=np.int8).astype(bool)
-    nb = np.frombuffer(bodies, dtype=np.int8)
-    sensors = reg.sensors
-    stats = {f"{a}|{b}": vars(reg.pair_stats(a, b)) for a, b in itertools.combinations(sensors, 2)}
-    compared = sum(s["compared"] for s in stats.values())
-    rec_compared = sum(
-        rec.pair_stats(a, b).compared for a, b in itertools.combinations(rec.sensors, 2)
-    )
-    last = solves[-max(len(solves) // 6, 1) :] if solves else []
-    res = {
-        "frames": len(stream),
-        "kabsch_24_bones": _stats_us(tk),
-        "add_frame": {
-            "all": _stats_us(tf),
-            "not_all_registered": _stats_us(tf[~regm]),
-            "all_registered": _stats_us(tf[regm]),
-            "without_body": _stats_us(tf[nb == 0]),
-        },
-        "ratio_mean": float(tf.mean() / tk.mean()),
-        "ratio_p50": float(np.median(tf) / np.median(tk)),
-        "comparisons_per_frame": compared / len(stream),
-        "recording_kabsch_per_frame": counter.calls / len(stream),
-        "recording_kabsch_per_comparison": counter.calls / max(rec_compared, 1),
-        "pair_stats": stats,
-        "all_registered_at_s": t_all_reg,
-        "core_share_4x30fps": float(tf.mean() / 1e9 * N_SENSORS * FPS),
-        "solves": {
-            "n": len(solves),
-            "ms_p50": _pct([s["ms"] for s in solves], 50),
-            "ms_max": max((s["ms"] for s in solves), default=float("nan")),
-            "last_ms_p50": _pct([s["ms"] for s in last], 50),
-            "last_cloud_min": last[-1]["cloud_min"] if last else 0,
-            "last_cloud_max": last[-1]["cloud_max"] if last else 0,
-            "runs": solves,
-        },
-        "final_status": {s: r.status for s, r in reg.registrations().items()},
-    }
-    return res, samples_by_pair(rec)
-
-
-def samples_by_pair(rec: Registrar) -> dict:
-    """(a, b) -> the pair's accepted samples as time-ordered chunks (one per frame compared):
-    [(P, Q, w, joints, t_ns)], and the time they span (ns)."""
-    out = {}
-    for key, cloud in _clouds(rec).items():
-        P, Q, w, j = cloud.arrays()
-        t = cloud.times()
-        order = np.argsort(t, kind="stable")
-        P, Q, w, j, t = P[order], Q[order], w[order], j[order], t[order]
-        cuts = np.flatnonzero(np.diff(t)) + 1
-        chunks = [
-            (P[lo:hi], Q[lo:hi], w[lo:hi], j[lo:hi], int(t[lo]))
-            for lo, hi in zip(np.r_[0, cuts], np.r_[cuts, len(t)], strict=True)
-            if hi > lo
-        ]
-        out[key] = chunks
-    return out
-
-
-# ============================================================================ 2. solve
-
-
-class _Feeder:
-    """A pair's recorded chunks, cycled; each cycle shifted by the stream's span in time."""
-
-    def __init__(self, chunks: list[tuple], span_ns: int):
-        self.chunks, self.span_ns = chunks, span_ns
-        self.k = 0
-        self.per_s = len(chunks) / (span_ns / 1e9)  # chunks per stream second
-        self.t_ns = 0
-
-    def feed(self, cloud, *, points: int | None = None, chunks: int | None = None) -> None:
-        """Add chunks to ``cloud`` until ``points`` pairs have gone in, or ``chunks`` chunks."""
-        done = n = 0
-        while (points is not None and done < points) or (chunks is not None and n < chunks):
-            cyc, i = divmod(self.k, len(self.chunks))
-            P, Q, w, j, t = self.chunks[i]
-            self.t_ns = t + cyc * self.span_ns
-            cloud.add(P, Q, w, j, self.t_ns)
-            self.k += 1
-            done += len(P)
-            n += 1
-
-
-def _now(feeders: dict) -> int:
-    """The stream time of the newest samples fed."""
-    return max(f.t_ns for f in feeders.values())
-
-
-def run_solves(stream: list[tuple], samples: dict, sizes, rounds: int) -> dict:
-    """Part 2: per cloud size, Registrar.solve of the 6 pairs, solve_pair and bare kabsch."""
-    span_ns = stream[-1][1] - stream[0][1] + round(1e9 / FPS)
-    clock = time.perf_counter_ns
-    out = {}
-    for n in sizes:
-        reg = Registrar(
-            RegistrarSettings(main_sensor=MAIN, cloud_capacity=n, cloud_per_cell=UNBOUNDED)
-        )
-        for args in stream[:SEED_FRAMES]:
-            reg.add_frame(*args)
-        for a, b in samples:  # a pair the first frames did not compare (pair_stats makes it)
-            reg.pair_stats(a, b)
-        clouds = _clouds(reg)
-        feeders = {key: _Feeder(samples[key], span_ns) for key in clouds}
-        unique = {key: int(sum(len(c[0]) for c in samples[key])) for key in clouds}
-        for key, cloud in clouds.items():
-            cloud.clear()
-            feeders[key].feed(cloud, points=n)
-            assert len(cloud) == n, (key, len(cloud), n)
-
-        for _ in range(WARMUP_SOLVES):
-            for key, cloud in clouds.items():
-                feeders[key].feed(cloud, chunks=max(round(feeders[key].per_s), 1))
-            reg.solve(_now(feeders))
-        # Timed: the service's solve, alternating with the what-if without joint refinement.
-        base = reg.settings
-        variants = {True: base, False: dataclasses.replace(base, joint_refinement=False)}
-        t_solve, t_norefine = array("q"), array("q")
-        for r in range(rounds):
-            for refine in (True, False) if r % 2 == 0 else (False, True):
-                for key, cloud in clouds.items():
-                    feeders[key].feed(cloud, chunks=max(round(feeders[key].per_s), 1))
-                reg.settings = variants[refine]
-                t = _now(feeders)
-                a = clock()
-                reg.solve(t)
-                (t_solve if refine else t_norefine).append(clock() - a)
-        reg.settings = base
-        # solve_pair alone on each final cloud, alternating with a bare kabsch on the same points
-        prior = tuple(reg.settings.depth_bias_prior_m)
-        per_pair, t_sp_all, t_k_all = {}, array("q"), array("q")
-        for (pa, pb), cloud in clouds.items():
-            P, Q, w, j = cloud.arrays()
-            times = cloud.times()
-            sol = reg.pair_solution(pa, pb)
-            initial = sol.transform if sol is not None else None
-            t_sp, t_k = array("q"), array("q")
-            for r in range(rounds):
-                order = (0, 1) if r % 2 == 0 else (1, 0)
-                for which in order:
-                    a = clock()
-                    if which == 0:
-                        solve_pair(
-                            P,
-                            Q,
-                            w,
-                            j,
-                            initial=initial,
-                            source=pb,
-                            target=pa,
-                            depth_bias=prior,
-                            t_ns=times,
-                        )
-                        t_sp.append(clock() - a)
-                    else:
-                        kabsch(P, Q, w)
-                        t_k.append(clock() - a)
-            t_sp_all.extend(t_sp)
-            t_k_all.extend(t_k)
-            per_pair[f"{pa}|{pb}"] = {
-                "unique_samples": unique[(pa, pb)],
-                "solve_pair_ms_p50": float(np.median(t_sp)) / 1e6,
-                "kabsch_ms_p50": float(np.median(t_k)) / 1e6,
-                "inliers": sol.inliers if sol is not None else None,
-                "rms_cm": round(sol.rms_m * 100, 3) if sol is not None else None,
-            }
-        solve_st, norefine = _stats_ms(t_solve), _stats_ms(t_norefine)
-        sp, kb = _stats_ms(t_sp_all), _stats_ms(t_k_all)
-        n_pairs = len(clouds)
-        sum_sp = sum(d["solve_pair_ms_p50"] for d in per_pair.values())
-        regs = reg.registrations()
-        out[str(n)] = {
-            "cloud": n,
-            "pairs": n_pairs,
-            "points_total": n * n_pairs,
-            # private: whether each pair is settled (no public accessor)
-            "registered_pairs": sum(reg._pairs[k].registered for k in clouds),
-            "registered_sensors": sum(r.status == "registered" for r in regs.values()),
-            "solve": solve_st,
-            "solve_per_pair_ms_p50": solve_st["p50_ms"] / n_pairs,
-            "solve_without_joint_refinement": norefine,
-            "joint_refinement_ms_p50": solve_st["p50_ms"] - norefine["p50_ms"],
-            "kabsch": kb,
-            "ratio_per_pair_p50": solve_st["p50_ms"] / n_pairs / kb["p50_ms"],
-            "solve_pair": sp,
-            "solve_pair_ratio_p50": sp["p50_ms"] / kb["p50_ms"],
-            "sum_solve_pair_ms_p50": sum_sp,
-            "rest_ms_p50": solve_st["p50_ms"] - sum_sp,
-            "frames_waiting_p50": solve_st["p50_ms"] / 1e3 * N_SENSORS * FPS,
-            "frames_waiting_max": solve_st["max_ms"] / 1e3 * N_SENSORS * FPS,
-            "min_unique_share": min(min(unique[k], n) / n for k in clouds),
-            "per_pair": per_pair,
-        }
-        d = out[str(n)]
-        progress(
-            f"  {n:>6} pairs/pair: solve p50 {solve_st['p50_ms']:.1f} ms "
-            f"({d['registered_pairs']}/{n_pairs} pairs registered), solve_pair p50 "
-            f"{sp['p50_ms']:.2f} ms, kabsch p50 {kb['p50_ms']:.3f} ms"
-        )
-    return out
 
 
 # ============================================================================ report
@@ -542,19 +158,15 @@ def print_report(res: dict) -> None:
     shares = ", ".join(f"{d['cloud']} {d['min_unique_share']:.2f}" for d in res["solve"].values())
     print(f"  (smallest share of distinct samples in a pair's cloud, by size: {shares})")
     ld = res["load"]
-    print()
-    print(
-        f"Load average (1/5/15 min) before {ld['loadavg_start']}, after {ld['loadavg_end']}; "
-        f"CPU of other processes: frames {ld['frames']['other_cores']} cores, solves "
-        f"{ld['solves']['other_cores']} (of {os.cpu_count()})"
+    benchutil.print_load(
+        ld,
+        f"; CPU of other processes: frames {ld['frames']['other_cores']} cores, solves "
+        f"{ld['solves']['other_cores']} (of {os.cpu_count()})",
     )
 
 
 def plot(res: dict, path: Path) -> None:
-    import matplotlib
-
-    matplotlib.use("Agg")
-    import matplotlib.pyplot as plt
+    plt = pyplot()
 
     fig, (ax1, ax2) = plt.subplots(1, 2, figsize=(12, 4.8))
     fr = res["frames"]
@@ -609,10 +221,7 @@ def plot(res: dict, path: Path) -> None:
         f"FusionKit registrar core, {res['date'][:10]}, load {res['load']['loadavg_start'][0]:.1f}",
         fontsize=9,
     )
-    fig.tight_layout()
-    path.parent.mkdir(parents=True, exist_ok=True)
-    fig.savefig(path, dpi=110)
-    plt.close(fig)
+    save_figure(fig, path)
 
 
 def _sizes(text: str) -> tuple[int, ...]:
@@ -633,14 +242,10 @@ def main(argv: list[str] | None = None) -> int:
     )
     parser.add_argument("--rounds", type=int, help="timed solves per size (8)")
     parser.add_argument("--seed", type=int, default=0, help="rig seed (0)")
-    parser.add_argument("--quick", action="store_true", help="smoke run, outputs in the temp dir")
-    parser.add_argument("--json", type=Path, help=f"result file ({DEFAULT_JSON.relative_to(ROOT)})")
-    parser.add_argument("--png", type=Path, help=f"chart ({DEFAULT_PNG.relative_to(ROOT)})")
+    benchutil.add_output_args(parser, "registration")
     args = parser.parse_args(argv)
     quick = args.quick
-    tmp = Path(tempfile.gettempdir())
-    json_path = args.json or (tmp / "bench-registration-quick.json" if quick else DEFAULT_JSON)
-    png_path = args.png or (tmp / "bench-registration-quick.png" if quick else DEFAULT_PNG)
+    json_path, png_path = benchutil.output_paths(args, "registration")
     seconds = args.seconds or (8.0 if quick else 60.0)
     sizes = args.sizes or ((1_000, 2_000) if quick else SIZES)
     rounds = args.rounds or (2 if quick else 8)
@@ -652,27 +257,19 @@ def main(argv: list[str] | None = None) -> int:
     pool = bone_pool(stream, 256)
     gen_s = time.monotonic() - t0
     progress(f"{len(stream)} rated frames in {gen_s:.1f} s; 1. add_frame per frame")
-    with _LoadMeter() as lm_fr:
+    with LoadMeter() as lm_fr:
         frames, samples = run_frames(stream, pool)
     progress(
         f"   add_frame mean {frames['add_frame']['all']['mean_us']:.0f} us, kabsch mean "
         f"{frames['kabsch_24_bones']['mean_us']:.0f} us; 2. solve at {len(sizes)} cloud sizes"
     )
-    with _LoadMeter() as lm_sv:
+    with LoadMeter() as lm_sv:
         solves = run_solves(stream, samples, sizes, rounds)
     load_end = os.getloadavg()
     defaults = RegistrarSettings()
 
     res = {
-        "benchmark": "bench/bench_registration.py",
-        "command": "python bench/bench_registration.py" + "".join(f" {a}" for a in sys.argv[1:]),
-        "date": datetime.datetime.now().astimezone().isoformat(timespec="seconds"),
-        "machine": {
-            "cpus": os.cpu_count(),
-            "platform": platform.platform(),
-            "processor": platform.processor() or platform.machine(),
-        },
-        "versions": versions("numpy", "scipy", "onnxruntime"),
+        **benchutil.result_header("bench_registration.py", "numpy", "scipy", "onnxruntime"),
         "config": {
             "quick": quick,
             "seconds": seconds,
@@ -691,8 +288,8 @@ def main(argv: list[str] | None = None) -> int:
             "generate_s": round(gen_s, 2),
         },
         "load": {
-            "loadavg_start": [round(x, 2) for x in load_start],
-            "loadavg_end": [round(x, 2) for x in load_end],
+            "loadavg_start": benchutil.rounded_loadavg(load_start),
+            "loadavg_end": benchutil.rounded_loadavg(load_end),
             "frames": lm_fr.result,
             "solves": lm_sv.result,
         },
@@ -700,10 +297,7 @@ def main(argv: list[str] | None = None) -> int:
         "solve": solves,
     }
     print_report(res)
-    json_path.parent.mkdir(parents=True, exist_ok=True)
-    json_path.write_text(json.dumps(res, indent=1, default=float) + "\n")
-    plot(res, png_path)
-    progress(f"wrote {json_path} and {png_path}")
+    benchutil.write_results(res, json_path, png_path, plot)
     return 0
 
 
