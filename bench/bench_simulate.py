@@ -1,10 +1,11 @@
 """How long the simulator takes: a 2-minute, 4-sensor, 1-person recording (target: < 30 s).
 
-Run: python bench/bench_simulate.py [--repeat N]
+Run: python bench/bench_simulate.py [--repeat N] [--quick]
 
 Prints three figures: the simulation itself (in memory), the simulation written to a recording
 file, and as a baseline in the same run the bare forward kinematics of the same motion (the
 floor: producing the true poses, no tracker). Ratios are printed against that baseline.
+--quick: a smoke run, one repeat of each (the same as --repeat 1).
 """
 
 from __future__ import annotations
@@ -35,8 +36,10 @@ def _best(fn, repeat: int) -> float:
 
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.split("\n")[0])
-    parser.add_argument("--repeat", type=int, default=3)
+    parser.add_argument("--repeat", type=int, help="runs of each, the best counts (3)")
+    parser.add_argument("--quick", action="store_true", help="smoke run: one repeat of each")
     args = parser.parse_args()
+    args.repeat = args.repeat or (1 if args.quick else 3)
     spec = default_rig(n_sensors=4, n_people=1, seed=0)
 
     def poses_only():
