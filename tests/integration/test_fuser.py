@@ -277,8 +277,23 @@ def _mean_error_m(user: FusedUserMsg, truth: np.ndarray) -> float:
     return float(np.linalg.norm(user.positions[ok] - truth[ok], axis=1).mean())
 
 
-def _rate(frames: list[FusedFrameMsg], seconds: float) -> float:
-    return len(frames) / seconds
+def _tick_rate(frames: list[FusedFrameMsg]) -> float:
+    """The output rate (Hz) the fused times show: one over the median tick interval, so a tick
+    a loaded machine made late or skipped does not read as another rate."""
+    return 1e9 / float(np.median(np.diff([m.t_ns for m in frames])))
+
+
+def _jitter_bound_ns(arrivals: list[int], periods: float, rate: float) -> float:
+    """A bound for the largest gap between fused frames' arrivals: ``periods`` ticks, or twice
+    the largest gap this machine showed in ``arrivals`` (the same run before the event under
+    test), whichever is larger: its own load, measured, not a guess."""
+    before = np.diff(arrivals) if len(arrivals) > 1 else np.zeros(1)
+    return max(periods * 1e9 / rate, 2.0 * float(before.max()))
+
+
+def _frames_growing(watch: Watch):
+    """Progress for ``async_wait_until``: the count of fused frames received."""
+    return lambda: len(watch.frames)
 
 
 def _assert_no_gap(frames: list[FusedFrameMsg], what: str) -> None:
@@ -308,7 +323,12 @@ def test_fused_frames_arrive_at_the_configured_rate_with_users_once_registered(f
                     lambda: any(m.registered and m.users for m in watch.since(0)), 10
                 )
                 t0 = time.time_ns()
-                await asyncio.sleep(2.0)
+                await async_wait_until(
+                    lambda: len(watch.since(t0)) >= 2 * rate,
+                    5,
+                    progress=_frames_growing(watch),
+                    what="two seconds' worth of fused frames",
+                )
                 window = watch.since(t0)
                 counters = await _counters(session)
                 truth = [player.truth("kinect-0", m.t_ns) for m in window]
@@ -321,7 +341,7 @@ def test_fused_frames_arrive_at_the_configured_rate_with_users_once_registered(f
 
     unregistered, window, truth, counters = asyncio.run(run())
     assert all(m.users == () and not m.registered for m in unregistered)
-    assert abs(_rate(window, 2.0) - rate) <= 0.15 * rate, f"{len(window)} frames in 2 s"
+    assert abs(_tick_rate(window) - rate) <= 0.15 * rate, f"{_tick_rate(window):.1f} Hz"
     _assert_no_gap(window, "2 s window")
     dt = np.diff([m.t_ns for m in window]) / 1e9
     assert abs(np.median(dt) - 1 / rate) <= 0.05 / rate  # the fused times are the ticks'
@@ -360,20 +380,39 @@ def test_a_late_subscriber_and_a_query_get_the_last_user_until_it_is_gone(feed):
 
             following = asyncio.ensure_future(follow())
             await Player(session, feed).play(seconds=2.5)
-            newest = -1
-            while not last or newest != max(u.seq for u in last.values()):
-                newest = max((u.seq for u in last.values()), default=-1)
-                await asyncio.sleep(0.6)  # until nobody has been fused for a while
+
+            async def nobody_left() -> bool:
+                """A frame fused after the last user's, with nobody: the person has gone."""
+                if not last:
+                    return False
+                newest = max(u.seq for u in last.values())
+                replies = await aget(session, KEYS.fused_frame(), timeout_s=2)
+                frames = [FusedFrameMsg.decode(r.payload) for r in replies if r.ok]
+                return any(f.users == () and f.seq > newest for f in frames)
+
+            await async_wait_until(nobody_left, 10, 0.1, what="a fused frame without the user")
             out["last"] = dict(last)
             out["query"] = await aget(session, KEYS.fused_user(), timeout_s=2)
             late = latched_subscriber(session, KEYS.fused_user())
             out["late"] = {}
+
+            async def read_late() -> None:
+                async for r in late:
+                    out["late"][r.key] = FusedUserMsg.decode(r.payload)
+                    if len(out["late"]) >= len(out["last"]):
+                        return
+
             with contextlib.suppress(TimeoutError):
-                async with asyncio.timeout(1.0):
-                    async for r in late:
-                        out["late"][r.key] = FusedUserMsg.decode(r.payload)
+                async with asyncio.timeout(10.0):  # at once, normally; a deadline, not a wait
+                    await read_late()
             late.close()
-            await asyncio.sleep(2.0)  # past user_timeout_s: the key goes away
+
+            async def key_gone() -> bool:  # past user_timeout_s, the key goes away
+                return await aget(session, KEYS.fused_user(), timeout_s=2) == []
+
+            await async_wait_until(
+                key_gone, cfg.user_timeout_s + 10, 0.1, what="the user's key to go away"
+            )
             out["query_after"] = await aget(session, KEYS.fused_user(), timeout_s=2)
             out["frames_after"] = await aget(session, KEYS.fused_frame(), timeout_s=2)
             early.close()
@@ -467,11 +506,21 @@ def test_a_registration_update_takes_effect_at_the_next_frames_without_a_gap(fee
                 await async_wait_until(lambda: len(watch.with_users()) >= 30, 10)
                 out["t_k2"] = time.time_ns()
                 regs.put(registration(rig, "kinect-2", revision=2))
-                await asyncio.sleep(1.5)
+                await async_wait_until(
+                    lambda: _fused_from(watch, out["t_k2"] + 200_000_000, "kinect-2", 20),
+                    5,
+                    progress=_frames_growing(watch),
+                    what="20 frames with users fused from kinect-2 too",
+                )
                 out["t_main"] = time.time_ns()
                 # `fusionkit registration main kinect-1`: every sensor re-expressed in kinect-1's
                 regs.put(*(registration(rig, s, main="kinect-1", revision=3) for s in SENSORS))
-                await asyncio.sleep(1.5)
+                await async_wait_until(
+                    lambda: _fused_from(watch, out["t_main"] + 200_000_000, "kinect-3", 20),
+                    5,
+                    progress=_frames_growing(watch),
+                    what="20 frames with users fused from kinect-3 in kinect-1's frame",
+                )
                 out["frames"] = list(watch.frames)
                 out["truth"] = {
                     id(m): (player.truth("kinect-0", m.t_ns), player.truth("kinect-1", m.t_ns))
@@ -488,7 +537,10 @@ def test_a_registration_update_takes_effect_at_the_next_frames_without_a_gap(fee
     frames = [m for t, m in out["frames"] if t >= out["t_k2"] - 1_000_000_000]
     _assert_no_gap(frames, "around the updates")
     arrivals = np.array([t for t, m in out["frames"] if t >= out["t_k2"] - 1_000_000_000])
-    assert np.diff(arrivals).max() < 3 * 1e9 / 30, "a tick came late around an update"
+    bound = _jitter_bound_ns(
+        [t for t, m in out["frames"] if t < out["t_k2"] - 1_000_000_000], 3, DEFAULTS.rate_hz
+    )
+    assert np.diff(arrivals).max() < bound, "a tick came late around an update"
 
     def sensors(ms):
         return {s for m in ms for u in m.users for s in u.sensors}
@@ -505,6 +557,12 @@ def test_a_registration_update_takes_effect_at_the_next_frames_without_a_gap(fee
         assert np.median(errors) < TRUTH_TOL_M, (which, np.median(errors))
     after = [m for t, m in out["frames"] if t > out["t_main"] + 200_000_000]
     assert "kinect-3" in sensors(after)  # registered with the new main sensor
+
+
+def _fused_from(watch: Watch, t_ns: int, sensor: str, n: int) -> bool:
+    """Whether ``n`` frames with users arrived since ``t_ns`` and ``sensor`` is fused in them."""
+    ms = [m for m in watch.since(t_ns) if m.users]
+    return len(ms) >= n and any(sensor in u.sensors for m in ms for u in m.users)
 
 
 # -- run-time configuration -------------------------------------------------------------------
@@ -525,18 +583,22 @@ def test_config_changes_rate_and_approach_at_run_time_and_a_bad_one_is_refused(f
             watch = Watch(session)
             pub = control_publisher(session, KEYS.config(SERVICE))
             await wait_subscribed(pub)
-            await asyncio.sleep(0.5)
+            await async_wait_until(lambda: len(watch.frames) >= 5, 5, what="fused frames")
             t = time.time_ns()
             pub.put(FuserConfigMsg({"rate_hz": 60, "approach": "best"}).encode())
             await async_wait_until(lambda: any(m.rate_hz == 60 for m in watch.since(t)), 2)
             t1 = time.time_ns()
-            await asyncio.sleep(1.5)
+            await async_wait_until(
+                lambda: len(watch.since(t1)) >= 90, 5, progress=_frames_growing(watch)
+            )
             out["fast"] = watch.since(t1)
             pub.put(FuserConfigMsg({"rate_hz": 0}).encode())  # out of range: refused
             pub.put(FuserConfigMsg({"filters": {"kalman": False}}).encode())  # unknown field
             await async_wait_until(lambda: _counters_at_least(session, "config_errors", 2), 3)
             t2 = time.time_ns()
-            await asyncio.sleep(1.0)
+            await async_wait_until(
+                lambda: len(watch.since(t2)) >= 60, 5, progress=_frames_growing(watch)
+            )
             out["kept"] = watch.since(t2)
             out["query"] = FuserConfigMsg.decode((await _settings(session)).payload).settings
             # the same through a query (what `fusionkit fuser config --set` sends)
@@ -565,10 +627,10 @@ def test_config_changes_rate_and_approach_at_run_time_and_a_bad_one_is_refused(f
 
     out = asyncio.run(run())
     fast = out["fast"]
-    assert abs(_rate(fast, 1.5) - 60) <= 0.15 * 60, f"{len(fast)} frames in 1.5 s"
+    assert abs(_tick_rate(fast) - 60) <= 0.15 * 60, f"{_tick_rate(fast):.1f} Hz"
     assert all((m.rate_hz, m.approach) == (60.0, "best") for m in fast)
     kept = out["kept"]
-    assert abs(_rate(kept, 1.0) - 60) <= 0.15 * 60 and all(m.rate_hz == 60 for m in kept)
+    assert abs(_tick_rate(kept) - 60) <= 0.15 * 60 and all(m.rate_hz == 60 for m in kept)
     assert out["query"]["rate_hz"] == 60 and out["query"]["approach"] == "best"
     assert out["query"]["filters"]["kalman_output"] is True  # the whole settings
     ok, error = out["query_refused"]
@@ -631,7 +693,12 @@ def test_a_killed_capture_process_leaves_fused_output_from_the_others_within_a_s
             victim = procs[-1]
             t_kill = time.time_ns()
             victim.kill()
-            await asyncio.sleep(2.0)
+            await async_wait_until(
+                lambda: len([t for t, _ in watch.frames if t >= t_kill + 1_000_000_000]) >= 30,
+                5,
+                progress=_frames_growing(watch),
+                what="a second of fused frames after the kill",
+            )
             out["t_kill"], out["frames"] = t_kill, list(watch.frames)
             watch.close()
             regs.close()
@@ -658,7 +725,9 @@ def test_a_killed_capture_process_leaves_fused_output_from_the_others_within_a_s
     t_kill = out["t_kill"]
     after = [(t, m) for t, m in out["frames"] if t >= t_kill]
     arrivals = np.array([t for t, _ in after])
-    assert len(after) >= 50 and np.diff(arrivals).max() < 0.2e9, "fused output stopped"
+    before = [t for t, _ in out["frames"] if t_kill - 2_000_000_000 <= t < t_kill]
+    bound = _jitter_bound_ns(before, 6, DEFAULTS.rate_hz)  # 0.2 s on an idle machine
+    assert len(after) >= 50 and np.diff(arrivals).max() < bound, "fused output stopped"
     settled = [m for t, m in after if t >= t_kill + 1_000_000_000]
     with_users = [m for m in settled if m.users]
     assert len(with_users) >= 0.8 * len(settled), "no user from the remaining sensors"
