@@ -17,8 +17,13 @@ Answers:
 Queries:
   ``{p}/clock``                     the mesh clock (for ``t_rated_ns``)
 
+Rating runs off the event loop, in one worker thread (``worker``): the loop hands each frame
+over through a bounded drop-oldest queue (drops counted in ``dropped``), the thread rates and
+encodes the frames in arrival order, and the loop publishes them.
+
 Hot-swap: a new model is validated off the event loop (ONNX checks, input and output shapes,
-metadata, the golden probe, finite outputs on edge rows) and then swapped between two frames;
-a frame is rated by exactly one model, named in its message. A bad model is refused with the
-reason on the status key and in the log, and the old model keeps serving.
+metadata, the golden probe, finite outputs on edge rows) and then swapped between two frames
+(the rating thread reads the served model once per frame); a frame is rated by exactly one
+model, named in its message. A bad model is refused with the reason on the status key and in
+the log, and the old model keeps serving.
 """

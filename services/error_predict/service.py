@@ -1,4 +1,6 @@
-"""The error-predict coroutine: heuristics -> ONNX model -> rated frames (see the package doc)."""
+"""The error-predict coroutine: heuristics -> ONNX model -> rated frames (see the package doc).
+
+The loop decodes, hands frames to the rating thread (``worker``) and publishes what it rated."""
 
 from __future__ import annotations
 
@@ -10,7 +12,8 @@ from functools import partial
 from fusionkit.errormodel.onnx_model import ErrorModel, ModelRefused
 from fusionkit.errormodel.rating import rate_frame
 from fusionkit.heuristics import HeuristicsTracker
-from fusionkit.mesh.bridge import LatchedPublisher
+from fusionkit.mesh.bridge import LatchedPublisher, Received
+from fusionkit.mesh.buffer import DropOldestBuffer
 from fusionkit.mesh.clock import ClockPoll, ClockSync
 from fusionkit.mesh.keys import validate_id
 from fusionkit.mesh.messages import (
@@ -31,9 +34,14 @@ from .models import (
     models_dir_from,
     read_candidate,
 )
+from .worker import RatingWorker, WorkerFailed
 
 SERVICE = "error-predict"
 HOST_CLOCK = "host"
+#: Frames that may wait for the rating thread, and rated frames for the loop to publish: about
+#: a quarter second of 4 sensors at 30 fps, which bounds how stale a rated frame can get when
+#: rating falls behind; beyond it the oldest is dropped (counted in ``dropped``).
+RATING_QUEUE = 32
 
 
 @dataclass(frozen=True)
@@ -150,38 +158,75 @@ async def main(ctx: ServiceContext, cfg: PredictConfig) -> None:
     sync.add_clock(HOST_CLOCK, time.time_ns)
     ctx.spawn(sync.run(), "clock-sync")
 
-    tracker = HeuristicsTracker()
-    pubs: dict[str, object] = {}
+    rate = partial(_rate, HeuristicsTracker(), slot, sync)
+    worker = RatingWorker(rate, DropOldestBuffer(RATING_QUEUE), maxlen=RATING_QUEUE)
+    ctx.stats.gauge("dropped", lambda: worker.dropped + worker.results.dropped)
+    worker.start()
+    ctx.on_close(worker.close)
+    ctx.spawn(_publish(ctx, worker.results), "publish-rated")
     sub = ctx.subscribe(ctx.keys.sensor_bodies(cfg.sensor_filter))
     async for r, msg in ctx.decoded(sub, BodyFrameMsg.decode):
-        serving = slot.current  # once per frame: a frame is rated by exactly one model
-        try:
-            errors = rate_frame(tracker, serving.model, msg.frame)
-        except ValueError as exc:
-            ctx.stats.count("errors")
-            ctx.log.warning("could not rate %s seq %d: %s", msg.frame.sensor_id, msg.frame.seq, exc)
-            continue
-        sid = msg.frame.sensor_id
-        pub = pubs.get(sid)
-        if pub is None:
-            pub = pubs[sid] = ctx.publisher(ctx.keys.sensor_rated(sid))
-        t_rated = sync.to_mesh(HOST_CLOCK, time.time_ns()) if sync.synced.is_set() else None
-        out = RatedFrameMsg(
-            frame=msg.frame,
-            errors_cm=errors,
-            model=serving.info.ref(),
-            t_sent_ns=msg.t_sent_ns,
-            t_rated_ns=t_rated,
+        worker.submit((r, msg))
+
+
+@dataclass(frozen=True)
+class Rated:
+    """A frame's outcome, from the rating thread to the loop: the payload or why there is none."""
+
+    received: Received
+    sensor_id: str
+    payload: bytes | None
+    problem: str | None = None
+
+
+def _rate(
+    tracker: HeuristicsTracker, slot: ModelSlot, sync: ClockSync, item: tuple[Received, object]
+) -> Rated:
+    """The rating thread's work on one frame: heuristics, the model, the encoded RatedFrameMsg.
+
+    ``slot.current`` is read once per frame: a swap (one assignment on the loop) takes effect
+    between two frames, and a frame is rated by exactly one model, named in its message.
+    """
+    r, msg = item
+    frame = msg.frame
+    serving = slot.current
+    try:
+        errors = rate_frame(tracker, serving.model, frame)
+    except ValueError as exc:
+        return Rated(
+            r, frame.sensor_id, None, f"could not rate {frame.sensor_id} seq {frame.seq}: {exc}"
         )
-        try:
-            payload = out.encode()
-        except MessageError as exc:
+    t_rated = sync.to_mesh(HOST_CLOCK, time.time_ns()) if sync.synced.is_set() else None
+    out = RatedFrameMsg(
+        frame=frame,
+        errors_cm=errors,
+        model=serving.info.ref(),
+        t_sent_ns=msg.t_sent_ns,
+        t_rated_ns=t_rated,
+    )
+    try:
+        return Rated(r, frame.sensor_id, out.encode())
+    except MessageError as exc:
+        return Rated(r, frame.sensor_id, None, f"rated frame refused by its schema: {exc}")
+
+
+async def _publish(ctx: ServiceContext, results: DropOldestBuffer) -> None:
+    """Loop side: publish each rated frame on its sensor's key, in the order rated."""
+    pubs: dict[str, object] = {}
+    while True:
+        rated = await results.get()
+        if isinstance(rated, WorkerFailed):
+            raise rated.error
+        if rated.payload is None:
             ctx.stats.count("errors")
-            ctx.log.warning("rated frame refused by its schema: %s", exc)
+            ctx.log.warning("%s", rated.problem)
             continue
-        pub.put(payload)
+        pub = pubs.get(rated.sensor_id)
+        if pub is None:
+            pub = pubs[rated.sensor_id] = ctx.publisher(ctx.keys.sensor_rated(rated.sensor_id))
+        pub.put(rated.payload)
         ctx.stats.count("messages_out")
-        ctx.stats.latency.add_ns(time.time_ns() - r.t_received_ns)
+        ctx.stats.latency.add_ns(time.time_ns() - rated.received.t_received_ns)
 
 
 def build(args) -> partial:
