@@ -245,8 +245,7 @@ def _feed(reg: Registrar, poses, cams: dict, *, t0_ns=0, people=None, drop=None,
                 np.tile(TRACKED, (n, 1)),
                 np.full((n, 25), 3.0),
             )
-        if reg.due(t):
-            reg.solve(t)
+        reg.solve_if_due(t)
     return t
 
 
@@ -359,8 +358,7 @@ def test_markers_register_a_pair_without_skeletons():
                 t,
                 CAMS[sid].inverse().apply(path[k + i : k + i + 1]) + rng.normal(0, 0.002, (1, 3)),
             )
-        if reg.due(t):
-            reg.solve(t)
+        reg.solve_if_due(t)
     r = reg.registration("k1")
     assert r.source == "marker" and r.transform is not None
     rot, trans = _err(reg, "k1")
@@ -414,7 +412,7 @@ def test_snapshot_restores_at_once(poses, tmp_path):
         assert new.status == "registered"
         np.testing.assert_allclose(new.transform.matrix, old.transform.matrix, atol=1e-9)
     # Restored registrations let users be matched by position at once (several people).
-    assert fresh._pair_transform(fresh._pair("k0", "k1")[0]) is not None
+    assert fresh.pair_transform(fresh.pair("k0", "k1")[0]) is not None
 
 
 def test_state_files_are_refused_with_a_reason(tmp_path):

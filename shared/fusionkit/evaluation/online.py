@@ -163,7 +163,6 @@ def run_offline(
     placed: dict[str, RigidTransform | None] = {}
     tt, tx, fused_t, fused_users = [], [], [], []
     registered_ns: int | None = None
-    t0: int | None = None
     shown = epoch  # the progress shown
 
     def place() -> None:
@@ -192,12 +191,10 @@ def run_offline(
         t_cap = clocks[ev.frame.sensor_id].true_ns(ev.frame.t_capture_ns)
         frame = dataclasses.replace(ev.frame, t_capture_ns=t_cap)
         errors = rate_frame(tracker, model, frame)
-        t0 = t_cap if t0 is None else t0
         n_known = len(registrar.sensors)
         registrar.add_body_frame(frame, errors, t_cap)
         fuser.add_frame(frame.sensor_id, t_cap, *body_arrays(frame), errors)
-        if registrar.due(t_cap) and t_cap - t0 >= reg_settings.solve_interval_s * 1e9:
-            registrar.solve(t_cap)
+        if registrar.solve_if_due(t_cap) is not None:
             place()
             if registered_ns is None and all(placed.get(s) is not None for s in clocks):
                 registered_ns = t_cap

@@ -178,8 +178,7 @@ def evaluate(
         if t0_ns is None:
             t0_ns = t_true
         registrar.add_body_frame(frame, errors, t_true)
-        if registrar.due(t_true) and t_true - t0_ns >= settings.solve_interval_s * 1e9:
-            registrar.solve(t_true)
+        if registrar.solve_if_due(t_true) is not None:
             _trace(registrar, rig, traces, (t_true - t0_ns) / 1e9)
     return EvalResult(rig, duration_s, registrar.main_sensor or main, traces, registrar)
 

@@ -11,7 +11,8 @@ tick and solve by the same rules:
 - the fused time of a tick is the tick's mesh time minus the output delay (paper: 35 ms), so
   frames from every sensor have arrived;
 - the registrar solves once ``solve_interval_s`` has passed since its last solve (or since the
-  first frame), and only when frames came in since then.
+  first frame), and only when frames came in since then
+  (:class:`fusionkit.registration.schedule.SolveSchedule`, which the registrar owns).
 """
 
 from __future__ import annotations
@@ -20,6 +21,10 @@ from collections.abc import Callable, Iterable, Iterator
 from dataclasses import dataclass
 from itertools import islice
 from typing import TypeVar
+
+# The solve schedule is the registrar's own (a core may not import the pipeline); it is
+# re-exported here so that every schedule of the pipeline is found in one place.
+from fusionkit.registration.schedule import SolveSchedule
 
 __all__ = [
     "Tick",
@@ -122,34 +127,6 @@ class TickSchedule:
             self._anchor, self._k = due + self._period, 0
             self._pending_rate = None
         return tick
-
-
-class SolveSchedule:
-    """When the registrar solves: every ``interval_s`` of the caller's clock, counted from the
-    first frame (so a solve has an interval's worth of samples), and only when frames came in
-    since the last solve.
-
-    ``frame(t_ns)`` tells it a frame arrived; ``due(now_ns)`` whether to solve now;
-    ``solved(now_ns)`` that a solve ran.
-    """
-
-    def __init__(self, interval_s: float) -> None:
-        if not interval_s > 0:
-            raise ValueError(f"solve_interval_s: expected a positive interval, got {interval_s!r}")
-        self._interval = round(interval_s * 1e9)
-        self._since: int | None = None  # the first frame, then the last solve
-        self._fresh = False
-
-    def frame(self, t_ns: int) -> None:
-        if self._since is None:
-            self._since = int(t_ns)
-        self._fresh = True
-
-    def due(self, now_ns: int) -> bool:
-        return self._fresh and self._since is not None and now_ns - self._since >= self._interval
-
-    def solved(self, now_ns: int) -> None:
-        self._since, self._fresh = int(now_ns), False
 
 
 def in_arrival_order(

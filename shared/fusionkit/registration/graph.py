@@ -1,0 +1,171 @@
+"""The transform graph: every sensor's transform to the main sensor along solved pairs.
+
+Sensors are nodes, solved pairs edges weighing their RMS residual plus a hop penalty (an
+unregistered pair costs 1 m more, so any registered path wins); Dijkstra from the main sensor
+gives each sensor its cheapest path, and its transform is the edges composed along it, stopping
+early at a sensor fixed by hand or frozen (chaining: a sensor that shares no space with the
+main sensor is registered through its neighbours). With ``joint_refinement`` the chained
+transforms of registered sensors are then refined over every registered pair at once.
+"""
+
+from __future__ import annotations
+
+from dataclasses import replace
+
+from scipy.sparse import csr_matrix
+from scipy.sparse.csgraph import dijkstra
+
+from fusionkit.geometry import RigidTransform
+from fusionkit.registration.solve import refine_jointly
+from fusionkit.registration.state import (
+    STALE_NOTE,
+    PairState,
+    RegistrarState,
+    SensorRegistration,
+)
+from fusionkit.registration.status import (
+    describe,
+    differs,
+    diversity_notes,
+    hop_status,
+    main_registration,
+    path_status,
+    with_stale_note,
+)
+
+__all__ = ["recompose", "edge_cost"]
+
+
+def edge_cost(state: RegistrarState, pair: PairState) -> float:
+    """A solved pair's weight in the graph (m)."""
+    cost = pair.solution.rms_m + state.settings.hop_penalty_m
+    return cost if pair.registered else cost + 1.0  # any registered path beats these
+
+
+def recompose(state: RegistrarState, t_ns: int) -> list[str]:
+    """Each sensor's registration along the cheapest path of solved pairs to the main sensor;
+    the sensors whose published registration changed (stamped ``t_ns``, revision + 1)."""
+    changed = []
+    names = state.sensors
+    if state.main_sensor is None or state.main_sensor not in state.current:
+        return changed
+    index = {s: k for k, s in enumerate(names)}
+    rows, cols, costs = [], [], []
+    for pair in state.pairs.values():
+        if pair.solution is None or pair.a not in index or pair.b not in index:
+            continue
+        c = edge_cost(state, pair)
+        rows += [index[pair.a], index[pair.b]]
+        cols += [index[pair.b], index[pair.a]]
+        costs += [c, c]
+    graph = csr_matrix((costs, (rows, cols)), shape=(len(names), len(names)))
+    _, pred = dijkstra(graph, indices=index[state.main_sensor], return_predecessors=True)
+    composed = {s: _compose(state, s, _path(state, s, names, index, pred)) for s in names}
+    if state.settings.joint_refinement:
+        composed = _refine(state, composed)
+    for s in names:
+        new = composed[s]
+        old = state.current[s]
+        if differs(state.settings, old, new):
+            new = replace(new, revision=old.revision + 1, t_updated_ns=t_ns)
+            changed.append(s)
+        else:
+            new = replace(new, revision=old.revision, t_updated_ns=old.t_updated_ns)
+            if old.transform is not None and new.transform is not None:
+                new = replace(new, transform=old.transform)  # unpublished drift stays out
+        state.current[s] = new
+    return changed
+
+
+def _refine(
+    state: RegistrarState, composed: dict[str, SensorRegistration]
+) -> dict[str, SensorRegistration]:
+    """Refine the chained transforms of registered sensors over every registered pair."""
+    links = [
+        (p.a, p.b, *p.link) for p in state.pairs.values() if p.registered and p.link is not None
+    ]
+    movable = {
+        s
+        for s, r in composed.items()
+        if r.status == "registered"
+        and r.source != "main"
+        and s not in state.fixed
+        and r.source in ("skeleton", "marker")
+    }
+    if not links or not movable:
+        return composed
+    anchors = {
+        s
+        for s, r in composed.items()
+        if r.transform is not None
+        and s not in movable
+        and (s == state.main_sensor or s in state.fixed)
+    }
+    initial = {s: composed[s].transform for s in movable | anchors}
+    refined = refine_jointly(links, initial, anchors)
+    out = dict(composed)
+    for s in movable:
+        out[s] = replace(
+            composed[s], transform=replace(refined[s], source=s, target=state.main_sensor)
+        )
+    return out
+
+
+def _path(state: RegistrarState, s: str, names, index, pred) -> list[str]:
+    """Sensor ids from ``s`` to the main sensor along Dijkstra's predecessors ([]: none)."""
+    path, k = [s], index[s]
+    while pred[k] >= 0:
+        k = int(pred[k])
+        path.append(names[k])
+    return path if path[-1] == state.main_sensor else []
+
+
+def _compose(state: RegistrarState, s: str, path: list[str]) -> SensorRegistration:
+    main = state.main_sensor
+    if s == main:
+        return main_registration(s)
+    if s in state.fixed:
+        return replace(state.fixed[s], main_sensor=main)
+    restored = state.restored.get(s)
+    if not path:
+        if restored is not None:
+            return restored
+        reg = describe(state, s)
+        if any(p.stale for p in state.pairs.values() if s in (p.a, p.b)):
+            reg = with_stale_note(reg)
+        return reg
+    # Walk from s towards the main sensor, stopping early at a fixed (manual/frozen) sensor.
+    T = RigidTransform.identity(s, s)
+    hops = list(zip(path[:-1], path[1:], strict=True))
+    statuses, sources = [], []
+    for here, there in hops:
+        pair, here_is_source = state.pair(here, there)
+        edge = pair.solution.transform
+        edge = edge if here_is_source else edge.inverse()
+        T = replace(edge, source=here, target=there).compose(T)
+        statuses.append(hop_status(pair))
+        sources.append("marker" if pair.markers * 2 > pair.solution.inliers else "skeleton")
+        if there in state.fixed:
+            T = replace(state.fixed[there].transform, source=there, target=main).compose(T)
+            break
+    first, _ = state.pair(path[0], path[1])
+    sol = first.solution
+    status = path_status(statuses)
+    if status == "converging" and restored is not None:
+        return restored  # a restored registration stands until the data confirm a new one
+    notes = diversity_notes(sol)
+    if status == "stale":
+        notes = (*notes, STALE_NOTE)
+    return SensorRegistration(
+        sensor_id=s,
+        main_sensor=main,
+        status=status,
+        transform=replace(T, source=s, target=main),
+        source=sources[0],
+        path=tuple(path),
+        rms_cm=round(sol.rms_m * 100, 3),
+        samples=sol.inliers,
+        diversity=sol.diversity,
+        frozen=False,
+        notes=notes,
+    )

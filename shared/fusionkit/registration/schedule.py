@@ -1,0 +1,52 @@
+"""When the registrar solves: one schedule for the service, the evaluations and the benchmarks.
+
+It lives beside the registrar (a core may not import the pipeline above it) and the pipeline
+re-exports it (:mod:`fusionkit.pipeline.schedule`) with the output ticks. The clock is the
+caller's (mesh or simulated ns): a solve is due once ``interval_s`` has passed since the last
+solve (or since the first frame, so a first solve has an interval's worth of samples), and only
+when frames came in since then.
+"""
+
+from __future__ import annotations
+
+__all__ = ["SolveSchedule"]
+
+
+class SolveSchedule:
+    """When the registrar solves (see the module doc).
+
+    ``frame(t_ns)`` tells it a frame arrived; ``due(now_ns)`` whether to solve now;
+    ``solved(now_ns)`` that a solve ran (its snapshot was taken at ``now_ns``); ``skip(now_ns)``
+    that a due solve was not started (one was still running): the next is an interval later,
+    and the frames stay counted as new.
+    """
+
+    def __init__(self, interval_s: float) -> None:
+        if not interval_s > 0:
+            raise ValueError(f"solve_interval_s: expected a positive interval, got {interval_s!r}")
+        self._interval = round(interval_s * 1e9)
+        self._since: int | None = None  # the first frame, then the last solve
+        self._fresh = False
+
+    @property
+    def interval_ns(self) -> int:
+        return self._interval
+
+    @property
+    def next_due_ns(self) -> int | None:
+        """When the next solve is due if frames keep coming (None: no frame yet)."""
+        return None if self._since is None else self._since + self._interval
+
+    def frame(self, t_ns: int) -> None:
+        if self._since is None:
+            self._since = int(t_ns)
+        self._fresh = True
+
+    def due(self, now_ns: int) -> bool:
+        return self._fresh and self._since is not None and now_ns - self._since >= self._interval
+
+    def solved(self, now_ns: int) -> None:
+        self._since, self._fresh = int(now_ns), False
+
+    def skip(self, now_ns: int) -> None:
+        self._since = int(now_ns)
