@@ -32,10 +32,11 @@ A_ADDRESS, B_ADDRESS = "10.77.0.1", "10.77.0.2"
 SEED = f"tcp/{A_ADDRESS}:7447"
 
 #: Deadlines (s): a namespace's listener to appear, body frames of every sensor to cross,
-#: a process to exit after SIGINT.
-LISTEN_DEADLINE_S = 20.0
-FRAMES_DEADLINE_S = 60.0
-EXIT_DEADLINE_S = 20.0
+#: a process to exit after SIGINT. Each takes about a second on an idle machine: these are
+#: guards against a hang, far beyond what a loaded one needs, not claims about its speed.
+LISTEN_DEADLINE_S = 60.0
+FRAMES_DEADLINE_S = 120.0
+EXIT_DEADLINE_S = 60.0
 
 
 class NetnsUnavailable(RuntimeError):

@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import contextlib
 import os
 import queue
 import signal
@@ -9,12 +10,43 @@ import subprocess
 import sys
 import threading
 import time
+from pathlib import Path
 
-__all__ = ["Proc", "fusionkit", "service"]
+from fusionkit.mesh.service import SUPERVISOR_PID_ENV
+
+__all__ = ["Proc", "fusionkit", "kill_tree", "service", "supervised_by"]
+
+
+def supervised_by(pid: int) -> list[int]:
+    """Live processes started by the supervisor `pid` (``fusionkit up``, ``eval --online``):
+    their environment names it. They run in sessions of their own (so a Ctrl-C reaches only
+    the supervisor), so a signal to the supervisor's process group misses them."""
+    found = []
+    for d in Path("/proc").iterdir():
+        if not d.name.isdigit():
+            continue
+        try:
+            env = (d / "environ").read_bytes().split(b"\0")
+        except OSError:
+            continue
+        if f"{SUPERVISOR_PID_ENV}={pid}".encode() in env:
+            found.append(int(d.name))
+    return found
+
+
+def kill_tree(pid: int) -> None:
+    """SIGKILL the process group `pid` leads and every process it supervises."""
+    for target, kill in ((pid, os.killpg), *((c, os.kill) for c in supervised_by(pid))):
+        with contextlib.suppress(ProcessLookupError):  # gone already
+            kill(target, signal.SIGKILL)
 
 
 class Proc:
-    """A child process whose output lines are collected by a reader thread."""
+    """A child process whose output lines are collected by a reader thread.
+
+    It leads a process group of its own (``start_new_session``); `kill` ends the group and
+    the services it supervises, so nothing outlives the test.
+    """
 
     def __init__(self, argv: list[str], env: dict | None = None):
         self.argv = argv
@@ -55,6 +87,8 @@ class Proc:
         )
 
     def interrupt(self, timeout_s: float = 20.0) -> int:
+        """SIGINT (Ctrl-C) to the process, wait up to `timeout_s` s for its exit code, then
+        `kill` what is left of its group."""
         if self.popen.poll() is None:
             self.popen.send_signal(signal.SIGINT)
         try:
@@ -63,8 +97,9 @@ class Proc:
             self.kill()
 
     def kill(self) -> None:
+        """SIGKILL the process, its group and its services (`kill_tree`); idempotent."""
+        kill_tree(self.popen.pid)
         if self.popen.poll() is None:
-            self.popen.kill()
             self.popen.wait(5)
 
     def output(self) -> str:

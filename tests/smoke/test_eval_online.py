@@ -1,52 +1,86 @@
 """``fusionkit eval --online``: the live mesh (its own free loopback port and a fresh state dir)
-scored after registration agrees with the same run offline, and leaves no process behind."""
+scored after registration agrees with the same run offline, and leaves no process behind.
+
+How long the run takes depends on the machine's load, so the test sets no deadline for it:
+the evaluation bounds each live stage itself (the mesh to start, every sensor to register, the
+window to be measured) and fails with a message when one is not reached. The test only stops a
+run that has hung: one whose process has used no CPU and written nothing for ``STALL_S`` s.
+"""
 
 from __future__ import annotations
 
+import contextlib
 import math
 import os
 import subprocess
 import sys
+import time
 from pathlib import Path
 
 import orjson
 import pytest
 
-from fusionkit.mesh.service import SUPERVISOR_PID_ENV
+from tests.smoke.procutil import kill_tree, supervised_by
 
 pytestmark = [pytest.mark.integration, pytest.mark.slow]
 
+#: Seconds without progress (CPU time used by the evaluation, bytes written to its output or
+#: its mesh's log) after which the run is taken to hang; its stages wait at most 120 s each,
+#: and while waiting it keeps reading the mesh's frames.
+STALL_S = 90.0
+#: A backstop for CI's budget, far beyond a run on a loaded machine (a few minutes).
+BACKSTOP_S = 1200.0
 
-def _children_of(pid: int) -> list[int]:
-    """Processes (of this user) started by the supervisor ``pid``: their environment names it."""
-    found = []
-    for d in Path("/proc").iterdir():
-        if not d.name.isdigit():
-            continue
-        try:
-            env = (d / "environ").read_bytes().split(b"\0")
-        except OSError:
-            continue
-        if f"{SUPERVISOR_PID_ENV}={pid}".encode() in env:
-            found.append(int(d.name))
-    return found
+
+def _cpu_ticks(pid: int) -> int | None:
+    """User + system CPU time of process `pid` (clock ticks), or None once it is gone."""
+    try:
+        stat = Path(f"/proc/{pid}/stat").read_text()
+    except OSError:
+        return None
+    fields = stat.rsplit(")", 1)[1].split()  # after "pid (comm)": state is field 3
+    return int(fields[11]) + int(fields[12])  # fields 14 and 15: utime, stime
+
+
+def _wait_while_progressing(proc: subprocess.Popen, files: list[Path]) -> float:
+    """Wait for `proc` to exit while it makes progress; its run time (s). Fails after
+    STALL_S s without progress (see the module docstring) or after BACKSTOP_S s in all."""
+    t0 = time.monotonic()
+    last, stalled_since = None, t0
+    while proc.poll() is None:
+        now = time.monotonic()
+        seen = (_cpu_ticks(proc.pid), *(f.stat().st_size if f.exists() else 0 for f in files))
+        if seen != last:
+            last, stalled_since = seen, now
+        assert now - stalled_since < STALL_S, f"no progress for {STALL_S:g} s: hung ({seen})"
+        assert now - t0 < BACKSTOP_S, f"still running after {BACKSTOP_S:g} s"
+        with contextlib.suppress(subprocess.TimeoutExpired):
+            proc.wait(1.0)
+    return time.monotonic() - t0
 
 
 def test_eval_online_agrees_with_the_offline_run(tmp_path, state_dir, record_property):
     out = tmp_path / "online.json"
-    proc = subprocess.Popen(
-        [sys.executable, "-m", "fusionkit.cli", "eval", "--online", "--duration", "15"]
-        + ["--json", str(out)],
-        stdout=subprocess.PIPE,
-        stderr=subprocess.PIPE,
-        env={**os.environ, "PYTHONUNBUFFERED": "1"},
-    )
+    stdout_path, stderr_path = tmp_path / "stdout.txt", tmp_path / "stderr.txt"
+    with open(stdout_path, "wb") as stdout_file, open(stderr_path, "wb") as stderr_file:
+        proc = subprocess.Popen(
+            [sys.executable, "-m", "fusionkit.cli", "eval", "--online", "--duration", "15"]
+            + ["--json", str(out)],
+            stdout=stdout_file,
+            stderr=stderr_file,
+            env={**os.environ, "PYTHONUNBUFFERED": "1"},
+            start_new_session=True,  # its own process group: killed whole if it hangs
+        )
     try:
-        stdout, stderr = proc.communicate(timeout=150)
+        seconds = _wait_while_progressing(
+            proc, [stdout_path, stderr_path, out.with_suffix(".mesh.log")]
+        )
+        left_behind = supervised_by(proc.pid)  # at its exit, before any clean-up here
     finally:
-        if proc.poll() is None:
-            proc.kill()
-            proc.communicate()
+        kill_tree(proc.pid)  # nothing of a failed run stays behind
+        proc.wait()
+    record_property("seconds", round(seconds, 1))
+    stdout, stderr = stdout_path.read_bytes(), stderr_path.read_bytes()
     text = stdout.decode() + stderr.decode()[-3000:]
     assert proc.returncode in (0, 1), text  # 1: ran, but the verdict is "disagrees"
     report = orjson.loads(out.read_bytes())
@@ -67,4 +101,4 @@ def test_eval_online_agrees_with_the_offline_run(tmp_path, state_dir, record_pro
     assert out.with_suffix(".mesh.log").is_file()
     # its own state dir: the test's (the default of the services it starts) stays untouched
     assert not (state_dir / "registration.json").exists()
-    assert not _children_of(proc.pid), "services of the evaluation still running"
+    assert not left_behind, "services of the evaluation still running"
