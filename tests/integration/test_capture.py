@@ -7,6 +7,7 @@ in one event loop with the test's own subscriber session — the same code ``__m
 from __future__ import annotations
 
 import asyncio
+import contextlib
 import time
 from functools import partial
 
@@ -39,6 +40,24 @@ KEYS = KeySpace()
 STALL_S = 15.0
 
 
+@contextlib.asynccontextmanager
+async def _capture_mesh(cfg: CaptureConfig, **consumers):
+    """mesh-clock (the seed), kinect-capture with `cfg` and each of `consumers` (name=main) as
+    services, and a session for the test, which is yielded."""
+    clock_settings, peer = loopback_pair()
+    async with contextlib.AsyncExitStack() as stack:
+        await stack.enter_async_context(run_service("mesh-clock", clock_settings, clock_main))
+        capture = partial(capture_main, cfg=cfg)
+        await stack.enter_async_context(run_service("kinect-capture", peer, capture))
+        for name, main in consumers.items():
+            await stack.enter_async_context(run_service(name, peer, main, stats_period_s=0.1))
+        session = await open_session(peer)
+        try:
+            yield session
+        finally:
+            await close_session(session)
+
+
 def _collect(sub: AsyncSubscriber, out: list, decode):
     """A task appending ``(key, message)`` for each sample of `sub` to `out`."""
 
@@ -55,34 +74,26 @@ def test_capture_publishes_ordered_gap_free_frames_in_mesh_time():
     t_start = time.time_ns()
 
     async def run():
-        clock_settings, peer = loopback_pair()
-        async with (
-            run_service("mesh-clock", clock_settings, clock_main),
-            run_service("kinect-capture", peer, partial(capture_main, cfg=cfg)),
-        ):
-            session = await open_session(peer)
-            try:
-                frames: list = []
-                truths: list = []
-                sub = AsyncSubscriber(session, KEYS.sensor_bodies("*"))
-                tsub = AsyncSubscriber(session, KEYS.truth_world())
-                tasks = [
-                    _collect(sub, frames, BodyFrameMsg.decode),
-                    _collect(tsub, truths, TruthFrameMsg.decode),
-                ]
-                await async_wait_until(
-                    lambda: len(frames) >= 100,
-                    STALL_S,
-                    what="100 body frames",
-                    progress=lambda: len(frames),
-                )
-                infos = await aget(session, KEYS.sensor_info("*"))
-                for t in tasks:
-                    t.cancel()
-                sub.close()
-                tsub.close()
-            finally:
-                await close_session(session)
+        async with _capture_mesh(cfg) as session:
+            frames: list = []
+            truths: list = []
+            sub = AsyncSubscriber(session, KEYS.sensor_bodies("*"))
+            tsub = AsyncSubscriber(session, KEYS.truth_world())
+            tasks = [
+                _collect(sub, frames, BodyFrameMsg.decode),
+                _collect(tsub, truths, TruthFrameMsg.decode),
+            ]
+            await async_wait_until(
+                lambda: len(frames) >= 100,
+                STALL_S,
+                what="100 body frames",
+                progress=lambda: len(frames),
+            )
+            infos = await aget(session, KEYS.sensor_info("*"))
+            for t in tasks:
+                t.cancel()
+            sub.close()
+            tsub.close()
         return frames, truths, infos
 
     frames, truths, infos = asyncio.run(run())
@@ -129,22 +140,14 @@ def test_capture_recovers_each_simulated_sensor_clock_offset():
     t_start = time.time_ns()  # before the capture maps the rig's epoch to its start
 
     async def run():
-        clock_settings, peer = loopback_pair()
-        async with (
-            run_service("mesh-clock", clock_settings, clock_main),
-            run_service("kinect-capture", peer, partial(capture_main, cfg=cfg)),
-        ):
-            session = await open_session(peer)
-            try:
+        async with _capture_mesh(cfg) as session:
 
-                async def all_synced():
-                    replies = await aget(session, KEYS.sensor_info("*"))
-                    msgs = [SensorInfoMsg.decode(r.payload) for r in replies if r.ok]
-                    return msgs if len(msgs) == 4 and all(m.clock for m in msgs) else None
+            async def all_synced():
+                replies = await aget(session, KEYS.sensor_info("*"))
+                msgs = [SensorInfoMsg.decode(r.payload) for r in replies if r.ok]
+                return msgs if len(msgs) == 4 and all(m.clock for m in msgs) else None
 
-                return await async_wait_until(all_synced, STALL_S, interval_s=0.2)
-            finally:
-                await close_session(session)
+            return await async_wait_until(all_synced, STALL_S, interval_s=0.2)
 
     for m in asyncio.run(run()):
         # offset = mesh - local = -(local - true): the node clock runs offset_ns ahead of true
@@ -178,40 +181,31 @@ def test_malformed_messages_are_counted_and_dropped_while_good_ones_flow():
     ]
 
     async def run():
-        clock_settings, peer = loopback_pair()
-        async with (
-            run_service("mesh-clock", clock_settings, clock_main),
-            run_service("kinect-capture", peer, partial(capture_main, cfg=cfg)),
-            run_service("consumer", peer, consumer, stats_period_s=0.1),
-        ):
-            session = await open_session(peer)
-            try:
-                await async_wait_until(
-                    lambda: len(received) >= 5,
-                    STALL_S,
-                    what="good frames",
-                    progress=lambda: len(received),
-                )
-                for p in bad_payloads:
-                    session.put(KEYS.sensor_bodies("kinect-0"), p)
-                    session.put(KEYS.sensor_bodies("rogue"), p)
-                n_before = len(received)
+        async with _capture_mesh(cfg, consumer=consumer) as session:
+            await async_wait_until(
+                lambda: len(received) >= 5,
+                STALL_S,
+                what="good frames",
+                progress=lambda: len(received),
+            )
+            for p in bad_payloads:
+                session.put(KEYS.sensor_bodies("kinect-0"), p)
+                session.put(KEYS.sensor_bodies("rogue"), p)
+            n_before = len(received)
 
-                async def stats():
-                    replies = await aget(session, KEYS.stats("consumer", "t"))
-                    m = ServiceStatsMsg.decode(replies[0].payload) if replies else None
-                    return m if m and m.counters["decode_errors"] >= 10 else None
+            async def stats():
+                replies = await aget(session, KEYS.stats("consumer", "t"))
+                m = ServiceStatsMsg.decode(replies[0].payload) if replies else None
+                return m if m and m.counters["decode_errors"] >= 10 else None
 
-                m = await async_wait_until(stats, STALL_S, interval_s=0.1)
-                await async_wait_until(
-                    lambda: len(received) >= n_before + 10,
-                    STALL_S,
-                    what="good frames after the bad ones",
-                    progress=lambda: len(received),
-                )
-                return m
-            finally:
-                await close_session(session)
+            m = await async_wait_until(stats, STALL_S, interval_s=0.1)
+            await async_wait_until(
+                lambda: len(received) >= n_before + 10,
+                STALL_S,
+                what="good frames after the bad ones",
+                progress=lambda: len(received),
+            )
+            return m
 
     m = asyncio.run(run())
     assert m.counters["decode_errors"] == 2 * len(bad_payloads)
