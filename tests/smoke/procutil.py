@@ -16,6 +16,10 @@ from fusionkit.mesh.service import SUPERVISOR_PID_ENV
 
 __all__ = ["Proc", "fusionkit", "kill_tree", "service", "supervised_by"]
 
+#: Default seconds to wait for a line or an exit. A service starts and stops in about a second
+#: on an idle machine; this is a guard against a hang, not a claim about a loaded one.
+HANG_S = 60.0
+
 
 def supervised_by(pid: int) -> list[int]:
     """Live processes started by the supervisor `pid` (``fusionkit up``, ``eval --online``):
@@ -67,7 +71,7 @@ class Proc:
             self.lines.append(line)
             self._q.put(line)
 
-    def wait_for(self, text: str, timeout_s: float = 20.0) -> str:
+    def wait_for(self, text: str, timeout_s: float = HANG_S) -> str:
         deadline = time.monotonic() + timeout_s
         for line in list(self.lines):
             if text in line:
@@ -86,7 +90,7 @@ class Proc:
             f"(rc={self.popen.poll()}); output:\n" + "\n".join(self.lines[-40:])
         )
 
-    def interrupt(self, timeout_s: float = 20.0) -> int:
+    def interrupt(self, timeout_s: float = HANG_S) -> int:
         """SIGINT (Ctrl-C) to the process, wait up to `timeout_s` s for its exit code, then
         `kill` what is left of its group."""
         if self.popen.poll() is None:

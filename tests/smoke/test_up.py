@@ -88,7 +88,7 @@ def test_up_serves_four_sensors_at_30_fps_and_stops_cleanly():
             assert f"serving {name}" in r.stdout.decode()
         r = _cli("model", "swap", __file__, *seed)  # not a model: refused, the old one stays
         assert r.returncode == 1 and "refused" in r.stdout.decode()
-        assert up.interrupt(30) == 0, up.output()
+        assert up.interrupt() == 0, up.output()
         assert "restarting" not in up.output()
     finally:
         up.kill()
@@ -170,7 +170,7 @@ def test_up_registers_all_four_sensors_and_a_restart_restores_them(state_dir, re
         r = _cli("fuser", "config", *seed)
         assert r.returncode == 0 and "rate_hz" in r.stdout.decode(), r.stderr.decode()
         assert "fuser/local" in up.output() and "clock=polling" in up.output()
-        assert up.interrupt(30) == 0, up.output()
+        assert up.interrupt() == 0, up.output()
         assert "restarting" not in up.output()
     finally:
         up.kill()
@@ -185,7 +185,7 @@ def test_up_registers_all_four_sensors_and_a_restart_restores_them(state_dir, re
         assert sorted(again) == SENSORS
         assert all(r["status"] == "registered" for r in again.values()), again
         assert all(again[s]["source"] == "restored" for s in SENSORS[1:]), again
-        assert up.interrupt(30) == 0, up.output()
+        assert up.interrupt() == 0, up.output()
     finally:
         up.kill()
 
