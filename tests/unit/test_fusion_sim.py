@@ -44,3 +44,18 @@ def test_bone_model_beats_joint_model(prepared, final):
     joint = summarise(run_config(prepared, FuserSettings(data_model="joint"))["errors_cm"])
     assert final["mean_cm"] < joint["mean_cm"]
     assert np.isfinite(joint["mean_cm"])
+
+
+def test_the_online_evaluations_mesh_gets_an_environment_of_its_own(monkeypatch):
+    """eval --online hands the supervisor an explicit environment: no FUSIONKIT_* setting of
+    the caller's reaches the mesh it starts, and the process environment is left alone."""
+    import os
+
+    from fusionkit.evaluation.online_live import mesh_environment
+
+    monkeypatch.setenv("FUSIONKIT_RATE_HZ", "90")
+    before = dict(os.environ)
+    env = mesh_environment(os.environ, FUSIONKIT_STATE_DIR="/tmp/state")
+    assert env["FUSIONKIT_STATE_DIR"] == "/tmp/state" and "FUSIONKIT_RATE_HZ" not in env
+    assert env["PATH"] == os.environ["PATH"]
+    assert dict(os.environ) == before
