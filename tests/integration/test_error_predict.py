@@ -26,6 +26,7 @@ from fusionkit.mesh.messages import (
     ModelStatusMsg,
     ModelSwapMsg,
     RatedFrameMsg,
+    ServiceStatsMsg,
 )
 from fusionkit.mesh.session import close_session, open_session
 from fusionkit_services.error_predict.service import PredictConfig
@@ -163,13 +164,28 @@ def _check_against_recomputation(rec: _Recorder, models: dict[str, bytes]) -> di
     return per_model
 
 
-def _gap_free(rated: list[RatedFrameMsg], skip: int = 10) -> None:
-    by_sensor: dict[str, list[int]] = {}
-    for m in rated:
-        by_sensor.setdefault(m.frame.sensor_id, []).append(m.frame.seq)
-    for sid, seqs in by_sensor.items():
-        seqs = seqs[skip:]
-        assert seqs == list(range(seqs[0], seqs[0] + len(seqs))), f"{sid}: lost rated frames"
+async def _service_drops(session) -> int:
+    """Frames error-predict says it dropped (its subscriber's and its rating hand-over's
+    drop-oldest buffers: ``dropped`` in its stats), from a query of its stats."""
+    replies = await aget(session, KEYS.stats("error-predict", "*"))
+    stats = [ServiceStatsMsg.decode(r.payload) for r in replies if r.ok]
+    assert stats, "error-predict answered no stats query"
+    return sum(int(s.counters.get("dropped", 0)) for s in stats)
+
+
+def _gap_free(rated: list[RatedFrameMsg], skip: int = 10, counted_drops: int = 0) -> None:
+    """Per sensor, the rated frames' sequence numbers run without a gap, except for frames the
+    service counted as dropped: on a machine too loaded to rate every frame in time the
+    bounded hand-over drops the oldest and says so, which is the designed behaviour; a frame
+    lost silently (to a swap, say) is a failure."""
+    lost = {}
+    for sid in {m.frame.sensor_id for m in rated}:
+        seqs = [m.frame.seq for m in rated if m.frame.sensor_id == sid][skip:]
+        assert seqs == sorted(seqs), f"{sid}: rated frames out of order"
+        lost[sid] = seqs[-1] - seqs[0] + 1 - len(seqs)
+    assert sum(lost.values()) <= counted_drops, (
+        f"lost rated frames {lost}, but error-predict counted only {counted_drops} dropped"
+    )
 
 
 def test_capture_to_rated_frames_rated_by_the_served_model(models):
@@ -181,14 +197,14 @@ def test_capture_to_rated_frames_rated_by_the_served_model(models):
             await rec.rated_at_least(90)
             replies = await aget(session, KEYS.model_active())
             rec.close()
-            return rec, replies
+            return rec, replies, await _service_drops(session)
 
-    rec, replies = asyncio.run(run())
+    rec, replies, drops = asyncio.run(run())
     info = ModelInfoMsg.decode(replies[0].payload)
     assert info.sha256 == _sha(a) and info.name == "model-a"
     assert {m.model.sha256 for m in rec.rated} == {_sha(a)}
     assert all(m.t_rated_ns is None or m.t_rated_ns >= m.frame.t_capture_ns for m in rec.rated)
-    _gap_free(rec.rated)
+    _gap_free(rec.rated, counted_drops=drops)
     per_model = _check_against_recomputation(rec, {_sha(a): a})
     assert per_model[_sha(a)] >= 30
 
@@ -205,15 +221,16 @@ def test_a_swap_during_the_stream_loses_no_frame_and_never_mixes_models(models):
             pub.put(b, attachment=b"b.onnx")
             m = await _status(status, lambda m: _sha(b)[:12] in m.candidate)
             await rec.rated_at_least(len(rec.rated) + 120)
+            rec.close()
+            drops = await _service_drops(session)
             pub.undeclare()
             status.close()
-            rec.close()
-            return rec, m
+            return rec, m, drops
 
-    rec, status = asyncio.run(run())
+    rec, status, drops = asyncio.run(run())
     assert status.accepted, status.message
     assert status.serving.sha256 == _sha(b)
-    _gap_free(rec.rated)
+    _gap_free(rec.rated, counted_drops=drops)
     # per sensor, frames switch from model a to model b once and never back
     for sid in {m.frame.sensor_id for m in rec.rated}:
         shas = [m.model.sha256 for m in rec.rated if m.frame.sensor_id == sid]
@@ -247,13 +264,14 @@ def test_bad_models_are_refused_and_the_old_one_keeps_serving(models, tmp_path):
             swap.put(ModelSwapMsg("../outside.onnx").encode())
             outcomes["escape"] = await _status(status, lambda m: "outside" in m.candidate)
             await rec.rated_at_least(len(rec.rated) + 30)
+            rec.close()
+            drops = await _service_drops(session)
             pub.undeclare()
             swap.undeclare()
             status.close()
-            rec.close()
-            return rec, outcomes
+            return rec, outcomes, drops
 
-    rec, outcomes = asyncio.run(run())
+    rec, outcomes, drops = asyncio.run(run())
     reasons = {name: m.message for name, m in outcomes.items()}
     assert all(not m.accepted for m in outcomes.values()), reasons
     assert all(m.serving.sha256 == _sha(a) for m in outcomes.values())
@@ -262,4 +280,4 @@ def test_bad_models_are_refused_and_the_old_one_keeps_serving(models, tmp_path):
     assert "NaN" in reasons["nan"]
     assert "leaves the models directory" in reasons["escape"]
     assert {m.model.sha256 for m in rec.rated} == {_sha(a)}
-    _gap_free(rec.rated)
+    _gap_free(rec.rated, counted_drops=drops)
