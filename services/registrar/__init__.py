@@ -31,9 +31,13 @@ wins over ``--main-sensor`` (it is the more recent choice, a ``fusionkit registr
 command). A file that cannot be used (not JSON, or refused by the core) is moved aside to
 ``<file>.corrupt-<UTC time>`` with an error in the log, and the registrar starts empty.
 
-Threading: the core is not thread-safe, so everything (frames, the periodic solve, commands,
-saves) runs on the event loop. Measured on the 2-core test machine under load: a frame takes
-0.3-1.5 ms, a solve of 6 pairs 5 ms at the start and 50-120 ms once the clouds hold ~5000
-pairs each; meanwhile frames wait in the subscriber's buffer (4096 frames, over 30 s of 4
-sensors at 30 fps), and the ``solve_ms_max`` counter keeps the longest solve.
+Threading: the core is not thread-safe, so frames, commands, saves and the two ends of a solve
+run on the event loop; only a solve's pure middle runs in one worker thread. The solve loop
+follows the core's schedule (``Registrar.solve_due``) on the mesh clock (the newest capture
+time, advanced by the loop's clock): it copies the clouds on the loop
+(``Registrar.begin_solve``), computes in the worker while frames keep being taken, and applies
+the result on the loop (``Registrar.finish_solve``; a pair reset or restarted meanwhile is left
+alone). At most one solve is in flight; one that fell due meanwhile waits for the next schedule
+point (``solves_skipped``). ``solve_ms_max`` keeps the longest solve; docs/registration.md has
+the event loop's lag under a solve, before and after.
 """

@@ -8,6 +8,7 @@ import math
 import os
 import time
 from collections.abc import Iterable, Mapping
+from concurrent.futures import ThreadPoolExecutor
 from dataclasses import dataclass, replace
 from functools import partial
 from pathlib import Path
@@ -144,6 +145,10 @@ class RegistrarService:
         ctx.on_close(self._close_publishers)
         self._status: dict[str, str] = {}
         self._newest_ns: int | None = None
+        self._newest_at: float = 0.0  # the loop's time when the newest frame was taken
+        # One worker: at most one solve in flight (the solve loop awaits it).
+        self._solver = ThreadPoolExecutor(max_workers=1, thread_name_prefix="registrar-solve")
+        ctx.on_close(self._solver.shutdown)
         self._save_failing = False
         self._publishing = asyncio.Lock()
         self.solve_ms_max = 0
@@ -340,21 +345,50 @@ class RegistrarService:
 
     # -- the loops --------------------------------------------------------------------------
 
+    def solve_clock_ns(self) -> int | None:
+        """Mesh time for the solve schedule: the newest frame's capture time, advanced by the
+        loop's clock since that frame was taken (so a solve still falls due when frames stop);
+        None before any frame."""
+        if self._newest_ns is None:
+            return None
+        return self._newest_ns + round((asyncio.get_running_loop().time() - self._newest_at) * 1e9)
+
+    def _wait_s(self) -> float:
+        """How long the solve loop sleeps: until the schedule's next solve, at most (and, when
+        nothing is due yet or no frame came in since the last solve, exactly) one interval."""
+        interval_s = self.cfg.solve_interval_s
+        now, due = self.solve_clock_ns(), self.registrar.schedule.next_due_ns
+        if now is None or due is None or due <= now:
+            return interval_s
+        return min((due - now) / 1e9, interval_s)
+
+    async def solve(self, now_ns: int) -> list[str]:
+        """One solve: the clouds copied on the loop, solved in the worker thread (frames keep
+        being taken meanwhile), the result applied on the loop; the sensors that changed."""
+        r = self.registrar
+        job = r.begin_solve(now_ns)
+        t0 = time.perf_counter()
+        result = await asyncio.get_running_loop().run_in_executor(self._solver, job.compute)
+        ms = (time.perf_counter() - t0) * 1e3
+        changed = r.finish_solve(result)
+        self.solve_ms_max = max(self.solve_ms_max, math.ceil(ms))
+        self.ctx.stats.count("solves")
+        self.ctx.log.debug("solve: %.1f ms, %d changed", ms, len(changed))
+        return changed
+
     async def solve_periodically(self) -> None:
-        """Every ``solve_interval_s`` of wall time, solve if frames came in since the last."""
-        frames_at_last = -1
+        """Solve when the registrar's schedule says so, on :meth:`solve_clock_ns`. A solve that
+        fell due while the previous one ran waits for the next schedule point (counted)."""
         while True:
-            await asyncio.sleep(self.cfg.solve_interval_s)
-            r = self.registrar
-            if self._newest_ns is None or r.frames == frames_at_last:
+            await asyncio.sleep(self._wait_s())
+            r, now = self.registrar, self.solve_clock_ns()
+            if now is None or not r.solve_due(now):
                 continue
-            frames_at_last = r.frames
-            t0 = time.perf_counter()
-            changed = r.solve(self._newest_ns)
-            ms = (time.perf_counter() - t0) * 1e3
-            self.solve_ms_max = max(self.solve_ms_max, math.ceil(ms))
-            self.ctx.stats.count("solves")
-            self.ctx.log.debug("solve: %.1f ms, %d changed", ms, len(changed))
+            changed = await self.solve(now)
+            after = self.solve_clock_ns()
+            if r.solve_due(after):
+                r.schedule.skip(after)
+                self.ctx.stats.count("solves_skipped")
             if changed:
                 await self.publish(changed)
                 self.save()
@@ -371,6 +405,7 @@ class RegistrarService:
             self.ctx.stats.count("frames_in")
             if self._newest_ns is None or f.t_capture_ns > self._newest_ns:
                 self._newest_ns = f.t_capture_ns
+                self._newest_at = asyncio.get_running_loop().time()
             if f.sensor_id not in self._pubs:  # first heard of: list it at once
                 await self.publish([f.sensor_id])
             self.ctx.stats.latency.add_ns(time.time_ns() - rec.t_received_ns)

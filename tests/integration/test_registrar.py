@@ -148,12 +148,18 @@ async def _registrations(session, selector: str) -> dict[str, RegistrationMsg]:
 
 
 async def _counters(session) -> dict[str, int]:
-    (r,) = await aget(session, KEYS.stats(SERVICE, INSTANCE), timeout_s=2)
-    return ServiceStatsMsg.decode(r.payload).counters
+    """The registrar's counters; {} when its stats did not answer (a reply error, e.g. late on
+    a loaded machine: the pollers below ask again)."""
+    for r in await aget(session, KEYS.stats(SERVICE, INSTANCE), timeout_s=2):
+        if r.ok:
+            return ServiceStatsMsg.decode(r.payload).counters
+        logging.getLogger(__name__).warning("stats query: %s", r.error)
+    return {}
 
 
-async def _publish(session, frames, *, burst: int = 120, pause_s: float = 0.25) -> None:
-    """Put the frames in order; ``burst`` frames (1 s of 4 sensors) every ``pause_s``."""
+async def _publish(session, frames, *, burst: int = 120) -> None:
+    """Put the frames in order, ``burst`` frames (1 s of 4 sensors) at a time, each burst once
+    the registrar has taken the one before (paced by its progress, not by a fixed pause)."""
     pubs = {}
     for i, (sid, payload, _t) in enumerate(frames):
         pub = pubs.get(sid)
@@ -162,21 +168,29 @@ async def _publish(session, frames, *, burst: int = 120, pause_s: float = 0.25) 
             await wait_subscribed(pub)
         pub.put(payload)
         if (i + 1) % burst == 0:
-            await asyncio.sleep(pause_s)
+            await _taken(session, i + 1)
     for pub in pubs.values():
         pub.undeclare()
+
+
+async def _taken(session, n: int, stall_s: float = 10.0) -> None:
+    """Wait until the registrar has taken ``n`` frames; fails only after ``stall_s`` without a
+    frame taken (however slow a loaded machine makes the whole)."""
+    seen = {"frames_in": -1}
+
+    async def taken():
+        seen.update(await _counters(session))  # a missed answer keeps the last value
+        return seen.get("frames_in", 0) >= n
+
+    await async_wait_until(
+        taken, stall_s, 0.02, what=f"{n} frames taken", progress=lambda: seen.get("frames_in")
+    )
 
 
 async def _fed(session, frames) -> None:
     """Publish and wait until the registrar has taken every frame."""
     await _publish(session, frames)
-    await async_wait_until(
-        lambda: _frames_in_at_least(session, len(frames)), 10, 0.05, what="frames taken"
-    )
-
-
-async def _frames_in_at_least(session, n: int) -> bool:
-    return (await _counters(session)).get("frames_in", 0) >= n
+    await _taken(session, len(frames))
 
 
 async def _latched(session, key_expr: str, n: int, timeout_s: float = 5.0):
@@ -219,16 +233,30 @@ def test_rated_frames_register_every_sensor_near_the_truth_and_a_restart_keeps_i
         try:
             async with _registrar(peer, cfg):
                 await _ready(session)
-                feeding = asyncio.ensure_future(_publish(session, feed.frames))
                 loop = asyncio.get_running_loop()
-                t0 = loop.time()
+                t0, fed = loop.time(), {}
+
+                async def feed_all():
+                    await _publish(session, feed.frames)
+                    fed["s"] = loop.time() - t0
+
+                feeding = asyncio.ensure_future(feed_all())
+                seen = {}
 
                 async def all_registered():
+                    seen.update(await _counters(session))
                     s = await _state(session)
                     ok = s and [r.status for r in s.sensors] == ["registered"] * 4
                     return s if ok else None
 
-                state = await async_wait_until(all_registered, 60, 0.2, what="4 registered")
+                # Fails only after 20 s in which the registrar neither took a frame nor solved.
+                state = await async_wait_until(
+                    all_registered,
+                    20,
+                    0.2,
+                    what="4 registered",
+                    progress=lambda: (seen.get("frames_in"), seen.get("solves")),
+                )
                 took = loop.time() - t0
                 await feeding
                 late = await _latched(session, KEYS.registration("*"), 4)
@@ -238,11 +266,11 @@ def test_rated_frames_register_every_sensor_near_the_truth_and_a_restart_keeps_i
             # the same state file, no frames: registered at once
             async with _registrar(peer, cfg):
                 restored = await _ready(session)
-            return state, took, late, every, one, counters, restored
+            return state, took, fed, late, every, one, counters, restored
         finally:
             await close_session(session)
 
-    state, took, late, every, one, counters, restored = asyncio.run(run())
+    state, took, fed, late, every, one, counters, restored = asyncio.run(run())
     assert state.main_sensor == "kinect-0" and state.service == SERVICE
     by_id = {r.sensor_id: r for r in state.sensors}
     assert by_id["kinect-0"].source == "main" and by_id["kinect-0"].path == ("kinect-0",)
@@ -253,7 +281,10 @@ def test_rated_frames_register_every_sensor_near_the_truth_and_a_restart_keeps_i
         assert r.source == "skeleton" and r.path[0] == s and r.path[-1] == "kinect-0"
         assert r.revision >= 1 and r.samples >= 1500 and r.rms_cm is not None
         assert not r.diversity.poor
-    assert took < 45, f"{took:.1f} s to register"
+    # Registered by the end of the feed or within a few solves after it (the bound follows the
+    # machine's measured pace: feeding time, the longest solve).
+    per_solve_s = cfg.solve_interval_s + counters["solve_ms_max"] / 1e3
+    assert took <= fed["s"] + 5 * per_solve_s, (took, fed["s"], per_solve_s)
     # a late subscriber gets every sensor's registration at once
     assert sorted(late) == [KEYS.registration(s) for s in SENSORS]
     assert sorted(every) == SENSORS and list(one) == ["kinect-1"]

@@ -286,6 +286,38 @@ def test_registrar_registers_every_sensor(poses):
     assert reg.registration("k0").source == "main"
 
 
+def test_a_solve_split_across_threads_is_the_solve_and_drops_pairs_reset_meanwhile(poses):
+    one, split = Registrar(_fast()), Registrar(_fast())
+    for reg in (one, split):
+        _feed(reg, poses[:2400], CAMS)
+    t = 10**12
+    one.solve(t)
+    job = split.begin_solve(t)
+    assert not split.solve_due(t + 1)  # the schedule counts it as done at the snapshot
+    split.finish_solve(job.compute())
+    for sid in CAMS:
+        a, b = one.registration(sid), split.registration(sid)
+        assert (a.status, a.revision, a.rms_cm, a.path) == (b.status, b.revision, b.rms_cm, b.path)
+        assert np.array_equal(a.transform.matrix, b.transform.matrix), sid  # exactly the same
+    # A pair reset while its solve ran keeps what the reset left (its data are gone).
+    job = split.begin_solve(t + 1)
+    split.reset("k2", t + 1)
+    split.finish_solve(job.compute())
+    assert split.registration("k2").status == "unregistered"
+    assert split.pair_solution("k0", "k2") is None
+
+
+def test_the_registrar_solves_on_its_own_schedule():
+    reg = Registrar(_fast(solve_interval_s=1.0))
+    assert reg.solve_if_due(10**12) is None  # no frame yet
+    frame = (np.zeros(0), np.zeros((0, JOINT_COUNT, 3)), np.zeros((0, JOINT_COUNT)))
+    reg.add_frame("k1", 5 * 10**9, *frame, np.zeros((0, JOINT_COUNT)))
+    assert reg.solve_if_due(5_900_000_000) is None
+    assert reg.solve_if_due(6 * 10**9) is not None  # an interval after the first frame
+    assert reg.solve_if_due(9 * 10**9) is None  # nothing new came in
+    assert reg.schedule.next_due_ns == 7 * 10**9
+
+
 def test_single_user_mode_ignores_frames_with_two_people(poses):
     sim = RigSimulator(default_rig(seed=4, n_people=2))
     two = sim.step(20.0).truth_positions

@@ -10,8 +10,9 @@ transforms of registered sensors are then refined over every registered pair at 
 
 from __future__ import annotations
 
-from dataclasses import replace
+from dataclasses import dataclass, replace
 
+import numpy as np
 from scipy.sparse import csr_matrix
 from scipy.sparse.csgraph import dijkstra
 
@@ -33,7 +34,7 @@ from fusionkit.registration.status import (
     with_stale_note,
 )
 
-__all__ = ["recompose", "edge_cost"]
+__all__ = ["recompose", "edge_cost", "Refinement"]
 
 
 def edge_cost(state: RegistrarState, pair: PairState) -> float:
@@ -42,9 +43,39 @@ def edge_cost(state: RegistrarState, pair: PairState) -> float:
     return cost if pair.registered else cost + 1.0  # any registered path beats these
 
 
-def recompose(state: RegistrarState, t_ns: int) -> list[str]:
+@dataclass(frozen=True)
+class Refinement:
+    """One joint refinement: its inputs (``links`` by pair key, the same arrays; ``initial``
+    sensor2main transforms; ``anchors`` held fixed) and its output ``refined``. A solve
+    computes it off the owner's thread; :func:`recompose` reuses it when its own inputs are the
+    same (refine_jointly is deterministic), else refines anew."""
+
+    links: dict
+    initial: dict
+    anchors: frozenset
+    refined: dict
+
+    def fits(self, links: dict, initial: dict, anchors: set) -> bool:
+        return (
+            self.anchors == anchors
+            and self.links.keys() == links.keys()
+            and all(
+                all(x is y for x, y in zip(links[k], v, strict=True)) for k, v in self.links.items()
+            )
+            and self.initial.keys() == initial.keys()
+            and all(np.array_equal(initial[s].matrix, T.matrix) for s, T in self.initial.items())
+        )
+
+
+def recompose(
+    state: RegistrarState,
+    t_ns: int,
+    hint: Refinement | None = None,
+    record: list[Refinement] | None = None,
+) -> list[str]:
     """Each sensor's registration along the cheapest path of solved pairs to the main sensor;
-    the sensors whose published registration changed (stamped ``t_ns``, revision + 1)."""
+    the sensors whose published registration changed (stamped ``t_ns``, revision + 1).
+    hint: a refinement computed earlier, used if it fits; record: gets the refinement done."""
     changed = []
     names = state.sensors
     if state.main_sensor is None or state.main_sensor not in state.current:
@@ -62,7 +93,7 @@ def recompose(state: RegistrarState, t_ns: int) -> list[str]:
     _, pred = dijkstra(graph, indices=index[state.main_sensor], return_predecessors=True)
     composed = {s: _compose(state, s, _path(state, s, names, index, pred)) for s in names}
     if state.settings.joint_refinement:
-        composed = _refine(state, composed)
+        composed = _refine(state, composed, hint, record)
     for s in names:
         new = composed[s]
         old = state.current[s]
@@ -78,12 +109,16 @@ def recompose(state: RegistrarState, t_ns: int) -> list[str]:
 
 
 def _refine(
-    state: RegistrarState, composed: dict[str, SensorRegistration]
+    state: RegistrarState,
+    composed: dict[str, SensorRegistration],
+    hint: Refinement | None = None,
+    record: list[Refinement] | None = None,
 ) -> dict[str, SensorRegistration]:
     """Refine the chained transforms of registered sensors over every registered pair."""
-    links = [
-        (p.a, p.b, *p.link) for p in state.pairs.values() if p.registered and p.link is not None
-    ]
+    by_key = {
+        (p.a, p.b): p.link for p in state.pairs.values() if p.registered and p.link is not None
+    }
+    links = [(a, b, *link) for (a, b), link in by_key.items()]
     movable = {
         s
         for s, r in composed.items()
@@ -102,7 +137,12 @@ def _refine(
         and (s == state.main_sensor or s in state.fixed)
     }
     initial = {s: composed[s].transform for s in movable | anchors}
-    refined = refine_jointly(links, initial, anchors)
+    if hint is not None and hint.fits(by_key, initial, anchors):
+        refined = hint.refined
+    else:
+        refined = refine_jointly(links, initial, anchors)
+    if record is not None:
+        record.append(Refinement(by_key, initial, frozenset(anchors), refined))
     out = dict(composed)
     for s in movable:
         out[s] = replace(

@@ -44,21 +44,10 @@ from fusionkit.registration.state import (
 )
 from fusionkit.registration.status import see
 
-__all__ = [
-    "STATUSES",
-    "USER_MODES",
-    "DEPTH_BIAS_MODES",
-    "MARKER_JOINT",
-    "POOR_DIVERSITY_NOTE",
-    "STALE_NOTE",
-    "RegistrarSettings",
-    "SensorRegistration",
-    "PairStats",
-    "Registrar",
-    "CommandError",
-    "SolveJob",
-    "SolveResult",
-]
+# The vocabulary (declared once, in .state) and the facade.
+__all__ = ["Registrar", "RegistrarSettings", "SensorRegistration", "PairStats", "CommandError"]
+__all__ += ["STATUSES", "USER_MODES", "DEPTH_BIAS_MODES", "MARKER_JOINT"]
+__all__ += ["POOR_DIVERSITY_NOTE", "STALE_NOTE", "SolveJob", "SolveResult"]
 
 
 class Registrar(RegistrarState):

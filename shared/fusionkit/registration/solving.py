@@ -9,17 +9,21 @@
 3. :func:`apply` (on the owner's thread): the solutions into the pairs (a pair reset or
    restarted since the snapshot is left alone), the settled rule, then the transform graph.
 
-Run one after the other they are exactly the former in-place solve.
+The joint refinement of the graph (over every registered pair's inliers: the costly part) is
+done in step 2 on a shadow copy of the state and reused in step 3 when its inputs are the same
+(nothing changed meanwhile), else done again there. Run one after the other the steps compute
+exactly what the former in-place solve did.
 """
 
 from __future__ import annotations
 
-from dataclasses import dataclass, field
+from collections import deque
+from dataclasses import dataclass, field, replace
 
 import numpy as np
 
 from fusionkit.geometry import RigidTransform
-from fusionkit.registration.graph import recompose
+from fusionkit.registration.graph import Refinement, recompose
 from fusionkit.registration.solve import (
     PairSolution,
     correct_depth,
@@ -29,6 +33,7 @@ from fusionkit.registration.solve import (
 )
 from fusionkit.registration.state import (
     PairState,
+    PairStats,
     RegistrarSettings,
     RegistrarState,
     quat_delta,
@@ -41,37 +46,41 @@ __all__ = ["PairInput", "SolveJob", "SolveResult", "snapshot", "apply"]
 class PairInput:
     """One pair's cloud as copied at the snapshot: P, Q (n, 3) m, w (n,), joints (n,),
     t_ns (n,); ``initial`` the pair's previous b2a transform (None: solve from scratch).
-    ``pair`` and ``epoch`` say which pair it was: only :func:`apply` reads them, on the
-    owner's thread."""
+    ``generation`` and ``epoch`` say which pair's data they were."""
 
     key: tuple[str, str]
     arrays: tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]
     t_ns: np.ndarray
     initial: RigidTransform | None
-    pair: PairState = field(compare=False, repr=False)
-    epoch: int = 0
+    generation: int
+    epoch: int
 
 
 @dataclass(frozen=True)
 class SolveResult:
     """What :meth:`SolveJob.compute` found: per pair key its solution and inlier link
-    (P, Q, w depth-corrected), and the depth bias (m, per joint group) in use, or None to keep
-    the current one."""
+    (P, Q, w depth-corrected), the depth bias (m, per joint group) in use, or None to keep
+    the current one, and the joint refinement that applying them will need (if it fits)."""
 
     t_ns: int
     inputs: tuple[PairInput, ...]
     solutions: dict[tuple[str, str], PairSolution]
     links: dict[tuple[str, str], tuple[np.ndarray, np.ndarray, np.ndarray]]
     depth_bias_m: tuple[float, float, float] | None
+    refinement: Refinement | None = None
 
 
 @dataclass(frozen=True)
 class SolveJob:
-    """A snapshot of the pairs to solve at ``t_ns``; :meth:`compute` is pure."""
+    """A snapshot of the pairs to solve at ``t_ns``; :meth:`compute` is pure. ``shadow``: a
+    copy of the registrar's state without the clouds, on which compute applies its result to
+    do the joint refinement (the costly part of recomposing) off the owner's thread. A job is
+    computed once."""
 
     t_ns: int
     settings: RegistrarSettings
     pairs: tuple[PairInput, ...]
+    shadow: RegistrarState | None = field(default=None, compare=False, repr=False)
 
     def compute(self) -> SolveResult:
         st = self.settings
@@ -118,7 +127,12 @@ class SolveJob:
             )
             keep = inliers(residuals(sol.transform.rotation, sol.transform.translation, P, Q), w)
             links[p.key] = (P[keep], Q[keep], w[keep])
-        return SolveResult(self.t_ns, self.pairs, estimates, links, bias)
+        result = SolveResult(self.t_ns, self.pairs, estimates, links, bias)
+        if self.shadow is None or not st.joint_refinement:
+            return result
+        done: list[Refinement] = []
+        apply(self.shadow, result, record=done)
+        return replace(result, refinement=done[0] if done else None)
 
 
 def pool_depth_bias(st: RegistrarSettings, solutions) -> tuple[float, float, float]:
@@ -140,29 +154,61 @@ def snapshot(state: RegistrarState, t_ns: int) -> SolveJob:
             pair.cloud.arrays(),
             pair.cloud.times(),
             None if pair.stale else (pair.solution.transform if pair.solution else None),
-            pair,
+            pair.generation,
             pair.epoch,
         )
         for key, pair in ready
     )
-    return SolveJob(int(t_ns), st, pairs)
+    return SolveJob(int(t_ns), st, pairs, _shadow(state))
 
 
-def apply(state: RegistrarState, result: SolveResult) -> list[str]:
-    """Take a solve's result in and recompose; the sensors whose registration changed."""
+class _Count:
+    """Stands in for a cloud in a shadow state: only its size is read there."""
+
+    def __init__(self, n: int) -> None:
+        self._n = n
+
+    def __len__(self) -> int:
+        return self._n
+
+
+def _shadow(state: RegistrarState) -> RegistrarState:
+    """A copy of what solving and recomposing read (not the clouds, histories or counters)."""
+    shadow = RegistrarState(state.settings)
+    shadow.main_sensor, shadow.user_mode, shadow.frozen = (
+        state.main_sensor,
+        state.user_mode,
+        state.frozen,
+    )
+    shadow.pairs = {
+        k: replace(p, cloud=_Count(len(p.cloud)), recent=deque(), stats=PairStats())
+        for k, p in state.pairs.items()
+    }
+    shadow.fixed, shadow.restored = dict(state.fixed), dict(state.restored)
+    shadow.current = dict(state.current)
+    return shadow
+
+
+def apply(
+    state: RegistrarState, result: SolveResult, record: list[Refinement] | None = None
+) -> list[str]:
+    """Take a solve's result in and recompose; the sensors whose registration changed.
+    record: gets the joint refinement done (see :class:`~.graph.Refinement`)."""
     st = state.settings
     if result.depth_bias_m is not None:
         state.depth_bias_m = result.depth_bias_m
     for inp in result.inputs:
-        sol, pair = result.solutions.get(inp.key), inp.pair
-        if sol is None:
-            continue
-        if state.pairs.get(inp.key) is not pair or pair.epoch != inp.epoch:
+        sol, pair = result.solutions.get(inp.key), state.pairs.get(inp.key)
+        if (
+            sol is None
+            or pair is None
+            or (pair.generation, pair.epoch) != (inp.generation, inp.epoch)
+        ):
             continue  # reset or restarted (stale) while it was solved: its data are gone
         pair.link = result.links[inp.key]
         pair.stats.solves += 1
         _settle(st, pair, sol)
-    return recompose(state, result.t_ns)
+    return recompose(state, result.t_ns, result.refinement, record)
 
 
 def _settle(st: RegistrarSettings, pair: PairState, sol: PairSolution) -> None:

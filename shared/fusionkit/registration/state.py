@@ -10,6 +10,7 @@ functions over it (``sampling``, ``solving``, ``graph``, ``status``, ``commands`
 
 from __future__ import annotations
 
+import itertools
 from collections import deque
 from dataclasses import dataclass, field, replace
 
@@ -177,8 +178,9 @@ class PairStats:
 class PairState:
     """Sensor pair ``(a, b)``, a < b: the cloud maps b's camera (source) to a's (target).
 
-    epoch counts the restarts of its cloud (a stale pair's): a solve begun before one is not
-    applied (see :mod:`fusionkit.registration.solving`).
+    generation (unique in its registrar) and epoch (the restarts of its cloud, a stale
+    pair's) tell whether a solve begun earlier was of this pair's present data (see
+    :mod:`fusionkit.registration.solving`).
     """
 
     a: str
@@ -191,6 +193,7 @@ class PairState:
     stats: PairStats = field(default_factory=PairStats)
     markers: int = 0  # marker pairs in the cloud (approximate: those added)
     link: tuple | None = None  # (P, Q, w): the last solve's depth-corrected inliers
+    generation: int = 0
     epoch: int = 0
 
     @property
@@ -225,6 +228,7 @@ class RegistrarState:
         self.depth_bias_m: tuple[float, float, float] = (0.0, 0.0, 0.0)
         self.frames = 0
         self.out_of_order = 0
+        self._generations = itertools.count(1)
 
     @property
     def sensors(self) -> tuple[str, ...]:
@@ -237,7 +241,7 @@ class RegistrarState:
         if pair is None:
             st = self.settings
             cloud = PairCloud(st.cloud_capacity, st.cloud_cell_m, st.cloud_per_cell)
-            pair = self.pairs[(a, b)] = PairState(a, b, cloud)
+            pair = self.pairs[(a, b)] = PairState(a, b, cloud, generation=next(self._generations))
         return pair, s == b
 
     def pair_transform(self, pair: PairState) -> RigidTransform | None:
