@@ -48,12 +48,17 @@ from fusionkit.mesh.messages import (
     RegistrationMsg,
     ServiceStatsMsg,
 )
-from fusionkit.mesh.service import serve
 from fusionkit.mesh.session import MeshSettings, close_session, open_session
 from fusionkit.sim.rig import RigSimulator, default_rig
 from fusionkit_services.fuser.service import SERVICE, FuserConfig
 from fusionkit_services.fuser.service import main as fuser_main
-from tests.integration.meshutil import async_wait_until, free_port, wait_subscribed
+from tests.integration.meshutil import (
+    async_wait_until,
+    free_port,
+    loopback_pair,
+    run_service,
+    wait_subscribed,
+)
 
 pytestmark = [pytest.mark.integration, pytest.mark.slow]
 
@@ -219,44 +224,17 @@ class Watch:
         self._task.cancel()
 
 
-def _seed() -> tuple[str, MeshSettings, MeshSettings]:
-    seed = f"tcp/127.0.0.1:{free_port()}"
-    test = MeshSettings(listen=(seed,), multicast=False)
-    peer = MeshSettings(listen=("tcp/127.0.0.1:0",), connect=(seed,), multicast=False)
-    return seed, test, peer
-
-
-@contextlib.asynccontextmanager
-async def _fuser(peer: MeshSettings, cfg: FuserConfig):
-    stop = asyncio.Event()
-    task = asyncio.ensure_future(
-        serve(
-            SERVICE,
-            INSTANCE,
-            peer,
-            partial(fuser_main, cfg=cfg),
-            stats_period_s=0.5,
-            stop=stop,
-            handle_signals=False,
-        )
-    )
-    try:
-        yield task
-    finally:
-        stop.set()
-        code = await asyncio.wait_for(task, 15)
-        assert code == 0, f"fuser exited with {code}"
-
-
 @contextlib.asynccontextmanager
 async def _mesh(cfg: FuserConfig):
     """The test's session (the seed), the fuser, and the fuser answering."""
-    seed, test, peer = _seed()
-    session = await open_session(test)
+    pair = loopback_pair()
+    session = await open_session(pair.a)
     try:
-        async with _fuser(peer, cfg):
+        async with run_service(
+            SERVICE, pair.b, partial(fuser_main, cfg=cfg), instance=INSTANCE, stats_period_s=0.5
+        ):
             await async_wait_until(lambda: _settings(session), 15, 0.05, what="the fuser")
-            yield seed, session
+            yield pair.seed, session
     finally:
         await close_session(session)
 
