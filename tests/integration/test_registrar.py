@@ -10,7 +10,6 @@ the order they would arrive. The state file is always under the test's tmp dir.
 from __future__ import annotations
 
 import asyncio
-import contextlib
 import dataclasses
 import logging
 import threading
@@ -34,13 +33,17 @@ from fusionkit.mesh.messages import (
     RegistrationStateMsg,
     ServiceStatsMsg,
 )
-from fusionkit.mesh.service import serve
 from fusionkit.mesh.session import MeshSettings, close_session, open_session
 from fusionkit.registration.store import load_state
 from fusionkit.sim.rig import RigSimulator, default_rig
 from fusionkit_services.registrar.service import SERVICE, RegistrarConfig
 from fusionkit_services.registrar.service import main as registrar_main
-from tests.integration.meshutil import async_wait_until, free_port, wait_subscribed
+from tests.integration.meshutil import (
+    async_wait_until,
+    loopback_pair,
+    run_service,
+    wait_subscribed,
+)
 
 pytestmark = [pytest.mark.integration, pytest.mark.slow]
 
@@ -86,32 +89,16 @@ def feed() -> Feed:
 
 
 def _seed() -> tuple[str, MeshSettings, MeshSettings]:
-    seed = f"tcp/127.0.0.1:{free_port()}"
-    test = MeshSettings(listen=(seed,), multicast=False)
-    peer = MeshSettings(listen=("tcp/127.0.0.1:0",), connect=(seed,), multicast=False)
-    return seed, test, peer
+    """(seed endpoint, the test's settings (the seed), the registrar's settings)."""
+    pair = loopback_pair()
+    return pair.seed, pair.a, pair.b
 
 
-@contextlib.asynccontextmanager
-async def _registrar(peer: MeshSettings, cfg: RegistrarConfig):
-    stop = asyncio.Event()
-    task = asyncio.ensure_future(
-        serve(
-            SERVICE,
-            INSTANCE,
-            peer,
-            partial(registrar_main, cfg=cfg),
-            stats_period_s=0.5,
-            stop=stop,
-            handle_signals=False,
-        )
+def _registrar(peer: MeshSettings, cfg: RegistrarConfig):
+    """The registrar in this event loop (meshutil.run_service), stats every 0.5 s."""
+    return run_service(
+        SERVICE, peer, partial(registrar_main, cfg=cfg), instance=INSTANCE, stats_period_s=0.5
     )
-    try:
-        yield task
-    finally:
-        stop.set()
-        code = await asyncio.wait_for(task, 15)
-        assert code == 0, f"registrar exited with {code}"
 
 
 async def _state(session, timeout_s: float = 1.0) -> RegistrationStateMsg | None:
