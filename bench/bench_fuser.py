@@ -64,6 +64,7 @@ from fuser_scene import DELIVERY_MS, ERRORS_CM, FPS, NOISE_M, Scene, fusion_sour
 
 from fusionkit.fusion.fuser import Fuser
 from fusionkit.fusion.settings import FilterSettings, FuserSettings
+from fusionkit.pipeline.schedule import Tick, TickSchedule, fuse_time_ns, in_arrival_order
 from fusionkit.skeleton import JOINT_COUNT
 
 SENSORS = (2, 4, 8, 16, 32)
@@ -152,20 +153,21 @@ def run_scene(
     runs = [_Timed(name, st, scene) for name, st in plans.items()]
     clock, cpu = time.perf_counter_ns, time.thread_time_ns
     st0 = runs[0].settings
-    delay_ns = round(st0.delay_s * 1e9)
     lag_ns = round(st0.sensor_lag_s * 1e9)
-    if any(round(r.settings.delay_s * 1e9) != delay_ns for r in runs):
+    if any(r.settings.delay_s != st0.delay_s for r in runs):
         raise ValueError("the plans must share delay_s (one tick schedule)")
     t_start = int(scene.ticks[0]) + round(warmup_s * 1e9)
     newest: list[tuple | None] = [None] * len(scene.sensors)
     floor_wall, floor_cpu = array("q"), array("q")
-    fi, n_frames, n_runs = 0, len(scene.frames), len(runs)
+    fi, n_runs = 0, len(runs)
     timed = 0
-    for tick in scene.ticks:
-        tick = int(tick)
-        timing = tick >= t_start
-        while fi < n_frames and scene.frames[fi][0] <= tick:
-            _, i, args = scene.frames[fi]
+    # The pipeline's offline driver: each frame as it arrives, each tick on the schedule.
+    schedule = TickSchedule(FPS, int(scene.ticks[0]))
+    stream = in_arrival_order(schedule, scene.frames, lambda f: f[0], int(scene.ticks[-1]) + 1)
+    timing = False
+    for item in stream:
+        if not isinstance(item, Tick):  # a frame arrives
+            _, i, args = item
             for k in range(n_runs):
                 r = runs[(fi + k) % n_runs]
                 a, ca = clock(), cpu()
@@ -177,7 +179,10 @@ def run_scene(
                     r.add_since += b - a
             newest[i] = args
             fi += 1
-        t_fuse = tick - delay_ns
+            continue
+        tick = item.due_ns
+        timing = tick >= t_start
+        t_fuse = fuse_time_ns(tick, st0.delay_s)
         if not timing:  # warm-up: fused, not timed (nor profiled)
             for r in runs:
                 r.fuser.fuse(t_fuse)

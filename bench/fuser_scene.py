@@ -13,6 +13,7 @@ from benchutil import file_digests
 from fusionkit.fusion.fuser import quat_multiply
 from fusionkit.fusion.settings import FuserSettings
 from fusionkit.geometry import RigidTransform, look_at
+from fusionkit.pipeline.schedule import TickSchedule
 from fusionkit.registration.solve import DEPTH_GROUPS
 from fusionkit.sim.body import DEFAULT_BUILDS, forward_kinematics
 from fusionkit.sim.motion import MotionGenerator
@@ -160,8 +161,9 @@ def make_scene(n_sensors: int, n_people: int, seconds: float, seed: int) -> Scen
             frames.append((int(t_cap[j] + delay[j]), i, args))
     frames.sort(key=lambda f: f[0])
     tick_phase = rng.uniform(0, period_ns)
-    n_ticks = int((seconds * 1e9 - tick_phase) / period_ns)
-    ticks = t0 + np.round(tick_phase + np.arange(n_ticks) * period_ns).astype(np.int64)
+    # the fuser's own output schedule, anchored at a random phase to the captures
+    schedule = TickSchedule(FPS, t0 + round(tick_phase))
+    ticks = np.array([t.due_ns for t in schedule.ticks(t0 + round(seconds * 1e9))], np.int64)
     return Scene(sensors, sensor2main, grid_t, truth_main, frames, ticks, apart)
 
 
