@@ -106,6 +106,7 @@ def set_main(state: RegistrarState, sensor: str, t_ns: int) -> list[str]:
     old2new = new_main.inverse()
     for store in (state.fixed, state.restored):
         for s, reg in list(store.items()):
+            assert reg.transform is not None  # fixed and restored registrations have one
             T = replace(old2new, source="old", target=sensor).compose(
                 replace(reg.transform, target="old")
             )

@@ -39,6 +39,7 @@ __all__ = ["recompose", "edge_cost", "Refinement"]
 
 def edge_cost(state: RegistrarState, pair: PairState) -> float:
     """A solved pair's weight in the graph (m)."""
+    assert pair.solution is not None  # only solved pairs are edges
     cost = pair.solution.rms_m + state.settings.hop_penalty_m
     return cost if pair.registered else cost + 1.0  # any registered path beats these
 
@@ -76,7 +77,7 @@ def recompose(
     """Each sensor's registration along the cheapest path of solved pairs to the main sensor;
     the sensors whose published registration changed (stamped ``t_ns``, revision + 1).
     hint: a refinement computed earlier, used if it fits; record: gets the refinement done."""
-    changed = []
+    changed: list[str] = []
     names = state.sensors
     if state.main_sensor is None or state.main_sensor not in state.current:
         return changed
@@ -136,18 +137,22 @@ def _refine(
         and s not in movable
         and (s == state.main_sensor or s in state.fixed)
     }
-    initial = {s: composed[s].transform for s in movable | anchors}
+    initial: dict[str, RigidTransform] = {}
+    for s in movable | anchors:
+        T = composed[s].transform
+        assert T is not None  # registered sensors and anchors have a transform
+        initial[s] = T
     if hint is not None and hint.fits(by_key, initial, anchors):
         refined = hint.refined
     else:
         refined = refine_jointly(links, initial, anchors)
     if record is not None:
         record.append(Refinement(by_key, initial, frozenset(anchors), refined))
+    main = state.main_sensor
+    assert main is not None  # recompose returns early without a main sensor
     out = dict(composed)
     for s in movable:
-        out[s] = replace(
-            composed[s], transform=replace(refined[s], source=s, target=state.main_sensor)
-        )
+        out[s] = replace(composed[s], transform=replace(refined[s], source=s, target=main))
     return out
 
 
@@ -162,6 +167,7 @@ def _path(state: RegistrarState, s: str, names, index, pred) -> list[str]:
 
 def _compose(state: RegistrarState, s: str, path: list[str]) -> SensorRegistration:
     main = state.main_sensor
+    assert main is not None  # recompose returns early without a main sensor
     if s == main:
         return main_registration(s)
     if s in state.fixed:
@@ -180,16 +186,20 @@ def _compose(state: RegistrarState, s: str, path: list[str]) -> SensorRegistrati
     statuses, sources = [], []
     for here, there in hops:
         pair, here_is_source = state.pair(here, there)
-        edge = pair.solution.transform
-        edge = edge if here_is_source else edge.inverse()
+        hop = pair.solution
+        assert hop is not None  # a path runs along solved pairs only
+        edge = hop.transform if here_is_source else hop.transform.inverse()
         T = replace(edge, source=here, target=there).compose(T)
         statuses.append(hop_status(pair))
-        sources.append("marker" if pair.markers * 2 > pair.solution.inliers else "skeleton")
+        sources.append("marker" if pair.markers * 2 > hop.inliers else "skeleton")
         if there in state.fixed:
-            T = replace(state.fixed[there].transform, source=there, target=main).compose(T)
+            anchor = state.fixed[there].transform
+            assert anchor is not None  # fixed registrations always have a transform
+            T = replace(anchor, source=there, target=main).compose(T)
             break
     first, _ = state.pair(path[0], path[1])
     sol = first.solution
+    assert sol is not None
     status = path_status(statuses)
     if status == "converging" and restored is not None:
         return restored  # a restored registration stands until the data confirm a new one

@@ -8,6 +8,7 @@ left out of the next fit, until the inlier set stops changing.
 
 from __future__ import annotations
 
+from collections.abc import Iterable
 from dataclasses import dataclass
 
 import numpy as np
@@ -26,6 +27,7 @@ __all__ = [
     "correct_depth",
     "inliers",
     "refine_jointly",
+    "float3",
 ]
 
 _J = JointType
@@ -37,6 +39,15 @@ DEPTH_GROUPS[[_J.ShoulderLeft, _J.ShoulderRight, _J.HipLeft, _J.HipRight]] = 1
 DEPTH_GROUPS[JOINT_COUNT] = -1
 DEPTH_GROUPS.setflags(write=False)
 _TORSO = (int(_J.SpineBase), int(_J.SpineMid))
+
+
+def float3(values: Iterable[float]) -> tuple[float, float, float]:
+    """``values`` as three floats (an extent, a depth bias per joint group); ValueError unless
+    there are exactly three."""
+    v = [float(x) for x in values]
+    if len(v) != 3:
+        raise ValueError(f"expected 3 numbers, got {len(v)}")
+    return v[0], v[1], v[2]
 
 
 @dataclass(frozen=True)
@@ -101,7 +112,7 @@ def diversity(
     if len(Q) < 3:
         return Diversity((0.0, 0.0, 0.0), 0, True)
     ev = np.linalg.eigvalsh(np.cov(Q.T))[::-1]
-    extent = tuple(float(np.sqrt(max(v, 0.0))) for v in ev)
+    extent = float3(np.sqrt(max(v, 0.0)) for v in ev)
     where = np.isin(joints, (*_TORSO, JOINT_COUNT))
     floor = Q[where][:, [0, 2]]
     cells = len(np.unique(np.floor(floor / floor_cell_m).astype(np.int64), axis=0))
@@ -160,9 +171,13 @@ def refine_jointly(
             src, dst, ws = [], [], []
             for a, b, P, Q, w in links:
                 if s == b and a in T:
-                    src.append(P), dst.append(T[a].apply(Q)), ws.append(w)
+                    src.append(P)
+                    dst.append(T[a].apply(Q))
+                    ws.append(w)
                 elif s == a and b in T:
-                    src.append(Q), dst.append(T[b].apply(P)), ws.append(w)
+                    src.append(Q)
+                    dst.append(T[b].apply(P))
+                    ws.append(w)
             if not src:
                 continue
             R, t = kabsch(np.concatenate(src), np.concatenate(dst), np.concatenate(ws))
@@ -326,6 +341,6 @@ def solve_pair(
         int(inl.sum()),
         n,
         diversity(Q0[inl], joints[inl]),
-        tuple(float(b) for b in beta),
-        tuple(float(v) for v in beta_var),
+        float3(beta),
+        float3(beta_var),
     )

@@ -18,15 +18,19 @@ exactly what the former in-place solve did.
 from __future__ import annotations
 
 from collections import deque
+from collections.abc import Iterable
 from dataclasses import dataclass, field, replace
+from typing import cast
 
 import numpy as np
 
 from fusionkit.geometry import RigidTransform
+from fusionkit.registration.cloud import PairCloud
 from fusionkit.registration.graph import Refinement, recompose
 from fusionkit.registration.solve import (
     PairSolution,
     correct_depth,
+    float3,
     inliers,
     residuals,
     solve_pair,
@@ -84,13 +88,16 @@ class SolveJob:
 
     def compute(self) -> SolveResult:
         st = self.settings
-        mode = {
-            "prior": tuple(st.depth_bias_prior_m),
+        # The settings type promises three numbers; tuple() keeps a caller's list a tuple.
+        prior = cast("tuple[float, float, float]", tuple(st.depth_bias_prior_m))
+        modes: dict[str, str | tuple[float, float, float]] = {
+            "prior": prior,
             "pooled": "estimate",
             "per-pair": "estimate",
             "off": "off",
-        }[st.depth_bias]
-        bias = tuple(st.depth_bias_prior_m) if st.depth_bias == "prior" else None
+        }
+        mode = modes[st.depth_bias]
+        bias = prior if st.depth_bias == "prior" else None
         estimates: dict[tuple[str, str], PairSolution] = {}
         for p in self.pairs:
             try:
@@ -135,13 +142,15 @@ class SolveJob:
         return replace(result, refinement=done[0] if done else None)
 
 
-def pool_depth_bias(st: RegistrarSettings, solutions) -> tuple[float, float, float]:
+def pool_depth_bias(
+    st: RegistrarSettings, solutions: Iterable[PairSolution]
+) -> tuple[float, float, float]:
     """Inverse-variance mean of the pairs' depth-bias estimates and the prior, per group."""
     beta = np.array([st.depth_bias_prior_m, *[s.depth_bias_m for s in solutions]])
     var = np.array([np.square(st.depth_bias_prior_sd_m), *[s.depth_bias_var for s in solutions]])
     w = np.where(np.isfinite(var), 1.0 / var, 0.0)
     pooled = (w * beta).sum(axis=0) / w.sum(axis=0)
-    return tuple(float(b) for b in pooled)
+    return float3(pooled)
 
 
 def snapshot(state: RegistrarState, t_ns: int) -> SolveJob:
@@ -181,7 +190,10 @@ def _shadow(state: RegistrarState) -> RegistrarState:
         state.frozen,
     )
     shadow.pairs = {
-        k: replace(p, cloud=_Count(len(p.cloud)), recent=deque(), stats=PairStats())
+        # A stand-in, typed as the cloud it replaces: the shadow only reads len(cloud).
+        k: replace(
+            p, cloud=cast(PairCloud, _Count(len(p.cloud))), recent=deque(), stats=PairStats()
+        )
         for k, p in state.pairs.items()
     }
     shadow.fixed, shadow.restored = dict(state.fixed), dict(state.restored)

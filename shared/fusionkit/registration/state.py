@@ -192,7 +192,8 @@ class PairState:
     recent: deque = field(default_factory=deque)  # (t_ns, median residual m) when registered
     stats: PairStats = field(default_factory=PairStats)
     markers: int = 0  # marker pairs in the cloud (approximate: those added)
-    link: tuple | None = None  # (P, Q, w): the last solve's depth-corrected inliers
+    # (P, Q, w): the last solve's depth-corrected inliers
+    link: tuple[np.ndarray, np.ndarray, np.ndarray] | None = None
     generation: int = 0
     epoch: int = 0
 
@@ -248,6 +249,7 @@ class RegistrarState:
         """b2a for matching and stale checks: the pair's own settled solution, else one derived
         from restored or fixed transforms of both ends."""
         if pair.registered:
+            assert pair.solution is not None  # registered implies solved
             return pair.solution.transform
         if pair.stale:
             return None

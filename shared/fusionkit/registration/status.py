@@ -98,7 +98,7 @@ def differs(settings: RegistrarSettings, old: SensorRegistration, new: SensorReg
         return True
     if (old.transform is None) != (new.transform is None):
         return True
-    if old.transform is None:
+    if old.transform is None or new.transform is None:  # both None, as checked above
         return False
     d_deg, d_m = quat_delta(old.transform, new.transform)
     return d_deg >= settings.publish_deg or d_m >= settings.publish_m
