@@ -447,6 +447,28 @@ def test_snapshot_restores_at_once(poses, tmp_path):
     assert fresh.pair_transform(fresh.pair("k0", "k1")[0]) is not None
 
 
+def test_a_file_without_a_main_sensor_restores_under_the_first_saved_one(poses):
+    reg = Registrar(_fast())
+    _feed(reg, poses[:2400], CAMS)
+    snap = reg.snapshot()
+    assert reg.registration("k1").transform is not None
+    snap["main_sensor"] = None
+    fresh = Registrar(_fast(main_sensor=None))
+    fresh.restore(snap, 0)
+    assert fresh.main_sensor == "k0"
+    for sid in fresh.sensors:
+        assert fresh.registration(sid).main_sensor == "k0"
+
+
+def test_a_saved_extent_of_other_than_three_numbers_is_refused(poses):
+    reg = Registrar(_fast())
+    _feed(reg, poses[:400], CAMS)
+    snap = reg.snapshot()
+    snap["sensors"]["k1"]["diversity"]["extent_m"] = [0.1, 0.2]
+    with pytest.raises(ValueError, match="sensors.k1.*3 numbers"):
+        Registrar(_fast()).restore(snap, 0)
+
+
 def test_state_files_are_refused_with_a_reason(tmp_path):
     assert load_state(tmp_path / "missing.json") is None
     bad = tmp_path / "bad.json"

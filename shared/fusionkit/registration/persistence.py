@@ -7,17 +7,18 @@ The file itself is written atomically by :mod:`fusionkit.registration.store`.
 from __future__ import annotations
 
 from dataclasses import replace
+from typing import Any
 
 from fusionkit.geometry import RigidTransform
 from fusionkit.registration.graph import recompose
-from fusionkit.registration.solve import Diversity
+from fusionkit.registration.solve import Diversity, float3
 from fusionkit.registration.state import STATUSES, RegistrarState, SensorRegistration
 from fusionkit.registration.status import see
 
 __all__ = ["snapshot", "restore"]
 
 
-def _parse_saved(s: str, d, main: str | None) -> SensorRegistration:
+def _parse_saved(s: str, d: Any, main: str) -> SensorRegistration:
     try:
         T = None if d["transform"] is None else RigidTransform.from_dict(d["transform"])
         div = d["diversity"]
@@ -34,7 +35,7 @@ def _parse_saved(s: str, d, main: str | None) -> SensorRegistration:
             rms_cm=None if d["rms_cm"] is None else float(d["rms_cm"]),
             samples=int(d["samples"]),
             diversity=Diversity(
-                tuple(float(v) for v in div["extent_m"]),
+                float3(div["extent_m"]),
                 int(div["floor_cells"]),
                 bool(div["poor"]),
             ),
@@ -93,7 +94,9 @@ def restore(state: RegistrarState, snap: dict, t_ns: int) -> list[str]:
     sensors = snap.get("sensors", {})
     if not isinstance(sensors, dict):
         raise ValueError("registration state: sensors: expected an object of sensor ids")
-    parsed = [_parse_saved(s, d, main or state.main_sensor) for s, d in sensors.items()]
+    # Neither the file nor the registrar has a main sensor: the first saved one becomes it (see).
+    main_of = main or state.main_sensor or next((str(s) for s in sensors), "")
+    parsed = [_parse_saved(s, d, main_of) for s, d in sensors.items()]
     # Everything parsed: only now change the state (a bad file changes nothing).
     if main is not None and main != state.main_sensor:
         if state.main_sensor is not None:
