@@ -24,9 +24,11 @@ from __future__ import annotations
 
 from collections.abc import Callable
 from dataclasses import dataclass, field
+from typing import Protocol
 
 import numpy as np
 
+from fusionkit.frames import BodyFrame
 from fusionkit.heuristics import FEATURES
 from fusionkit.sim.body import DEFAULT_BUILDS, BodyBuild
 from fusionkit.sim.motion import MOTION_TYPES
@@ -169,7 +171,15 @@ def true_joint_error_cm(
     return np.linalg.norm(positions_cam - truth_cam, axis=-1) * 100.0
 
 
-def _default_tracker():
+class FeatureTracker(Protocol):
+    """What :func:`build_study` needs of a heuristics tracker (as HeuristicsTracker)."""
+
+    def features(self, frame: BodyFrame) -> np.ndarray:
+        """Feature rows of a frame: (len(frame.bodies) * 25, len(FEATURES))."""
+        ...
+
+
+def _default_tracker() -> FeatureTracker:
     from fusionkit.heuristics import HeuristicsTracker
 
     return HeuristicsTracker()
@@ -188,7 +198,7 @@ def build_study(
     cfg: StudyConfig | None = None,
     progress: Callable[[float], None] | None = None,
     *,
-    tracker_factory: Callable[[], object] | None = None,
+    tracker_factory: Callable[[], FeatureTracker] | None = None,
 ) -> StudyData:
     """Simulate the study and label every kept joint row with its true error.
 

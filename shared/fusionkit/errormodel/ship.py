@@ -188,8 +188,8 @@ def model_card(report: dict, shipped: dict[str, dict], command: str) -> str:
         cells = []
         for kind in ("state_linear", "linear", "gamma", "boosting"):
             per = report["models"][kind].get("per_joint_offset_cm") or {}
-            vals = [per.get(JOINT_NAMES[j]) for j in joints]
-            vals = [v for v in vals if v is not None]
+            found = [per.get(JOINT_NAMES[j]) for j in joints]
+            vals = [v for v in found if v is not None]
             cells.append(_fmt(float(np.mean(vals))) if vals else "—")
         lines.append(f"| {group} | " + " | ".join(cells) + " |")
     ranking = report.get("ranking_as_in_paper")

@@ -124,7 +124,8 @@ def intrinsics_from_dict(d: Mapping, where: str = "intrinsics") -> Intrinsics:
     dist = _array(_get(d, "dist", where), (5,), _join(where, "dist"))
     width = _int(_get(d, "width", where), _join(where, "width"), lo=1)
     height = _int(_get(d, "height", where), _join(where, "height"), lo=1)
-    return Intrinsics(**vals, dist=tuple(float(k) for k in dist), width=width, height=height)
+    k1, k2, p1, p2, k3 = (float(k) for k in dist)  # shape (5,), checked by _array
+    return Intrinsics(**vals, dist=(k1, k2, p1, p2, k3), width=width, height=height)
 
 
 def sensor_info_to_dict(info: SensorInfo) -> dict:

@@ -3,13 +3,14 @@
 from __future__ import annotations
 
 import gzip
+import io
 import logging
 import os
 import time
 from collections.abc import Iterable, Mapping
 from datetime import UTC, datetime
 from pathlib import Path
-from typing import IO, Any
+from typing import Any
 
 import orjson
 
@@ -84,13 +85,13 @@ class RecordingWriter:
         except TypeError as e:  # orjson.JSONEncodeError is a TypeError
             raise ValueError(f"header: meta or sensor extra is not JSON-serialisable: {e}") from e
         try:
-            self._raw: IO[bytes] = open(self.tmp_path, "xb")  # noqa: SIM115 - closed by close()
+            self._raw: io.BufferedWriter = open(self.tmp_path, "xb")  # noqa: SIM115 - closed by close()
         except FileExistsError:
             raise FileExistsError(
                 f"{self.tmp_path} exists: an unfinished recording (a crashed writer?) — read it "
                 "with read_recording(), then move or delete it"
             ) from None
-        self._out: IO[bytes] = (
+        self._out: io.BufferedIOBase = (
             gzip.GzipFile(filename="", mode="wb", fileobj=self._raw, mtime=0)
             if self.path.name.endswith(".gz")
             else self._raw

@@ -15,6 +15,7 @@ from __future__ import annotations
 from dataclasses import dataclass
 
 import numpy as np
+import numpy.typing as npt
 
 from fusionkit.fusion.filters import (
     LATERAL,
@@ -109,7 +110,16 @@ class Fuser:
             self._input_filters.clear()
         self.settings = settings
 
-    def add_frame(self, sensor_id, t_ns, tracking_ids, positions, states, orientations, errors_cm):
+    def add_frame(
+        self,
+        sensor_id: str,
+        t_ns: int,
+        tracking_ids: npt.ArrayLike,
+        positions: npt.ArrayLike,
+        states: npt.ArrayLike,
+        orientations: npt.ArrayLike,
+        errors_cm: npt.ArrayLike,
+    ) -> None:
         """One rated frame of ``sensor_id`` captured at ``t_ns`` (mesh time). Arrays: see
         :func:`~.sync.check_frame`; ValueError naming the field when they are malformed."""
         ids, P, S, Q, E = check_frame(tracking_ids, positions, states, orientations, errors_cm)
@@ -126,9 +136,9 @@ class Fuser:
             E = E.copy()
             for b, tid in enumerate(ids):
                 key = (sensor_id, int(tid))
-                kf, t_prev = self._error_filters.get(key, (RandomWalkKalman(), t_ns))
-                E[b] = kf.update(E[b], (t_ns - t_prev) / 1e9)
-                self._error_filters[key] = (kf, t_ns)
+                ef, t_last = self._error_filters.get(key, (RandomWalkKalman(), t_ns))
+                E[b] = ef.update(E[b], (t_ns - t_last) / 1e9)
+                self._error_filters[key] = (ef, t_ns)
         buf = self._buffers.get(sensor_id)
         if buf is None:
             buf = self._buffers[sensor_id] = SensorBuffer(sensor_id)

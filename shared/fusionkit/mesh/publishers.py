@@ -100,7 +100,8 @@ class LatchedPublisher:
             cache=zext.CacheConfig(max_samples=1),
             publisher_detection=True,
             # Without miss detection a cache needs HLC timestamps (timestamping/enabled).
-            sample_miss_detection=zext.MissDetectionConfig(),
+            # zenoh's stub omits the defaults (None) of heartbeat and sporadic_heartbeat.
+            sample_miss_detection=zext.MissDetectionConfig(),  # type: ignore[call-arg]
         )
 
     def put(self, payload: bytes, *, attachment: bytes | None = None) -> None:

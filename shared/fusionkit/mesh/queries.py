@@ -112,7 +112,9 @@ async def aget(
         sample = reply.ok
         if sample is not None:
             return Reply(str(sample.key_expr), sample.payload.to_bytes(), True, None)
-        raw = reply.err.payload.to_bytes()
+        error = reply.err
+        assert error is not None  # a reply without a sample carries an error
+        raw = error.payload.to_bytes()
         return Reply(query_key, raw, False, raw.decode("utf-8", errors="replace"))
 
     def start(handler: zenoh.handlers.Callback) -> None:
@@ -217,7 +219,8 @@ class AsyncQueryable(BufferedEntity[zenoh.Query]):
             body = query.payload
             request = QueryRequest(
                 key_expr=str(query.key_expr),
-                parameters=dict(query.parameters),
+                # zenoh's stub types Parameters.__iter__ as returning a list, not an iterator.
+                parameters=dict(query.parameters),  # type: ignore[call-overload]
                 payload=body.to_bytes() if body is not None else None,
             )
             result = self._handler(request)
