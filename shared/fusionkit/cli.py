@@ -17,6 +17,7 @@ from __future__ import annotations
 import argparse
 import sys
 from pathlib import Path
+from typing import TypedDict
 
 from fusionkit.sim.motion import MOTION_TYPES
 
@@ -62,8 +63,13 @@ def _stage_bar(desc: str):
     return bar, update
 
 
+class _QuickEval(TypedDict):
+    participants: int
+    duration_s: float
+
+
 #: ``fusionkit eval --quick``: 1 participant x 20 s.
-QUICK_EVAL = {"participants": 1, "duration_s": 20.0}
+QUICK_EVAL: _QuickEval = {"participants": 1, "duration_s": 20.0}
 #: ``fusionkit eval --rig``: the half-size of the square people move in (m).
 EVAL_RIGS = {"default": 1.5, "wide": 2.0}
 

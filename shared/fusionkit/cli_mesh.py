@@ -58,7 +58,7 @@ async def _sub(args: argparse.Namespace) -> int:
             async with asyncio.timeout(args.timeout):
                 async for r in sub:
                     line, err = _line(r.key, r.payload)
-                    if err:
+                    if line is None:
                         print(err, file=sys.stderr)
                         continue
                     _write(line)
@@ -92,7 +92,7 @@ async def _get(args: argparse.Namespace) -> int:
             print(f"{r.key or args.selector}: error reply: {r.error}", file=sys.stderr)
             continue
         line, err = _line(r.key, r.payload)
-        if err:
+        if line is None:
             print(err, file=sys.stderr)
             continue
         _write(line)
@@ -128,17 +128,17 @@ async def _ps(args: argparse.Namespace) -> int:
     rows = [("SERVICE", "INSTANCE", "UPTIME", "IN", "OUT", "DROPPED", "BAD", "P99 MS")]
     for key in alive:
         service, instance = service_instance_of(key)
-        m = stats.get((service, instance))
-        if m is None:
+        seen = stats.get((service, instance))
+        if seen is None:
             rows.append((service, instance, "?", "", "", "", "", ""))
             continue
-        c = m.counters
-        p99 = m.latency_ms.get("p99")
+        c = seen.counters
+        p99 = seen.latency_ms.get("p99")
         rows.append(
             (
                 service,
                 instance,
-                f"{m.uptime_s:.0f}s",
+                f"{seen.uptime_s:.0f}s",
                 str(c.get("messages_in", 0)),
                 str(c.get("messages_out", 0)),
                 str(c.get("dropped", 0)),
@@ -149,9 +149,9 @@ async def _ps(args: argparse.Namespace) -> int:
     if len(rows) == 1:
         print("no live services found (is `fusionkit up` running?)", file=sys.stderr)
         return 1
-    widths = [max(len(r[i]) for r in rows) for i in range(len(rows[0]))]
-    for r in rows:
-        print("  ".join(c.ljust(w) for c, w in zip(r, widths, strict=True)).rstrip())
+    widths = [max(len(row[i]) for row in rows) for i in range(len(rows[0]))]
+    for row in rows:
+        print("  ".join(c.ljust(w) for c, w in zip(row, widths, strict=True)).rstrip())
     return 0
 
 

@@ -16,11 +16,15 @@ from __future__ import annotations
 
 import argparse
 import sys
+from typing import TYPE_CHECKING
 
 import orjson
 
 from fusionkit.cli_common import _run, _settings, _write
 from fusionkit.mesh.config import add_common_arguments
+
+if TYPE_CHECKING:
+    from fusionkit.mesh.messages import RegistrationStateMsg
 
 __all__ = [
     "add_registration_commands",
@@ -134,13 +138,13 @@ def _fmt(v: float | None, digits: int) -> str:
     return "" if v is None else f"{v:.{digits}f}"
 
 
-def registration_table(state) -> list[str]:
+def registration_table(state: RegistrationStateMsg) -> list[str]:
     """The lines ``fusionkit registration show`` prints for a RegistrationStateMsg."""
     head = (
         f"{state.service}/{state.instance}: main sensor {state.main_sensor or '(none yet)'}, "
         f"user mode {state.user_mode}" + (", FROZEN" if state.frozen else "")
     )
-    rows = [
+    rows: list[tuple[str, ...]] = [
         (
             "SENSOR",
             "STATUS",

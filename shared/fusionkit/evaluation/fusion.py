@@ -17,6 +17,7 @@ from __future__ import annotations
 import dataclasses
 from collections.abc import Callable
 from dataclasses import dataclass, field
+from typing import Any
 
 import numpy as np
 
@@ -198,8 +199,8 @@ def run_config(
     errs, ids_per_session, extra_users, ticks_total = [], [], 0, 0
     for session in prep.sessions:
         fuser = Fuser(settings)
-        for s, t in prep.registrations.items():
-            fuser.set_registration(s, t)
+        for s, transform in prep.registrations.items():
+            fuser.set_registration(s, transform)
         ticked = _ticked(session, settings.rate_hz)
         t_fuse = [fuse_time_ns(tick.due_ns, settings.delay_s) for tick, _ in ticked]
         truth = truth_at(session, np.array(t_fuse, dtype=np.int64), prep.world2main)
@@ -266,7 +267,9 @@ def score_baselines(prep: Prepared, rate_hz: float = 30.0) -> dict:
                 fused = fn(obs)
                 if fused is not None:
                     per_method[m].append(np.linalg.norm(fused - X, axis=-1) * 100)
-    out = {f"sensor:{s}": np.array(v).reshape(-1, JOINT_COUNT) for s, v in per_sensor.items()}
+    out: dict[str, Any] = {
+        f"sensor:{s}": np.array(v).reshape(-1, JOINT_COUNT) for s, v in per_sensor.items()
+    }
     out.update({m: np.array(v).reshape(-1, JOINT_COUNT) for m, v in per_method.items()})
     out["_ticks"] = ticks_total
     return out
@@ -276,7 +279,7 @@ def score_baselines(prep: Prepared, rate_hz: float = 30.0) -> dict:
 
 DELAYS_MS = (0, 17, 35, 70)  # the output delays the evaluation compares
 #: What the evaluation varies against the final configuration, beside the filters.
-VARIANTS = {
+VARIANTS: dict[str, dict[str, Any]] = {
     "paper weights (power 1)": {"weight_power": 1.0},
     "bone model rebuilt from the root (paper)": {"data_model": "bone", "bone_anchor": "root"},
     "no lag compensation": {"sensor_lag_s": 0.0},
@@ -418,7 +421,8 @@ def evaluate(
     cache = _run_all(prep, [st for _, _, st in runs], workers, progress)
     for section, name, st in runs:
         key = repr(st.to_dict())
-        s = None if cache[key] is None else dict(cache[key])
+        cached = cache[key]
+        s = None if cached is None else dict(cached)
         if section == "final":
             report["final"] = s
         elif s is not None and section == "filters":
@@ -437,10 +441,9 @@ def evaluate(
         if k.startswith("sensor:")
     }
     report["sensors"] = sensors
-    best = min(
-        (s for s in sensors if sensors[s]), key=lambda s: sensors[s]["mean_cm"], default=None
-    )
-    report["best_single"] = None if best is None else {**sensors[best], "sensor": best}
+    scored = {s: v for s, v in sensors.items() if v}
+    best = min(scored, key=lambda s: scored[s]["mean_cm"], default=None)
+    report["best_single"] = None if best is None else {**scored[best], "sensor": best}
     for m in BASELINES:
         report[m] = summarise(base[m], len(base[m]) / max(n_ticks, 1))
     fm = report["final"]["mean_cm"] if report["final"] else float("nan")

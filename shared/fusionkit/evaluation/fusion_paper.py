@@ -115,8 +115,8 @@ def table1_row(s: dict | None, group: str) -> tuple[float | None, float | None]:
     if _ok(s.get("mean_cm")):
         return s.get("mean_cm"), s.get("sd_cm")
     pj = s.get("per_joint") or {}
-    rows = [pj.get(JOINT_NAMES[j]) for j in _TABLE1_JOINTS]
-    rows = [r for r in rows if r and _ok(r.get("mean_cm")) and _ok(r.get("sd_cm"))]
+    found = [pj.get(JOINT_NAMES[j]) for j in _TABLE1_JOINTS]
+    rows = [r for r in found if r and _ok(r.get("mean_cm")) and _ok(r.get("sd_cm"))]
     if not rows:
         return None, None
     m = sum(r["mean_cm"] for r in rows) / len(rows)

@@ -34,12 +34,12 @@ def _plot_groups(report: dict, p: dict, plt, path: Path) -> None:
     groups = (*JOINT_GROUPS, "Mean")
     sensor = (report.get("best_single") or {}).get("sensor", "?")
     paper_rows = p["table1"]
-    series = [
+    summaries = [
         ("fused (final)", report.get("final"), "#c0392b"),
         ("mean of tracked joints", report.get("tracked_mean"), "#e0a030"),
         (f"best single Kinect ({sensor})", report.get("best_single"), "#8c8c8c"),
     ]
-    series = [(label, [table1_row(s, g)[0] for g in groups], c) for label, s, c in series]
+    series = [(label, [table1_row(s, g)[0] for g in groups], c) for label, s, c in summaries]
     series.append(
         ("paper FusionKit", [paper_rows.get(g, {}).get("fusionkit_cm") for g in groups], "#4a7ab5")
     )

@@ -19,6 +19,7 @@ be ``None`` (a method that produced no output), shown as "—".
 from __future__ import annotations
 
 from pathlib import Path
+from typing import Any
 
 from fusionkit.atomic import write_atomic
 from fusionkit.evaluation.fusion_paper import (
@@ -84,7 +85,7 @@ def rank_combinations(report: dict) -> dict:
         if _ok(_mean(combos.get(f"{dm}/{ap}")))
     }
     paper = _paper(report)["ranking"]
-    out = {
+    out: dict[str, Any] = {
         "ranking": None,
         "data_models": {},
         "approaches": {},
@@ -93,7 +94,7 @@ def rank_combinations(report: dict) -> dict:
         "differences": [],
     }
     if m:
-        out["best"] = "/".join(min(m, key=m.get))
+        out["best"] = "/".join(min(m, key=m.__getitem__))
     both = [ap for ap in APPROACHES if all((dm, ap) in m for dm in DATA_MODELS)]
     full = [dm for dm in DATA_MODELS if all((dm, ap) in m for ap in APPROACHES)]
     if not both or not full:
@@ -134,7 +135,7 @@ def rank_combinations(report: dict) -> dict:
             )
     out["differences"] = diffs
     out["as_in_paper"] = not diffs
-    best_dm = min(dms, key=dms.get)
+    best_dm = min(dms, key=dms.__getitem__)
     sentence = (
         f"Ranking here: {out['ranking']} (data models by their mean over the approaches: "
         + ", ".join(f"{k} {v:.2f} cm" for k, v in dms.items())
@@ -323,7 +324,8 @@ def _filters(report: dict) -> list[str]:
     ]
     for name, s in (report.get("filters") or {}).items():
         state = s.get("state") if s else None
-        final_state = {"on": "off", "off": "on"}.get(state, _DASH)
+        flipped: dict[str | None, str] = {"on": "off", "off": "on"}
+        final_state = flipped.get(state, _DASH)
         lines.append(
             f"| {name} | {final_state} | {state or _DASH} | {_f(_mean(s))} | {_f(_sd(s))} "
             f"| {_cov(s)} | {_signed(_delta(_mean(s), fm))} |"

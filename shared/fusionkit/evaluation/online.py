@@ -37,6 +37,7 @@ import math
 import time
 from collections.abc import Callable
 from pathlib import Path
+from typing import TYPE_CHECKING
 
 import numpy as np
 
@@ -72,6 +73,9 @@ from fusionkit.pipeline.schedule import (
     period_ns,
 )
 from fusionkit.sim.rig import RigSpec
+
+if TYPE_CHECKING:
+    from fusionkit.capture.base import CapturedFrame, CapturedTruth
 
 __all__ = [
     "REGISTRATION_ALLOWANCE_CM",
@@ -200,8 +204,8 @@ def run_offline(
                 registered_ns = t_cap
         elif len(registrar.sensors) != n_known:
             place()
-        if progress is not None and ev.due_ns - shown >= 1_000_000_000:  # every simulated s
-            shown = ev.due_ns
+        if progress is not None and _due_ns(ev) - shown >= 1_000_000_000:  # every simulated s
+            shown = _due_ns(ev)
             progress(min(max((shown - epoch) / (b - epoch), 0.0), 1.0))
     source.close()
     world2main = rig.sensors[0].cam2world.inverse()
@@ -226,8 +230,9 @@ def run_offline(
     return out
 
 
-def _due_ns(event) -> int:
+def _due_ns(event: CapturedFrame | CapturedTruth) -> int:
     """When a capture event arrives (its ``due_ns``: wall time = simulated time here)."""
+    assert event.due_ns is not None  # a simulated source paces every event
     return event.due_ns
 
 

@@ -227,7 +227,7 @@ async def _measure(spec: OnlineSpec, port: int, progress: Progress) -> LiveRun:
         lo, hi = STAGES["starting"]
         progress("starting", lo)
         await _until(
-            lambda: len(watch.shifts) >= SHIFT_FRAMES and watch.frames,
+            lambda: len(watch.shifts) >= SHIFT_FRAMES and bool(watch.frames),
             spec.start_timeout_s,
             f"the mesh published no fused frames within {spec.start_timeout_s:g} s",
         )
@@ -248,6 +248,7 @@ async def _measure(spec: OnlineSpec, port: int, progress: Progress) -> LiveRun:
                 f"not every sensor registered within {spec.register_timeout_s:g} s: {states}"
             ) from None
         at_registered = watch.transforms()
+        assert watch.registered_ns is not None  # all_registered() returned true
         registered_s = (watch.registered_ns - shift) / 1e9
         reg_s = max(math.ceil(registered_s), 1)
         window = (shift + reg_s * 1_000_000_000, shift + int((reg_s + spec.duration_s) * 1e9))
@@ -259,7 +260,7 @@ async def _measure(spec: OnlineSpec, port: int, progress: Progress) -> LiveRun:
                 "measuring",
                 lo + (hi - lo) * min(max((t - window[0]) / (window[1] - window[0]), 0), 1),
             )
-            return t >= window[1] and watch.truth_t and watch.truth_t[-1] >= window[1]
+            return t >= window[1] and bool(watch.truth_t) and watch.truth_t[-1] >= window[1]
 
         await _until(
             measured,

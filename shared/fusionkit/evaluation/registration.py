@@ -87,7 +87,8 @@ class EvalResult:
                     "status": tr.status,
                 },
             }
-        times = [v["seconds_to_registered"] for v in sensors.values()]
+        times = [tr.seconds_to_registered for tr in self.traces.values()]
+        known = [t for t in times if t is not None]
         return {
             "main_sensor": self.main_sensor,
             "duration_s": self.duration_s,
@@ -95,7 +96,7 @@ class EvalResult:
             "sensors_total": len(self.rig.sensors),
             "people": len(self.rig.people),
             "motion": sorted({p.motion for p in self.rig.people}),
-            "seconds_to_registered": None if None in times else max(times),
+            "seconds_to_registered": None if len(known) < len(times) else max(known),
             "depth_bias_m": list(self.registrar.depth_bias_m),
             "settings": {
                 "user_mode": self.registrar.settings.user_mode,
@@ -183,7 +184,7 @@ def evaluate(
     return EvalResult(rig, duration_s, registrar.main_sensor or main, traces, registrar)
 
 
-def _trace(registrar: Registrar, rig: RigSpec, traces: dict[str, SensorTrace], t_s: float):
+def _trace(registrar: Registrar, rig: RigSpec, traces: dict[str, SensorTrace], t_s: float) -> None:
     main = registrar.main_sensor
     for s, tr in traces.items():
         reg = registrar.registration(s) if s in registrar.sensors else None
@@ -193,6 +194,7 @@ def _trace(registrar: Registrar, rig: RigSpec, traces: dict[str, SensorTrace], t
             tr.translation_error_cm.append(None)
             tr.status.append("unregistered" if reg is None else reg.status)
             continue
+        assert main is not None  # the registrar heard a sensor, so it has a main sensor
         rot, trans = transform_error(reg.transform, true_sensor2main(rig, s, main))
         tr.rotation_error_deg.append(round(rot, 4))
         tr.translation_error_cm.append(round(trans, 3))
