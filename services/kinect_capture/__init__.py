@@ -6,7 +6,9 @@ Sources (``--source``): ``sim`` (the simulated rig, live, paced in real time; de
 Windows). One instance serves one sensor or a whole simulated rig.
 
 Publishes:
-  ``{p}/sensors/{sensor}/bodies``  ``BodyFrameMsg``, capture time in mesh ns, gap-free seq
+  ``{p}/sensors/{sensor}/bodies``  ``BodyFrameMsg``, capture time in mesh ns; seq runs on, and
+                                   a missing one is a frame skipped as already too late to send
+                                   (``max_lateness_s``; counted in ``frames_stale``)
   ``{p}/truth/world``              ``TruthFrameMsg`` (sim source only; evaluation/training only)
 Answers:
   ``{p}/sensors/{sensor}/info``    ``SensorInfoMsg``: intrinsics, frame rate, source, clock offset

@@ -42,6 +42,11 @@ class CaptureConfig:
     truth: bool = True
     clock_period_s: float = 10.0
     clock_samples: int = 16
+    #: A paced frame whose publication is already this late (s) is skipped, not sent: a real
+    #: Kinect's SDK hands a slow reader its newest frame, never one from a third of a second
+    #: ago, and a frame later than the fuser's delay plus its extrapolation only costs the
+    #: mesh work. None: send every frame however late (a recording read for the record).
+    max_lateness_s: float | None = 0.1
 
     def __post_init__(self) -> None:
         if self.source not in SOURCES:
@@ -57,6 +62,8 @@ class CaptureConfig:
         if self.source == "ntu" and not self.ntu:
             raise ValueError("source ntu needs at least one --ntu PATH")
         self.speed_factor()  # validates
+        if self.max_lateness_s is not None and not 0 < self.max_lateness_s <= 60:
+            raise ValueError(f"max_lateness_s must be in (0, 60] s, got {self.max_lateness_s!r}")
 
     def speed_factor(self) -> float | None:
         """Replay speed: a factor > 0, or None for as fast as possible (``fast``)."""
@@ -170,9 +177,12 @@ async def _run(ctx: ServiceContext, cfg: CaptureConfig, source: CaptureSource) -
             return
         if ev.due_ns is not None:
             wait_ns = ev.due_ns - time.time_ns()
-            if wait_ns > 0:
-                await asyncio.sleep(wait_ns / 1e9)
+            # behind schedule, still give the loop a turn (clock polls, queries, signals)
+            await asyncio.sleep(wait_ns / 1e9 if wait_ns > 0 else 0)
         now_ns = time.time_ns()
+        if isinstance(ev, CapturedFrame) and _stale(ev.due_ns, now_ns, cfg.max_lateness_s):
+            ctx.stats.count("frames_stale")  # skipped: the CPU could not keep real time
+            continue
         if isinstance(ev, CapturedFrame):
             frame = ev.frame
             sid = frame.sensor_id
@@ -180,6 +190,7 @@ async def _run(ctx: ServiceContext, cfg: CaptureConfig, source: CaptureSource) -
             msg = BodyFrameMsg(frame=stamped, t_sent_ns=sync.to_mesh(HOST_CLOCK, now_ns))
             pubs[sid].put(msg.encode())
             sent[sid] += 1
+            ctx.stats.count("frames_out")
         elif isinstance(ev, CapturedTruth):
             if truth_pub is None:
                 continue
@@ -189,6 +200,13 @@ async def _run(ctx: ServiceContext, cfg: CaptureConfig, source: CaptureSource) -
         ctx.stats.count("messages_out")
         if ev.due_ns is not None:
             ctx.stats.latency.add_ns(time.time_ns() - ev.due_ns)
+
+
+def _stale(due_ns: int | None, now_ns: int, max_lateness_s: float | None) -> bool:
+    """Whether a frame due at ``due_ns`` (host ns) is too late to send at ``now_ns``."""
+    return (
+        due_ns is not None and max_lateness_s is not None and now_ns - due_ns > max_lateness_s * 1e9
+    )
 
 
 async def _report_rates(ctx: ServiceContext, sent: Counter[str], period_s: float = 10.0) -> None:
@@ -238,6 +256,7 @@ def build(args) -> partial:
         "ntu": tuple(args.ntu) if args.ntu else None,
         "truth": args.truth,
         "clock_period_s": args.clock_period,
+        "max_lateness_s": args.max_lateness,
     }
     cfg = load_config(CaptureConfig, file=args.config, env=os.environ, flags=flags)
     return partial(main, cfg=cfg)
@@ -269,3 +288,9 @@ def add_arguments(parser) -> None:
         help="do not publish simulator truth",
     )
     g.add_argument("--clock-period", type=float, metavar="S", help="clock poll period (10)")
+    g.add_argument(
+        "--max-lateness",
+        type=float,
+        metavar="S",
+        help="skip a paced frame already this late instead of sending it (0.1)",
+    )

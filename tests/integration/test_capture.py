@@ -68,6 +68,47 @@ def _collect(sub: AsyncSubscriber, out: list, decode):
     return asyncio.ensure_future(run())
 
 
+def test_a_capture_that_fell_behind_skips_the_stale_frames_and_says_so():
+    """The event loop blocked for 0.6 s (a machine too busy for the service): the frames due
+    meanwhile are over ``max_lateness_s`` late by the time the loop runs again, so they are
+    skipped and counted, not sent in a burst; what is sent after is fresh again."""
+    cfg = CaptureConfig(sensors=1, seed=5, clock_samples=4, truth=False, max_lateness_s=0.1)
+
+    async def run():
+        async with _capture_mesh(cfg) as session:
+            frames: list = []
+            sub = AsyncSubscriber(session, KEYS.sensor_bodies("*"), maxlen=10_000)
+            task = _collect(sub, frames, BodyFrameMsg.decode)
+            await async_wait_until(
+                lambda: len(frames) >= 40, STALL_S, what="40 frames", progress=lambda: len(frames)
+            )
+            time.sleep(0.6)  # blocks the loop the capture runs on: ~18 frames fall due
+            n = len(frames)
+            await async_wait_until(
+                lambda: len(frames) >= n + 40,
+                STALL_S,
+                what="40 more frames",
+                progress=lambda: len(frames),
+            )
+            stats = await aget(session, KEYS.stats("kinect-capture", "*"))
+            task.cancel()
+            sub.close()
+        return frames, stats
+
+    frames, stats = asyncio.run(run())
+    stale = sum(
+        ServiceStatsMsg.decode(r.payload).counters.get("frames_stale", 0) for r in stats if r.ok
+    )
+    seq = [m.frame.seq for _k, m in frames][10:]
+    gaps = seq[-1] - seq[0] + 1 - len(seq)
+    assert seq == sorted(set(seq))
+    # the stall's frames (all but those due in its last 0.1 s, still sent late) went missing,
+    # and every missing frame was counted as skipped (a busy machine may add more of both;
+    # the count is read after the last frame received, so it may also hold later skips)
+    assert gaps >= 10, (gaps, seq)
+    assert gaps <= stale, (stale, gaps)
+
+
 def test_capture_publishes_ordered_gap_free_frames_in_mesh_time():
     cfg = CaptureConfig(sensors=2, seed=3, clock_samples=8)
 
@@ -90,13 +131,18 @@ def test_capture_publishes_ordered_gap_free_frames_in_mesh_time():
                 progress=lambda: len(frames),
             )
             infos = await aget(session, KEYS.sensor_info("*"))
+            stats = await aget(session, KEYS.stats("kinect-capture", "*"))
             for t in tasks:
                 t.cancel()
             sub.close()
             tsub.close()
-        return frames, truths, infos
+        return frames, truths, infos, stats
 
-    frames, truths, infos = asyncio.run(run())
+    frames, truths, infos, stats = asyncio.run(run())
+    # frames skipped as too late to send (a machine too busy to keep real time) are counted
+    stale = sum(
+        ServiceStatsMsg.decode(r.payload).counters.get("frames_stale", 0) for r in stats if r.ok
+    )
     t_now = time.time_ns()
     by_sensor: dict[str, list[BodyFrameMsg]] = {}
     for key, msg in frames:
@@ -107,7 +153,9 @@ def test_capture_publishes_ordered_gap_free_frames_in_mesh_time():
         # a frame can be lost while a new subscriber's gossip links settle (docs/mesh.md)
         msgs = msgs[10:]
         seq = [m.frame.seq for m in msgs]
-        assert seq == list(range(seq[0], seq[0] + len(seq))), f"{sid}: gaps or disorder {seq}"
+        assert seq == sorted(set(seq)), f"{sid}: disorder or repeats {seq}"
+        gaps = seq[-1] - seq[0] + 1 - len(seq)
+        assert gaps <= stale, f"{sid}: {gaps} frames missing, {stale} counted stale: {seq}"
         t = np.array([m.frame.t_capture_ns for m in msgs])
         assert (np.diff(t) > 0).all()
         # 30 fps on the mesh axis (the sensor's crystal drifts at most 50 ppm)

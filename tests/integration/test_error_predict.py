@@ -165,12 +165,16 @@ def _check_against_recomputation(rec: _Recorder, models: dict[str, bytes]) -> di
 
 
 async def _service_drops(session) -> int:
-    """Frames error-predict says it dropped (its subscriber's and its rating hand-over's
-    drop-oldest buffers: ``dropped`` in its stats), from a query of its stats."""
-    replies = await aget(session, KEYS.stats("error-predict", "*"))
-    stats = [ServiceStatsMsg.decode(r.payload) for r in replies if r.ok]
-    assert stats, "error-predict answered no stats query"
-    return sum(int(s.counters.get("dropped", 0)) for s in stats)
+    """Frames the mesh says it did not rate: error-predict's drops (its subscriber's and its
+    rating hand-over's drop-oldest buffers: ``dropped``) and kinect-capture's frames skipped
+    as too late to send (``frames_stale``), from a query of their stats."""
+    total = 0
+    for service, counter in (("error-predict", "dropped"), ("kinect-capture", "frames_stale")):
+        replies = await aget(session, KEYS.stats(service, "*"))
+        stats = [ServiceStatsMsg.decode(r.payload) for r in replies if r.ok]
+        assert stats, f"{service} answered no stats query"
+        total += sum(int(s.counters.get(counter, 0)) for s in stats)
+    return total
 
 
 def _gap_free(rated: list[RatedFrameMsg], skip: int = 10, counted_drops: int = 0) -> None:

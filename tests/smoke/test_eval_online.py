@@ -1,5 +1,6 @@
 """``fusionkit eval --online``: the live mesh (its own free loopback port and a fresh state dir)
-scored after registration agrees with the same run offline, and leaves no process behind.
+scored after registration agrees with the same run offline whenever it kept real time (on a
+machine too busy for it, the report must say so and why), and leaves no process behind.
 
 How long the run takes depends on the machine's load, so the test sets no deadline for it:
 the evaluation bounds each live stage itself (the mesh to start, every sensor to register, the
@@ -88,12 +89,27 @@ def test_eval_online_agrees_with_the_offline_run(tmp_path, state_dir, record_pro
     for name in ("mean_cm", "frames_scored"):
         record_property(f"online_{name}", on and on[name])
         record_property(f"offline_{name}", off and off[name])
+    rt = report["real_time"]
+    record_property("kept_real_time", rt["kept_real_time"])
     for side in (on, off):
-        assert math.isfinite(side["mean_cm"]) and 0 < side["mean_cm"] < 6, text
+        assert math.isfinite(side["mean_cm"]) and side["mean_cm"] > 0, text
         assert side["frames_scored"] >= 0.9 * 15 * 30, text  # 30 Hz for 15 s, every one scored
-    assert report["agrees"], text
-    assert proc.returncode == 0, text
-    assert "| mean error (cm) |" in stdout.decode() and "**agrees**" in stdout.decode()
+    assert off["mean_cm"] < 6, text
+    # registration is not a real-time task: the live registrar places every sensor well
+    for sensor, err in on["registration"].items():
+        assert err["rotation_error_deg"] < 1 and err["translation_error_cm"] < 3, (sensor, err)
+    assert "| mean error (cm) |" in stdout.decode()
+    if rt["kept_real_time"]:
+        # the live mesh had the CPU it needed: it fuses as well as the cores do offline
+        assert on["mean_cm"] < 6, text
+        assert report["agrees"], text
+        assert proc.returncode == 0, text
+        assert "**agrees**" in stdout.decode() and "kept real time" in stdout.decode()
+    else:
+        # a machine too busy for the services (this suite beside another, say): the mesh
+        # skipped, missed or dropped work, counted, and the report says the comparison is void
+        assert rt["frames_stale"] > 0 or rt["ticks_missed"] > 0 or rt["dropped"], rt
+        assert "fell behind real time" in stdout.decode(), text
     assert (
         report["seconds_to_registered"] > 0 and report["window_s"][1] - report["window_s"][0] == 15
     )

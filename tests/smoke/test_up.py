@@ -54,12 +54,21 @@ def test_up_serves_four_sensors_at_30_fps_and_stops_cleanly():
             p = m["payload"]
             assert p["type"] == "bodies" and p["v"] == 1
             frames.setdefault(p["sensor"], []).append(p)
+        # frames skipped as too late to send (a machine too busy to keep real time) are counted
+        r = _cli("get", "fusionkit/stats/kinect-capture/*", *seed)
+        assert r.returncode == 0, r.stderr.decode()
+        stale = sum(
+            orjson.loads(line)["payload"]["counters"].get("frames_stale", 0)
+            for line in r.stdout.splitlines()
+        )
         for sensor, got in frames.items():
             assert len(got) >= 30, f"{sensor}: {len(got)} of 240 frames"
             # A frame can be lost in the first moments of a new subscriber, while gossip sets
-            # up its direct links (docs/mesh.md); after that, none.
+            # up its direct links (docs/mesh.md); after that, none but those counted stale.
             s = [p["seq"] for p in got]
-            assert s == list(range(s[0], s[0] + len(s))), f"{sensor}: seq gaps"
+            assert s == sorted(set(s)), f"{sensor}: seq disorder {s}"
+            gaps = s[-1] - s[0] + 1 - len(s)
+            assert gaps <= stale, f"{sensor}: {gaps} frames missing, {stale} counted stale"
             # 30 fps on the mesh axis (the sensor's crystal drifts at most 50 ppm)
             dt = np.diff([p["t_capture_ns"] for p in got])
             assert np.median(dt) == pytest.approx(1e9 / 30, rel=1e-3), f"{sensor}: frame period"

@@ -23,7 +23,11 @@ and moved into the main sensor's frame with its true pose, per-joint errors -> `
 The verdict (:data:`RULE`): the means agree when their difference is at most two standard
 errors of the difference (each mean's standard error from 1 s blocks of per-frame mean
 errors) plus :data:`REGISTRATION_ALLOWANCE_CM` for the live registration differing from the
-offline one.
+offline one. The comparison stands only when the live mesh kept real time in the window
+(:data:`REAL_TIME_RULE`, from every service's counters at the window's start and end): on a
+machine too busy for the services, kinect-capture skips frames already too late to send,
+the fuser misses ticks and buffers drop frames, and the report says the live side was starved
+instead of blaming the pipeline.
 
 Live mesh time and simulated time differ by one shift (the capture source maps the rig's
 epoch to its start time): the evaluator reads it from the main sensor's first body frames
@@ -58,6 +62,7 @@ from fusionkit.evaluation.online_scoring import (
     _nearest_user_errors,
     _registration_errors,
     _scored,
+    real_time,
     verdict,
 )
 from fusionkit.fusion.fuser import Fuser
@@ -275,6 +280,7 @@ def evaluate_online(
         "online": online,
         "offline": offline or None,
         **verdict(online, offline),
+        "real_time": real_time(live.stats_at_window, live.stats),
         "mesh": {
             "seconds_to_first_fused_frame": round(live.seconds_to_start, 2),
             "restarts": live.restarts,
@@ -288,6 +294,23 @@ def evaluate_online(
 
 def _f(x, fmt: str = ".2f") -> str:
     return "–" if x is None or not math.isfinite(x) else format(x, fmt)
+
+
+def _real_time_line(rt: dict) -> str:
+    """One line on whether the live side had the CPU it needed (see REAL_TIME_RULE)."""
+    lost = (
+        f"kinect-capture skipped {rt['frames_stale']} late frames "
+        f"({100 * rt['stale_share']:.1f} %), the fuser missed {rt['ticks_missed']} ticks "
+        f"({100 * rt['missed_tick_share']:.1f} %), dropped from full buffers: "
+        f"{rt['dropped'] or 'none'}"
+    )
+    if rt["kept_real_time"]:
+        return f"The live mesh kept real time in the window ({lost})."
+    return (
+        f"**The live mesh fell behind real time in the window** ({lost}): this machine was too "
+        f"busy, so the live figure is not the mesh's accuracy and the comparison is void; run "
+        f"it again on a quieter machine."
+    )
 
 
 def format_online(report: dict) -> str:
@@ -325,5 +348,7 @@ def format_online(report: dict) -> str:
         f"{_f(report['tolerance_cm'])} cm: **{'agrees' if report['agrees'] else 'DISAGREES'}**.",
         "",
         f"Rule: {report['rule']}.",
+        "",
+        _real_time_line(report["real_time"]),
     ]
     return "\n".join(lines)

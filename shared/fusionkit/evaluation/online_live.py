@@ -85,6 +85,8 @@ class LiveRun:
     restarts: dict[str, int] = field(default_factory=dict)
     stats: dict[str, dict[str, int]] = field(default_factory=dict)
     seconds_to_start: float = float("nan")
+    #: every service's counters when the window began (``stats`` are those at its end)
+    stats_at_window: dict[str, dict[str, int]] = field(default_factory=dict)
 
 
 # -- the live run ----------------------------------------------------------------------------
@@ -262,6 +264,20 @@ async def _measure(spec: OnlineSpec, port: int, progress: Progress) -> LiveRun:
             )
             return t >= window[1] and bool(watch.truth_t) and watch.truth_t[-1] >= window[1]
 
+        async def counters() -> dict[str, dict[str, int]]:
+            out = {}
+            for r in await aget(session, keys.stats("*", "*"), timeout_s=2.0):
+                if r.ok:
+                    m = ServiceStatsMsg.decode(r.payload)
+                    out[m.service] = dict(m.counters)
+            return out
+
+        await _until(
+            lambda: watch.frames[-1][0] >= window[0],
+            (window[0] - time.time_ns()) / 1e9 + 30.0,
+            "the fused frames stopped before the window began",
+        )
+        stats_at_window = await counters()
         await _until(
             measured,
             (window[1] - time.time_ns()) / 1e9 + 30.0,
@@ -272,11 +288,7 @@ async def _measure(spec: OnlineSpec, port: int, progress: Progress) -> LiveRun:
         for r in replies:
             if r.ok:
                 settings = FuserSettings.from_dict(dict(FuserConfigMsg.decode(r.payload).settings))
-        stats = {}
-        for r in await aget(session, keys.stats("*", "*"), timeout_s=2.0):
-            if r.ok:
-                m = ServiceStatsMsg.decode(r.payload)
-                stats[m.service] = dict(m.counters)
+        stats = await counters()
     finally:
         for sub, _ in subs.values():
             sub.close()
@@ -297,6 +309,7 @@ async def _measure(spec: OnlineSpec, port: int, progress: Progress) -> LiveRun:
         settings=settings,
         status_changes=watch.status_changes,
         stats=stats,
+        stats_at_window=stats_at_window,
         seconds_to_start=seconds_to_start,
     )
 

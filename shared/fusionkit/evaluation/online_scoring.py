@@ -15,7 +15,14 @@ from fusionkit.geometry import RigidTransform
 from fusionkit.sim.rig import RigSpec
 from fusionkit.skeleton import JOINT_COUNT
 
-__all__ = ["BLOCK_S", "REGISTRATION_ALLOWANCE_CM", "RULE", "verdict"]
+__all__ = [
+    "BLOCK_S",
+    "REGISTRATION_ALLOWANCE_CM",
+    "RULE",
+    "REAL_TIME_RULE",
+    "real_time",
+    "verdict",
+]
 
 #: Added to the noise bound: the live registration is not the offline one (another solve
 #: schedule, refined while the window runs), which moves the fused joints by a few mm.
@@ -67,6 +74,41 @@ def _registration_errors(
         rot, trans = transform_error(t, true_sensor2main(rig, s, main))
         out[s] = {"rotation_error_deg": round(rot, 4), "translation_error_cm": round(trans, 3)}
     return out
+
+
+#: Shares of the window's work the live mesh may lose to a lack of CPU and still be compared.
+MAX_STALE_SHARE = 0.01
+MAX_MISSED_TICK_SHARE = 0.02
+REAL_TIME_RULE = (
+    f"the live mesh kept real time in the window when kinect-capture skipped at most "
+    f"{100 * MAX_STALE_SHARE:g} % of its frames as too late, the fuser missed at most "
+    f"{100 * MAX_MISSED_TICK_SHARE:g} % of its ticks and no service dropped a frame from a full "
+    f"buffer; otherwise the machine was too busy for the live side to be compared"
+)
+
+
+def real_time(before: dict[str, dict[str, int]], after: dict[str, dict[str, int]]) -> dict:
+    """Whether the live mesh kept real time between two snapshots of every service's counters
+    (the window's start and end), by :data:`REAL_TIME_RULE`: what it lost to a lack of CPU."""
+
+    def delta(service: str, name: str) -> int:
+        return int(after.get(service, {}).get(name, 0)) - int(before.get(service, {}).get(name, 0))
+
+    stale, sent = delta("kinect-capture", "frames_stale"), delta("kinect-capture", "frames_out")
+    missed, ticks = delta("fuser", "ticks_missed"), delta("fuser", "frames_out")
+    dropped = {s: delta(s, "dropped") for s in sorted(after) if delta(s, "dropped")}
+    stale_share = stale / max(stale + sent, 1)
+    missed_share = missed / max(missed + ticks, 1)
+    kept = stale_share <= MAX_STALE_SHARE and missed_share <= MAX_MISSED_TICK_SHARE
+    return {
+        "kept_real_time": bool(kept and not dropped and bool(after)),
+        "frames_stale": stale,
+        "stale_share": round(stale_share, 4),
+        "ticks_missed": missed,
+        "missed_tick_share": round(missed_share, 4),
+        "dropped": dropped,
+        "rule": REAL_TIME_RULE,
+    }
 
 
 def verdict(online: dict | None, offline: dict | None) -> dict:
