@@ -172,10 +172,15 @@ class Supervisor:
             backoff = min(backoff * 2, BACKOFF_MAX_S)
 
     def _signal_all(self, sig: int) -> None:
+        """``sig`` to every running child; SIGKILL to each child's whole process group (its
+        session: a helper process it started would otherwise keep its output pipe open)."""
         for child in self._children.values():
-            if child.returncode is None:
-                with contextlib.suppress(ProcessLookupError):
-                    child.send_signal(sig)
+            if child.returncode is None or sig == signal.SIGKILL:
+                with contextlib.suppress(ProcessLookupError, PermissionError):
+                    if sig == signal.SIGKILL:
+                        os.killpg(child.pid, sig)  # start_new_session: pgid == pid
+                    else:
+                        child.send_signal(sig)
 
     def stop(self) -> None:
         """First call: SIGINT to every child; a second call kills them."""
@@ -201,11 +206,19 @@ class Supervisor:
         if started is not None:
             started.set()
         await self._stopping.wait()
-        try:
-            await asyncio.wait_for(asyncio.gather(*tasks), STOP_GRACE_S)
-        except TimeoutError:
-            self._print("up", f"children still running after {STOP_GRACE_S:.0f} s: killing")
+        # asyncio.wait, not wait_for: a timeout must leave the supervising tasks running (they
+        # report each child's exit), not cancel them under our feet
+        _done, pending = await asyncio.wait(tasks, timeout=STOP_GRACE_S)
+        if pending:
+            still = [n for n, c in self._children.items() if c.returncode is None]
+            self._print(
+                "up",
+                f"still running after {STOP_GRACE_S:.0f} s: {', '.join(still) or '-'}; killing",
+            )
             self._signal_all(signal.SIGKILL)
-            await asyncio.gather(*tasks)
+            _done, pending = await asyncio.wait(pending, timeout=STOP_GRACE_S)
+            for task in pending:  # an output pipe still held open: stop reading it
+                task.cancel()
+            await asyncio.gather(*pending, return_exceptions=True)
         codes = [c.returncode for c in self._children.values()]
         return 0 if all(c == 0 for c in codes) else 1

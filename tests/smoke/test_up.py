@@ -55,7 +55,7 @@ def test_up_serves_four_sensors_at_30_fps_and_stops_cleanly():
             assert p["type"] == "bodies" and p["v"] == 1
             frames.setdefault(p["sensor"], []).append(p)
         # frames skipped as too late to send (a machine too busy to keep real time) are counted
-        r = _cli("get", "fusionkit/stats/kinect-capture/*", *seed)
+        r = _cli("get", "fusionkit/stats/kinect-capture/*", *seed, "--timeout", "20")
         assert r.returncode == 0, r.stderr.decode()
         stale = sum(
             orjson.loads(line)["payload"]["counters"].get("frames_stale", 0)
@@ -73,7 +73,7 @@ def test_up_serves_four_sensors_at_30_fps_and_stops_cleanly():
             dt = np.diff([p["t_capture_ns"] for p in got])
             assert np.median(dt) == pytest.approx(1e9 / 30, rel=1e-3), f"{sensor}: frame period"
 
-        r = _cli("get", "fusionkit/sensors/*/info", *seed)
+        r = _cli("get", "fusionkit/sensors/*/info", *seed, "--timeout", "20")
         assert r.returncode == 0, r.stderr.decode()
         infos = [orjson.loads(line) for line in r.stdout.splitlines()]
         assert len(infos) == 4 and all(i["payload"]["clock"] for i in infos)
@@ -105,7 +105,7 @@ def test_up_serves_four_sensors_at_30_fps_and_stops_cleanly():
 
 def _registrations(seed: tuple[str, ...]) -> dict[str, dict]:
     """``fusionkit get 'fusionkit/registration/**'``: sensor -> its registration message."""
-    r = _cli("get", "fusionkit/registration/**", *seed)
+    r = _cli("get", "fusionkit/registration/**", *seed, "--timeout", "20")
     if r.returncode != 0:
         return {}
     msgs = [orjson.loads(line) for line in r.stdout.splitlines()]

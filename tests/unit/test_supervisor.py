@@ -1,0 +1,69 @@
+"""The supervisor's stop path (fusionkit.supervisor): a child that outlives the grace period is
+killed with everything it started, and the supervisor reports it instead of crashing."""
+
+from __future__ import annotations
+
+import asyncio
+import io
+import os
+import time
+
+from fusionkit import supervisor
+from fusionkit.supervisor import ServiceProcess, Supervisor
+
+# A service that ignores Ctrl-C and starts a helper holding its output pipe open.
+STUBBORN = """
+import pathlib, signal, subprocess, sys, time
+signal.signal(signal.SIGINT, signal.SIG_IGN)
+helper = subprocess.Popen([sys.executable, "-c", "import time; time.sleep(120)"])
+pathlib.Path(sys.argv[1]).write_text(str(helper.pid))
+print("ready", flush=True)
+time.sleep(120)
+"""
+
+
+def _alive(pid: int) -> bool:
+    try:
+        os.kill(pid, 0)
+    except ProcessLookupError:
+        return False
+    # a zombie (exited, not yet reaped by its parent) counts as gone
+    with open(f"/proc/{pid}/stat") as f:
+        return f.read().rsplit(")", 1)[1].split()[0] != "Z"
+
+
+def test_a_child_past_the_grace_is_killed_with_its_helpers_and_reported(tmp_path, monkeypatch):
+    monkeypatch.setattr(supervisor, "STOP_GRACE_S", 1.0)
+    (tmp_path / "stubborn.py").write_text(STUBBORN)
+    pid_file = tmp_path / "helper.pid"
+    out = io.StringIO()
+    sup = Supervisor(
+        [ServiceProcess("stubborn", "stubborn", (str(pid_file),))],
+        out=out,
+        env={**os.environ, "PYTHONPATH": str(tmp_path)},
+    )
+
+    async def run() -> int:
+        task = asyncio.ensure_future(sup.run())
+        deadline = time.monotonic() + 60  # a hang guard: the child starts in well under that
+        while "ready" not in out.getvalue():
+            assert time.monotonic() < deadline, out.getvalue()
+            assert not task.done(), out.getvalue()
+            await asyncio.sleep(0.05)
+        sup.stop()  # SIGINT, which the child ignores
+        return await asyncio.wait_for(task, 60)
+
+    code = asyncio.run(run())
+    text = out.getvalue()
+    assert code == 1, text  # killed, not a clean stop
+    assert "still running after 1 s: stubborn; killing" in text
+    assert "[exited with code -9]" in text
+    helper = int(pid_file.read_text())
+    deadline = time.monotonic() + 10
+    while _alive(helper):
+        assert time.monotonic() < deadline, "the child's helper process survived the kill"
+        time.sleep(0.05)
+
+
+def test_no_services_is_an_error_not_a_hang():
+    assert asyncio.run(Supervisor([]).run()) == 1
