@@ -91,17 +91,18 @@ def test_eval_online_agrees_with_the_offline_run(tmp_path, state_dir, record_pro
         record_property(f"offline_{name}", off and off[name])
     rt = report["real_time"]
     record_property("kept_real_time", rt["kept_real_time"])
+    full = 0.9 * 15 * 30  # 30 Hz for 15 s, every one scored
     for side in (on, off):
         assert math.isfinite(side["mean_cm"]) and side["mean_cm"] > 0, text
-        assert side["frames_scored"] >= 0.9 * 15 * 30, text  # 30 Hz for 15 s, every one scored
-    assert off["mean_cm"] < 6, text
+        assert side["frames_scored"] > 0, text
+    assert off["mean_cm"] < 6 and off["frames_scored"] >= full, text
     # registration is not a real-time task: the live registrar places every sensor well
     for sensor, err in on["registration"].items():
         assert err["rotation_error_deg"] < 1 and err["translation_error_cm"] < 3, (sensor, err)
     assert "| mean error (cm) |" in stdout.decode()
     if rt["kept_real_time"]:
         # the live mesh had the CPU it needed: it fuses as well as the cores do offline
-        assert on["mean_cm"] < 6, text
+        assert on["mean_cm"] < 6 and on["frames_scored"] >= full, text
         assert report["agrees"], text
         assert proc.returncode == 0, text
         assert "**agrees**" in stdout.decode() and "kept real time" in stdout.decode()
