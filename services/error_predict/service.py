@@ -192,9 +192,12 @@ def _rate(
     serving = slot.current
     try:
         errors = rate_frame(tracker, serving.model, frame)
-    except ValueError as exc:
+    except Exception as exc:  # any frame the heuristics or the model choke on: counted, dropped
         return Rated(
-            r, frame.sensor_id, None, f"could not rate {frame.sensor_id} seq {frame.seq}: {exc}"
+            r,
+            frame.sensor_id,
+            None,
+            f"could not rate {frame.sensor_id} seq {frame.seq}: {type(exc).__name__}: {exc}",
         )
     t_rated = sync.to_mesh(HOST_CLOCK, time.time_ns()) if sync.synced.is_set() else None
     out = RatedFrameMsg(
