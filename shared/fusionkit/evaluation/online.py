@@ -280,7 +280,7 @@ def evaluate_online(
         "online": online,
         "offline": offline or None,
         **verdict(online, offline),
-        "real_time": real_time(live.stats_at_window, live.stats),
+        "real_time": real_time(live.stats_at_window, live.stats_window_end),
         "mesh": {
             "seconds_to_first_fused_frame": round(live.seconds_to_start, 2),
             "restarts": live.restarts,

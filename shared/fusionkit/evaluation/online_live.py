@@ -85,8 +85,10 @@ class LiveRun:
     restarts: dict[str, int] = field(default_factory=dict)
     stats: dict[str, dict[str, int]] = field(default_factory=dict)
     seconds_to_start: float = float("nan")
-    #: every service's counters when the window began (``stats`` are those at its end)
+    #: every service's counters when the window began and ended on the mesh clock (``stats``:
+    #: those when the evaluator had read the whole window)
     stats_at_window: dict[str, dict[str, int]] = field(default_factory=dict)
+    stats_window_end: dict[str, dict[str, int]] = field(default_factory=dict)
 
 
 # -- the live run ----------------------------------------------------------------------------
@@ -272,12 +274,13 @@ async def _measure(spec: OnlineSpec, port: int, progress: Progress) -> LiveRun:
                     out[m.service] = dict(m.counters)
             return out
 
-        await _until(
-            lambda: watch.frames[-1][0] >= window[0],
-            (window[0] - time.time_ns()) / 1e9 + 30.0,
-            "the fused frames stopped before the window began",
-        )
+        # The services' counters when the window begins and ends on the mesh clock (this
+        # host's clock: mesh-clock runs here), not when this evaluator has read that far: on a
+        # busy machine it may read its buffered frames long after they were fused.
+        await asyncio.sleep(max(window[0] - time.time_ns(), 0) / 1e9)
         stats_at_window = await counters()
+        await asyncio.sleep(max(window[1] - time.time_ns(), 0) / 1e9)
+        stats_window_end = await counters()
         await _until(
             measured,
             (window[1] - time.time_ns()) / 1e9 + 30.0,
@@ -310,6 +313,7 @@ async def _measure(spec: OnlineSpec, port: int, progress: Progress) -> LiveRun:
         status_changes=watch.status_changes,
         stats=stats,
         stats_at_window=stats_at_window,
+        stats_window_end=stats_window_end,
         seconds_to_start=seconds_to_start,
     )
 

@@ -101,7 +101,10 @@ def real_time(before: dict[str, dict[str, int]], after: dict[str, dict[str, int]
     missed_share = missed / max(missed + ticks, 1)
     kept = stale_share <= MAX_STALE_SHARE and missed_share <= MAX_MISSED_TICK_SHARE
     return {
-        "kept_real_time": bool(kept and not dropped and bool(after)),
+        # no tick counted in the window means the snapshots are not the window's: not kept
+        "kept_real_time": bool(kept and not dropped and ticks > 0),
+        "frames_sent": sent,
+        "ticks": ticks,
         "frames_stale": stale,
         "stale_share": round(stale_share, 4),
         "ticks_missed": missed,
