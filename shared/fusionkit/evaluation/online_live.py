@@ -121,6 +121,22 @@ class _Watch:
         self.regs: dict = {}  # sensor -> the latest RegistrationMsg
         self.registered_ns: int | None = None
         self.status_changes: list[str] = []
+        #: (mesh ns of the snapshot, service, counters) of every stats message the services put
+        self.stats: list[tuple[int, str, dict[str, int]]] = []
+
+    def counters_around(self, t0_ns: int, t1_ns: int) -> tuple[dict, dict]:
+        """Every service's counters from its last stats snapshot at or before ``t0_ns`` and its
+        first at or after ``t1_ns`` (stamped by the service on the mesh clock, so what the
+        evaluator read late still counts at its time); a service missing either is left out."""
+        before: dict[str, tuple[int, dict[str, int]]] = {}
+        after: dict[str, tuple[int, dict[str, int]]] = {}
+        for t, service, counters in self.stats:
+            if t <= t0_ns and (service not in before or t > before[service][0]):
+                before[service] = (t, counters)
+            if t >= t1_ns and (service not in after or t < after[service][0]):
+                after[service] = (t, counters)
+        both = before.keys() & after.keys()
+        return {k: before[k][1] for k in both}, {k: after[k][1] for k in both}
 
     def registered(self) -> list[str]:
         return [s for s in self.sensors if s in self.regs and self.regs[s].status == "registered"]
@@ -222,8 +238,19 @@ async def _measure(spec: OnlineSpec, port: int, progress: Progress) -> LiveRun:
                 AsyncSubscriber(session, keys.registration("*"), maxlen=256, latched=True),
                 RegistrationMsg,
             ),
+            "stats": (AsyncSubscriber(session, keys.stats("*", "*"), maxlen=4096), ServiceStatsMsg),
         }
-        handle = {"frames": on_frame, "truth": on_truth, "bodies": on_bodies, "regs": on_reg}
+
+        def on_stats(msg, _r) -> None:
+            watch.stats.append((msg.t_ns, msg.service, dict(msg.counters)))
+
+        handle = {
+            "frames": on_frame,
+            "truth": on_truth,
+            "bodies": on_bodies,
+            "regs": on_reg,
+            "stats": on_stats,
+        }
         tasks = [
             asyncio.ensure_future(_consume(sub, cls.decode, handle[name]))
             for name, (sub, cls) in subs.items()
@@ -274,18 +301,20 @@ async def _measure(spec: OnlineSpec, port: int, progress: Progress) -> LiveRun:
                     out[m.service] = dict(m.counters)
             return out
 
-        # The services' counters when the window begins and ends on the mesh clock (this
-        # host's clock: mesh-clock runs here), not when this evaluator has read that far: on a
-        # busy machine it may read its buffered frames long after they were fused.
-        await asyncio.sleep(max(window[0] - time.time_ns(), 0) / 1e9)
-        stats_at_window = await counters()
-        await asyncio.sleep(max(window[1] - time.time_ns(), 0) / 1e9)
-        stats_window_end = await counters()
         await _until(
             measured,
             (window[1] - time.time_ns()) / 1e9 + 30.0,
             "the fused frames stopped before the window ended",
         )
+        # the services' counters around the window, from their own time-stamped stats (on a
+        # busy machine this evaluator reads its buffered messages late); wait for the first
+        # snapshot after the window (services put one every few seconds)
+        await _until(
+            lambda: all(watch.counters_around(*window)),
+            30.0,
+            "no service put its stats after the window",
+        )
+        stats_at_window, stats_window_end = watch.counters_around(*window)
         replies = await aget(session, keys.config("fuser"), timeout_s=2.0)
         settings = FuserSettings()
         for r in replies:
