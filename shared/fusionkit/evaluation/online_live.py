@@ -9,6 +9,7 @@ own), join it as a loopback peer, watch the registrations until every sensor is
 from __future__ import annotations
 
 import asyncio
+import contextlib
 import dataclasses
 import math
 import os
@@ -108,6 +109,10 @@ def _true_capture_rel_ns(rig: RigSpec, sensor: str, seq: int) -> int:
     return int(round(s.phase_s * 1e9 + seq * period_ns))
 
 
+#: The services whose counters tell whether the live mesh kept real time (online_scoring).
+REAL_TIME_SERVICES = ("kinect-capture", "fuser")
+
+
 class _Watch:
     """The evaluator's view of the mesh: fed by subscriber tasks, read by the phases."""
 
@@ -137,6 +142,12 @@ class _Watch:
                 after[service] = (t, counters)
         both = before.keys() & after.keys()
         return {k: before[k][1] for k in both}, {k: after[k][1] for k in both}
+
+    def counters_complete(self, t0_ns: int, t1_ns: int) -> bool:
+        """Whether :meth:`counters_around` has both snapshots of every service in
+        :data:`REAL_TIME_SERVICES`."""
+        before, _after = self.counters_around(t0_ns, t1_ns)
+        return all(s in before for s in REAL_TIME_SERVICES)
 
     def registered(self) -> list[str]:
         return [s for s in self.sensors if s in self.regs and self.regs[s].status == "registered"]
@@ -309,11 +320,12 @@ async def _measure(spec: OnlineSpec, port: int, progress: Progress) -> LiveRun:
         # the services' counters around the window, from their own time-stamped stats (on a
         # busy machine this evaluator reads its buffered messages late); wait for the first
         # snapshot after the window (services put one every few seconds)
-        await _until(
-            lambda: all(watch.counters_around(*window)),
-            30.0,
-            "no service put its stats after the window",
-        )
+        with contextlib.suppress(TimeoutError):  # a missing one reads as not kept (no ticks)
+            await _until(
+                lambda: watch.counters_complete(*window),
+                30.0,
+                "the services put no stats after the window",
+            )
         stats_at_window, stats_window_end = watch.counters_around(*window)
         replies = await aget(session, keys.config("fuser"), timeout_s=2.0)
         settings = FuserSettings()
