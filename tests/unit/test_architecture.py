@@ -90,6 +90,7 @@ def test_the_library_imports_no_service():
 #: The algorithm cores (layer 1 of DESIGN.md): pure, synchronous, no I/O beyond their own files.
 CORES = (
     "fusion",
+    "markers",
     "registration",
     "errormodel",
     "sim",
