@@ -27,6 +27,7 @@ from fusionkit.mesh.bridge import (
     stream_publisher,
 )
 from fusionkit.mesh.liveliness import AliveEvent, AliveWatcher, declare_alive, list_alive
+from fusionkit.mesh.queries import BUSY, CLOSING
 from fusionkit.mesh.session import close_session, open_session, zenoh_config
 from tests.integration.meshutil import (
     MeshPair,
@@ -327,10 +328,105 @@ def test_a_query_evicted_from_a_full_queryable_is_finalised_at_once(mesh_pair: M
             return evicted, evicted_after, answers
 
     evicted, evicted_after, (first, third) = asyncio.run(main())
-    assert evicted == []
+    # An explicit refusal, not an empty reply set (which would read as "no such service").
+    assert [(r.ok, r.error.split(" (")[0]) for r in evicted] == [(False, BUSY)]
     assert evicted_after < QUERY_TIMEOUT_S / 2  # finalised at eviction, not at its timeout
     assert [r.payload for r in first] == [b"1"]
     assert [r.payload for r in third] == [b"3"]
+
+
+def test_a_flood_of_queries_gets_busy_errors_at_once_and_the_queryable_keeps_serving(
+    mesh_pair: MeshPair,
+):
+    """FLOOD queries at once against a queryable whose handler is held busy: the one in the
+    handler and the `maxlen` queued are answered once it is released; every other query gets a
+    busy error reply while the handler is still held (not at its timeout); none goes
+    unanswered, and the queryable answers normally afterwards."""
+    flood, maxlen = 200, 8
+
+    async def main():
+        async with mesh_pair.open() as (sa, sb):
+            gate = asyncio.Event()
+            gate.set()
+
+            entered: list[str] = []
+
+            async def handler(req: QueryRequest):
+                entered.append(req.parameters.get("n", "-"))
+                await gate.wait()
+                return [(f"{P}/flooded", req.parameters.get("n", "-").encode())]
+
+            def ask(n: int):
+                return asyncio.create_task(
+                    aget(sb, f"{P}/flooded?n={n}", timeout_s=QUERY_TIMEOUT_S)
+                )
+
+            qbl = AsyncQueryable(sa, f"{P}/flooded", handler, maxlen=maxlen)
+            await _wait_queryable(sb, f"{P}/flooded")
+            base = qbl.received
+            gate.clear()
+            asks = [ask(0)]
+            await async_wait_until(lambda: entered[-1] == "0", what="the handler held by query 0")
+            asks += [ask(n) for n in range(1, flood)]
+            refused = flood - 1 - maxlen  # one in the handler, maxlen waiting
+            await async_wait_until(
+                lambda: qbl.received == base + flood and sum(a.done() for a in asks) == refused,
+                HANG_S,
+                progress=lambda: (qbl.received, sum(a.done() for a in asks)),
+                what=f"{flood} queries in, {refused} of them refused",
+            )
+            busy_while_held = qbl.busy
+            gate.set()
+            replies = await asyncio.wait_for(asyncio.gather(*asks), HANG_S)
+            after = await aget(sb, f"{P}/flooded?n=after", timeout_s=QUERY_TIMEOUT_S)
+            qbl.close()
+            return replies, busy_while_held, after, qbl.busy
+
+    replies, busy_while_held, after, busy = asyncio.run(main())
+    assert all(len(r) == 1 for r in replies), "a query got no reply, or several"
+    refusals = [r[0] for r in replies if not r[0].ok]
+    answered = [r[0] for r in replies if r[0].ok]
+    assert len(refusals) == busy == busy_while_held == flood - 1 - maxlen
+    assert {r.error for r in refusals} == {
+        f"{BUSY} ({maxlen} waiting) on {P}/flooded; the service is overloaded, retry later"
+    }
+    # Drop-oldest: the first query (in the handler) and the newest `maxlen` are answered.
+    assert [int(r.payload) for r in answered] == [0, *range(flood - maxlen, flood)]
+    assert [r.payload for r in after] == [b"after"]
+
+
+def test_queries_waiting_when_a_queryable_closes_get_an_unavailable_error(mesh_pair: MeshPair):
+    async def main():
+        async with mesh_pair.open() as (sa, sb):
+            gate = asyncio.Event()
+
+            async def handler(req: QueryRequest):
+                await gate.wait()
+                return [(f"{P}/closing", b"late")]
+
+            gate.set()
+            qbl = AsyncQueryable(sa, f"{P}/closing", handler, maxlen=4)
+            await _wait_queryable(sb, f"{P}/closing")
+            base = qbl.received
+            gate.clear()
+            asks = [
+                asyncio.create_task(aget(sb, f"{P}/closing?n={n}", timeout_s=QUERY_TIMEOUT_S))
+                for n in range(3)
+            ]
+            await async_wait_until(
+                lambda: qbl.received == base + 3, HANG_S, what="3 queries at the queryable"
+            )
+            t0 = time.monotonic()
+            await qbl.aclose()
+            replies = await asyncio.wait_for(asyncio.gather(*asks), HANG_S)
+            return replies, time.monotonic() - t0
+
+    replies, elapsed = asyncio.run(main())
+    # The one in the handler is cancelled with the task (finalised, no reply); the two waiting
+    # are told why.
+    texts = sorted(r[0].error for r in replies if r)
+    assert texts == [f"{CLOSING} on {P}/closing"] * 2
+    assert elapsed < QUERY_TIMEOUT_S / 2
 
 
 def test_aget_with_no_queryable_returns_empty_without_waiting(mesh_pair: MeshPair):

@@ -16,7 +16,7 @@ from .buffer import BufferClosed, DropOldestBuffer
 from .entity import BufferedEntity, _key_expr
 from .session import _zenoh_message
 
-__all__ = ["AsyncQueryable", "QueryHandler", "QueryRequest", "Reply", "aget"]
+__all__ = ["BUSY", "CLOSING", "AsyncQueryable", "QueryHandler", "QueryRequest", "Reply", "aget"]
 
 log = logging.getLogger(__name__)
 
@@ -149,6 +149,14 @@ QueryHandler = Callable[
 ]
 
 
+#: The start of the error reply a query gets when it is dropped unanswered because its
+#: queryable's queue is full: a querier can tell a busy service from no service (an empty reply
+#: set). The full text names the key and the queue's capacity.
+BUSY = "busy: query queue full"
+#: The start of the error reply a query still waiting when its queryable closes gets.
+CLOSING = "unavailable: queryable closing"
+
+
 def _finalise(query: zenoh.Query) -> None:
     """Loop thread: tell the querier this queryable is done with `query`."""
     try:
@@ -157,17 +165,28 @@ def _finalise(query: zenoh.Query) -> None:
         log.debug("query.drop(): %s", exc)
 
 
+def _refuse(query: zenoh.Query, reason: str) -> None:
+    """Loop thread: answer `query` with the error `reason` and finalise it."""
+    try:
+        query.reply_err(reason)
+    except zenoh.ZError as exc:
+        log.debug("reply_err(%r): %s", reason, exc)
+    _finalise(query)
+
+
 class AsyncQueryable(BufferedEntity[zenoh.Query]):
     """Answer queries on `key_expr` with an async `handler`.
 
     Construct and close on the event loop thread. The Zenoh callback (indirect thread) only
-    enqueues the Query in a drop-oldest buffer of `maxlen`; an evicted query is finalised
-    (``query.drop()``) on the loop so its querier is not left waiting. One asyncio task answers
-    queries one at a time: each (key, payload) the handler returns becomes a reply with
-    `encoding`; a handler exception becomes ``reply_err("<Type>: <message>")`` and counts in
-    `errors`; every query is finalised. `answered` counts queries handled without error;
-    `received` those that arrived, `dropped` those evicted unanswered because the buffer was
-    full (or pending at close).
+    enqueues the Query in a drop-oldest buffer of `maxlen`. One asyncio task answers queries one
+    at a time: each (key, payload) the handler returns becomes a reply with `encoding`; a
+    handler exception becomes ``reply_err("<Type>: <message>")`` and counts in `errors`.
+    A query evicted because the buffer was full (the one that waited longest) gets
+    ``reply_err("busy: query queue full (<maxlen> waiting) on <key>; ...")`` on the loop and
+    counts in `busy`; one still waiting at close gets ``reply_err("unavailable: queryable
+    closing ...")``. Every query is finalised, so a querier never waits for its timeout and can
+    tell a busy or stopping service from none. `answered` counts queries handled without
+    error; `received` those that arrived, `dropped` those never handled (busy or at close).
     """
 
     _kind = "queryable"
@@ -188,10 +207,14 @@ class AsyncQueryable(BufferedEntity[zenoh.Query]):
         self._handler = handler
         self._encoding = encoding
         self._buffer: DropOldestBuffer[zenoh.Query] = DropOldestBuffer(
-            maxlen, loop=loop, on_evict=_finalise
+            maxlen, loop=loop, on_evict=self._refuse_busy
+        )
+        self._busy_reason = (
+            f"{BUSY} ({maxlen} waiting) on {key_expr}; the service is overloaded, retry later"
         )
         self._answered = 0
         self._errors = 0
+        self._busy = 0
         self._closed = False
         self._entity = session.declare_queryable(ke, self._buffer.push, complete=complete)
         self._task = loop.create_task(self._serve(), name=f"queryable {key_expr}")
@@ -205,6 +228,16 @@ class AsyncQueryable(BufferedEntity[zenoh.Query]):
     def errors(self) -> int:
         """Queries whose handler (or a reply) raised; each got a reply_err."""
         return self._errors
+
+    @property
+    def busy(self) -> int:
+        """Queries evicted from the full buffer unanswered; each got the busy reply_err."""
+        return self._busy
+
+    def _refuse_busy(self, query: zenoh.Query) -> None:
+        """Loop thread (the buffer's on_evict): the busy error reply, then finalise."""
+        self._busy += 1
+        _refuse(query, self._busy_reason)
 
     async def _serve(self) -> None:
         while True:
@@ -244,7 +277,7 @@ class AsyncQueryable(BufferedEntity[zenoh.Query]):
         if not self._undeclare():
             return
         for query in self._buffer.close():
-            _finalise(query)
+            _refuse(query, f"{CLOSING} on {self.key_expr}")
         self._task.cancel()
 
     async def aclose(self) -> None:

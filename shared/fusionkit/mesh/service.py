@@ -91,6 +91,8 @@ class ServiceContext:
     ) -> AsyncQueryable:
         qbl = AsyncQueryable(self.session, key_expr, handler)
         self.stats.gauge("errors", lambda: qbl.errors)
+        # Queries refused with "busy: query queue full" (the queue overflowed).
+        self.stats.gauge("queries_busy", lambda: qbl.busy)
         self._closers.append(qbl.close)
         return qbl
 
