@@ -14,6 +14,8 @@ Publishes:
   ``{p}/models/error/status``       ``ModelStatusMsg`` (latched): each swap's outcome
 Answers:
   ``{p}/models/error/active``       ``ModelInfoMsg``: name, kind, version, hash, metrics
+  ``{p}/models/error/status``       ``ModelStatusMsg``: the last swap's outcome, or before any
+                                    swap the model loaded at start ("since start")
 Queries:
   ``{p}/clock``                     the mesh clock (for ``t_rated_ns``)
 

@@ -76,25 +76,46 @@ def _info(ctx: ServiceContext, model: ErrorModel) -> ModelInfoMsg:
 
 
 class Swapper:
-    """Takes swap requests from the mesh, one at a time, and reports each outcome."""
+    """Takes swap requests from the mesh, one at a time, and reports each outcome.
 
-    def __init__(self, ctx: ServiceContext, slot: ModelSlot, models_dir, status: LatchedPublisher):
+    ``last`` is the encoded status a query of ``{p}/models/error/status`` gets: the last swap's
+    outcome (also put on the latched key), or before any swap the model loaded at start (only
+    answered, never put: ``fusionkit model swap`` waits on the latched key for its own swap).
+    """
+
+    def __init__(
+        self,
+        ctx: ServiceContext,
+        slot: ModelSlot,
+        models_dir,
+        status: LatchedPublisher,
+        first: Candidate,
+    ):
         self.ctx, self.slot, self.models_dir, self.status = ctx, slot, models_dir, status
+        i = slot.current.info
+        started = f"serving {i.name} {i.version} ({i.kind}) from {first.label} since start"
+        self.last = self._status(True, first.label, f"{started} (no swap yet)")
+
+    def _status(self, accepted: bool, candidate: str, message: str) -> bytes:
+        return ModelStatusMsg(
+            accepted=accepted,
+            candidate=candidate[-200:],
+            message=message,
+            t_ns=time.time_ns(),
+            serving=self.slot.current.info,
+            service=self.ctx.name,
+            instance=self.ctx.instance,
+        ).encode()
 
     def _report(self, accepted: bool, candidate: str, message: str) -> None:
         (self.ctx.log.info if accepted else self.ctx.log.warning)("model %s", message)
         self.ctx.stats.count("model_swaps" if accepted else "model_refusals")
-        self.status.put(
-            ModelStatusMsg(
-                accepted=accepted,
-                candidate=candidate[-200:],
-                message=message,
-                t_ns=time.time_ns(),
-                serving=self.slot.current.info,
-                service=self.ctx.name,
-                instance=self.ctx.instance,
-            ).encode()
-        )
+        self.last = self._status(accepted, candidate, message)
+        self.status.put(self.last)
+
+    async def answer_status(self, _q) -> list[tuple[str, bytes]]:
+        """A plain get of the latched status key answers too (as every latched key does)."""
+        return [(self.ctx.keys.model_status(), self.last)]
 
     async def offer(self, candidate: Candidate) -> None:
         try:
@@ -134,7 +155,7 @@ async def main(ctx: ServiceContext, cfg: PredictConfig) -> None:
     ctx.on_close(slot.close)
     status = LatchedPublisher(ctx.session, ctx.keys.model_status())
     ctx.on_close(status.close)
-    swapper = Swapper(ctx, slot, models_dir, status)
+    swapper = Swapper(ctx, slot, models_dir, status, first)
     info = slot.current.info
     ctx.log.info(
         "serving",
@@ -152,6 +173,7 @@ async def main(ctx: ServiceContext, cfg: PredictConfig) -> None:
         return [(ctx.keys.model_active(), slot.current.info.encode())]
 
     ctx.queryable(ctx.keys.model_active(), answer_model)
+    ctx.queryable(ctx.keys.model_status(), swapper.answer_status)
     ctx.spawn(swapper.from_uploads(), "uploads")
     ctx.spawn(swapper.from_swap_requests(), "swap-requests")
     sync = ClockSync(ctx.session, ctx.keys, ClockPoll(period_s=cfg.clock_period_s, samples=8))

@@ -200,12 +200,18 @@ def test_capture_to_rated_frames_rated_by_the_served_model(models):
             rec = _Recorder(session)
             await rec.rated_at_least(90)
             replies = await aget(session, KEYS.model_active())
+            status = await aget(session, KEYS.model_status())  # before any swap
             rec.close()
-            return rec, replies, await _service_drops(session)
+            return rec, replies, status, await _service_drops(session)
 
-    rec, replies, drops = asyncio.run(run())
+    rec, replies, status, drops = asyncio.run(run())
     info = ModelInfoMsg.decode(replies[0].payload)
     assert info.sha256 == _sha(a) and info.name == "model-a"
+    # A plain get of the latched status key answers, before any swap with the start's model.
+    assert [r.key for r in status] == [KEYS.model_status()]
+    started = ModelStatusMsg.decode(status[0].payload)
+    assert started.accepted and "since start" in started.message and "a.onnx" in started.candidate
+    assert started.serving is not None and started.serving.sha256 == _sha(a)
     assert {m.model.sha256 for m in rec.rated} == {_sha(a)}
     assert all(m.t_rated_ns is None or m.t_rated_ns >= m.frame.t_capture_ns for m in rec.rated)
     _gap_free(rec.rated, counted_drops=drops)
@@ -267,6 +273,8 @@ def test_bad_models_are_refused_and_the_old_one_keeps_serving(models, tmp_path):
             swap = control_publisher(session, KEYS.model_swap())
             swap.put(ModelSwapMsg("../outside.onnx").encode())
             outcomes["escape"] = await _status(status, lambda m: "outside" in m.candidate)
+            asked = await aget(session, KEYS.model_status())  # the last outcome, by query
+            outcomes["queried"] = ModelStatusMsg.decode(asked[0].payload)
             await rec.rated_at_least(len(rec.rated) + 30)
             rec.close()
             drops = await _service_drops(session)
@@ -283,5 +291,6 @@ def test_bad_models_are_refused_and_the_old_one_keeps_serving(models, tmp_path):
     assert "input width 8" in reasons["narrow"]
     assert "NaN" in reasons["nan"]
     assert "leaves the models directory" in reasons["escape"]
+    assert outcomes["queried"] == outcomes["escape"]
     assert {m.model.sha256 for m in rec.rated} == {_sha(a)}
     _gap_free(rec.rated, counted_drops=drops)
