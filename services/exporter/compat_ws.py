@@ -1,0 +1,153 @@
+"""The original FusionKit's polling WebSockets: the fused output (``--fusionkit-port``, 8082,
+the original's port 82) and one sensor's raw data (``--sensor-port``, 8081, the original
+SensorServer's 81).
+
+A client opens a WebSocket (any path on the fused port; ``/sensor/<id>`` or ``?sensor=<id>``
+on the sensor port) and sends one-letter text requests; each is answered by one JSON text
+message (:mod:`fusionkit.export.compat`). Fused port: ``"s"`` skeletons (32), ``"m"`` markers
+(4). Sensor port: ``"s"`` the sensor's raw skeletons (32; rated with the predicted errors when
+error-predict runs, else the bodies), ``"m"`` markers (4), ``"b"`` blobs (1024; empty until the
+sensor's markers are on the mesh), ``"t"`` / ``"d"`` threshold / depth images (768 / 8: an
+error reply while no image is on the mesh). Whitespace around a letter is ignored. Anything
+else (another letter, longer text, a binary message) gets ``{"type": -1, "error": ...}`` and
+the connection stays open; a message over 64 KiB closes that connection (1009), never the
+server. A request waits only for its own reply: a client that does not read blocks itself.
+"""
+
+from __future__ import annotations
+
+import orjson
+from aiohttp import WSMsgType, web
+
+from fusionkit.export.compat import (
+    blobs_reply,
+    error_reply,
+    markers_reply,
+    raw_skeletons_reply,
+    skeletons_reply,
+)
+from fusionkit.mesh.keys import validate_id
+from fusionkit.mesh.messages import BodyFrameMsg, MessageError, RatedFrameMsg
+
+from .api_v1 import json_error
+from .state import ExporterState, RawFrame
+
+__all__ = ["make_fused_app", "make_sensor_app"]
+
+#: A client message larger than this closes its connection (aiohttp: 1009 message too big).
+MAX_MESSAGE = 64 * 1024
+#: A rated frame older than this is not used for ``"s"``: the bodies are newer.
+RATED_FRESH_NS = 1_000_000_000
+
+
+def _dumps(d: dict) -> str:
+    return orjson.dumps(d).decode()
+
+
+async def _poll_loop(ws: web.WebSocketResponse, state: ExporterState, answer) -> None:
+    """Answer each request with ``answer(letter) -> str``; bad requests get an error reply."""
+    async for msg in ws:
+        if msg.type == WSMsgType.TEXT:
+            letter = msg.data.strip()
+            state.stats.count("compat_requests")
+            reply = answer(letter) if len(letter) == 1 else None
+            if reply is None:
+                state.stats.count("bad_requests")
+                shown = letter if len(letter) <= 16 else letter[:16] + "..."
+                reply = _dumps(error_reply(f"unknown request {shown!r}", letter))
+        elif msg.type == WSMsgType.BINARY:
+            state.stats.count("bad_requests")
+            reply = _dumps(error_reply("binary messages are not requests: send a letter as text"))
+        else:
+            continue
+        await ws.send_str(reply)
+
+
+def make_fused_app(state: ExporterState) -> web.Application:
+    """The fused compat port: ``"s"`` and ``"m"`` on a WebSocket at any path."""
+
+    def answer(letter: str) -> str | None:
+        f = state.frame
+        if letter == "s":
+            return state.encoded(f, "compat_s", lambda: _dumps(skeletons_reply(f)))
+        if letter == "m":
+            return _dumps(markers_reply())
+        return None
+
+    async def handle(request: web.Request) -> web.StreamResponse:
+        ws = web.WebSocketResponse(max_msg_size=MAX_MESSAGE, heartbeat=20.0)
+        if not ws.can_prepare(request).ok:
+            return json_error(400, "this port speaks WebSocket: connect and send 's' or 'm'")
+        await ws.prepare(request)
+        state.stats.count("compat_clients")
+        await _poll_loop(ws, state, answer)
+        return ws
+
+    app = web.Application()
+    app.router.add_get("/{tail:.*}", handle)
+    return app
+
+
+def _raw_skeletons(state: ExporterState, sensor: str) -> str:
+    """The sensor's newest rated frame (with errors) if fresh, else its newest bodies."""
+    rated, bodies = state.rated.get(sensor), state.bodies.get(sensor)
+    use_rated = rated is not None and (
+        bodies is None or bodies.t_received_ns - rated.t_received_ns < RATED_FRESH_NS
+    )
+    raw: RawFrame | None = rated if use_rated else bodies
+    if raw is None:
+        known = ", ".join(sorted(set(state.bodies) | set(state.rated))) or "none yet"
+        return _dumps(error_reply(f"no frame from sensor {sensor!r} yet (sensors: {known})", "s"))
+
+    def build(payload: bytes) -> str:
+        if use_rated:
+            m = RatedFrameMsg.decode(payload)
+            return _dumps(raw_skeletons_reply(m.frame, m.errors_cm))
+        return _dumps(raw_skeletons_reply(BodyFrameMsg.decode(payload).frame))
+
+    try:
+        return state.decode_raw(raw, build)
+    except MessageError as exc:
+        return _dumps(error_reply(f"sensor {sensor!r} sent a malformed frame: {exc}", "s"))
+
+
+def make_sensor_app(state: ExporterState) -> web.Application:
+    """The per-sensor compat port: ``/sensor/<id>`` or ``/?sensor=<id>``."""
+
+    def answer(sensor: str, letter: str) -> str | None:
+        if letter == "s":
+            return _raw_skeletons(state, sensor)
+        if letter == "m":
+            return _dumps(markers_reply())
+        if letter == "b":
+            return _dumps(blobs_reply())
+        if letter in ("t", "d"):
+            what = "threshold" if letter == "t" else "depth"
+            return _dumps(
+                error_reply(f"no {what} image: no sensor publishes images on the mesh", letter)
+            )
+        return None
+
+    async def handle(request: web.Request) -> web.StreamResponse:
+        sensor = request.match_info.get("sensor") or request.query.get("sensor")
+        if not sensor:
+            known = ", ".join(sorted(set(state.bodies) | set(state.rated))) or "none yet"
+            return json_error(
+                400, f"choose a sensor: /sensor/<id> or ?sensor=<id> (sensors: {known})"
+            )
+        try:
+            validate_id("sensor", sensor)
+        except ValueError as exc:
+            return json_error(400, str(exc))
+        ws = web.WebSocketResponse(max_msg_size=MAX_MESSAGE, heartbeat=20.0)
+        if not ws.can_prepare(request).ok:
+            return json_error(400, "this port speaks WebSocket: connect and send 's'")
+        await ws.prepare(request)
+        state.stats.count("sensor_clients")
+        await _poll_loop(ws, state, lambda letter: answer(sensor, letter))
+        return ws
+
+    app = web.Application()
+    app.router.add_get("/sensor/{sensor}", handle)
+    app.router.add_get("/", handle)
+    return app
