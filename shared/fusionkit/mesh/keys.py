@@ -157,7 +157,9 @@ class KeySpace:
         return self.error_model("active")
 
     def model_status(self) -> str:
-        """``{p}/models/error/status``: latched outcome of the last swap (ModelStatusMsg)."""
+        """``{p}/models/error/status``: latched and queryable outcome of the last swap
+        (ModelStatusMsg; before any swap a query answers the model loaded at start).
+        """
         return self.error_model("status")
 
     def model_swap(self) -> str:
@@ -264,9 +266,14 @@ KEY_TABLE: tuple[KeyRow, ...] = (
         "{p}/sensors/{sensor}/bodies",
         "BodyFrameMsg",
         "kinect-capture",
-        ("error-predict", "registrar", "recorders", "fusionkit sub"),
+        ("error-predict", "recorders", "fusionkit sub"),
     ),
-    KeyRow("{p}/sensors/{sensor}/info", "SensorInfoMsg", "kinect-capture", ("fusionkit get",)),
+    KeyRow(
+        "{p}/sensors/{sensor}/info",
+        "SensorInfoMsg",
+        "kinect-capture",
+        ("fusionkit get", "any program"),
+    ),
     KeyRow("{p}/sensors/{sensor}/rated", "RatedFrameMsg", "error-predict", ("registrar", "fuser")),
     KeyRow("{p}/sensors/{sensor}/markers", None, "marker-extract", ("registrar", "fuser")),
     KeyRow("{p}/truth/world", "TruthFrameMsg", "kinect-capture", ("evaluation", "training")),
@@ -280,7 +287,7 @@ KEY_TABLE: tuple[KeyRow, ...] = (
         "{p}/stats/{service}/{instance}",
         "ServiceStatsMsg",
         "every service",
-        ("fusionkit get", "monitors"),
+        ("fusionkit ps", "fusionkit get", "monitors"),
     ),
     KeyRow("{p}/alive/{service}/{instance}", None, "every service", ("fusionkit ps",)),
     KeyRow("{p}/registration/{sensor}", "RegistrationMsg", "registrar", ("fuser", "fusionkit CLI")),
@@ -299,7 +306,12 @@ KEY_TABLE: tuple[KeyRow, ...] = (
     KeyRow("{p}/fused/frame", "FusedFrameMsg", "fuser", ("exporter", "user programs")),
     KeyRow("{p}/fused/users/{user}", "FusedUserMsg", "fuser", ("exporter", "user programs")),
     KeyRow("{p}/models/error/active", "ModelInfoMsg", "error-predict", ("fusionkit model show",)),
-    KeyRow("{p}/models/error/status", "ModelStatusMsg", "error-predict", ("fusionkit model swap",)),
+    KeyRow(
+        "{p}/models/error/status",
+        "ModelStatusMsg",
+        "error-predict",
+        ("fusionkit model swap", "fusionkit get"),
+    ),
     KeyRow("{p}/models/error/swap", "ModelSwapMsg", "fusionkit model swap", ("error-predict",)),
     KeyRow("{p}/models/error/upload", None, "fusionkit model swap", ("error-predict",)),
     KeyRow("{p}/config/{service}", "FuserConfigMsg", "fusionkit fuser config", ("fuser",)),
