@@ -1,0 +1,347 @@
+"""The fused Kinect skeleton as a Unity humanoid: bone names, axes, and local bone rotations.
+
+Avatar tools (VSeeFace, EVMC4U in Unity, VMC4UE in Unreal, VMC4B in Blender) pose a humanoid
+rig by Unity ``HumanBodyBones`` names, each bone's rotation *local* (relative to its parent
+bone) and *relative to the humanoid T-pose*: a normalised rig (VRM) has identity local
+rotations in its T-pose, facing +z with the arms along +-x.
+
+Axes. The fused positions are metres in the world frame, which is the main sensor's Kinect
+camera space (right-handed: +x to the sensor's left, +y up, +z out of the sensor). Unity is
+left-handed, +x right, +y up, +z forward. The conversion flips z::
+
+    p_unity = (x, y, -z)_kinect
+
+so a person facing the main sensor faces Unity +z (the humanoid's own forward, identity Hips
+rotation) with their right hand towards +x. Unity's origin is the main sensor; the floor is
+wherever the fused skeleton's feet are (the Kinect does not know it).
+
+Bones. The Kinect -> humanoid mapping (:data:`BONES`): every bone sits at a Kinect joint and
+points at another (its *aim*); some bones also take their roll about the aim from a second
+joint pair (their *twist*):
+
+=====================  ==============  ==============  ==================================
+HumanBodyBones         at joint        aims at         twist from
+=====================  ==============  ==============  ==================================
+Hips                   SpineBase       SpineMid        HipLeft -> HipRight
+Spine                  SpineMid        SpineShoulder   (from Hips)
+Chest                  SpineShoulder   Neck            ShoulderLeft -> ShoulderRight
+Neck                   Neck            Head
+Head                   Head            -               (the Kinect has no head rotation)
+Left/RightShoulder     SpineShoulder   Shoulder*       (clavicle)
+Left/RightUpperArm     Shoulder*       Elbow*
+Left/RightLowerArm     Elbow*          Wrist*
+Left/RightHand         Wrist*          Hand*           Wrist* -> Thumb* (the palm's roll)
+Left/RightThumbProx.   Wrist*          Thumb*          (thumb opening, about the palm normal)
+Left/Right{Index,      Hand*           HandTip*        (finger curl; the four fingers alike:
+Middle,Ring,Little}                                    the Kinect's one hand tip)
+Proximal
+Left/RightUpperLeg     Hip*            Knee*
+Left/RightLowerLeg     Knee*           Ankle*
+Left/RightFoot         Ankle*          Foot*
+=====================  ==============  ==============  ==================================
+
+UpperChest, Toes, Eyes, Jaw and the intermediate and distal finger bones have no Kinect
+counterpart and are not produced (a receiver keeps them at its rest pose).
+
+Rotations. :data:`T_POSE` is the Kinect skeleton in the humanoid's T-pose (Unity axes, facing
++z); each bone's reference aim and twist come from it. A bone's global rotation ``G_b`` maps
+its T-pose directions onto the observed ones:
+
+* with a twist pair: ``G_b = F_obs @ F_ref.T``, F the orthonormal frame (aim, the twist
+  vector's part orthogonal to the aim, their cross product);
+* aim only: ``G_b = S @ G_parent``, S the shortest-arc rotation from ``G_parent @ aim_ref`` to
+  the observed aim (a limb bone's roll about its own axis cannot be seen in three points on it,
+  so it keeps its parent's);
+* no aim (Head), or a missing / degenerate aim: ``G_b = G_parent`` (identity local rotation).
+
+The local rotation is ``L_b = G_parent.T @ G_b`` (Hips: its global rotation), and the local
+position ``G_parent.T @ (p_joint(b) - p_joint(parent))`` (Hips: its position in Unity space);
+a bone whose joints are missing takes its T-pose offset. The finger bones always take a
+template offset (:data:`FINGER_OFFSETS`: the Kinect has no finger bases). The fused joint
+orientations are not used: they follow the SDK's bone-aligned convention whose roll about the
+bone is noisy, and are all zeros where the sensors gave none; positions determine every
+rotation above. A missing joint (NaN) never gives a NaN: the bone falls back as described.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+from scipy.spatial.transform import Rotation
+
+from fusionkit.skeleton import JOINT_COUNT, JointType
+
+__all__ = [
+    "BONES",
+    "BONE_NAMES",
+    "FINGER_OFFSETS",
+    "KINECT_TO_UNITY",
+    "T_POSE",
+    "BoneSpec",
+    "HumanoidPose",
+    "humanoid_pose",
+    "kinect_to_unity",
+    "unity_to_kinect",
+]
+
+J = JointType
+
+#: Kinect camera space -> Unity space (and back: the matrix is its own inverse).
+KINECT_TO_UNITY: np.ndarray = np.diag([1.0, 1.0, -1.0])
+KINECT_TO_UNITY.setflags(write=False)
+
+
+def kinect_to_unity(points: np.ndarray) -> np.ndarray:
+    """(..., 3) metres in Kinect camera space -> Unity space: (x, y, -z)."""
+    return np.asarray(points, dtype=np.float64) @ KINECT_TO_UNITY
+
+
+def unity_to_kinect(points: np.ndarray) -> np.ndarray:
+    """(..., 3) metres in Unity space -> Kinect camera space (the same flip)."""
+    return np.asarray(points, dtype=np.float64) @ KINECT_TO_UNITY
+
+
+def _t_pose() -> np.ndarray:
+    """The Kinect joints in the humanoid T-pose, (25, 3) metres, Unity axes, facing +z.
+
+    Left joints at -x; arms straight along -+x with the palms down (thumbs forward, 45 degrees
+    off the hand); legs straight down; feet pointing forward and down (the Kinect's foot joint
+    sits lower and ahead of the ankle on a flat foot).
+    """
+    left = {
+        J.ShoulderLeft: (-0.18, 1.40, 0.0),
+        J.ElbowLeft: (-0.46, 1.40, 0.0),
+        J.WristLeft: (-0.71, 1.40, 0.0),
+        J.HandLeft: (-0.78, 1.40, 0.0),
+        J.HandTipLeft: (-0.86, 1.40, 0.0),
+        J.ThumbLeft: (-0.76, 1.40, 0.05),
+        J.HipLeft: (-0.09, 0.90, 0.0),
+        J.KneeLeft: (-0.09, 0.50, 0.0),
+        J.AnkleLeft: (-0.09, 0.09, 0.0),
+        J.FootLeft: (-0.09, 0.04, 0.11),
+    }
+    p = np.zeros((JOINT_COUNT, 3))
+    p[J.SpineBase] = (0.0, 0.95, 0.0)
+    p[J.SpineMid] = (0.0, 1.20, 0.0)
+    p[J.SpineShoulder] = (0.0, 1.42, 0.0)
+    p[J.Neck] = (0.0, 1.50, 0.0)
+    p[J.Head] = (0.0, 1.62, 0.0)
+    for joint, xyz in left.items():
+        p[joint] = xyz
+        p[JointType[joint.name.replace("Left", "Right")]] = (-xyz[0], xyz[1], xyz[2])
+    p.setflags(write=False)
+    return p
+
+
+#: The reference skeleton (see :func:`_t_pose`): identity local rotations by definition.
+T_POSE: np.ndarray = _t_pose()
+
+
+@dataclass(frozen=True)
+class BoneSpec:
+    """One humanoid bone: its ``HumanBodyBones`` name, its parent's (None: Hips), the Kinect
+    joint it sits at, the joint it aims at (None: no aim) and the joint pair whose vector sets
+    its roll about the aim (None: keeps its parent's roll)."""
+
+    name: str
+    parent: str | None
+    joint: int
+    aim: int | None = None
+    twist: tuple[int, int] | None = None
+
+
+def _side(side: str) -> tuple[BoneSpec, ...]:
+    """The arm, hand and leg bones of one side ("Left" / "Right")."""
+
+    def j(name: str) -> int:
+        return int(JointType[name + side])
+
+    fingers = tuple(
+        BoneSpec(f"{side}{f}Proximal", f"{side}Hand", j("Hand"), j("HandTip"))
+        for f in ("Index", "Middle", "Ring", "Little")
+    )
+    return (
+        BoneSpec(f"{side}Shoulder", "Chest", J.SpineShoulder, j("Shoulder")),
+        BoneSpec(f"{side}UpperArm", f"{side}Shoulder", j("Shoulder"), j("Elbow")),
+        BoneSpec(f"{side}LowerArm", f"{side}UpperArm", j("Elbow"), j("Wrist")),
+        BoneSpec(f"{side}Hand", f"{side}LowerArm", j("Wrist"), j("Hand"), (j("Wrist"), j("Thumb"))),
+        BoneSpec(f"{side}ThumbProximal", f"{side}Hand", j("Wrist"), j("Thumb")),
+        *fingers,
+        BoneSpec(f"{side}UpperLeg", "Hips", j("Hip"), j("Knee")),
+        BoneSpec(f"{side}LowerLeg", f"{side}UpperLeg", j("Knee"), j("Ankle")),
+        BoneSpec(f"{side}Foot", f"{side}LowerLeg", j("Ankle"), j("Foot")),
+    )
+
+
+#: The humanoid bones produced, parents before children (see the module doc's table).
+BONES: tuple[BoneSpec, ...] = (
+    BoneSpec("Hips", None, J.SpineBase, J.SpineMid, (J.HipLeft, J.HipRight)),
+    BoneSpec("Spine", "Hips", J.SpineMid, J.SpineShoulder),
+    BoneSpec("Chest", "Spine", J.SpineShoulder, J.Neck, (J.ShoulderLeft, J.ShoulderRight)),
+    BoneSpec("Neck", "Chest", J.Neck, J.Head),
+    BoneSpec("Head", "Neck", J.Head),
+    *_side("Left"),
+    *_side("Right"),
+)
+BONE_NAMES: tuple[str, ...] = tuple(b.name for b in BONES)
+_INDEX = {name: i for i, name in enumerate(BONE_NAMES)}
+_PARENT_INDEX = tuple(-1 if b.parent is None else _INDEX[b.parent] for b in BONES)
+
+
+def _finger_offsets() -> dict[str, tuple[float, float, float]]:
+    left = {
+        "ThumbProximal": (-0.025, -0.01, 0.025),
+        "IndexProximal": (-0.075, 0.0, 0.025),
+        "MiddleProximal": (-0.08, 0.0, 0.005),
+        "RingProximal": (-0.075, 0.0, -0.015),
+        "LittleProximal": (-0.065, 0.0, -0.035),
+    }
+    out = {}
+    for finger, (x, y, z) in left.items():
+        out[f"Left{finger}"] = (x, y, z)
+        out[f"Right{finger}"] = (-x, y, z)
+    return out
+
+
+#: Local positions (metres, in the hand's frame) of the finger bones: a template, since the
+#: Kinect has no finger bases (a receiver that applies positions keeps the fingers apart).
+FINGER_OFFSETS: dict[str, tuple[float, float, float]] = _finger_offsets()
+
+#: Below this sine of the angle between aim and twist vectors the twist is not used.
+_MIN_TWIST_SINE = 0.15
+#: Shorter vectors than this (metres) give no direction.
+_MIN_LENGTH = 1e-6
+
+
+def _cross(a: np.ndarray, b: np.ndarray) -> np.ndarray:
+    """a x b of two 3-vectors (np.cross costs ten times more on one pair)."""
+    return np.array(
+        (a[1] * b[2] - a[2] * b[1], a[2] * b[0] - a[0] * b[2], a[0] * b[1] - a[1] * b[0])
+    )
+
+
+def _unit(v: np.ndarray) -> np.ndarray | None:
+    """v / |v|, or None for a missing (NaN) or too short vector."""
+    n = float(np.linalg.norm(v))
+    if not np.isfinite(n) or n < _MIN_LENGTH:
+        return None
+    return v / n
+
+
+def _frame(aim: np.ndarray, twist: np.ndarray) -> np.ndarray | None:
+    """The orthonormal frame [aim, twist orthogonalised, aim x twist] as columns (aim unit), or
+    None when the twist is (nearly) parallel to the aim."""
+    t = twist - (twist @ aim) * aim
+    n = float(np.linalg.norm(t))
+    if not np.isfinite(n) or n < _MIN_TWIST_SINE * float(np.linalg.norm(twist)):
+        return None
+    t = t / n
+    return np.column_stack([aim, t, _cross(aim, t)])
+
+
+def _shortest_arc(a: np.ndarray, b: np.ndarray) -> np.ndarray:
+    """The smallest rotation matrix taking unit vector a onto unit vector b."""
+    c = float(a @ b)
+    if c < -1.0 + 1e-9:  # opposite: half a turn about any axis orthogonal to a
+        u = _cross(a, np.array([1.0, 0.0, 0.0]))
+        if np.linalg.norm(u) < 1e-6:
+            u = _cross(a, np.array([0.0, 1.0, 0.0]))
+        u /= np.linalg.norm(u)
+        return 2.0 * np.outer(u, u) - np.eye(3)
+    v = _cross(a, b)
+    vx = np.array([[0.0, -v[2], v[1]], [v[2], 0.0, -v[0]], [-v[1], v[0], 0.0]])
+    # Rodrigues with sin = |v|, cos = c: R = I + [v]x + [v]x^2 / (1 + c)
+    return np.eye(3) + vx + vx @ vx / (1.0 + c)
+
+
+@dataclass(frozen=True)
+class HumanoidPose:
+    """One person as humanoid bones, in :data:`BONE_NAMES` order (B bones).
+
+    local_positions: (B, 3) metres, Unity axes, in the parent bone's frame (Hips: in Unity
+    space). local_rotations: (B, 4) unit quaternions (x, y, z, w) as Unity and VMC write them,
+    relative to the T-pose, w >= 0. measured: (B,) False where a joint the bone needs was
+    missing or degenerate and it fell back to its parent's rotation.
+    """
+
+    local_positions: np.ndarray
+    local_rotations: np.ndarray
+    measured: np.ndarray
+
+    def rotation(self, bone: str) -> np.ndarray:
+        """The local rotation (x, y, z, w) of one bone by name."""
+        return self.local_rotations[_INDEX[bone]]
+
+    def position(self, bone: str) -> np.ndarray:
+        """The local position (metres) of one bone by name."""
+        return self.local_positions[_INDEX[bone]]
+
+
+def _hips_position(p: np.ndarray) -> np.ndarray | None:
+    """The root: SpineBase, else the hips' midpoint, else the mean of the joints present."""
+    for candidates in ((J.SpineBase,), (J.HipLeft, J.HipRight)):
+        pts = p[list(candidates)]
+        if np.isfinite(pts).all():
+            return np.asarray(pts.mean(axis=0))
+    present = np.isfinite(p).all(axis=1)
+    return p[present].mean(axis=0) if present.any() else None
+
+
+def humanoid_pose(positions: np.ndarray) -> HumanoidPose | None:
+    """The humanoid pose of one fused skeleton (see the module doc for the method).
+
+    positions: (25, 3) metres in Kinect camera space (the world frame), NaN for a missing
+    joint. Returns None when no joint is present at all.
+    """
+    kinect = np.asarray(positions, dtype=np.float64)
+    if kinect.shape != (JOINT_COUNT, 3):
+        raise ValueError(f"positions: expected shape ({JOINT_COUNT}, 3), got {kinect.shape}")
+    p = kinect_to_unity(kinect)
+    root = _hips_position(p)
+    if root is None:
+        return None
+    n = len(BONES)
+    G = np.empty((n, 3, 3))
+    measured = np.zeros(n, dtype=bool)
+    for i, bone in enumerate(BONES):
+        parent = np.eye(3) if _PARENT_INDEX[i] < 0 else G[_PARENT_INDEX[i]]
+        G[i] = parent
+        if bone.aim is None:  # Head: nothing to measure, its parent's rotation by design
+            measured[i] = True
+            continue
+        aim = _unit(p[bone.aim] - p[bone.joint])
+        if aim is None:
+            continue
+        aim_ref = _unit(T_POSE[bone.aim] - T_POSE[bone.joint])
+        assert aim_ref is not None  # the template has no zero-length bone
+        if bone.twist is not None:
+            a, b = bone.twist
+            f_obs = _frame(aim, p[b] - p[a])
+            f_ref = _frame(aim_ref, T_POSE[b] - T_POSE[a])
+            if f_obs is not None and f_ref is not None:
+                G[i] = f_obs @ f_ref.T
+                measured[i] = True
+                continue
+        G[i] = _shortest_arc(parent @ aim_ref, aim) @ parent
+        measured[i] = True
+
+    local = np.empty((n, 3, 3))
+    offsets = np.empty((n, 3))
+    for i, bone in enumerate(BONES):
+        k = _PARENT_INDEX[i]
+        if k < 0:
+            local[i], offsets[i] = G[i], root
+            continue
+        local[i] = G[k].T @ G[i]
+        if bone.name in FINGER_OFFSETS:
+            offsets[i] = FINGER_OFFSETS[bone.name]
+            continue
+        here, there = BONES[k].joint, bone.joint
+        d = p[there] - p[here]
+        offsets[i] = G[k].T @ d if np.isfinite(d).all() else T_POSE[there] - T_POSE[here]
+    quats = Rotation.from_matrix(local).as_quat()  # (x, y, z, w)
+    quats[quats[:, 3] < 0] *= -1.0
+    bad = ~np.isfinite(quats).all(axis=1)
+    quats[bad] = (0.0, 0.0, 0.0, 1.0)
+    return HumanoidPose(local_positions=offsets, local_rotations=quats, measured=measured)
