@@ -14,6 +14,7 @@ from __future__ import annotations
 
 import asyncio
 import contextlib
+import socket
 
 import orjson
 from aiohttp import WSMsgType, web
@@ -25,6 +26,11 @@ from .output import LatestSlot
 from .state import ExporterState
 
 __all__ = ["StreamHub", "add_stream_routes"]
+
+#: Bytes a client's connection may hold unsent before its sender waits (aiohttp's buffer; the
+#: kernel's send buffer is set to the same): what a slow client costs at most, about 25
+#: frames of one user.
+WRITE_BUFFER = 64 * 1024
 
 #: The key of the hub in the aiohttp app.
 HUB = web.AppKey("stream_hub", "StreamHub")
@@ -106,7 +112,11 @@ class StreamHub:
                 ).decode(),
                 content_type="application/json",
             )
-        ws = web.WebSocketResponse(heartbeat=20.0, max_msg_size=4096)
+        # no per-message deflate: it would compress every frame once per client
+        ws = web.WebSocketResponse(
+            heartbeat=20.0, max_msg_size=4096, compress=False, writer_limit=WRITE_BUFFER
+        )
+        _bound_send_buffer(request)
         await ws.prepare(request)
         c = _Client(ws, select)
         self.clients.add(c)
@@ -128,6 +138,15 @@ class StreamHub:
             self._dropped_gone += c.slot.dropped
             self._sent_gone += c.sent
         return ws
+
+
+def _bound_send_buffer(request: web.Request) -> None:
+    """A small kernel send buffer for this client (loopback's default grows to megabytes): a
+    client that stops reading is noticed within a second, not after a minute of frames."""
+    sock = None if request.transport is None else request.transport.get_extra_info("socket")
+    if sock is not None:
+        with contextlib.suppress(OSError):
+            sock.setsockopt(socket.SOL_SOCKET, socket.SO_SNDBUF, WRITE_BUFFER)
 
 
 def add_stream_routes(app: web.Application, state: ExporterState) -> None:
