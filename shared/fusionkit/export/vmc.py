@@ -1,0 +1,132 @@
+"""The VMC protocol (OSC over UDP) of one fused user: the messages and their bundles.
+
+VMC (protocol.vmc.info) drives a humanoid avatar in VSeeFace, EVMC4U (Unity), VMC4UE (Unreal)
+and VMC4B (Blender). We are its *Performer*: we send to a *Marionette*, by default on UDP port
+:data:`VMC_PORT` (39539). Per fused frame, these messages (OSC types in parentheses)::
+
+    /VMC/Ext/OK        (i) loaded=1 (i) calibration state=3 (calibrated)
+                       (i) calibration mode=0 (normal) (i) tracking status: 1 tracked, 0 not
+    /VMC/Ext/T         (f) the sender's relative time, seconds
+    /VMC/Ext/Root/Pos  (s) "root" (f) p.x p.y p.z (f) q.x q.y q.z q.w
+    /VMC/Ext/Bone/Pos  (s) HumanBodyBones name (f) p.x p.y p.z (f) q.x q.y q.z q.w   (per bone)
+
+Bone positions and rotations are *local* (the parent bone's frame), rotations relative to the
+humanoid T-pose, in Unity's axes: :mod:`fusionkit.export.humanoid`. The root stays at the
+origin with no rotation: the whole placement of the person (position in the main sensor's
+frame, turned to Unity axes, and heading) is in the Hips bone, so a Marionette that ignores
+the root still places the avatar. When nobody is tracked only ``/VMC/Ext/OK`` (tracking
+status 0) and ``/VMC/Ext/T`` are sent: the avatar keeps its last pose.
+
+The messages go in OSC bundles (time tag "immediately") of at most ``max_bytes`` each, by
+default :data:`DEFAULT_MAX_BYTES` (1472: one Ethernet frame's UDP payload, so no IP
+fragment can be lost); a frame that does not fit in one bundle is split over several,
+OK / T / root first. Pure: no socket here.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Sequence
+from typing import Any
+
+from pythonosc.osc_bundle_builder import IMMEDIATELY, OscBundleBuilder
+from pythonosc.osc_message import OscMessage
+from pythonosc.osc_message_builder import OscMessageBuilder
+
+from fusionkit.export.humanoid import BONE_NAMES, HumanoidPose
+
+__all__ = [
+    "BONE_POS",
+    "DEFAULT_MAX_BYTES",
+    "OK",
+    "ROOT_POS",
+    "TIME",
+    "VMC_PORT",
+    "VmcMessage",
+    "encode_bundles",
+    "vmc_messages",
+]
+
+#: The Marionette's usual port.
+VMC_PORT = 39539
+#: The largest bundle by default: a UDP payload in one Ethernet frame (1500 - 20 - 8).
+DEFAULT_MAX_BYTES = 1472
+
+OK = "/VMC/Ext/OK"
+TIME = "/VMC/Ext/T"
+ROOT_POS = "/VMC/Ext/Root/Pos"
+BONE_POS = "/VMC/Ext/Bone/Pos"
+
+#: One OSC message: its address and arguments (str, int or float).
+VmcMessage = tuple[str, list[Any]]
+
+_CALIBRATED = 3
+_NORMAL_MODE = 0
+_ROOT = ["root", 0.0, 0.0, 0.0, 0.0, 0.0, 0.0, 1.0]
+#: "#bundle\0" and the 8-byte time tag, then a 4-byte size before each element.
+_BUNDLE_HEADER = 16
+_ELEMENT_SIZE = 4
+
+
+def vmc_messages(pose: HumanoidPose | None, time_s: float) -> list[VmcMessage]:
+    """The VMC messages of one frame: OK, T, and (with a pose) the root and every bone.
+
+    pose: the driving user's humanoid pose, None when nobody is tracked. time_s: the sender's
+    relative time (seconds since the output started).
+    """
+    tracked = pose is not None
+    out: list[VmcMessage] = [
+        (OK, [1, _CALIBRATED, _NORMAL_MODE, int(tracked)]),
+        (TIME, [float(time_s)]),
+    ]
+    if pose is None:
+        return out
+    out.append((ROOT_POS, list(_ROOT)))
+    positions = pose.local_positions.tolist()
+    rotations = pose.local_rotations.tolist()
+    for name, p, q in zip(BONE_NAMES, positions, rotations, strict=True):
+        out.append((BONE_POS, [name, *p, *q]))
+    return out
+
+
+def _message(address: str, args: Sequence[Any]) -> OscMessage:
+    builder = OscMessageBuilder(address)
+    for a in args:
+        if isinstance(a, bool) or not isinstance(a, str | int | float):
+            raise TypeError(f"{address}: an argument must be str, int or float, got {a!r}")
+        builder.add_arg(a, "f" if isinstance(a, float) else None)
+    return builder.build()
+
+
+def encode_bundles(
+    messages: Sequence[VmcMessage], max_bytes: int = DEFAULT_MAX_BYTES
+) -> list[bytes]:
+    """The messages as OSC bundle datagrams of at most ``max_bytes`` each, in order.
+
+    Raises ValueError when one message alone does not fit in a bundle of ``max_bytes``.
+    """
+    built = [_message(address, args) for address, args in messages]
+    bundles: list[bytes] = []
+    group: list[OscMessage] = []
+    size = _BUNDLE_HEADER
+
+    def flush() -> None:
+        builder = OscBundleBuilder(IMMEDIATELY)
+        for m in group:
+            builder.add_content(m)  # type: ignore[arg-type]  # python-osc types it as a bundle
+        bundles.append(builder.build().dgram)
+
+    for m in built:
+        need = _ELEMENT_SIZE + m.size
+        if _BUNDLE_HEADER + need > max_bytes:
+            raise ValueError(
+                f"max_bytes {max_bytes}: the message {m.address} needs {_BUNDLE_HEADER + need} "
+                "bytes in a bundle"
+            )
+        if size + need > max_bytes:
+            flush()
+            group, size = [], _BUNDLE_HEADER
+        group.append(m)
+        size += need
+    if group:
+        flush()
+    return bundles
