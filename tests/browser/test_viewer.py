@@ -1,0 +1,356 @@
+"""The exporter's live viewer in a real headless Chromium, against a loopback mesh.
+
+A small publisher on a real Zenoh session plays the fuser (one standing user, 30 Hz, errors
+from 1.5 cm to 12 cm and one joint not fused) and the registrar (four sensors: registered,
+converging, unregistered); the real exporter serves the viewer; Chromium loads it from the
+exporter. The page says what it drew in data attributes of ``#viewer-state`` (users, the
+skeleton's screen box); the screenshot must show the skeleton inside that box (bright, green
+and red pixels there, gone when the users are hidden), and the page must take up the stream
+again when the exporter restarts. ``FUSIONKIT_UPDATE_DOCS=1`` saves the screenshot as
+docs/img/viewer.png.
+"""
+
+from __future__ import annotations
+
+import asyncio
+import math
+import os
+import re
+import time
+from functools import partial
+from pathlib import Path
+
+import aiohttp
+import cv2
+import numpy as np
+import pytest
+from scipy.spatial.transform import Rotation
+
+from fusionkit.geometry import RigidTransform
+from fusionkit.mesh.bridge import LatchedPublisher, stream_publisher
+from fusionkit.mesh.keys import KeySpace
+from fusionkit.mesh.messages import (
+    Diversity,
+    FusedFrameMsg,
+    FusedUserMsg,
+    RegistrationMsg,
+    RegistrationStateMsg,
+)
+from fusionkit.skeleton import BONES, JOINT_COUNT, JOINT_NAMES, JointType
+from fusionkit_services.exporter.http_app import STATIC_DIR
+from fusionkit_services.exporter.service import ExporterConfig, main
+from tests.bodyutil import standing
+from tests.browser.chromium import Chromium, find_chromium
+from tests.integration.meshutil import (
+    async_wait_until,
+    free_port,
+    loopback_pair,
+    open_sessions,
+    run_service,
+)
+
+pytestmark = pytest.mark.integration
+
+KEYS = KeySpace()
+REPO = Path(__file__).resolve().parents[2]
+DOCS_IMAGE = REPO / "docs" / "img" / "viewer.png"
+RATE_HZ = 30.0
+#: The 3-D view's background (app.js scene.background).
+BACKGROUND = np.array([21, 23, 28])  # RGB
+#: The user stands this far in front of the main sensor, which is this high above the floor.
+USER_Z_M, SENSOR_HEIGHT_M = 2.6, 1.0
+#: Joints drawn red (12 cm, over the scale's 10 cm top) and one the fuser could not give.
+RED_JOINTS = ("HandLeft", "HandTipLeft", "ThumbLeft", "WristLeft")
+MISSING_JOINT = "ThumbRight"
+#: "A user is shown within a few seconds" of loading the page.
+SHOWN_WITHIN_S = 10.0
+
+
+def _user(seq: int, t_ns: int) -> FusedUserMsg:
+    """One standing user facing the main sensor, in its camera space (y up, floor at -1 m)."""
+    pos = standing((0.0, USER_Z_M), heading=math.pi) - [0.0, SENSOR_HEIGHT_M, 0.0]
+    err = np.full(JOINT_COUNT, 1.5)
+    for name in RED_JOINTS:
+        err[JointType[name]] = 12.0
+    missing = JointType[MISSING_JOINT]
+    pos[missing], err[missing] = np.nan, np.nan
+    quats = np.tile([1.0, 0.0, 0.0, 0.0], (JOINT_COUNT, 1))
+    contributors = np.where(np.isnan(err), 0, 2)
+    return FusedUserMsg(7, t_ns, seq, pos, quats, err, contributors, ("kinect-0", "kinect-1"))
+
+
+def _frame(seq: int) -> FusedFrameMsg:
+    t = time.time_ns()
+    return FusedFrameMsg(
+        t_ns=t - 100_000_000,
+        seq=seq,
+        t_published_ns=t,
+        delay_ns=100_000_000,
+        rate_hz=RATE_HZ,
+        data_model="joint",
+        approach="weighted",
+        registered=True,
+        sensors=("kinect-0", "kinect-1"),
+        users=(_user(seq, t - 100_000_000),),
+    )
+
+
+#: The rig: sensor id -> status; sensor k sits at 90 k degrees around the user, facing them.
+SENSORS = {
+    "kinect-0": "registered",
+    "kinect-1": "registered",
+    "kinect-2": "converging",
+    "kinect-3": "unregistered",
+}
+
+
+def _registration_state() -> RegistrationStateMsg:
+    centre = np.array([0.0, 0.0, USER_Z_M])
+    regs = []
+    for k, (sid, status) in enumerate(SENSORS.items()):
+        # sensor2main: turned k * 90 deg about y around the user, p = c + R (0 - c)
+        R = Rotation.from_euler("y", 90 * k, degrees=True).as_matrix()
+        t = centre + R @ (-centre)
+        regs.append(
+            RegistrationMsg(
+                sensor_id=sid,
+                main_sensor="kinect-0",
+                status=status,
+                transform=None
+                if status == "unregistered"
+                else RigidTransform(R, t, sid, "kinect-0"),
+                source="main" if k == 0 else "none" if status == "unregistered" else "skeleton",
+                path=() if status == "unregistered" else (sid,) if k == 0 else (sid, "kinect-0"),
+                rms_cm=None if k == 0 or status == "unregistered" else 1.8,
+                samples=0 if k == 0 else 500,
+                diversity=Diversity((0.5, 0.3, 0.1), 6, False),
+                frozen=False,
+                revision=1,
+                t_updated_ns=time.time_ns(),
+            )
+        )
+    return RegistrationStateMsg(
+        main_sensor="kinect-0",
+        user_mode="pose",
+        frozen=False,
+        sensors=tuple(regs),
+        t_ns=time.time_ns(),
+        service="registrar",
+        instance="t",
+    )
+
+
+class FakeFuser:
+    """Publishes a fused frame every 1/RATE_HZ s on ``{p}/fused/frame``; ``seq`` counts them."""
+
+    def __init__(self, session):
+        self.pub = stream_publisher(session, KEYS.fused_frame())
+        self.seq = 0
+        self._task = asyncio.ensure_future(self._run())
+
+    async def _run(self) -> None:
+        while True:
+            self.pub.put(_frame(self.seq).encode())
+            self.seq += 1
+            await asyncio.sleep(1 / RATE_HZ)
+
+    async def close(self) -> None:
+        self._task.cancel()
+        await asyncio.gather(self._task, return_exceptions=True)
+        self.pub.undeclare()
+
+
+async def _serving(http: aiohttp.ClientSession, url: str, fuser: FakeFuser) -> None:
+    """Wait until the exporter at ``url`` has a fused frame (fails only without progress)."""
+
+    async def ready() -> bool:
+        try:
+            async with http.get(url + "api/v1/health") as r:
+                return r.status == 200 and (await r.json())["frame"] is not None
+        except aiohttp.ClientError:
+            return False
+
+    await async_wait_until(
+        ready, 10.0, 0.05, what="the exporter's first frame", progress=lambda: fuser.seq
+    )
+
+
+def _state_js(attr: str) -> str:
+    return f"document.getElementById('viewer-state').dataset.{attr}"
+
+
+async def _page_state(page: Chromium) -> dict:
+    """#viewer-state's data attributes ({} while the page is still loading)."""
+    js = "(e => (e ? {...e.dataset} : {}))(document.getElementById('viewer-state'))"
+    return await page.evaluate(js)
+
+
+def _decode(png: bytes) -> np.ndarray:
+    """(H, W, 3) uint8 RGB."""
+    bgr = cv2.imdecode(np.frombuffer(png, np.uint8), cv2.IMREAD_COLOR)
+    assert bgr is not None, "the screenshot is not a PNG"
+    return bgr[:, :, ::-1]
+
+
+def _box(rgb: np.ndarray, box: str, margin: int = 12) -> tuple[slice, slice]:
+    """The rows and columns of the screen box "x0,y0,x1,y1" (CSS px = device px here),
+    widened by ``margin`` px for the joints' radius."""
+    x0, y0, x1, y1 = map(int, box.split(","))
+    h, w = rgb.shape[:2]
+    rows, cols = (
+        slice(max(y0 - margin, 0), min(y1 + margin, h)),
+        slice(max(x0 - margin, 0), min(x1 + margin, w)),
+    )
+    assert cols.stop - cols.start > 20 and rows.stop - rows.start > 60, (
+        f"the skeleton's screen box {box} is implausibly small"
+    )
+    return rows, cols
+
+
+def _green(px: np.ndarray) -> np.ndarray:
+    """(N, 3) RGB -> (N,) the low-error colour (hue near 120 deg)."""
+    r, g, b = px.T
+    return (g > 100) & (r < 0.7 * g) & (b < 0.7 * g)
+
+
+def _red(px: np.ndarray) -> np.ndarray:
+    """The high-error colour (hue near 0 deg; not the converging sensor's orange)."""
+    r, g, b = px.T
+    return (r > 100) & (g < 0.5 * r) & (b < 0.5 * r)
+
+
+chromium_missing = pytest.mark.skipif(
+    find_chromium() is None,
+    reason="chromium is not installed (Debian: apt-get install chromium; .ci/run installs it)",
+)
+
+
+def test_viewer_bones_are_the_skeletons():
+    """app.js's hard-coded bone list is fusionkit.skeleton's BONES, by name."""
+    js = (STATIC_DIR / "app.js").read_text()
+    block = js[js.index("const BONES = [") : js.index("];", js.index("const BONES = ["))]
+    pairs = re.findall(r"\['(\w+)', '(\w+)'\]", block)
+    assert pairs == [(JOINT_NAMES[a], JOINT_NAMES[b]) for a, b in BONES]
+
+
+@chromium_missing
+def test_viewer_in_chromium(tmp_path):
+    asyncio.run(_viewer_in_chromium(tmp_path))
+
+
+async def _viewer_in_chromium(tmp_path: Path) -> None:
+    pair = loopback_pair()
+    port = free_port()
+    url = f"http://127.0.0.1:{port}/"
+    cfg = ExporterConfig(http_port=port, compat=False, sensor_ws=False)
+    exporter = partial(main, cfg=cfg)
+    async with open_sessions(pair.a) as (session,), aiohttp.ClientSession() as http:
+        fuser = FakeFuser(session)
+        registrar = LatchedPublisher(session, KEYS.registrar_state())
+        registrar.put(_registration_state().encode())
+        try:
+            async with Chromium(tmp_path / "chromium") as page:
+                async with run_service("exporter", pair.b, exporter):
+                    await _serving(http, url, fuser)
+                    t0 = time.monotonic()
+                    await page.navigate(url)
+                    state = await _wait_shown(page)
+                    shown_s = time.monotonic() - t0
+                    print(f"viewer: user shown {shown_s:.2f} s after navigation; {state}")
+                    # page time: app.js running -> first frame -> the user drawn
+                    t_app, t_user = int(state["tApp"]), int(state["tFirstUser"])
+                    assert t_user - t_app < SHOWN_WITHIN_S * 1000, (
+                        f"the user was drawn {t_user - t_app} ms after the viewer started"
+                    )
+                    assert not [e for e in page.errors if e[0] == "exception"], page.errors
+                    assert state["joints"] == str(JOINT_COUNT - 1), "every fused joint drawn"
+                    await _check_screenshot(page, state["bbox"])
+                    seq_before = fuser.seq
+                # The exporter is gone: the page says so and reconnects when it is back.
+                await async_wait_until(
+                    lambda: page.evaluate(f"{_state_js('stream')} !== 'live'"),
+                    10.0,
+                    what="the page to notice the exporter stopped",
+                )
+                async with run_service("exporter", pair.b, exporter):
+                    await async_wait_until(
+                        lambda: _live_after(page, seq_before),
+                        15.0,
+                        0.1,
+                        what=f"the page to stream again (a frame after seq {seq_before})",
+                        progress=lambda: fuser.seq,
+                    )
+                assert not [e for e in page.errors if e[0] == "exception"], page.errors
+        finally:
+            registrar.close()
+            await fuser.close()
+
+
+#: The page's milestones: a wait fails only when none is reached for a while.
+MILESTONES = ("readyState", "tApp", "stream", "tFirstFrame", "sensors", "tFirstUser")
+
+
+async def _wait_shown(page: Chromium) -> dict:
+    """The page's state once it draws the user and the 3 registered sensors' frusta; fails
+    after 15 s without a new milestone (however slowly a loaded machine loads the page)."""
+    seen: dict = {}
+
+    async def shown() -> dict | None:
+        state = await _page_state(page)
+        seen.update(state, readyState=await page.evaluate("document.readyState"))
+        ok = state.get("users") == "1" and state.get("sensors") == "3" and state.get("bbox")
+        return state if ok else None
+
+    return await async_wait_until(
+        shown,
+        15.0,
+        0.1,
+        what="the viewer to draw 1 user and 3 sensor frusta",
+        progress=lambda: tuple(seen.get(k) for k in MILESTONES),
+    )
+
+
+async def _live_after(page: Chromium, seq: int) -> bool:
+    state = await _page_state(page)
+    return state.get("stream") == "live" and int(state.get("seq") or -1) > seq
+
+
+async def _check_screenshot(page: Chromium, box: str) -> None:
+    """The skeleton is drawn inside its screen box: hiding the users changes many pixels
+    there and hardly any outside it, and the changed pixels hold green (1.5 cm) and red
+    (12 cm) joints."""
+    png = await page.screenshot()
+    shown = _decode(png).astype(int)
+    assert shown.shape[:2] == (page.height, page.width)
+    await page.evaluate("document.getElementById('show-users').click()")
+    # two animation frames: one drawn without the users, one to be sure it reached the screen
+    await page.evaluate("new Promise(r => requestAnimationFrame(() => requestAnimationFrame(r)))")
+    assert (await _page_state(page))["users"] == "0"
+    hidden = _decode(await page.screenshot()).astype(int)
+    await page.evaluate("document.getElementById('show-users').click()")
+
+    skeleton = np.abs(shown - hidden).max(axis=2) > 40  # (H, W) pixels the users drew
+    # ... in the 3-D view: the panel's figures (seq, rates) change between the two shots
+    x0, y0, x1, y1 = await page.evaluate(
+        "(r => [r.left, r.top, r.right, r.bottom].map(Math.round))"
+        "(document.getElementById('panel').getBoundingClientRect())"
+    )
+    skeleton[max(y0, 0) : y1, max(x0, 0) : x1] = False
+    rows, cols = _box(shown, box)
+    inside = skeleton[rows, cols]
+    n_in, n_out = int(inside.sum()), int(skeleton.sum() - inside.sum())
+    px = shown[rows, cols][inside]
+    green, red = int(_green(px).sum()), int(_red(px).sum())
+    background = int((np.abs(shown[rows, cols] - BACKGROUND).max(axis=2) <= 8).sum())
+    print(
+        f"viewer: box {box}: {n_in} of {inside.size} px drawn by the users ({green} green, "
+        f"{red} red), {n_out} outside the box; {background} px background"
+    )
+    assert n_in > 0.03 * inside.size, f"only {n_in} of {inside.size} px in the box are the users'"
+    assert n_out < 0.05 * n_in, f"{n_out} px drawn by the users outside their box ({n_in} in it)"
+    assert green > 50, f"too few green (low error) joint px in the box: {green}"
+    assert red > 20, f"too few red (high error) joint px in the box: {red}"
+    if os.environ.get("FUSIONKIT_UPDATE_DOCS") == "1":
+        DOCS_IMAGE.write_bytes(png)
+    elif os.environ.get("FUSIONKIT_VIEWER_SHOT"):  # a look at the page without touching docs
+        Path(os.environ["FUSIONKIT_VIEWER_SHOT"]).write_bytes(png)
