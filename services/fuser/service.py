@@ -200,6 +200,13 @@ class FuserService:
         self.fuse_ms_max = 0
         self.ticks = 0
         ctx.stats.gauge("fuse_ms_max", lambda: self.fuse_ms_max)
+        # how late the inputs were when read (the core's InputTiming): a pipeline slower than
+        # the delay shows as extrapolated reads, which cost accuracy before any tick is missed
+        timing = self.fuser.input_timing
+        ctx.stats.gauge("samples_read", lambda: timing.samples)
+        ctx.stats.gauge("samples_extrapolated", lambda: timing.extrapolated)
+        ctx.stats.gauge("extrapolated_us", lambda: timing.extrapolated_us)
+        ctx.stats.gauge("samples_past_cap", lambda: timing.past_cap)
         ctx.on_close(self._close_publishers)
 
     def _close_publishers(self) -> None:
@@ -395,10 +402,12 @@ class FuserService:
     async def report(self) -> None:
         """Every REPORT_PERIOD_S: the output rate, users and sensors (what `fusionkit up` shows)."""
         last = self.ticks
+        read = self.fuser.input_timing.copy()
         while True:
             await asyncio.sleep(REPORT_PERIOD_S)
             n, last = self.ticks - last, self.ticks
             lat = self.ctx.stats.latency.summary()
+            timing, read = self.fuser.input_timing.since(read), self.fuser.input_timing.copy()
             self.ctx.log.info(
                 "fusing",
                 extra={
@@ -407,9 +416,18 @@ class FuserService:
                         "users": ",".join(str(u) for u in sorted(self._user_pubs)) or "-",
                         "registered": self.fuser.registered,
                         "fuse_p99_ms": round(lat.get("p99", 0.0), 2),
+                        "read_ahead_ms": round(timing.mean_ahead_ms(), 1),
                     }
                 },
             )
+            if timing.past_cap > 0.1 * timing.samples:
+                self.ctx.log.warning(
+                    "inputs arrive later than the delay allows: %d of %d reads were past "
+                    "max_extrapolation_s (mean %.0f ms ahead of the newest frame); raise --delay",
+                    timing.past_cap,
+                    timing.samples,
+                    timing.mean_ahead_ms(),
+                )
 
     # -- queries ----------------------------------------------------------------------------
 

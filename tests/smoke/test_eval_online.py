@@ -21,6 +21,7 @@ from pathlib import Path
 import orjson
 import pytest
 
+from fusionkit.evaluation.online_scoring import MAX_EXTRA_READ_AHEAD_MS
 from tests.smoke.procutil import kill_tree, supervised_by
 
 pytestmark = [pytest.mark.integration, pytest.mark.slow]
@@ -108,8 +109,10 @@ def test_eval_online_agrees_with_the_offline_run(tmp_path, state_dir, record_pro
         assert "**agrees**" in stdout.decode() and "kept real time" in stdout.decode()
     else:
         # a machine too busy for the services (this suite beside another, say): the mesh
-        # skipped, missed or dropped work, counted, and the report says the comparison is void
-        assert rt["frames_stale"] > 0 or rt["ticks_missed"] > 0 or rt["dropped"], rt
+        # skipped, missed or dropped work, or its fuser read inputs that had not arrived yet
+        # (extrapolated), counted, and the report says the comparison is void
+        late = rt["read_ahead_beyond_offline_ms"] > MAX_EXTRA_READ_AHEAD_MS
+        assert rt["frames_stale"] > 0 or rt["ticks_missed"] > 0 or rt["dropped"] or late, rt
         assert "fell behind real time" in stdout.decode(), text
     assert (
         report["seconds_to_registered"] > 0 and report["window_s"][1] - report["window_s"][0] == 15

@@ -140,6 +140,26 @@ def test_extrapolation_is_bounded_and_raises_the_predicted_error():
     assert far.errors_cm.mean() > near.errors_cm.mean() >= 3.0
 
 
+def test_input_timing_counts_reads_past_the_newest_frame_and_past_the_cap():
+    """A sensor read before its next frame arrived is extrapolated: counted with how far
+    ahead (what shows a pipeline later than the delay), and beyond the cap separately."""
+    fuser = Fuser(_plain(max_extrapolation_s=0.1, sensor_timeout_s=1.0))
+    cam = _cams(1)[0]
+    fuser.set_registration("k0", cam)
+    for k in range(3):
+        fuser.add_frame("k0", k * FRAME_NS, *_frame(cam, [_skeleton()], [1]))
+    newest = 2 * FRAME_NS
+    fuser.fuse(FRAME_NS)  # between two frames: on time
+    t = fuser.input_timing.copy()
+    assert (t.samples, t.extrapolated, t.extrapolated_us, t.past_cap) == (1, 0, 0, 0)
+    fuser.fuse(newest + 20 * MS)  # 20 ms past the newest frame
+    fuser.fuse(newest + 300 * MS)  # 300 ms past it: held at the 100 ms cap
+    d = fuser.input_timing.since(t)
+    assert (d.samples, d.extrapolated, d.past_cap) == (2, 2, 1)
+    assert d.extrapolated_us == 320_000
+    assert d.mean_ahead_ms() == pytest.approx(160.0)
+
+
 def test_a_silent_sensor_drops_out_and_returns_by_itself():
     fuser = Fuser(_plain(sensor_timeout_s=0.5))
     cam = _cams(1)[0]

@@ -62,10 +62,11 @@ from fusionkit.evaluation.online_scoring import (
     _nearest_user_errors,
     _registration_errors,
     _scored,
+    input_timing_report,
     real_time,
     verdict,
 )
-from fusionkit.fusion.fuser import Fuser
+from fusionkit.fusion.fuser import Fuser, InputTiming
 from fusionkit.fusion.settings import FuserSettings
 from fusionkit.geometry import RigidTransform
 from fusionkit.pipeline.placement import usable_transform
@@ -173,6 +174,7 @@ def run_offline(
     tt, tx, fused_t, fused_users = [], [], [], []
     registered_ns: int | None = None
     shown = epoch  # the progress shown
+    timing_at_window = None  # the fuser's input timing when the window opened
 
     def place() -> None:
         for s in registrar.sensors:
@@ -186,6 +188,8 @@ def run_offline(
     for ev in in_arrival_order(schedule, source.events(), _due_ns, b + delay_ns(settings.delay_s)):
         if isinstance(ev, Tick):
             f = fuse_time_ns(ev.due_ns, settings.delay_s)
+            if f >= a and timing_at_window is None:
+                timing_at_window = fuser.input_timing.copy()
             fused = fuser.fuse(f)
             if f >= a:
                 fused_t.append(f)
@@ -231,6 +235,9 @@ def run_offline(
     )
     out["seconds_to_registered"] = (
         None if registered_ns is None else round((registered_ns - epoch) / 1e9, 3)
+    )
+    out["input_timing"] = input_timing_report(
+        fuser.input_timing.since(timing_at_window or InputTiming())
     )
     return out
 
@@ -280,7 +287,9 @@ def evaluate_online(
         "online": online,
         "offline": offline or None,
         **verdict(online, offline),
-        "real_time": real_time(live.stats_at_window, live.stats_window_end),
+        "real_time": real_time(
+            live.stats_at_window, live.stats_window_end, (offline or {}).get("input_timing")
+        ),
         "mesh": {
             "seconds_to_first_fused_frame": round(live.seconds_to_start, 2),
             "restarts": live.restarts,
@@ -301,8 +310,9 @@ def _real_time_line(rt: dict) -> str:
     lost = (
         f"kinect-capture skipped {rt['frames_stale']} late frames "
         f"({100 * rt['stale_share']:.1f} %), the fuser missed {rt['ticks_missed']} ticks "
-        f"({100 * rt['missed_tick_share']:.1f} %), dropped from full buffers: "
-        f"{rt['dropped'] or 'none'}"
+        f"({100 * rt['missed_tick_share']:.1f} %), its inputs were read "
+        f"{rt.get('read_ahead_beyond_offline_ms', 0.0):+.1f} ms further ahead of the sensors' "
+        f"newest frames than offline, dropped from full buffers: {rt['dropped'] or 'none'}"
     )
     if rt["kept_real_time"]:
         return f"The live mesh kept real time in the window ({lost})."

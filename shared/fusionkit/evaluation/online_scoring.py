@@ -11,6 +11,7 @@ import numpy as np
 
 from fusionkit.evaluation.fusion import nearest_user, summarise, table1_joints
 from fusionkit.evaluation.registration import transform_error, true_sensor2main
+from fusionkit.fusion.fuser import InputTiming
 from fusionkit.geometry import RigidTransform
 from fusionkit.sim.rig import RigSpec
 from fusionkit.skeleton import JOINT_COUNT
@@ -20,6 +21,7 @@ __all__ = [
     "REGISTRATION_ALLOWANCE_CM",
     "RULE",
     "REAL_TIME_RULE",
+    "input_timing_report",
     "real_time",
     "verdict",
 ]
@@ -79,17 +81,42 @@ def _registration_errors(
 #: Shares of the window's work the live mesh may lose to a lack of CPU and still be compared.
 MAX_STALE_SHARE = 0.01
 MAX_MISSED_TICK_SHARE = 0.02
+#: How much later (mean ms read ahead of the newest frame) the live fuser's inputs may be than
+#: the offline run's, whose frames arrive the instant they are captured: the hops of an idle
+#: mesh (rating, two Zenoh puts) take a few ms.
+MAX_EXTRA_READ_AHEAD_MS = 10.0
 REAL_TIME_RULE = (
     f"the live mesh kept real time in the window when kinect-capture skipped at most "
     f"{100 * MAX_STALE_SHARE:g} % of its frames as too late, the fuser missed at most "
-    f"{100 * MAX_MISSED_TICK_SHARE:g} % of its ticks and no service dropped a frame from a full "
-    f"buffer; otherwise the machine was too busy for the live side to be compared"
+    f"{100 * MAX_MISSED_TICK_SHARE:g} % of its ticks, its inputs were read at most "
+    f"{MAX_EXTRA_READ_AHEAD_MS:g} ms further ahead of the sensors' newest frames on average "
+    f"than offline (a pipeline later than the delay makes the fuser extrapolate) and no service "
+    f"dropped a frame from a full buffer; otherwise the machine was too busy for the live side "
+    f"to be compared"
 )
 
 
-def real_time(before: dict[str, dict[str, int]], after: dict[str, dict[str, int]]) -> dict:
+def input_timing_report(timing: InputTiming) -> dict:
+    """The fuser's :class:`~fusionkit.fusion.fuser.InputTiming` over a window, as reported."""
+    n = max(timing.samples, 1)
+    return {
+        "samples": timing.samples,
+        "extrapolated_share": round(timing.extrapolated / n, 4),
+        "past_cap_share": round(timing.past_cap / n, 4),
+        "mean_read_ahead_ms": round(timing.mean_ahead_ms(), 2),
+    }
+
+
+def real_time(
+    before: dict[str, dict[str, int]],
+    after: dict[str, dict[str, int]],
+    offline_timing: dict | None = None,
+) -> dict:
     """Whether the live mesh kept real time between two snapshots of every service's counters
-    (the window's start and end), by :data:`REAL_TIME_RULE`: what it lost to a lack of CPU."""
+    (the window's start and end), by :data:`REAL_TIME_RULE`: what it lost to a lack of CPU.
+    offline_timing: the offline run's :func:`input_timing_report` over the same window (the
+    reference for how late the inputs may be); without it the inputs' lateness is reported
+    but not judged."""
 
     def delta(service: str, name: str) -> int:
         return int(after.get(service, {}).get(name, 0)) - int(before.get(service, {}).get(name, 0))
@@ -99,7 +126,22 @@ def real_time(before: dict[str, dict[str, int]], after: dict[str, dict[str, int]
     dropped = {s: delta(s, "dropped") for s in sorted(after) if delta(s, "dropped")}
     stale_share = stale / max(stale + sent, 1)
     missed_share = missed / max(missed + ticks, 1)
-    kept = stale_share <= MAX_STALE_SHARE and missed_share <= MAX_MISSED_TICK_SHARE
+    live_timing = input_timing_report(
+        InputTiming(
+            delta("fuser", "samples_read"),
+            delta("fuser", "samples_extrapolated"),
+            delta("fuser", "extrapolated_us"),
+            delta("fuser", "samples_past_cap"),
+        )
+    )
+    late_ms = (
+        live_timing["mean_read_ahead_ms"] - (offline_timing or live_timing)["mean_read_ahead_ms"]
+    )
+    kept = (
+        stale_share <= MAX_STALE_SHARE
+        and missed_share <= MAX_MISSED_TICK_SHARE
+        and late_ms <= MAX_EXTRA_READ_AHEAD_MS
+    )
     return {
         # no tick counted in the window means the snapshots are not the window's: not kept
         "kept_real_time": bool(kept and not dropped and ticks > 0),
@@ -109,6 +151,8 @@ def real_time(before: dict[str, dict[str, int]], after: dict[str, dict[str, int]
         "stale_share": round(stale_share, 4),
         "ticks_missed": missed,
         "missed_tick_share": round(missed_share, 4),
+        "input_timing": live_timing,
+        "read_ahead_beyond_offline_ms": round(late_ms, 2),
         "dropped": dropped,
         "rule": REAL_TIME_RULE,
     }

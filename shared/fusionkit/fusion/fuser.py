@@ -36,7 +36,7 @@ from fusionkit.registration.solve import correct_depth
 from fusionkit.skeleton import BONES, JOINT_COUNT, MIRROR, PARENTS, ROOT, TOPOLOGICAL_ORDER
 from fusionkit.skeleton import JointType as J
 
-__all__ = ["FusedFrame", "FusedUser", "Fuser", "FuserSettings", "quat_multiply"]
+__all__ = ["FusedFrame", "FusedUser", "Fuser", "FuserSettings", "InputTiming", "quat_multiply"]
 
 _MIN_BONE_FRAMES = 30  # frames of a user before its bone lengths are trusted
 #: White-acceleration density (m^2/s^3) of the output Kalman filter: human limbs reach tens of
@@ -82,6 +82,39 @@ def quat_multiply(a: np.ndarray, b: np.ndarray) -> np.ndarray:
     return out
 
 
+@dataclass
+class InputTiming:
+    """How late the fuser's inputs were when it read them: counters over its life (the
+    difference of two copies covers the time between them).
+
+    samples: sensor reads that had bodies. extrapolated: those past the sensor's newest frame
+    (its next frame had not arrived: the pipeline was later than the delay allows).
+    extrapolated_us: the time read ahead past the newest frame, summed (µs, before the cap).
+    past_cap: reads further ahead than ``max_extrapolation_s`` (held at the cap).
+    """
+
+    samples: int = 0
+    extrapolated: int = 0
+    extrapolated_us: int = 0
+    past_cap: int = 0
+
+    def copy(self) -> InputTiming:
+        return InputTiming(self.samples, self.extrapolated, self.extrapolated_us, self.past_cap)
+
+    def since(self, before: InputTiming) -> InputTiming:
+        """The counts between ``before`` (an earlier copy) and now."""
+        return InputTiming(
+            self.samples - before.samples,
+            self.extrapolated - before.extrapolated,
+            self.extrapolated_us - before.extrapolated_us,
+            self.past_cap - before.past_cap,
+        )
+
+    def mean_ahead_ms(self) -> float:
+        """The mean time read ahead of the newest frame per sample (ms; 0 when on time)."""
+        return self.extrapolated_us / 1e3 / max(self.samples, 1)
+
+
 @dataclass(frozen=True)
 class _Placement:
     R: np.ndarray
@@ -101,6 +134,7 @@ class Fuser:
         self._input_filters: dict[tuple[str, int], tuple[ConstantVelocityKalman, int]] = {}
         self._next_user = 1
         self._seq = 0
+        self.input_timing = InputTiming()
 
     # -- input ------------------------------------------------------------------------------
 
@@ -219,9 +253,11 @@ class Fuser:
             place = placements.get(sensor)
             if place is None:
                 continue
-            sample = self._buffers[sensor].sample(t_read, int(st.max_extrapolation_s * 1e9))
+            buf = self._buffers[sensor]
+            sample = buf.sample(t_read, int(st.max_extrapolation_s * 1e9))
             if sample is None or not len(sample.ids):
                 continue
+            self._time_input(t_read, buf.newest_ns, st.max_extrapolation_s)
             samples.append(sample)
             places.append(place)
             sensors.append(sensor)
@@ -245,6 +281,16 @@ class Fuser:
                 )
                 k += 1
         return out, stack
+
+    def _time_input(self, t_read: int, newest_ns: int | None, cap_s: float) -> None:
+        """Count one sensor read at ``t_read`` against its newest frame (see InputTiming)."""
+        timing = self.input_timing
+        timing.samples += 1
+        ahead_ns = t_read - newest_ns if newest_ns is not None else 0
+        if ahead_ns > 0:
+            timing.extrapolated += 1
+            timing.extrapolated_us += ahead_ns // 1000
+            timing.past_cap += ahead_ns > cap_s * 1e9
 
     def _single_user(self, observations):
         """Unregistered: sensors with exactly one skeleton make the one user."""
