@@ -16,6 +16,7 @@ from pathlib import Path
 from aiohttp import web
 
 from .api_v1 import add_v1_routes, json_error
+from .capture_routes import add_capture_routes
 from .state import ExporterState
 from .stream import add_stream_routes
 
@@ -30,6 +31,7 @@ RouteHook = Callable[[web.Application, ExporterState], None]
 ROUTE_HOOKS: list[RouteHook] = [
     add_v1_routes,
     add_stream_routes,
+    add_capture_routes,
 ]
 
 Handler = Callable[[web.Request], Awaitable[web.StreamResponse]]

@@ -27,6 +27,7 @@ from fusionkit.mesh.messages import (
 )
 from fusionkit.mesh.service import ServiceContext
 
+from .capture import CaptureOutput
 from .compat_ws import make_fused_app, make_sensor_app
 from .http_app import make_app
 from .output import Output
@@ -52,6 +53,8 @@ class ExporterConfig:
     http_port: REST ``/api/v1``, the v1 stream, ``GET /frame`` and the viewer.
     compat, sensor_ws, http: each server on or off (``--no-compat``, ``--no-sensor-ws``,
     ``--no-http``). max_clients: stream clients at most (more are refused with 503).
+    captures: BVH / JSON captures on or off (``--no-captures``); capture_dir: where they are
+    written (``--capture-dir``, relative to the working directory).
     """
 
     bind: str = "127.0.0.1"
@@ -62,6 +65,8 @@ class ExporterConfig:
     sensor_ws: bool = True
     http: bool = True
     max_clients: int = 256
+    captures: bool = True
+    capture_dir: str = "captures"
 
     def __post_init__(self) -> None:
         try:
@@ -91,7 +96,9 @@ def build_outputs(cfg: ExporterConfig, state: ExporterState) -> list[Output]:
     outputs: list[Output] = []
     if cfg.http:
         outputs.append(StreamHub(state, cfg.max_clients))
-    # e.g. outputs += [UdpOutput(t) for t in cfg.udp_targets]; VmcOutput(...); CaptureOutput(...)
+    if cfg.captures:
+        outputs.append(CaptureOutput(cfg.capture_dir, log=state.log))
+    # e.g. outputs += [UdpOutput(t) for t in cfg.udp_targets]; VmcOutput(...)
     return outputs
 
 
@@ -233,6 +240,8 @@ def build(args) -> partial:
         "sensor_ws": args.sensor_ws,
         "http": args.http,
         "max_clients": args.max_clients,
+        "captures": args.captures,
+        "capture_dir": args.capture_dir,
     }
     cfg = load_config(ExporterConfig, file=args.config, env=os.environ, flags=flags)
     return partial(main, cfg=cfg)
@@ -256,9 +265,11 @@ def add_arguments(parser) -> None:
         "--http-port", type=int, metavar="PORT", help="REST, v1 stream and viewer (8083)"
     )
     g.add_argument("--max-clients", type=int, metavar="N", help="v1 stream clients at most (256)")
+    g.add_argument("--capture-dir", metavar="DIR", help="where captures are written (captures)")
     for dest, flag, what in (
         ("compat", "--no-compat", "the compatible fused WebSocket"),
         ("sensor_ws", "--no-sensor-ws", "the compatible per-sensor WebSocket"),
         ("http", "--no-http", "the HTTP port (REST, stream, viewer)"),
+        ("captures", "--no-captures", "BVH / JSON captures"),
     ):
         g.add_argument(flag, dest=dest, action="store_const", const=False, help=f"no {what}")

@@ -1,0 +1,366 @@
+"""The files of one capture, written incrementally so that a killed exporter loses at most the
+last flush, and the repair of a capture a killed exporter left behind.
+
+A capture is a folder ``<capture dir>/<name>/``:
+
+* ``capture.json``: the manifest (written atomically at the start and at the stop): name,
+  state (``recording``, ``finished``, ``interrupted`` once repaired after a kill, ``failed``),
+  start and stop times, frames, duration, and per user its BVH file, first ``seq`` and frames.
+* ``frames.jsonl``: every fused frame received, as v1 JSON lines (fusionkit.export.capture_json).
+* ``user-<id>.bvh``: one per user (fusionkit.export.bvh_writer), from the frame the user first
+  appears in. Its bone lengths are the median over the user's first ``length_window_s`` of
+  frames, so the file is created once those have arrived. On the capture's time line: a frame
+  the exporter missed (a ``seq`` gap, at most :data:`MAX_FILL_FRAMES`) and a frame without the
+  user repeat the user's last pose (counted), so frame ``k`` of the file is always
+  ``first_seq + k``.
+
+Every :meth:`CaptureFiles.write` appends whole lines (one ``pwrite`` per file), then rewrites
+each BVH's fixed-width ``Frames:`` field in place, then fsyncs. A kill between the two leaves
+a BVH with more lines than its ``Frames:`` says (Blender reads all lines; the reader here
+refuses it until :func:`repair_capture` fixes the count, which the exporter runs on every
+capture still marked ``recording`` when it starts). Worker thread only: the exporter calls it
+from one thread at a time.
+"""
+
+from __future__ import annotations
+
+import os
+import time
+from collections.abc import Sequence
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import orjson
+
+from fusionkit.atomic import write_atomic
+from fusionkit.export.bvh_writer import (
+    FRAMES_FIELD_WIDTH,
+    BvhEncoder,
+    KinectBvhSkeleton,
+    bvh_header,
+    estimate_bone_lengths,
+    frames_field,
+    frames_field_offset,
+    motion_lines,
+)
+from fusionkit.export.capture_json import capture_header, frame_line
+from fusionkit.mesh.messages import FusedFrameMsg
+from fusionkit.skeleton import JOINT_COUNT
+
+__all__ = [
+    "FRAMES_FILE",
+    "MANIFEST",
+    "MAX_FILL_FRAMES",
+    "CaptureFiles",
+    "read_manifest",
+    "repair_capture",
+]
+
+MANIFEST = "capture.json"
+FRAMES_FILE = "frames.jsonl"
+#: The longest seq gap filled with held poses (10 s at 30 Hz); a longer one (a fuser that
+#: restarted) is not filled.
+MAX_FILL_FRAMES = 300
+_NAN_POSE = np.full((JOINT_COUNT, 3), np.nan)
+
+
+def _bvh_file(user_id: int) -> str:
+    return f"user-{user_id}.bvh"
+
+
+class _AppendFile:
+    """A new file written by whole appends at its tracked end, with in-place patches."""
+
+    def __init__(self, path: Path) -> None:
+        self.path = path
+        # not O_APPEND: Linux's pwrite appends on such a file whatever the offset
+        self.fd = os.open(path, os.O_WRONLY | os.O_CREAT | os.O_EXCL, 0o666)
+        self.end = 0
+
+    def append(self, data: bytes) -> None:
+        self.patch(self.end, data)
+        self.end += len(data)
+
+    def patch(self, offset: int, data: bytes) -> None:
+        view = memoryview(data)
+        while view:
+            n = os.pwrite(self.fd, view, offset)
+            view, offset = view[n:], offset + n
+
+    def sync(self) -> None:
+        os.fsync(self.fd)
+
+    def close(self) -> None:
+        os.close(self.fd)
+
+
+@dataclass
+class _UserTrack:
+    """One user's BVH: the poses waiting for the bone-length window, then the open file."""
+
+    user_id: int
+    first_seq: int
+    pending: list[np.ndarray] = field(default_factory=list)
+    encoder: BvhEncoder | None = None
+    file: _AppendFile | None = None
+    frames_at: int = 0  # byte offset of the Frames: field
+    frames: int = 0  # motion lines written
+    held: int = 0  # frames that repeat the last pose (user absent, or a seq gap)
+    last_row: np.ndarray | None = None
+    text: list[str] = field(default_factory=list)  # motion lines of the batch being written
+
+    def add(self, positions: np.ndarray, window: int, frame_time_s: float, folder: Path) -> None:
+        """One frame's (25, 3) positions (all NaN: the user is absent)."""
+        if self.encoder is None:
+            self.pending.append(positions)
+            if len(self.pending) >= window:
+                self.begin(frame_time_s, folder)
+            return
+        self._rows(self.encoder.encode(positions))
+
+    def repeat(self, n: int) -> None:
+        """``n`` frames holding the last pose (a seq gap)."""
+        if self.encoder is None:
+            self.pending.extend([_NAN_POSE] * n)
+        elif self.last_row is not None and n > 0:
+            self._rows(np.repeat(self.last_row[None], n, axis=0))
+        self.held += n
+
+    def begin(self, frame_time_s: float, folder: Path) -> None:
+        """Bone lengths from the poses so far; the file with its header and their lines."""
+        pending = np.stack(self.pending)
+        skeleton = KinectBvhSkeleton(estimate_bone_lengths(pending))
+        self.encoder = BvhEncoder(skeleton)
+        header = bvh_header(skeleton, frame_time_s)
+        self.frames_at = frames_field_offset(header)
+        self.file = _AppendFile(folder / _bvh_file(self.user_id))
+        self.file.append(header.encode("ascii"))
+        self.pending = []
+        self._rows(self.encoder.encode(pending))
+
+    def _rows(self, rows: np.ndarray) -> None:
+        self.text.append(motion_lines(rows))
+        self.last_row = rows[-1]
+        self.frames += len(rows)
+
+    def flush(self) -> None:
+        """Append the batch's lines, then the new Frames: count, then fsync."""
+        if self.file is None or not self.text:
+            return
+        self.file.append("".join(self.text).encode("ascii"))
+        self.text = []
+        self.file.patch(self.frames_at, frames_field(self.frames).encode("ascii"))
+        self.file.sync()
+
+    def summary(self) -> dict[str, Any]:
+        frames = self.frames if self.file is not None else 0
+        return {
+            "user_id": self.user_id,
+            "bvh": _bvh_file(self.user_id) if self.file is not None else None,
+            "first_seq": self.first_seq,
+            "frames": frames,
+            "held_frames": self.held,
+        }
+
+
+class CaptureFiles:
+    """One capture's folder (see the module doc), created at once (FileExistsError if a
+    capture of that name exists).
+
+    root: the capture folder's parent. users: keep only these user ids (None: all).
+    length_window_s: seconds of a user's frames its bone lengths are estimated from.
+    """
+
+    def __init__(
+        self,
+        root: Path,
+        name: str,
+        users: frozenset[int] | None = None,
+        length_window_s: float = 0.5,
+    ) -> None:
+        self.name = name
+        self.folder = Path(root) / name
+        self.folder.mkdir(parents=True, exist_ok=False)
+        self.users = users
+        self.length_window_s = length_window_s
+        self.started_unix_s = time.time()
+        self.stopped_unix_s: float | None = None
+        self.state = "recording"
+        self.error: str | None = None
+        self.rate_hz: float | None = None
+        self.frames = 0
+        self.frames_filled = 0
+        self.first_t_ns: int | None = None
+        self.last_t_ns: int | None = None
+        self._last_seq: int | None = None
+        self._tracks: dict[int, _UserTrack] = {}
+        self._json: _AppendFile | None = None
+        self._write_manifest()
+
+    # -- writing (worker thread) ----------------------------------------------------------
+
+    def write(self, frames: Sequence[FusedFrameMsg]) -> None:
+        """Append a batch of fused frames (in seq order) to every file, then fsync."""
+        if not frames:
+            return
+        if self._json is None:
+            self.rate_hz = frames[0].rate_hz
+            self._json = _AppendFile(self.folder / FRAMES_FILE)
+            self._json.append(capture_header(self.name, self.started_unix_s, self.rate_hz))
+        rate = self.rate_hz or frames[0].rate_hz
+        window = max(1, round(self.length_window_s * rate))
+        lines = []
+        for frame in frames:
+            gap = 0 if self._last_seq is None else frame.seq - self._last_seq - 1
+            if 0 < gap <= MAX_FILL_FRAMES:  # frames the exporter missed: hold the poses
+                self.frames_filled += gap
+                for track in self._tracks.values():
+                    track.repeat(gap)
+            self._last_seq = frame.seq
+            present = {u.user_id: u for u in frame.users}
+            for uid in present:
+                if uid not in self._tracks and (self.users is None or uid in self.users):
+                    self._tracks[uid] = _UserTrack(uid, frame.seq)
+            for uid, track in self._tracks.items():
+                user = present.get(uid)
+                positions = _NAN_POSE if user is None else np.asarray(user.positions)
+                if user is None:
+                    track.held += 1
+                track.add(positions, window, 1.0 / rate, self.folder)
+            lines.append(frame_line(frame))
+            self.frames += 1
+            self.first_t_ns = frame.t_ns if self.first_t_ns is None else self.first_t_ns
+            self.last_t_ns = frame.t_ns
+        self._json.append(b"".join(lines))
+        self._json.sync()
+        for track in self._tracks.values():
+            track.flush()
+
+    def close(self, state: str = "finished", error: str | None = None) -> dict[str, Any]:
+        """Write what is pending (a user seen for less than the window gets its file from the
+        frames there are), close the files, write the final manifest and return it."""
+        try:
+            if self._json is not None:
+                rate = self.rate_hz or 30.0
+                for track in self._tracks.values():
+                    if track.encoder is None and track.pending:
+                        track.begin(1.0 / rate, self.folder)
+                    track.flush()
+        finally:
+            for f in [self._json, *(t.file for t in self._tracks.values())]:
+                if f is not None:
+                    f.close()
+            self.state, self.error = state, error
+            self.stopped_unix_s = time.time()
+            self._write_manifest()
+        return self.summary()
+
+    # -- what it holds --------------------------------------------------------------------
+
+    @property
+    def duration_s(self) -> float:
+        """Seconds of fused time captured (first to last frame, plus one period)."""
+        if self.first_t_ns is None or self.last_t_ns is None or not self.rate_hz:
+            return 0.0
+        return (self.last_t_ns - self.first_t_ns) / 1e9 + 1.0 / self.rate_hz
+
+    def summary(self) -> dict[str, Any]:
+        """The manifest's content (JSON-ready)."""
+        return {
+            "name": self.name,
+            "state": self.state,
+            "error": self.error,
+            "started_unix_s": round(self.started_unix_s, 3),
+            "stopped_unix_s": _rounded(self.stopped_unix_s),
+            "rate_hz": self.rate_hz,
+            "frames": self.frames,
+            "frames_filled": self.frames_filled,
+            "duration_s": round(self.duration_s, 3),
+            "users_filter": None if self.users is None else sorted(self.users),
+            "json": FRAMES_FILE if self._json is not None else None,
+            "users": [t.summary() for t in self._tracks.values()],
+        }
+
+    def _write_manifest(self) -> None:
+        data = orjson.dumps(self.summary(), option=orjson.OPT_INDENT_2)
+        write_atomic(self.folder / MANIFEST, data + b"\n")
+
+
+def _rounded(t: float | None) -> float | None:
+    return None if t is None else round(t, 3)
+
+
+def read_manifest(folder: Path) -> dict[str, Any]:
+    """A capture's manifest; ValueError naming the file when it is not one."""
+    path = Path(folder) / MANIFEST
+    try:
+        manifest = orjson.loads(path.read_bytes())
+    except orjson.JSONDecodeError as exc:
+        raise ValueError(f"{path}: not JSON ({exc})") from None
+    if type(manifest) is not dict or type(manifest.get("name")) is not str:
+        raise ValueError(f"{path}: not a capture manifest (no name)")
+    return manifest
+
+
+def _cut_to_last_line(path: Path) -> bytes:
+    """The file's bytes up to its last newline; a partial last line is cut off the file."""
+    data = path.read_bytes()
+    keep = data.rfind(b"\n") + 1
+    if keep < len(data):
+        os.truncate(path, keep)
+    return data[:keep]
+
+
+def _repair_bvh(path: Path) -> int:
+    """Frames: set to the number of whole motion lines (a partial one cut off); returns it."""
+    data = _cut_to_last_line(path)
+    head = data.find(b"\nFrame Time:")
+    at = data.find(b"\nFrames: ")
+    if head < 0 or at < 0:
+        raise ValueError(f"{path}: no MOTION header")
+    body = data[data.index(b"\n", head + 1) + 1 :]
+    n = sum(1 for line in body.split(b"\n") if line.strip())
+    with open(path, "r+b") as f:
+        f.seek(at + len(b"\nFrames: "))
+        f.write(frames_field(n).encode("ascii")[:FRAMES_FIELD_WIDTH])
+        f.flush()
+        os.fsync(f.fileno())
+    return n
+
+
+def repair_capture(folder: Path) -> dict[str, Any]:
+    """Make a capture a killed exporter left (manifest state ``recording``) whole: cut partial
+    last lines, set each BVH's Frames: count, count the frames, and mark it ``interrupted``.
+    Returns the new manifest."""
+    folder = Path(folder)
+    manifest = read_manifest(folder)
+    frames_path = folder / FRAMES_FILE
+    frames: list[dict[str, Any]] = []
+    if frames_path.exists():
+        lines = _cut_to_last_line(frames_path).split(b"\n")[1:-1]
+        frames = [orjson.loads(line) for line in lines if line.strip()]
+    rate = None
+    if frames_path.exists():
+        with open(frames_path, "rb") as f:
+            rate = orjson.loads(f.readline() or b"{}").get("rate_hz")
+    users = []
+    for path in sorted(folder.glob("user-*.bvh")):
+        uid = int(path.stem.removeprefix("user-"))
+        first = next((f["seq"] for f in frames if any(u["user_id"] == uid for u in f["users"])), 0)
+        users.append({"user_id": uid, "bvh": path.name, "first_seq": first, "frames": 0})
+        users[-1]["frames"] = _repair_bvh(path)
+    duration = 0.0
+    if frames and rate:
+        duration = (frames[-1]["t_ns"] - frames[0]["t_ns"]) / 1e9 + 1.0 / rate
+    manifest.update(
+        state="interrupted",
+        rate_hz=rate,
+        frames=len(frames),
+        duration_s=round(duration, 3),
+        json=FRAMES_FILE if frames_path.exists() else None,
+        users=users,
+    )
+    write_atomic(folder / MANIFEST, orjson.dumps(manifest, option=orjson.OPT_INDENT_2) + b"\n")
+    return manifest
