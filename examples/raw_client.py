@@ -346,9 +346,10 @@ def parse_args(argv: list[str] | None = None) -> argparse.Namespace:
     ap.add_argument(
         "--query-timeout",
         type=float,
-        default=2.0,
+        default=5.0,
         metavar="S",
-        help="how long a query waits for its answers",
+        help="how long a query may wait for its answers (it returns as soon as every "
+        "queryable is done; a loaded registrar took 5 s here)",
     )
     return ap.parse_args(argv)
 
