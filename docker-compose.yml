@@ -145,21 +145,26 @@ services:
     depends_on:
       - mesh-clock
 
-  # ---------------------------------------------------------------------------------------
-  # Services of later issues. Uncomment each once services/<module>/__main__.py exists
-  # (tests/deploy/test_compose.py refuses a command whose module does not exist).
-  #
-  # exporter:                           # REST /frame, UDP streaming, JSON/BVH captures
-  #   <<: *fusionkit-service
-  #   command: ["python", "-m", "fusionkit_services.exporter"]
-  #   environment:
-  #     <<: *mesh-env
-  #   ports: ["127.0.0.1:8080:8080"]    # the REST API, to the host only
-  #   volumes:
-  #     - ./deploy/zenoh/peer.json5:/etc/fusionkit/zenoh.json5:ro
-  #     - exporter-captures:/var/lib/fusionkit
-  #   depends_on: [mesh-clock]
+  # The fused output for non-Zenoh clients (docs/exporter.md): the viewer, GET /frame and the
+  # REST API /api/v1 on 8083, the original FusionKit's WebSockets on 82 (fused) and 81 (per
+  # sensor). Inside the container it listens on every interface (--bind 0.0.0.0: the
+  # container's loopback is unreachable through a port mapping); the host publishes the ports
+  # on its own loopback only. To serve other machines, drop the "127.0.0.1:" of a mapping.
+  exporter:
+    <<: *fusionkit-service
+    command: ["python", "-m", "fusionkit_services.exporter", "--bind", "0.0.0.0"]
+    environment:
+      <<: *mesh-env
+    ports:
+      - "127.0.0.1:8083:8083"   # viewer, REST, v1 stream: http://127.0.0.1:8083/
+      - "127.0.0.1:82:8082"     # FusionKit fused WebSocket (the original's port 82)
+      - "127.0.0.1:81:8081"     # FusionKit per-sensor WebSocket (the original's port 81)
+    volumes:
+      - ./deploy/zenoh/peer.json5:/etc/fusionkit/zenoh.json5:ro
+      - exporter-captures:/var/lib/fusionkit
+    depends_on:
+      - mesh-clock
 
 volumes:
   registrar-state:
-  # exporter-captures:                # with the exporter
+  exporter-captures:                  # the exporter's captures

@@ -10,7 +10,8 @@
 # machines, and Zenoh peers gossip the addresses they listen on, so the hub's services listen
 # on the hub's own LAN address instead. They share the host's ports, so each one gets a port
 # of its own: 7447 is the seed; the others take the next ones (7448 the simulated rig,
-# 7449 error-predict, 7450 the registrar, 7451 the fuser; open 7447-7457/tcp on the hub).
+# 7449 error-predict, 7450 the registrar, 7451 the fuser, 7452 the exporter; open
+# 7447-7457/tcp on the hub).
 # Camera PCs need only 7447/tcp open.
 #
 # Paths in an overlay are relative to the project directory (the first file's), so this file
@@ -47,9 +48,7 @@ services:
       FUSIONKIT_LISTEN: tcp/${FUSIONKIT_HUB:?set FUSIONKIT_HUB to this hub machine's IP address on the network the camera PCs reach}:0
       FUSIONKIT_CONNECT: tcp/${FUSIONKIT_HUB:?set FUSIONKIT_HUB to this hub machine's IP address on the network the camera PCs reach}:7447
 
-  # The pipeline services, each on a port of its own. Later issues add, the same way (and
-  # uncommented together with docker-compose.yml):
-  # exporter:       ... :7452  (its REST port is then the host's own)
+  # The pipeline services, each on a port of its own.
   error-predict:
     network_mode: host
     depends_on:
@@ -75,4 +74,17 @@ services:
       - mesh-clock
     environment:
       FUSIONKIT_LISTEN: tcp/${FUSIONKIT_HUB:?set FUSIONKIT_HUB to this hub machine's IP address on the network the camera PCs reach}:7451
+      FUSIONKIT_CONNECT: tcp/${FUSIONKIT_HUB:?set FUSIONKIT_HUB to this hub machine's IP address on the network the camera PCs reach}:7447
+
+  # The exporter on the hub's own ports (host networking: docker-compose.yml's port mappings
+  # do not apply): 8083 (viewer, REST), 8082 and 8081 (the FusionKit WebSockets), on the
+  # hub's loopback only. To serve the other machines, e.g. a game engine on a camera PC, use
+  # "--bind", "${FUSIONKIT_HUB}" in the command instead (and open 8081-8083/tcp).
+  exporter:
+    network_mode: host
+    command: ["python", "-m", "fusionkit_services.exporter", "--bind", "127.0.0.1"]
+    depends_on:
+      - mesh-clock
+    environment:
+      FUSIONKIT_LISTEN: tcp/${FUSIONKIT_HUB:?set FUSIONKIT_HUB to this hub machine's IP address on the network the camera PCs reach}:7452
       FUSIONKIT_CONNECT: tcp/${FUSIONKIT_HUB:?set FUSIONKIT_HUB to this hub machine's IP address on the network the camera PCs reach}:7447

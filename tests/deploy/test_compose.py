@@ -295,6 +295,22 @@ def test_the_registrar_keeps_its_state_in_a_named_volume_the_service_user_owns()
     assert f"--home-dir {state_dir}" in useradd and "--create-home" in useradd
 
 
+def test_the_exporter_is_reachable_from_the_host_only():
+    """In its container the exporter listens on every interface (the container's loopback is
+    unreachable through a mapping); the host publishes its ports on its own loopback only, the
+    compatible ones on the original FusionKit's 81 / 82. On the hub (host networking) it binds
+    the hub's loopback."""
+    exporter = load(SINGLE_HOST)["services"]["exporter"]
+    assert flag_values(exporter["command"], "--bind") == ["0.0.0.0"]
+    assert set(exporter["ports"]) == {
+        "127.0.0.1:81:8081",
+        "127.0.0.1:82:8082",
+        "127.0.0.1:8083:8083",
+    }
+    hub = merged_hub_services()["exporter"]
+    assert flag_values(hub["command"], "--bind") == ["127.0.0.1"]
+
+
 def test_overlay_services_exist_in_the_base_file():
     base = load(SINGLE_HOST)["services"]
     extra = sorted(set(load(HUB)["services"]) - set(base))
@@ -604,6 +620,7 @@ def test_compose_validates_the_single_host_mesh():
     services = ok(compose("-f", "docker-compose.yml", "config", "--services")).split()
     assert sorted(services) == [
         "error-predict",
+        "exporter",
         "fuser",
         "kinect-capture",
         "kinect-capture-node",
@@ -611,8 +628,9 @@ def test_compose_validates_the_single_host_mesh():
         "registrar",
     ]
     assert ok(compose("-f", "docker-compose.yml", "config", "--profiles")).split() == ["per-sensor"]
-    assert ok(compose("-f", "docker-compose.yml", "config", "--volumes")).split() == [
-        "registrar-state"
+    assert sorted(ok(compose("-f", "docker-compose.yml", "config", "--volumes")).split()) == [
+        "exporter-captures",
+        "registrar-state",
     ]
     ok(compose("-f", "docker-compose.yml", "--profile", "per-sensor", "config", "-q"))
 
@@ -622,9 +640,10 @@ def test_compose_validates_the_hub_overlay_and_requires_the_hub_address():
     files = ("-f", "docker-compose.yml", "-f", "deploy/compose.hub.yml")
     out = ok(compose(*files, "config", FUSIONKIT_HUB="192.0.2.10"))
     assert "FUSIONKIT_LISTEN: tcp/192.0.2.10:7447" in out
-    assert out.count("network_mode: host") == 6, out
+    assert out.count("network_mode: host") == 7, out
     assert "FUSIONKIT_LISTEN: tcp/192.0.2.10:7450" in out  # the registrar's port
     assert "FUSIONKIT_LISTEN: tcp/192.0.2.10:7451" in out  # the fuser's
+    assert "FUSIONKIT_LISTEN: tcp/192.0.2.10:7452" in out  # the exporter's
     missing = compose(*files, "config")
     assert missing.returncode != 0
     assert "set FUSIONKIT_HUB" in missing.stderr, missing.stderr
