@@ -292,7 +292,11 @@ function connect(attempt = 0) {
   url.protocol = url.protocol === 'https:' ? 'wss:' : 'ws:';
   const ws = new WebSocket(url);
   let opened = false;
-  ws.onopen = () => { opened = true; setStream('live', true); };
+  ws.onopen = () => {
+    opened = true;
+    setStream('live', true);
+    stateEl.dataset.tOpen ??= Math.round(performance.now());
+  };
   ws.onmessage = (ev) => {
     let msg;
     try { msg = JSON.parse(ev.data); } catch { return; } // not JSON: ignored
@@ -333,6 +337,7 @@ function animate() {
   if (!dirty) return;
   dirty = false;
   renderer.render(scene, camera);
+  stateEl.dataset.tFirstRender ??= Math.round(performance.now());
   const { n, box } = screenBox();
   stateEl.dataset.users = layers.users.visible ? figures.size : 0;
   if (n) stateEl.dataset.tFirstUser ??= Math.round(performance.now());
@@ -402,21 +407,24 @@ function showRegistration(reg) {
   }));
 }
 
-// Captures: start with an optional name, stop the running ones (the exporter's captures API).
+// Captures (GET /api/v1/captures: {"recording": name | null, "captures": [manifest]}): start
+// with an optional name, stop the recording one; the newest MAX_CAPTURES_SHOWN are listed.
+const MAX_CAPTURES_SHOWN = 8;
 const captureError = document.getElementById('capture-error');
 function showCaptures(list) {
-  const items = Array.isArray(list) ? list : (list.captures || []);
+  const items = (list.captures || []).slice()
+    .sort((a, b) => (b.started_unix_s ?? 0) - (a.started_unix_s ?? 0))
+    .slice(0, MAX_CAPTURES_SHOWN);
   document.getElementById('captures').replaceChildren(...items.map((c) => {
     const li = document.createElement('li');
-    const running = c.active ?? c.running ?? (c.state === 'running');
-    const secs = c.duration_s ?? c.length_s;
-    li.textContent = `${c.name}${running ? ' (recording)' : ''}`
-      + (Number.isFinite(secs) ? ` ${secs.toFixed(1)} s` : '');
-    if (running) {
+    const recording = c.name === list.recording;
+    li.textContent = `${c.name} ${recording ? 'recording' : (c.state ?? '')}`
+      + (Number.isFinite(c.duration_s) ? ` ${c.duration_s.toFixed(1)} s` : '');
+    if (recording) {
       const stop = document.createElement('button');
       stop.textContent = 'stop';
       stop.addEventListener('click', () => captureCall(
-        `api/v1/captures/${encodeURIComponent(c.name)}/stop`, {}));
+        `api/v1/captures/${encodeURIComponent(c.name)}/stop`, null));
       li.append(' ', stop);
     }
     return li;
@@ -427,7 +435,7 @@ async function captureCall(path, body) {
   captureError.textContent = '';
   try {
     await getJson(path, { method: 'POST', headers: { 'Content-Type': 'application/json' },
-      body: JSON.stringify(body) });
+      body: body === null ? '' : JSON.stringify(body) });
     showCaptures(await getJson('api/v1/captures'));
   } catch (e) {
     captureError.textContent = `capture: ${e.message}`;
@@ -436,7 +444,7 @@ async function captureCall(path, body) {
 document.getElementById('capture-form').addEventListener('submit', (ev) => {
   ev.preventDefault();
   const name = document.getElementById('capture-name').value.trim();
-  captureCall('api/v1/captures', name ? { name } : {});
+  captureCall('api/v1/captures', name ? { name } : null);
 });
 
 connect();
