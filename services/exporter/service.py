@@ -27,6 +27,7 @@ from fusionkit.mesh.messages import (
 )
 from fusionkit.mesh.service import ServiceContext
 
+from . import outputs_udp, outputs_vmc
 from .capture import CaptureOutput
 from .compat_ws import make_fused_app, make_sensor_app
 from .http_app import make_app
@@ -55,6 +56,10 @@ class ExporterConfig:
     ``--no-http``). max_clients: stream clients at most (more are refused with 503).
     captures: BVH / JSON captures on or off (``--no-captures``); capture_dir: where they are
     written (``--capture-dir``, relative to the working directory).
+    udp_targets: HOST:PORT targets of the OpenPTrack-style UDP JSON (none: off); udp_mtu: its
+    datagrams' payload at most; udp_joints: "opt" or "kinect" names (outputs_udp.py). vmc: the
+    VMC avatar output on or off; vmc_target: its Marionette; vmc_user: the driving user (None:
+    the lowest id present); vmc_max_bytes: each bundle at most (outputs_vmc.py).
     """
 
     bind: str = "127.0.0.1"
@@ -67,6 +72,13 @@ class ExporterConfig:
     max_clients: int = 256
     captures: bool = True
     capture_dir: str = "captures"
+    udp_targets: tuple[str, ...] = ()
+    udp_mtu: int = outputs_udp.DEFAULT_MTU
+    udp_joints: str = "opt"
+    vmc: bool = False
+    vmc_target: str = outputs_vmc.DEFAULT_VMC_TARGET
+    vmc_user: int | None = None
+    vmc_max_bytes: int = outputs_vmc.DEFAULT_MAX_BYTES
 
     def __post_init__(self) -> None:
         try:
@@ -82,6 +94,8 @@ class ExporterConfig:
             raise ValueError(f"fusionkit_port, sensor_port, http_port: must differ, got {on}")
         if not 1 <= self.max_clients <= 10_000:
             raise ValueError(f"max_clients: expected 1..10000, got {self.max_clients}")
+        outputs_udp.check_options(self.udp_targets, self.udp_mtu, self.udp_joints)
+        outputs_vmc.check_options(self.vmc_target, self.vmc_user, self.vmc_max_bytes)
 
     def _servers(self) -> list[tuple[int, bool]]:
         return [
@@ -98,7 +112,12 @@ def build_outputs(cfg: ExporterConfig, state: ExporterState) -> list[Output]:
         outputs.append(StreamHub(state, cfg.max_clients))
     if cfg.captures:
         outputs.append(CaptureOutput(cfg.capture_dir, log=state.log))
-    # e.g. outputs += [UdpOutput(t) for t in cfg.udp_targets]; VmcOutput(...)
+    if cfg.udp_targets:
+        targets = outputs_udp.check_options(cfg.udp_targets, cfg.udp_mtu, cfg.udp_joints)
+        outputs.append(outputs_udp.UdpOutput(targets, cfg.udp_mtu, cfg.udp_joints))
+    if cfg.vmc:
+        target = outputs_vmc.check_options(cfg.vmc_target, cfg.vmc_user, cfg.vmc_max_bytes)
+        outputs.append(outputs_vmc.VmcOutput(target, cfg.vmc_user, cfg.vmc_max_bytes))
     return outputs
 
 
@@ -242,6 +261,8 @@ def build(args) -> partial:
         "max_clients": args.max_clients,
         "captures": args.captures,
         "capture_dir": args.capture_dir,
+        **outputs_udp.flags(args),
+        **outputs_vmc.flags(args),
     }
     cfg = load_config(ExporterConfig, file=args.config, env=os.environ, flags=flags)
     return partial(main, cfg=cfg)
@@ -266,6 +287,8 @@ def add_arguments(parser) -> None:
     )
     g.add_argument("--max-clients", type=int, metavar="N", help="v1 stream clients at most (256)")
     g.add_argument("--capture-dir", metavar="DIR", help="where captures are written (captures)")
+    outputs_udp.add_arguments(g)
+    outputs_vmc.add_arguments(g)
     for dest, flag, what in (
         ("compat", "--no-compat", "the compatible fused WebSocket"),
         ("sensor_ws", "--no-sensor-ws", "the compatible per-sensor WebSocket"),
