@@ -272,6 +272,7 @@ async def _viewer_in_chromium(tmp_path: Path) -> None:
                     )
                     assert not [e for e in page.errors if e[0] == "exception"], page.errors
                     assert state["joints"] == str(JOINT_COUNT - 1), "every fused joint drawn"
+                    await _check_offline(page, url)
                     await _check_screenshot(page, state["bbox"])
                     seq_before = fuser.seq
                 # The exporter is gone: the page says so and reconnects when it is back.
@@ -330,6 +331,25 @@ async def _wait_shown(page: Chromium) -> dict:
 async def _live_after(page: Chromium, seq: int) -> bool:
     state = await _page_state(page)
     return state.get("stream") == "live" and int(state.get("seq") or -1) > seq
+
+
+#: What the page loads besides index.html: all of it from the exporter (no CDN).
+PAGE_FILES = (
+    "style.css",
+    "app.js",
+    "vendor/three/three.module.js",
+    "vendor/three/three.core.js",
+    "vendor/three/addons/controls/OrbitControls.js",
+)
+
+
+async def _check_offline(page: Chromium, url: str) -> None:
+    """Every file and request of the page went to the exporter, and the page's files came."""
+    loaded = await page.evaluate("performance.getEntriesByType('resource').map(e => e.name)")
+    foreign = sorted({r for r in loaded if not r.startswith(url)})
+    assert not foreign, f"the viewer loaded from elsewhere than the exporter: {foreign}"
+    missing = [f for f in PAGE_FILES if url + f not in loaded]
+    assert not missing, f"the viewer did not load {missing} (loaded: {sorted(set(loaded))})"
 
 
 async def _check_screenshot(page: Chromium, box: str) -> None:

@@ -278,6 +278,7 @@ document.getElementById('frame-users').addEventListener('click', frameUsers);
 // ---- the stream ----------------------------------------------------------------------------
 let latest = null; // the newest frame not yet drawn (drop-old: only the newest counts)
 let framesSeen = 0;
+let badFrames = 0;
 let framed = false;
 const streamEl = document.getElementById('stream');
 
@@ -333,7 +334,18 @@ function showFrame(frame) {
 
 function animate() {
   requestAnimationFrame(animate);
-  if (latest) { showFrame(latest); latest = null; dirty = true; }
+  if (latest) {
+    const frame = latest;
+    latest = null;
+    dirty = true;
+    // A frame this page cannot draw (not the v1 shape) is counted and skipped; the next one
+    // is drawn as usual.
+    try { showFrame(frame); } catch (e) {
+      badFrames += 1;
+      stateEl.dataset.badFrames = badFrames;
+      if (badFrames <= 3) console.warn('viewer: frame', frame.seq, 'not drawn:', e);
+    }
+  }
   if (!dirty) return;
   dirty = false;
   renderer.render(scene, camera);
