@@ -1,0 +1,86 @@
+"""The marker error model: a predicted position error (cm) for each marker candidate.
+
+Like the skeleton's error model it rates an observation from its situation, here from the
+causes of a marker's error in the IR and depth images:
+
+* ``z^2`` and ``z^4``: depth noise and the lateral size of a pixel grow with the distance z;
+* ``z^2 / area``: the centroid of a blob of few pixels is coarse (its error shrinks with the
+  square root of its pixel count, a pixel being z / f metres wide);
+* ``spread^2`` and ``spread^2 / samples``: a corona whose inliers disagree (noise, flying
+  pixels, a body covering part of it) gives a z of that uncertainty, the more so with few;
+* ``edge^2``: blobs near the image border (distortion, a blob cut by the border), with
+  ``edge = max(0, 1 - border_px / 40)``.
+
+The expected squared error is a non-negative combination of these (plus a constant):
+``E[e^2] = sum_k c_k f_k`` (m^2), fitted by non-negative least squares (:func:`fit`) on
+simulated frames whose truth is known; the prediction is ``100 sqrt(E[e^2])`` cm.
+:data:`FITTED` holds the shipped coefficients (docs/markers.md says how they were fitted: on
+simulator seeds kept apart from the evaluation's).
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+from scipy.optimize import nnls
+
+from fusionkit.frames import Intrinsics
+
+__all__ = ["FEATURE_NAMES", "FITTED", "MarkerErrorModel", "fit", "marker_features"]
+
+FEATURE_NAMES = ("const", "z2", "z4", "z2_per_area", "spread2", "spread2_per_sample", "edge2")
+
+#: Coefficients (m^2 per feature unit) fitted on simulator seeds 100-103 (docs/markers.md).
+FITTED: tuple[float, ...] = (4.0e-6, 2.0e-6, 1.0e-7, 1.0e-5, 1.0, 1.0, 1.0e-5)
+
+
+def marker_features(
+    z: np.ndarray,
+    area: np.ndarray,
+    samples: np.ndarray,
+    spread: np.ndarray,
+    border_px: np.ndarray,
+    intr: Intrinsics | None = None,
+) -> np.ndarray:
+    """(M, 7) features of M candidates: z (m), blob area (px), corona inliers, corona spread
+    (m), distance of the blob to the image border (px). ``intr`` is accepted for models that
+    scale by the focal length (unused by these features)."""
+    z = np.asarray(z, float)
+    area = np.maximum(np.asarray(area, float), 1.0)
+    samples = np.maximum(np.asarray(samples, float), 1.0)
+    spread = np.nan_to_num(np.asarray(spread, float))
+    edge = np.clip(1.0 - np.asarray(border_px, float) / 40.0, 0.0, 1.0)
+    s2 = spread * spread
+    return np.column_stack(
+        [np.ones_like(z), z * z, z**4, z * z / area, s2, s2 / samples, edge * edge]
+    )
+
+
+@dataclass(frozen=True)
+class MarkerErrorModel:
+    """``predict_cm(features) = 100 sqrt(features @ coef)``; coef: (7,) non-negative."""
+
+    coef: tuple[float, ...] = FITTED
+
+    def __post_init__(self) -> None:
+        if len(self.coef) != len(FEATURE_NAMES) or min(self.coef) < 0:
+            raise ValueError(f"coef: need {len(FEATURE_NAMES)} non-negative coefficients")
+
+    def predict_cm(self, features: np.ndarray) -> np.ndarray:
+        """(M,) predicted errors in cm of the features (M, 7)."""
+        if len(features) == 0:
+            return np.zeros(0)
+        return 100.0 * np.sqrt(np.maximum(features @ np.asarray(self.coef), 0.0))
+
+
+def fit(features: np.ndarray, errors_m: np.ndarray) -> MarkerErrorModel:
+    """Fit the coefficients on N observations: features (N, 7), true errors (N,) m (the
+    distance from each candidate to its true marker), by NNLS on the squared errors."""
+    if len(features) < len(FEATURE_NAMES):
+        raise ValueError(f"fit: need at least {len(FEATURE_NAMES)} observations")
+    # scale the columns to unit RMS so NNLS is well conditioned, then undo the scaling
+    scale = np.sqrt(np.mean(features**2, axis=0))
+    scale[scale == 0] = 1.0
+    coef, _ = nnls(features / scale, np.asarray(errors_m, float) ** 2)
+    return MarkerErrorModel(tuple(float(c) for c in coef / scale))
