@@ -262,12 +262,17 @@ def _cmd_up(args: argparse.Namespace) -> int:
         seed=args.seed,
         log_format=args.log_format,
         only=only,
+        http_port=args.http_port,
+        fusionkit_port=args.fusionkit_port,
+        sensor_port=args.sensor_port,
     )
     print(
         f"fusionkit up: {', '.join(p.name for p in procs)} on tcp/127.0.0.1:{args.port} "
         "(Ctrl-C stops all)",
         file=sys.stderr,
     )
+    if any(p.name == "exporter" for p in procs):
+        print(f"fusionkit up: open http://127.0.0.1:{args.http_port}/", file=sys.stderr)
     return asyncio.run(Supervisor(procs).run())
 
 
@@ -432,6 +437,15 @@ def build_parser() -> argparse.ArgumentParser:
     up.add_argument("--seed", type=int, default=0)
     up.add_argument("--only", metavar="SERVICE,...", help="start only these services")
     up.add_argument("--log-format", choices=("text", "json"), default="text")
+    up.add_argument(
+        "--http-port", type=int, default=8083, help="the exporter's viewer and REST API (8083)"
+    )
+    up.add_argument(
+        "--fusionkit-port", type=int, default=8082, help="its FusionKit fused WebSocket (8082)"
+    )
+    up.add_argument(
+        "--sensor-port", type=int, default=8081, help="its FusionKit per-sensor WebSocket (8081)"
+    )
     up.set_defaults(func=_cmd_up)
 
     fe = sub.add_parser(

@@ -73,8 +73,13 @@ def embedded_default(
     seed: int = 0,
     log_format: str = "text",
     only: Sequence[str] | None = None,
+    http_port: int = 8083,
+    fusionkit_port: int = 8082,
+    sensor_port: int = 8081,
 ) -> list[ServiceProcess]:
-    """The services of the embedded default, wired for loopback."""
+    """The services of the embedded default, wired for loopback; the exporter serves on
+    ``http_port`` (the viewer, REST), ``fusionkit_port`` and ``sensor_port`` (the FusionKit
+    WebSockets), on 127.0.0.1."""
     seed_ep = f"tcp/127.0.0.1:{port}"
     common = ("--no-multicast", "--instance", "local", "--log-format", log_format)
     peer = ("--listen", "tcp/127.0.0.1:0", "--connect", seed_ep, *common)
@@ -100,6 +105,15 @@ def embedded_default(
         # mesh-clock stays the one clock host (and the seed, which must not restart when the
         # fuser does): the fuser polls the clock like a capture node.
         "fuser": (*peer, "--no-clock"),
+        "exporter": (
+            *peer,
+            "--http-port",
+            str(http_port),
+            "--fusionkit-port",
+            str(fusionkit_port),
+            "--sensor-port",
+            str(sensor_port),
+        ),
     }
     known = [name for name, _ in SERVICE_MODULES]
     if only:

@@ -34,10 +34,29 @@ def _cli(*args: str, timeout: float = 120) -> subprocess.CompletedProcess:
     )
 
 
+def _exporter_ports() -> tuple[int, tuple[str, ...]]:
+    """Free ports for the exporter `up` starts (the defaults may be taken on a shared machine):
+    its HTTP port and the flags."""
+    http = free_port()
+    flags = ("--http-port", str(http), "--fusionkit-port", str(free_port()))
+    return http, (*flags, "--sensor-port", str(free_port()))
+
+
+def _get_json(url: str) -> dict:
+    """GET ``url`` as JSON ({} while nothing listens there yet)."""
+    import urllib.request
+
+    try:
+        with urllib.request.urlopen(url, timeout=20) as r:
+            return orjson.loads(r.read())
+    except OSError:
+        return {}
+
+
 def test_up_serves_four_sensors_at_30_fps_and_stops_cleanly():
     port = free_port()
     seed = ("--connect", f"tcp/127.0.0.1:{port}")
-    up = fusionkit("up", "--port", str(port))
+    up = fusionkit("up", "--port", str(port), *_exporter_ports()[1])
     try:
         up.wait_for("kinect-capture | ", STALL_S)
         up.wait_for("publishing", STALL_S)
@@ -129,7 +148,8 @@ def test_up_registers_all_four_sensors_and_a_restart_restores_them(state_dir, re
     port = free_port()
     seed = ("--connect", f"tcp/127.0.0.1:{port}")
     t0 = time.monotonic()
-    up = fusionkit("up", "--port", str(port))
+    http, exporter = _exporter_ports()
+    up = fusionkit("up", "--port", str(port), *exporter)
     try:
         up.wait_for("registrar/local serving", STALL_S)
         polled: list[dict[str, dict]] = [{}]
@@ -179,6 +199,15 @@ def test_up_registers_all_four_sensors_and_a_restart_restores_them(state_dir, re
         r = _cli("fuser", "config", *seed)
         assert r.returncode == 0 and "rate_hz" in r.stdout.decode(), r.stderr.decode()
         assert "fuser/local" in up.output() and "clock=polling" in up.output()
+        # the exporter (started by default): the address `up` names serves the fused skeletons
+        assert f"open http://127.0.0.1:{http}/" in up.output()
+        wait_until(
+            lambda: _get_json(f"http://127.0.0.1:{http}/frame").get("Skeletons"), STALL_S, 0.5,
+            what="a fused skeleton on the exporter's GET /frame",
+        )  # fmt: skip
+        skeleton = _get_json(f"http://127.0.0.1:{http}/frame")["Skeletons"][0]
+        assert len(skeleton["absoluteRawSkeleton"]) == 25
+        assert _get_json(f"http://127.0.0.1:{http}/api/v1/health")["frame"]["registered"]
         assert up.interrupt() == 0, up.output()
         assert "restarting" not in up.output()
     finally:
