@@ -20,7 +20,7 @@ Subscribes:
                                     undecoded until a client asks)
   ``{p}/registrar/state``           ``RegistrationStateMsg`` (latched): ``/api/v1/registration``
   ``{p}/stats/*/*``                 ``ServiceStatsMsg``: the fuser's figures in ``/api/v1/health``
-  ``{p}/models/error/active|status`` the error model in ``/api/v1/health`` (latched)
+  ``{p}/models/error/status``       the error model in ``/api/v1/health`` (latched)
   ``{p}/alive/**``                  liveliness: who is alive
 Publishes:
   nothing on the mesh but its stats and liveliness (its outputs are sockets and files)
@@ -33,4 +33,5 @@ Answers:
 Queries:
   ``{p}/registrar/state``           once, when asked before the latched state arrived
   ``{p}/sensors/*/info``            for ``/api/v1/sensors``
+  ``{p}/models/error/active``       for ``/api/v1/health`` while no model status has arrived
 """

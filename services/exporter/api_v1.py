@@ -16,7 +16,12 @@ from aiohttp import web
 from fusionkit.export.compat import skeletons_reply
 from fusionkit.export.frame_v1 import FrameFilter, frame_v1, user_v1
 from fusionkit.mesh.bridge import aget
-from fusionkit.mesh.messages import MessageError, RegistrationStateMsg, SensorInfoMsg
+from fusionkit.mesh.messages import (
+    MessageError,
+    ModelInfoMsg,
+    RegistrationStateMsg,
+    SensorInfoMsg,
+)
 
 from .state import ExporterState
 
@@ -178,12 +183,25 @@ class _Api:
                     "counters": dict(fuser.counters),
                     "fuse_latency_ms": dict(fuser.latency_ms),
                 },
-                "error_model": {
-                    "active": None if s.model_active is None else _wire_dict(s.model_active),
-                    "status": None if s.model_status is None else _wire_dict(s.model_status),
-                },
+                "error_model": await self._error_model(),
             }
         )
+
+    async def _error_model(self) -> dict[str, Any]:
+        """The model error-predict serves (from its latched status, else asked once) and the
+        outcome of the last swap."""
+        s = self.state
+        status = s.model_status
+        active = None if status is None or status.serving is None else _wire_dict(status.serving)
+        if active is None:
+            for r in await aget(s.session, s.keys.model_active(), timeout_s=QUERY_TIMEOUT_S):
+                try:
+                    active = _wire_dict(ModelInfoMsg.decode(r.payload)) if r.ok else None
+                except MessageError:
+                    s.stats.count("decode_errors")
+                if active is not None:
+                    break
+        return {"active": active, "status": None if status is None else _wire_dict(status)}
 
 
 class _NotYet(web.HTTPServiceUnavailable):

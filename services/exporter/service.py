@@ -20,7 +20,6 @@ from fusionkit.mesh.bridge import AsyncSubscriber
 from fusionkit.mesh.liveliness import AliveWatcher
 from fusionkit.mesh.messages import (
     FusedFrameMsg,
-    ModelInfoMsg,
     ModelStatusMsg,
     RegistrationStateMsg,
     ServiceStatsMsg,
@@ -150,7 +149,6 @@ async def main(ctx: ServiceContext, cfg: ExporterConfig) -> None:
         for name, key in (
             ("registrar", keys.registrar_state()),
             ("model_status", keys.model_status()),
-            ("model_active", keys.model_active()),
         )
     }
     for sub in latched.values():
@@ -223,10 +221,6 @@ def _spawn_views(ctx: ServiceContext, state: ExporterState, stats, latched) -> N
     ctx.spawn(
         follow(latched["model_status"], ModelStatusMsg.decode, set_attr("model_status")),
         "model-status-view",
-    )
-    ctx.spawn(
-        follow(latched["model_active"], ModelInfoMsg.decode, set_attr("model_active")),
-        "model-active-view",
     )
 
 

@@ -19,7 +19,6 @@ from fusionkit.mesh.liveliness import AliveWatcher
 from fusionkit.mesh.messages import (
     FusedFrameMsg,
     MessageError,
-    ModelInfoMsg,
     ModelStatusMsg,
     RegistrationMsg,
     RegistrationStateMsg,
@@ -64,7 +63,6 @@ class ExporterState:
     registrations: dict[str, RegistrationMsg] = field(default_factory=dict)
     service_stats: dict[tuple[str, str], ServiceStatsMsg] = field(default_factory=dict)
     model_status: ModelStatusMsg | None = None
-    model_active: ModelInfoMsg | None = None
     alive: AliveWatcher | None = None
     _cache: dict[Any, str] = field(default_factory=dict)
     _cache_frame: FusedFrameMsg | None = None
