@@ -3,11 +3,11 @@
 A small publisher on a real Zenoh session plays the fuser (one standing user, 30 Hz, errors
 from 1.5 cm to 12 cm and one joint not fused) and the registrar (four sensors: registered,
 converging, unregistered); the real exporter serves the viewer; Chromium loads it from the
-exporter. The page says what it drew in data attributes of ``#viewer-state`` (users, the
-skeleton's screen box); the screenshot must show the skeleton inside that box (bright, green
-and red pixels there, gone when the users are hidden), and the page must take up the stream
-again when the exporter restarts. ``FUSIONKIT_UPDATE_DOCS=1`` saves the screenshot as
-docs/img/viewer.png.
+exporter, and only from it (no CDN). The page says what it drew in data attributes of
+``#viewer-state`` (users, the skeleton's screen box); the screenshot must show the skeleton
+inside that box (pixels the users draw, green and red joints among them), the panel's capture
+buttons must start and stop a capture, and the page must take up the stream again when the
+exporter restarts. ``FUSIONKIT_UPDATE_DOCS=1`` saves the screenshot as docs/img/viewer.png.
 """
 
 from __future__ import annotations
@@ -237,6 +237,7 @@ def test_viewer_bones_are_the_skeletons():
 
 
 @chromium_missing
+@pytest.mark.slow
 def test_viewer_in_chromium(tmp_path):
     asyncio.run(_viewer_in_chromium(tmp_path))
 
@@ -245,7 +246,8 @@ async def _viewer_in_chromium(tmp_path: Path) -> None:
     pair = loopback_pair()
     port = free_port()
     url = f"http://127.0.0.1:{port}/"
-    cfg = ExporterConfig(http_port=port, compat=False, sensor_ws=False)
+    captures = tmp_path / "captures"
+    cfg = ExporterConfig(http_port=port, compat=False, sensor_ws=False, capture_dir=str(captures))
     exporter = partial(main, cfg=cfg)
     async with open_sessions(pair.a) as (session,), aiohttp.ClientSession() as http:
         fuser = FakeFuser(session)
@@ -274,6 +276,8 @@ async def _viewer_in_chromium(tmp_path: Path) -> None:
                     assert state["joints"] == str(JOINT_COUNT - 1), "every fused joint drawn"
                     await _check_offline(page, url)
                     await _check_screenshot(page, state["bbox"])
+                    await _check_capture(page, http, url, fuser)
+                    assert (captures / CAPTURE / "frames.jsonl").is_file()
                     seq_before = fuser.seq
                 # The exporter is gone: the page says so and reconnects when it is back.
                 await async_wait_until(
@@ -350,6 +354,64 @@ async def _check_offline(page: Chromium, url: str) -> None:
     assert not foreign, f"the viewer loaded from elsewhere than the exporter: {foreign}"
     missing = [f for f in PAGE_FILES if url + f not in loaded]
     assert not missing, f"the viewer did not load {missing} (loaded: {sorted(set(loaded))})"
+
+
+CAPTURE = "viewer-test"
+
+
+async def _capture_items(page: Chromium) -> list[str]:
+    return await page.evaluate(
+        "[...document.querySelectorAll('#captures li')].map(e => e.textContent)"
+    )
+
+
+async def _check_capture(
+    page: Chromium, http: aiohttp.ClientSession, url: str, fuser: FakeFuser
+) -> None:
+    """The panel's start button starts a capture (the API says it records frames), its stop
+    button stops it (the API says finished), and the list shows both states."""
+    await page.evaluate(
+        f"document.getElementById('capture-name').value = '{CAPTURE}';"
+        "document.getElementById('capture-start').click()"
+    )
+    await async_wait_until(
+        lambda: _items_with(page, f"{CAPTURE} recording"),
+        10.0,
+        0.1,
+        what="the capture listed as recording",
+        progress=lambda: fuser.seq,
+    )
+
+    async def manifest() -> dict:
+        async with http.get(f"{url}api/v1/captures/{CAPTURE}") as r:
+            return await r.json()
+
+    await async_wait_until(
+        lambda: _frames_at_least(manifest, 10),
+        10.0,
+        0.1,
+        what="10 frames in the capture",
+        progress=lambda: fuser.seq,
+    )
+    await page.evaluate("document.querySelector('#captures li button').click()")
+    await async_wait_until(
+        lambda: _items_with(page, f"{CAPTURE} finished"),
+        10.0,
+        0.1,
+        what="the capture listed as finished",
+        progress=lambda: fuser.seq,
+    )
+    final = await manifest()
+    assert final["state"] == "finished" and final["frames"] >= 10, final
+    assert not (await page.evaluate("document.getElementById('capture-error').textContent"))
+
+
+async def _items_with(page: Chromium, text: str) -> bool:
+    return any(item.startswith(text) for item in await _capture_items(page))
+
+
+async def _frames_at_least(manifest, n: int) -> bool:
+    return (await manifest()).get("frames", 0) >= n
 
 
 async def _check_screenshot(page: Chromium, box: str) -> None:

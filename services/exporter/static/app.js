@@ -376,9 +376,13 @@ async function getJson(path, init) {
   return body;
 }
 
-function poll(path, ms, apply) {
+// Poll `path` every `ms`; a reply goes to `apply`, an error reply (e.g. 503 "no registrar
+// answered") to `failed` with its message. An exporter that is away keeps the last view.
+function poll(path, ms, apply, failed = () => {}) {
   const run = async () => {
-    try { apply(await getJson(path)); } catch { /* the exporter is away: keep the last view */ }
+    try { apply(await getJson(path)); } catch (e) {
+      if (!(e instanceof TypeError)) failed(e.message); // TypeError: no connection
+    }
     setTimeout(run, ms);
   };
   run();
@@ -424,6 +428,10 @@ function showRegistration(reg) {
 const MAX_CAPTURES_SHOWN = 8;
 const captureError = document.getElementById('capture-error');
 function showCaptures(list) {
+  if (captureError.dataset.fromPoll) {
+    captureError.textContent = '';
+    delete captureError.dataset.fromPoll;
+  }
   const items = (list.captures || []).slice()
     .sort((a, b) => (b.started_unix_s ?? 0) - (a.started_unix_s ?? 0))
     .slice(0, MAX_CAPTURES_SHOWN);
@@ -445,6 +453,7 @@ function showCaptures(list) {
 
 async function captureCall(path, body) {
   captureError.textContent = '';
+  delete captureError.dataset.fromPoll;
   try {
     await getJson(path, { method: 'POST', headers: { 'Content-Type': 'application/json' },
       body: body === null ? '' : JSON.stringify(body) });
@@ -461,6 +470,11 @@ document.getElementById('capture-form').addEventListener('submit', (ev) => {
 
 connect();
 poll('api/v1/health', POLL_MS.health, showHealth);
-poll('api/v1/registration', POLL_MS.registration, showRegistration);
-poll('api/v1/captures', POLL_MS.captures, showCaptures);
+poll('api/v1/registration', POLL_MS.registration, showRegistration, (why) => {
+  document.getElementById('registration-summary').textContent = why;
+});
+poll('api/v1/captures', POLL_MS.captures, showCaptures, (why) => {
+  captureError.textContent = why; // e.g. captures off (--no-captures)
+  captureError.dataset.fromPoll = '1';
+});
 animate();
