@@ -227,20 +227,23 @@ def test_aget_gets_the_replies_of_an_async_queryable(mesh_pair: MeshPair):
             qbl = AsyncQueryable(sa, f"{P}/info/s1", handler)
             await _wait_queryable(sb, f"{P}/info/s1")
             before = qbl.answered
-            t0 = time.monotonic()
+            t0, t_sent = time.monotonic(), time.time_ns()
             replies = await aget(
                 sb, f"{P}/info/s1?fmt=json;v=1", payload=b'"ping"', timeout_s=QUERY_TIMEOUT_S
             )
-            elapsed = time.monotonic() - t0
+            elapsed, t_back = time.monotonic() - t0, time.time_ns()
             answered = qbl.answered - before
             await qbl.aclose()
-            return replies, elapsed, answered, qbl.errors
+            return replies, elapsed, answered, qbl.errors, (t_sent, t_back)
 
-    replies, elapsed, answered, errors = asyncio.run(main())
+    replies, elapsed, answered, errors, (t_sent, t_back) = asyncio.run(main())
     assert replies == [Reply(f"{P}/info/s1", b'{"echo": "ping"}', True, None)]
     assert elapsed < QUERY_TIMEOUT_S / 2  # done when the queryable finalises, not at the timeout
     assert (answered, errors) == (1, 0)
-    assert seen[-1] == QueryRequest(f"{P}/info/s1", {"fmt": "json", "v": "1"}, b'"ping"')
+    req = seen[-1]
+    assert req == QueryRequest(f"{P}/info/s1", {"fmt": "json", "v": "1"}, b'"ping"')
+    # both ends stamped on Zenoh's threads: the query's arrival, then the reply's, in between
+    assert t_sent <= req.t_received_ns <= replies[0].t_arrived_ns <= t_back
 
 
 def test_a_handler_that_raises_gives_an_error_reply_promptly(mesh_pair: MeshPair):

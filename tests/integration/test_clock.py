@@ -88,3 +88,66 @@ def test_offset_estimated_within_half_the_best_round_trip_beyond_the_floor(offse
             f"offset error {error_ms:.3f} ms > {bound_ms:.3f} ms, half the best round trip "
             f"{best_ms:.3f} ms beyond the floors (median {np.median(rtts_ms):.3f} ms)"
         )
+
+
+#: How long the waits that are not the network's last in the test below (s).
+HOLD_S = 0.02
+
+
+@pytest.mark.parametrize("busy", ["clock host", "node"])
+def test_a_busy_loop_on_either_end_does_not_bias_the_offset(busy):
+    """A query that waits in the clock host's loop before the clock is read (the host's hold),
+    or a reply that waits for the node's loop to resume the poll, is not network time: each
+    left in the round trip biased the offset by half of it (10 ms here, in every sample, so
+    the lowest round trip could not avoid it). Both are stamped on Zenoh's threads and taken
+    out; the offset is then within half the corrected round trip."""
+    offset_ns = int(25e6)
+
+    def local_clock() -> int:
+        return time.time_ns() - offset_ns
+
+    inner = clock_handler(KEYS)
+
+    async def held(query):  # the clock host's loop busy before it reads the clock
+        if busy == "clock host":
+            time.sleep(HOLD_S)  # blocking on purpose: a loop busy with other work
+        return await inner(query)
+
+    async def hog(stop: asyncio.Event) -> None:  # the node's loop busy between polls
+        while not stop.is_set():
+            await asyncio.sleep(0)
+            time.sleep(HOLD_S)
+
+    async def run():
+        pair = loopback_pair()
+        host, node = await open_session(pair.a), await open_session(pair.b)
+        stop = asyncio.Event()
+        try:
+            qbl = AsyncQueryable(host, KEYS.clock(), held)
+            await async_wait_until(
+                lambda: aget(node, KEYS.clock(), timeout_s=0.5), 15, what="the clock host to answer"
+            )
+            hogging = asyncio.create_task(hog(stop)) if busy == "node" else None
+            t0 = time.monotonic()
+            samples = await poll_clock(node, KEYS, local_clock, ClockPoll(samples=8, spacing_s=0))
+            raw_s = (time.monotonic() - t0) / len(samples)  # the round trips as a clock sees them
+            stop.set()
+            if hogging is not None:
+                await hogging
+            qbl.close()
+            return samples, raw_s
+        finally:
+            await close_session(node)
+            await close_session(host)
+
+    samples, raw_s = asyncio.run(run())
+    assert len(samples) == 8
+    assert raw_s >= HOLD_S  # the wait really was on every exchange
+    est = OffsetEstimator()
+    est.add_poll(samples)
+    best_ms = min(s.rtt_ns for s in samples) / 1e6
+    error_ms = (est.estimate.offset_ns - offset_ns) / 1e6
+    assert best_ms < HOLD_S * 1e3 / 2, "the wait was not taken out of the round trip"
+    assert abs(error_ms) <= best_ms / 2 + 0.5, (
+        f"offset error {error_ms:.3f} ms; best corrected round trip {best_ms:.3f} ms"
+    )

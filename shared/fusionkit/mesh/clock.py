@@ -20,6 +20,7 @@ from dataclasses import dataclass
 from fusionkit.mesh.bridge import aget
 from fusionkit.mesh.keys import KeySpace
 from fusionkit.mesh.messages import ClockReplyMsg, ClockStatus, MessageError
+from fusionkit.mesh.messages.ops import MAX_CLOCK_HOLD_NS
 from fusionkit.timesync import ClockSample, OffsetEstimator
 
 __all__ = ["ClockPoll", "ClockSync", "clock_handler", "poll_clock"]
@@ -39,10 +40,19 @@ def clock_handler(
     """
     key = keys.clock()
 
-    async def answer(_query) -> list[tuple[str, bytes]]:
+    async def answer(query) -> list[tuple[str, bytes]]:
+        network_ns = 0  # the test's stand-in for the request's leg: not a hold
         if delay is not None:
+            t_delay = time.time_ns()
             await delay()
-        return [(key, ClockReplyMsg(t_ns=clock()).encode())]
+            network_ns = time.time_ns() - t_delay
+        t_ns = clock()
+        # how long the query waited here (a busy loop) before the clock was read: the client
+        # takes it out of the round trip, as NTP does with its server's hold (see poll_clock)
+        received = getattr(query, "t_received_ns", 0)
+        held_ns = time.time_ns() - received - network_ns if received else 0
+        reply = ClockReplyMsg(t_ns=t_ns, held_ns=min(max(held_ns, 0), MAX_CLOCK_HOLD_NS))
+        return [(key, reply.encode())]
 
     return answer
 
@@ -82,6 +92,7 @@ async def poll_clock(
             await asyncio.sleep(poll.spacing_s)
         t0 = local_clock()
         replies = await aget(session, keys.clock(), timeout_s=poll.timeout_s)
+        resumed_ns = time.time_ns()  # host time: the replies' t_arrived_ns is on it
         if after_reply is not None:
             await after_reply()
         t1 = local_clock()
@@ -89,9 +100,21 @@ async def poll_clock(
             if not r.ok:
                 continue
             try:
-                samples.append(ClockSample(t0, ClockReplyMsg.decode(r.payload).t_ns, t1))
+                reply = ClockReplyMsg.decode(r.payload)
             except MessageError as exc:
                 log.warning("malformed mesh clock reply from %s: %s", r.key, exc)
+                break
+            # Waits that are not the network's, taken out of the round trip (each one, left
+            # in, biases the offset by half of it): the reply's receipt is t1 less the time
+            # from Zenoh's delivery to this task resuming (a busy loop); the clock's host
+            # held the query held_ns before reading its clock. With NTP's T1 = t0, T2 =
+            # T3 - held, T3 = t_mesh, T4 = t_received: offset = ((T2 - T1) + (T3 - T4)) / 2
+            # and rtt = (T4 - T1) - held, i.e. the sample (t0 + held/2, T3 - held/2,
+            # T4 - held/2) of the symmetric-leg model.
+            waited_ns = resumed_ns - r.t_arrived_ns if r.t_arrived_ns else 0
+            t_received = t1 - min(max(waited_ns, 0), t1 - t0)
+            half = min(reply.held_ns, t_received - t0) // 2
+            samples.append(ClockSample(t0 + half, reply.t_ns - half, t_received - half))
             break  # one clock host answers; a second reply would have waited longer
     return samples
 

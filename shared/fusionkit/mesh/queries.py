@@ -6,8 +6,9 @@ import asyncio
 import contextlib
 import inspect
 import logging
+import time
 from collections.abc import Awaitable, Callable, Iterable
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 from typing import Self, TypeVar
 
 import zenoh
@@ -32,13 +33,16 @@ class Reply:
 
     key: the replying key (for an error reply: the queried key expression).
     payload: raw reply bytes (for an error: the error payload). ok: False for `reply_err`.
-    error: the error payload decoded as UTF-8 (None when ok).
+    error: the error payload decoded as UTF-8 (None when ok). t_arrived_ns: ``time.time_ns()``
+    when Zenoh's thread delivered it (a busy event loop resumes the caller later; what
+    timestamps a reply, e.g. a clock poll, must read this, not the time it got to see it).
     """
 
     key: str
     payload: bytes
     ok: bool
     error: str | None
+    t_arrived_ns: int = field(default=0, compare=False)  # a time, not content
 
 
 async def _collect_replies(
@@ -108,14 +112,15 @@ async def aget(
         ) from None
     query_key = str(parsed.key_expr)
 
-    def convert(reply: zenoh.Reply) -> Reply:
+    def convert(reply: zenoh.Reply) -> Reply:  # Zenoh's thread: the arrival time is now
+        t_arrived_ns = time.time_ns()
         sample = reply.ok
         if sample is not None:
-            return Reply(str(sample.key_expr), sample.payload.to_bytes(), True, None)
+            return Reply(str(sample.key_expr), sample.payload.to_bytes(), True, None, t_arrived_ns)
         error = reply.err
         assert error is not None  # a reply without a sample carries an error
         raw = error.payload.to_bytes()
-        return Reply(query_key, raw, False, raw.decode("utf-8", errors="replace"))
+        return Reply(query_key, raw, False, raw.decode("utf-8", errors="replace"), t_arrived_ns)
 
     def start(handler: zenoh.handlers.Callback) -> None:
         session.get(
@@ -136,11 +141,14 @@ class QueryRequest:
 
     key_expr: the queried key expression (may contain wildcards: reply only on keys that
     intersect it). parameters: the selector's ``?k=v;...`` part. payload: the query body.
+    t_received_ns: ``time.time_ns()`` when Zenoh's thread delivered the query (0: unknown); a
+    handler whose reply is a time (the mesh clock) reports how long the query waited for it.
     """
 
     key_expr: str
     parameters: dict[str, str]
     payload: bytes | None
+    t_received_ns: int = field(default=0, compare=False)  # a time, not content
 
 
 #: async (QueryRequest) -> iterable of (reply key, reply payload). A plain function is accepted.
@@ -174,7 +182,7 @@ def _refuse(query: zenoh.Query, reason: str) -> None:
     _finalise(query)
 
 
-class AsyncQueryable(BufferedEntity[zenoh.Query]):
+class AsyncQueryable(BufferedEntity[tuple[int, zenoh.Query]]):
     """Answer queries on `key_expr` with an async `handler`.
 
     Construct and close on the event loop thread. The Zenoh callback (indirect thread) only
@@ -206,7 +214,8 @@ class AsyncQueryable(BufferedEntity[zenoh.Query]):
         self.key_expr = key_expr
         self._handler = handler
         self._encoding = encoding
-        self._buffer: DropOldestBuffer[zenoh.Query] = DropOldestBuffer(
+        # (arrival time.time_ns(), query): stamped on Zenoh's thread, see QueryRequest
+        self._buffer: DropOldestBuffer[tuple[int, zenoh.Query]] = DropOldestBuffer(
             maxlen, loop=loop, on_evict=self._refuse_busy
         )
         self._busy_reason = (
@@ -216,7 +225,10 @@ class AsyncQueryable(BufferedEntity[zenoh.Query]):
         self._errors = 0
         self._busy = 0
         self._closed = False
-        self._entity = session.declare_queryable(ke, self._buffer.push, complete=complete)
+        push = self._buffer.push
+        self._entity = session.declare_queryable(
+            ke, lambda query: push((time.time_ns(), query)), complete=complete
+        )
         self._task = loop.create_task(self._serve(), name=f"queryable {key_expr}")
 
     @property
@@ -234,20 +246,20 @@ class AsyncQueryable(BufferedEntity[zenoh.Query]):
         """Queries evicted from the full buffer unanswered; each got the busy reply_err."""
         return self._busy
 
-    def _refuse_busy(self, query: zenoh.Query) -> None:
+    def _refuse_busy(self, item: tuple[int, zenoh.Query]) -> None:
         """Loop thread (the buffer's on_evict): the busy error reply, then finalise."""
         self._busy += 1
-        _refuse(query, self._busy_reason)
+        _refuse(item[1], self._busy_reason)
 
     async def _serve(self) -> None:
         while True:
             try:
-                query = await self._buffer.get()
+                t_received_ns, query = await self._buffer.get()
             except BufferClosed:
                 return
-            await self._answer(query)
+            await self._answer(query, t_received_ns)
 
-    async def _answer(self, query: zenoh.Query) -> None:
+    async def _answer(self, query: zenoh.Query, t_received_ns: int) -> None:
         try:
             body = query.payload
             request = QueryRequest(
@@ -255,6 +267,7 @@ class AsyncQueryable(BufferedEntity[zenoh.Query]):
                 # zenoh's stub types Parameters.__iter__ as returning a list, not an iterator.
                 parameters=dict(query.parameters),  # type: ignore[call-overload]
                 payload=body.to_bytes() if body is not None else None,
+                t_received_ns=t_received_ns,
             )
             result = self._handler(request)
             if inspect.isawaitable(result):
@@ -276,7 +289,7 @@ class AsyncQueryable(BufferedEntity[zenoh.Query]):
         """Undeclare, finalise pending queries and stop the task; idempotent; loop thread."""
         if not self._undeclare():
             return
-        for query in self._buffer.close():
+        for _, query in self._buffer.close():
             _refuse(query, f"{CLOSING} on {self.key_expr}")
         self._task.cancel()
 

@@ -2,7 +2,7 @@
 
 Wire format (times are int nanoseconds of MESH time)::
 
-    clock        {"type":"clock","v":1,"t_ns":int}
+    clock        {"type":"clock","v":1,"t_ns":int,"held_ns"?:int 0..1e10}
     stats        {"type":"stats","v":1,"service":id,"instance":id,"t_ns":int,"uptime_s":float,
                   "counters":{name:int>=0},"latency_ms":{name:float>=0}}
 
@@ -21,6 +21,8 @@ from fusionkit.mesh.messages import wire
 from fusionkit.mesh.messages.wire import SCHEMA_VERSION, MessageError
 
 MAX_STATS_ENTRIES = 256
+#: The longest a clock query may have waited in the clock's host (ns): 10 s.
+MAX_CLOCK_HOLD_NS = 10_000_000_000
 
 
 def _name_map(v: Any, field: str, value: Callable[[Any, str], Any]) -> dict:
@@ -38,18 +40,29 @@ def _name_map(v: Any, field: str, value: Callable[[Any, str], Any]) -> dict:
 
 @dataclass(frozen=True)
 class ClockReplyMsg(wire.Wire):
-    """The mesh clock's reply on ``{p}/clock``: its time ``t_ns`` when it answered."""
+    """The mesh clock's reply on ``{p}/clock``: its time ``t_ns`` when it answered, and
+    ``held_ns`` (>= 0, at most :data:`MAX_CLOCK_HOLD_NS`; 0 when unknown, and left off the wire
+    then) how long the query waited in the clock's host before that: NTP's server hold
+    (T3 - T2), taken out of the round trip so a busy clock host does not bias the offset."""
 
     TYPE: ClassVar[str] = "clock"
 
     t_ns: int
+    held_ns: int = 0
 
     def _to_wire(self) -> dict:
-        return {"type": self.TYPE, "v": SCHEMA_VERSION, "t_ns": self.t_ns}
+        d = {"type": self.TYPE, "v": SCHEMA_VERSION, "t_ns": self.t_ns}
+        if self.held_ns:
+            d["held_ns"] = wire.integer(self.held_ns, "held_ns", lo=0, hi=MAX_CLOCK_HOLD_NS)
+        return d
 
     @classmethod
     def _from_wire(cls, d: dict) -> Self:
-        return cls(wire.integer(wire.req(d, "t_ns"), "t_ns"))
+        held = d.get("held_ns", 0)
+        return cls(
+            wire.integer(wire.req(d, "t_ns"), "t_ns"),
+            wire.integer(held, "held_ns", lo=0, hi=MAX_CLOCK_HOLD_NS),
+        )
 
 
 @dataclass(frozen=True)
