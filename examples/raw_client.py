@@ -15,7 +15,8 @@ Every line printed starts with what it is about: ``alive`` / ``left`` (a service
 ``model``, ``registration`` (one per sensor), ``frame`` (a fused frame: queried once, then
 every ``--frame-every``-th received), ``user`` (one fused user), ``error`` (an error reply,
 e.g. ``busy: query queue full``), ``note``. Exit code 0 when ``--users`` users were printed (or
-on Ctrl-C), 1 when ``--timeout`` passed first, 2 for bad arguments.
+``--timeout`` passed without a ``--users`` count, or on Ctrl-C), 1 when ``--timeout`` passed
+before ``--users`` users, 2 for bad arguments or a config Zenoh refuses.
 """
 
 from __future__ import annotations
@@ -59,7 +60,7 @@ def mesh_config(connect: list[str], listen: list[str], mode: str) -> zenoh.Confi
 
 
 def wait_for_peers(session: zenoh.Session, quiet_s: float = 0.3, timeout_s: float = 3.0) -> int:
-    """Wait until the set of connected peers stops growing; returns its size.
+    """Wait until the set of connected peers (and routers) stops growing; returns its size.
 
     Gossip introduces the other peers a few hundred ms after the seed: a query sent before that
     reaches only the seed (which answers none of the keys below).
@@ -68,7 +69,8 @@ def wait_for_peers(session: zenoh.Session, quiet_s: float = 0.3, timeout_s: floa
     last: set[str] = set()
     changed = time.monotonic()
     while time.monotonic() < deadline:
-        peers = {str(z) for z in session.info.peers_zid()}
+        info = session.info
+        peers = {str(z) for z in [*info.peers_zid(), *info.routers_zid()]}
         if peers != last:
             last, changed = peers, time.monotonic()
         elif peers and time.monotonic() - changed >= quiet_s:
@@ -260,12 +262,16 @@ def run(args: argparse.Namespace) -> int:
 
 
 def consume(events: queue.Queue, args: argparse.Namespace, dropped) -> int:
-    """Print events until ``--users`` users were printed (0) or ``--timeout`` passed (1)."""
+    """Print events until ``--users`` users were printed (0), or until ``--timeout`` passed:
+    1 if that was before ``--users`` users, 0 if no count was asked for."""
     deadline = None if args.timeout is None else time.monotonic() + args.timeout
     users = frames = 0
     while args.users == 0 or users < args.users:
         left = None if deadline is None else deadline - time.monotonic()
         if left is not None and left <= 0:
+            if args.users == 0:
+                print(f"note ran for {args.timeout:g} s, {users} users printed")
+                break
             print(f"note timed out after {args.timeout:g} s with {users} users printed")
             return 1
         try:
