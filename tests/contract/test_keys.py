@@ -19,6 +19,7 @@ BUILDERS: dict[str, tuple[tuple[str, ...], str]] = {
     "sensor_info": (("sensor",), "fusionkit/sensors/*/info"),
     "sensor_rated": (("sensor",), "fusionkit/sensors/*/rated"),
     "sensor_markers": (("sensor",), "fusionkit/sensors/*/markers"),
+    "sensor_images": (("sensor",), "fusionkit/sensors/*/images"),
     "truth_world": ((), "fusionkit/truth/world"),
     "clock": ((), "fusionkit/clock"),
     "stats": (("service", "instance"), "fusionkit/stats/*/*"),
@@ -34,7 +35,13 @@ BUILDERS: dict[str, tuple[tuple[str, ...], str]] = {
     "model_upload": ((), "fusionkit/models/error/upload"),
     "config": (("service",), "fusionkit/config/*"),
 }
-SENSOR_BUILDERS = ("sensor_bodies", "sensor_info", "sensor_rated", "sensor_markers")
+SENSOR_BUILDERS = (
+    "sensor_bodies",
+    "sensor_info",
+    "sensor_rated",
+    "sensor_markers",
+    "sensor_images",
+)
 VALID_IDS = ("k1", "kinect-2", "Sensor_3.a", "0", "a" * 64, "A.b-c_d")
 BAD_IDS = (
     "",

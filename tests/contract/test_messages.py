@@ -411,6 +411,7 @@ def test_type_tags_and_version() -> None:
         "fused_user": "FusedUserMsg",
         "fused_frame": "FusedFrameMsg",
         "fuser_config": "FuserConfigMsg",
+        "markers": "MarkerFrameMsg",
     }
     for cls in SAMPLES:
         assert wire(cls)["v"] == SCHEMA_VERSION

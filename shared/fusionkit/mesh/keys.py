@@ -94,8 +94,13 @@ class KeySpace:
         return f"{self.prefix}/sensors/{_id_or_wildcard('sensor', sensor)}/rated"
 
     def sensor_markers(self, sensor: str = WILDCARD) -> str:
-        """``{p}/sensors/{sensor}/markers``: a sensor's detected markers (later issue)."""
+        """``{p}/sensors/{sensor}/markers``: a sensor's marker candidates (MarkerFrameMsg)."""
         return f"{self.prefix}/sensors/{_id_or_wildcard('sensor', sensor)}/markers"
+
+    def sensor_images(self, sensor: str = WILDCARD) -> str:
+        """``{p}/sensors/{sensor}/images``: one exposure's IR + depth images (ImageFrameMsg,
+        binary); kept on the capture host by default (docs/markers.md)."""
+        return f"{self.prefix}/sensors/{_id_or_wildcard('sensor', sensor)}/images"
 
     # -- mesh-wide ------------------------------------------------------------------------------
 
@@ -280,7 +285,10 @@ KEY_TABLE: tuple[KeyRow, ...] = (
         "error-predict",
         ("registrar", "fuser", "exporter"),
     ),
-    KeyRow("{p}/sensors/{sensor}/markers", None, "marker-extract", ("registrar", "fuser")),
+    KeyRow(
+        "{p}/sensors/{sensor}/markers", "MarkerFrameMsg", "marker-extract", ("registrar", "fuser")
+    ),
+    KeyRow("{p}/sensors/{sensor}/images", None, "kinect-capture", ("marker-extract",)),
     KeyRow("{p}/truth/world", "TruthFrameMsg", "kinect-capture", ("evaluation", "training")),
     KeyRow(
         "{p}/clock",

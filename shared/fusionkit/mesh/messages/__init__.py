@@ -14,7 +14,10 @@ docstring giving its wire format (all times int nanoseconds of MESH time, positi
   ``model_swap``;
 * :mod:`~fusionkit.mesh.messages.registration`: ``registration``, ``registration_state``,
   ``registration_command``;
-* :mod:`~fusionkit.mesh.messages.fusion`: ``fused_user``, ``fused_frame``, ``fuser_config``.
+* :mod:`~fusionkit.mesh.messages.fusion`: ``fused_user``, ``fused_frame``, ``fuser_config``;
+* :mod:`~fusionkit.mesh.messages.markers`: ``markers`` (a sensor's marker candidates);
+* :mod:`~fusionkit.mesh.messages.images`: IR + depth image frames, binary (not JSON, so not
+  among the types :func:`decode_message` reads).
 
 Precision: to keep payloads small, positions (body, truth and fused) are rounded on encode to 4
 decimals (0.1 mm), quaternion components to 5 decimals (1e-5) and predicted errors to 2 (0.01 cm);
@@ -51,6 +54,7 @@ from fusionkit.mesh.messages.fusion import (
     FusedUserMsg,
     FuserConfigMsg,
 )
+from fusionkit.mesh.messages.markers import MAX_MARKERS, MarkerFrameMsg
 from fusionkit.mesh.messages.models import (
     MAX_METRICS_BYTES,
     ModelInfoMsg,
@@ -104,6 +108,7 @@ __all__ = [
     "MAX_CONFIG_ENTRIES",
     "MAX_NOTES",
     "MAX_PAYLOAD_BYTES",
+    "MAX_MARKERS",
     "MAX_METRICS_BYTES",
     "MAX_PERSONS",
     "MAX_SENSORS",
@@ -129,6 +134,7 @@ __all__ = [
     "FusedFrameMsg",
     "FusedUserMsg",
     "FuserConfigMsg",
+    "MarkerFrameMsg",
     "Message",
     "MessageError",
     "ModelInfoMsg",
@@ -162,6 +168,7 @@ Message = (
     | FusedUserMsg
     | FusedFrameMsg
     | FuserConfigMsg
+    | MarkerFrameMsg
 )
 
 #: Wire ``"type"`` -> message class.
@@ -184,6 +191,7 @@ MESSAGE_TYPES: Mapping[str, type[Message]] = MappingProxyType(
             FusedUserMsg,
             FusedFrameMsg,
             FuserConfigMsg,
+            MarkerFrameMsg,
         )
     }
 )
