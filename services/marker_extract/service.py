@@ -1,24 +1,260 @@
-"""The marker-extract coroutine (see the package docstring). Work in progress: the mesh side
-is wired once the marker core and the image message exist."""
+"""The marker-extract coroutine (see the package docstring).
+
+The loop decodes image frames and keeps the newest per sensor (drop-old, counted); one worker
+thread runs the marker core on them (``fusionkit.markers.detect``) and the loop publishes the
+candidates. Intrinsics come from each sensor's info queryable, asked when its first frame
+arrives (and again at most every ``info_retry_s`` until it answers).
+"""
 
 from __future__ import annotations
 
+import asyncio
+import time
+from collections import OrderedDict
+from dataclasses import dataclass
 from functools import partial
 
+import numpy as np
+
+from fusionkit.frames import Intrinsics
+from fusionkit.markers.corona import CoronaParams
+from fusionkit.markers.detect import DetectParams, MarkerCandidates, detect_markers
+from fusionkit.markers.extract import ExtractParams
+from fusionkit.markers.mask import MaskLearner, MaskRegion, keep_image
+from fusionkit.mesh.keys import validate_id
+from fusionkit.mesh.messages import MessageError, SensorInfoMsg
+from fusionkit.mesh.messages.images import ImageFrameMsg
+from fusionkit.mesh.messages.markers import MarkerFrameMsg
+from fusionkit.mesh.queries import aget
 from fusionkit.mesh.service import ServiceContext
 
 SERVICE = "marker-extract"
 
 
-async def main(ctx: ServiceContext, sensors: str) -> None:
-    ctx.log.warning("marker extraction is not wired yet; idle", extra={"fields": {"s": sensors}})
-    await ctx.stop.wait()
+@dataclass(frozen=True)
+class ExtractConfig:
+    """marker-extract options (``--config`` JSON, ``FUSIONKIT_<NAME>`` env, flags).
+
+    mask_regions: manual mask rectangles [x0, y0, x1, y1] px (the same for every sensor);
+    learn_mask_frames: learn the automatic mask from each sensor's first N frames (no marker
+    may be in view then; 0: none).
+    """
+
+    sensor_filter: str = "*"
+    gain: float = 1.0
+    threshold: int = 128
+    min_area_px: int = 1
+    max_area_px: int = 1500
+    min_circularity: float = 0.45
+    marker_diameters_m: tuple[float, float] = (0.01, 0.025)
+    marker_radius_m: float | None = None
+    mask_regions: tuple[tuple[int, int, int, int], ...] = ()
+    learn_mask_frames: int = 0
+    info_retry_s: float = 1.0
+    info_timeout_s: float = 2.0
+
+    def __post_init__(self) -> None:
+        if self.sensor_filter != "*":
+            validate_id("sensor_filter", self.sensor_filter)
+        if self.learn_mask_frames < 0:
+            raise ValueError(f"learn_mask_frames: must be >= 0, got {self.learn_mask_frames}")
+        for r in self.mask_regions:
+            MaskRegion(*r)  # ValueError naming the region
+        self.detect_params()  # the core's own checks, at start
+
+    def detect_params(self) -> DetectParams:
+        """The marker core's parameters from these options."""
+        return DetectParams(
+            ExtractParams(
+                gain=self.gain,
+                threshold=self.threshold,
+                min_area_px=self.min_area_px,
+                max_area_px=self.max_area_px,
+                min_circularity=self.min_circularity,
+            ),
+            CoronaParams(
+                marker_diameters_m=tuple(self.marker_diameters_m),  # type: ignore[arg-type]
+                marker_radius_m=self.marker_radius_m,
+            ),
+        )
+
+
+@dataclass
+class _Sensor:
+    """What the service knows of one sensor."""
+
+    intrinsics: Intrinsics | None = None
+    asked_at: float = -1e9
+    asking: bool = False
+    learner: MaskLearner | None = None
+    keep: np.ndarray | None = None
+
+
+class Extractor:
+    """Latest frame per sensor -> the marker core in one worker thread -> published markers."""
+
+    def __init__(self, ctx: ServiceContext, cfg: ExtractConfig):
+        self.ctx, self.cfg = ctx, cfg
+        self.params = cfg.detect_params()
+        self.sensors: dict[str, _Sensor] = {}
+        self.pending: OrderedDict[str, ImageFrameMsg] = OrderedDict()  # at most one per sensor
+        self.ready = asyncio.Event()
+        self.pubs: dict[str, object] = {}
+
+    def sensor(self, sid: str) -> _Sensor:
+        s = self.sensors.get(sid)
+        if s is None:
+            s = self.sensors[sid] = _Sensor()
+            if self.cfg.learn_mask_frames:
+                s.learner = MaskLearner((0, 0))  # sized when the intrinsics arrive
+        return s
+
+    async def ask_info(self, sid: str, s: _Sensor) -> None:
+        """Query the sensor's info for its intrinsics (one query in flight per sensor)."""
+        s.asking, s.asked_at = True, time.monotonic()
+        try:
+            key = self.ctx.keys.sensor_info(sid)
+            for reply in await aget(self.ctx.session, key, timeout_s=self.cfg.info_timeout_s):
+                if not reply.ok:
+                    continue
+                try:
+                    info = SensorInfoMsg.decode(reply.payload).info
+                except MessageError as exc:
+                    self.ctx.stats.count("decode_errors")
+                    self.ctx.log.warning("bad sensor info from %s: %s", reply.key, exc)
+                    continue
+                s.intrinsics = info.intrinsics
+                shape = (info.intrinsics.height, info.intrinsics.width)
+                if s.learner is not None:
+                    s.learner = MaskLearner(shape, self.params.extract)
+                s.keep = keep_image(shape, self._regions())
+                self.ctx.log.info("intrinsics of %s: %dx%d", sid, shape[1], shape[0])
+                return
+        finally:
+            s.asking = False
+
+    def _regions(self) -> tuple[MaskRegion, ...]:
+        return tuple(MaskRegion(*r) for r in self.cfg.mask_regions)
+
+    def offer(self, frame: ImageFrameMsg) -> None:
+        """A decoded frame from the loop: checked, then the newest of its sensor waits."""
+        s = self.sensor(frame.sensor_id)
+        intr = s.intrinsics
+        if intr is None:
+            self.ctx.stats.count("frames_no_intrinsics")
+            if not s.asking and time.monotonic() - s.asked_at >= self.cfg.info_retry_s:
+                self.ctx.spawn(self.ask_info(frame.sensor_id, s), f"info-{frame.sensor_id}")
+            return
+        if frame.shape != (intr.height, intr.width):
+            self.ctx.stats.count("frames_wrong_size")
+            self.ctx.log.warning(
+                "dropped a %dx%d frame of %s: its sensor's images are %dx%d",
+                frame.shape[1],
+                frame.shape[0],
+                frame.sensor_id,
+                intr.width,
+                intr.height,
+            )
+            return
+        if frame.sensor_id in self.pending:
+            self.ctx.stats.count("frames_dropped")  # the worker is behind: keep the newest
+            del self.pending[frame.sensor_id]
+        self.pending[frame.sensor_id] = frame
+        self.ready.set()
+
+    def _work(self, frame: ImageFrameMsg, s: _Sensor) -> MarkerCandidates | None:
+        """Worker thread: learn the mask from the frame, or extract its markers."""
+        assert s.intrinsics is not None
+        learner = s.learner
+        if learner is not None and learner.frames < self.cfg.learn_mask_frames:
+            learner.add(frame.ir)
+            if learner.frames == self.cfg.learn_mask_frames:
+                s.keep = keep_image(learner.hits.shape, self._regions(), learner.mask())
+            return None
+        return detect_markers(frame.ir, frame.depth, s.intrinsics, self.params, s.keep)
+
+    async def run(self) -> None:
+        """Take the waiting frames (oldest sensor first) through the worker and publish."""
+        while True:
+            await self.ready.wait()
+            if not self.pending:
+                self.ready.clear()
+                continue
+            sid, frame = self.pending.popitem(last=False)
+            s = self.sensors[sid]
+            t0 = time.perf_counter()
+            try:
+                found = await asyncio.to_thread(self._work, frame, s)
+            except Exception as exc:  # a frame the core fails on: counted, never fatal
+                self.ctx.stats.count("frames_refused")
+                self.ctx.log.warning("could not extract %s seq %d: %s", sid, frame.seq, exc)
+                continue
+            self.ctx.stats.latency.add_ns(int((time.perf_counter() - t0) * 1e9))
+            if found is None:
+                self.ctx.stats.count("mask_frames")
+                continue
+            self.publish(frame, found)
+
+    def publish(self, frame: ImageFrameMsg, found: MarkerCandidates) -> None:
+        msg = MarkerFrameMsg(
+            frame.sensor_id,
+            frame.seq,
+            frame.t_capture_ns,
+            found.positions,
+            found.errors_cm,
+            found.uv,
+            found.area,
+            found.samples,
+            t_sent_ns=frame.t_capture_ns,
+        )
+        pub = self.pubs.get(frame.sensor_id)
+        if pub is None:
+            pub = self.pubs[frame.sensor_id] = self.ctx.publisher(
+                self.ctx.keys.sensor_markers(frame.sensor_id)
+            )
+        pub.put(msg.encode())  # type: ignore[attr-defined]
+        self.ctx.stats.count("frames_out")
+        self.ctx.stats.count("markers_out", len(found))
+        for reason, n in found.rejected.items():
+            if n:
+                self.ctx.stats.count(f"rejected_{reason}", n)
+
+
+async def main(ctx: ServiceContext, cfg: ExtractConfig) -> None:
+    ex = Extractor(ctx, cfg)
+    ctx.spawn(ex.run(), "extract")
+    # a small drop-oldest buffer: frames are 850 kB each and only the newest one matters
+    sub = ctx.subscribe(ctx.keys.sensor_images(cfg.sensor_filter), maxlen=8)
+    ctx.log.info("extracting markers", extra={"fields": {"sensors": cfg.sensor_filter}})
+    async for _r, frame in ctx.decoded(sub, ImageFrameMsg.decode):
+        ctx.stats.count("frames_in")
+        ex.offer(frame)
 
 
 def build(args) -> partial:
-    return partial(main, sensors=args.sensors or "*")
+    import os
+
+    from fusionkit.mesh.config import load_config
+
+    flags = {
+        "sensor_filter": args.sensors,
+        "threshold": args.threshold,
+        "learn_mask_frames": args.learn_mask_frames,
+        "marker_radius_m": args.marker_radius,
+    }
+    cfg = load_config(ExtractConfig, file=args.config, env=os.environ, flags=flags)
+    return partial(main, cfg=cfg)
 
 
 def add_arguments(parser) -> None:
     g = parser.add_argument_group("marker-extract")
+    g.add_argument("--config", metavar="FILE.json", help="options as a JSON object")
     g.add_argument("--sensors", help="which sensors: an id or '*' (all)")
+    g.add_argument("--threshold", type=int, help="IR threshold 1..255 after amplification (128)")
+    g.add_argument(
+        "--learn-mask-frames",
+        type=int,
+        metavar="N",
+        help="learn the stray-reflection mask from each sensor's first N frames (0)",
+    )
+    g.add_argument("--marker-radius", type=float, metavar="M", help="markers' radius (m)")
