@@ -74,6 +74,8 @@ class Chromium:
         if exe is None:
             raise FileNotFoundError("chromium is not installed (apt-get install chromium)")
         self.profile.mkdir(parents=True, exist_ok=True)
+        # a profile used before still names its old port: wait for this browser's
+        (self.profile / "DevToolsActivePort").unlink(missing_ok=True)
         with self.log_path.open("wb") as log:
             self._proc = await asyncio.create_subprocess_exec(
                 exe,
