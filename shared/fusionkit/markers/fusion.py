@@ -1,0 +1,387 @@
+"""Marker fusion (paper, "User and Marker Handling", "Heuristic Models", "Fusion Approaches").
+
+Each sensor reports marker candidates: positions (M_s, 3) m in its camera frame, each with a
+predicted error in cm. Per fused frame (:meth:`MarkerFuser.fuse` at a mesh time t):
+
+1. every placed, active sensor's candidate frame nearest to t (at most ``max_age_s`` away) is
+   moved to the world with the sensor's registration (its camera -> world transform);
+2. the candidates are matched to the fused markers of the last frames by registered position:
+   per sensor an assignment (Hungarian, scipy) to each marker's position predicted at the
+   frame's capture time, within ``match_threshold_m`` (widened by twice the candidate's
+   predicted error and while the marker is unseen); what is left is grouped across sensors
+   within the threshold, each group a new marker with a new id;
+3. each observation is carried from its capture time to t along the marker's velocity (the
+   sensors capture out of phase), then fused by the skeletons' approaches over the one model
+   markers have, the absolute position (:func:`fusionkit.fusion.fuse.fuse_vectors`: best /
+   weighted / outlier with the predicted errors);
+4. where enabled, a constant-velocity Kalman filter per marker smooths the fused position
+   (:class:`fusionkit.fusion.filters.ConstantVelocityKalman`).
+
+A marker unseen for at most ``timeout_s`` keeps its id (a short occlusion); after that it is
+forgotten. Only markers seen in this frame are output.
+"""
+
+from __future__ import annotations
+
+import math
+from collections import deque
+from dataclasses import dataclass, field, fields
+
+import numpy as np
+import numpy.typing as npt
+from scipy.optimize import linear_sum_assignment
+
+from fusionkit.fusion.filters import ConstantVelocityKalman
+from fusionkit.fusion.fuse import fuse_vectors
+from fusionkit.fusion.settings import APPROACHES
+from fusionkit.geometry import RigidTransform
+
+__all__ = [
+    "MAX_CANDIDATES",
+    "FusedMarkers",
+    "MarkerFuser",
+    "MarkerFusionSettings",
+    "check_candidates",
+]
+
+#: At most this many candidates in one sensor frame (a frame with more is refused).
+MAX_CANDIDATES = 256
+#: Candidate frames kept per sensor (the one nearest the fused time is used).
+_FRAMES_KEPT = 4
+#: How far a marker's position is predicted along its velocity, at most (s).
+_HORIZON_S = 0.3
+#: How fast the match gate of an unseen marker widens (m per s unseen, for at most 1 s).
+_REACQUIRE_M_S = 0.5
+_FAR = 1e6
+#: The weight of the newest step in a marker's smoothed velocity.
+_VELOCITY_GAIN = 0.25
+
+
+def _check_range(name: str, v: object, lo: float, hi: float) -> None:
+    if isinstance(v, bool) or not isinstance(v, (int, float)) or not math.isfinite(v):
+        raise ValueError(f"{name}: expected a number, got {v!r}")
+    if not lo <= v <= hi:
+        raise ValueError(f"{name}: expected {lo} <= {name} <= {hi}, got {v!r}")
+
+
+@dataclass(frozen=True)
+class MarkerFusionSettings:
+    """The marker fusion's knobs (see the module docstring).
+
+    approach: best, weighted or outlier (the skeletons' approaches); weight_power,
+    outlier_error_factor, outlier_min_distance_m: as in ``FuserSettings``. match_threshold_m:
+    the same marker across sensors and frames (m). timeout_s: an unseen marker keeps its id
+    this long. max_age_s: a sensor's frame farther than this from the fused time is not used.
+    sensor_timeout_s: a sensor silent this long drops out. kalman: the output filter;
+    kalman_q: its white-acceleration density (m^2/s^3).
+    """
+
+    approach: str = "weighted"
+    weight_power: float = 2.0
+    outlier_error_factor: float = 2.0
+    outlier_min_distance_m: float = 0.03
+    match_threshold_m: float = 0.03
+    timeout_s: float = 0.5
+    max_age_s: float = 0.1
+    sensor_timeout_s: float = 0.5
+    kalman: bool = True
+    kalman_q: float = 50.0
+
+    def __post_init__(self) -> None:
+        if self.approach not in APPROACHES:
+            raise ValueError(
+                f"approach: expected one of {', '.join(APPROACHES)}, got {self.approach!r}"
+            )
+        _check_range("weight_power", self.weight_power, 0.0, 4.0)
+        _check_range("outlier_error_factor", self.outlier_error_factor, 1.0, 100.0)
+        _check_range("outlier_min_distance_m", self.outlier_min_distance_m, 0.0, 1.0)
+        _check_range("match_threshold_m", self.match_threshold_m, 0.001, 1.0)
+        _check_range("timeout_s", self.timeout_s, 0.0, 60.0)
+        _check_range("max_age_s", self.max_age_s, 0.0, 1.0)
+        _check_range("sensor_timeout_s", self.sensor_timeout_s, 0.05, 10.0)
+        _check_range("kalman_q", self.kalman_q, 0.0, 1e6)
+        if not isinstance(self.kalman, bool):
+            raise ValueError(f"kalman: expected true or false, got {self.kalman!r}")
+
+    def to_dict(self) -> dict:
+        return {f.name: getattr(self, f.name) for f in fields(self)}
+
+
+@dataclass(frozen=True)
+class FusedMarkers:
+    """The fused markers at ``t_ns`` (mesh ns), K of them, sorted by id.
+
+    ids (K,) int64 stable ids; positions (K, 3) m in the world (main sensor) frame;
+    errors_cm (K,) fused predicted errors; contributors (K,) how many sensors were fused into
+    each; sensors: the sensors that contributed to the frame.
+    """
+
+    t_ns: int
+    ids: np.ndarray
+    positions: np.ndarray
+    errors_cm: np.ndarray
+    contributors: np.ndarray
+    sensors: tuple[str, ...]
+
+    def __len__(self) -> int:
+        return len(self.ids)
+
+
+def check_candidates(
+    positions: npt.ArrayLike, errors_cm: npt.ArrayLike
+) -> tuple[np.ndarray, np.ndarray]:
+    """One sensor frame's candidates as (positions (M, 3) float64 m, errors_cm (M,) float64);
+    ValueError naming the field when the shapes disagree, a value is not finite, an error is
+    negative or there are more than :data:`MAX_CANDIDATES`."""
+    P = np.asarray(positions, dtype=np.float64)
+    if P.size == 0:
+        P = P.reshape(0, 3)
+    if P.ndim != 2 or P.shape[1] != 3:
+        raise ValueError(f"positions: expected shape (M, 3), got {P.shape}")
+    M = len(P)
+    if M > MAX_CANDIDATES:
+        raise ValueError(f"positions: at most {MAX_CANDIDATES} candidates, got {M}")
+    e = np.asarray(errors_cm, dtype=np.float64).reshape(-1)
+    if e.shape != (M,):
+        raise ValueError(f"errors_cm: expected shape ({M},), got {e.shape}")
+    if not np.all(np.isfinite(P)):
+        raise ValueError("positions: non-finite values")
+    if not np.all(np.isfinite(e)) or np.any(e < 0):
+        raise ValueError("errors_cm: expected finite values >= 0")
+    return P, e
+
+
+@dataclass
+class _Track:
+    """One fused marker over time."""
+
+    marker_id: int
+    t_ns: int
+    position: np.ndarray  # (3,) m, the last output
+    velocity: np.ndarray  # (3,) m/s
+    kalman: ConstantVelocityKalman | None = None
+
+    def predict(self, t_ns: int) -> np.ndarray:
+        """Its position (3,) at t_ns: x + v dt, dt clamped to [-horizon, horizon] s."""
+        dt = min(max((t_ns - self.t_ns) / 1e9, -_HORIZON_S), _HORIZON_S)
+        return self.position + self.velocity * dt
+
+
+@dataclass(frozen=True)
+class _Frame:
+    t_ns: int
+    positions: np.ndarray  # (M, 3) camera frame
+    errors_cm: np.ndarray  # (M,)
+
+
+@dataclass
+class _Observation:
+    sensor_id: str
+    t_ns: int
+    position: np.ndarray  # (3,) world
+    error_cm: float
+
+
+@dataclass
+class _Group:
+    """The observations of one marker in this frame (at most one per sensor)."""
+
+    track: _Track | None
+    obs: list[_Observation] = field(default_factory=list)
+
+
+class MarkerFuser:
+    """See the module docstring. One instance per mesh; not thread-safe."""
+
+    def __init__(self, settings: MarkerFusionSettings | None = None):
+        self.settings = settings or MarkerFusionSettings()
+        self._frames: dict[str, deque[_Frame]] = {}
+        self._placements: dict[str, tuple[np.ndarray, np.ndarray]] = {}
+        self._tracks: list[_Track] = []
+        self._next_id = 1
+        #: candidates dropped near a marker that had one already (see ``_assign``)
+        self.dropped = 0
+
+    def configure(self, settings: MarkerFusionSettings) -> None:
+        """New settings from the next frame on; markers and their ids stay."""
+        if not settings.kalman:
+            for t in self._tracks:
+                t.kalman = None
+        self.settings = settings
+
+    def add_frame(
+        self, sensor_id: str, t_ns: int, positions: npt.ArrayLike, errors_cm: npt.ArrayLike
+    ) -> None:
+        """One sensor's candidates at capture time t_ns (mesh ns): positions (M, 3) m in its
+        camera frame, errors_cm (M,); ValueError naming the field when malformed."""
+        P, e = check_candidates(positions, errors_cm)
+        frames = self._frames.setdefault(sensor_id, deque(maxlen=_FRAMES_KEPT))
+        frames.append(_Frame(int(t_ns), P, e))
+
+    def set_registration(self, sensor_id: str, transform: RigidTransform | None) -> None:
+        """The sensor's camera -> world transform, or None while it is not registered."""
+        if transform is None:
+            self._placements.pop(sensor_id, None)
+        else:
+            self._placements[sensor_id] = (
+                np.asarray(transform.rotation, dtype=np.float64),
+                np.asarray(transform.translation, dtype=np.float64),
+            )
+
+    @property
+    def tracked(self) -> int:
+        """How many markers are kept (seen now or within the timeout)."""
+        return len(self._tracks)
+
+    def fuse(self, t_ns: int) -> FusedMarkers:
+        """The fused markers at t_ns (the caller passes its tick time minus the delay)."""
+        st = self.settings
+        t_ns = int(t_ns)
+        keep_ns = int(st.timeout_s * 1e9)
+        self._tracks = [t for t in self._tracks if t_ns - t.t_ns <= keep_ns]
+        per_sensor = self._observe(t_ns)
+        groups = self._assign(per_sensor, t_ns)
+        if not groups:
+            return FusedMarkers(
+                t_ns,
+                np.zeros(0, np.int64),
+                np.zeros((0, 3)),
+                np.zeros(0),
+                np.zeros(0, np.int64),
+                (),
+            )
+        for g in groups:
+            if g.track is None:
+                g.track = _Track(self._next_id, t_ns, g.obs[0].position, np.zeros(3))
+                self._next_id += 1
+                self._tracks.append(g.track)
+        K = len(groups)
+        S = max(len(g.obs) for g in groups)
+        V = np.full((S, K, 3), np.nan)
+        E = np.full((S, K), np.inf)
+        for k, g in enumerate(groups):
+            track = g.track
+            assert track is not None
+            for s, o in enumerate(g.obs):
+                # carried to the fused time along the marker's velocity: x + v (t - t_capture)
+                dt = min(max((t_ns - o.t_ns) / 1e9, -_HORIZON_S), _HORIZON_S)
+                V[s, k] = o.position + track.velocity * dt
+                E[s, k] = o.error_cm
+        valid = np.isfinite(E)
+        X, fe, n = fuse_vectors(
+            V,
+            E,
+            valid,
+            st.approach,
+            power=st.weight_power,
+            error_factor=st.outlier_error_factor,
+            min_distance_m=st.outlier_min_distance_m,
+        )
+        tracks = [g.track for g in groups if g.track is not None]
+        dt_track = np.array([max((t_ns - t.t_ns) / 1e9, 0.0) for t in tracks])
+        if st.kalman:
+            kfs = []
+            for t, dt in zip(tracks, dt_track, strict=True):
+                if t.kalman is None or dt <= 0:
+                    t.kalman = ConstantVelocityKalman(q=st.kalman_q)
+                kfs.append(t.kalman)
+            # r: the fused predicted error as the measurement's sd (m)
+            X = ConstantVelocityKalman.update_many(kfs, X[:, None], fe[:, None] / 100.0, dt_track)
+            X = X[:, 0]
+        for k, t in enumerate(tracks):
+            if 0 < dt_track[k] <= _HORIZON_S:
+                # v = (1 - a) v + a (x - x_last) / dt: smoothed well (a = 0.25), for it carries
+                # every observation to the fused time, and a noisy velocity there would feed
+                # back into the next one
+                step = (X[k] - t.position) / dt_track[k]
+                t.velocity = (1 - _VELOCITY_GAIN) * t.velocity + _VELOCITY_GAIN * step
+            elif dt_track[k] > _HORIZON_S:
+                t.velocity = np.zeros(3)
+            t.position, t.t_ns = X[k].copy(), t_ns
+        ids = np.array([t.marker_id for t in tracks], dtype=np.int64)
+        order = np.argsort(ids)
+        sensors = tuple(sorted({o.sensor_id for g in groups for o in g.obs}))
+        return FusedMarkers(
+            t_ns, ids[order], X[order], fe[order], n[order].astype(np.int64), sensors
+        )
+
+    # -- the steps --------------------------------------------------------------------------
+
+    def _observe(self, t_ns: int) -> list[list[_Observation]]:
+        """Per placed, active sensor: its frame nearest t_ns, in the world."""
+        st = self.settings
+        timeout = int(st.sensor_timeout_s * 1e9)
+        max_age = int(st.max_age_s * 1e9)
+        active = sorted(s for s, fr in self._frames.items() if fr and t_ns - fr[-1].t_ns <= timeout)
+        placements = self._placements
+        if not placements and active:
+            # nothing registered yet: the first active sensor's camera stands for the world
+            placements = {active[0]: (np.eye(3), np.zeros(3))}
+        out = []
+        for sensor in active:
+            place = placements.get(sensor)
+            if place is None:
+                continue
+            frame = min(self._frames[sensor], key=lambda f: abs(f.t_ns - t_ns))
+            if abs(frame.t_ns - t_ns) > max_age or not len(frame.positions):
+                continue
+            R, T = place
+            # p_world = R p_cam + T
+            W = frame.positions @ R.T + T
+            out.append(
+                [
+                    _Observation(sensor, frame.t_ns, W[m], float(frame.errors_cm[m]))
+                    for m in range(len(W))
+                ]
+            )
+        return out
+
+    def _gate(self, track: _Track, t_ns: int) -> float:
+        """How far from its prediction a marker may be found: the threshold, widened while
+        it is unseen (re-acquisition after an occlusion)."""
+        unseen_s = min(max((t_ns - track.t_ns) / 1e9, 0.0), 1.0)
+        return self.settings.match_threshold_m + unseen_s * _REACQUIRE_M_S
+
+    def _assign(self, per_sensor: list[list[_Observation]], t_ns: int) -> list[_Group]:
+        """Observations to the markers kept (per sensor, an assignment), the rest grouped into
+        new markers across sensors."""
+        thr = self.settings.match_threshold_m
+        by_track = [_Group(t) for t in self._tracks]
+        new: list[_Group] = []
+        for obs in per_sensor:
+            # a candidate rated as poor may lie further off: widen by 2 x its error (m)
+            slack = np.array([2.0 * o.error_cm / 100.0 for o in obs])
+            P = np.stack([o.position for o in obs])
+            left = list(range(len(obs)))
+            if by_track:
+                pred = np.stack([g.track.predict(obs[0].t_ns) for g in by_track if g.track])
+                gate = np.array([self._gate(g.track, t_ns) for g in by_track if g.track])
+                D = np.linalg.norm(P[:, None] - pred[None], axis=-1)
+                C = np.where(gate[None] + slack[:, None] >= D, D, _FAR)
+                rows, cols = linear_sum_assignment(C)
+                taken = set()
+                for r, c in zip(rows, cols, strict=True):
+                    if C[r, c] < _FAR:
+                        by_track[c].obs.append(obs[r])
+                        taken.add(int(r))
+                # a candidate left near a marker (within twice its gate) is that marker seen
+                # badly, or a reflection beside it: dropped, never a new marker that would
+                # compete with the real one for its id
+                near = (2.0 * (gate[None] + slack[:, None]) >= D).any(1)
+                self.dropped += int(sum(1 for m in left if m not in taken and near[m]))
+                left = [m for m in left if m not in taken and not near[m]]
+            if left and new:
+                # grouped with the new markers other sensors found this frame
+                firsts = np.stack([g.obs[0].position for g in new])
+                D = np.linalg.norm(P[left][:, None] - firsts[None], axis=-1)
+                lim = thr + slack[left][:, None]
+                C = np.where(lim >= D, D, _FAR)
+                rows, cols = linear_sum_assignment(C)
+                taken = set()
+                for r, c in zip(rows, cols, strict=True):
+                    if C[r, c] < _FAR:
+                        new[c].obs.append(obs[left[r]])
+                        taken.add(left[r])
+                left = [m for m in left if m not in taken]
+            new.extend(_Group(None, [obs[m]]) for m in left)
+        return [g for g in by_track if g.obs] + new

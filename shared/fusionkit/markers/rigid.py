@@ -1,0 +1,402 @@
+"""Rigid bodies from fused markers (paper, "Rigid Body Tracking").
+
+A rigid body is n > 2 markers; each marker has n - 1 connections to the others, and every
+connection's length differs from every other one's by at least the matching threshold, so a
+marker is known by its connections alone (:func:`check_definition` refuses a definition that
+breaks this, naming the two connections). Bodies must also tell apart from each other: no
+three markers of one body may form the triangle of three markers of another.
+
+Per frame (:meth:`RigidBodyTracker.solve`) for every body, with D the fused markers' distances:
+
+1. each definition marker i is scored against each fused marker a by how many of its
+   connections (i, j) a has, i.e. some fused marker c with |D[a, c] - d_ij| < threshold, and
+   the mean deviation of those (the paper's confidence);
+2. an assignment (Hungarian) of definition markers to fused markers by score, deviation and
+   the body's assignment of the last frame (fused marker ids are stable), then a consistency
+   check over every assigned pair: the marker with the most connections off by more than the
+   threshold is dropped until all agree; at least three markers must remain;
+3. bodies claim markers in order of confidence; a body whose markers another body claimed is
+   solved again without them, so two bodies never share (or swap) a marker;
+4. the pose by weighted Kabsch (:func:`fusionkit.geometry.kabsch`, weights 1 / e^2 of the
+   markers' predicted errors) of the definition onto the fused markers.
+
+A body of n >= 4 markers keeps its identity and pose through the loss of any one marker (three
+markers still have two connections each); a body of 3 needs all three.
+"""
+
+from __future__ import annotations
+
+import math
+import re
+from collections.abc import Iterable
+from dataclasses import dataclass
+from itertools import combinations
+
+import numpy as np
+import numpy.typing as npt
+from scipy.optimize import linear_sum_assignment
+
+from fusionkit.geometry import kabsch, matrix_to_quat
+
+__all__ = [
+    "MAX_BODY_MARKERS",
+    "NAME_RE",
+    "RigidBodyDefinition",
+    "RigidBodyPose",
+    "RigidBodyTracker",
+    "check_definition",
+    "check_distinct_bodies",
+    "random_definition",
+]
+
+#: A body has at most this many markers.
+MAX_BODY_MARKERS = 16
+#: A body's name: a single key chunk (``{p}/fused/rigid/{name}``), the mesh's id rule.
+NAME_RE = re.compile(r"[A-Za-z0-9][A-Za-z0-9_.-]{0,63}")
+#: Predicted errors are floored here before they weight a marker (cm).
+_ERROR_FLOOR_CM = 0.5
+_BIG = 1e6
+#: The Hungarian cost's bonus for keeping last frame's marker (in connections matched).
+_CONTINUITY_BONUS = 0.5
+
+
+@dataclass(frozen=True, eq=False)
+class RigidBodyDefinition:
+    """A rigid body: ``name`` (the mesh's id rule) and ``points`` (n, 3) m, its markers in
+    the body frame with their centroid at the origin (the body's position is that point; its
+    orientation is the identity in the pose it was defined in)."""
+
+    name: str
+    points: np.ndarray
+
+    def __post_init__(self) -> None:
+        if not isinstance(self.name, str) or NAME_RE.fullmatch(self.name) is None:
+            raise ValueError(
+                f"name: invalid body name {self.name!r}; a name is 1-64 characters of "
+                "A-Z a-z 0-9 _ . - starting with a letter or digit"
+            )
+        P = np.array(self.points, dtype=np.float64)
+        if P.ndim != 2 or P.shape[1] != 3:
+            raise ValueError(f"{self.name}: markers: expected shape (n, 3), got {P.shape}")
+        if not 3 <= len(P) <= MAX_BODY_MARKERS:
+            raise ValueError(
+                f"{self.name}: a rigid body has 3..{MAX_BODY_MARKERS} markers, got {len(P)}"
+            )
+        if not np.all(np.isfinite(P)) or np.abs(P).max() > 10.0:
+            raise ValueError(f"{self.name}: markers: expected finite metres within 10 m")
+        P = P - P.mean(0)
+        P.setflags(write=False)
+        object.__setattr__(self, "points", P)
+
+    @classmethod
+    def from_markers(cls, name: str, positions: npt.ArrayLike) -> RigidBodyDefinition:
+        """A body from markers seen now (n, 3) m in the world: centred, orientation as held."""
+        return cls(name, np.asarray(positions, dtype=np.float64))
+
+    @property
+    def n(self) -> int:
+        return len(self.points)
+
+    def distances(self) -> np.ndarray:
+        """(n, n) the connections' lengths (m), 0 on the diagonal."""
+        P = self.points
+        return np.linalg.norm(P[:, None] - P[None], axis=-1)
+
+    def connections(self) -> list[tuple[int, int, float]]:
+        """Every connection (i, j, length m), i < j, shortest first."""
+        d = self.distances()
+        return sorted(
+            ((i, j, float(d[i, j])) for i, j in combinations(range(self.n), 2)), key=lambda c: c[2]
+        )
+
+
+def check_definition(defn: RigidBodyDefinition, threshold_m: float) -> None:
+    """ValueError naming the two connections when any two of ``defn``'s differ by less than
+    ``threshold_m`` (or a connection is shorter than it: two markers in one place)."""
+    conns = defn.connections()
+    if conns[0][2] < threshold_m:
+        i, j, d = conns[0]
+        raise ValueError(
+            f"{defn.name}: markers {i} and {j} are {d * 100:.1f} cm apart, closer than the "
+            f"matching threshold {threshold_m * 100:.1f} cm"
+        )
+    for (i, j, a), (k, m, b) in zip(conns, conns[1:], strict=False):
+        if b - a < threshold_m:
+            raise ValueError(
+                f"{defn.name}: ambiguous distances: connection {i}-{j} ({a * 100:.2f} cm) and "
+                f"{k}-{m} ({b * 100:.2f} cm) differ by {(b - a) * 100:.2f} cm, less than the "
+                f"matching threshold {threshold_m * 100:.1f} cm; move a marker"
+            )
+
+
+def _triangles(defn: RigidBodyDefinition) -> list[tuple[tuple[int, int, int], np.ndarray]]:
+    d = defn.distances()
+    return [
+        (t, np.sort([d[t[0], t[1]], d[t[0], t[2]], d[t[1], t[2]]]))
+        for t in combinations(range(defn.n), 3)
+    ]
+
+
+def check_distinct_bodies(
+    defn: RigidBodyDefinition, others: Iterable[RigidBodyDefinition], threshold_m: float
+) -> None:
+    """ValueError naming both bodies when three markers of ``defn`` form, within the threshold,
+    the triangle of three markers of another body (three markers identify a body, so the two
+    could be taken for each other)."""
+    mine = _triangles(defn)
+    for other in others:
+        if other.name == defn.name:
+            continue
+        for t, s in mine:
+            for u, r in _triangles(other):
+                if np.all(np.abs(s - r) < threshold_m):
+                    raise ValueError(
+                        f"{defn.name}: markers {t} form the triangle of {other.name}'s markers "
+                        f"{u} (sides {', '.join(f'{x * 100:.1f}' for x in s)} cm): the bodies "
+                        "could be taken for each other; move a marker"
+                    )
+
+
+@dataclass(frozen=True)
+class RigidBodyPose:
+    """One body in one frame.
+
+    position (3,) m: the body's origin in the world; orientation (4,) unit quaternion (w, x,
+    y, z), body -> world; error_cm: fused predicted error; marker_ids (n,) the fused marker id
+    of each definition marker (-1: not seen); confidence: 1 - rms deviation of the matched
+    connections / threshold, in [0, 1]; residual_cm: rms distance of the used markers from the
+    fitted definition.
+    """
+
+    name: str
+    position: np.ndarray
+    orientation: np.ndarray
+    error_cm: float
+    marker_ids: np.ndarray
+    confidence: float
+    residual_cm: float
+
+    @property
+    def markers_used(self) -> int:
+        return int((self.marker_ids >= 0).sum())
+
+
+@dataclass(frozen=True)
+class _Match:
+    body: int
+    index: np.ndarray  # (n,) fused marker index per definition marker, -1 not matched
+    rms_dev: float
+
+    @property
+    def used(self) -> int:
+        return int((self.index >= 0).sum())
+
+
+def _identify(
+    d: np.ndarray, D: np.ndarray, thr: float, prior: np.ndarray
+) -> tuple[np.ndarray, float]:
+    """Definition distances d (n, n), fused distances D (N, N) (inf on the diagonal and for
+    markers not allowed), prior (n,) last frame's fused index per marker (-1: none) ->
+    (index (n,) per definition marker, -1 unmatched; rms connection deviation m)."""
+    n, N = len(d), len(D)
+    none = np.full(n, -1)
+    if N < 3:
+        return none, math.inf
+    # dev[i, j, a] = min_c |D[a, c] - d[i, j]|: how well fused marker a has connection (i, j)
+    dev = np.abs(D[None, None] - d[:, :, None, None]).min(-1)
+    match = dev < thr
+    match[np.arange(n), np.arange(n)] = False
+    score = match.sum(1)  # (n, N) connections of i that a has
+    mean_dev = np.where(match, dev, 0.0).sum(1) / np.maximum(score, 1)
+    # cost: fewer connections matched cost more, then deviation, then a change of marker
+    cost = -score + 0.5 * mean_dev / thr
+    rows = np.flatnonzero(prior >= 0)
+    cost[rows, prior[rows]] -= _CONTINUITY_BONUS
+    cost = np.where(score >= 2, cost, _BIG)
+    r, c = linear_sum_assignment(cost)
+    index = none.copy()
+    ok = cost[r, c] < _BIG / 2
+    index[r[ok]] = c[ok]
+    # consistency over every assigned pair: drop the worst marker until all agree
+    while True:
+        used = np.flatnonzero(index >= 0)
+        if len(used) < 3:
+            return none, math.inf
+        a = index[used]
+        err = np.abs(D[np.ix_(a, a)] - d[np.ix_(used, used)])
+        np.fill_diagonal(err, 0.0)
+        bad = err >= thr
+        if not bad.any():
+            iu = np.triu_indices(len(used), 1)
+            return index, float(np.sqrt(np.mean(err[iu] ** 2)))
+        worst = np.lexsort((err.sum(1), bad.sum(1)))[-1]
+        index[used[worst]] = -1
+
+
+class RigidBodyTracker:
+    """Rigid bodies over time from fused markers (see the module docstring).
+
+    definitions: the bodies (checked with :func:`check_definition` and
+    :func:`check_distinct_bodies` against ``threshold_m``). Not thread-safe.
+    """
+
+    def __init__(self, definitions: Iterable[RigidBodyDefinition] = (), threshold_m: float = 0.015):
+        self.threshold_m = threshold_m
+        self._defs: tuple[RigidBodyDefinition, ...] = ()
+        self._d: list[np.ndarray] = []
+        self._last: dict[str, np.ndarray] = {}  # name -> fused marker id per definition marker
+        self.set_definitions(definitions, threshold_m)
+
+    @property
+    def definitions(self) -> tuple[RigidBodyDefinition, ...]:
+        return self._defs
+
+    def set_definitions(
+        self, definitions: Iterable[RigidBodyDefinition], threshold_m: float | None = None
+    ) -> None:
+        """New bodies and/or threshold (ValueError naming the body that breaks a rule; the old
+        ones stay then). A body kept by name keeps its last assignment."""
+        thr = self.threshold_m if threshold_m is None else threshold_m
+        if isinstance(thr, bool) or not isinstance(thr, (int, float)) or not 0.001 <= thr <= 0.1:
+            raise ValueError(f"rigid_threshold_m: expected 0.001 <= threshold <= 0.1, got {thr!r}")
+        defs = tuple(definitions)
+        names = [b.name for b in defs]
+        dup = {n for n in names if names.count(n) > 1}
+        if dup:
+            raise ValueError(f"bodies: duplicate names {sorted(dup)}")
+        for k, b in enumerate(defs):
+            check_definition(b, thr)
+            check_distinct_bodies(b, defs[:k], thr)
+        self._defs, self.threshold_m = defs, float(thr)
+        self._d = [b.distances() for b in defs]
+        self._last = {
+            b.name: self._last[b.name]
+            for b in defs
+            if b.name in self._last and len(self._last[b.name]) == b.n
+        }
+
+    def solve(
+        self, ids: npt.ArrayLike, positions: npt.ArrayLike, errors_cm: npt.ArrayLike
+    ) -> list[RigidBodyPose]:
+        """The bodies found among the fused markers ids (N,), positions (N, 3) m, errors_cm
+        (N,), in definition order; a body not found is left out (its last assignment is
+        forgotten)."""
+        ids = np.asarray(ids, dtype=np.int64).reshape(-1)
+        X = np.asarray(positions, dtype=np.float64).reshape(-1, 3)
+        e = np.asarray(errors_cm, dtype=np.float64).reshape(-1)
+        if not (len(ids) == len(X) == len(e)):
+            raise ValueError(f"fused markers: {len(ids)} ids, {len(X)} positions, {len(e)} errors")
+        if not self._defs:
+            return []
+        D = np.linalg.norm(X[:, None] - X[None], axis=-1)
+        np.fill_diagonal(D, np.inf)
+        row_of = {int(i): r for r, i in enumerate(ids)}
+        priors = [
+            np.array([row_of.get(int(i), -1) for i in self._last.get(b.name, np.full(b.n, -1))])
+            for b in self._defs
+        ]
+        thr = self.threshold_m
+        claimed = np.zeros(len(ids), dtype=bool)
+        pending = [
+            _Match(k, *_identify(self._d[k], D, thr, priors[k])) for k in range(len(self._defs))
+        ]
+        found: dict[int, _Match] = {}
+        while pending:
+            # the most markers, then the smallest deviation, claims first
+            pending.sort(key=lambda m: (-m.used, m.rms_dev))
+            best = pending.pop(0)
+            if best.used < 3:
+                break
+            idx = best.index[best.index >= 0]
+            if claimed[idx].any():
+                # solve it again without the markers other bodies claimed
+                Dk = D.copy()
+                Dk[claimed] = np.inf
+                Dk[:, claimed] = np.inf
+                prior = np.where(
+                    (priors[best.body] >= 0) & ~claimed[np.maximum(priors[best.body], 0)],
+                    priors[best.body],
+                    -1,
+                )
+                pending.append(_Match(best.body, *_identify(self._d[best.body], Dk, thr, prior)))
+                continue
+            claimed[idx] = True
+            found[best.body] = best
+        out = []
+        self._last = {}
+        for k, b in enumerate(self._defs):
+            m = found.get(k)
+            if m is None:
+                continue
+            self._last[b.name] = np.where(m.index >= 0, ids[np.maximum(m.index, 0)], -1)
+            out.append(self._pose(b, m, ids, X, e))
+        return out
+
+    def _pose(
+        self, b: RigidBodyDefinition, m: _Match, ids: np.ndarray, X: np.ndarray, e: np.ndarray
+    ) -> RigidBodyPose:
+        used = np.flatnonzero(m.index >= 0)
+        a = m.index[used]
+        ea = np.maximum(np.where(np.isfinite(e[a]), e[a], 10.0), _ERROR_FLOOR_CM)
+        # weights w_i = 1 / e_i^2 (inverse variance)
+        R, t = kabsch(b.points[used], X[a], 1.0 / ea**2)
+        res = np.linalg.norm(b.points[used] @ R.T + t - X[a], axis=-1)
+        residual_cm = float(np.sqrt(np.mean(res**2))) * 100.0
+        # e_f^2 = (sum_i e_i^-2)^-1 + residual^2: the markers' combined error and the misfit
+        error_cm = math.sqrt(1.0 / float(np.sum(ea**-2.0)) + residual_cm**2)
+        marker_ids = np.where(m.index >= 0, ids[np.maximum(m.index, 0)], -1).astype(np.int64)
+        return RigidBodyPose(
+            b.name,
+            t,
+            matrix_to_quat(R),
+            error_cm,
+            marker_ids,
+            float(np.clip(1.0 - m.rms_dev / self.threshold_m, 0.0, 1.0)),
+            residual_cm,
+        )
+
+
+def _margin(defn: RigidBodyDefinition, others: Iterable[RigidBodyDefinition]) -> float:
+    """How far (m) ``defn`` is from breaking a rule: the smallest of its shortest connection,
+    its smallest gap between two connections and, against every other body, the smallest
+    largest side difference between a triangle of each."""
+    lengths = [c[2] for c in defn.connections()]
+    out = min(lengths[0], float(np.diff(lengths).min()) if len(lengths) > 1 else math.inf)
+    mine = np.stack([s for _, s in _triangles(defn)])
+    for other in others:
+        theirs = np.stack([s for _, s in _triangles(other)])
+        out = min(out, float(np.abs(mine[:, None] - theirs[None]).max(-1).min()))
+    return out
+
+
+def random_definition(
+    rng: np.random.Generator,
+    name: str,
+    n: int,
+    *,
+    size_m: float = 0.15,
+    others: Iterable[RigidBodyDefinition] = (),
+    margin_m: float = 0.03,
+    tries: int = 5000,
+) -> RigidBodyDefinition:
+    """A random body of n markers within +-size_m that keeps every rule by ``margin_m``
+    (connections' gaps and triangles against ``others`` at least that far apart): random
+    points, then a hill climb moving one marker at a time. For simulated props, tests and
+    benchmarks; ValueError when ``tries`` steps do not get there."""
+    others = list(others)
+    P = rng.uniform(-size_m, size_m, (n, 3))
+    score, stuck = _margin(RigidBodyDefinition(name, P), others), 0
+    for _ in range(tries):
+        if score >= margin_m:
+            return RigidBodyDefinition(name, P)
+        if stuck > 200:  # a local optimum: start again elsewhere
+            P = rng.uniform(-size_m, size_m, (n, 3))
+            score, stuck = _margin(RigidBodyDefinition(name, P), others), 0
+        Q = P.copy()
+        k = rng.integers(n)
+        Q[k] = np.clip(Q[k] + rng.normal(0.0, size_m / 6, 3), -size_m, size_m)
+        s = _margin(RigidBodyDefinition(name, Q), others)
+        stuck = 0 if s > score else stuck + 1
+        if s >= score:
+            P, score = Q, s
+    raise ValueError(f"{name}: no body of {n} markers within {size_m} m kept a {margin_m} m margin")

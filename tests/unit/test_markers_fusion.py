@@ -1,0 +1,200 @@
+"""Marker fusion (fusionkit.markers.fusion): sensors' candidates in, stable fused markers out.
+
+A small rig: three sensors around a 1.5 m-radius area (their camera -> world transforms known,
+the world is sensor 0's camera frame), each capturing at 30 fps with its own phase and
+reporting every marker it sees in its camera frame with noise that grows with the distance,
+and a predicted error that says so (roughly: a rating, not the truth).
+"""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+
+from fusionkit.geometry import RigidTransform, look_at
+from fusionkit.markers.fusion import MarkerFuser, MarkerFusionSettings, check_candidates
+
+PERIOD_NS = 33_333_333
+CENTRE = np.array([0.0, 0.0, 2.5])
+
+
+def _rig() -> list[RigidTransform]:
+    """Three sensors on a circle around CENTRE facing it; sensor 0 at the origin."""
+    out = []
+    for k, a in enumerate(np.radians([0.0, 100.0, 230.0])):
+        pos = CENTRE + 2.5 * np.array([np.sin(a), 0.0, -np.cos(a)])
+        R = look_at(pos, CENTRE)
+        if k == 0:
+            R = np.eye(3)  # sensor 0's camera is the world
+        out.append(RigidTransform(R, pos, f"kinect-{k}", "world"))
+    return out
+
+
+RIG = _rig()
+
+
+def observe(rng, world: np.ndarray, sensor: int, sigma_per_m: float):
+    """One sensor's candidates of the markers world (M, 3): (camera positions (M, 3),
+    errors_cm (M,), the true world positions): noise sd = sigma_per_m x distance."""
+    T = RIG[sensor]
+    cam = (world - T.translation) @ T.rotation  # p_cam = R^T (p_world - t)
+    dist = np.linalg.norm(cam, axis=1)
+    sd = sigma_per_m * dist
+    noisy = cam + rng.normal(0.0, 1.0, cam.shape) * sd[:, None]
+    # the predicted error: the true sd (3-D) in cm, jittered by 20 %
+    err_cm = np.sqrt(3) * sd * 100 * rng.uniform(0.8, 1.2, len(sd))
+    return noisy, err_cm
+
+
+def make_fuser(**kw) -> MarkerFuser:
+    f = MarkerFuser(MarkerFusionSettings(**kw))
+    for k, T in enumerate(RIG):
+        f.set_registration(f"kinect-{k}", T)
+    return f
+
+
+def run(
+    fuser,
+    rng,
+    markers_at,
+    seconds,
+    sensors=(0, 1, 2),
+    sigma=(0.004, 0.004, 0.004),
+    visible=lambda t_s, m: True,
+):
+    """Feed the rig's frames and fuse at 30 Hz (35 ms late); returns [(t_s, fused, truth)]."""
+    out = []
+    n = int(seconds * 30)
+    for k in range(n):
+        for s in sensors:
+            t = k * PERIOD_NS + s * 11_000_000
+            W = markers_at(t / 1e9)
+            seen = [m for m in range(len(W)) if visible(t / 1e9, m)]
+            cam, err = observe(rng, W[seen], s, sigma[s])
+            fuser.add_frame(f"kinect-{s}", t, cam, err)
+        t_fuse = k * PERIOD_NS + 20_000_000 - 35_000_000
+        if t_fuse > 0:
+            out.append((t_fuse / 1e9, fuser.fuse(t_fuse), markers_at(t_fuse / 1e9)))
+    return out
+
+
+def moving(t_s: float) -> np.ndarray:
+    """Three markers 20-40 cm apart moving at up to 0.6 m/s around the centre."""
+    base = CENTRE + np.array([[-0.2, 0.0, 0.0], [0.2, 0.1, 0.0], [0.0, -0.2, 0.3]])
+    return base + 0.3 * np.array([np.sin(2 * t_s), 0.2 * np.cos(3 * t_s), np.cos(2 * t_s)])
+
+
+def errors_against_truth(frames) -> list[float]:
+    out = []
+    for _, fused, truth in frames:
+        for x in fused.positions:
+            out.append(float(np.linalg.norm(truth - x, axis=1).min()))
+    return out
+
+
+@pytest.fixture(scope="module")
+def fused_run():
+    rng = np.random.default_rng(0)
+    return run(make_fuser(), rng, moving, 4.0)
+
+
+def test_every_marker_is_fused_once_with_its_id_kept(fused_run):
+    frames = fused_run[10:]
+    assert all(len(f) == 3 for _, f, _ in frames)
+    assert {tuple(f.ids) for _, f, _ in frames} == {tuple(frames[0][1].ids)}
+    assert all(f.sensors == ("kinect-0", "kinect-1", "kinect-2") for _, f, _ in frames)
+    # every sensor in nearly every marker (a noisy candidate may fall outside the gate)
+    assert np.mean([f.contributors.mean() for _, f, _ in frames]) > 2.95
+
+
+def test_fused_markers_beat_every_single_sensor():
+    """Same motion and noise; the fused error below the best sensor's alone."""
+
+    def mean_error(sensors, approach):
+        rng = np.random.default_rng(1)
+        f = make_fuser(approach=approach)
+        frames = run(f, rng, moving, 3.0, sensors=sensors, sigma=(0.003, 0.005, 0.008))
+        return float(np.mean(errors_against_truth(frames[10:])))
+
+    single = [mean_error((s,), "weighted") for s in range(3)]
+    for approach in ("weighted", "outlier"):
+        fused = mean_error((0, 1, 2), approach)
+        assert fused < 0.9 * min(single), (approach, fused, single)
+    # best takes one sensor per marker: no better than the best sensor, far from the worst
+    assert mean_error((0, 1, 2), "best") < max(single)
+
+
+def test_ids_are_kept_through_a_short_occlusion_and_renewed_after_a_long_one():
+    rng = np.random.default_rng(2)
+    f = make_fuser(timeout_s=0.5)
+
+    # marker 1 hidden from every sensor for 0.25 s, then for 1 s
+    def visible(t_s, m):
+        return m != 1 or not (1.0 <= t_s < 1.25 or 2.0 <= t_s < 3.0)
+
+    frames = run(f, rng, moving, 4.0, visible=visible)
+
+    def id_near(frame, m):
+        _, fused, truth = frame
+        d = np.linalg.norm(fused.positions - truth[m], axis=1)
+        return int(fused.ids[np.argmin(d)]) if len(d) and d.min() < 0.03 else None
+
+    before = [id_near(fr, 1) for fr in frames if 0.5 < fr[0] < 1.0]
+    between = [id_near(fr, 1) for fr in frames if 1.4 < fr[0] < 2.0]
+    after = [id_near(fr, 1) for fr in frames if fr[0] > 3.2]
+    assert len(set(before)) == 1 and None not in before
+    assert set(between) == set(before)  # the short occlusion kept the id
+    assert len(set(after)) == 1 and set(after).isdisjoint(before)  # a new marker
+    # the others kept theirs all along
+    for m in (0, 2):
+        assert len({id_near(fr, m) for fr in frames[10:]}) == 1
+
+
+def test_two_markers_close_together_stay_two():
+    rng = np.random.default_rng(3)
+    f = make_fuser()
+
+    def pair(t_s):
+        return CENTRE + np.array([[0.0, 0.0, 0.0], [0.06, 0.0, 0.0]]) + [0.2 * np.sin(t_s), 0, 0]
+
+    frames = run(f, rng, pair, 2.0)
+    assert all(len(fu) == 2 for _, fu, _ in frames[10:])
+    assert len({tuple(fu.ids) for _, fu, _ in frames[10:]}) == 1
+
+
+def test_without_a_registration_the_first_sensor_is_the_world():
+    f = MarkerFuser()
+    f.add_frame("kinect-0", 0, [[0.1, 0.2, 2.0]], [1.0])
+    fused = f.fuse(0)
+    assert np.allclose(fused.positions, [[0.1, 0.2, 2.0]]) and fused.sensors == ("kinect-0",)
+
+
+def test_a_stale_sensor_frame_is_not_used():
+    f = make_fuser(max_age_s=0.05)
+    f.add_frame("kinect-0", 0, [[0.1, 0.2, 2.0]], [1.0])
+    assert len(f.fuse(40_000_000)) == 1
+    assert len(f.fuse(60_000_000)) == 0
+
+
+@pytest.mark.parametrize(
+    ("positions", "errors", "match"),
+    [
+        ([[0, 0]], [1.0], r"positions: expected shape \(M, 3\)"),
+        ([[0, 0, np.nan]], [1.0], "positions: non-finite"),
+        ([[0, 0, 1]], [1.0, 2.0], r"errors_cm: expected shape \(1,\)"),
+        ([[0, 0, 1]], [-1.0], "errors_cm: expected finite values >= 0"),
+        (np.zeros((300, 3)), np.ones(300), "at most 256 candidates"),
+    ],
+)
+def test_malformed_candidates_are_refused_naming_the_field(positions, errors, match):
+    with pytest.raises(ValueError, match=match):
+        check_candidates(positions, errors)
+    with pytest.raises(ValueError, match=match):
+        MarkerFuser().add_frame("k", 0, positions, errors)
+
+
+def test_settings_are_checked_naming_the_field():
+    with pytest.raises(ValueError, match="approach: expected one of"):
+        MarkerFusionSettings(approach="mean")
+    with pytest.raises(ValueError, match="match_threshold_m"):
+        MarkerFusionSettings(match_threshold_m=0.0)
