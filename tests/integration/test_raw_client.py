@@ -12,6 +12,7 @@ from __future__ import annotations
 
 import ast
 import asyncio
+import importlib.util
 import re
 import sys
 from dataclasses import dataclass
@@ -23,7 +24,7 @@ import pytest
 from fusionkit.mesh.bridge import AsyncSubscriber, LatchedPublisher, aget
 from fusionkit.mesh.keys import KeySpace
 from fusionkit.mesh.messages import FusedFrameMsg, ModelInfoMsg, RegistrationStateMsg
-from fusionkit.mesh.session import close_session, open_session
+from fusionkit.mesh.session import MeshSettings, close_session, open_session, zenoh_config
 from fusionkit.skeleton import JointType
 from fusionkit_services.error_predict.service import PredictConfig
 from fusionkit_services.error_predict.service import main as predict_main
@@ -172,6 +173,21 @@ def test_the_example_imports_nothing_but_zenoh_and_the_standard_library():
         for a in n.names
     }
     assert imported - set(sys.stdlib_module_names) - {"__future__"} == {"zenoh"}
+
+
+def test_its_zenoh_config_is_the_one_fusionkit_up_gives_its_services():
+    """The example's config keys against fusionkit.mesh.session's, as `fusionkit up` runs a
+    service (--listen, --connect, --no-multicast)."""
+    spec = importlib.util.spec_from_file_location("raw_client", EXAMPLE)
+    assert spec is not None and spec.loader is not None
+    example = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(example)
+    seed, listen = ["tcp/127.0.0.1:7447"], ["tcp/127.0.0.1:0"]
+    ours = example.mesh_config(seed, listen, "peer")
+    theirs = zenoh_config(MeshSettings(listen=tuple(listen), connect=tuple(seed), multicast=False))
+    keys = ("mode", "connect/endpoints", "listen/endpoints", "scouting/multicast/enabled",
+            "scouting/gossip/enabled")  # fmt: skip
+    assert {k: ours.get_json(k) for k in keys} == {k: theirs.get_json(k) for k in keys}
 
 
 def test_it_prints_the_fusers_users_frame_by_frame(run: Run):
