@@ -105,12 +105,16 @@ for (const [id, layer] of [['show-users', 'users'], ['show-sensors', 'sensors'],
 const jointGeometry = new THREE.SphereGeometry(0.03, 16, 12);
 const markerGeometry = new THREE.SphereGeometry(0.015, 12, 8);
 const boneGeometry = new THREE.CylinderGeometry(0.012, 0.012, 1, 8); // along +y, height 1
-const boneMaterial = new THREE.MeshLambertMaterial({ color: 0xc8ccd4 });
+// Bones tell users apart: one of these light, cool colours per user id (never green or red,
+// which are the error scale's).
+const USER_COLORS = [0xc8ccd4, 0x9ec5ff, 0xd0b0ff, 0xa8e0e8, 0xf0d8b0, 0x8fa8d8];
 const Y_AXIS = new THREE.Vector3(0, 1, 0);
 
 // One user's drawing: 25 joint spheres and 24 bone cylinders, reused frame to frame.
-function makeUserFigure() {
+function makeUserFigure(userId) {
   const group = new THREE.Group();
+  const boneMaterial = new THREE.MeshLambertMaterial({
+    color: USER_COLORS[userId % USER_COLORS.length] });
   const joints = new Map();
   for (const [a, b] of BONES) {
     for (const name of [a, b]) {
@@ -148,7 +152,7 @@ function drawUsers(users) {
     seen.add(user.user_id);
     let fig = figures.get(user.user_id);
     if (!fig) {
-      fig = makeUserFigure();
+      fig = makeUserFigure(user.user_id);
       figures.set(user.user_id, fig);
       layers.users.add(fig.group);
     }
@@ -166,7 +170,11 @@ function drawUsers(users) {
     });
   }
   for (const [id, fig] of figures) {
-    if (!seen.has(id)) { layers.users.remove(fig.group); figures.delete(id); }
+    if (!seen.has(id)) { // gone: free its materials (the geometries are shared)
+      layers.users.remove(fig.group);
+      fig.group.traverse((o) => o.material?.dispose());
+      figures.delete(id);
+    }
   }
 }
 
@@ -174,31 +182,37 @@ function fromWxyz(q, out = new THREE.Quaternion()) {
   return q && q.length === 4 ? out.set(q[1], q[2], q[3], q[0]).normalize() : out.identity();
 }
 
+// Markers and rigid bodies come and go every frame: their objects are pooled (made once,
+// hidden when not needed) instead of made and dropped 30 times a second.
+function pooled(layer, make, count) {
+  while (layer.children.length < count) layer.add(make());
+  layer.children.forEach((o, i) => { o.visible = i < count; });
+  return layer.children;
+}
+
 function drawMarkers(markers) {
-  layers.markers.clear();
-  for (const m of markers || []) {
-    if (!m.position) continue;
-    const mesh = new THREE.Mesh(markerGeometry, new THREE.MeshLambertMaterial({
-      color: errorColor(m.error_cm), emissive: 0x202020 }));
-    mesh.position.fromArray(m.position);
-    layers.markers.add(mesh);
-  }
+  const shown = (markers || []).filter((m) => m.position);
+  const meshes = pooled(layers.markers, () => new THREE.Mesh(markerGeometry,
+    new THREE.MeshLambertMaterial({ emissive: 0x202020 })), shown.length);
+  shown.forEach((m, i) => {
+    meshes[i].position.fromArray(m.position);
+    errorColor(m.error_cm, meshes[i].material.color);
+  });
 }
 
 function drawRigidBodies(bodies) {
-  layers.rigid.clear();
-  for (const b of bodies || []) {
-    if (!b.position) continue;
-    const axes = new THREE.AxesHelper(0.15); // x red, y green, z blue
-    axes.position.fromArray(b.position);
-    fromWxyz(b.orientation, axes.quaternion);
-    layers.rigid.add(axes);
-  }
+  const shown = (bodies || []).filter((b) => b.position);
+  // x red, y green, z blue
+  const axes = pooled(layers.rigid, () => new THREE.AxesHelper(0.15), shown.length);
+  shown.forEach((b, i) => {
+    axes[i].position.fromArray(b.position);
+    fromWxyz(b.orientation, axes[i].quaternion);
+  });
 }
 
 // A sensor's frustum in its own camera space (apex at the origin, looking along +z), placed
-// by its registration: p_world = R p_cam + t.
-function makeFrustum(color) {
+// by its registration: p_world = R p_cam + t. One geometry for all.
+const frustumGeometry = (() => {
   const x = Math.tan(THREE.MathUtils.degToRad(FOV_H_DEG / 2)) * FRUSTUM_DEPTH_M;
   const y = Math.tan(THREE.MathUtils.degToRad(FOV_V_DEG / 2)) * FRUSTUM_DEPTH_M;
   const z = FRUSTUM_DEPTH_M;
@@ -207,21 +221,20 @@ function makeFrustum(color) {
   for (let i = 0; i < 4; i++) pts.push(0, 0, 0, ...c[i], ...c[i], ...c[(i + 1) % 4]);
   const geom = new THREE.BufferGeometry();
   geom.setAttribute('position', new THREE.Float32BufferAttribute(pts, 3));
-  return new THREE.LineSegments(geom, new THREE.LineBasicMaterial({ color }));
-}
+  return geom;
+})();
 
 let drawnSensors = 0;
 function drawSensors(entries) {
-  layers.sensors.clear();
-  drawnSensors = 0;
-  for (const s of entries) {
-    if (!s.transform) continue; // unregistered: no pose to draw (listed in the panel)
-    const f = makeFrustum(STATUS_COLORS[s.status] ?? 0x808080);
-    f.position.fromArray(s.transform.translation);
-    fromWxyz(s.transform.rotation, f.quaternion);
-    layers.sensors.add(f);
-    drawnSensors += 1;
-  }
+  const placed = entries.filter((s) => s.transform); // unregistered: no pose (panel only)
+  const frusta = pooled(layers.sensors,
+    () => new THREE.LineSegments(frustumGeometry, new THREE.LineBasicMaterial()), placed.length);
+  placed.forEach((s, i) => {
+    frusta[i].material.color.set(STATUS_COLORS[s.status] ?? 0x808080);
+    frusta[i].position.fromArray(s.transform.translation);
+    fromWxyz(s.transform.rotation, frusta[i].quaternion);
+  });
+  drawnSensors = placed.length;
   redraw();
 }
 
@@ -411,7 +424,7 @@ function showRegistration(reg) {
   const n = entries.filter((s) => s.status === 'registered').length;
   document.getElementById('registration-summary').textContent =
     `${n} of ${entries.length} registered` + (reg.main_sensor ? `, main ${reg.main_sensor}` : '')
-    + (reg.frozen ? ', frozen' : '');
+    + (reg.user_mode ? `, ${reg.user_mode} mode` : '') + (reg.frozen ? ', frozen' : '');
   document.querySelector('#sensors tbody').replaceChildren(...entries.map((s) => {
     const tr = document.createElement('tr');
     for (const [text, cls] of [[s.sensor_id ?? s.id, ''], [s.status, `s-${s.status}`],
