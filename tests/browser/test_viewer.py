@@ -274,6 +274,7 @@ async def _viewer_in_chromium(tmp_path: Path) -> None:
                     )
                     assert not [e for e in page.errors if e[0] == "exception"], page.errors
                     assert state["joints"] == str(JOINT_COUNT - 1), "every fused joint drawn"
+                    assert "badFrames" not in state, "every frame of the exporter is drawable"
                     await _check_offline(page, url)
                     await _check_screenshot(page, state["bbox"])
                     await _check_capture(page, http, url, fuser)

@@ -289,7 +289,9 @@ function frameUsers() {
 document.getElementById('frame-users').addEventListener('click', frameUsers);
 
 // ---- the stream ----------------------------------------------------------------------------
-let latest = null; // the newest frame not yet drawn (drop-old: only the newest counts)
+// The newest message not yet drawn, as text: drop-old, and only the one drawn is parsed (a
+// hidden tab, whose animation frames pause, parses nothing).
+let latest = null;
 let framesSeen = 0;
 let badFrames = 0;
 let framed = false;
@@ -312,13 +314,9 @@ function connect(attempt = 0) {
     stateEl.dataset.tOpen ??= Math.round(performance.now());
   };
   ws.onmessage = (ev) => {
-    let msg;
-    try { msg = JSON.parse(ev.data); } catch { return; } // not JSON: ignored
-    if (msg && msg.type === 'frame' && Array.isArray(msg.users)) {
-      latest = msg;
-      framesSeen += 1;
-      stateEl.dataset.tFirstFrame ??= Math.round(performance.now());
-    }
+    latest = ev.data;
+    framesSeen += 1;
+    stateEl.dataset.tFirstFrame ??= Math.round(performance.now());
   };
   // Reconnect after the exporter restarts, backing off while it is away.
   ws.onclose = () => {
@@ -347,16 +345,20 @@ function showFrame(frame) {
 
 function animate() {
   requestAnimationFrame(animate);
-  if (latest) {
-    const frame = latest;
+  if (latest !== null) {
+    const text = latest;
     latest = null;
     dirty = true;
-    // A frame this page cannot draw (not the v1 shape) is counted and skipped; the next one
-    // is drawn as usual.
-    try { showFrame(frame); } catch (e) {
+    // A message this page cannot draw (not JSON, not a v1 frame) is counted and skipped; the
+    // next one is drawn as usual.
+    try {
+      const frame = JSON.parse(text);
+      if (frame.type !== 'frame' || !Array.isArray(frame.users)) throw new Error('not a frame');
+      showFrame(frame);
+    } catch (e) {
       badFrames += 1;
       stateEl.dataset.badFrames = badFrames;
-      if (badFrames <= 3) console.warn('viewer: frame', frame.seq, 'not drawn:', e);
+      if (badFrames <= 3) console.warn('viewer: message not drawn:', e, text.slice(0, 80));
     }
   }
   if (!dirty) return;
