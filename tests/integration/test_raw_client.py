@@ -12,8 +12,10 @@ from __future__ import annotations
 
 import ast
 import asyncio
+import contextlib
 import importlib.util
 import re
+import signal
 import sys
 from dataclasses import dataclass
 from functools import partial
@@ -24,6 +26,7 @@ import pytest
 from fusionkit.mesh.bridge import AsyncSubscriber, LatchedPublisher, aget
 from fusionkit.mesh.keys import KeySpace
 from fusionkit.mesh.messages import FusedFrameMsg, ModelInfoMsg, RegistrationStateMsg
+from fusionkit.mesh.service import ServiceContext
 from fusionkit.mesh.session import MeshSettings, close_session, open_session, zenoh_config
 from fusionkit.skeleton import JointType
 from fusionkit_services.error_predict.service import PredictConfig
@@ -43,7 +46,7 @@ ROOT = Path(__file__).resolve().parents[2]
 EXAMPLE = ROOT / "examples" / "raw_client.py"
 KEYS = KeySpace()
 SENSORS = {"kinect-0", "kinect-1"}
-SERVICES = {"mesh-clock", "kinect-capture", "error-predict", "registrar", "fuser"}
+SERVICES = {"mesh-clock", "kinect-capture", "error-predict", "registrar", "fuser", "probe"}
 #: Fused users the client is asked to print before it exits.
 USERS = 20
 #: Seconds a wait may go without progress (no new fused frame, no new line from the client)
@@ -69,37 +72,76 @@ class Run:
     frame_users: dict[int, int]  # frame seq -> number of users
     state: RegistrationStateMsg
     model: ModelInfoMsg
+    watched: tuple[int, list[str], str]  # the second client's exit code, lines, stderr
+
+
+class Client:
+    """The example as a subprocess; its stdout lines collected as they come."""
+
+    def __init__(self, *args: str):
+        self.args, self.lines = args, []
+        self.proc: asyncio.subprocess.Process | None = None
+        self._reader: asyncio.Future | None = None
+
+    async def start(self) -> Client:
+        self.proc = await asyncio.create_subprocess_exec(
+            sys.executable, str(EXAMPLE), *self.args,
+            stdout=asyncio.subprocess.PIPE, stderr=asyncio.subprocess.PIPE, cwd=ROOT,
+        )  # fmt: skip
+        self._reader = asyncio.ensure_future(self._read())
+        return self
+
+    async def _read(self) -> None:
+        assert self.proc is not None and self.proc.stdout is not None
+        async for raw in self.proc.stdout:
+            self.lines.append(raw.decode().rstrip("\n"))
+
+    async def printed(self, line: str) -> None:
+        """Wait for ``line``; fails after STALL_S s without a new line of output."""
+        await async_wait_until(
+            lambda: line in self.lines, STALL_S, 0.05, progress=lambda: len(self.lines),
+            what=f"raw_client to print {line!r}",
+        )  # fmt: skip
+
+    def interrupt(self) -> None:
+        """Ctrl-C."""
+        assert self.proc is not None
+        self.proc.send_signal(signal.SIGINT)
+
+    async def kill(self) -> None:
+        """Kill it if it still runs (a test that failed midway leaves no process behind)."""
+        if self.proc is not None and self.proc.returncode is None:
+            self.proc.kill()
+            await self.proc.wait()
+
+    async def finish(self) -> tuple[int, list[str], str]:
+        """Wait for the end; fails after STALL_S s without a new line; always reaped."""
+        proc, reader = self.proc, self._reader
+        assert proc is not None and reader is not None and proc.stderr is not None
+        try:
+            await async_wait_until(
+                lambda: proc.returncode is not None and reader.done(),
+                STALL_S,
+                0.05,
+                progress=lambda: len(self.lines),
+                what=f"raw_client {' '.join(self.args)} to finish",
+            )
+        finally:
+            if proc.returncode is None:
+                proc.kill()
+            await proc.wait()
+            reader.cancel()
+        return proc.returncode, self.lines, (await proc.stderr.read()).decode()
 
 
 async def _client(*args: str) -> tuple[int, list[str], str]:
-    """Run the example to its end; fails after STALL_S s without a new line of output."""
-    proc = await asyncio.create_subprocess_exec(
-        sys.executable, str(EXAMPLE), *args,
-        stdout=asyncio.subprocess.PIPE, stderr=asyncio.subprocess.PIPE, cwd=ROOT,
-    )  # fmt: skip
-    lines: list[str] = []
+    """Run the example to its end."""
+    return await (await Client(*args).start()).finish()
 
-    async def read() -> None:
-        assert proc.stdout is not None
-        async for raw in proc.stdout:
-            lines.append(raw.decode().rstrip("\n"))
 
-    reader = asyncio.ensure_future(read())
-    try:
-        await async_wait_until(
-            lambda: proc.returncode is not None and reader.done(),
-            STALL_S,
-            0.05,
-            progress=lambda: len(lines),
-            what=f"raw_client {' '.join(args)} to finish",
-        )
-    finally:
-        if proc.returncode is None:
-            proc.kill()
-        await proc.wait()
-        reader.cancel()
-    assert proc.stderr is not None
-    return proc.returncode, lines, (await proc.stderr.read()).decode()
+async def _probe(ctx: ServiceContext) -> None:
+    """A service that only lives (its liveliness token) until stopped."""
+    await ctx.stop.wait()
 
 
 @pytest.fixture(scope="module")
@@ -129,6 +171,8 @@ def run(tmp_path_factory) -> Run:
                     for u in m.users:
                         heads[m.seq, u.user_id] = tuple(u.positions[JointType.Head])
 
+            probe = contextlib.AsyncExitStack()
+            watcher = Client("--connect", peer.connect[0], "--frame-every", "0")
             sub = AsyncSubscriber(session, KEYS.fused_frame(), maxlen=10_000)
             recorder = asyncio.ensure_future(record(sub))
             try:
@@ -142,9 +186,17 @@ def run(tmp_path_factory) -> Run:
                 bad = [LatchedPublisher(session, KEYS.fused_user(u)) for u in BAD_USERS]
                 for pub, payload in zip(bad, BAD_USERS.values(), strict=True):
                     pub.put(payload)
+                # A second client watches a service come and go, and stops on Ctrl-C.
+                await probe.enter_async_context(run_service("probe", peer, _probe))
+                await watcher.start()
                 code, lines, err = await _client(
                     "--connect", peer.connect[0], "--users", str(USERS), "--frame-every", "10",
                 )  # fmt: skip
+                await watcher.printed("alive probe/t")
+                await probe.aclose()
+                await watcher.printed("left probe/t")
+                watcher.interrupt()
+                watched = await watcher.finish()
                 state = RegistrationStateMsg.decode(
                     (await aget(session, KEYS.registrar_state()))[0].payload
                 )
@@ -152,10 +204,12 @@ def run(tmp_path_factory) -> Run:
                 for pub in bad:
                     pub.close()
             finally:
+                await watcher.kill()
+                await probe.aclose()
                 recorder.cancel()
                 sub.close()
                 await close_session(session)
-            return Run(code, lines, err, heads, frame_users, state, model)
+            return Run(code, lines, err, heads, frame_users, state, model, watched)
 
     return asyncio.run(main())
 
@@ -234,6 +288,13 @@ def test_it_sees_every_running_service_alive(run: Run):
     alive = _matches(run.lines, r"alive ([\w.-]+)/([\w.-]+)$")
     assert {m[1] for m in alive} == SERVICES and {m[2] for m in alive} == {"t"}
     assert not _matches(run.lines, r"left ")
+
+
+def test_it_sees_a_service_leave_and_stops_cleanly_on_ctrl_c(run: Run):
+    code, lines, err = run.watched
+    assert code == 0, err
+    assert lines.index("alive probe/t") < lines.index("left probe/t")
+    assert "Traceback" not in err, err
 
 
 def test_it_names_the_served_error_model_and_its_status(run: Run):
