@@ -61,6 +61,7 @@ class CaptureOutput:
         self.length_window_s = length_window_s
         self.log = log
         self._active: CaptureFiles | None = None
+        self._received = 0  # frames offered to the recording capture
         self._backlog: deque[FusedFrameMsg] = deque()
         self._max_backlog = 300
         self._lock = asyncio.Lock()
@@ -103,6 +104,7 @@ class CaptureOutput:
         if self._active is None:
             return
         self._counts["offered"] += 1
+        self._received += 1
         self._max_backlog = max(1, round(self.backlog_s * frame.rate_hz))
         while len(self._backlog) >= self._max_backlog:
             self._backlog.popleft()  # the writer fell behind by backlog_s: drop the oldest
@@ -151,6 +153,7 @@ class CaptureOutput:
                 ) from None
             self._backlog.clear()
             self._active = files
+            self._received = 0
             self._counts["started"] += 1
         return files.summary()
 
@@ -182,7 +185,8 @@ class CaptureOutput:
         if self.root.is_dir():
             for folder in sorted(self.root.iterdir()):
                 if active is not None and folder.name == active.name:
-                    out.append(active.summary())
+                    # frames: on disk; frames_received: handed to the capture so far
+                    out.append({**active.summary(), "frames_received": self._received})
                 elif (folder / "capture.json").is_file():
                     try:
                         out.append(read_manifest(folder))

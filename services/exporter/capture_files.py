@@ -9,10 +9,10 @@ A capture is a folder ``<capture dir>/<name>/``:
 * ``frames.jsonl``: every fused frame received, as v1 JSON lines (fusionkit.export.capture_json).
 * ``user-<id>.bvh``: one per user (fusionkit.export.bvh_writer), from the frame the user first
   appears in. Its bone lengths are the median over the user's first ``length_window_s`` of
-  frames, so the file is created once those have arrived. On the capture's time line: a frame
-  the exporter missed (a ``seq`` gap, at most :data:`MAX_FILL_FRAMES`) and a frame without the
-  user repeat the user's last pose (counted), so frame ``k`` of the file is always
-  ``first_seq + k``.
+  frames, so the file is created by the first write after those have arrived. On the
+  capture's time line: a frame the exporter missed (a ``seq`` gap, at most
+  :data:`MAX_FILL_FRAMES`) and a frame without the user repeat the user's last pose (counted),
+  so frame ``k`` of the file is always ``first_seq + k``.
 
 Every :meth:`CaptureFiles.write` appends whole lines (one ``pwrite`` per file), then rewrites
 each BVH's fixed-width ``Frames:`` field in place, then fsyncs. A kill between the two leaves
@@ -98,51 +98,59 @@ class _AppendFile:
 
 @dataclass
 class _UserTrack:
-    """One user's BVH: the poses waiting for the bone-length window, then the open file."""
+    """One user's BVH: poses gather for a batch (encoded in one go: the encoder is vectorised
+    over frames), wait for the bone-length window, then go to the open file."""
 
     user_id: int
     first_seq: int
-    pending: list[np.ndarray] = field(default_factory=list)
+    batch: list[np.ndarray] = field(default_factory=list)  # this write's poses
+    pending: list[np.ndarray] = field(default_factory=list)  # poses before the window filled
     encoder: BvhEncoder | None = None
     file: _AppendFile | None = None
     frames_at: int = 0  # byte offset of the Frames: field
-    frames: int = 0  # motion lines written
+    frames: int = 0  # motion lines made (the Frames: count once flushed)
+    written: int = 0  # motion lines on disk
     held: int = 0  # frames that repeat the last pose (user absent, or a seq gap)
-    last_row: np.ndarray | None = None
     text: list[str] = field(default_factory=list)  # motion lines of the batch being written
 
-    def add(self, positions: np.ndarray, window: int, frame_time_s: float, folder: Path) -> None:
-        """One frame's (25, 3) positions (all NaN: the user is absent)."""
-        if self.encoder is None:
-            self.pending.append(positions)
-            if len(self.pending) >= window:
-                self.begin(frame_time_s, folder)
-            return
-        self._rows(self.encoder.encode(positions))
+    def add(self, positions: np.ndarray) -> None:
+        """One frame's (25, 3) positions (all NaN: the user is absent, the pose holds)."""
+        self.batch.append(positions)
 
     def repeat(self, n: int) -> None:
         """``n`` frames holding the last pose (a seq gap)."""
-        if self.encoder is None:
-            self.pending.extend([_NAN_POSE] * n)
-        elif self.last_row is not None and n > 0:
-            self._rows(np.repeat(self.last_row[None], n, axis=0))
+        self.batch.extend([_NAN_POSE] * n)
         self.held += n
 
-    def begin(self, frame_time_s: float, folder: Path) -> None:
-        """Bone lengths from the poses so far; the file with its header and their lines."""
-        pending = np.stack(self.pending)
-        skeleton = KinectBvhSkeleton(estimate_bone_lengths(pending))
+    def encode(self, window: int, frame_time_s: float, folder: Path) -> None:
+        """Encode the batch; the first time ``window`` poses are there, estimate the bone
+        lengths from them and open the file with its header."""
+        if not self.batch:
+            return
+        if self.encoder is None:
+            self.pending += self.batch
+            self.batch = []
+            if len(self.pending) >= window:
+                self.begin(frame_time_s, folder, window)
+            return
+        self._rows(self.encoder.encode(np.stack(self.batch)))
+        self.batch = []
+
+    def begin(self, frame_time_s: float, folder: Path, window: int) -> None:
+        """Bone lengths from the first ``window`` poses; the file, its header and the lines of
+        every pose so far."""
+        pending = np.stack(self.pending + self.batch)
+        skeleton = KinectBvhSkeleton(estimate_bone_lengths(pending[:window]))
         self.encoder = BvhEncoder(skeleton)
         header = bvh_header(skeleton, frame_time_s)
         self.frames_at = frames_field_offset(header)
         self.file = _AppendFile(folder / _bvh_file(self.user_id))
         self.file.append(header.encode("ascii"))
-        self.pending = []
+        self.pending, self.batch = [], []
         self._rows(self.encoder.encode(pending))
 
     def _rows(self, rows: np.ndarray) -> None:
         self.text.append(motion_lines(rows))
-        self.last_row = rows[-1]
         self.frames += len(rows)
 
     def flush(self) -> None:
@@ -153,14 +161,14 @@ class _UserTrack:
         self.text = []
         self.file.patch(self.frames_at, frames_field(self.frames).encode("ascii"))
         self.file.sync()
+        self.written = self.frames
 
     def summary(self) -> dict[str, Any]:
-        frames = self.frames if self.file is not None else 0
         return {
             "user_id": self.user_id,
             "bvh": _bvh_file(self.user_id) if self.file is not None else None,
             "first_seq": self.first_seq,
-            "frames": frames,
+            "frames": self.written,
             "held_frames": self.held,
         }
 
@@ -225,17 +233,18 @@ class CaptureFiles:
                     self._tracks[uid] = _UserTrack(uid, frame.seq)
             for uid, track in self._tracks.items():
                 user = present.get(uid)
-                positions = _NAN_POSE if user is None else np.asarray(user.positions)
                 if user is None:
                     track.held += 1
-                track.add(positions, window, 1.0 / rate, self.folder)
+                track.add(_NAN_POSE if user is None else np.asarray(user.positions))
             lines.append(frame_line(frame))
-            self.frames += 1
-            self.first_t_ns = frame.t_ns if self.first_t_ns is None else self.first_t_ns
-            self.last_t_ns = frame.t_ns
         self._json.append(b"".join(lines))
         self._json.sync()
+        # what the summary tells is on disk
+        self.frames += len(frames)
+        self.first_t_ns = frames[0].t_ns if self.first_t_ns is None else self.first_t_ns
+        self.last_t_ns = frames[-1].t_ns
         for track in self._tracks.values():
+            track.encode(window, 1.0 / rate, self.folder)
             track.flush()
 
     def close(self, state: str = "finished", error: str | None = None) -> dict[str, Any]:
@@ -246,7 +255,7 @@ class CaptureFiles:
                 rate = self.rate_hz or 30.0
                 for track in self._tracks.values():
                     if track.encoder is None and track.pending:
-                        track.begin(1.0 / rate, self.folder)
+                        track.begin(1.0 / rate, self.folder, len(track.pending))
                     track.flush()
         finally:
             for f in [self._json, *(t.file for t in self._tracks.values())]:

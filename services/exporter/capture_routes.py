@@ -1,7 +1,8 @@
 """REST routes of the captures (added to the HTTP app through ``http_app.ROUTE_HOOKS``).
 
 ``GET /api/v1/captures``                 {"recording": name | null, "captures": [manifest, ...]}
-``GET /api/v1/captures/{name}``          one capture's manifest
+``GET /api/v1/captures/{name}``          one capture's manifest (while it records: ``frames`` on
+                                         disk and ``frames_received`` so far)
 ``POST /api/v1/captures``                start one; body (optional) ``{"name": str, "users": [id]}``
                                          -> 201 and its manifest
 ``POST /api/v1/captures/{name}/stop``    stop it -> 200 and its final manifest (frames,

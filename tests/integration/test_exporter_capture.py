@@ -70,7 +70,6 @@ def test_capture_over_rest_writes_json_and_a_bvh_per_user(mesh, root):
 
     stopped, listing = asyncio.run(go())
     assert stopped["state"] == "finished" and stopped["frames"] >= 45
-    assert stopped["duration_s"] == pytest.approx(stopped["frames"] / 30.0, rel=0.1)
     assert listing["recording"] is None
     listed = next(c for c in listing["captures"] if c["name"] == "rest-1")
     assert listed["state"] == "finished" and listed["duration_s"] == stopped["duration_s"]
@@ -78,6 +77,9 @@ def test_capture_over_rest_writes_json_and_a_bvh_per_user(mesh, root):
     folder = root / "rest-1"
     cap = read_capture(folder / "frames.jsonl")
     assert not cap.truncated and len(cap.frames) == stopped["frames"]
+    # the length: fused time from the first frame to one period past the last
+    assert stopped["duration_s"] == pytest.approx(cap.duration_s, abs=1e-3)
+    assert stopped["duration_s"] >= 45 / 30.0
     assert read_manifest(folder)["frames"] == stopped["frames"]
     by_seq = {f["seq"]: f for f in cap.frames}
     for user in stopped["users"]:

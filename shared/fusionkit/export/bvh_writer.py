@@ -308,19 +308,37 @@ def estimate_bone_lengths(positions) -> np.ndarray:
     return out
 
 
+def _cross(a: np.ndarray, b: np.ndarray) -> np.ndarray:
+    """a x b over the last axis (np.cross's axis handling costs more than the product)."""
+    a0, a1, a2 = a[..., 0], a[..., 1], a[..., 2]
+    b0, b1, b2 = b[..., 0], b[..., 1], b[..., 2]
+    return np.stack([a1 * b2 - a2 * b1, a2 * b0 - a0 * b2, a0 * b1 - a1 * b0], axis=-1)
+
+
+def _skew(w: np.ndarray) -> np.ndarray:
+    """(F, 3) -> (F, 3, 3) cross-product matrices [w]x."""
+    z = np.zeros(len(w))
+    x, y, s = w[:, 0], w[:, 1], w[:, 2]
+    return np.stack(
+        [np.stack([z, -s, y], -1), np.stack([s, z, -x], -1), np.stack([-y, x, z], -1)], -2
+    )
+
+
 def _shortest_arc(u: np.ndarray, v: np.ndarray) -> np.ndarray:
     """(F, 3, 3) rotations taking unit ``u`` (3,) to the directions ``v`` (F, 3) by the
     smallest angle (no twist about the bone); 180 degrees about an axis normal to ``u`` when
     ``v`` is opposite."""
     v = v / np.linalg.norm(v, axis=-1, keepdims=True)
-    axis = np.cross(u, v)
-    s = np.linalg.norm(axis, axis=-1)
+    w = _cross(np.broadcast_to(u, v.shape), v)
     c = v @ u
-    # angle = atan2(|u x v|, u . v) about the unit normal u x v
-    angle = np.arctan2(s, c)
-    normal = np.cross(u, [1.0, 0.0, 0.0] if abs(u[0]) < 0.9 else [0.0, 1.0, 0.0])
-    axis = np.where((s > 1e-12)[:, None], axis / np.maximum(s, 1e-300)[:, None], _unit(normal))
-    return Rotation.from_rotvec(axis * angle[:, None]).as_matrix()
+    # Rodrigues with w = u x v (|w| = sin t, c = cos t): R = I + [w]x + [w]x^2 / (1 + c)
+    K = _skew(w)
+    R = np.eye(3) + K + K @ K / np.maximum(1.0 + c, 1e-12)[:, None, None]
+    opposite = c < -1.0 + 1e-9
+    if opposite.any():  # half a turn about a normal n of u: R = 2 n n^T - I
+        n = _unit(np.cross(u, [1.0, 0.0, 0.0] if abs(u[0]) < 0.9 else [0.0, 1.0, 0.0]))
+        R[opposite] = 2.0 * np.outer(n, n) - np.eye(3)
+    return R
 
 
 def _frame(a: np.ndarray, b: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
@@ -331,7 +349,7 @@ def _frame(a: np.ndarray, b: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     nb = np.linalg.norm(b, axis=-1, keepdims=True)
     ok = np.isfinite(a).all(-1) & np.isfinite(nb[:, 0]) & (nb[:, 0] > 1e-6)
     b = b / np.maximum(nb, 1e-300)
-    return np.stack([a, b, np.cross(a, b)], axis=-1), ok
+    return np.stack([a, b, _cross(a, b)], axis=-1), ok
 
 
 def _hold(values: np.ndarray, ok, carry: np.ndarray) -> np.ndarray:
