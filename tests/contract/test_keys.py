@@ -29,6 +29,10 @@ BUILDERS: dict[str, tuple[tuple[str, ...], str]] = {
     "registrar_command": ((), "fusionkit/registrar/command"),
     "fused_frame": ((), "fusionkit/fused/frame"),
     "fused_user": (("user",), "fusionkit/fused/users/*"),
+    "fused_markers": ((), "fusionkit/fused/markers"),
+    "fused_rigid": (("name",), "fusionkit/fused/rigid/*"),
+    "rigid_command": ((), "fusionkit/rigid/command"),
+    "rigid_definitions": ((), "fusionkit/rigid/definitions"),
     "model_active": ((), "fusionkit/models/error/active"),
     "model_status": ((), "fusionkit/models/error/status"),
     "model_swap": ((), "fusionkit/models/error/swap"),
@@ -320,5 +324,5 @@ def test_key_table_names_real_messages() -> None:
 
 
 def _placeholders(row: KeyRow) -> dict[str, str]:
-    names = ("sensor", "service", "instance", "user", "leaf")
+    names = ("sensor", "service", "instance", "user", "leaf", "name")
     return {n: "*" for n in names if "{" + n + "}" in row.template}

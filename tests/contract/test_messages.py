@@ -412,6 +412,10 @@ def test_type_tags_and_version() -> None:
         "fused_frame": "FusedFrameMsg",
         "fuser_config": "FuserConfigMsg",
         "markers": "MarkerFrameMsg",
+        "fused_markers": "FusedMarkersMsg",
+        "rigid_body": "RigidBodyMsg",
+        "rigid_command": "RigidCommandMsg",
+        "rigid_definitions": "RigidDefinitionsMsg",
     }
     for cls in SAMPLES:
         assert wire(cls)["v"] == SCHEMA_VERSION

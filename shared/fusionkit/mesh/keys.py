@@ -153,6 +153,25 @@ class KeySpace:
         """
         return f"{self.prefix}/fused/users/{_id_or_wildcard('user', user)}"
 
+    def fused_markers(self) -> str:
+        """``{p}/fused/markers``: the fused markers at every tick (FusedMarkersMsg), queryable."""
+        return f"{self.prefix}/fused/markers"
+
+    def fused_rigid(self, name: str = WILDCARD) -> str:
+        """``{p}/fused/rigid/{name}``: one rigid body's pose (RigidBodyMsg), latched and
+        queryable; name: the body's (an id), or ``"*"``."""
+        return f"{self.prefix}/fused/rigid/{_id_or_wildcard('name', name)}"
+
+    def rigid_command(self) -> str:
+        """``{p}/rigid/command``: queryable (the fuser); the payload a RigidCommandMsg, the
+        reply the RigidDefinitionsMsg after it (or a reply error naming what is wrong)."""
+        return f"{self.prefix}/rigid/command"
+
+    def rigid_definitions(self) -> str:
+        """``{p}/rigid/definitions``: the fuser's rigid-body definitions (RigidDefinitionsMsg),
+        latched and queryable."""
+        return f"{self.prefix}/rigid/definitions"
+
     def error_model(self, leaf: str = WILDCARD) -> str:
         """``{p}/models/error/{leaf}``: one of the error model's keys (``*``: all of them)."""
         return f"{self.prefix}/models/error/{_id_or_wildcard('leaf', leaf)}"
@@ -318,6 +337,20 @@ KEY_TABLE: tuple[KeyRow, ...] = (
     ),
     KeyRow("{p}/fused/frame", "FusedFrameMsg", "fuser", ("exporter", "user programs")),
     KeyRow("{p}/fused/users/{user}", "FusedUserMsg", "fuser", ("exporter", "user programs")),
+    KeyRow("{p}/fused/markers", "FusedMarkersMsg", "fuser", ("exporter", "user programs")),
+    KeyRow(
+        "{p}/fused/rigid/{name}",
+        "RigidBodyMsg",
+        "fuser",
+        ("exporter", "user programs", "fusionkit rigid define"),
+    ),
+    KeyRow("{p}/rigid/command", "RigidCommandMsg", "fusionkit rigid define|remove", ("fuser",)),
+    KeyRow(
+        "{p}/rigid/definitions",
+        "RigidDefinitionsMsg",
+        "fuser",
+        ("fusionkit rigid list", "user programs"),
+    ),
     KeyRow(
         "{p}/models/error/active",
         "ModelInfoMsg",

@@ -16,6 +16,8 @@ docstring giving its wire format (all times int nanoseconds of MESH time, positi
   ``registration_command``;
 * :mod:`~fusionkit.mesh.messages.fusion`: ``fused_user``, ``fused_frame``, ``fuser_config``;
 * :mod:`~fusionkit.mesh.messages.markers`: ``markers`` (a sensor's marker candidates);
+* :mod:`~fusionkit.mesh.messages.rigid`: ``fused_markers``, ``rigid_body``, ``rigid_command``,
+  ``rigid_definitions``;
 * :mod:`~fusionkit.mesh.messages.images`: IR + depth image frames, binary (not JSON, so not
   among the types :func:`decode_message` reads).
 
@@ -77,6 +79,13 @@ from fusionkit.mesh.messages.registration import (
     RegistrationMsg,
     RegistrationStateMsg,
 )
+from fusionkit.mesh.messages.rigid import (
+    FusedMarkersMsg,
+    RigidBodyMsg,
+    RigidCommandMsg,
+    RigidDefinition,
+    RigidDefinitionsMsg,
+)
 from fusionkit.mesh.messages.sensors import (
     MAX_BODIES,
     MAX_PERSONS,
@@ -132,6 +141,7 @@ __all__ = [
     "Diversity",
     "ERROR_DECIMALS",
     "FusedFrameMsg",
+    "FusedMarkersMsg",
     "FusedUserMsg",
     "FuserConfigMsg",
     "MarkerFrameMsg",
@@ -145,6 +155,10 @@ __all__ = [
     "RegistrationCommandMsg",
     "RegistrationMsg",
     "RegistrationStateMsg",
+    "RigidBodyMsg",
+    "RigidCommandMsg",
+    "RigidDefinition",
+    "RigidDefinitionsMsg",
     "SensorInfoMsg",
     "ServiceStatsMsg",
     "TruthFrameMsg",
@@ -169,6 +183,10 @@ Message = (
     | FusedFrameMsg
     | FuserConfigMsg
     | MarkerFrameMsg
+    | FusedMarkersMsg
+    | RigidBodyMsg
+    | RigidCommandMsg
+    | RigidDefinitionsMsg
 )
 
 #: Wire ``"type"`` -> message class.
@@ -192,6 +210,10 @@ MESSAGE_TYPES: Mapping[str, type[Message]] = MappingProxyType(
             FusedFrameMsg,
             FuserConfigMsg,
             MarkerFrameMsg,
+            FusedMarkersMsg,
+            RigidBodyMsg,
+            RigidCommandMsg,
+            RigidDefinitionsMsg,
         )
     }
 )
