@@ -163,18 +163,23 @@ class FakeFuser:
         self.pub.undeclare()
 
 
-async def _serving(http: aiohttp.ClientSession, url: str, fuser: FakeFuser) -> None:
-    """Wait until the exporter at ``url`` has a fused frame (fails only without progress)."""
+async def _serving(http: aiohttp.ClientSession, url: str) -> None:
+    """Wait until the exporter at ``url`` has a fused frame; fails 10 s after its last step
+    (no answer -> answering -> a frame), however slowly a loaded machine starts it."""
+    step: list[object] = [None]
 
     async def ready() -> bool:
         try:
             async with http.get(url + "api/v1/health") as r:
-                return r.status == 200 and (await r.json())["frame"] is not None
-        except aiohttp.ClientError:
+                frame = (await r.json()).get("frame") if r.status == 200 else None
+        except aiohttp.ClientError as exc:
+            step[0] = type(exc).__name__
             return False
+        step[0] = (r.status, frame is not None)
+        return frame is not None
 
     await async_wait_until(
-        ready, 10.0, 0.05, what="the exporter's first frame", progress=lambda: fuser.seq
+        ready, 10.0, 0.05, what="the exporter's first frame", progress=lambda: step[0]
     )
 
 
@@ -256,7 +261,7 @@ async def _viewer_in_chromium(tmp_path: Path) -> None:
         try:
             async with Chromium(tmp_path / "chromium") as page:
                 async with run_service("exporter", pair.b, exporter):
-                    await _serving(http, url, fuser)
+                    await _serving(http, url)
                     t0 = time.monotonic()
                     await page.navigate(url)
                     state = await _wait_shown(page)
@@ -277,7 +282,7 @@ async def _viewer_in_chromium(tmp_path: Path) -> None:
                     assert "badFrames" not in state, "every frame of the exporter is drawable"
                     await _check_offline(page, url)
                     await _check_screenshot(page, state["bbox"])
-                    await _check_capture(page, http, url, fuser)
+                    await _check_capture(page, http, url)
                     assert (captures / CAPTURE / "frames.jsonl").is_file()
                     seq_before = fuser.seq
                 # The exporter is gone: the page says so and reconnects when it is back.
@@ -287,12 +292,14 @@ async def _viewer_in_chromium(tmp_path: Path) -> None:
                     what="the page to notice the exporter stopped",
                 )
                 async with run_service("exporter", pair.b, exporter):
+                    # fails 15 s after the page's last step (stream state, a new seq)
+                    seen: dict = {}
                     await async_wait_until(
-                        lambda: _live_after(page, seq_before),
+                        lambda: _live_after(page, seq_before, seen),
                         15.0,
                         0.1,
                         what=f"the page to stream again (a frame after seq {seq_before})",
-                        progress=lambda: fuser.seq,
+                        progress=lambda: (seen.get("stream"), seen.get("seq")),
                     )
                 assert not [e for e in page.errors if e[0] == "exception"], page.errors
         finally:
@@ -333,8 +340,9 @@ async def _wait_shown(page: Chromium) -> dict:
     )
 
 
-async def _live_after(page: Chromium, seq: int) -> bool:
+async def _live_after(page: Chromium, seq: int, seen: dict) -> bool:
     state = await _page_state(page)
+    seen.update(state)
     return state.get("stream") == "live" and int(state.get("seq") or -1) > seq
 
 
@@ -360,59 +368,54 @@ async def _check_offline(page: Chromium, url: str) -> None:
 CAPTURE = "viewer-test"
 
 
-async def _capture_items(page: Chromium) -> list[str]:
-    return await page.evaluate(
-        "[...document.querySelectorAll('#captures li')].map(e => e.textContent)"
-    )
-
-
-async def _check_capture(
-    page: Chromium, http: aiohttp.ClientSession, url: str, fuser: FakeFuser
-) -> None:
+async def _check_capture(page: Chromium, http: aiohttp.ClientSession, url: str) -> None:
     """The panel's start button starts a capture (the API says it records frames), its stop
-    button stops it (the API says finished), and the list shows both states."""
+    button stops it (the API says finished), and the list shows both states. Each wait fails
+    10 s after its last step (the list's text, the capture's frame count)."""
+    items: list = [None]
+    frames: list = [None]
+
+    async def listed(text: str) -> bool:
+        shown = await page.evaluate(
+            "[...document.querySelectorAll('#captures li')].map(e => e.textContent)"
+        )
+        items[0] = tuple(" ".join(i.split()[:2]) for i in shown)  # name and state, no length
+        return text in items[0]
+
+    async def manifest() -> dict:
+        async with http.get(f"{url}api/v1/captures/{CAPTURE}") as r:
+            m = await r.json()
+        frames[0] = m.get("frames")
+        return m
+
+    async def recorded(n: int) -> bool:
+        return ((await manifest()).get("frames") or 0) >= n
+
     await page.evaluate(
         f"document.getElementById('capture-name').value = '{CAPTURE}';"
         "document.getElementById('capture-start').click()"
     )
     await async_wait_until(
-        lambda: _items_with(page, f"{CAPTURE} recording"),
+        lambda: listed(f"{CAPTURE} recording"),
         10.0,
         0.1,
         what="the capture listed as recording",
-        progress=lambda: fuser.seq,
+        progress=lambda: items[0],
     )
-
-    async def manifest() -> dict:
-        async with http.get(f"{url}api/v1/captures/{CAPTURE}") as r:
-            return await r.json()
-
     await async_wait_until(
-        lambda: _frames_at_least(manifest, 10),
-        10.0,
-        0.1,
-        what="10 frames in the capture",
-        progress=lambda: fuser.seq,
+        lambda: recorded(10), 10.0, 0.1, what="10 frames in the capture", progress=lambda: frames[0]
     )
     await page.evaluate("document.querySelector('#captures li button').click()")
     await async_wait_until(
-        lambda: _items_with(page, f"{CAPTURE} finished"),
+        lambda: listed(f"{CAPTURE} finished"),
         10.0,
         0.1,
         what="the capture listed as finished",
-        progress=lambda: fuser.seq,
+        progress=lambda: items[0],
     )
     final = await manifest()
     assert final["state"] == "finished" and final["frames"] >= 10, final
     assert not (await page.evaluate("document.getElementById('capture-error').textContent"))
-
-
-async def _items_with(page: Chromium, text: str) -> bool:
-    return any(item.startswith(text) for item in await _capture_items(page))
-
-
-async def _frames_at_least(manifest, n: int) -> bool:
-    return (await manifest()).get("frames", 0) >= n
 
 
 async def _check_screenshot(page: Chromium, box: str) -> None:
