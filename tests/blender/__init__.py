@@ -1,0 +1,1 @@
+"""Checks that run Debian's Blender (headless) on the project's files."""
