@@ -73,7 +73,8 @@ class FilterSettings:
     unmirror: swap back the left/right labels of a skeleton the SDK mirrored (it assumes a frontal
         user), judged against the user's track or, for a new user, the other sensors (ours).
     kalman_input / kalman_errors / kalman_output: Kalman filters on each sensor's skeletons, on
-        the predicted errors used as weights, and on the fused skeleton.
+        the predicted errors used as weights, and on the fused skeleton; kalman_markers: on
+        each fused marker.
     bone_lengths: hold bones to the user's robust running lengths (Yeung et al.).
     shoulders: align the shoulders through the spine-shoulder joint.
     velocity_limit: no joint moves faster than ``max_speed_m_s``.
@@ -84,6 +85,7 @@ class FilterSettings:
     kalman_input: bool = setting(False, "Kalman filter on each sensor's skeletons")
     kalman_errors: bool = setting(True, "Kalman filter on the predicted errors")
     kalman_output: bool = setting(True, "Kalman filter on the fused skeleton")
+    kalman_markers: bool = setting(True, "Kalman filter on the fused markers")
     bone_lengths: bool = setting(True, "hold bones to the user's running lengths")
     shoulders: bool = setting(False, "align the shoulders through the spine-shoulder joint")
     velocity_limit: bool = setting(True, "no joint faster than max_speed_m_s")
@@ -119,6 +121,10 @@ class FuserSettings:
     correspondence between sensors' users (paper: 10 cm). user_timeout_s: a user unseen this
     long is forgotten (its id is kept through shorter occlusions). depth_bias_m: the depth
     camera's bias toward itself (trunk, girdle, limbs), corrected before fusing.
+    marker_match_threshold_m, marker_timeout_s: the marker fusion's (paper,
+    "User and Marker Handling"; :mod:`fusionkit.markers.fusion`), which shares the approach,
+    weights and outlier settings with the skeletons'; rigid_threshold_m: how close a fused
+    markers' distance must be to a rigid body's connection (:mod:`fusionkit.markers.rigid`).
     """
 
     rate_hz: float = setting(30.0, "output rate", "hz")
@@ -146,6 +152,11 @@ class FuserSettings:
     depth_bias_m: tuple[float, float, float] = setting(
         KINECT_V2_DEPTH_BIAS_M, "depth bias toward the camera: trunk, girdle, limbs", "m"
     )
+    marker_match_threshold_m: float = setting(
+        0.03, "markers: the same marker across sensors and frames", "m"
+    )
+    marker_timeout_s: float = setting(0.5, "markers: an unseen marker keeps its id this long", "s")
+    rigid_threshold_m: float = setting(0.015, "rigid bodies: a connection matches within this", "m")
     filters: FilterSettings = setting(
         None, "the filters' switches (FilterSettings)", default_factory=FilterSettings
     )
@@ -170,6 +181,9 @@ class FuserSettings:
                 f"bone_anchor: expected one of {', '.join(BONE_ANCHORS)}, got {self.bone_anchor!r}"
             )
         _check_range("bone_weight", self.bone_weight, 0.0, 1000.0)
+        _check_range("marker_match_threshold_m", self.marker_match_threshold_m, 0.001, 1.0)
+        _check_range("marker_timeout_s", self.marker_timeout_s, 0.0, 60.0)
+        _check_range("rigid_threshold_m", self.rigid_threshold_m, 0.001, 0.1)
         if self.approach not in APPROACHES:
             raise ValueError(
                 f"approach: expected one of {', '.join(APPROACHES)}, got {self.approach!r}"
