@@ -6,9 +6,11 @@ A client opens a WebSocket (any path on the fused port; ``/sensor/<id>`` or ``?s
 on the sensor port) and sends one-letter text requests; each is answered by one JSON text
 message (:mod:`fusionkit.export.compat`). Fused port: ``"s"`` skeletons (32), ``"m"`` markers
 (4). Sensor port: ``"s"`` the sensor's raw skeletons (32; rated with the predicted errors when
-error-predict runs, else the bodies), ``"m"`` markers (4), ``"b"`` blobs (1024; empty until the
-sensor's markers are on the mesh), ``"t"`` / ``"d"`` threshold / depth images (768 / 8: an
-error reply while no image is on the mesh). Whitespace around a letter is ignored. Anything
+error-predict runs, else the bodies), ``"m"`` its marker candidates (4, camera space) and
+``"b"`` their IR blobs (1024), both empty while the sensor publishes no markers, ``"t"`` /
+``"d"`` the threshold / depth image (768 / 8, base64 PNG: a connection's first image request
+subscribes the sensor's images, so it, and any before an image has arrived, gets an error
+reply: ask again). Whitespace around a letter is ignored. Anything
 else (another letter, longer text, a binary message) gets ``{"type": -1, "error": ...}`` and
 the connection stays open; a message over 64 KiB closes that connection (1009), never the
 server. A request waits only for its own reply: a client that does not read blocks itself.
@@ -24,12 +26,15 @@ from fusionkit.export.compat import (
     error_reply,
     markers_reply,
     raw_skeletons_reply,
+    sensor_blobs,
+    sensor_markers,
     skeletons_reply,
 )
 from fusionkit.mesh.keys import validate_id
-from fusionkit.mesh.messages import BodyFrameMsg, MessageError, RatedFrameMsg
+from fusionkit.mesh.messages import BodyFrameMsg, MarkerFrameMsg, MessageError, RatedFrameMsg
 
 from .api_v1 import json_error
+from .images import ImageFeeds
 from .state import ExporterState, RawFrame
 
 __all__ = ["make_fused_app", "make_sensor_app"]
@@ -111,21 +116,40 @@ def _raw_skeletons(state: ExporterState, sensor: str) -> str:
         return _dumps(error_reply(f"sensor {sensor!r} sent a malformed frame: {exc}", "s"))
 
 
+def _sensor_markers(state: ExporterState, sensor: str, letter: str) -> str:
+    """``"m"`` (markers, camera space) or ``"b"`` (their IR blobs) of the sensor's newest marker
+    frame; empty lists while the sensor has published none."""
+    raw = state.markers.get(sensor)
+    if raw is None:
+        return _dumps(markers_reply() if letter == "m" else blobs_reply())
+
+    def build(payload: bytes) -> dict[str, str]:
+        m = MarkerFrameMsg.decode(payload)
+        return {
+            "m": _dumps(markers_reply(sensor_markers(m))),
+            "b": _dumps(blobs_reply(sensor_blobs(m))),
+        }
+
+    try:
+        return state.decode_raw(raw, build)[letter]
+    except MessageError as exc:
+        return _dumps(error_reply(f"sensor {sensor!r} sent malformed markers: {exc}", letter))
+
+
 def make_sensor_app(state: ExporterState) -> web.Application:
     """The per-sensor compat port: ``/sensor/<id>`` or ``/?sensor=<id>``."""
+    images = ImageFeeds(state)
 
-    def answer(sensor: str, letter: str) -> str | None:
+    def answer(sensor: str, letter: str, wants_images: list[bool]) -> str | None:
         if letter == "s":
             return _raw_skeletons(state, sensor)
-        if letter == "m":
-            return _dumps(markers_reply())
-        if letter == "b":
-            return _dumps(blobs_reply())
+        if letter in ("m", "b"):
+            return _sensor_markers(state, sensor, letter)
         if letter in ("t", "d"):
-            what = "threshold" if letter == "t" else "depth"
-            return _dumps(
-                error_reply(f"no {what} image: no sensor publishes images on the mesh", letter)
-            )
+            if not wants_images[0]:  # this connection asks for images: subscribe them
+                wants_images[0] = True
+                images.acquire(sensor)
+            return images.reply(sensor, letter)
         return None
 
     async def handle(request: web.Request) -> web.StreamResponse:
@@ -144,10 +168,19 @@ def make_sensor_app(state: ExporterState) -> web.Application:
             return json_error(400, "this port speaks WebSocket: connect and send 's'")
         await ws.prepare(request)
         state.stats.count("sensor_clients")
-        await _poll_loop(ws, state, lambda letter: answer(sensor, letter))
+        wants_images = [False]
+        try:
+            await _poll_loop(ws, state, lambda letter: answer(sensor, letter, wants_images))
+        finally:
+            if wants_images[0]:
+                images.release(sensor)
         return ws
 
+    async def close_images(_app: web.Application) -> None:
+        images.close()
+
     app = web.Application()
+    app.on_cleanup.append(close_images)
     app.router.add_get("/sensor/{sensor}", handle)
     app.router.add_get("/", handle)
     return app

@@ -156,7 +156,11 @@ async def main(ctx: ServiceContext, cfg: ExporterConfig) -> None:
     state.alive = AliveWatcher(ctx.session, keys.alive())
     ctx.on_close(state.alive.close)
     if cfg.sensor_ws:
-        raw = ((state.bodies, keys.sensor_bodies()), (state.rated, keys.sensor_rated()))
+        raw = (
+            (state.bodies, keys.sensor_bodies()),
+            (state.rated, keys.sensor_rated()),
+            (state.markers, keys.sensor_markers()),
+        )
         for table, key in raw:
             sub = ctx.subscribe(key, maxlen=64)
             ctx.spawn(_keep_raw(state, table, sub), f"raw {key}")

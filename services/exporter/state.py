@@ -59,6 +59,7 @@ class ExporterState:
     frame_t_received_ns: int | None = None
     bodies: dict[str, RawFrame] = field(default_factory=dict)
     rated: dict[str, RawFrame] = field(default_factory=dict)
+    markers: dict[str, RawFrame] = field(default_factory=dict)
     registration_state: RegistrationStateMsg | None = None
     registrations: dict[str, RegistrationMsg] = field(default_factory=dict)
     service_stats: dict[tuple[str, str], ServiceStatsMsg] = field(default_factory=dict)

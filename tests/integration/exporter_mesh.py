@@ -4,8 +4,10 @@
 the exporter (``meshutil.run_service``, its own session connected to the seed) on free ports,
 and a feeder that publishes fused frames on ``{p}/fused/frame`` at ``rate_hz`` (two standing
 users, ids 1 and 3; user 3 has joints the fuser could not give, NaN) and one sensor's raw
-bodies on ``{p}/sensors/kinect-1/bodies``. The test's own clients (aiohttp) run in the main
-thread, in ``asyncio.run``. Use it as a module-scoped fixture: one mesh for many tests.
+bodies, marker candidates and (small) images on ``{p}/sensors/kinect-1/...``; ``start()``
+returns once the exporter has a fused frame and the sensor's bodies. The test's own clients
+(aiohttp) run in the main thread, in ``asyncio.run``. Use it as a module-scoped fixture: one
+mesh for many tests.
 """
 
 from __future__ import annotations
@@ -22,7 +24,8 @@ from typing import Any, TypeVar
 import numpy as np
 
 from fusionkit.frames import Body, BodyFrame
-from fusionkit.mesh.messages import BodyFrameMsg, FusedFrameMsg, FusedUserMsg
+from fusionkit.mesh.messages import BodyFrameMsg, FusedFrameMsg, FusedUserMsg, MarkerFrameMsg
+from fusionkit.mesh.messages.images import ImageFrameMsg
 from fusionkit.sim.body import DEFAULT_BUILDS, PoseControls, forward_kinematics
 from fusionkit.sim.motion import rest_state
 from fusionkit.skeleton import JOINT_COUNT, JointType
@@ -100,6 +103,34 @@ def _bodies(seq: int) -> BodyFrameMsg:
     return BodyFrameMsg(BodyFrame(SENSOR, seq, time.time_ns(), (body,)), t_sent_ns=time.time_ns())
 
 
+#: The sensor's two marker candidates: camera space (m), error (cm), blob centre (px), area.
+MARKERS = (((0.1, 0.2, 2.0), 0.8, (100.5, 80.25), 49), ((-0.3, 0.0, 3.1), 1.6, (300.0, 200.0), 16))
+#: Its images (small: the port's behaviour does not depend on the size): IR above the marker
+#: threshold in the top-left quarter, depth = 1000 + column (mm).
+IMAGE_SHAPE = (48, 64)
+
+
+def _markers(seq: int) -> MarkerFrameMsg:
+    return MarkerFrameMsg(
+        SENSOR,
+        seq,
+        time.time_ns(),
+        positions=np.array([m[0] for m in MARKERS]),
+        errors_cm=np.array([m[1] for m in MARKERS]),
+        blob_uv=np.array([m[2] for m in MARKERS]),
+        blob_area=np.array([m[3] for m in MARKERS], dtype=np.int64),
+        corona_samples=np.array([10, 10], dtype=np.int64),
+    )
+
+
+def _images(seq: int) -> ImageFrameMsg:
+    h, w = IMAGE_SHAPE
+    ir = np.full(IMAGE_SHAPE, 100, dtype=np.uint16)
+    ir[: h // 2, : w // 2] = 8000
+    depth = np.tile(1000 + np.arange(w, dtype=np.uint16), (h, 1))
+    return ImageFrameMsg(SENSOR, seq, time.time_ns(), ir, depth)
+
+
 class ExporterMesh:
     """See the module doc. ``start()`` / ``stop()``; ``run(coro_fn)`` runs on the mesh loop.
 
@@ -168,19 +199,25 @@ class ExporterMesh:
                 SERVICE, pair.b, partial(exporter_main, cfg=self.cfg), stats_period_s=0.5
             ):
                 pub = self.session.declare_publisher(self.keys.fused_frame())
-                raw = self.session.declare_publisher(self.keys.sensor_bodies(SENSOR))
+                raw = {
+                    "bodies": self.session.declare_publisher(self.keys.sensor_bodies(SENSOR)),
+                    "markers": self.session.declare_publisher(self.keys.sensor_markers(SENSOR)),
+                    "images": self.session.declare_publisher(self.keys.sensor_images(SENSOR)),
+                }
                 await async_wait_until(
                     lambda: pub.matching_status.matching, 30, what="the exporter's subscriber"
                 )
                 await self._wait_http()
                 feeder = asyncio.ensure_future(self._feed(pub, raw))
+                await self._wait_fed()
                 self._ready.set()
                 await self._stop.wait()
                 feeder.cancel()
                 with contextlib.suppress(asyncio.CancelledError):
                     await feeder
                 pub.undeclare()
-                raw.undeclare()
+                for p in raw.values():
+                    p.undeclare()
         finally:
             await close_session(self.session)
 
@@ -195,6 +232,22 @@ class ExporterMesh:
 
         await async_wait_until(up, 30, what="the exporter's HTTP port")
 
+    async def _wait_fed(self) -> None:
+        """Until the exporter has a fused frame and the sensor's raw frames."""
+        import aiohttp
+
+        async with aiohttp.ClientSession() as http:
+
+            async def fed() -> bool:
+                async with http.get(f"{self.http}/api/v1/sensors") as r:
+                    sensors = (await r.json())["sensors"]
+                async with http.get(f"{self.http}/api/v1/frame") as r:
+                    return r.status == 200 and any(s["sensor_id"] == SENSOR for s in sensors)
+
+            await async_wait_until(
+                fed, 30, 0.05, what="the exporter to get frames", progress=lambda: self.published
+            )
+
     async def _feed(self, pub, raw) -> None:
         loop = asyncio.get_running_loop()
         period = 1.0 / self.rate_hz
@@ -208,7 +261,9 @@ class ExporterMesh:
             self.put_times[seq] = time.perf_counter_ns()
             self.put_times.pop(seq - 4096, None)
             pub.put(fused_frame(seq, time.time_ns()).encode())
-            raw.put(_bodies(seq).encode())
+            raw["bodies"].put(_bodies(seq).encode())
+            raw["markers"].put(_markers(seq).encode())
+            raw["images"].put(_images(seq).encode())
             self.published += 1
 
     def put_raw(self, key: str, payload: bytes) -> None:

@@ -16,6 +16,7 @@ import socket
 import time
 
 import aiohttp
+import cv2
 import numpy as np
 import orjson
 import pytest
@@ -23,7 +24,14 @@ from aiohttp import web
 
 from fusionkit.skeleton import JOINT_NAMES
 from fusionkit_services.exporter.service import _listen
-from tests.integration.exporter_mesh import MISSING, SENSOR, ExporterMesh, standing_joints
+from tests.integration.exporter_mesh import (
+    IMAGE_SHAPE,
+    MARKERS,
+    MISSING,
+    SENSOR,
+    ExporterMesh,
+    standing_joints,
+)
 from tests.integration.meshutil import async_wait_until, free_port
 
 pytestmark = [pytest.mark.integration]
@@ -108,14 +116,22 @@ def test_get_frame_is_the_skeleton_reply(mesh):
     assert np.allclose([got["X"], got["Y"], got["Z"]], expect, atol=1e-4)
 
 
-def test_sensor_port_serves_a_sensors_raw_skeleton_and_blobs(mesh):
+def test_sensor_port_serves_a_sensors_raw_skeleton_markers_blobs_and_images(mesh):
     async def poll(path):
         url = f"ws://127.0.0.1:{mesh.cfg.sensor_port}{path}"
         async with aiohttp.ClientSession() as http, http.ws_connect(url) as ws:
-            out = {}
-            for letter in "sbmtdq":
+
+            async def ask(letter: str) -> dict:
                 await ws.send_str(letter)
-                out[letter] = orjson.loads((await ws.receive()).data)
+                return orjson.loads((await ws.receive()).data)
+
+            out = {letter: await ask(letter) for letter in "sbmq"}
+            # the first image request subscribes the sensor's images: ask until one is there
+            for letter in "td":
+                await async_wait_until(
+                    lambda letter=letter: _image(ask(letter), out, letter), 10,
+                    progress=lambda: mesh.published,
+                )  # fmt: skip
             return out
 
     for path in (f"/sensor/{SENSOR}", f"/?sensor={SENSOR}"):
@@ -127,12 +143,44 @@ def test_sensor_port_serves_a_sensors_raw_skeleton_and_blobs(mesh):
         assert list(skel["absoluteRawSkeleton"]) == list(JOINT_NAMES)
         base = skel["absoluteRawSkeleton"]["SpineBase"]
         assert base["trackingState"] == 2 and 2.5 < base["position"]["Z"] < 3.5
-        assert out["b"] == {"type": 1024, "Blobs": []}
-        assert out["m"] == {"type": 4, "Markers": []}
-        for letter in "tdq":
-            assert out[letter]["type"] == -1 and out[letter]["error"]
-    unknown = run(poll("/sensor/kinect-9"))["s"]
+        assert out["m"]["type"] == 4 and len(out["m"]["Markers"]) == len(MARKERS)
+        for got, (pos, err, _uv, _area) in zip(out["m"]["Markers"], MARKERS, strict=True):
+            assert [got["Position"][k] for k in "XYZ"] == list(pos) and got["error_cm"] == err
+        assert out["b"]["type"] == 1024
+        for got, (_p, _e, uv, area) in zip(out["b"]["Blobs"], MARKERS, strict=True):
+            assert (got["Position"]["X"], got["Position"]["Y"]) == uv
+            assert got["Dimensions"] == {"X": area**0.5, "Y": area**0.5}
+        assert out["q"]["type"] == -1 and "'q'" in out["q"]["error"]
+        threshold = cv2.imdecode(np.frombuffer(out["t"], np.uint8), cv2.IMREAD_UNCHANGED)
+        h, w = IMAGE_SHAPE
+        assert threshold.shape == IMAGE_SHAPE and threshold.dtype == np.uint8
+        assert (threshold[: h // 2, : w // 2] == 255).all() and (threshold[h // 2 :] == 0).all()
+        depth = cv2.imdecode(np.frombuffer(out["d"], np.uint8), cv2.IMREAD_UNCHANGED)
+        assert depth.dtype == np.uint16 and (depth[5] == 1000 + np.arange(w)).all()
+    port = mesh.cfg.sensor_port
+    unknown = run(_ask_once(port, "/sensor/kinect-9", "s"))
     assert unknown["type"] == -1 and "kinect-9" in unknown["error"] and SENSOR in unknown["error"]
+    # a sensor without markers: empty lists
+    assert run(_ask_once(port, "/sensor/kinect-9", "m"))["Markers"] == []
+    assert run(_ask_once(port, "/sensor/kinect-9", "b"))["Blobs"] == []
+
+
+async def _image(reply, out: dict, letter: str) -> bool:
+    """Keep the PNG of an image reply (type 768 / 8) in ``out``; False for an error reply."""
+    r = await reply
+    if r["type"] == -1:
+        assert "ask again" in r["error"], r
+        return False
+    assert r["type"] == {"t": 768, "d": 8}[letter]
+    out[letter] = base64.b64decode(r["Frame"])
+    return True
+
+
+async def _ask_once(port: int, path: str, letter: str) -> dict:
+    url = f"ws://127.0.0.1:{port}{path}"
+    async with aiohttp.ClientSession() as http, http.ws_connect(url) as ws:
+        await ws.send_str(letter)
+        return orjson.loads((await ws.receive()).data)
 
 
 # -- the v1 API -------------------------------------------------------------------------------

@@ -6,6 +6,7 @@ from __future__ import annotations
 
 import base64
 
+import cv2
 import numpy as np
 import orjson
 import pytest
@@ -13,7 +14,7 @@ import pytest
 from fusionkit.export import compat
 from fusionkit.export.frame_v1 import Marker
 from fusionkit.frames import Body, BodyFrame
-from fusionkit.mesh.messages import FusedFrameMsg, FusedUserMsg
+from fusionkit.mesh.messages import FusedFrameMsg, FusedUserMsg, MarkerFrameMsg
 from fusionkit.skeleton import JOINT_COUNT, JOINT_NAMES, JointType
 
 QUAT = np.tile([1.0, 0.0, 0.0, 0.0], (JOINT_COUNT, 1))
@@ -97,3 +98,40 @@ def test_markers_blobs_images_and_errors():
         compat.image_reply(32, b"")
     e = compat.error_reply("unknown request 'xyz'", "x" * 100)
     assert e["type"] == -1 and e["error"] and len(e["request"]) == 16
+
+
+def test_a_sensors_marker_candidates_as_markers_and_blobs():
+    m = MarkerFrameMsg(
+        "kinect-1",
+        3,
+        10,
+        positions=np.array([[0.1, 0.2, 2.0], [0.5, 0.5, 3.0]]),
+        errors_cm=np.array([0.5, 1.25]),
+        blob_uv=np.array([[10.0, 20.0], [30.5, 40.0]]),
+        blob_area=np.array([9, 25], dtype=np.int64),
+        corona_samples=np.array([5, 5], dtype=np.int64),
+    )
+    markers = compat.sensor_markers(m)
+    assert [(k.id, k.position, k.error_cm) for k in markers] == [
+        (0, (0.1, 0.2, 2.0), 0.5),
+        (1, (0.5, 0.5, 3.0), 1.25),
+    ]
+    assert compat.sensor_blobs(m) == [
+        compat.Blob(10.0, 20.0, 3.0, 3.0),
+        compat.Blob(30.5, 40.0, 5.0, 5.0),
+    ]
+    assert compat.sensor_markers(MarkerFrameMsg("kinect-1", 0, 0)) == []
+
+
+def test_threshold_and_depth_images_are_pngs_of_the_frame():
+    ir = np.zeros((4, 6), dtype=np.uint16)
+    ir[0, 0], ir[1, 1], ir[2, 2] = 8191, 4200, 4000  # full scale, just over half, just under
+    t = cv2.imdecode(np.frombuffer(compat.threshold_png(ir), np.uint8), cv2.IMREAD_UNCHANGED)
+    assert t.dtype == np.uint8 and t.shape == (4, 6)
+    assert (t[0, 0], t[1, 1], t[2, 2], t[3, 3]) == (255, 255, 0, 0)
+    # a gain of 2 lifts 4000 over the threshold
+    t2 = cv2.imdecode(np.frombuffer(compat.threshold_png(ir, gain=2.0), np.uint8), -1)
+    assert t2[2, 2] == 255
+    depth = np.arange(24, dtype=np.uint16).reshape(4, 6) * 1000
+    d = cv2.imdecode(np.frombuffer(compat.depth_png(depth), np.uint8), cv2.IMREAD_UNCHANGED)
+    assert d.dtype == np.uint16 and (d == depth).all()

@@ -13,7 +13,8 @@ request     type    reply
 ``"m"``     4       ``{"type": 4, "Markers": [{"Position": {"X", "Y", "Z"}, "Id": int,
                     "error_cm": float}]}``
 ``"b"``     1024    ``{"type": 1024, "Blobs": [{"Position": {"X", "Y"},
-                    "Dimensions": {"X", "Y"}}]}`` (per sensor, IR image pixels)
+                    "Dimensions": {"X", "Y"}}]}`` (per sensor, IR image pixels; the
+                    dimensions are the side of a square of the blob's area)
 ``"t"``     768     ``{"type": 768, "Frame": "<base64 PNG>"}`` threshold image (per sensor)
 ``"d"``     8       ``{"type": 8, "Frame": "<base64 PNG>"}`` depth image (per sensor)
 other       -1      ``{"type": -1, "error": "..."}`` (an addition of ours: the original
@@ -41,7 +42,7 @@ import numpy as np
 
 from fusionkit.export.frame_v1 import Marker
 from fusionkit.frames import BodyFrame
-from fusionkit.mesh.messages import FusedFrameMsg, FusedUserMsg
+from fusionkit.mesh.messages import FusedFrameMsg, FusedUserMsg, MarkerFrameMsg
 from fusionkit.skeleton import JOINT_NAMES
 
 __all__ = [
@@ -53,11 +54,15 @@ __all__ = [
     "THRESHOLD_IMAGE",
     "Blob",
     "blobs_reply",
+    "depth_png",
     "error_reply",
     "image_reply",
     "markers_reply",
     "raw_skeletons_reply",
+    "sensor_blobs",
+    "sensor_markers",
     "skeletons_reply",
+    "threshold_png",
 ]
 
 SKELETONS = 32
@@ -156,6 +161,21 @@ def raw_skeletons_reply(
     return {"type": SKELETONS, "Skeletons": skeletons, "sensor": frame.sensor_id}
 
 
+def sensor_markers(frame: MarkerFrameMsg) -> list[Marker]:
+    """A sensor's marker candidates as markers (camera space; ``Id``: the index in the frame,
+    candidates are not tracked over time)."""
+    pos, err = frame.positions.tolist(), frame.errors_cm.tolist()
+    return [Marker(i, (p[0], p[1], p[2]), e) for i, (p, e) in enumerate(zip(pos, err, strict=True))]
+
+
+def sensor_blobs(frame: MarkerFrameMsg) -> list[Blob]:
+    """The IR blobs behind a sensor's marker candidates: centre (u, v) in pixels; the message
+    has each blob's area only, so its dimensions are those of the square of that area."""
+    side = np.sqrt(frame.blob_area.astype(np.float64)).tolist()
+    uv = frame.blob_uv.tolist()
+    return [Blob(u, v, s, s) for (u, v), s in zip(uv, side, strict=True)]
+
+
 def markers_reply(markers: Iterable[Marker] = ()) -> dict[str, Any]:
     """The ``"m"`` reply (type 4): markers in metres (empty until markers are fused)."""
     return {
@@ -180,6 +200,30 @@ def blobs_reply(blobs: Iterable[Blob] = ()) -> dict[str, Any]:
             for b in blobs
         ],
     }
+
+
+def threshold_png(ir: np.ndarray, threshold: int = 128, gain: float = 1.0) -> bytes:
+    """The threshold image of an IR frame, as the marker extraction sees it: the 13-bit IR
+    (H, W) uint16 scaled to 8 bits with ``gain`` (``v8 = min(ir * gain * 255 / 8191, 255)``),
+    white (255) where ``v8 >= threshold``, else black; a PNG."""
+    # v8 = ir * gain * 255 / 8191, clipped to the 8-bit range
+    v8 = np.minimum(np.asarray(ir, dtype=np.float32) * (gain * 255.0 / 8191.0), 255.0)
+    return _png(np.where(v8 >= threshold, 255, 0).astype(np.uint8))
+
+
+def depth_png(depth: np.ndarray) -> bytes:
+    """A depth frame (H, W) uint16 millimetres (0: no depth) as a 16-bit grey PNG (the values
+    unchanged: millimetres)."""
+    return _png(np.ascontiguousarray(depth, dtype=np.uint16))
+
+
+def _png(image: np.ndarray) -> bytes:
+    import cv2
+
+    ok, buf = cv2.imencode(".png", image)
+    if not ok:
+        raise ValueError(f"image: cannot encode {image.dtype} {image.shape} as PNG")
+    return buf.tobytes()
 
 
 def image_reply(kind: int, png: bytes) -> dict[str, Any]:
