@@ -11,7 +11,8 @@ Three OS processes, Zenoh peer mode on tcp/127.0.0.1, multicast off:
   time.time_ns()`` just before it is encoded (``t_ns`` = that minus ``delay_ns``);
 * the exporter, ``python -m fusionkit_services.exporter`` on free ports (its CPU is read from
   /proc around each phase);
-* the clients (multiprocessing, spawned, uvloop): aiohttp WebSocket clients of
+* the clients (multiprocessing, spawned, uvloop; the fanout's over ``--procs`` processes, 4):
+  aiohttp WebSocket clients of
   ``/api/v1/stream`` and, in the same process, a bare Zenoh callback subscriber of the fused key
   (the floor). Both take ``time.time_ns()`` on arrival and parse the JSON for the frame's
   publication time (the WebSocket frame carries ``t_ns + delay_ns``); latency = arrival -
@@ -114,11 +115,14 @@ def _clients(args: dict, conn) -> None:
         d = orjson.loads(sample.payload.to_bytes())
         floor.append((t, t - d["t_published_ns"]))
 
-    sub = session.declare_subscriber(KEYS.fused_frame(), on_sample)
+    sub = session.declare_subscriber(KEYS.fused_frame(), on_sample) if args["floor"] else None
+    conn.send(("ready", None))
+    args = {**args, "t_start": conn.recv()}  # the same start for every client process
     try:
         out = run(_phase(args, floor))
     finally:
-        sub.undeclare()
+        if sub is not None:
+            sub.undeclare()
         session.close()
     conn.send(("ok", out))
 
@@ -144,7 +148,7 @@ async def _phase(args: dict, floor: list) -> dict:
     import aiohttp
 
     http, phase, duration = args["http"], args["phase"], args["duration"]
-    t_start = time.time_ns() + int(WARMUP_S * 1e9)
+    t_start = args["t_start"]
     t_end = t_start + int(duration * 1e9)
     if phase == "rest":
         span = int(duration * 1e9)
@@ -225,20 +229,48 @@ def _exporter(seed: str, http_port: int) -> subprocess.Popen:
     raise BenchError("the exporter did not serve a fused frame within 60 s")
 
 
-def _run_phase(args: dict) -> tuple[dict, dict]:
+def _run_phase(args: dict, procs: int = 1) -> tuple[dict, dict]:
+    """The phase's clients spread over ``procs`` processes (the first one also runs the floor
+    subscriber); they start measuring together, WARMUP_S after all are ready."""
     ctx = mp.get_context("spawn")
-    parent, child = ctx.Pipe(duplex=False)
-    proc = ctx.Process(target=child_main, args=(_clients, args, child))
-    proc.start()
-    child.close()
-    if not parent.poll(args["duration"] * 2 + 180):
-        proc.kill()
-        raise BenchError(f"phase {args['phase']}: no result")
-    status, out = parent.recv()
-    proc.join(30)
-    if status != "ok":
-        raise BenchError(out)
-    return out, out.pop("load")
+    n = args["clients"]
+    shares = [n // procs + (i < n % procs) for i in range(procs)]
+    running = []
+    for i, k in enumerate(shares):
+        parent, child = ctx.Pipe()
+        proc = ctx.Process(
+            target=child_main, args=(_clients, {**args, "clients": k, "floor": i == 0}, child)
+        )
+        proc.start()
+        child.close()
+        running.append((proc, parent))
+    for _proc, parent in running:
+        if not parent.poll(120) or parent.recv()[0] != "ready":
+            raise BenchError(f"phase {args['phase']}: a client process did not start")
+    t_start = time.time_ns() + int(WARMUP_S * 1e9)
+    for _proc, parent in running:
+        parent.send(t_start)
+    outs = []
+    for proc, parent in running:
+        if not parent.poll(args["duration"] * 2 + 180):
+            proc.kill()
+            raise BenchError(f"phase {args['phase']}: no result")
+        status, out = parent.recv()
+        proc.join(30)
+        if status != "ok":
+            raise BenchError(out)
+        outs.append(out)
+    first = outs[0]
+    load = first.pop("load")
+    others = [o.pop("load") for o in outs[1:]]
+    # the other client processes are the benchmark's, not the machine's other load
+    extra = sum(o["clients_cores"] for o in others)
+    load["clients_cores"] = round(load["clients_cores"] + extra, 3)
+    load["other_cores"] = round(max(load["other_cores"] - extra, 0.0), 3)
+    load["client_processes"] = procs
+    if "clients" in first:
+        first["clients"] = [c for o in outs for c in o["clients"]]
+    return first, load
 
 
 def _ms(values) -> dict:
@@ -251,6 +283,9 @@ def main() -> int:
     p.add_argument("--duration", type=float, default=20.0, help="seconds per phase (20)")
     p.add_argument("--clients", type=int, default=100, help="stream clients in fanout (100)")
     p.add_argument("--rest-clients", type=int, default=8, help="concurrent GET loops (8)")
+    p.add_argument(
+        "--procs", type=int, default=4, help="processes the fanout's clients are spread over (4)"
+    )
     p.add_argument("--quick", action="store_true", help="4 s phases, 20 clients, temp dir")
     p.add_argument("--json", type=Path, help="result file (docs/bench-exporter.json)")
     a = p.parse_args()
@@ -279,7 +314,7 @@ def main() -> int:
         out, load = _run_phase({**base, "phase": "latency", "clients": 1})
         res["latency"] = {"floor": _ms(out["floor"]), "ws": _ms(out["clients"][0]), "load": load}
         progress(f"fanout: {a.clients} stream clients")
-        out, load = _run_phase({**base, "phase": "fanout", "clients": a.clients})
+        out, load = _run_phase({**base, "phase": "fanout", "clients": a.clients}, a.procs)
         got = np.array([len(c) for c in out["clients"]])
         n_floor = len(out["floor"])
         res["fanout"] = {
@@ -291,6 +326,7 @@ def main() -> int:
             "share_median": float(np.median(got) / max(n_floor, 1)),
             "starved": int((got < 0.9 * n_floor).sum()),
             "exporter_cores": load["exporter_cores"],
+            "clients_cores": load["clients_cores"],
             "load": load,
         }
         progress(f"rest: {a.rest_clients} concurrent GET loops")
@@ -338,7 +374,8 @@ def _report(res: dict) -> None:
     print(
         f"  each client's share of the floor's {fan['frames_floor']} frames: min "
         f"{fan['share_min']:.1%}, median {fan['share_median']:.1%}; starved (< 90 %): "
-        f"{fan['starved']}; exporter CPU {fan['exporter_cores']:.2f} cores"
+        f"{fan['starved']}; CPU: exporter {fan['exporter_cores']:.2f} cores, the clients "
+        f"{fan['clients_cores']:.2f} ({fan['load']['client_processes']} processes)"
     )
     print(f"REST, {rest['clients']} concurrent clients:")
     for path in ("/frame", "/api/v1/frame"):
