@@ -249,10 +249,15 @@ def test_viewer_in_chromium(tmp_path):
 
 async def _viewer_in_chromium(tmp_path: Path) -> None:
     pair = loopback_pair()
-    port = free_port()
+    port, compat_port = free_port(), free_port()
     url = f"http://127.0.0.1:{port}/"
     captures = tmp_path / "captures"
-    cfg = ExporterConfig(http_port=port, compat=False, sensor_ws=False, capture_dir=str(captures))
+    cfg = ExporterConfig(
+        http_port=port,
+        fusionkit_port=compat_port,
+        sensor_ws=False,
+        capture_dir=str(captures),
+    )
     exporter = partial(main, cfg=cfg)
     async with open_sessions(pair.a) as (session,), aiohttp.ClientSession() as http:
         fuser = FakeFuser(session)
@@ -284,6 +289,7 @@ async def _viewer_in_chromium(tmp_path: Path) -> None:
                     await _check_screenshot(page, state["bbox"])
                     await _check_capture(page, http, url)
                     assert (captures / CAPTURE / "frames.jsonl").is_file()
+                    await _check_compat_client(page, compat_port)
                     seq_before = fuser.seq
                 # The exporter is gone: the page says so and reconnects when it is back.
                 await async_wait_until(
@@ -416,6 +422,57 @@ async def _check_capture(page: Chromium, http: aiohttp.ClientSession, url: str) 
     final = await manifest()
     assert final["state"] == "finished" and final["frames"] >= 10, final
     assert not (await page.evaluate("document.getElementById('capture-error').textContent"))
+
+
+#: A client of the original FusionKit's protocol, as a browser page would write it: poll "s"
+#: and "m" every 30 ms on the fused WebSocket (each request answered before the next), then
+#: GET /frame (same origin as the page). Returns what it got.
+COMPAT_CLIENT_JS = """
+(async (port, polls) => {
+  const ws = new WebSocket(`ws://127.0.0.1:${port}/`);
+  await new Promise((ok, fail) => { ws.onopen = ok; ws.onerror = () => fail(new Error('ws')); });
+  const replies = [];
+  const waits = []; // ms from each request to its reply
+  let answer = null;
+  ws.onmessage = (e) => { replies.push(JSON.parse(e.data)); if (answer) answer(); };
+  for (let i = 0; i < polls; i++) {
+    const got = new Promise((r) => { answer = r; });
+    const t = performance.now();
+    ws.send(i % 2 ? 'm' : 's');
+    await got;
+    waits.push(performance.now() - t);
+    await new Promise((r) => setTimeout(r, 30));
+  }
+  ws.close();
+  const rest = await (await fetch('/frame')).json();
+  const names = (r) => (r.Skeletons || []).map((s) => Object.keys(s.absoluteRawSkeleton));
+  return {
+    waits,
+    replies: replies.map((r) => ({ type: r.type, names: names(r), markers: r.Markers })),
+    rest_type: rest.type, rest_names: names(rest),
+    head: rest.Skeletons[0].absoluteRawSkeleton.Head.position,
+  };
+})
+"""
+
+
+async def _check_compat_client(page: Chromium, port: int, polls: int = 20) -> None:
+    """A FusionKit client in the browser gets skeletons with all 25 joint names and markers,
+    one reply per request at its polling rate, and the same skeleton from GET /frame."""
+    got = await page.evaluate(f"{COMPAT_CLIENT_JS}({port}, {polls})")
+    types = [r["type"] for r in got["replies"]]
+    assert types == [32, 4] * (polls // 2), f"one reply per request, in order: {types}"
+    for r in got["replies"][::2]:
+        assert r["names"] == [list(JOINT_NAMES)], r["names"]
+    assert all(r["markers"] == [] for r in got["replies"][1::2])
+    assert got["rest_type"] == 32 and got["rest_names"] == [list(JOINT_NAMES)]
+    head = _user(0, 0).positions[JointType.Head]
+    assert np.allclose([got["head"][k] for k in "XYZ"], head, atol=1e-3), got["head"]
+    waits = np.array(got["waits"])
+    print(
+        f"viewer: a browser FusionKit client polling s/m every 30 ms: replies after "
+        f"{np.median(waits):.1f} ms median, {waits.max():.1f} ms max ({polls} requests)"
+    )
 
 
 async def _check_screenshot(page: Chromium, box: str) -> None:
