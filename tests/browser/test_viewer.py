@@ -13,10 +13,12 @@ exporter restarts. ``FUSIONKIT_UPDATE_DOCS=1`` saves the screenshot as docs/img/
 from __future__ import annotations
 
 import asyncio
+import glob
 import math
 import os
 import re
 import time
+import tomllib
 from functools import partial
 from pathlib import Path
 
@@ -239,6 +241,22 @@ def test_viewer_bones_are_the_skeletons():
     block = js[js.index("const BONES = [") : js.index("];", js.index("const BONES = ["))]
     pairs = re.findall(r"\['(\w+)', '(\w+)'\]", block)
     assert pairs == [(JOINT_NAMES[a], JOINT_NAMES[b]) for a, b in BONES]
+
+
+def test_viewer_files_ship_as_package_data():
+    """pyproject's package data names every file of the viewer (a wheel holds them; checked once
+    by hand in a built wheel's file list), with setuptools' recursive glob."""
+    tool = tomllib.loads((REPO / "pyproject.toml").read_text())["tool"]["setuptools"]
+    root = REPO / tool["package-dir"]["fusionkit_services"]
+    shipped = {
+        f
+        for pattern in tool["package-data"]["fusionkit_services"]
+        for f in glob.glob(pattern, root_dir=root, recursive=True)
+        if (root / f).is_file()
+    }
+    files = {p.relative_to(root).as_posix() for p in STATIC_DIR.rglob("*") if p.is_file()}
+    assert "exporter/static/vendor/three/LICENSE" in files
+    assert files <= shipped, f"not shipped: {sorted(files - shipped)}"
 
 
 @chromium_missing
