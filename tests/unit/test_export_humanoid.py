@@ -132,6 +132,62 @@ def test_a_curled_hand_tip_bends_the_four_fingers():
     _assert_identity_except(pose, fingers)
 
 
+def _bend(pivot: int, towards, degrees: float) -> np.ndarray:
+    """The T-pose with the limb below ``pivot`` bent rigidly by ``degrees`` from its T-pose
+    direction towards the unit direction ``towards`` (Unity axes)."""
+    p = T_POSE.copy()
+    child = next(c for c in range(JOINT_COUNT) if PARENTS[c] == pivot)
+    aim = (p[child] - p[pivot]) / np.linalg.norm(p[child] - p[pivot])
+    axis = np.cross(aim, towards)
+    return _rotate_limb(
+        Rotation.from_rotvec(np.radians(degrees) * axis / np.linalg.norm(axis)), pivot
+    )
+
+
+def _rotvec_deg(pose, bone: str) -> np.ndarray:
+    return np.degrees(Rotation.from_quat(pose.rotation(bone)).as_rotvec())
+
+
+def test_an_elbow_bent_forward_is_a_hinge_of_the_lower_arm_alone():
+    pose = humanoid_pose(_kinect(_bend(J.ElbowLeft, [0, 0, 1], 90.0)))
+    assert _rotvec_deg(pose, "LeftLowerArm") == pytest.approx([0, 90, 0], abs=1e-6)
+    _assert_identity_except(pose, {"LeftLowerArm"})
+    pose = humanoid_pose(_kinect(_bend(J.ElbowRight, [0, 0, 1], 90.0)))
+    assert _rotvec_deg(pose, "RightLowerArm") == pytest.approx([0, -90, 0], abs=1e-6)
+    _assert_identity_except(pose, {"RightLowerArm"})
+
+
+def test_a_knee_bent_back_is_a_hinge_of_the_lower_leg_alone():
+    pose = humanoid_pose(_kinect(_bend(J.KneeLeft, [0, 0, -1], 70.0)))
+    assert _rotvec_deg(pose, "LeftLowerLeg") == pytest.approx([70, 0, 0], abs=1e-6)
+    _assert_identity_except(pose, {"LeftLowerLeg"})
+
+
+def test_the_elbows_bend_plane_sets_the_upper_arms_roll():
+    """The forearm bent down instead of forward: the upper arm has rolled 90 degrees about its
+    own axis, and the elbow is still a hinge about the same local axis."""
+    pose = humanoid_pose(_kinect(_bend(J.ElbowLeft, [0, -1, 0], 90.0), 40.0))
+    assert _rotvec_deg(pose, "LeftUpperArm") == pytest.approx([90, 0, 0], abs=1e-6)
+    assert _rotvec_deg(pose, "LeftLowerArm") == pytest.approx([0, 90, 0], abs=1e-6)
+    # the hand, carried rigidly, turns back about its own (local x) axis
+    angle, axis = _angle_axis(pose.rotation("LeftHand"))
+    assert angle == pytest.approx(90.0, abs=1e-6) and abs(axis[0]) == pytest.approx(1.0)
+    _assert_identity_except(pose, {"Hips", "LeftUpperArm", "LeftLowerArm", "LeftHand"})
+
+
+def test_the_roll_fades_in_smoothly_as_the_elbow_bends():
+    """Bent down by 0..60 degrees: no roll while nearly straight (10 degrees), all of it from
+    30, continuous and monotone between."""
+    rolls = []
+    for bend in np.arange(0.0, 61.0, 1.0):
+        pose = humanoid_pose(_kinect(_bend(J.ElbowLeft, [0, -1, 0], bend)))
+        rolls.append(_rotvec_deg(pose, "LeftUpperArm")[0])
+    rolls = np.array(rolls)
+    assert np.allclose(rolls[:11], 0.0, atol=1e-6)
+    assert np.allclose(rolls[30:], 90.0, atol=1e-6)
+    assert (np.diff(rolls) >= -1e-9).all() and np.diff(rolls).max() < 12.0
+
+
 def _global_rotations(pose) -> list[Rotation]:
     out: list[Rotation] = []
     index = {b.name: i for i, b in enumerate(BONES)}

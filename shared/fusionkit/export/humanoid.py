@@ -28,14 +28,16 @@ Chest                  SpineShoulder   Neck            ShoulderLeft -> ShoulderR
 Neck                   Neck            Head
 Head                   Head            -               (the Kinect has no head rotation)
 Left/RightShoulder     SpineShoulder   Shoulder*       (clavicle)
-Left/RightUpperArm     Shoulder*       Elbow*
+Left/RightUpperArm     Shoulder*       Elbow*          Elbow* -> Wrist* (the elbow's bend
+                                                       plane; the forearm bends to +z)
 Left/RightLowerArm     Elbow*          Wrist*
 Left/RightHand         Wrist*          Hand*           Wrist* -> Thumb* (the palm's roll)
 Left/RightThumbProx.   Wrist*          Thumb*          (thumb opening, about the palm normal)
 Left/Right{Index,      Hand*           HandTip*        (finger curl; the four fingers alike:
 Middle,Ring,Little}                                    the Kinect's one hand tip)
 Proximal
-Left/RightUpperLeg     Hip*            Knee*
+Left/RightUpperLeg     Hip*            Knee*           Knee* -> Ankle* (the knee's bend
+                                                       plane; the shin bends to -z)
 Left/RightLowerLeg     Knee*           Ankle*
 Left/RightFoot         Ankle*          Foot*
 =====================  ==============  ==============  ==================================
@@ -44,14 +46,19 @@ UpperChest, Toes, Eyes, Jaw and the intermediate and distal finger bones have no
 counterpart and are not produced (a receiver keeps them at its rest pose).
 
 Rotations. :data:`T_POSE` is the Kinect skeleton in the humanoid's T-pose (Unity axes, facing
-+z); each bone's reference aim and twist come from it. A bone's global rotation ``G_b`` maps
-its T-pose directions onto the observed ones:
++z); each bone's reference aim and twist come from it (the straight limbs' bend directions,
+which the T-pose cannot show, are given: elbows bend forward, knees back). A bone's global
+rotation ``G_b`` maps its T-pose directions onto the observed ones:
 
-* with a twist pair: ``G_b = F_obs @ F_ref.T``, F the orthonormal frame (aim, the twist
-  vector's part orthogonal to the aim, their cross product);
-* aim only: ``G_b = S @ G_parent``, S the shortest-arc rotation from ``G_parent @ aim_ref`` to
-  the observed aim (a limb bone's roll about its own axis cannot be seen in three points on it,
-  so it keeps its parent's);
+* the swing: ``S_b = A @ G_parent``, A the shortest-arc rotation from ``G_parent @ aim_ref``
+  to the observed aim;
+* with a twist pair, then the roll about the aim: ``G_b = R(aim, w phi) @ S_b``, phi the
+  angle about the aim from ``S_b @ twist_ref`` to the twist vector's part orthogonal to the aim,
+  w its weight: 1 when the twist vector is at least 30 degrees off the aim, 0 below 10 degrees,
+  smooth between (a nearly straight elbow or knee has no bend plane, and the roll fades to the
+  swing's instead of jumping);
+* aim only, ``G_b = S_b`` (a limb bone's roll about its own axis cannot be seen in the two
+  points on it, so it keeps its parent's);
 * no aim (Head), or a missing / degenerate aim: ``G_b = G_parent`` (identity local rotation).
 
 The local rotation is ``L_b = G_parent.T @ G_b`` (Hips: its global rotation), and the local
@@ -141,14 +148,21 @@ T_POSE: np.ndarray = _t_pose()
 @dataclass(frozen=True)
 class BoneSpec:
     """One humanoid bone: its ``HumanBodyBones`` name, its parent's (None: Hips), the Kinect
-    joint it sits at, the joint it aims at (None: no aim) and the joint pair whose vector sets
-    its roll about the aim (None: keeps its parent's roll)."""
+    joint it sits at, the joint it aims at (None: no aim), the joint pair whose vector sets its
+    roll about the aim (None: keeps its parent's roll) and that vector's direction in the
+    T-pose, orthogonal to the aim (None: taken from :data:`T_POSE`)."""
 
     name: str
     parent: str | None
     joint: int
     aim: int | None = None
     twist: tuple[int, int] | None = None
+    twist_ref: tuple[float, float, float] | None = None
+
+
+#: The T-pose's bend directions of the straight limbs: the forearm bends forward, the shin back.
+_FORWARD = (0.0, 0.0, 1.0)
+_BACK = (0.0, 0.0, -1.0)
 
 
 def _side(side: str) -> tuple[BoneSpec, ...]:
@@ -163,12 +177,19 @@ def _side(side: str) -> tuple[BoneSpec, ...]:
     )
     return (
         BoneSpec(f"{side}Shoulder", "Chest", J.SpineShoulder, j("Shoulder")),
-        BoneSpec(f"{side}UpperArm", f"{side}Shoulder", j("Shoulder"), j("Elbow")),
+        BoneSpec(
+            f"{side}UpperArm",
+            f"{side}Shoulder",
+            j("Shoulder"),
+            j("Elbow"),
+            (j("Elbow"), j("Wrist")),
+            _FORWARD,
+        ),
         BoneSpec(f"{side}LowerArm", f"{side}UpperArm", j("Elbow"), j("Wrist")),
         BoneSpec(f"{side}Hand", f"{side}LowerArm", j("Wrist"), j("Hand"), (j("Wrist"), j("Thumb"))),
         BoneSpec(f"{side}ThumbProximal", f"{side}Hand", j("Wrist"), j("Thumb")),
         *fingers,
-        BoneSpec(f"{side}UpperLeg", "Hips", j("Hip"), j("Knee")),
+        BoneSpec(f"{side}UpperLeg", "Hips", j("Hip"), j("Knee"), (j("Knee"), j("Ankle")), _BACK),
         BoneSpec(f"{side}LowerLeg", f"{side}UpperLeg", j("Knee"), j("Ankle")),
         BoneSpec(f"{side}Foot", f"{side}LowerLeg", j("Ankle"), j("Foot")),
     )
@@ -208,8 +229,9 @@ def _finger_offsets() -> dict[str, tuple[float, float, float]]:
 #: Kinect has no finger bases (a receiver that applies positions keeps the fingers apart).
 FINGER_OFFSETS: dict[str, tuple[float, float, float]] = _finger_offsets()
 
-#: Below this sine of the angle between aim and twist vectors the twist is not used.
-_MIN_TWIST_SINE = 0.15
+#: The roll's weight rises from 0 to 1 between these sines of the twist vector's angle to the
+#: aim (10 and 30 degrees).
+_ROLL_SINES = (np.sin(np.radians(10.0)), 0.5)
 #: Shorter vectors than this (metres) give no direction.
 _MIN_LENGTH = 1e-6
 
@@ -229,15 +251,26 @@ def _unit(v: np.ndarray) -> np.ndarray | None:
     return v / n
 
 
-def _frame(aim: np.ndarray, twist: np.ndarray) -> np.ndarray | None:
-    """The orthonormal frame [aim, twist orthogonalised, aim x twist] as columns (aim unit), or
-    None when the twist is (nearly) parallel to the aim."""
+def _roll(aim: np.ndarray, twist: np.ndarray) -> tuple[float, np.ndarray | None]:
+    """(weight, unit direction) of the twist vector's part orthogonal to the unit ``aim``
+    (weight 0 and None when it is missing or too close to the aim to trust)."""
+    n = float(np.linalg.norm(twist))
     t = twist - (twist @ aim) * aim
-    n = float(np.linalg.norm(t))
-    if not np.isfinite(n) or n < _MIN_TWIST_SINE * float(np.linalg.norm(twist)):
-        return None
-    t = t / n
-    return np.column_stack([aim, t, _cross(aim, t)])
+    m = float(np.linalg.norm(t))
+    if not (np.isfinite(n) and np.isfinite(m)) or n < _MIN_LENGTH:
+        return 0.0, None
+    lo, hi = _ROLL_SINES
+    x = min(max((m / n - lo) / (hi - lo), 0.0), 1.0)
+    w = x * x * (3.0 - 2.0 * x)  # smoothstep: no kink where the roll starts to count
+    return (w, t / m) if w > 0.0 else (0.0, None)
+
+
+def _about(axis: np.ndarray, angle: float) -> np.ndarray:
+    """The rotation matrix of ``angle`` radians about the unit ``axis``."""
+    x, y, z = axis
+    k = np.array([[0.0, -z, y], [z, 0.0, -x], [-y, x, 0.0]])
+    # Rodrigues: R = I + sin(a) K + (1 - cos(a)) K^2
+    return np.eye(3) + np.sin(angle) * k + (1.0 - np.cos(angle)) * (k @ k)
 
 
 def _shortest_arc(a: np.ndarray, b: np.ndarray) -> np.ndarray:
@@ -249,10 +282,67 @@ def _shortest_arc(a: np.ndarray, b: np.ndarray) -> np.ndarray:
             u = _cross(a, np.array([0.0, 1.0, 0.0]))
         u /= np.linalg.norm(u)
         return 2.0 * np.outer(u, u) - np.eye(3)
-    v = _cross(a, b)
-    vx = np.array([[0.0, -v[2], v[1]], [v[2], 0.0, -v[0]], [-v[1], v[0], 0.0]])
+    x, y, z = _cross(a, b)
+    vx = np.array([[0.0, -z, y], [z, 0.0, -x], [-y, x, 0.0]])
     # Rodrigues with sin = |v|, cos = c: R = I + [v]x + [v]x^2 / (1 + c)
     return np.eye(3) + vx + vx @ vx / (1.0 + c)
+
+
+def _references() -> tuple[np.ndarray, np.ndarray]:
+    """(B, 3) each bone's unit T-pose aim and (B, 3) its unit T-pose twist direction,
+    orthogonal to the aim (zeros for a bone without an aim / a twist)."""
+    aims, twists = np.zeros((len(BONES), 3)), np.zeros((len(BONES), 3))
+    for i, b in enumerate(BONES):
+        if b.aim is None:
+            continue
+        v = T_POSE[b.aim] - T_POSE[b.joint]
+        aims[i] = v / np.linalg.norm(v)
+        if b.twist is not None:
+            v = np.array(b.twist_ref) if b.twist_ref else T_POSE[b.twist[1]] - T_POSE[b.twist[0]]
+            v = v - (v @ aims[i]) * aims[i]
+            twists[i] = v / np.linalg.norm(v)
+    return aims, twists
+
+
+_AIM_REFS, _TWIST_REFS = _references()
+_PARENTS = np.array(_PARENT_INDEX, dtype=np.int64)
+_JOINTS = np.array([b.joint for b in BONES], dtype=np.int64)
+#: Each bone's joint's and its parent bone's joint (the root: its own).
+_PARENT_JOINTS = np.where(_PARENTS >= 0, _JOINTS[np.maximum(_PARENTS, 0)], _JOINTS)
+_T_POSE_OFFSETS = T_POSE[_JOINTS] - T_POSE[_PARENT_JOINTS]
+_FINGERS = np.array([b.name in FINGER_OFFSETS for b in BONES])
+_FINGER_OFFSETS = np.array([FINGER_OFFSETS.get(b.name, (0.0, 0.0, 0.0)) for b in BONES])
+
+
+def _global_rotations(p: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """(B, 3, 3) each bone's global rotation relative to the T-pose and (B,) measured, for the
+    joints ``p`` (25, 3) in Unity axes, parents first (see the module doc)."""
+    n = len(BONES)
+    G = np.empty((n, 3, 3))
+    measured = np.zeros(n, dtype=bool)
+    for i, bone in enumerate(BONES):
+        parent = np.eye(3) if _PARENT_INDEX[i] < 0 else G[_PARENT_INDEX[i]]
+        G[i] = parent  # no aim, or a missing one: the parent's rotation
+        if bone.aim is None:  # Head: nothing to measure, by design
+            measured[i] = True
+            continue
+        aim = _unit(p[bone.aim] - p[bone.joint])
+        if aim is None:
+            continue
+        swing = _shortest_arc(parent @ _AIM_REFS[i], aim) @ parent
+        G[i] = swing
+        measured[i] = True
+        if bone.twist is None:
+            continue
+        a, b = bone.twist
+        w, bend = _roll(aim, p[b] - p[a])
+        if bend is None:
+            continue
+        predicted = swing @ _TWIST_REFS[i]  # orthogonal to the aim, as the reference is
+        # phi: the signed angle about the aim from the swing's twist direction to the bend
+        phi = np.arctan2(_cross(predicted, bend) @ aim, predicted @ bend)
+        G[i] = _about(aim, w * phi) @ swing
+    return G, measured
 
 
 @dataclass(frozen=True)
@@ -301,45 +391,19 @@ def humanoid_pose(positions: np.ndarray) -> HumanoidPose | None:
     root = _hips_position(p)
     if root is None:
         return None
-    n = len(BONES)
-    G = np.empty((n, 3, 3))
-    measured = np.zeros(n, dtype=bool)
-    for i, bone in enumerate(BONES):
-        parent = np.eye(3) if _PARENT_INDEX[i] < 0 else G[_PARENT_INDEX[i]]
-        G[i] = parent
-        if bone.aim is None:  # Head: nothing to measure, its parent's rotation by design
-            measured[i] = True
-            continue
-        aim = _unit(p[bone.aim] - p[bone.joint])
-        if aim is None:
-            continue
-        aim_ref = _unit(T_POSE[bone.aim] - T_POSE[bone.joint])
-        assert aim_ref is not None  # the template has no zero-length bone
-        if bone.twist is not None:
-            a, b = bone.twist
-            f_obs = _frame(aim, p[b] - p[a])
-            f_ref = _frame(aim_ref, T_POSE[b] - T_POSE[a])
-            if f_obs is not None and f_ref is not None:
-                G[i] = f_obs @ f_ref.T
-                measured[i] = True
-                continue
-        G[i] = _shortest_arc(parent @ aim_ref, aim) @ parent
-        measured[i] = True
-
-    local = np.empty((n, 3, 3))
-    offsets = np.empty((n, 3))
-    for i, bone in enumerate(BONES):
-        k = _PARENT_INDEX[i]
-        if k < 0:
-            local[i], offsets[i] = G[i], root
-            continue
-        local[i] = G[k].T @ G[i]
-        if bone.name in FINGER_OFFSETS:
-            offsets[i] = FINGER_OFFSETS[bone.name]
-            continue
-        here, there = BONES[k].joint, bone.joint
-        d = p[there] - p[here]
-        offsets[i] = G[k].T @ d if np.isfinite(d).all() else T_POSE[there] - T_POSE[here]
+    G, measured = _global_rotations(p)
+    # the parents' rotations (the root's: none); local = G_parent^T @ G
+    parent = np.tile(np.eye(3), (len(BONES), 1, 1))
+    child = _PARENTS >= 0
+    parent[child] = G[_PARENTS[child]]
+    local = np.einsum("kji,kjl->kil", parent, G)
+    # offsets: G_parent^T @ (p_joint - p_parent_joint), the T-pose's where a joint is missing
+    d = p[_JOINTS] - p[_PARENT_JOINTS]
+    offsets = np.einsum("kji,kj->ki", parent, d)
+    gone = ~np.isfinite(offsets).all(axis=1)
+    offsets[gone] = _T_POSE_OFFSETS[gone]
+    offsets[_FINGERS] = _FINGER_OFFSETS[_FINGERS]
+    offsets[~child] = root
     quats = Rotation.from_matrix(local).as_quat()  # (x, y, z, w)
     quats[quats[:, 3] < 0] *= -1.0
     bad = ~np.isfinite(quats).all(axis=1)
