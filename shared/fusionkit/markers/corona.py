@@ -107,9 +107,9 @@ def corona_depths(
     if not enough.any():
         return Corona(z, count, spread, taken)
     s = s[enough]
-    med = np.nanmedian(s, axis=1, keepdims=True)
+    med = _row_median(s)
     # |s - median| <= max(k * 1.4826 * MAD, floor): 1.4826 MAD is one SD for Gaussian noise
-    mad = np.nanmedian(np.abs(s - med), axis=1, keepdims=True)
+    mad = _row_median(np.abs(s - med))
     lim = np.maximum(p.mad_k * 1.4826 * mad, p.floor_mm)
     inl = np.abs(s - med) <= lim  # NaN compares False
     n = inl.sum(axis=1)
@@ -122,6 +122,15 @@ def corona_depths(
     z[idx[ok]] = mean[ok] / 1000.0
     spread[idx[ok]] = np.sqrt(var[ok]) / 1000.0
     return Corona(z, count, spread, taken)
+
+
+def _row_median(a: np.ndarray) -> np.ndarray:
+    """(B, 1) medians of the rows of ``a`` (B, N), ignoring NaN (each row has a number)."""
+    srt = np.sort(a, axis=1)  # NaN sorts last
+    n = np.sum(~np.isnan(a), axis=1)
+    lo = np.take_along_axis(srt, ((n - 1) // 2)[:, None], axis=1)
+    hi = np.take_along_axis(srt, (n // 2)[:, None], axis=1)
+    return 0.5 * (lo + hi)
 
 
 def back_project(intr: Intrinsics, uv: np.ndarray, z: np.ndarray) -> np.ndarray:

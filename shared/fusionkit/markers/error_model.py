@@ -31,8 +31,10 @@ __all__ = ["FEATURE_NAMES", "FITTED", "MarkerErrorModel", "fit", "marker_feature
 
 FEATURE_NAMES = ("const", "z2", "z4", "z2_per_area", "spread2", "spread2_per_sample", "edge2")
 
-#: Coefficients (m^2 per feature unit) fitted on simulator seeds 100-103 (docs/markers.md).
-FITTED: tuple[float, ...] = (4.0e-6, 2.0e-6, 1.0e-7, 1.0e-5, 1.0, 1.0, 1.0e-5)
+#: Coefficients (m^2 per feature unit) fitted on simulator seeds 100-103, 5 s each, 21076
+#: matched detections (``python -m fusionkit.evaluation.marker_detection --fit --seeds 100 101
+#: 102 103 --duration 5``; docs/markers.md).
+FITTED: tuple[float, ...] = (1.028e-05, 0.0, 0.0, 1.431e-05, 0.0, 0.03778, 2.68e-05)
 
 
 def marker_features(
@@ -49,7 +51,8 @@ def marker_features(
     z = np.asarray(z, float)
     area = np.maximum(np.asarray(area, float), 1.0)
     samples = np.maximum(np.asarray(samples, float), 1.0)
-    spread = np.nan_to_num(np.asarray(spread, float))
+    spread = np.asarray(spread, float)
+    spread = np.where(np.isfinite(spread), spread, 0.0)
     edge = np.clip(1.0 - np.asarray(border_px, float) / 40.0, 0.0, 1.0)
     s2 = spread * spread
     return np.column_stack(

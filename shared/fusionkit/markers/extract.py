@@ -12,9 +12,10 @@ saturate it; the room stays dim. Steps (:func:`extract_blobs`):
 4. circularity from the component's second moments: ``sqrt(l_min / l_max)`` of its pixel
    coordinates' covariance (1 for a disc, about 0.5 for two touching discs); blobs of at most
    ``round_below_px`` pixels are too small to tell and count as round;
-5. sub-pixel centre: the IR-weighted mean of the component grown by three pixels (the blob's
-   graded edge below the threshold counts too), weights ``max(ir - floor, 0)`` with ``floor``
-   the darkest pixel of the grown component (the local background).
+5. sub-pixel centre: the IR-weighted mean over the component's box grown by three pixels, of
+   its own pixels and the unlabelled ones (the blob's graded edge below the threshold counts
+   too; other components are left out), weights ``max(ir - floor, 0)`` with ``floor`` the
+   darkest of those pixels (the local background).
 """
 
 from __future__ import annotations
@@ -91,13 +92,15 @@ def amplified_binary(ir: np.ndarray, params: ExtractParams, keep: np.ndarray | N
 
 #: How far beyond the component its centroid window reaches (px): the blob's graded edge.
 _GROW_PX = 3
-_GROW_KERNEL = cv2.getStructuringElement(cv2.MORPH_ELLIPSE, (2 * _GROW_PX + 1, 2 * _GROW_PX + 1))
 
 
-def _per_label(labels: np.ndarray, values: list[np.ndarray], pix: np.ndarray, n: int):
-    """Sums over each label's pixels ``pix`` (flat indices) of each array in ``values``."""
-    lab = labels.reshape(-1)[pix]
-    return [np.bincount(lab, v, minlength=n) for v in values]
+def _windows(img: np.ndarray, x0: np.ndarray, y0: np.ndarray, k: int) -> np.ndarray:
+    """(B, k, k) windows of ``img`` with top-left corners (x0, y0) (B,), clipped to the image
+    (pixels outside repeat the border; callers mask them)."""
+    H, W = img.shape
+    ys = np.clip(y0[:, None] + np.arange(k)[None, :], 0, H - 1)
+    xs = np.clip(x0[:, None] + np.arange(k)[None, :], 0, W - 1)
+    return img[ys[:, :, None], xs[:, None, :]]
 
 
 def extract_blobs(
@@ -105,66 +108,68 @@ def extract_blobs(
 ) -> Blobs:
     """The blobs of one IR image (H, W) uint16; ``keep``: the mask (uint8, 0 = masked).
 
-    Vectorised over the components: moments and weighted sums by ``np.bincount`` over the
-    bright pixels only (a frame has a few hundred of them)."""
+    After the full-image threshold and components, everything is vectorised over the
+    components that pass the area limits, in one square window each (their box grown by
+    ``_GROW_PX``, as large as the largest): moments, circularity, the weighted centre."""
     params = params or ExtractParams()
     if ir.ndim != 2 or ir.dtype != np.uint16:
         raise ValueError(f"ir: expected a 2-D uint16 image, got {ir.dtype} {ir.shape}")
     H, W = ir.shape
     binary = amplified_binary(ir, params, keep)
     n, labels, stats, _ = cv2.connectedComponentsWithStats(binary, connectivity=8)
-    if n <= 1:
-        return _empty()
-    area = stats[:, cv2.CC_STAT_AREA].astype(np.float64)
-    flat_ir = ir.reshape(-1)
-    # second moments of each component's pixel coordinates -> circularity sqrt(l_min / l_max)
-    pix = np.flatnonzero(binary)
-    ys, xs = np.divmod(pix, W)
-    xs, ys = xs.astype(np.float64), ys.astype(np.float64)
-    sx, sy, sxx, syy, sxy = _per_label(labels, [xs, ys, xs * xs, ys * ys, xs * ys], pix, n)
-    a = np.maximum(area, 1.0)
-    mx, my = sx / a, sy / a
-    cxx, cyy, cxy = sxx / a - mx * mx, syy / a - my * my, sxy / a - mx * my
+    area_all = stats[1:, cv2.CC_STAT_AREA]
+    sized = (area_all >= params.min_area_px) & (area_all <= params.max_area_px)
+    ids = np.flatnonzero(sized) + 1
+    rejected = {"area": int((~sized).sum()), "circularity": 0, "count": 0}
+    if len(ids) == 0:
+        return _empty(rejected)
+    st = stats[ids]
+    g = _GROW_PX
+    k = int(max(st[:, cv2.CC_STAT_WIDTH].max(), st[:, cv2.CC_STAT_HEIGHT].max())) + 2 * g
+    x0 = st[:, cv2.CC_STAT_LEFT] - g
+    y0 = st[:, cv2.CC_STAT_TOP] - g
+    lab = _windows(labels, x0, y0, k)
+    val = _windows(ir, x0, y0, k).astype(np.float64)
+    xs = (x0[:, None] + np.arange(k)[None, :]).astype(np.float64)  # (B, k) columns
+    ys = (y0[:, None] + np.arange(k)[None, :]).astype(np.float64)  # (B, k) rows
+    inside = ((xs >= 0) & (xs < W))[:, None, :] & ((ys >= 0) & (ys < H))[:, :, None]
+    own = (lab == ids[:, None, None]) & inside
+    area = own.sum(axis=(1, 2)).astype(np.float64)
+    # second moments of the component's pixel coordinates -> circularity sqrt(l_min / l_max)
+    ox, oy = own.sum(axis=1), own.sum(axis=2)  # (B, k): pixels per column, per row
+    mx, my = (ox * xs).sum(1) / area, (oy * ys).sum(1) / area
+    cxx = (ox * xs * xs).sum(1) / area - mx * mx
+    cyy = (oy * ys * ys).sum(1) / area - my * my
+    cxy = (own * xs[:, None, :] * ys[:, :, None]).sum(axis=(1, 2)) / area - mx * my
     half_tr = 0.5 * (cxx + cyy)
     root = np.sqrt(np.maximum(0.25 * (cxx - cyy) ** 2 + cxy * cxy, 0.0))
     lam_hi, lam_lo = half_tr + root, np.maximum(half_tr - root, 0.0)
     circ = np.where(lam_hi > 0, np.sqrt(lam_lo / np.maximum(lam_hi, 1e-12)), 1.0)
     circ = np.where(area <= params.round_below_px, 1.0, circ)
-    peak = np.zeros(n)
-    np.maximum.at(peak, labels.reshape(-1)[pix], flat_ir[pix].astype(np.float64))
-    # the graded edge: every pixel within _GROW_PX of a component joins it (the largest label
-    # wins where two grown components meet), weighted by its IR above the local floor
-    grown = cv2.dilate(labels.astype(np.float32), _GROW_KERNEL).astype(np.int64)
-    gpix = np.flatnonzero(grown)
-    glab = grown.reshape(-1)[gpix]
-    gval = flat_ir[gpix].astype(np.float64)
-    floor = np.full(n, np.inf)
-    np.minimum.at(floor, glab, gval)
-    wts = np.maximum(gval - floor[glab], 0.0)
-    gy, gx = np.divmod(gpix, W)
-    sw = np.bincount(glab, wts, minlength=n)
+    peak = np.where(own, val, 0.0).max(axis=(1, 2))
+    # the graded edge: the window's own pixels and the unlabelled ones around them, weighted
+    # by their IR above the window's darkest pixel (the local background)
+    near = (own | (lab == 0)) & inside
+    floor = np.where(near, val, np.inf).min(axis=(1, 2))
+    wts = np.where(near, np.maximum(val - floor[:, None, None], 0.0), 0.0)
+    sw = wts.sum(axis=(1, 2))
     # u = sum(w x) / sum(w), v = sum(w y) / sum(w)
-    u = np.bincount(glab, wts * gx, minlength=n) / np.maximum(sw, 1e-12)
-    v = np.bincount(glab, wts * gy, minlength=n) / np.maximum(sw, 1e-12)
+    u = (wts.sum(axis=1) * xs).sum(1) / np.maximum(sw, 1e-12)
+    v = (wts.sum(axis=2) * ys).sum(1) / np.maximum(sw, 1e-12)
     flat = sw <= 0  # a blob as bright as its surroundings: its pixels' plain mean
     u, v = np.where(flat, mx, u), np.where(flat, my, v)
 
-    ids = np.arange(1, n)
-    sized = (area[ids] >= params.min_area_px) & (area[ids] <= params.max_area_px)
-    round_ = circ[ids] >= params.min_circularity
-    ok = ids[sized & round_]
-    rejected = {
-        "area": int((~sized).sum()),
-        "circularity": int((sized & ~round_).sum()),
-        "count": max(len(ok) - params.max_blobs, 0),
-    }
+    round_ = circ >= params.min_circularity
+    rejected["circularity"] = int((~round_).sum())
+    ok = np.flatnonzero(round_)
+    rejected["count"] = max(len(ok) - params.max_blobs, 0)
     ok = ok[np.argsort(-area[ok], kind="stable")][: params.max_blobs]  # the largest first
     uv = np.column_stack([u[ok], v[ok]])
     border = np.minimum.reduce([uv[:, 0], uv[:, 1], W - 1 - uv[:, 0], H - 1 - uv[:, 1]])
     return Blobs(
         uv=uv,
-        area=stats[ok, cv2.CC_STAT_AREA].astype(np.int64),
-        box=stats[ok, :4].astype(np.int64),
+        area=st[ok, cv2.CC_STAT_AREA].astype(np.int64),
+        box=st[ok, :4].astype(np.int64),
         circularity=circ[ok],
         peak=peak[ok],
         border_px=border,
@@ -172,7 +177,7 @@ def extract_blobs(
     )
 
 
-def _empty() -> Blobs:
+def _empty(rejected: dict[str, int]) -> Blobs:
     z = np.zeros(0)
     return Blobs(
         np.zeros((0, 2)),
@@ -181,5 +186,5 @@ def _empty() -> Blobs:
         z,
         z,
         z,
-        {"area": 0, "circularity": 0, "count": 0},
+        rejected,
     )
