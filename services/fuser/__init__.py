@@ -14,18 +14,27 @@ Subscribes:
   ``{p}/sensors/{sensors}/rated``   ``RatedFrameMsg`` (capture times are mesh time)
   ``{p}/registration/*``            ``RegistrationMsg`` (latched; also queried once at start)
   ``{p}/config/fuser``              ``FuserConfigMsg``: a partial settings dict to apply
+  ``{p}/sensors/{sensors}/markers`` ``MarkerFrameMsg``: marker candidates (``markers.py``)
 Publishes:
   ``{p}/fused/frame``               ``FusedFrameMsg``: every tick
   ``{p}/fused/users/{user_id}``     ``FusedUserMsg`` (latched; ``user_id`` in decimal): every
                                     tick the user is fused; the key goes away (its publisher
                                     and cached value with it) once the user has been gone
                                     ``user_timeout_s``
+  ``{p}/fused/markers``             ``FusedMarkersMsg``: every tick (markers with stable ids)
+  ``{p}/fused/rigid/{name}``        ``RigidBodyMsg`` (latched): every tick the body is found
+  ``{p}/rigid/definitions``         ``RigidDefinitionsMsg`` (latched): at start, after changes
 Answers:
   ``{p}/fused/frame``               the last ``FusedFrameMsg``
   ``{p}/fused/users/{user_id}``     the last ``FusedUserMsg`` of each current user the key matches
   ``{p}/config/fuser``              ``FuserConfigMsg`` with every current setting; a query whose
                                     payload is a ``FuserConfigMsg`` applies it first (a refusal
                                     is a reply error naming the field)
+  ``{p}/fused/markers``, ``{p}/fused/rigid/{name}``, ``{p}/rigid/definitions``: the last ones
+  ``{p}/rigid/command``             a ``RigidCommandMsg`` payload (define / remove / list) applied
+                                    to the definitions (``--rigid-file``, TOML), the reply the
+                                    ``RigidDefinitionsMsg`` after it or an error naming what is
+                                    wrong
   ``{p}/clock``                     ``ClockReplyMsg``: the mesh clock (unless ``--no-clock``)
 Queries (with ``--no-clock``):
   ``{p}/clock``                     every ``--clock-period`` s, best of 8 (docs/clock.md)

@@ -12,6 +12,7 @@ import typing
 from collections.abc import Callable, Mapping
 from dataclasses import dataclass
 from functools import partial
+from pathlib import Path
 from typing import Any
 
 import numpy as np
@@ -41,6 +42,7 @@ from fusionkit.mesh.service import ServiceContext
 from fusionkit.pipeline.placement import usable_transform
 from fusionkit.pipeline.schedule import TickSchedule, delay_ns, fuse_time_ns
 from fusionkit.skeleton import JOINT_COUNT
+from fusionkit_services.fuser.markers import MarkerStage, default_rigid_file
 
 SERVICE = "fuser"
 HOST_CLOCK = "host"
@@ -80,16 +82,20 @@ class FuserConfig(_StartSettings):
     its JSON text in ``FUSIONKIT_FILTERS``, or flags such as ``--no-kalman-output``). Every
     setting can also be changed at run time (``fusionkit fuser config``).
     sensor_filter: which sensors' rated frames to fuse (``*``). clock: host the mesh clock on
-    ``{p}/clock`` (False: poll it every clock_period_s like a capture node).
+    ``{p}/clock`` (False: poll it every clock_period_s like a capture node). rigid_file: the
+    rigid-body definitions (TOML; None: ``default_rigid_file()``, beside the registration).
     """
 
     sensor_filter: str = "*"
     clock: bool = True
     clock_period_s: float = 10.0
+    rigid_file: str | None = None
 
     def __post_init__(self) -> None:
         if self.sensor_filter != "*":
             validate_id("sensor_filter", self.sensor_filter)
+        if self.rigid_file is not None and not self.rigid_file.strip():
+            raise ValueError("rigid_file: must not be empty")
         if not (math.isfinite(self.clock_period_s) and self.clock_period_s > 0):
             raise ValueError(
                 f"clock_period_s: must be a positive number of seconds, got {self.clock_period_s!r}"
@@ -189,6 +195,8 @@ class FuserService:
         self.ctx, self.cfg = ctx, cfg
         self.now_ns = now_ns
         self.fuser = Fuser(cfg.settings())
+        path = Path(cfg.rigid_file) if cfg.rigid_file else default_rigid_file()
+        self.markers = MarkerStage(ctx, cfg.settings(), path)
         self.frame_pub = ctx.publisher(ctx.keys.fused_frame())
         self._user_pubs: dict[int, LatchedPublisher] = {}
         self._user_payloads: dict[int, bytes] = {}
@@ -243,6 +251,7 @@ class FuserService:
             return  # e.g. both the start query's reply and the latched history
         self._registrations[msg.sensor_id] = seen
         self.fuser.set_registration(msg.sensor_id, transform)
+        self.markers.set_registration(msg.sensor_id, transform)
         if old is None or old[:2] != seen[:2] or (old[3] is None) != (matrix is None):
             if msg.sensor_id == msg.main_sensor:
                 use = "the main sensor: its camera frame is the world"
@@ -279,6 +288,7 @@ class FuserService:
         old = self.fuser.settings
         try:
             new = old.updated(dict(changes))
+            self.markers.configure(new)  # it may refuse too (a rigid body made ambiguous)
         except (TypeError, ValueError) as exc:
             self.ctx.stats.count("config_errors")
             self.ctx.log.error(
@@ -362,6 +372,11 @@ class FuserService:
             self._user_payloads[uid] = p
             self._user_seen[uid] = loop_now
         self._forget_users(loop_now, settings.user_timeout_s)
+        try:
+            self.markers.tick(t_fuse, frame.seq, self.now_ns(), loop_now)
+        except Exception as exc:  # the markers' failure costs their tick, not the skeletons'
+            self.ctx.stats.count("errors")
+            self._failed("markers at %d failed: %r", t_fuse, exc, exc_info=True)
         self.ticks += 1
         self.ctx.stats.count("frames_out")
         self.ctx.stats.count("users_out", len(users))
@@ -471,6 +486,7 @@ async def main(ctx: ServiceContext, cfg: FuserConfig) -> None:
     ctx.queryable(ctx.keys.config(SERVICE), svc.answer_config)
     ctx.queryable(ctx.keys.fused_frame(), svc.answer_frame)
     ctx.queryable(ctx.keys.fused_user("*"), svc.answer_users)
+    svc.markers.start(cfg.sensor_filter)
     known = await svc.query_registrations()
     ctx.spawn(svc.registrations(regs), "registrations")
     ctx.spawn(svc.config_puts(configs), "config")
@@ -545,6 +561,7 @@ def build(args) -> partial:
 
     flags = {f.name: getattr(args, f.name, None) for f in SETTINGS_FIELDS if f.name != "filters"}
     flags.update(sensor_filter=args.sensors, clock=args.clock, clock_period_s=args.clock_period)
+    flags.update(rigid_file=getattr(args, "rigid_file", None))
     given = {
         f.name: getattr(args, f"filter_{f.name}")
         for f in dataclasses.fields(FilterSettings)
@@ -575,6 +592,9 @@ def add_arguments(parser) -> None:
         help="do not host the mesh clock; poll it (fusionkit up, compose: mesh-clock hosts it)",
     )
     g.add_argument("--clock-period", type=float, metavar="S", help="clock poll period (10)")
+    g.add_argument(
+        "--rigid-file", metavar="FILE.toml", help="rigid-body definitions (beside the registration)"
+    )
     f = parser.add_argument_group("fuser filters (FilterSettings; also `filters` in --config)")
     for field in dataclasses.fields(FilterSettings):
         _add_setting(f, field, getattr(d.filters, field.name), f"filter_{field.name}")
