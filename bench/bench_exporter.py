@@ -14,9 +14,9 @@ Three OS processes, Zenoh peer mode on tcp/127.0.0.1, multicast off:
 * the clients (multiprocessing, spawned, uvloop; the fanout's over ``--procs`` processes, 4):
   aiohttp WebSocket clients of
   ``/api/v1/stream`` and, in the same process, a bare Zenoh callback subscriber of the fused key
-  (the floor). Both take ``time.time_ns()`` on arrival and parse the JSON for the frame's
-  publication time (the WebSocket frame carries ``t_ns + delay_ns``); latency = arrival -
-  publication. Same clock, same machine: no offset.
+  (the floor). Both take ``time.time_ns()`` on arrival and read the frame's publication time
+  from the head of the JSON (the WebSocket frame carries ``t_ns + delay_ns``); latency =
+  arrival - publication. Same clock, same machine: no offset.
 
 Phases (each after a 2 s warm-up): ``latency`` (1 stream client beside the floor), ``fanout``
 (``--clients`` stream clients, 100: each client's share of the frames the floor got, latency
@@ -32,6 +32,7 @@ import argparse
 import asyncio
 import multiprocessing as mp
 import os
+import re
 import subprocess
 import sys
 import tempfile
@@ -96,6 +97,25 @@ def _publish(session, stop: threading.Event) -> None:
 
 # -- the clients' process -----------------------------------------------------------------------
 
+#: The clients read only the times they need from the head of each message (both JSON
+#: encoders write these members first), so that 100 clients in a few processes cost little.
+_PUBLISHED = re.compile(rb'"t_published_ns":(\d+)')
+_T_NS, _DELAY_NS = re.compile(r'"t_ns":(\d+)'), re.compile(r'"delay_ns":(\d+)')
+
+
+def _published_ns(payload: bytes) -> int:
+    """A fused_frame's publication time (mesh JSON)."""
+    m = _PUBLISHED.search(payload, 0, 200)
+    assert m is not None, payload[:200]
+    return int(m.group(1))
+
+
+def _stream_published_ns(text: str) -> int:
+    """A stream message's publication time: ``t_ns + delay_ns`` (the v1 frame's head)."""
+    t, d = _T_NS.search(text, 0, 200), _DELAY_NS.search(text, 0, 200)
+    assert t is not None and d is not None, text[:200]
+    return int(t.group(1)) + int(d.group(1))
+
 
 def _clients(args: dict, conn) -> None:
     """One phase in a fresh process: the floor subscriber and the phase's clients."""
@@ -112,8 +132,7 @@ def _clients(args: dict, conn) -> None:
 
     def on_sample(sample) -> None:
         t = time.time_ns()
-        d = orjson.loads(sample.payload.to_bytes())
-        floor.append((t, t - d["t_published_ns"]))
+        floor.append((t, t - _published_ns(sample.payload.to_bytes())))
 
     sub = session.declare_subscriber(KEYS.fused_frame(), on_sample) if args["floor"] else None
     conn.send(("ready", None))
@@ -167,9 +186,8 @@ async def _phase(args: dict, floor: list) -> dict:
             async with client.ws_connect(url, compress=0) as ws:
                 async for msg in ws:
                     t = time.time_ns()
-                    d = orjson.loads(msg.data)
                     if t_start <= t < t_end:
-                        lat.append(t - (d["t_ns"] + d["delay_ns"]))
+                        lat.append(t - _stream_published_ns(msg.data))
                     if t >= t_end:
                         return
 
