@@ -135,10 +135,8 @@ def _clients(args: dict, conn) -> None:
         floor.append((t, t - _published_ns(sample.payload.to_bytes())))
 
     sub = session.declare_subscriber(KEYS.fused_frame(), on_sample) if args["floor"] else None
-    conn.send(("ready", None))
-    args = {**args, "t_start": conn.recv()}  # the same start for every client process
     try:
-        out = run(_phase(args, floor))
+        out = run(_phase(args, floor, conn))
     finally:
         if sub is not None:
             sub.undeclare()
@@ -163,35 +161,46 @@ async def _cpu(pid: int, t_start: int, t_end: int) -> dict:
     }
 
 
-async def _phase(args: dict, floor: list) -> dict:
+async def _phase(args: dict, floor: list, conn) -> dict:
+    """Connect the phase's clients, say ready, take the common start time, measure."""
     import aiohttp
 
     http, phase, duration = args["http"], args["phase"], args["duration"]
-    t_start = args["t_start"]
-    t_end = t_start + int(duration * 1e9)
-    if phase == "rest":
-        span = int(duration * 1e9)
-        t_cpu_end = t_end + int(WARMUP_S * 1e9) + span  # both paths
-    else:
-        t_cpu_end = t_end
-    cpu = asyncio.ensure_future(_cpu(args["exporter_pid"], t_start, t_cpu_end))
+    loop = asyncio.get_running_loop()
     async with aiohttp.ClientSession() as client:
+        url = http.replace("http://", "ws://") + "/api/v1/stream"
+        n_ws = 0 if phase == "rest" else args["clients"]
+        sockets = [await client.ws_connect(url, compress=0) for _ in range(n_ws)]
+        per_client: list[list[int]] = [[] for _ in sockets]
+        times: dict[str, int] = {}
+
+        async def stream(ws, lat: list[int]) -> None:
+            """Read every frame (also before the window, so nothing piles up); keep the
+            latencies of those that arrive in it."""
+            async with ws:
+                async for msg in ws:
+                    t = time.time_ns()
+                    if "start" in times and times["start"] <= t < times["end"]:
+                        lat.append(t - _stream_published_ns(msg.data))
+                    if "end" in times and t >= times["end"]:
+                        return
+
+        readers = [
+            asyncio.ensure_future(stream(ws, lat))
+            for ws, lat in zip(sockets, per_client, strict=True)
+        ]
+        conn.send(("ready", None))
+        # the same start for every client process, WARMUP_S after all were ready
+        t_start = await loop.run_in_executor(None, conn.recv)
+        t_end = t_start + int(duration * 1e9)
+        times.update(start=t_start, end=t_end)
+        span = int(duration * 1e9)
+        t_cpu_end = t_end + int(WARMUP_S * 1e9) + span if phase == "rest" else t_end
+        cpu = asyncio.ensure_future(_cpu(args["exporter_pid"], t_start, t_cpu_end))
         if phase == "rest":
             out = await _rest(client, http, args["clients"], t_start, t_end)
             return {**out, "load": await cpu}
-        per_client: list[list[int]] = [[] for _ in range(args["clients"])]
-
-        async def stream(lat: list[int]) -> None:
-            url = http.replace("http://", "ws://") + "/api/v1/stream"
-            async with client.ws_connect(url, compress=0) as ws:
-                async for msg in ws:
-                    t = time.time_ns()
-                    if t_start <= t < t_end:
-                        lat.append(t - _stream_published_ns(msg.data))
-                    if t >= t_end:
-                        return
-
-        await asyncio.gather(*(stream(lat) for lat in per_client))
+        await asyncio.gather(*readers)
     window = [lat for t, lat in floor if t_start <= t < t_end]
     return {"floor": window, "clients": per_client, "load": await cpu}
 
