@@ -8,17 +8,17 @@ three markers of one body may form the triangle of three markers of another.
 
 Per frame (:meth:`RigidBodyTracker.solve`) for every body, with D the fused markers' distances:
 
-1. each definition marker i is scored against each fused marker a by how many of its
-   connections (i, j) a has, i.e. some fused marker c with |D[a, c] - d_ij| < threshold, and
-   the mean deviation of those (the paper's confidence);
-2. an assignment (Hungarian) of definition markers to fused markers by score, deviation and
-   the body's assignment of the last frame (fused marker ids are stable), then a consistency
-   check over every assigned pair: the marker with the most connections off by more than the
-   threshold is dropped until all agree; at least three markers must remain;
+1. every fused pair (a, c) with |D[a, c] - d_ij| < threshold is a candidate for connection
+   (i, j), its deviation kept (the paper's confidence);
+2. hypotheses: the body's markers of the last frame where they still agree (fused marker ids
+   are stable), and every triangle of the definition matched by three fused markers whose
+   three distances all match; each extended to the body's other markers by the fused marker
+   with all its connections to the assigned ones. The best hypothesis has the most markers,
+   then is the last frame's, then has the least deviation; at least three markers;
 3. bodies claim markers in order of confidence; a body whose markers another body claimed is
    solved again without them, so two bodies never share (or swap) a marker;
-4. the pose by weighted Kabsch (:func:`fusionkit.geometry.kabsch`, weights 1 / e^2 of the
-   markers' predicted errors) of the definition onto the fused markers.
+4. the pose by weighted Kabsch (as :func:`fusionkit.geometry.kabsch`, weights 1 / e^2 of the
+   markers' predicted errors) of the definition onto the fused markers, batched over bodies.
 
 A body of n >= 4 markers keeps its identity and pose through the loss of any one marker (three
 markers still have two connections each); a body of 3 needs all three.
@@ -34,9 +34,8 @@ from itertools import combinations
 
 import numpy as np
 import numpy.typing as npt
-from scipy.optimize import linear_sum_assignment
 
-from fusionkit.geometry import kabsch, matrix_to_quat
+from fusionkit.geometry import matrix_to_quat
 
 __all__ = [
     "MAX_BODY_MARKERS",
@@ -55,9 +54,6 @@ MAX_BODY_MARKERS = 16
 NAME_RE = re.compile(r"[A-Za-z0-9][A-Za-z0-9_.-]{0,63}")
 #: Predicted errors are floored here before they weight a marker (cm).
 _ERROR_FLOOR_CM = 0.5
-_BIG = 1e6
-#: The Hungarian cost's bonus for keeping last frame's marker (in connections matched).
-_CONTINUITY_BONUS = 0.5
 
 
 @dataclass(frozen=True, eq=False)
@@ -192,45 +188,129 @@ class _Match:
         return int((self.index >= 0).sum())
 
 
+class _Connections:
+    """Which fused marker pairs have which connection of a body: for the body's connection
+    (i, j), ``edge(i, j)[a, c]`` says |D[a, c] - d_ij| < threshold (a for i, c for j)."""
+
+    def __init__(self, d: np.ndarray, D: np.ndarray, thr: float):
+        n = len(d)
+        iu, ju = np.triu_indices(n, 1)
+        # dev[c, a, b] = |D[a, b] - d_c|: how far fused pair (a, b) is from connection c
+        self.dev = np.abs(D[None] - d[iu, ju][:, None, None])
+        self.E = self.dev < thr
+        self.index = np.zeros((n, n), dtype=np.int64)
+        self.index[iu, ju] = self.index[ju, iu] = np.arange(len(iu))
+
+    def edge(self, i: int, j: int) -> np.ndarray:
+        c = self.E[self.index[i, j]]
+        return c if i < j else c.T
+
+    def deviation(self, i: int, j: int) -> np.ndarray:
+        c = self.dev[self.index[i, j]]
+        return c if i < j else c.T
+
+
+def _extend(cn: _Connections, index: np.ndarray) -> np.ndarray:
+    """The hypothesis ``index`` (n,) (fused marker per definition marker, -1 none) with every
+    missing definition marker given the free fused marker that has its connections to all the
+    assigned ones (the smallest summed deviation), where there is one."""
+    index = index.copy()
+    for m in np.flatnonzero(index < 0):
+        have = np.flatnonzero(index >= 0)
+        ok = np.ones(cn.E.shape[1], dtype=bool)
+        cost = np.zeros(cn.E.shape[1])
+        for i in have:
+            ok &= cn.edge(m, i)[:, index[i]]
+            cost += cn.deviation(m, i)[:, index[i]]
+        ok[index[have]] = False
+        if ok.any():
+            index[m] = int(np.argmin(np.where(ok, cost, np.inf)))
+    return index
+
+
+def _rms(d: np.ndarray, D: np.ndarray, index: np.ndarray) -> float:
+    """The rms deviation (m) of the assigned markers' distances from their connections."""
+    used = np.flatnonzero(index >= 0)
+    a = index[used]
+    iu = np.triu_indices(len(used), 1)
+    err = np.abs(D[np.ix_(a, a)] - d[np.ix_(used, used)])[iu]
+    return float(np.sqrt(np.mean(err**2)))
+
+
+def _consistent(cn: _Connections, index: np.ndarray) -> np.ndarray:
+    """``index`` with the marker that breaks most connections dropped until all agree."""
+    index = index.copy()
+    while True:
+        used = np.flatnonzero(index >= 0)
+        bad = np.array(
+            [
+                [not cn.edge(i, j)[index[i], index[j]] if i != j else False for j in used]
+                for i in used
+            ]
+        ).reshape(len(used), len(used))
+        if not bad.any():
+            return index
+        index[used[int(np.argmax(bad.sum(1)))]] = -1
+
+
 def _identify(
-    d: np.ndarray, D: np.ndarray, thr: float, prior: np.ndarray
+    d: np.ndarray, D: np.ndarray, thr: float, prior: np.ndarray, max_per_triangle: int = 8
 ) -> tuple[np.ndarray, float]:
     """Definition distances d (n, n), fused distances D (N, N) (inf on the diagonal and for
     markers not allowed), prior (n,) last frame's fused index per marker (-1: none) ->
-    (index (n,) per definition marker, -1 unmatched; rms connection deviation m)."""
+    (index (n,) per definition marker, -1 unmatched; rms connection deviation m).
+
+    Hypotheses: last frame's markers where they still agree, then every triangle of the
+    definition matched by three fused markers (the pairs with connection (i, j), then a third
+    with (i, k) and (j, k): ``max_per_triangle`` of them, least deviation first), each extended
+    to the body's other markers (:func:`_extend`). The best has the most markers, then is last
+    frame's, then has the least rms deviation. No triangle is tried when last frame's markers
+    all still agree; triangles stop once a hypothesis has every marker.
+    """
     n, N = len(d), len(D)
     none = np.full(n, -1)
     if N < 3:
         return none, math.inf
-    # dev[i, j, a] = min_c |D[a, c] - d[i, j]|: how well fused marker a has connection (i, j)
-    dev = np.abs(D[None, None] - d[:, :, None, None]).min(-1)
-    match = dev < thr
-    match[np.arange(n), np.arange(n)] = False
-    score = match.sum(1)  # (n, N) connections of i that a has
-    mean_dev = np.where(match, dev, 0.0).sum(1) / np.maximum(score, 1)
-    # cost: fewer connections matched cost more, then deviation, then a change of marker
-    cost = -score + 0.5 * mean_dev / thr
-    rows = np.flatnonzero(prior >= 0)
-    cost[rows, prior[rows]] -= _CONTINUITY_BONUS
-    cost = np.where(score >= 2, cost, _BIG)
-    r, c = linear_sum_assignment(cost)
-    index = none.copy()
-    ok = cost[r, c] < _BIG / 2
-    index[r[ok]] = c[ok]
-    # consistency over every assigned pair: drop the worst marker until all agree
-    while True:
-        used = np.flatnonzero(index >= 0)
-        if len(used) < 3:
-            return none, math.inf
-        a = index[used]
-        err = np.abs(D[np.ix_(a, a)] - d[np.ix_(used, used)])
-        np.fill_diagonal(err, 0.0)
-        bad = err >= thr
-        if not bad.any():
-            iu = np.triu_indices(len(used), 1)
-            return index, float(np.sqrt(np.mean(err[iu] ** 2)))
-        worst = np.lexsort((err.sum(1), bad.sum(1)))[-1]
-        index[used[worst]] = -1
+    cn = _Connections(d, D, thr)
+    best: tuple[int, int, float] = (0, 0, -math.inf)
+    best_index = none
+    hypotheses: list[tuple[np.ndarray, int]] = []
+    if (prior >= 0).sum() >= 3:
+        kept = _consistent(cn, prior)
+        if (kept >= 0).sum() >= 3:
+            hypotheses.append((_extend(cn, kept), 1))
+    for h, is_prior in hypotheses:
+        key = (int((h >= 0).sum()), is_prior, -_rms(d, D, h))
+        if key > best:
+            best, best_index = key, h
+    # last frame's markers all still agree (and any back in view are added): the same body
+    if best[0] == n or (hypotheses and best[0] >= int((prior >= 0).sum())):
+        return best_index, -best[2]
+    for i, j, k in combinations(range(n), 3):
+        a, c = np.nonzero(cn.edge(i, j))
+        if not len(a):
+            continue
+        third = cn.edge(i, k)[a] & cn.edge(j, k)[c]  # (P, N)
+        p, e = np.nonzero(third)
+        if not len(p):
+            continue
+        dev = (
+            cn.deviation(i, j)[a[p], c[p]]
+            + cn.deviation(i, k)[a[p], e]
+            + cn.deviation(j, k)[c[p], e]
+        )
+        for q in np.argsort(dev)[:max_per_triangle]:
+            h = none.copy()
+            h[[i, j, k]] = a[p[q]], c[p[q]], e[q]
+            h = _extend(cn, h)
+            key = (int((h >= 0).sum()), 0, -_rms(d, D, h))
+            if key > best:
+                best, best_index = key, h
+        if best[0] == n:
+            break
+    if best[0] < 3:
+        return none, math.inf
+    return best_index, -best[2]
 
 
 class RigidBodyTracker:
@@ -322,38 +402,58 @@ class RigidBodyTracker:
                 continue
             claimed[idx] = True
             found[best.body] = best
-        out = []
         self._last = {}
+        matched = []
         for k, b in enumerate(self._defs):
             m = found.get(k)
-            if m is None:
-                continue
-            self._last[b.name] = np.where(m.index >= 0, ids[np.maximum(m.index, 0)], -1)
-            out.append(self._pose(b, m, ids, X, e))
-        return out
+            if m is not None:
+                self._last[b.name] = np.where(m.index >= 0, ids[np.maximum(m.index, 0)], -1)
+                matched.append((b, m))
+        return self._poses(matched, ids, X, e)
 
-    def _pose(
-        self, b: RigidBodyDefinition, m: _Match, ids: np.ndarray, X: np.ndarray, e: np.ndarray
-    ) -> RigidBodyPose:
-        used = np.flatnonzero(m.index >= 0)
-        a = m.index[used]
-        ea = np.maximum(np.where(np.isfinite(e[a]), e[a], 10.0), _ERROR_FLOOR_CM)
-        # weights w_i = 1 / e_i^2 (inverse variance)
-        R, t = kabsch(b.points[used], X[a], 1.0 / ea**2)
-        res = np.linalg.norm(b.points[used] @ R.T + t - X[a], axis=-1)
-        residual_cm = float(np.sqrt(np.mean(res**2))) * 100.0
-        # e_f^2 = (sum_i e_i^-2)^-1 + residual^2: the markers' combined error and the misfit
-        error_cm = math.sqrt(1.0 / float(np.sum(ea**-2.0)) + residual_cm**2)
-        marker_ids = np.where(m.index >= 0, ids[np.maximum(m.index, 0)], -1).astype(np.int64)
-        return RigidBodyPose(
-            b.name,
-            t,
-            matrix_to_quat(R),
-            error_cm,
-            marker_ids,
-            float(np.clip(1.0 - m.rms_dev / self.threshold_m, 0.0, 1.0)),
-            residual_cm,
-        )
+    def _poses(
+        self,
+        matched: list[tuple[RigidBodyDefinition, _Match]],
+        ids: np.ndarray,
+        X: np.ndarray,
+        e: np.ndarray,
+    ) -> list[RigidBodyPose]:
+        """Every found body's pose: the weighted Kabsch fit of :func:`fusionkit.geometry.kabsch`
+        (see there for the derivation), its SVDs and quaternions batched over the bodies."""
+        if not matched:
+            return []
+        fits = []
+        for b, m in matched:
+            used = np.flatnonzero(m.index >= 0)
+            P, Q = b.points[used], X[m.index[used]]
+            ea = m.index[used]
+            ea = np.maximum(np.where(np.isfinite(e[ea]), e[ea], 10.0), _ERROR_FLOOR_CM)
+            # weights w_i = 1 / e_i^2 (inverse variance), normalised: sum w_i = 1
+            w = ea**-2.0 / np.sum(ea**-2.0)
+            c_P, c_Q = w @ P, w @ Q
+            # H = sum w_i (p_i - c_P)(q_i - c_Q)^T
+            H = (P - c_P).T @ ((Q - c_Q) * w[:, None])
+            fits.append((P, Q, ea, c_P, c_Q, H))
+        U, _, Vt = np.linalg.svd(np.stack([f[5] for f in fits]))
+        V = np.swapaxes(Vt, 1, 2)
+        # R = V diag(1, 1, d) U^T, d = sign(det(V U^T)) against a reflection
+        d = np.sign(np.linalg.det(V @ np.swapaxes(U, 1, 2)))
+        d[d == 0] = 1.0
+        S = np.tile(np.eye(3), (len(fits), 1, 1))
+        S[:, 2, 2] = d
+        Rs = V @ S @ np.swapaxes(U, 1, 2)
+        quats = matrix_to_quat(Rs)
+        out = []
+        for (b, m), (P, Q, ea, c_P, c_Q, _), R, q in zip(matched, fits, Rs, quats, strict=True):
+            t = c_Q - R @ c_P  # t = c_Q - R c_P
+            res = np.linalg.norm(P @ R.T + t - Q, axis=-1)
+            residual_cm = float(np.sqrt(np.mean(res**2))) * 100.0
+            # e_f^2 = (sum_i e_i^-2)^-1 + residual^2: the markers' combined error and the misfit
+            error_cm = math.sqrt(1.0 / float(np.sum(ea**-2.0)) + residual_cm**2)
+            marker_ids = np.where(m.index >= 0, ids[np.maximum(m.index, 0)], -1).astype(np.int64)
+            confidence = float(np.clip(1.0 - m.rms_dev / self.threshold_m, 0.0, 1.0))
+            out.append(RigidBodyPose(b.name, t, q, error_cm, marker_ids, confidence, residual_cm))
+        return out
 
 
 def _margin(defn: RigidBodyDefinition, others: Iterable[RigidBodyDefinition]) -> float:
