@@ -201,11 +201,11 @@ class _Connections:
         self.index = np.zeros((n, n), dtype=np.int64)
         self.index[iu, ju] = self.index[ju, iu] = np.arange(len(iu))
 
-    def edge(self, i: int, j: int) -> np.ndarray:
+    def edge(self, i: int | np.integer, j: int | np.integer) -> np.ndarray:
         c = self.E[self.index[i, j]]
         return c if i < j else c.T
 
-    def deviation(self, i: int, j: int) -> np.ndarray:
+    def deviation(self, i: int | np.integer, j: int | np.integer) -> np.ndarray:
         c = self.dev[self.index[i, j]]
         return c if i < j else c.T
 
