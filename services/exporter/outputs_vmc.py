@@ -1,12 +1,14 @@
 """The VMC output: one fused user drives an avatar over OSC (VSeeFace, EVMC4U, VMC4UE, VMC4B).
 
 ``--vmc`` turns it on (``--vmc-target HOST:PORT`` too; default 127.0.0.1:39539, the
-Marionette's usual port). ``--vmc-user ID`` picks the user who drives the avatar; without it,
-the lowest user id present in each frame does (so the avatar follows whoever remains when
-that person leaves). A frame without that user sends only ``/VMC/Ext/OK`` with tracking status
-0 and ``/VMC/Ext/T``. The messages and bones are :mod:`fusionkit.export.vmc`'s and
-:mod:`fusionkit.export.humanoid`'s; the datagrams are OSC bundles built with python-osc, at
-most ``--vmc-max-bytes`` (1472) each.
+Marionette's usual port). ``--vmc-user ID`` picks the user who drives the avatar. Without it
+the avatar follows one person (:class:`Driver`): the lowest user id present when it needs a
+driver, kept while that id is present; when it disappears, the user nearest to where it was
+last (within :data:`SAME_PERSON_M`: the same person under a new id, as the fuser gives after
+an occlusion) takes over, else again the lowest id present. A frame without a driver sends
+only ``/VMC/Ext/OK`` with tracking status 0 and ``/VMC/Ext/T``. The messages and bones are
+:mod:`fusionkit.export.vmc`'s and :mod:`fusionkit.export.humanoid`'s; the datagrams are OSC
+bundles built with python-osc, at most ``--vmc-max-bytes`` (1472) each.
 
 One bundle set per fused frame, at the fuser's rate; the conversion (about 1 to 10 ms by the
 machine's load) runs in the output's own worker thread on the newest frame only (drop-old,
@@ -23,25 +25,31 @@ import time
 from concurrent.futures import ThreadPoolExecutor
 from typing import Any
 
+import numpy as np
+
 from fusionkit.export.humanoid import humanoid_pose
 from fusionkit.export.vmc import DEFAULT_MAX_BYTES, VMC_PORT, encode_bundles, vmc_messages
 from fusionkit.mesh.messages import FusedFrameMsg, FusedUserMsg
+from fusionkit.skeleton import JointType
 
 from .output import LatestSlot
 from .outputs_udp import MAX_UDP_PAYLOAD, DatagramSender, parse_target
 
 __all__ = [
     "DEFAULT_VMC_TARGET",
+    "SAME_PERSON_M",
+    "Driver",
     "VmcOutput",
     "add_arguments",
     "check_options",
-    "driving_user",
     "flags",
 ]
 
 log = logging.getLogger(__name__)
 
 DEFAULT_VMC_TARGET = f"127.0.0.1:{VMC_PORT}"
+#: A new id this near (metres, SpineBase) to where the driver was last is the same person.
+SAME_PERSON_M = 0.5
 #: The smallest bundle size accepted: a bundle must hold the longest single message.
 MIN_MAX_BYTES = 256
 
@@ -94,12 +102,54 @@ def flags(args: argparse.Namespace) -> dict[str, Any]:
     }
 
 
-def driving_user(frame: FusedFrameMsg, user_id: int | None) -> FusedUserMsg | None:
-    """The user who drives the avatar: ``user_id`` if present, else None; without an id the
-    lowest id present (None for a frame without users)."""
-    if user_id is not None:
-        return next((u for u in frame.users if u.user_id == user_id), None)
-    return min(frame.users, key=lambda u: u.user_id, default=None)
+def _root(user: FusedUserMsg) -> np.ndarray | None:
+    """Where the user is: SpineBase, else the mean of the joints present (None: none)."""
+    p = user.positions
+    if np.isfinite(p[JointType.SpineBase]).all():
+        return np.asarray(p[JointType.SpineBase])
+    present = np.isfinite(p).all(axis=1)
+    return p[present].mean(axis=0) if present.any() else None
+
+
+class Driver:
+    """Who drives the avatar, frame by frame (see the module doc).
+
+    user_id: a fixed user (None: follow one person). ``current``: the driving id, ``last``:
+    where the driver was last seen (metres, world frame).
+    """
+
+    def __init__(self, user_id: int | None = None):
+        self.user_id = user_id
+        self.current: int | None = user_id
+        self.last: np.ndarray | None = None
+        self.changes = 0
+
+    def choose(self, frame: FusedFrameMsg) -> FusedUserMsg | None:
+        """The driving user of ``frame`` (None: nobody drives it)."""
+        by_id = {u.user_id: u for u in frame.users}
+        if self.user_id is not None:
+            return by_id.get(self.user_id)
+        user = by_id.get(self.current) if self.current is not None else None
+        if user is None and by_id:
+            user = self._successor(frame) or by_id[min(by_id)]
+            self.changes += self.current is not None
+            self.current = user.user_id
+        if user is not None:
+            root = _root(user)
+            self.last = root if root is not None else self.last
+        return user
+
+    def _successor(self, frame: FusedFrameMsg) -> FusedUserMsg | None:
+        """The user nearest to where the driver was last, if within SAME_PERSON_M."""
+        if self.last is None:
+            return None
+        best, best_d = None, SAME_PERSON_M
+        for u in frame.users:
+            root = _root(u)
+            d = float(np.linalg.norm(root - self.last)) if root is not None else np.inf
+            if d <= best_d:
+                best, best_d = u, d
+        return best
 
 
 class VmcOutput:
@@ -119,6 +169,7 @@ class VmcOutput:
     ):
         check_options(f"{target[0]}:{target[1]}", user_id, max_bytes)
         self.user_id, self.max_bytes = user_id, max_bytes
+        self.driver = Driver(user_id)  # used by the worker thread only
         self.sender = DatagramSender(*target, "--vmc-target")
         self._slot: LatestSlot[FusedFrameMsg] = LatestSlot()
         self._task: asyncio.Task | None = None
@@ -150,6 +201,7 @@ class VmcOutput:
             "frames_dropped": self._slot.dropped,
             "frames_sent": self.frames_sent,
             "frames_untracked": self.frames_untracked,
+            "driver_changes": self.driver.changes,
             "bundles": self.bundles,
             "encode_errors": self.encode_errors,
             "bytes_sent": self.sender.bytes,
@@ -175,7 +227,7 @@ class VmcOutput:
 
     def encode(self, frame: FusedFrameMsg) -> tuple[bool, list[bytes]]:
         """(whether the driving user was tracked, the frame's bundles). Thread-safe."""
-        user = driving_user(frame, self.user_id)
+        user = self.driver.choose(frame)
         pose = None if user is None else humanoid_pose(user.positions)
         messages = vmc_messages(pose, time.monotonic() - self._t0)
         return pose is not None, encode_bundles(messages, self.max_bytes)

@@ -17,7 +17,7 @@ from scipy.spatial.transform import Rotation
 
 from fusionkit.export.humanoid import BONE_NAMES
 from fusionkit.export.vmc import BONE_POS, OK, ROOT_POS, TIME
-from fusionkit_services.exporter.outputs_vmc import VmcOutput, check_options
+from fusionkit_services.exporter.outputs_vmc import Driver, VmcOutput, check_options
 from tests.integration.exporter_datagrams import (
     open_receiver,
     posed_frame,
@@ -156,6 +156,29 @@ def test_an_absent_driving_user_sends_ok_with_status_0_and_no_bones():
     assert stats["frames_untracked"] == stats["frames_sent"] > 0
     assert all(a == [1, 3, 0, 0] for a in log.of(OK))
     assert not log.of(BONE_POS) and not log.of(ROOT_POS)
+
+
+def test_the_avatar_follows_one_person_through_a_new_id():
+    """Lowest id first; kept while present; a new id where the driver was is the same person;
+    else the lowest id present again; a fixed --vmc-user drives only itself."""
+    d = Driver()
+    seq = iter(range(100))
+
+    def pick(*users):
+        s = next(seq)
+        got = d.choose(posed_frame(s, [posed_user(uid, s, x=x) for uid, x in users]))
+        return None if got is None else got.user_id
+
+    assert pick((3, 0.0), (1, 2.0)) == 1
+    assert pick((3, 0.0), (1, 2.05), (0, -2.0)) == 1  # a lower id appears: the driver stays
+    assert pick((3, 0.0), (9, 2.1)) == 9  # 1 is gone; 9 stands where it was
+    assert pick() is None
+    assert pick((3, 0.0), (9, 2.1)) == 9  # a frame without users keeps the driver
+    assert pick((3, 0.0), (4, 5.0)) == 3  # 9 is gone and nobody is near: the lowest id
+    assert d.changes == 2
+    fixed = Driver(user_id=4)
+    assert fixed.choose(posed_frame(0, [posed_user(1, 0), posed_user(4, 0, x=1.0)])).user_id == 4
+    assert fixed.choose(posed_frame(1, [posed_user(1, 1)])) is None
 
 
 def test_datagrams_are_osc_bundles_of_at_most_the_set_size():
