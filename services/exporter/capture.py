@@ -155,7 +155,7 @@ class CaptureOutput:
             self._active = files
             self._received = 0
             self._counts["started"] += 1
-        return files.summary()
+        return self._located(files.summary())
 
     async def stop_capture(self, name: str) -> dict[str, Any]:
         """Write what is left, close the capture and return its manifest (CaptureError 404 if
@@ -172,11 +172,11 @@ class CaptureOutput:
                 raise CaptureError(404 if not known else 409, f"capture {name[:80]!r} {why}")
             await self._write(files)
             if self._active is None:  # the last write failed: closed as failed already
-                return files.summary()
+                return self._located(files.summary())
             self._active = None
             summary = await asyncio.to_thread(files.close)
             self._counts["finished"] += 1
-        return summary
+        return self._located(summary)
 
     def list_captures(self) -> list[dict[str, Any]]:
         """Every capture's manifest, the recording one live, by name."""
@@ -192,7 +192,11 @@ class CaptureOutput:
                         out.append(read_manifest(folder))
                     except (OSError, ValueError) as exc:
                         out.append({"name": folder.name, "state": "unreadable", "error": str(exc)})
-        return out
+        return [self._located(c) for c in out]
+
+    def _located(self, manifest: dict[str, Any]) -> dict[str, Any]:
+        """The manifest with its folder's absolute path (``folder``)."""
+        return {**manifest, "folder": str((self.root / str(manifest["name"])).resolve())}
 
     def capture(self, name: str) -> dict[str, Any]:
         """One capture's manifest (CaptureError 404 when there is none)."""

@@ -10,6 +10,7 @@ fusionkit eval [--json PATH] [--md PATH] [--png-dir DIR] [--seed N] [--participa
                [--duration S] [--rig default|wide] [--registration registrar|truth] [--quick]
 fusionkit eval --online [--duration S] [--seed N] [--json PATH] [--md PATH]
 fusionkit train [--out DIR] [--json PATH] ...       fusionkit model ship DIR_OR_FILE
+fusionkit capture start|stop|list [--url URL]     fusionkit export RECORDING --bvh DIR [--json DIR]
 """
 
 from __future__ import annotations
@@ -490,7 +491,10 @@ def build_parser() -> argparse.ArgumentParser:
     )
     fe.set_defaults(func=_cmd_eval)
 
+    from fusionkit.cli_capture import add_capture_commands
     from fusionkit.cli_mesh import add_mesh_commands
+
+    add_capture_commands(sub)
 
     reg = add_mesh_commands(sub)
     _add_model_ship(sub.choices["model"])

@@ -9,6 +9,7 @@ import asyncio
 
 import aiohttp
 import numpy as np
+import orjson
 import pytest
 
 from fusionkit.export.bvh_writer import FRAMES_FIELD_WIDTH, frames_field
@@ -18,7 +19,7 @@ from fusionkit.skeleton import JOINT_NAMES
 from fusionkit_services.exporter.capture_files import CaptureFiles, read_manifest, repair_capture
 from fusionkit_services.exporter.service import ExporterConfig
 from tests.integration.exporter_mesh import MISSING, ExporterMesh, fused_frame
-from tests.integration.meshutil import async_wait_until
+from tests.integration.meshutil import async_wait_until, free_port, wait_until
 
 
 @pytest.fixture(scope="module")
@@ -28,7 +29,7 @@ def root(tmp_path_factory):
 
 @pytest.fixture(scope="module")
 def mesh(root):
-    m = ExporterMesh(ExporterConfig(capture_dir=str(root), compat=False, sensor_ws=False))
+    m = ExporterMesh(ExporterConfig(capture_dir=str(root)))
     m.start()
     yield m
     m.stop()
@@ -204,3 +205,35 @@ def test_repair_of_a_cut_off_capture(tmp_path):
     for f in (files._json, *(t.file for t in files._tracks.values())):  # the "killed" writer's
         if f is not None:
             f.close()
+
+
+def test_fusionkit_capture_commands(mesh, root, capsys):
+    from fusionkit.cli import main
+
+    url = ["--url", mesh.http]
+    assert main(["capture", "start", "cli-1", "--users", "1", *url]) == 0
+    assert "recording cli-1" in capsys.readouterr().out
+    seen = [0]
+
+    def enough() -> bool:
+        assert main(["capture", "list", "--json", *url]) == 0
+        listing = orjson.loads(capsys.readouterr().out)
+        assert listing["recording"] == "cli-1"
+        seen[0] = next(c for c in listing["captures"] if c["name"] == "cli-1")["frames"]
+        return seen[0] >= 15
+
+    wait_until(enough, 10, interval_s=0.1, progress=lambda: seen[0])
+    assert main(["capture", "stop", *url]) == 0  # the one recording
+    out = capsys.readouterr().out
+    assert out.startswith("cli-1  finished") and "users: 1 (" in out
+    assert str(root / "cli-1" / "user-1.bvh") in out and str(root / "cli-1" / "frames.jsonl") in out
+    assert main(["capture", "stop", *url]) == 1
+    assert "no capture is recording" in capsys.readouterr().err
+    assert main(["capture", "stop", "nope", *url]) == 1
+    assert "'nope' does not exist" in capsys.readouterr().err
+    assert main(["capture", "start", "--users", "1,x", *url]) == 2
+    assert "'x' is not a user id" in capsys.readouterr().err
+    assert main(["capture", "list", *url]) == 0
+    assert "cli-1  finished" in capsys.readouterr().out
+    assert main(["capture", "list", "--url", f"http://127.0.0.1:{free_port()}"]) == 1
+    assert "no exporter at" in capsys.readouterr().err

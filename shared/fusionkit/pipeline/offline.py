@@ -1,0 +1,89 @@
+"""The live mesh's pipeline in one process, over a stream of body frames already captured.
+
+What ``fusionkit export RECORDING`` fuses a recording with: each body frame, in arrival order,
+is rated as error-predict rates it (the heuristics, then the error model), goes to the
+registrar core (a solve whenever its schedule says so, as the registrar service) and to the
+Fuser core, which gets each sensor's registration by the placement rule (as the fuser
+service) and fuses on the output ticks of :class:`~.schedule.TickSchedule`, ``delay_s``
+behind the arrivals, through :func:`~.schedule.in_arrival_order` (the one offline tick
+driver). The stream is read lazily; fused frames come out as their ticks pass.
+
+Pure and synchronous: the caller reads the frames (e.g. ``fusionkit.capture.replay``).
+"""
+
+from __future__ import annotations
+
+from collections.abc import Iterable, Iterator
+from itertools import chain
+
+from fusionkit.errormodel.rating import rate_frame
+from fusionkit.frames import BodyFrame, body_arrays
+from fusionkit.fusion.fuser import FusedFrame, Fuser, FuserSettings
+from fusionkit.geometry import RigidTransform
+from fusionkit.heuristics import HeuristicsTracker
+from fusionkit.pipeline.placement import usable_transform
+from fusionkit.pipeline.schedule import Tick, TickSchedule, delay_ns, in_arrival_order, period_ns
+from fusionkit.registration.registrar import Registrar, RegistrarSettings
+
+__all__ = ["fuse_frames"]
+
+#: in_arrival_order's end: none (the stream's end ends the run).
+_NO_END = 2**62
+
+
+def fuse_frames(
+    arrivals: Iterable[tuple[int, BodyFrame]],
+    model,
+    settings: FuserSettings | None = None,
+    registrar_settings: RegistrarSettings | None = None,
+) -> Iterator[FusedFrame]:
+    """Fused frames of a stream of ``(arrival_ns, frame)`` sorted by arrival (ns on the
+    frames' capture clock), from the first tick after the first arrival to the tick that
+    fuses the last arrival. model: an error model (``rate_frame``'s). The frames' own
+    ``t_capture_ns`` are their capture times (as kinect-capture stamps them).
+    """
+    settings = settings or FuserSettings()
+    stream = iter(arrivals)
+    first = next(stream, None)
+    if first is None:
+        return
+    events = chain([first], stream)
+    last = [first[0]]
+
+    def arrival(event: tuple[int, BodyFrame]) -> int:
+        last[0] = max(last[0], event[0])
+        return event[0]
+
+    tracker = HeuristicsTracker()
+    registrar = Registrar(registrar_settings or RegistrarSettings())
+    fuser = Fuser(settings)
+    placed: dict[str, RigidTransform | None] = {}
+
+    def place() -> None:
+        main = registrar.main_sensor
+        for s in registrar.sensors:
+            r = registrar.registration(s)
+            t = usable_transform(s, main, r.status, r.transform) if main is not None else None
+            if s not in placed or placed[s] is not t:
+                fuser.set_registration(s, t)
+                placed[s] = t
+
+    # the first tick one period after the first arrival; each fuses delay_s behind its tick
+    schedule = TickSchedule(settings.rate_hz, first[0] + period_ns(settings.rate_hz))
+    lag = delay_ns(settings.delay_s)
+    for ev in in_arrival_order(schedule, events, arrival, _NO_END):
+        if isinstance(ev, Tick):
+            # past the last arrival: while frames remain, the one read ahead arrived after
+            # this tick, so this holds only once the stream is drained
+            if ev.due_ns - lag > last[0]:
+                return
+            yield fuser.fuse(ev.due_ns - lag)
+            continue
+        _t_arr, frame = ev
+        errors = rate_frame(tracker, model, frame)
+        n_known = len(registrar.sensors)
+        registrar.add_body_frame(frame, errors, frame.t_capture_ns)
+        fuser.add_frame(frame.sensor_id, frame.t_capture_ns, *body_arrays(frame), errors)
+        solved = registrar.solve_if_due(frame.t_capture_ns) is not None
+        if solved or len(registrar.sensors) != n_known:
+            place()
