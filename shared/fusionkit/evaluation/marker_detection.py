@@ -54,6 +54,13 @@ class DetectionStudy:
 
     def summary(self) -> dict:
         e = np.asarray(self.errors_m) * 100
+        z, pred = np.asarray(self.z_m), np.asarray(self.predicted_cm)
+        by_z = {}
+        for lo in (0.5, 1.5, 2.5, 3.5):
+            sel = (z >= lo) & (z < lo + 1.0)
+            if sel.any():
+                by_z[f"{lo:.1f}-{lo + 1:.1f} m"] = round(float(e[sel].mean()), 3)
+        corr = float(np.corrcoef(pred, e)[0, 1]) if len(e) > 2 else float("nan")
         return {
             "frames": self.frames,
             "visible": self.visible,
@@ -63,6 +70,12 @@ class DetectionStudy:
             "error_mean_cm": round(float(e.mean()), 3) if len(e) else None,
             "error_median_cm": round(float(np.median(e)), 3) if len(e) else None,
             "error_p95_cm": round(float(np.percentile(e, 95)), 3) if len(e) else None,
+            "error_mean_cm_by_depth": by_z,
+            "predicted_mean_cm": round(float(pred.mean()), 3) if len(pred) else None,
+            "predicted_vs_true_r": round(corr, 3),
+            "predicted_offset_mean_cm": round(float(np.abs(pred - e).mean()), 3)
+            if len(e)
+            else None,
         }
 
 
@@ -158,6 +171,7 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--seeds", type=int, nargs="+", default=[0])
     ap.add_argument("--duration", type=float, default=10.0)
     ap.add_argument("--fit", action="store_true", help="fit the error model on the seeds")
+    ap.add_argument("--no-mask", action="store_true", help="no automatic mask")
     args = ap.parse_args(argv)
     if args.fit:
         model, info = fit_error_model(tuple(args.seeds), args.duration)
@@ -165,7 +179,8 @@ def main(argv: list[str] | None = None) -> int:
         print("FITTED =", tuple(float(f"{c:.4g}") for c in model.coef))
         return 0
     for seed in args.seeds:
-        print(seed, detection_study(seed, args.duration).summary())
+        study = detection_study(seed, args.duration, mask_frames=0 if args.no_mask else 10)
+        print(seed, study.summary())
     return 0
 
 

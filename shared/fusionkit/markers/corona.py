@@ -5,9 +5,12 @@ For each blob (:mod:`fusionkit.markers.extract`), with ``r_b = sqrt(area / pi)``
 
 1. **sample** the valid depth (> 0) of the annulus ``r_b + gap_px <= |p - c| <= r_b + gap_px +
    width_px`` around the blob's centre ``c`` (pixel centres);
-2. **reject outliers**: keep samples within ``max(k * 1.4826 * MAD, floor_mm)`` of the median
-   (the flying pixels at the ring's edge, multipath, a body covering part of the ring); the
-   corona's z is the inliers' mean, its spread their standard deviation;
+2. **reject outliers**: keep samples within ``clip(k * 1.4826 * MAD, floor_mm, cap_mm)`` of
+   the median (the flying pixels at the ring's edge, multipath, a body covering part of the
+   ring, a neighbouring marker's corona); the corona's z is the inliers' mean, its spread
+   their standard deviation; a corona with fewer than ``min_samples`` inliers, or fewer than
+   ``min_inlier_share`` of its samples, gives no z (it lies on several surfaces: the blob is
+   dropped rather than placed at a wrong depth);
 3. **back-project** the sub-pixel centre with the sensor's intrinsics and distortion
    (``cv2.undistortPoints``) at that z: the marker's front surface ``s = (x z, y z, z)``;
 4. **centre**: the surface is nearer than the centre by the marker's radius along the ray,
@@ -35,8 +38,11 @@ __all__ = ["CoronaParams", "Corona", "corona_depths", "back_project", "marker_ce
 @dataclass(frozen=True)
 class CoronaParams:
     """gap_px / width_px: where the annulus starts beyond the blob and how wide it is.
-    min_samples: fewer inliers and the blob has no depth (dropped). mad_k / floor_mm: the
-    outlier rule. marker_diameters_m: the smallest and largest marker in use; marker_radius_m:
+    min_samples: fewer inliers and the blob has no depth (dropped); min_inlier_share: nor
+    when fewer than this share of its samples are inliers (a corona split between surfaces).
+    mad_k / floor_mm / cap_mm: the outlier rule (the inlier band is k robust SDs, at least
+    floor_mm and at most cap_mm: a corona spread over several surfaces has a huge MAD).
+    marker_diameters_m: the smallest and largest marker in use; marker_radius_m:
     the radius for the centre correction (None: the blob's own size, clamped to the range).
     bloom_px: (b0, b1) of the blob's growth past its marker, ``b0 + b1 / z^2`` px on the
     diameter (fitted on the simulator's blobs; to measure on a real Kinect);
@@ -47,10 +53,12 @@ class CoronaParams:
     min_samples: int = 4
     mad_k: float = 3.0
     floor_mm: float = 6.0
+    cap_mm: float = 25.0
     marker_diameters_m: tuple[float, float] = (0.01, 0.025)
     marker_radius_m: float | None = None
     size_tolerance_px: float = 1.5
     bloom_px: tuple[float, float] = (0.5, 2.2)
+    min_inlier_share: float = 0.6
     min_depth_m: float = 0.4
     max_depth_m: float = 6.0
 
@@ -108,15 +116,17 @@ def corona_depths(
         return Corona(z, count, spread, taken)
     s = s[enough]
     med = _row_median(s)
-    # |s - median| <= max(k * 1.4826 * MAD, floor): 1.4826 MAD is one SD for Gaussian noise
+    # |s - median| <= clip(k * 1.4826 * MAD, floor, cap): 1.4826 MAD is one Gaussian SD
     mad = _row_median(np.abs(s - med))
-    lim = np.maximum(p.mad_k * 1.4826 * mad, p.floor_mm)
+    lim = np.clip(p.mad_k * 1.4826 * mad, p.floor_mm, p.cap_mm)
     inl = np.abs(s - med) <= lim  # NaN compares False
     n = inl.sum(axis=1)
     vals = np.where(inl, s, 0.0)
     mean = vals.sum(axis=1) / np.maximum(n, 1)
     var = np.where(inl, (s - mean[:, None]) ** 2, 0.0).sum(axis=1) / np.maximum(n, 1)
-    ok = n >= p.min_samples
+    # a corona split between surfaces (a body over part of it, the room behind a small blob)
+    # has no one depth: too few of its samples agree with the median
+    ok = (n >= p.min_samples) & (n >= p.min_inlier_share * taken[enough])
     idx = np.flatnonzero(enough)
     count[idx] = n
     z[idx[ok]] = mean[ok] / 1000.0
