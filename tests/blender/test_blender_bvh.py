@@ -153,6 +153,7 @@ def test_capture_bvh_in_blender_matches_the_fused_skeleton(captured, blender_run
         err = np.linalg.norm(P - X, axis=-1)[ok]
         assert ok.sum() > 0.8 * ok.size  # most of the frames and joints are compared
         assert err.max() < 1e-3, f"user {user['user_id']}: {err.max() * 1e3:.3f} mm"
+        print(f"user {user['user_id']}: Blender vs fused max {err.max() * 1e3:.4f} mm")
         # a held frame shows the pose before it
         first_held = min(GAP) - user["first_seq"]
         np.testing.assert_allclose(P[first_held], P[first_held - 1], atol=1e-6)
