@@ -18,7 +18,8 @@ Three OS processes, Zenoh peer mode on tcp/127.0.0.1, multicast off:
   from the head of the JSON (the WebSocket frame carries ``t_ns + delay_ns``); latency =
   arrival - publication. Same clock, same machine: no offset.
 
-Phases (each after a 2 s warm-up): ``latency`` (1 stream client beside the floor), ``fanout``
+Phases (each after a 2 s warm-up): ``latency`` (1 stream client beside the floor, ``--rounds``
+times: the p99 of one window swings with the machine's load), ``fanout``
 (``--clients`` stream clients, 100: each client's share of the frames the floor got, latency
 over all, the exporter's CPU), ``rest`` (``--rest-clients`` concurrent loops of ``GET /frame``,
 then of ``GET /api/v1/frame``: requests per second). Targets (issue 14): latency p99 at most
@@ -308,6 +309,7 @@ def _ms(values) -> dict:
 def main() -> int:
     p = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     p.add_argument("--duration", type=float, default=20.0, help="seconds per phase (20)")
+    p.add_argument("--rounds", type=int, default=3, help="rounds of the latency phase (3)")
     p.add_argument("--clients", type=int, default=100, help="stream clients in fanout (100)")
     p.add_argument("--rest-clients", type=int, default=8, help="concurrent GET loops (8)")
     p.add_argument(
@@ -317,7 +319,7 @@ def main() -> int:
     p.add_argument("--json", type=Path, help="result file (docs/bench-exporter.json)")
     a = p.parse_args()
     if a.quick:
-        a.duration, a.clients = 4.0, 20
+        a.duration, a.clients, a.rounds = 4.0, 20, 1
     out_path = a.json or (
         Path(tempfile.gettempdir()) / "bench-exporter-quick.json"
         if a.quick
@@ -337,9 +339,20 @@ def main() -> int:
     res = {**result_header("bench_exporter.py", "aiohttp", "eclipse-zenoh", "uvloop")}
     base = {"seed": seed, "http": http, "duration": a.duration, "exporter_pid": exporter.pid}
     try:
-        progress("latency: 1 stream client beside the bare Zenoh subscriber")
-        out, load = _run_phase({**base, "phase": "latency", "clients": 1})
-        res["latency"] = {"floor": _ms(out["floor"]), "ws": _ms(out["clients"][0]), "load": load}
+        rounds = []
+        for k in range(a.rounds):
+            progress(f"latency {k + 1}/{a.rounds}: 1 stream client beside the bare subscriber")
+            out, load = _run_phase({**base, "phase": "latency", "clients": 1})
+            r = {"floor": _ms(out["floor"]), "ws": _ms(out["clients"][0]), "load": load}
+            r["p50_above_ms"] = r["ws"]["p50_ms"] - r["floor"]["p50_ms"]
+            r["p99_above_ms"] = r["ws"]["p99_ms"] - r["floor"]["p99_ms"]
+            rounds.append(r)
+        res["latency"] = {
+            "rounds": rounds,
+            "p50_above_ms_median": float(np.median([r["p50_above_ms"] for r in rounds])),
+            "p99_above_ms_median": float(np.median([r["p99_above_ms"] for r in rounds])),
+            "load": rounds[0]["load"],
+        }
         progress(f"fanout: {a.clients} stream clients")
         out, load = _run_phase({**base, "phase": "fanout", "clients": a.clients}, a.procs)
         got = np.array([len(c) for c in out["clients"]])
@@ -386,15 +399,23 @@ def _report(res: dict) -> None:
     lat, fan, rest = res["latency"], res["fanout"], res["rest"]
 
     def row(name: str, s: dict) -> str:
-        return f"  {name:<28} {s['p50_ms']:7.3f} {s['p99_ms']:8.3f} {s['max_ms']:8.2f} {s['n']:7d}"
+        return f"  {name:<36} {s['p50_ms']:7.3f} {s['p99_ms']:8.3f} {s['max_ms']:8.2f} {s['n']:7d}"
 
     print("fused key -> client latency (ms), 30 Hz, 2 users (~6 kB frames):")
-    print(f"  {'':<28} {'p50':>7} {'p99':>8} {'max':>8} {'frames':>7}")
-    print(row("bare Zenoh subscriber", lat["floor"]))
-    print(row("exporter /api/v1/stream", lat["ws"]))
-    above = lat["ws"]["p99_ms"] - lat["floor"]["p99_ms"]
+    print(f"  {'':<36} {'p50':>7} {'p99':>8} {'max':>8} {'frames':>7}")
+    for k, r in enumerate(lat["rounds"]):
+        print(row(f"round {k + 1}: bare Zenoh subscriber", r["floor"]))
+        print(row(f"round {k + 1}: /api/v1/stream", r["ws"]))
+        print(
+            f"  {'':<28} above the floor: p50 {r['p50_above_ms']:+.3f}, p99 "
+            f"{r['p99_above_ms']:+.3f} ms; other processes {r['load']['other_cores']} cores"
+        )
+    above = lat["p99_above_ms_median"]
     verdict = "PASS" if above <= 1.0 else "FAIL"
-    print(f"  p99 above the floor: {above:.3f} ms (target <= 1 ms: {verdict})")
+    print(
+        f"  median over rounds: p50 {lat['p50_above_ms_median']:+.3f} ms, p99 {above:+.3f} ms "
+        f"above the floor (target p99 <= +1 ms: {verdict})"
+    )
     print(f"{fan['clients']} stream clients at 30 Hz:")
     print(row("bare Zenoh subscriber", fan["floor"]))
     print(row(f"{fan['clients']} clients (all frames)", fan["ws"]))
