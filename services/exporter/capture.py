@@ -66,6 +66,7 @@ class CaptureOutput:
         self._max_backlog = 300
         self._lock = asyncio.Lock()
         self._task: asyncio.Task | None = None
+        self._closing = asyncio.Event()
         self._counts = {
             "offered": 0,
             "dropped": 0,
@@ -112,10 +113,10 @@ class CaptureOutput:
         self._backlog.append(frame)
 
     async def stop(self) -> None:
+        # not cancelled: a write in its worker thread must finish before the last one
+        self._closing.set()
         if self._task is not None:
-            self._task.cancel()
-            with contextlib.suppress(asyncio.CancelledError):
-                await self._task
+            await self._task
         if self._active is not None:
             await self.stop_capture(self._active.name)
 
@@ -212,8 +213,9 @@ class CaptureOutput:
     # -- the writer -----------------------------------------------------------------------
 
     async def _flush_loop(self) -> None:
-        while True:
-            await asyncio.sleep(self.flush_interval_s)
+        while not self._closing.is_set():
+            with contextlib.suppress(TimeoutError):
+                await asyncio.wait_for(self._closing.wait(), self.flush_interval_s)
             async with self._lock:
                 if self._active is not None:
                     await self._write(self._active)
