@@ -228,6 +228,6 @@ class VmcOutput:
     def encode(self, frame: FusedFrameMsg) -> tuple[bool, list[bytes]]:
         """(whether the driving user was tracked, the frame's bundles). Thread-safe."""
         user = self.driver.choose(frame)
-        pose = None if user is None else humanoid_pose(user.positions)
+        pose = None if user is None else humanoid_pose(user.positions, user.errors_cm)
         messages = vmc_messages(pose, time.monotonic() - self._t0)
         return pose is not None, encode_bundles(messages, self.max_bytes)

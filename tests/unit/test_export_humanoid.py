@@ -188,6 +188,55 @@ def test_the_roll_fades_in_smoothly_as_the_elbow_bends():
     assert (np.diff(rolls) >= -1e-9).all() and np.diff(rolls).max() < 12.0
 
 
+def _errors(cm: float = 0.5, **joints: float) -> np.ndarray:
+    """(25,) predicted errors: ``cm`` everywhere, and the named joints' own."""
+    e = np.full(JOINT_COUNT, cm)
+    for name, value in joints.items():
+        e[J[name]] = value
+    return e
+
+
+def test_small_predicted_errors_change_nothing():
+    p = _kinect(_bend(J.ElbowLeft, [0, -1, 0], 90.0), 30.0)
+    exact, with_errors = humanoid_pose(p), humanoid_pose(p, _errors(0.3))
+    assert np.allclose(exact.local_rotations, with_errors.local_rotations)
+
+
+def test_an_uncertain_thumb_leaves_the_palm_in_line_with_the_forearm():
+    turn = Rotation.from_euler("x", 40.0, degrees=True)  # pronation, as above
+    p = _kinect(_rotate_limb(turn, J.WristLeft))
+    sure = humanoid_pose(p, _errors(0.3))
+    assert _angle_axis(sure.rotation("LeftHand"))[0] == pytest.approx(40.0, abs=1e-6)
+    unsure = humanoid_pose(p, _errors(0.3, ThumbLeft=6.0))
+    _assert_identity_except(unsure, set())
+
+
+def test_uncertain_hand_joints_keep_the_fingers_straight_and_fade_smoothly():
+    p = T_POSE.copy()
+    p[J.HandTipLeft] = p[J.HandLeft] + Rotation.from_euler("z", 60.0, degrees=True).apply(
+        p[J.HandTipLeft] - p[J.HandLeft]
+    )
+    curls = []
+    for cm in np.arange(0.0, 6.01, 0.25):
+        pose = humanoid_pose(_kinect(p), _errors(0.3, HandTipLeft=cm))
+        curls.append(_angle_axis(pose.rotation("LeftMiddleProximal"))[0])
+    curls = np.array(curls)
+    assert curls[0] == pytest.approx(60.0, abs=1e-6) and curls[-1] == pytest.approx(0.0, abs=1e-6)
+    assert (np.diff(curls) <= 1e-9).all() and -np.diff(curls).max() < 10.0
+
+
+def test_uncertain_joints_never_take_the_heading_away():
+    pose = humanoid_pose(_kinect(T_POSE, 70.0), _errors(20.0))
+    angle, axis = _angle_axis(pose.rotation("Hips"))
+    assert angle == pytest.approx(70.0, abs=1e-6) and np.allclose(axis, [0, 1, 0])
+    unknown = humanoid_pose(_kinect(T_POSE, 70.0), np.full(JOINT_COUNT, np.nan))
+    assert np.allclose(
+        unknown.local_rotations, humanoid_pose(_kinect(T_POSE, 70.0)).local_rotations
+    )
+    with pytest.raises(ValueError, match="errors_cm"):
+        humanoid_pose(_kinect(T_POSE), np.zeros(3))
+
+
 def _global_rotations(pose) -> list[Rotation]:
     out: list[Rotation] = []
     index = {b.name: i for i, b in enumerate(BONES)}

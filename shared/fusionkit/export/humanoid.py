@@ -53,13 +53,22 @@ rotation ``G_b`` maps its T-pose directions onto the observed ones:
 * the swing: ``S_b = A @ G_parent``, A the shortest-arc rotation from ``G_parent @ aim_ref``
   to the observed aim;
 * with a twist pair, then the roll about the aim: ``G_b = R(aim, w phi) @ S_b``, phi the
-  angle about the aim from ``S_b @ twist_ref`` to the twist vector's part orthogonal to the aim,
-  w its weight: 1 when the twist vector is at least 30 degrees off the aim, 0 below 10 degrees,
-  smooth between (a nearly straight elbow or knee has no bend plane, and the roll fades to the
-  swing's instead of jumping);
+  angle about the aim from ``S_b @ twist_ref`` to the twist vector's part orthogonal to the
+  aim, w its weight: 1 when the twist vector is at least 30 degrees off the aim, 0 below 10
+  degrees, smooth between (a nearly straight elbow or knee has no bend plane: the roll fades
+  to the swing's instead of jumping);
 * aim only, ``G_b = S_b`` (a limb bone's roll about its own axis cannot be seen in the two
   points on it, so it keeps its parent's);
 * no aim (Head), or a missing / degenerate aim: ``G_b = G_parent`` (identity local rotation).
+
+Uncertain joints. Given the joints' predicted errors (``errors_cm``), the limbs' rolls (elbow,
+knee, palm) are weighted by their trust too, and so are the swings of the short hand, thumb
+and finger bones (A then turns by that fraction of its angle): 1 while the vector's direction
+is known to 6 degrees (combined error of its two joints over its length), 0 from 30 degrees,
+smooth between. A thumb 5 cm from the wrist with errors of several cm says nothing about the
+palm: the hand then stays in line with the forearm and the fingers straight, instead of
+flickering. The torso's rolls (hips, chest) are always used: without them there is no
+heading.
 
 The local rotation is ``L_b = G_parent.T @ G_b`` (Hips: its global rotation), and the local
 position ``G_parent.T @ (p_joint(b) - p_joint(parent))`` (Hips: its position in Unity space);
@@ -149,8 +158,12 @@ T_POSE: np.ndarray = _t_pose()
 class BoneSpec:
     """One humanoid bone: its ``HumanBodyBones`` name, its parent's (None: Hips), the Kinect
     joint it sits at, the joint it aims at (None: no aim), the joint pair whose vector sets its
-    roll about the aim (None: keeps its parent's roll) and that vector's direction in the
-    T-pose, orthogonal to the aim (None: taken from :data:`T_POSE`)."""
+    roll about the aim (None: keeps its parent's roll), that vector's direction in the T-pose,
+    orthogonal to the aim (None: taken from :data:`T_POSE`); whether the roll fades when its
+    joints are uncertain (``fades``: limbs, whose fallback, the parent's roll, is a sound
+    pose; not the torso, whose heading a noisy roll still gives better than none), and whether
+    the aim does too (``aim_fades``: the short hand and finger bones, which then stay in line
+    with their parent rather than flicker)."""
 
     name: str
     parent: str | None
@@ -158,6 +171,8 @@ class BoneSpec:
     aim: int | None = None
     twist: tuple[int, int] | None = None
     twist_ref: tuple[float, float, float] | None = None
+    fades: bool = False
+    aim_fades: bool = False
 
 
 #: The T-pose's bend directions of the straight limbs: the forearm bends forward, the shin back.
@@ -172,7 +187,7 @@ def _side(side: str) -> tuple[BoneSpec, ...]:
         return int(JointType[name + side])
 
     fingers = tuple(
-        BoneSpec(f"{side}{f}Proximal", f"{side}Hand", j("Hand"), j("HandTip"))
+        BoneSpec(f"{side}{f}Proximal", f"{side}Hand", j("Hand"), j("HandTip"), aim_fades=True)
         for f in ("Index", "Middle", "Ring", "Little")
     )
     return (
@@ -184,12 +199,23 @@ def _side(side: str) -> tuple[BoneSpec, ...]:
             j("Elbow"),
             (j("Elbow"), j("Wrist")),
             _FORWARD,
+            fades=True,
         ),
         BoneSpec(f"{side}LowerArm", f"{side}UpperArm", j("Elbow"), j("Wrist")),
-        BoneSpec(f"{side}Hand", f"{side}LowerArm", j("Wrist"), j("Hand"), (j("Wrist"), j("Thumb"))),
-        BoneSpec(f"{side}ThumbProximal", f"{side}Hand", j("Wrist"), j("Thumb")),
+        BoneSpec(
+            f"{side}Hand",
+            f"{side}LowerArm",
+            j("Wrist"),
+            j("Hand"),
+            (j("Wrist"), j("Thumb")),
+            fades=True,
+            aim_fades=True,
+        ),
+        BoneSpec(f"{side}ThumbProximal", f"{side}Hand", j("Wrist"), j("Thumb"), aim_fades=True),
         *fingers,
-        BoneSpec(f"{side}UpperLeg", "Hips", j("Hip"), j("Knee"), (j("Knee"), j("Ankle")), _BACK),
+        BoneSpec(
+            f"{side}UpperLeg", "Hips", j("Hip"), j("Knee"), (j("Knee"), j("Ankle")), _BACK, True
+        ),
         BoneSpec(f"{side}LowerLeg", f"{side}UpperLeg", j("Knee"), j("Ankle")),
         BoneSpec(f"{side}Foot", f"{side}LowerLeg", j("Ankle"), j("Foot")),
     )
@@ -232,6 +258,9 @@ FINGER_OFFSETS: dict[str, tuple[float, float, float]] = _finger_offsets()
 #: The roll's weight rises from 0 to 1 between these sines of the twist vector's angle to the
 #: aim (10 and 30 degrees).
 _ROLL_SINES = (np.sin(np.radians(10.0)), 0.5)
+#: The roll's trust falls from 1 to 0 between these angular uncertainties (radians) of the
+#: twist vector: its joints' predicted errors over its length (6 and 30 degrees).
+_ROLL_UNCERTAINTY = (0.1, 0.5)
 #: Shorter vectors than this (metres) give no direction.
 _MIN_LENGTH = 1e-6
 
@@ -251,6 +280,12 @@ def _unit(v: np.ndarray) -> np.ndarray | None:
     return v / n
 
 
+def _smoothstep(x: float) -> float:
+    """0 below 0, 1 above 1, 3x^2 - 2x^3 between: a ramp without kinks."""
+    x = min(max(x, 0.0), 1.0)
+    return x * x * (3.0 - 2.0 * x)
+
+
 def _roll(aim: np.ndarray, twist: np.ndarray) -> tuple[float, np.ndarray | None]:
     """(weight, unit direction) of the twist vector's part orthogonal to the unit ``aim``
     (weight 0 and None when it is missing or too close to the aim to trust)."""
@@ -260,8 +295,7 @@ def _roll(aim: np.ndarray, twist: np.ndarray) -> tuple[float, np.ndarray | None]
     if not (np.isfinite(n) and np.isfinite(m)) or n < _MIN_LENGTH:
         return 0.0, None
     lo, hi = _ROLL_SINES
-    x = min(max((m / n - lo) / (hi - lo), 0.0), 1.0)
-    w = x * x * (3.0 - 2.0 * x)  # smoothstep: no kink where the roll starts to count
+    w = _smoothstep((m / n - lo) / (hi - lo))  # no kink where the roll starts to count
     return (w, t / m) if w > 0.0 else (0.0, None)
 
 
@@ -314,7 +348,35 @@ _FINGERS = np.array([b.name in FINGER_OFFSETS for b in BONES])
 _FINGER_OFFSETS = np.array([FINGER_OFFSETS.get(b.name, (0.0, 0.0, 0.0)) for b in BONES])
 
 
-def _global_rotations(p: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+def _trust(errors_m: np.ndarray | None, a: int, b: int, length: float) -> float:
+    """How far a twist vector from joint a to b of ``length`` metres can be trusted for a roll
+    (0..1) given the joints' predicted errors (metres; None or NaN: unknown, full trust)."""
+    if errors_m is None or not length > 0.0:
+        return 1.0
+    e = float(np.hypot(errors_m[a], errors_m[b]))
+    if not np.isfinite(e):
+        return 1.0
+    lo, hi = _ROLL_UNCERTAINTY
+    # the vector's direction is uncertain by about (combined error / length) radians
+    return _smoothstep((hi - e / length) / (hi - lo))
+
+
+def _length(p: np.ndarray, bone: BoneSpec) -> float:
+    assert bone.aim is not None
+    return float(np.linalg.norm(p[bone.aim] - p[bone.joint]))
+
+
+def _part_of(rotation: np.ndarray, t: float) -> np.ndarray:
+    """The fraction ``t`` (0..1) of a rotation matrix: the same axis, t times the angle."""
+    if t >= 1.0:
+        return rotation
+    rv = Rotation.from_matrix(rotation).as_rotvec()
+    return Rotation.from_rotvec(t * rv).as_matrix()
+
+
+def _global_rotations(
+    p: np.ndarray, errors_m: np.ndarray | None = None
+) -> tuple[np.ndarray, np.ndarray]:
     """(B, 3, 3) each bone's global rotation relative to the T-pose and (B,) measured, for the
     joints ``p`` (25, 3) in Unity axes, parents first (see the module doc)."""
     n = len(BONES)
@@ -329,15 +391,21 @@ def _global_rotations(p: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         aim = _unit(p[bone.aim] - p[bone.joint])
         if aim is None:
             continue
-        swing = _shortest_arc(parent @ _AIM_REFS[i], aim) @ parent
+        arc = _shortest_arc(parent @ _AIM_REFS[i], aim)
+        if bone.aim_fades:
+            arc = _part_of(arc, _trust(errors_m, bone.joint, bone.aim, _length(p, bone)))
+        swing = arc @ parent
         G[i] = swing
         measured[i] = True
         if bone.twist is None:
             continue
         a, b = bone.twist
-        w, bend = _roll(aim, p[b] - p[a])
+        v = p[b] - p[a]
+        w, bend = _roll(aim, v)
         if bend is None:
             continue
+        if bone.fades:
+            w *= _trust(errors_m, a, b, float(np.linalg.norm(v)))
         predicted = swing @ _TWIST_REFS[i]  # orthogonal to the aim, as the reference is
         # phi: the signed angle about the aim from the swing's twist direction to the bend
         phi = np.arctan2(_cross(predicted, bend) @ aim, predicted @ bend)
@@ -378,11 +446,15 @@ def _hips_position(p: np.ndarray) -> np.ndarray | None:
     return p[present].mean(axis=0) if present.any() else None
 
 
-def humanoid_pose(positions: np.ndarray) -> HumanoidPose | None:
+def humanoid_pose(
+    positions: np.ndarray, errors_cm: np.ndarray | None = None
+) -> HumanoidPose | None:
     """The humanoid pose of one fused skeleton (see the module doc for the method).
 
     positions: (25, 3) metres in Kinect camera space (the world frame), NaN for a missing
-    joint. Returns None when no joint is present at all.
+    joint. errors_cm: (25,) the joints' predicted errors (cm; NaN: unknown), which lower the
+    trust in a roll whose joints are uncertain (None: every roll fully trusted). Returns None
+    when no joint is present at all.
     """
     kinect = np.asarray(positions, dtype=np.float64)
     if kinect.shape != (JOINT_COUNT, 3):
@@ -391,7 +463,12 @@ def humanoid_pose(positions: np.ndarray) -> HumanoidPose | None:
     root = _hips_position(p)
     if root is None:
         return None
-    G, measured = _global_rotations(p)
+    errors_m = None
+    if errors_cm is not None:
+        errors_m = np.asarray(errors_cm, dtype=np.float64) / 100.0
+        if errors_m.shape != (JOINT_COUNT,):
+            raise ValueError(f"errors_cm: expected shape ({JOINT_COUNT},), got {errors_m.shape}")
+    G, measured = _global_rotations(p, errors_m)
     # the parents' rotations (the root's: none); local = G_parent^T @ G
     parent = np.tile(np.eye(3), (len(BONES), 1, 1))
     child = _PARENTS >= 0
