@@ -154,6 +154,10 @@ class DatagramSender:
         self.bytes += len(datagram)
         return True
 
+    @property
+    def is_open(self) -> bool:
+        return self._transport is not None and not self._transport.is_closing()
+
     def close(self) -> None:
         if self._transport is not None:
             self._transport.close()
@@ -188,8 +192,13 @@ class UdpOutput:
         self.frames_sent = self.packets = self.heartbeats = self.encode_errors = 0
 
     async def start(self) -> None:
-        for s in self.senders:
-            await s.open()
+        try:
+            for s in self.senders:
+                await s.open()
+        except OSError:  # the targets opened so far are closed again
+            for s in self.senders:
+                s.close()
+            raise
         self._task = asyncio.create_task(self._run(), name="udp output")
 
     def offer(self, frame: FusedFrameMsg) -> None:

@@ -131,3 +131,18 @@ def test_bad_options_are_refused_naming_the_option():
         check_options(["127.0.0.1:9"], 100, "opt")
     with pytest.raises(ValueError, match="--udp-joints"):
         check_options(["127.0.0.1:9"], 1472, "coco")
+
+
+def test_a_target_that_cannot_be_resolved_fails_the_start_naming_it():
+    async def main() -> UdpOutput:
+        _t, _rx, good = await open_receiver()
+        out = UdpOutput([good, ("no-such-host.invalid", 21234)])
+        try:
+            with pytest.raises(OSError, match=r"no-such-host.invalid:21234 \(--udp-target\)"):
+                await out.start()
+        finally:
+            _t.close()
+        return out
+
+    out = asyncio.run(main())
+    assert not any(s.is_open for s in out.senders)  # the good one closed again
