@@ -10,6 +10,8 @@ Publishes:
                                    a missing one is a frame skipped as already too late to send
                                    (``max_lateness_s``; counted in ``frames_stale``)
   ``{p}/truth/world``              ``TruthFrameMsg`` (sim source only; evaluation/training only)
+  ``{p}/sensors/{sensor}/images``  ``ImageFrameMsg`` (binary): IR + depth of every frame, sim
+                                   source with ``--images`` only (for marker-extract)
 Answers:
   ``{p}/sensors/{sensor}/info``    ``SensorInfoMsg``: intrinsics, frame rate, source, clock offset
 Queries:

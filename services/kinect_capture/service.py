@@ -11,9 +11,17 @@ from functools import partial
 
 import zenoh
 
-from fusionkit.capture import CapturedFrame, CapturedTruth, CaptureSource, open_source
+from fusionkit.capture import (
+    CapturedFrame,
+    CapturedImages,
+    CapturedTruth,
+    CaptureSource,
+    open_source,
+)
 from fusionkit.mesh.clock import ClockPoll, ClockSync
 from fusionkit.mesh.messages import BodyFrameMsg, SensorInfoMsg, TruthFrameMsg
+from fusionkit.mesh.messages.images import ImageFrameMsg
+from fusionkit.mesh.publishers import stream_publisher
 from fusionkit.mesh.service import ServiceContext
 from fusionkit.sim.motion import MOTION_TYPES
 
@@ -40,6 +48,9 @@ class CaptureConfig:
     loop: bool = False
     ntu: tuple[str, ...] = ()
     truth: bool = True
+    #: sim: also publish every frame's IR + depth images on {p}/sensors/{sensor}/images (for
+    #: marker-extract; 868 kB a frame, about 6 ms of CPU to render: off by default)
+    images: bool = False
     clock_period_s: float = 10.0
     clock_samples: int = 16
     #: A paced frame whose publication is already this late (s) is skipped, not sent: a real
@@ -61,6 +72,8 @@ class CaptureConfig:
             raise ValueError("source replay needs --recording PATH")
         if self.source == "ntu" and not self.ntu:
             raise ValueError("source ntu needs at least one --ntu PATH")
+        if self.images and self.source != "sim":
+            raise ValueError(f"images: only the sim source renders images, not {self.source!r}")
         self.speed_factor()  # validates
         if self.max_lateness_s is not None and not 0 < self.max_lateness_s <= 60:
             raise ValueError(f"max_lateness_s must be in (0, 60] s, got {self.max_lateness_s!r}")
@@ -94,6 +107,7 @@ def open_capture_source(cfg: CaptureConfig, start_wall_ns: int) -> CaptureSource
             start_wall_ns=start_wall_ns,
             sensor_ids=cfg.sensor_id or None,
             publish_truth=cfg.truth,
+            images=cfg.images,
         )
     if cfg.source == "replay":
         return open_source(
@@ -156,6 +170,16 @@ async def _run(ctx: ServiceContext, cfg: CaptureConfig, source: CaptureSource) -
     sync.add_clock(HOST_CLOCK, time.time_ns)
     pubs = {i.sensor_id: ctx.publisher(ctx.keys.sensor_bodies(i.sensor_id)) for i in source.sensors}
     truth_pub = ctx.publisher(ctx.keys.truth_world()) if cfg.truth else None
+    image_pubs = {}
+    if cfg.images:
+        for i in source.sensors:
+            pub = stream_publisher(
+                ctx.session,
+                ctx.keys.sensor_images(i.sensor_id),
+                encoding=zenoh.Encoding.APPLICATION_OCTET_STREAM,
+            )
+            ctx.on_close(pub.undeclare)
+            image_pubs[i.sensor_id] = pub
     ctx.queryable(ctx.keys.sensor_info("*"), _info_handler(ctx, source, sync))
     ctx.spawn(sync.run(), "clock-sync")
     ctx.log.info(
@@ -182,6 +206,22 @@ async def _run(ctx: ServiceContext, cfg: CaptureConfig, source: CaptureSource) -
         now_ns = time.time_ns()
         if isinstance(ev, CapturedFrame) and _stale(ev.due_ns, now_ns, cfg.max_lateness_s):
             ctx.stats.count("frames_stale")  # skipped: the CPU could not keep real time
+            continue
+        if isinstance(ev, CapturedImages):
+            if _stale(ev.due_ns, now_ns, cfg.max_lateness_s):
+                ctx.stats.count("images_stale")
+                continue
+            sid = ev.sensor_id
+            images = ImageFrameMsg(
+                sid,
+                ev.seq,
+                sync.to_mesh(sid, ev.t_capture_ns),
+                ev.ir,
+                ev.depth,
+                t_sent_ns=sync.to_mesh(HOST_CLOCK, now_ns),
+            )
+            image_pubs[sid].put(images.encode())
+            ctx.stats.count("images_out")
             continue
         if isinstance(ev, CapturedFrame):
             frame = ev.frame
@@ -255,6 +295,7 @@ def build(args) -> partial:
         "loop": args.loop,
         "ntu": tuple(args.ntu) if args.ntu else None,
         "truth": args.truth,
+        "images": args.images,
         "clock_period_s": args.clock_period,
         "max_lateness_s": args.max_lateness,
     }
@@ -286,6 +327,12 @@ def add_arguments(parser) -> None:
         action="store_const",
         const=False,
         help="do not publish simulator truth",
+    )
+    g.add_argument(
+        "--images",
+        action="store_const",
+        const=True,
+        help="sim: also publish IR + depth images per frame (for marker-extract)",
     )
     g.add_argument("--clock-period", type=float, metavar="S", help="clock poll period (10)")
     g.add_argument(

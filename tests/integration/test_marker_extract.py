@@ -187,3 +187,43 @@ def _counted(session, name: str, n: int):
         return (await _stats(session)).get(name, 0) >= n
 
     return check
+
+
+def test_from_simulated_capture_images_to_marker_candidates():
+    """kinect-capture (sim, one sensor, ``images``) -> marker-extract, with the mesh clock."""
+    from fusionkit_services.kinect_capture.service import CaptureConfig
+    from fusionkit_services.kinect_capture.service import main as capture_main
+    from fusionkit_services.mesh_clock.service import main as clock_main
+
+    async def run():
+        clock, peer = loopback_pair()
+        cap = CaptureConfig(sensors=1, people=1, seed=3, clock_samples=4, truth=False, images=True)
+        async with (
+            run_service("mesh-clock", clock, clock_main),
+            run_service("marker-extract", peer, partial(extract_main, cfg=ExtractConfig())),
+            run_service("kinect-capture", peer, partial(capture_main, cfg=cap)),
+        ):
+            session = await open_session(peer)
+            sub = AsyncSubscriber(session, KEYS.sensor_markers(SENSOR), maxlen=256)
+            got: list[MarkerFrameMsg] = []
+            reader = asyncio.ensure_future(_read(sub, got))
+            try:
+                await async_wait_until(
+                    lambda: len(got) >= 30, STALL_S, what="30 marker frames", progress=got.__len__
+                )
+            finally:
+                reader.cancel()
+                with contextlib.suppress(asyncio.CancelledError):
+                    await reader
+                sub.close()
+                await close_session(session)
+            return got
+
+    got = asyncio.run(run())
+    seqs = [m.seq for m in got]
+    assert seqs == sorted(seqs)  # in capture order, one message per image frame
+    # the person carries the wand and wears the headset: markers in most frames, in the room
+    assert sum(len(m) >= 2 for m in got) >= len(got) // 2
+    for m in got:
+        assert ((m.positions[:, 2] > 0.4) & (m.positions[:, 2] < 6.0)).all()
+        assert (m.errors_cm > 0).all()

@@ -23,11 +23,14 @@ from collections.abc import Callable, Iterable, Iterator
 from dataclasses import dataclass
 from typing import Protocol, runtime_checkable
 
+import numpy as np
+
 from fusionkit.frames import BodyFrame, Intrinsics, SensorInfo, TruthFrame
 from fusionkit.sim.intrinsics import DEFAULT_SERIALS, KINECT2_IR_INTRINSICS
 
 __all__ = [
     "CapturedFrame",
+    "CapturedImages",
     "CapturedTruth",
     "CaptureEvent",
     "CaptureSource",
@@ -76,7 +79,23 @@ class CapturedTruth:
     due_ns: int | None
 
 
-CaptureEvent = CapturedFrame | CapturedTruth
+@dataclass(frozen=True)
+class CapturedImages:
+    """One exposure's IR and depth images (simulated sources with images on; docs/markers.md).
+
+    t_capture_ns: the sensor's LOCAL clock, like a frame's. ir, depth: (H, W) uint16 (IR in
+    13 bits, depth in mm). due_ns: host wall time at which to publish; None = at once.
+    """
+
+    sensor_id: str
+    seq: int
+    t_capture_ns: int
+    ir: np.ndarray
+    depth: np.ndarray
+    due_ns: int | None
+
+
+CaptureEvent = CapturedFrame | CapturedTruth | CapturedImages
 
 
 @runtime_checkable
@@ -98,7 +117,7 @@ class CaptureSource(Protocol):
         ``t_capture_ns``."""
         ...
 
-    def events(self) -> Iterator[CapturedFrame | CapturedTruth]:
+    def events(self) -> Iterator[CaptureEvent]:
         """The source's event stream, in non-decreasing ``due_ns``; ends or runs forever."""
         ...
 
@@ -152,12 +171,12 @@ class OneStream:
     so the capture shell can keep calling ``next(source.events())`` and keep its place.
     Subclasses provide ``_generate()``, the generator of their events."""
 
-    _events: Iterator[CapturedFrame | CapturedTruth] | None = None
+    _events: Iterator[CaptureEvent] | None = None
 
-    def _generate(self) -> Iterator[CapturedFrame | CapturedTruth]:
+    def _generate(self) -> Iterator[CaptureEvent]:
         raise NotImplementedError
 
-    def events(self) -> Iterator[CapturedFrame | CapturedTruth]:
+    def events(self) -> Iterator[CaptureEvent]:
         """The event stream (one per source: every call returns the same iterator)."""
         if self._events is None:
             self._events = self._generate()

@@ -38,6 +38,7 @@ SOURCE_OPTIONS: Mapping[str, tuple[str, ...]] = {
         *_RIG_OPTIONS,
         "sensor_ids",
         "publish_truth",
+        "images",
         "chunk_s",
         "start_wall_ns",
         "wall_clock",

@@ -27,7 +27,9 @@ from dataclasses import replace
 
 from fusionkit.capture.base import (
     CapturedFrame,
+    CapturedImages,
     CapturedTruth,
+    CaptureEvent,
     OneStream,
     check_sensor_id,
     select_sensors,
@@ -45,6 +47,9 @@ class SimulatedRigSource(OneStream):
     spec: the rig. start_wall_ns: host wall time (ns) that ``spec.epoch_ns`` maps to.
     sensor_ids: the rig's sensors to publish (None = all), in this order in ``sensors``.
     publish_truth: also yield the truth frames (world joints at ``spec.truth_hz``).
+    images: also yield every sensor frame's IR and depth images (:class:`CapturedImages`,
+    rendered by :class:`fusionkit.sim.marker_rig.MarkerRigSim` with its default props; about
+    6 ms of CPU per frame), due with the frame.
     chunk_s: simulated seconds per simulator step (smaller = less work per ``next()``).
     wall_clock: the host wall clock, int ns (injectable for tests).
 
@@ -62,6 +67,7 @@ class SimulatedRigSource(OneStream):
         start_wall_ns: int,
         sensor_ids: Sequence[str] | None = None,
         publish_truth: bool = True,
+        images: bool = False,
         chunk_s: float = 0.1,
         wall_clock: Callable[[], int] = time.time_ns,
     ) -> None:
@@ -80,6 +86,7 @@ class SimulatedRigSource(OneStream):
         self._clocks = {s: by_id[s].clock for s in self._ids}
         self._start_wall_ns = start_wall_ns
         self._publish_truth = bool(publish_truth)
+        self._images = bool(images)
         self._chunk_s = float(chunk_s)
         self._wall_clock = wall_clock
         self._closed = False
@@ -106,19 +113,32 @@ class SimulatedRigSource(OneStream):
     def close(self) -> None:
         self._closed = True
 
-    def _generate(self) -> Iterator[CapturedFrame | CapturedTruth]:
-        sim = RigSimulator(self.spec)
-        pending: list[tuple[int, int, CapturedFrame | CapturedTruth]] = []  # (due, tiebreak, ev)
+    def _generate(self) -> Iterator[CaptureEvent]:
+        if self._images:
+            from fusionkit.sim.marker_rig import MarkerRigSim
+
+            image_sim: MarkerRigSim | None = MarkerRigSim(self.spec)
+        else:
+            image_sim, sim = None, RigSimulator(self.spec)
+        pending: list[tuple[int, int, CaptureEvent]] = []  # (due, tiebreak, event)
         order = itertools.count()
         horizon: int | None = None  # every event due at or before this is final (wall ns)
         while not self._closed:
-            chunk = sim.step(self._chunk_s)
+            marked = image_sim.step(self._chunk_s) if image_sim is not None else None
+            chunk = marked.sim if marked is not None else sim.step(self._chunk_s)
             for sid in self._ids:
                 sc = chunk.sensors[sid]
                 for frame, arrival in zip(sc.body_frames(), sc.t_arrival_ns, strict=True):
                     due = self.to_wall_ns(arrival)
                     frame = replace(frame, t_capture_ns=self.to_wall_ns(frame.t_capture_ns))
                     heapq.heappush(pending, (due, next(order), CapturedFrame(frame, due)))
+                if marked is not None:
+                    for img, arrival in zip(marked.frames[sid], sc.t_arrival_ns, strict=True):
+                        due = self.to_wall_ns(arrival)
+                        ev = CapturedImages(
+                            sid, img.seq, self.to_wall_ns(img.t_capture_ns), img.ir, img.depth, due
+                        )
+                        heapq.heappush(pending, (due, next(order), ev))
             if len(chunk.truth_t_ns):
                 if self._publish_truth:
                     for truth in chunk.truth_frames():

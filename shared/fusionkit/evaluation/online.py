@@ -81,7 +81,7 @@ from fusionkit.pipeline.schedule import (
 from fusionkit.sim.rig import RigSpec
 
 if TYPE_CHECKING:
-    from fusionkit.capture.base import CapturedFrame, CapturedTruth
+    from fusionkit.capture.base import CaptureEvent
 
 __all__ = [
     "REGISTRATION_ALLOWANCE_CM",
@@ -150,7 +150,7 @@ def run_offline(
     to the Fuser core, which gets every sensor's registration while it is ``registered`` (as
     the fuser service) and fuses at its rate from the start, ``delay_s`` behind the arrivals.
     """
-    from fusionkit.capture.base import CapturedTruth
+    from fusionkit.capture.base import CapturedFrame, CapturedTruth
     from fusionkit.capture.sim import SimulatedRigSource
     from fusionkit.errormodel.rating import rate_frame
     from fusionkit.frames import body_arrays
@@ -201,6 +201,8 @@ def run_offline(
                 tt.append(ev.frame.t_ns)
                 tx.append(ev.frame.positions[ids.index(0)])
             continue
+        if not isinstance(ev, CapturedFrame):  # images: this source has them off
+            continue
         t_cap = clocks[ev.frame.sensor_id].true_ns(ev.frame.t_capture_ns)
         frame = dataclasses.replace(ev.frame, t_capture_ns=t_cap)
         errors = rate_frame(tracker, model, frame)
@@ -242,7 +244,7 @@ def run_offline(
     return out
 
 
-def _due_ns(event: CapturedFrame | CapturedTruth) -> int:
+def _due_ns(event: CaptureEvent) -> int:
     """When a capture event arrives (its ``due_ns``: wall time = simulated time here)."""
     assert event.due_ns is not None  # a simulated source paces every event
     return event.due_ns
