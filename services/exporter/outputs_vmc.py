@@ -6,7 +6,7 @@ the avatar follows one person (:class:`Driver`): the lowest user id present when
 driver, kept while that id is present; when it disappears, the user nearest to where it was
 last (within :data:`SAME_PERSON_M`: the same person under a new id, as the fuser gives after
 an occlusion) takes over, else again the lowest id present. A frame without a driver sends
-only ``/VMC/Ext/OK`` with tracking status 0 and ``/VMC/Ext/T``. The messages and bones are
+only ``/VMC/Ext/OK`` 0 and ``/VMC/Ext/T``. The messages and bones are
 :mod:`fusionkit.export.vmc`'s and :mod:`fusionkit.export.humanoid`'s; the datagrams are OSC
 bundles built with python-osc, at most ``--vmc-max-bytes`` (1472) each.
 

@@ -109,7 +109,7 @@ def test_vmc_bundles_at_the_output_rate_with_user_1_driving(received):
         assert OscBundle.dgram_is_bundle(d)
         for m in OscBundle(d):
             if m.address == OK:
-                assert list(m.params) == [1, 3, 0, 1]
+                assert list(m.params) == [1]
             elif m.address == TIME:
                 frames.append((t, {}))
             elif m.address == BONE_POS and frames:

@@ -116,7 +116,7 @@ def test_every_frame_has_ok_time_root_and_every_bone_once(t_pose_stream):
     assert counts[OK] == counts[TIME] == counts[ROOT_POS] == n
     assert counts[BONE_POS] == n * len(BONE_NAMES)
     assert set(counts) == {OK, TIME, ROOT_POS, BONE_POS}
-    assert all(a == [1, 3, 0, 1] for a in log.of(OK))
+    assert all(a == [1] for a in log.of(OK))
     assert all(a == ["root", 0.0, 0.0, 0.0, 0.0, 0.0, 0.0, 1.0] for a in log.of(ROOT_POS))
     names = Counter(a[0] for a in log.of(BONE_POS))
     assert names == Counter({name: n for name in BONE_NAMES})
@@ -150,11 +150,11 @@ def test_the_lowest_user_drives_and_a_raised_arm_arrives_as_90_degrees():
             assert args[3:] == pytest.approx([0.0, 0.0, 0.0, 1.0], abs=1e-5), name
 
 
-def test_an_absent_driving_user_sends_ok_with_status_0_and_no_bones():
+def test_an_absent_driving_user_sends_ok_0_and_no_bones():
     frames = [posed_frame(s, [posed_user(1, s)]) for s in range(5)] + [posed_frame(5, [])]
     stats, log, _ = asyncio.run(_run(frames, user_id=9))
     assert stats["frames_untracked"] == stats["frames_sent"] > 0
-    assert all(a == [1, 3, 0, 0] for a in log.of(OK))
+    assert all(a == [0] for a in log.of(OK))
     assert not log.of(BONE_POS) and not log.of(ROOT_POS)
 
 

@@ -30,7 +30,7 @@ def _unbundle(datagrams: list[bytes]) -> list[tuple[str, list]]:
 
 def test_a_tracked_frame_has_ok_time_root_and_every_bone(pose):
     msgs = vmc_messages(pose, 12.5)
-    assert msgs[0] == (OK, [1, 3, 0, 1])
+    assert msgs[0] == (OK, [1])
     assert msgs[1] == (TIME, [12.5])
     assert msgs[2] == (ROOT_POS, ["root", 0.0, 0.0, 0.0, 0.0, 0.0, 0.0, 1.0])
     bones = [args for address, args in msgs if address == BONE_POS]
@@ -40,8 +40,8 @@ def test_a_tracked_frame_has_ok_time_root_and_every_bone(pose):
     assert hips[4:] == pytest.approx([0.0, 0.0, 0.0, 1.0])
 
 
-def test_nobody_tracked_sends_ok_with_status_0_and_time_only():
-    assert vmc_messages(None, 3.0) == [(OK, [1, 3, 0, 0]), (TIME, [3.0])]
+def test_nobody_tracked_sends_ok_0_and_time_only():
+    assert vmc_messages(None, 3.0) == [(OK, [0]), (TIME, [3.0])]
 
 
 @pytest.mark.parametrize("max_bytes", [256, 600, 1472, 65507])

@@ -4,8 +4,7 @@ VMC (protocol.vmc.info) drives a humanoid avatar in VSeeFace, EVMC4U (Unity), VM
 and VMC4B (Blender). We are its *Performer*: we send to a *Marionette*, by default on UDP port
 :data:`VMC_PORT` (39539). Per fused frame, these messages (OSC types in parentheses)::
 
-    /VMC/Ext/OK        (i) loaded=1 (i) calibration state=3 (calibrated)
-                       (i) calibration mode=0 (normal) (i) tracking status: 1 tracked, 0 not
+    /VMC/Ext/OK        (i) loaded: 1 when the bones below follow, 0 when nobody is tracked
     /VMC/Ext/T         (f) the sender's relative time, seconds
     /VMC/Ext/Root/Pos  (s) "root" (f) p.x p.y p.z (f) q.x q.y q.z q.w
     /VMC/Ext/Bone/Pos  (s) HumanBodyBones name (f) p.x p.y p.z (f) q.x q.y q.z q.w   (per bone)
@@ -14,8 +13,11 @@ Bone positions and rotations are *local* (the parent bone's frame), rotations re
 humanoid T-pose, in Unity's axes: :mod:`fusionkit.export.humanoid`. The root stays at the
 origin with no rotation: the whole placement of the person (position in the main sensor's
 frame, turned to Unity axes, and heading) is in the Hips bone, so a Marionette that ignores
-the root still places the avatar. When nobody is tracked only ``/VMC/Ext/OK`` (tracking
-status 0) and ``/VMC/Ext/T`` are sent: the avatar keeps its last pose.
+the root still places the avatar. When nobody is tracked only ``/VMC/Ext/OK`` (0) and
+``/VMC/Ext/T`` are sent: the avatar keeps its last pose. ``/VMC/Ext/OK`` has the protocol's
+first form, one int, which every Marionette reads (the later forms add calibration and
+tracking states that a Performer without calibration has nothing to say in, and that the
+protocol's own reference does not implement yet).
 
 The messages go in OSC bundles (time tag "immediately") of at most ``max_bytes`` each, by
 default :data:`DEFAULT_MAX_BYTES` (1472: one Ethernet frame's UDP payload, so no IP
@@ -59,8 +61,6 @@ BONE_POS = "/VMC/Ext/Bone/Pos"
 #: One OSC message: its address and arguments (str, int or float).
 VmcMessage = tuple[str, list[Any]]
 
-_CALIBRATED = 3
-_NORMAL_MODE = 0
 _ROOT = ["root", 0.0, 0.0, 0.0, 0.0, 0.0, 0.0, 1.0]
 #: "#bundle\0" and the 8-byte time tag, then a 4-byte size before each element.
 _BUNDLE_HEADER = 16
@@ -75,7 +75,7 @@ def vmc_messages(pose: HumanoidPose | None, time_s: float) -> list[VmcMessage]:
     """
     tracked = pose is not None
     out: list[VmcMessage] = [
-        (OK, [1, _CALIBRATED, _NORMAL_MODE, int(tracked)]),
+        (OK, [int(tracked)]),
         (TIME, [float(time_s)]),
     ]
     if pose is None:
