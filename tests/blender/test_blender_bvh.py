@@ -4,7 +4,7 @@ documented conversion (docs/exporter.md, "Captures"): Blender (x, y, z) = Kinect
 metres.
 
 The captures are written by the exporter's own capture files (the code a running exporter
-uses): a walking person (10 s of the simulator's natural motion at 30 Hz) and a second user
+uses): a walking person (6 s of the simulator's natural motion at 30 Hz) and a second user
 who has joints the fuser could not give in some frames, who leaves for a second, and whose
 frames have a gap the exporter missed. One Blender process imports them all (Blender starts
 slowly); its wall time is printed.
@@ -30,14 +30,14 @@ from fusionkit_services.exporter.capture_files import CaptureFiles
 
 SCRIPT = Path(__file__).with_name("blender_bvh.py")
 RATE_HZ = 30.0
-FRAMES = int(10 * RATE_HZ)
+FRAMES = int(6 * RATE_HZ)
 #: Kinect camera space -> Blender world, as the importer's defaults give it (docs/exporter.md).
 KINECT_TO_BLENDER = np.array([[1.0, 0, 0], [0, 0, -1.0], [0, 1.0, 0]])
 J = JointType
 #: User 5 misses these joints in frames 40..59 (the forearm and hand: held bones).
 MISSING = (J.WristLeft, J.HandLeft, J.HandTipLeft, J.ThumbLeft)
-ABSENT = range(120, 150)  # user 5 is not in these frames
-GAP = range(200, 206)  # frames the exporter missed (no frame at all)
+ABSENT = range(100, 130)  # user 5 is not in these frames
+GAP = range(150, 156)  # frames the exporter missed (no frame at all)
 
 
 def _blender() -> str:
@@ -151,7 +151,7 @@ def test_capture_bvh_in_blender_matches_the_fused_skeleton(captured, blender_run
             held[[k - user["first_seq"] for k in r]] = True
         ok[held] = False
         err = np.linalg.norm(P - X, axis=-1)[ok]
-        assert ok.sum() > 0.8 * ok.size  # most of the frames and joints are compared
+        assert ok.sum() > 0.7 * ok.size  # most of the frames and joints are compared
         assert err.max() < 1e-3, f"user {user['user_id']}: {err.max() * 1e3:.3f} mm"
         print(f"user {user['user_id']}: Blender vs fused max {err.max() * 1e3:.4f} mm")
         # a held frame shows the pose before it

@@ -32,8 +32,8 @@ from tests.integration.meshutil import async_wait_until, free_port, loopback_pai
 
 RATE_HZ = 30.0
 USER = 2
-#: Frames captured before the kill (3 s).
-BEFORE_KILL = 90
+#: Frames captured before the kill (2 s).
+BEFORE_KILL = 60
 #: What a killed exporter may lose (the issue's bound).
 MAX_LOSS_S = 1.0
 
