@@ -32,6 +32,7 @@ from fusionkit.cli_registration import (
     rotation_from_ypr,
     ypr_from_rotation,
 )
+from fusionkit.cli_rigid import add_rigid_commands
 from fusionkit.mesh.config import add_common_arguments
 
 __all__ = [
@@ -181,4 +182,5 @@ def add_mesh_commands(sub: argparse._SubParsersAction) -> argparse._SubParsersAc
     p.set_defaults(func=_run(_ps))
 
     add_fuser_commands(sub)
+    add_rigid_commands(sub)
     return add_registration_commands(sub)

@@ -10,6 +10,8 @@ is the world) seeing a 4-marker body turning slowly and a stray reflection, at 3
 from __future__ import annotations
 
 import asyncio
+import subprocess
+import sys
 import time
 from functools import partial
 
@@ -55,18 +57,30 @@ def pose(t_s: float) -> tuple[np.ndarray, np.ndarray]:
     return R, CUBE @ R.T + CENTRE
 
 
-async def feed(pub, stop: asyncio.Event, sent: list[int]) -> None:
-    """The sensor: candidates of the body and the stray, 30 fps, 2 mm noise."""
+async def feed(pub, stop: asyncio.Event, move: asyncio.Event, sent: list[int]) -> None:
+    """The sensor: candidates of the body and the stray, 30 fps, 2 mm noise; the body is held
+    still until ``move`` is set, then turns."""
     rng = np.random.default_rng(0)
-    t0, seq = time.monotonic(), 0
+    t0, seq = None, 0
     while not stop.is_set():
-        _, X = pose(time.monotonic() - t0)
+        if move.is_set() and t0 is None:
+            t0 = time.monotonic()
+        _, X = pose(0.0 if t0 is None else time.monotonic() - t0)
         P = np.vstack([X, STRAY]) + rng.normal(0, 0.002, (5, 3))
         blobs = (np.full((5, 2), 100.0), np.full(5, 30), np.full(5, 20))
         pub.put(MarkerFrameMsg("k0", seq, time.time_ns(), P, np.full(5, 0.4), *blobs).encode())
         seq += 1
         sent[0] = seq
         await asyncio.sleep(1 / 30)
+
+
+def _cli(*args: str) -> subprocess.CompletedProcess:
+    return subprocess.run(
+        [sys.executable, "-m", "fusionkit.cli", "rigid", *args],
+        capture_output=True,
+        text=True,
+        timeout=60,
+    )
 
 
 async def _command(session, msg: RigidCommandMsg):
@@ -87,7 +101,7 @@ def test_markers_and_a_rigid_body_defined_at_run_time(tmp_path):
         out: dict = {}
         pair = loopback_pair()
         session = await open_session(pair.a)
-        stop, sent = asyncio.Event(), [0]
+        stop, move, sent = asyncio.Event(), asyncio.Event(), [0]
         markers = AsyncSubscriber(session, KEYS.fused_markers(), maxlen=64)
         bodies = AsyncSubscriber(session, KEYS.fused_rigid(), maxlen=64)
         try:
@@ -96,7 +110,7 @@ def test_markers_and_a_rigid_body_defined_at_run_time(tmp_path):
                     lambda: aget(session, KEYS.rigid_definitions(), timeout_s=1), 15, 0.05
                 )
                 pub = stream_publisher(session, KEYS.sensor_markers("k0"))
-                task = asyncio.ensure_future(feed(pub, stop, sent))
+                task = asyncio.ensure_future(feed(pub, stop, move, sent))
                 # 1) fused markers: the body's four and the stray, with stable ids
                 seen: list[FusedMarkersMsg] = []
 
@@ -108,10 +122,20 @@ def test_markers_and_a_rigid_body_defined_at_run_time(tmp_path):
 
                 await async_wait_until(five_markers, 10, 0, progress=lambda: sent[0])
                 out["ids"] = {tuple(m.ids) for m in seen[-10:]}
-                # 2) the body defined from the markers seen now (the test knows which)
+                # 2) the body defined from the markers seen now, held still: `fusionkit rigid
+                # define` with the four fused ids near the body's markers (not the stray)
+                last = seen[-1]
                 _, X = pose(0.0)
-                out["define"] = await _command(session, RigidCommandMsg("define", "cube", X))
+                near = np.linalg.norm(last.positions[:, None] - X[None], axis=-1).min(1) < 0.02
+                ids = ",".join(str(i) for i in last.ids[near])
+                at = ("--connect", pair.seed)
+                out["cli_define"] = await asyncio.to_thread(
+                    _cli, "define", "cube", "--ids", ids, *at
+                )
+                out["define"] = await _command(session, RigidCommandMsg("list"))
                 out["file"] = defs_file.load_definitions(path, 0.015)
+                out["cli_list"] = await asyncio.to_thread(_cli, "list", *at)
+                move.set()
                 # 3) an ambiguous one refused, naming the distances
                 flat = np.array([[0, 0, 2.0], [0.1, 0, 2.0], [0, 0.105, 2.0]])
                 out["refused"] = await _command(session, RigidCommandMsg("define", "flat", flat))
@@ -133,7 +157,9 @@ def test_markers_and_a_rigid_body_defined_at_run_time(tmp_path):
                 out["query"] = await aget(session, KEYS.fused_rigid("*"), timeout_s=2)
                 out["counters"] = await _counters(session)
                 # 5) removed: the key goes away
-                out["removed"] = await _command(session, RigidCommandMsg("remove", "cube"))
+                out["cli_remove"] = await asyncio.to_thread(_cli, "remove", "cube", *at)
+                out["cli_remove_again"] = await asyncio.to_thread(_cli, "remove", "cube", *at)
+                out["removed"] = await _command(session, RigidCommandMsg("list"))
 
                 async def gone():
                     return await aget(session, KEYS.fused_rigid("*"), timeout_s=1) == []
@@ -150,6 +176,12 @@ def test_markers_and_a_rigid_body_defined_at_run_time(tmp_path):
 
     out = asyncio.run(run())
     assert len(out["ids"]) == 1  # the same five ids frame after frame
+    assert out["cli_define"].returncode == 0, out["cli_define"].stderr
+    assert "cube: 4 markers" in out["cli_define"].stdout
+    assert out["cli_list"].returncode == 0 and "cube: 4 markers" in out["cli_list"].stdout
+    assert out["cli_remove"].returncode == 0, out["cli_remove"].stderr
+    assert out["cli_remove_again"].returncode == 1
+    assert "no rigid body 'cube'" in out["cli_remove_again"].stderr
     assert isinstance(out["define"], RigidDefinitionsMsg)
     assert [b.name for b in out["define"].bodies] == ["cube"]
     assert [b.name for b in out["file"]] == ["cube"]

@@ -113,6 +113,7 @@ ABOVE_THE_CORES = (
     "fusionkit.cli_fuser",
     "fusionkit.cli_model",
     "fusionkit.cli_registration",
+    "fusionkit.cli_rigid",
     "fusionkit.evaluation",
     "fusionkit.pipeline",
     "fusionkit_services",
