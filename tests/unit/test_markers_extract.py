@@ -157,3 +157,24 @@ def test_the_error_model_fit_recovers_its_coefficients():
     pred = MarkerErrorModel(tuple(true)).predict_cm(feats)
     got = model.predict_cm(feats)
     assert np.median(np.abs(got - pred) / pred) < 0.1
+
+
+@pytest.mark.parametrize("speckle", [0, 400], ids=["sparse", "speckled"])
+def test_banded_components_equal_opencvs_on_the_whole_image(speckle):
+    import cv2
+
+    from fusionkit.markers.extract import _components
+
+    rng = np.random.default_rng(speckle)
+    binary = np.zeros((424, 512), np.uint8)
+    for _ in range(25):  # discs, some touching, some on the border
+        u, v, r = rng.integers(0, 512), rng.integers(0, 424), rng.integers(1, 9)
+        cv2.circle(binary, (int(u), int(v)), int(r), 255, -1)
+    binary[rng.integers(0, 424, speckle), rng.integers(0, 512, speckle)] = 255
+    n1, l1, s1, _ = cv2.connectedComponentsWithStats(binary, connectivity=8)
+    n2, l2, s2 = _components(binary)
+    assert n1 == n2
+    assert sorted(map(tuple, s1[1:].tolist())) == sorted(map(tuple, s2[1:].tolist()))
+    # the same partition of the pixels: each of ours is exactly one of OpenCV's
+    for lab in range(1, n2):
+        assert len(np.unique(l1[l2 == lab])) == 1

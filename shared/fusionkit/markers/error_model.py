@@ -31,10 +31,10 @@ __all__ = ["FEATURE_NAMES", "FITTED", "MarkerErrorModel", "fit", "marker_feature
 
 FEATURE_NAMES = ("const", "z2", "z4", "z2_per_area", "spread2", "spread2_per_sample", "edge2")
 
-#: Coefficients (m^2 per feature unit) fitted on simulator seeds 100-103, 5 s each, 21076
+#: Coefficients (m^2 per feature unit) fitted on simulator seeds 100-103, 5 s each, 18794
 #: matched detections (``python -m fusionkit.evaluation.marker_detection --fit --seeds 100 101
 #: 102 103 --duration 5``; docs/markers.md).
-FITTED: tuple[float, ...] = (1.028e-05, 0.0, 0.0, 1.431e-05, 0.0, 0.03778, 2.68e-05)
+FITTED: tuple[float, ...] = (0.0, 0.0, 0.0, 8.243e-06, 0.0, 52.45, 0.0)
 
 
 def marker_features(

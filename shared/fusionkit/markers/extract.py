@@ -7,7 +7,8 @@ saturate it; the room stays dim. Steps (:func:`extract_blobs`):
 1. amplify: ``a = min(255, ir * gain * 255 / 8191)`` as 8 bits (``cv2.convertScaleAbs``);
 2. threshold ``a >= threshold`` (``cv2.threshold``), then clear the masked pixels
    (:mod:`fusionkit.markers.mask`);
-3. connected components, 8-connected, with their stats (``cv2.connectedComponentsWithStats``);
+3. connected components, 8-connected, with their stats (``cv2.connectedComponentsWithStats``,
+   run on the bands of rows that hold bright pixels: markers make a sparse image);
    keep ``min_area_px <= area <= max_area_px``;
 4. circularity from the component's second moments: ``sqrt(l_min / l_max)`` of its pixel
    coordinates' covariance (1 for a disc, about 0.5 for two touching discs); blobs of at most
@@ -103,6 +104,47 @@ def _windows(img: np.ndarray, x0: np.ndarray, y0: np.ndarray, k: int) -> np.ndar
     return img[ys[:, :, None], xs[:, None, :]]
 
 
+#: More bands of bright rows than this and the components run on the whole image at once.
+_MAX_BANDS = 24
+
+
+def _components(binary: np.ndarray) -> tuple[int, np.ndarray, np.ndarray]:
+    """``cv2.connectedComponentsWithStats`` (8-connected) of a sparse binary image, run only on
+    its bands of bright rows: a row with no bright pixel separates components, so each band of
+    consecutive bright rows, cropped to its bright columns, is labelled on its own and the
+    labels are renumbered into one image. Returns (n labels with the background, labels
+    (H, W) int32, stats (n, 5)), as OpenCV's would be up to the order of the labels."""
+    pts = cv2.findNonZero(binary)
+    if pts is None:
+        return 1, np.zeros(binary.shape, np.int32), np.zeros((1, 5), np.int32)
+    pts = np.asarray(pts).reshape(-1, 2)  # (N, 2) x, y (OpenCV 4 gives (N, 1, 2))
+    xs, ys = pts[:, 0], pts[:, 1]
+    rows = np.unique(ys)
+    cut = np.flatnonzero(np.diff(rows) > 1)
+    starts, ends = np.r_[rows[0], rows[cut + 1]], np.r_[rows[cut], rows[-1]]
+    if len(starts) > _MAX_BANDS:  # speckle everywhere: one pass over the whole image
+        n, labels, stats, _ = cv2.connectedComponentsWithStats(binary, connectivity=8)
+        return n, labels, stats
+    labels = np.zeros(binary.shape, np.int32)
+    all_stats = [np.zeros((1, 5), np.int32)]
+    n = 1
+    for r0, r1 in zip(starts, ends, strict=True):
+        in_band = (ys >= r0) & (ys <= r1)
+        c0, c1 = int(xs[in_band].min()), int(xs[in_band].max())
+        crop = binary[r0 : r1 + 1, c0 : c1 + 1]
+        k, lab, st, _ = cv2.connectedComponentsWithStats(crop, connectivity=8)
+        if k <= 1:
+            continue
+        lab[lab > 0] += n - 1  # renumber after the bands before
+        labels[r0 : r1 + 1, c0 : c1 + 1] = lab
+        st = st[1:].copy()
+        st[:, cv2.CC_STAT_LEFT] += c0
+        st[:, cv2.CC_STAT_TOP] += r0
+        all_stats.append(st)
+        n += k - 1
+    return n, labels, np.concatenate(all_stats)
+
+
 def extract_blobs(
     ir: np.ndarray, params: ExtractParams | None = None, keep: np.ndarray | None = None
 ) -> Blobs:
@@ -116,7 +158,7 @@ def extract_blobs(
         raise ValueError(f"ir: expected a 2-D uint16 image, got {ir.dtype} {ir.shape}")
     H, W = ir.shape
     binary = amplified_binary(ir, params, keep)
-    n, labels, stats, _ = cv2.connectedComponentsWithStats(binary, connectivity=8)
+    n, labels, stats = _components(binary)
     area_all = stats[1:, cv2.CC_STAT_AREA]
     sized = (area_all >= params.min_area_px) & (area_all <= params.max_area_px)
     ids = np.flatnonzero(sized) + 1
