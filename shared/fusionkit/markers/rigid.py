@@ -210,21 +210,19 @@ class _Connections:
         return c if i < j else c.T
 
 
-def _extend(cn: _Connections, index: np.ndarray) -> np.ndarray:
+def _extend(d: np.ndarray, D: np.ndarray, thr: float, index: np.ndarray) -> np.ndarray:
     """The hypothesis ``index`` (n,) (fused marker per definition marker, -1 none) with every
     missing definition marker given the free fused marker that has its connections to all the
     assigned ones (the smallest summed deviation), where there is one."""
     index = index.copy()
     for m in np.flatnonzero(index < 0):
         have = np.flatnonzero(index >= 0)
-        ok = np.ones(cn.E.shape[1], dtype=bool)
-        cost = np.zeros(cn.E.shape[1])
-        for i in have:
-            ok &= cn.edge(m, i)[:, index[i]]
-            cost += cn.deviation(m, i)[:, index[i]]
+        # dev[x, i] = |D[x, a_i] - d_mi|: fused marker x as m, against each assigned marker
+        dev = np.abs(D[:, index[have]] - d[m, have][None])
+        ok = (dev < thr).all(1)
         ok[index[have]] = False
         if ok.any():
-            index[m] = int(np.argmin(np.where(ok, cost, np.inf)))
+            index[m] = int(np.argmin(np.where(ok, dev.sum(1), np.inf)))
     return index
 
 
@@ -237,17 +235,14 @@ def _rms(d: np.ndarray, D: np.ndarray, index: np.ndarray) -> float:
     return float(np.sqrt(np.mean(err**2)))
 
 
-def _consistent(cn: _Connections, index: np.ndarray) -> np.ndarray:
+def _consistent(d: np.ndarray, D: np.ndarray, thr: float, index: np.ndarray) -> np.ndarray:
     """``index`` with the marker that breaks most connections dropped until all agree."""
     index = index.copy()
     while True:
         used = np.flatnonzero(index >= 0)
-        bad = np.array(
-            [
-                [not cn.edge(i, j)[index[i], index[j]] if i != j else False for j in used]
-                for i in used
-            ]
-        ).reshape(len(used), len(used))
+        a = index[used]
+        bad = np.abs(D[np.ix_(a, a)] - d[np.ix_(used, used)]) >= thr
+        np.fill_diagonal(bad, False)
         if not bad.any():
             return index
         index[used[int(np.argmax(bad.sum(1)))]] = -1
@@ -271,14 +266,13 @@ def _identify(
     none = np.full(n, -1)
     if N < 3:
         return none, math.inf
-    cn = _Connections(d, D, thr)
     best: tuple[int, int, float] = (0, 0, -math.inf)
     best_index = none
     hypotheses: list[tuple[np.ndarray, int]] = []
     if (prior >= 0).sum() >= 3:
-        kept = _consistent(cn, prior)
+        kept = _consistent(d, D, thr, prior)
         if (kept >= 0).sum() >= 3:
-            hypotheses.append((_extend(cn, kept), 1))
+            hypotheses.append((_extend(d, D, thr, kept), 1))
     for h, is_prior in hypotheses:
         key = (int((h >= 0).sum()), is_prior, -_rms(d, D, h))
         if key > best:
@@ -286,6 +280,7 @@ def _identify(
     # last frame's markers all still agree (and any back in view are added): the same body
     if best[0] == n or (hypotheses and best[0] >= int((prior >= 0).sum())):
         return best_index, -best[2]
+    cn = _Connections(d, D, thr)
     for i, j, k in combinations(range(n), 3):
         a, c = np.nonzero(cn.edge(i, j))
         if not len(a):
@@ -302,7 +297,7 @@ def _identify(
         for q in np.argsort(dev)[:max_per_triangle]:
             h = none.copy()
             h[[i, j, k]] = a[p[q]], c[p[q]], e[q]
-            h = _extend(cn, h)
+            h = _extend(d, D, thr, h)
             key = (int((h >= 0).sum()), 0, -_rms(d, D, h))
             if key > best:
                 best, best_index = key, h
