@@ -16,8 +16,11 @@ Every server listens on ``--bind`` (127.0.0.1 unless given). docs/exporter.md ha
 
 Subscribes:
   ``{p}/fused/frame``               ``FusedFrameMsg``: every output's input
-  ``{p}/sensors/*/bodies|rated``    the newest of each sensor, for the per-sensor port (kept
-                                    undecoded until a client asks)
+  ``{p}/fused/markers``             ``FusedMarkersMsg``: the markers that go with each frame
+  ``{p}/fused/rigid/*``             ``RigidBodyMsg`` (latched): the rigid bodies found
+  ``{p}/sensors/*/bodies|rated|markers`` the newest of each sensor, for the per-sensor port
+                                    (kept undecoded until a client asks)
+  ``{p}/sensors/{id}/images``       while a per-sensor client asks for that sensor's images
   ``{p}/registrar/state``           ``RegistrationStateMsg`` (latched): ``/api/v1/registration``
   ``{p}/stats/*/*``                 ``ServiceStatsMsg``: the fuser's figures in ``/api/v1/health``
   ``{p}/models/error/status``       the error model in ``/api/v1/health`` (latched)

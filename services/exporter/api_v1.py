@@ -14,7 +14,7 @@ import orjson
 from aiohttp import web
 
 from fusionkit.export.compat import skeletons_reply
-from fusionkit.export.frame_v1 import FrameFilter, frame_v1, user_v1
+from fusionkit.export.frame_v1 import FrameFilter, marker_v1, rigid_body_v1, user_v1
 from fusionkit.mesh.bridge import aget
 from fusionkit.mesh.messages import (
     MessageError,
@@ -74,7 +74,9 @@ class _Api:
             return json_error(400, str(exc))
         f = self._frame_or_503()
         return json_text(
-            self.state.encoded(f, ("v1", select.key), lambda: _dumps(frame_v1(f, select)))
+            self.state.encoded(
+                f, ("v1", select.key), lambda: _dumps(self.state.frame_v1(f, select))
+            )
         )
 
     async def compat_frame(self, _request: web.Request) -> web.Response:
@@ -99,11 +101,13 @@ class _Api:
 
     async def markers(self, _request: web.Request) -> web.Response:
         f = self._frame_or_503()
-        return json_reply({"t_ns": f.t_ns, "seq": f.seq, "markers": []})
+        markers = [marker_v1(m) for m in self.state.markers_for(f)]
+        return json_reply({"t_ns": f.t_ns, "seq": f.seq, "markers": markers})
 
     async def rigid_bodies(self, _request: web.Request) -> web.Response:
         f = self._frame_or_503()
-        return json_reply({"t_ns": f.t_ns, "seq": f.seq, "rigid_bodies": []})
+        bodies = [rigid_body_v1(b) for b in self.state.rigid_bodies_for(f)]
+        return json_reply({"t_ns": f.t_ns, "seq": f.seq, "rigid_bodies": bodies})
 
     async def registration(self, _request: web.Request) -> web.Response:
         state = self.state.registration_state

@@ -76,7 +76,7 @@ def make_fused_app(state: ExporterState) -> web.Application:
         if letter == "s":
             return state.encoded(f, "compat_s", lambda: _dumps(skeletons_reply(f)))
         if letter == "m":
-            return _dumps(markers_reply())
+            return state.encoded(f, "compat_m", lambda: _dumps(markers_reply(state.markers_for(f))))
         return None
 
     async def handle(request: web.Request) -> web.StreamResponse:
@@ -119,7 +119,7 @@ def _raw_skeletons(state: ExporterState, sensor: str) -> str:
 def _sensor_markers(state: ExporterState, sensor: str, letter: str) -> str:
     """``"m"`` (markers, camera space) or ``"b"`` (their IR blobs) of the sensor's newest marker
     frame; empty lists while the sensor has published none."""
-    raw = state.markers.get(sensor)
+    raw = state.sensor_markers.get(sensor)
     if raw is None:
         return _dumps(markers_reply() if letter == "m" else blobs_reply())
 

@@ -20,8 +20,10 @@ from fusionkit.mesh.bridge import AsyncSubscriber
 from fusionkit.mesh.liveliness import AliveWatcher
 from fusionkit.mesh.messages import (
     FusedFrameMsg,
+    FusedMarkersMsg,
     ModelStatusMsg,
     RegistrationStateMsg,
+    RigidBodyMsg,
     ServiceStatsMsg,
 )
 from fusionkit.mesh.service import ServiceContext
@@ -143,12 +145,14 @@ async def main(ctx: ServiceContext, cfg: ExporterConfig) -> None:
     state = ExporterState(keys, ctx.session, ctx.stats, ctx.log)
     # Subscribers first, so nothing published while the servers start is missed.
     frames = ctx.subscribe(keys.fused_frame(), maxlen=FRAME_BUFFER)
+    markers = ctx.subscribe(keys.fused_markers(), maxlen=FRAME_BUFFER)
     stats = ctx.subscribe(keys.stats(), maxlen=64)
     latched = {
         name: AsyncSubscriber(ctx.session, key, maxlen=16, latched=True)
         for name, key in (
             ("registrar", keys.registrar_state()),
             ("model_status", keys.model_status()),
+            ("rigid", keys.fused_rigid()),
         )
     }
     for sub in latched.values():
@@ -159,7 +163,7 @@ async def main(ctx: ServiceContext, cfg: ExporterConfig) -> None:
         raw = (
             (state.bodies, keys.sensor_bodies()),
             (state.rated, keys.sensor_rated()),
-            (state.markers, keys.sensor_markers()),
+            (state.sensor_markers, keys.sensor_markers()),
         )
         for table, key in raw:
             sub = ctx.subscribe(key, maxlen=64)
@@ -182,7 +186,7 @@ async def main(ctx: ServiceContext, cfg: ExporterConfig) -> None:
         for use, make, port, flag, off in servers:
             if use:
                 runners.append(await _listen(make(state), cfg.bind, port, flag, off))
-        _spawn_views(ctx, state, stats, latched)
+        _spawn_views(ctx, state, stats, latched, markers)
         _log_serving(ctx, cfg)
         async for _r, msg in ctx.decoded(frames, FusedFrameMsg.decode):
             t0 = time.perf_counter_ns()
@@ -207,8 +211,9 @@ async def _keep_raw(state: ExporterState, table: dict, sub: AsyncSubscriber) -> 
         state.on_raw(table, r.key, r.payload)
 
 
-def _spawn_views(ctx: ServiceContext, state: ExporterState, stats, latched) -> None:
-    """Tasks that keep the state's view of the registrar, the model and the stats current."""
+def _spawn_views(ctx: ServiceContext, state: ExporterState, stats, latched, markers) -> None:
+    """Tasks that keep the state's view of the fused markers and rigid bodies, the registrar,
+    the model and the stats current."""
 
     async def follow(sub, decode, apply) -> None:
         async for _r, msg in ctx.decoded(sub, decode):
@@ -218,6 +223,10 @@ def _spawn_views(ctx: ServiceContext, state: ExporterState, stats, latched) -> N
         return lambda msg: setattr(state, name, msg)
 
     ctx.spawn(follow(stats, ServiceStatsMsg.decode, state.on_stats), "stats-view")
+    ctx.spawn(follow(markers, FusedMarkersMsg.decode, set_attr("fused_markers")), "markers-view")
+    ctx.spawn(
+        follow(latched["rigid"], RigidBodyMsg.decode, state.on_rigid_body), "rigid-bodies-view"
+    )
     ctx.spawn(
         follow(latched["registrar"], RegistrationStateMsg.decode, state.on_registration_state),
         "registrar-view",

@@ -14,21 +14,35 @@ from collections.abc import Callable
 from dataclasses import dataclass, field
 from typing import Any
 
+from fusionkit.export.frame_v1 import (
+    FrameFilter,
+    Marker,
+    RigidBody,
+    frame_v1,
+    fused_markers,
+    rigid_body,
+)
 from fusionkit.mesh.keys import KeySpace
 from fusionkit.mesh.liveliness import AliveWatcher
 from fusionkit.mesh.messages import (
     FusedFrameMsg,
+    FusedMarkersMsg,
     MessageError,
     ModelStatusMsg,
     RegistrationMsg,
     RegistrationStateMsg,
+    RigidBodyMsg,
     ServiceStatsMsg,
 )
+from fusionkit.mesh.messages.rigid import MAX_RIGID_BODIES
 from fusionkit.mesh.stats import ServiceStats
 
 from .output import Output
 
-__all__ = ["ExporterState", "RawFrame"]
+__all__ = ["STALE_TICKS", "ExporterState", "RawFrame"]
+
+#: Markers and rigid bodies of this many ticks before a frame still go with it.
+STALE_TICKS = 1
 
 
 @dataclass
@@ -59,7 +73,9 @@ class ExporterState:
     frame_t_received_ns: int | None = None
     bodies: dict[str, RawFrame] = field(default_factory=dict)
     rated: dict[str, RawFrame] = field(default_factory=dict)
-    markers: dict[str, RawFrame] = field(default_factory=dict)
+    sensor_markers: dict[str, RawFrame] = field(default_factory=dict)
+    fused_markers: FusedMarkersMsg | None = None
+    rigid_bodies: dict[str, RigidBodyMsg] = field(default_factory=dict)
     registration_state: RegistrationStateMsg | None = None
     registrations: dict[str, RegistrationMsg] = field(default_factory=dict)
     service_stats: dict[tuple[str, str], ServiceStatsMsg] = field(default_factory=dict)
@@ -99,6 +115,30 @@ class ExporterState:
             data = self._cache[kind] = build()
         return data
 
+    def frame_v1(self, frame: FusedFrameMsg, select: FrameFilter | None = None) -> dict[str, Any]:
+        """``frame`` as the v1 JSON object with the markers and rigid bodies that go with it."""
+        return frame_v1(frame, select, self.markers_for(frame), self.rigid_bodies_for(frame))
+
+    def markers_for(self, frame: FusedFrameMsg | None) -> list[Marker]:
+        """The fused markers to show with ``frame``: those of its tick, or of the tick before
+        (markers and frame travel on separate keys; either may arrive first); none when the
+        newest are older (a fuser that stopped tracking markers)."""
+        m = self.fused_markers
+        if frame is None or m is None or not 0 <= frame.seq - m.seq <= STALE_TICKS:
+            return []
+        return fused_markers(m)
+
+    def rigid_bodies_for(self, frame: FusedFrameMsg | None) -> list[RigidBody]:
+        """The rigid bodies found at ``frame``'s tick or the one before, by name (a body's key
+        is latched: one not found lately is left out, not shown at its last pose)."""
+        if frame is None:
+            return []
+        return [
+            rigid_body(b)
+            for _name, b in sorted(self.rigid_bodies.items())
+            if 0 <= frame.seq - b.seq <= STALE_TICKS
+        ]
+
     # -- the rest of the mesh ---------------------------------------------------------------
 
     def on_raw(self, table: dict[str, RawFrame], key: str, payload: bytes) -> None:
@@ -114,6 +154,11 @@ class ExporterState:
         self.registration_state = msg
         for reg in msg.sensors:
             self.registrations[reg.sensor_id] = reg
+
+    def on_rigid_body(self, msg: RigidBodyMsg) -> None:
+        """A rigid body's newest pose (at most MAX_RIGID_BODIES names are kept)."""
+        if msg.name in self.rigid_bodies or len(self.rigid_bodies) < MAX_RIGID_BODIES:
+            self.rigid_bodies[msg.name] = msg
 
     def on_stats(self, msg: ServiceStatsMsg) -> None:
         self.service_stats[(msg.service, msg.instance)] = msg

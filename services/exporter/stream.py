@@ -19,7 +19,7 @@ import socket
 import orjson
 from aiohttp import WSMsgType, web
 
-from fusionkit.export.frame_v1 import FrameFilter, frame_v1
+from fusionkit.export.frame_v1 import FrameFilter
 from fusionkit.mesh.messages import FusedFrameMsg
 
 from .output import LatestSlot
@@ -83,7 +83,7 @@ class StreamHub:
         return self.state.encoded(
             frame,
             ("stream", select.key),
-            lambda: orjson.dumps({"type": "frame", **frame_v1(frame, select)}).decode(),
+            lambda: orjson.dumps({"type": "frame", **self.state.frame_v1(frame, select)}).decode(),
         )
 
     async def _send(self, c: _Client) -> None:

@@ -3,7 +3,8 @@
 ``ExporterMesh`` runs, in a background thread with its own event loop: the test's seed session,
 the exporter (``meshutil.run_service``, its own session connected to the seed) on free ports,
 and a feeder that publishes fused frames on ``{p}/fused/frame`` at ``rate_hz`` (two standing
-users, ids 1 and 3; user 3 has joints the fuser could not give, NaN) and one sensor's raw
+users, ids 1 and 3; user 3 has joints the fuser could not give, NaN) with the tick's fused
+markers and a rigid body, and one sensor's raw
 bodies, marker candidates and (small) images on ``{p}/sensors/kinect-1/...``; ``start()``
 returns once the exporter has a fused frame and the sensor's bodies. The test's own clients
 (aiohttp) run in the main thread, in ``asyncio.run``. Use it as a module-scoped fixture: one
@@ -24,7 +25,14 @@ from typing import Any, TypeVar
 import numpy as np
 
 from fusionkit.frames import Body, BodyFrame
-from fusionkit.mesh.messages import BodyFrameMsg, FusedFrameMsg, FusedUserMsg, MarkerFrameMsg
+from fusionkit.mesh.messages import (
+    BodyFrameMsg,
+    FusedFrameMsg,
+    FusedMarkersMsg,
+    FusedUserMsg,
+    MarkerFrameMsg,
+    RigidBodyMsg,
+)
 from fusionkit.mesh.messages.images import ImageFrameMsg
 from fusionkit.sim.body import DEFAULT_BUILDS, PoseControls, forward_kinematics
 from fusionkit.sim.motion import rest_state
@@ -131,6 +139,38 @@ def _images(seq: int) -> ImageFrameMsg:
     return ImageFrameMsg(SENSOR, seq, time.time_ns(), ir, depth)
 
 
+#: The fuser's markers of every tick: ids, positions (m, world), errors (cm).
+FUSED_MARKERS = ((4, (0.0, 1.0, 2.0), 0.5), (7, (0.1, 1.0, 2.0), 0.7), (9, (0.0, 1.1, 2.0), 0.6))
+#: The rigid body made of them ("wand", 4 markers), found at every tick; its 4th not seen (-1).
+RIGID = "wand"
+
+
+def _fused_markers(seq: int, t_ns: int) -> FusedMarkersMsg:
+    return FusedMarkersMsg(
+        t_ns,
+        seq,
+        t_ns + 36_000_000,
+        ("kinect-0",),
+        ids=np.array([m[0] for m in FUSED_MARKERS], dtype=np.int64),
+        positions=np.array([m[1] for m in FUSED_MARKERS]),
+        errors_cm=np.array([m[2] for m in FUSED_MARKERS]),
+        contributors=np.array([2, 2, 1], dtype=np.int64),
+    )
+
+
+def _rigid(seq: int, t_ns: int) -> RigidBodyMsg:
+    return RigidBodyMsg(
+        RIGID,
+        t_ns,
+        seq,
+        position=np.array([0.05, 1.0, 2.0]),
+        orientation=np.array([1.0, 0.0, 0.0, 0.0]),
+        error_cm=0.6,
+        marker_ids=np.array([4, 7, 9, -1], dtype=np.int64),
+        confidence=0.9,
+    )
+
+
 class ExporterMesh:
     """See the module doc. ``start()`` / ``stop()``; ``run(coro_fn)`` runs on the mesh loop.
 
@@ -203,6 +243,8 @@ class ExporterMesh:
                     "bodies": self.session.declare_publisher(self.keys.sensor_bodies(SENSOR)),
                     "markers": self.session.declare_publisher(self.keys.sensor_markers(SENSOR)),
                     "images": self.session.declare_publisher(self.keys.sensor_images(SENSOR)),
+                    "markers_fused": self.session.declare_publisher(self.keys.fused_markers()),
+                    "rigid": self.session.declare_publisher(self.keys.fused_rigid(RIGID)),
                 }
                 await async_wait_until(
                     lambda: pub.matching_status.matching, 30, what="the exporter's subscriber"
@@ -260,7 +302,11 @@ class ExporterMesh:
             seq = self.published
             self.put_times[seq] = time.perf_counter_ns()
             self.put_times.pop(seq - 4096, None)
-            pub.put(fused_frame(seq, time.time_ns()).encode())
+            t_ns = time.time_ns()
+            # the tick's markers and rigid body, then its frame
+            raw["markers_fused"].put(_fused_markers(seq, t_ns).encode())
+            raw["rigid"].put(_rigid(seq, t_ns).encode())
+            pub.put(fused_frame(seq, t_ns).encode())
             raw["bodies"].put(_bodies(seq).encode())
             raw["markers"].put(_markers(seq).encode())
             raw["images"].put(_images(seq).encode())

@@ -25,9 +25,11 @@ from aiohttp import web
 from fusionkit.skeleton import JOINT_NAMES
 from fusionkit_services.exporter.service import _listen
 from tests.integration.exporter_mesh import (
+    FUSED_MARKERS,
     IMAGE_SHAPE,
     MARKERS,
     MISSING,
+    RIGID,
     SENSOR,
     ExporterMesh,
     standing_joints,
@@ -81,7 +83,12 @@ def test_compat_polling_gets_every_joint_at_the_polling_rate(mesh):
     skeletons = [r for r in replies if r["type"] == 32]
     markers = [r for r in replies if r["type"] == 4]
     assert len(skeletons) == 20 and len(markers) == 10
-    assert all(r["Markers"] == [] for r in markers)
+    for r in markers:  # the fuser's markers of the tick, world frame
+        got = {m["Id"]: m for m in r["Markers"]}
+        assert sorted(got) == [m[0] for m in FUSED_MARKERS]
+        for mid, pos, err in FUSED_MARKERS:
+            assert [got[mid]["Position"][k] for k in "XYZ"] == list(pos)
+            assert got[mid]["error_cm"] == err
     for r in skeletons:
         by_user = {s["userId"]: s["absoluteRawSkeleton"] for s in r["Skeletons"]}
         assert sorted(by_user) == [1, 3]
@@ -233,8 +240,22 @@ def test_v1_rest_endpoints(mesh):
     assert status == 200 and one["user_id"] == 1 and "seq" in one
     status, missing = out["/api/v1/users/99"]
     assert status == 404 and "99" in missing["error"] and "1, 3" in missing["error"]
-    assert out["/api/v1/markers"][1]["markers"] == []
-    assert out["/api/v1/rigid-bodies"][1]["rigid_bodies"] == []
+    expect_markers = [
+        {"id": mid, "position": list(pos), "error_cm": err} for mid, pos, err in FUSED_MARKERS
+    ]
+    expect_bodies = [
+        {
+            "name": RIGID,
+            "position": [0.05, 1.0, 2.0],
+            "orientation": [1.0, 0.0, 0.0, 0.0],
+            "error_cm": 0.6,
+            "confidence": 0.9,
+            "markers": [4, 7, 9, -1],
+        }
+    ]
+    assert frame["markers"] == expect_markers and frame["rigid_bodies"] == expect_bodies
+    assert out["/api/v1/markers"][1]["markers"] == expect_markers
+    assert out["/api/v1/rigid-bodies"][1]["rigid_bodies"] == expect_bodies
     status, sensors = out["/api/v1/sensors"]
     by_id = {s["sensor_id"]: s for s in sensors["sensors"]}
     assert status == 200 and by_id[SENSOR]["delivering"] is True

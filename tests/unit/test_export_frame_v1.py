@@ -9,8 +9,16 @@ import numpy as np
 import orjson
 import pytest
 
-from fusionkit.export.frame_v1 import FrameFilter, Marker, RigidBody, frame_v1, user_v1
-from fusionkit.mesh.messages import FusedFrameMsg, FusedUserMsg
+from fusionkit.export.frame_v1 import (
+    FrameFilter,
+    Marker,
+    RigidBody,
+    frame_v1,
+    fused_markers,
+    rigid_body,
+    user_v1,
+)
+from fusionkit.mesh.messages import FusedFrameMsg, FusedMarkersMsg, FusedUserMsg, RigidBodyMsg
 from fusionkit.skeleton import JOINT_COUNT, JOINT_NAMES, JointType
 
 
@@ -104,3 +112,30 @@ def test_markers_and_rigid_bodies_have_their_shapes():
             "markers": [4, 5, 6],
         }
     ]
+
+
+def test_the_fusers_markers_and_rigid_bodies_convert():
+    m = FusedMarkersMsg(
+        1,
+        2,
+        3,
+        ("kinect-0",),
+        ids=np.array([5, 8], dtype=np.int64),
+        positions=np.array([[0.0, 1.0, 2.0], [0.5, 1.5, 2.5]]),
+        errors_cm=np.array([0.3, 0.4]),
+        contributors=np.array([2, 1], dtype=np.int64),
+    )
+    assert fused_markers(m) == [Marker(5, (0.0, 1.0, 2.0), 0.3), Marker(8, (0.5, 1.5, 2.5), 0.4)]
+    b = RigidBodyMsg(
+        "wand",
+        1,
+        2,
+        position=np.array([0.1, 0.2, 0.3]),
+        orientation=np.array([0.0, 1.0, 0.0, 0.0]),
+        error_cm=0.5,
+        marker_ids=np.array([5, -1, 8, 9], dtype=np.int64),
+        confidence=0.75,
+    )
+    assert rigid_body(b) == RigidBody(
+        "wand", (0.1, 0.2, 0.3), (0.0, 1.0, 0.0, 0.0), 0.5, 0.75, (5, -1, 8, 9)
+    )

@@ -16,7 +16,9 @@ Positions are metres in the world frame (the main sensor's Kinect camera space: 
 as the camera sees it, y up, z away from the camera), quaternions (w, x, y, z); joint names
 are the Kinect SDK 2.0 ``JointType`` names in ``JointType`` order. A joint the fuser could not
 give has ``position`` and ``error_cm`` null: NaN never appears in the JSON. Markers and rigid
-bodies are empty until the fuser publishes them.
+bodies come from the fuser's ``{p}/fused/markers`` and ``{p}/fused/rigid/{name}``
+(:func:`fused_markers`, :func:`rigid_body`); a rigid body's ``markers`` are the fused marker ids
+of its definition's markers in order, -1 for one not seen.
 
 A :class:`FrameFilter` (from the stream's query ``users=1,3&joints=Head,HandLeft``) keeps a
 subset of the users and joints. Pure conversions: no mesh, no I/O.
@@ -31,7 +33,7 @@ from typing import Any
 
 import numpy as np
 
-from fusionkit.mesh.messages import FusedFrameMsg, FusedUserMsg
+from fusionkit.mesh.messages import FusedFrameMsg, FusedMarkersMsg, FusedUserMsg, RigidBodyMsg
 from fusionkit.skeleton import JOINT_NAMES, JointType
 
 __all__ = [
@@ -40,7 +42,9 @@ __all__ = [
     "Marker",
     "RigidBody",
     "frame_v1",
+    "fused_markers",
     "marker_v1",
+    "rigid_body",
     "rigid_body_v1",
     "user_v1",
 ]
@@ -145,6 +149,26 @@ def user_v1(user: FusedUserMsg, joints: Sequence[int] | None = None) -> dict[str
             "contributors": con[j],
         }
     return {"user_id": user.user_id, "sensors": list(user.sensors), "joints": out}
+
+
+def fused_markers(msg: FusedMarkersMsg) -> list[Marker]:
+    """The fuser's markers of one tick (ids stable while tracked, world frame)."""
+    ids, pos, err = msg.ids.tolist(), msg.positions.tolist(), msg.errors_cm.tolist()
+    return [Marker(i, (p[0], p[1], p[2]), e) for i, p, e in zip(ids, pos, err, strict=True)]
+
+
+def rigid_body(msg: RigidBodyMsg) -> RigidBody:
+    """A rigid body's pose; ``markers`` are the fused marker ids of its definition's markers in
+    order, -1 for one not seen in this frame."""
+    p, q = msg.position.tolist(), msg.orientation.tolist()
+    return RigidBody(
+        name=msg.name,
+        position=(p[0], p[1], p[2]),
+        orientation=(q[0], q[1], q[2], q[3]),
+        error_cm=float(msg.error_cm),
+        confidence=float(msg.confidence),
+        markers=tuple(int(i) for i in msg.marker_ids),
+    )
 
 
 def marker_v1(m: Marker) -> dict[str, Any]:
