@@ -305,9 +305,12 @@ KEY_TABLE: tuple[KeyRow, ...] = (
         ("registrar", "fuser", "exporter"),
     ),
     KeyRow(
-        "{p}/sensors/{sensor}/markers", "MarkerFrameMsg", "marker-extract", ("registrar", "fuser")
+        "{p}/sensors/{sensor}/markers",
+        "MarkerFrameMsg",
+        "marker-extract",
+        ("registrar", "fuser", "exporter"),
     ),
-    KeyRow("{p}/sensors/{sensor}/images", None, "kinect-capture", ("marker-extract",)),
+    KeyRow("{p}/sensors/{sensor}/images", None, "kinect-capture", ("marker-extract", "exporter")),
     KeyRow("{p}/truth/world", "TruthFrameMsg", "kinect-capture", ("evaluation", "training")),
     KeyRow(
         "{p}/clock",
