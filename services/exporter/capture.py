@@ -8,6 +8,9 @@ that encodes and appends it (:class:`~.capture_files.CaptureFiles`) and fsyncs. 
 defaults (a flush every 0.4 s, bone lengths from a user's first 0.5 s) a killed exporter loses
 at most the last 0.4 s of frames, 0.9 s for a user who had just appeared.
 
+``extras(frame)`` (optional, on the loop) gives the markers and rigid bodies that go with a
+frame (the exporter's state: those of its tick or the one before); the JSON holds them.
+
 One capture records at a time. When the output starts, captures a killed exporter left
 ``recording`` are repaired and listed as ``interrupted`` (:func:`~.capture_files.repair_capture`).
 """
@@ -21,12 +24,13 @@ import os
 import re
 import time
 from collections import deque
+from collections.abc import Callable
 from pathlib import Path
 from typing import Any
 
 from fusionkit.mesh.messages import FusedFrameMsg
 
-from .capture_files import CaptureFiles, read_manifest, repair_capture
+from .capture_files import CaptureFiles, Extras, read_manifest, repair_capture
 
 __all__ = ["CaptureError", "CaptureOutput", "NAME_RE"]
 
@@ -54,15 +58,17 @@ class CaptureOutput:
         backlog_s: float = 10.0,
         length_window_s: float = 0.5,
         log: Any = None,
+        extras: Callable[[FusedFrameMsg], Extras] | None = None,
     ) -> None:
         self.root = Path(root)
+        self.extras = extras
         self.flush_interval_s = flush_interval_s
         self.backlog_s = backlog_s
         self.length_window_s = length_window_s
         self.log = log
         self._active: CaptureFiles | None = None
         self._received = 0  # frames offered to the recording capture
-        self._backlog: deque[FusedFrameMsg] = deque()
+        self._backlog: deque[tuple[FusedFrameMsg, Extras | None]] = deque()
         self._max_backlog = 300
         self._lock = asyncio.Lock()
         self._task: asyncio.Task | None = None
@@ -75,6 +81,7 @@ class CaptureOutput:
             "finished": 0,
             "failed": 0,
             "repaired": 0,
+            "extras_errors": 0,
         }
 
     # -- Output ---------------------------------------------------------------------------
@@ -110,7 +117,13 @@ class CaptureOutput:
         while len(self._backlog) >= self._max_backlog:
             self._backlog.popleft()  # the writer fell behind by backlog_s: drop the oldest
             self._counts["dropped"] += 1
-        self._backlog.append(frame)
+        extras = None
+        if self.extras is not None:
+            try:  # what the exporter knows of markers and rigid bodies at this frame
+                extras = self.extras(frame)
+            except Exception:  # never raise on data: the frame goes without them, counted
+                self._counts["extras_errors"] += 1
+        self._backlog.append((frame, extras))
 
     async def stop(self) -> None:
         # not cancelled: a write in its worker thread must finish before the last one
@@ -226,8 +239,10 @@ class CaptureOutput:
         self._backlog.clear()
         if not batch:
             return
+        frames = [f for f, _ in batch]
+        extras = [e or ((), ()) for _, e in batch]
         try:
-            await asyncio.to_thread(files.write, batch)
+            await asyncio.to_thread(files.write, frames, extras)
             self._counts["frames_written"] += len(batch)
         except Exception as exc:  # a disk error, or a frame the writer cannot take
             self._counts["failed"] += 1

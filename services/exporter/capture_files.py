@@ -8,14 +8,17 @@ A capture is a folder ``<capture dir>/<name>/``:
   start and stop times, frames, duration, and per user its BVH file, first ``seq`` and frames.
 * ``frames.jsonl``: every fused frame received, as v1 JSON lines (fusionkit.export.capture_json).
 * ``user-<id>.bvh``: one per user (fusionkit.export.bvh_writer), from the frame the user first
-  appears in. Its bone lengths are the median over the user's first ``length_window_s`` of
-  frames, so the file is created by the first write after those have arrived. On the
+  appears in, created by the first write after ``length_window_s`` of the user's frames. Its
+  bone lengths are the median over the user's frames so far (the registered ones once there
+  are ``length_window_s`` of them; at most :data:`MAX_LENGTH_FRAMES`), the header rewritten
+  with them at every write (the rotations do not depend on them). On the
   capture's time line: a frame the exporter missed (a ``seq`` gap, at most
   :data:`MAX_FILL_FRAMES`) and a frame without the user repeat the user's last pose (counted),
   so frame ``k`` of the file is always ``first_seq + k``.
 
 Every :meth:`CaptureFiles.write` appends whole lines (one ``pwrite`` per file), then rewrites
-each BVH's fixed-width ``Frames:`` field in place, then fsyncs. A kill between the two leaves
+each BVH's header in place (one ``pwrite``: its size never changes, the ``Frames:`` field is
+fixed-width and the offsets print in a fixed width), then fsyncs. A kill between the two leaves
 a BVH with more lines than its ``Frames:`` says (Blender reads all lines; the reader here
 refuses it until :func:`repair_capture` fixes the count, which the exporter runs on every
 capture still marked ``recording`` when it starts). Worker thread only: the exporter calls it
@@ -40,12 +43,13 @@ from fusionkit.export.bvh_writer import (
     BvhEncoder,
     KinectBvhSkeleton,
     bvh_header,
-    estimate_bone_lengths,
+    frame_bone_lengths,
     frames_field,
-    frames_field_offset,
+    median_bone_lengths,
     motion_lines,
 )
 from fusionkit.export.capture_json import capture_header, frame_line
+from fusionkit.export.frame_v1 import Marker, RigidBody
 from fusionkit.mesh.messages import FusedFrameMsg
 from fusionkit.skeleton import JOINT_COUNT
 
@@ -64,6 +68,10 @@ FRAMES_FILE = "frames.jsonl"
 #: restarted) is not filled.
 MAX_FILL_FRAMES = 300
 _NAN_POSE = np.full((JOINT_COUNT, 3), np.nan)
+#: The markers and rigid bodies that go with a frame (fusionkit.export.frame_v1).
+Extras = tuple[Sequence[Marker], Sequence[RigidBody]]
+#: A user's bone lengths are the median over at most this many of its frames (5 min at 30 Hz).
+MAX_LENGTH_FRAMES = 9000
 
 
 def _bvh_file(user_id: int) -> str:
@@ -99,32 +107,44 @@ class _AppendFile:
 @dataclass
 class _UserTrack:
     """One user's BVH: poses gather for a batch (encoded in one go: the encoder is vectorised
-    over frames), wait for the bone-length window, then go to the open file."""
+    over frames), wait for the bone-length window, then go to the open file; the bone lengths
+    are re-estimated as frames come and the header rewritten with them in place."""
 
     user_id: int
     first_seq: int
     batch: list[np.ndarray] = field(default_factory=list)  # this write's poses
     pending: list[np.ndarray] = field(default_factory=list)  # poses before the window filled
+    lengths: list[np.ndarray] = field(default_factory=list)  # (25,) per frame with the user
+    registered: list[bool] = field(default_factory=list)  # ... and whether it was registered
     encoder: BvhEncoder | None = None
     file: _AppendFile | None = None
-    frames_at: int = 0  # byte offset of the Frames: field
+    header_size: int = 0
+    frame_time_s: float = 0.0
     frames: int = 0  # motion lines made (the Frames: count once flushed)
     written: int = 0  # motion lines on disk
     held: int = 0  # frames that repeat the last pose (user absent, or a seq gap)
     text: list[str] = field(default_factory=list)  # motion lines of the batch being written
 
-    def add(self, positions: np.ndarray) -> None:
+    def add(self, positions: np.ndarray, registered: bool) -> None:
         """One frame's (25, 3) positions (all NaN: the user is absent, the pose holds)."""
         self.batch.append(positions)
+        if len(self.lengths) < MAX_LENGTH_FRAMES and not np.isnan(positions).all():
+            self.lengths.append(frame_bone_lengths(positions)[0])
+            self.registered.append(registered)
 
     def repeat(self, n: int) -> None:
         """``n`` frames holding the last pose (a seq gap)."""
         self.batch.extend([_NAN_POSE] * n)
         self.held += n
 
+    def bone_lengths(self, window: int) -> np.ndarray:
+        """The median over the frames so far: the registered ones once there are ``window``
+        of them (an unregistered mesh fuses one sensor's skeleton at a time)."""
+        L, reg = np.array(self.lengths), np.array(self.registered, dtype=bool)
+        return median_bone_lengths(L[reg] if reg.sum() >= window else L)
+
     def encode(self, window: int, frame_time_s: float, folder: Path) -> None:
-        """Encode the batch; the first time ``window`` poses are there, estimate the bone
-        lengths from them and open the file with its header."""
+        """Encode the batch; the first time ``window`` poses are there, open the file."""
         if not self.batch:
             return
         if self.encoder is None:
@@ -137,15 +157,15 @@ class _UserTrack:
         self.batch = []
 
     def begin(self, frame_time_s: float, folder: Path, window: int) -> None:
-        """Bone lengths from the first ``window`` poses; the file, its header and the lines of
-        every pose so far."""
+        """The file, its header and the lines of every pose so far."""
         pending = np.stack(self.pending + self.batch)
-        skeleton = KinectBvhSkeleton(estimate_bone_lengths(pending[:window]))
-        self.encoder = BvhEncoder(skeleton)
-        header = bvh_header(skeleton, frame_time_s)
-        self.frames_at = frames_field_offset(header)
+        skeleton = KinectBvhSkeleton(self.bone_lengths(window))
+        self.encoder = BvhEncoder(skeleton)  # the rotations need no bone lengths
+        self.frame_time_s = frame_time_s
+        header = bvh_header(skeleton, frame_time_s).encode("ascii")
+        self.header_size = len(header)
         self.file = _AppendFile(folder / _bvh_file(self.user_id))
-        self.file.append(header.encode("ascii"))
+        self.file.append(header)
         self.pending, self.batch = [], []
         self._rows(self.encoder.encode(pending))
 
@@ -153,13 +173,18 @@ class _UserTrack:
         self.text.append(motion_lines(rows))
         self.frames += len(rows)
 
-    def flush(self) -> None:
-        """Append the batch's lines, then the new Frames: count, then fsync."""
+    def flush(self, window: int) -> None:
+        """Append the batch's lines, then rewrite the header (the Frames: count, the bone
+        lengths so far; the same size) in place, then fsync."""
         if self.file is None or not self.text:
             return
         self.file.append("".join(self.text).encode("ascii"))
         self.text = []
-        self.file.patch(self.frames_at, frames_field(self.frames).encode("ascii"))
+        skeleton = KinectBvhSkeleton(self.bone_lengths(window))
+        header = bvh_header(skeleton, self.frame_time_s, self.frames).encode("ascii")
+        if len(header) != self.header_size:  # cannot happen (fixed-width fields): say so
+            raise ValueError(f"{self.file.path}: the BVH header changed size")
+        self.file.patch(0, header)
         self.file.sync()
         self.written = self.frames
 
@@ -209,8 +234,11 @@ class CaptureFiles:
 
     # -- writing (worker thread) ----------------------------------------------------------
 
-    def write(self, frames: Sequence[FusedFrameMsg]) -> None:
-        """Append a batch of fused frames (in seq order) to every file, then fsync."""
+    def write(
+        self, frames: Sequence[FusedFrameMsg], extras: Sequence[Extras] | None = None
+    ) -> None:
+        """Append a batch of fused frames (in seq order) to every file, then fsync. extras:
+        per frame the markers and rigid bodies that go with it (None: none)."""
         if not frames:
             return
         if self._json is None:
@@ -220,7 +248,7 @@ class CaptureFiles:
         rate = self.rate_hz or frames[0].rate_hz
         window = max(1, round(self.length_window_s * rate))
         lines = []
-        for frame in frames:
+        for i, frame in enumerate(frames):
             gap = 0 if self._last_seq is None else frame.seq - self._last_seq - 1
             if 0 < gap <= MAX_FILL_FRAMES:  # frames the exporter missed: hold the poses
                 self.frames_filled += gap
@@ -235,8 +263,9 @@ class CaptureFiles:
                 user = present.get(uid)
                 if user is None:
                     track.held += 1
-                track.add(_NAN_POSE if user is None else np.asarray(user.positions))
-            lines.append(frame_line(frame))
+                pose = _NAN_POSE if user is None else np.asarray(user.positions)
+                track.add(pose, frame.registered)
+            lines.append(frame_line(frame, *(extras[i] if extras is not None else ((), ()))))
         self._json.append(b"".join(lines))
         self._json.sync()
         # what the summary tells is on disk
@@ -245,7 +274,7 @@ class CaptureFiles:
         self.last_t_ns = frames[-1].t_ns
         for track in self._tracks.values():
             track.encode(window, 1.0 / rate, self.folder)
-            track.flush()
+            track.flush(window)
 
     def close(self, state: str = "finished", error: str | None = None) -> dict[str, Any]:
         """Write what is pending (a user seen for less than the window gets its file from the
@@ -254,9 +283,10 @@ class CaptureFiles:
             if self._json is not None:
                 rate = self.rate_hz or 30.0
                 for track in self._tracks.values():
+                    window = max(1, round(self.length_window_s * rate))
                     if track.encoder is None and track.pending:
-                        track.begin(1.0 / rate, self.folder, len(track.pending))
-                    track.flush()
+                        track.begin(1.0 / rate, self.folder, window)
+                    track.flush(window)
         finally:
             for f in [self._json, *(t.file for t in self._tracks.values())]:
                 if f is not None:

@@ -11,7 +11,8 @@ HTTP address (``http://127.0.0.1:8083``, what ``fusionkit up`` serves).
 (:func:`fusionkit.pipeline.offline.fuse_frames`: error-predict's rating, the registrar, the
 fuser at ``--rate-hz``), on the recording's own time, and writes what a capture of that run
 would hold: ``DIR/user-<id>.bvh`` per user and ``frames.jsonl`` in ``--json DIR``. Each BVH's
-bone lengths are the median over the whole take. Files are replaced atomically.
+bone lengths are the median over the whole take (its registered frames once there is a
+second of them). Files are replaced atomically.
 """
 
 from __future__ import annotations
@@ -196,7 +197,7 @@ def export_recording(
     from fusionkit.capture.replay import ReplaySource
     from fusionkit.errormodel.loader import load_error_model_file
     from fusionkit.errormodel.rating import load_default_model
-    from fusionkit.export.bvh_writer import bvh_text
+    from fusionkit.export.bvh_writer import bvh_text, frame_bone_lengths, median_bone_lengths
     from fusionkit.export.capture_json import capture_header, frame_line
     from fusionkit.export.take import UserTimelines
     from fusionkit.fusion.fuser import FuserSettings
@@ -238,7 +239,11 @@ def export_recording(
     written = {}
     for uid in timelines.user_ids:
         path = bvh_dir / f"user-{uid}.bvh"
-        write_atomic(path, bvh_text(timelines.positions(uid), 1.0 / settings.rate_hz).encode())
+        X, reg = timelines.positions(uid), timelines.registered(uid)
+        L = frame_bone_lengths(X)
+        # the registered frames' median once there is a second of them
+        lengths = median_bone_lengths(L[reg] if reg.sum() >= settings.rate_hz else L)
+        write_atomic(path, bvh_text(X, 1.0 / settings.rate_hz, lengths).encode())
         written[uid] = str(path)
     duration = 0.0 if first_t is None else (last_t - first_t) / 1e9 + 1.0 / settings.rate_hz
     return {

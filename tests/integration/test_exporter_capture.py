@@ -237,3 +237,41 @@ def test_fusionkit_capture_commands(mesh, root, capsys):
     assert "cli-1  finished" in capsys.readouterr().out
     assert main(["capture", "list", "--url", f"http://127.0.0.1:{free_port()}"]) == 1
     assert "no exporter at" in capsys.readouterr().err
+
+
+def test_bone_lengths_from_registered_frames_rewritten_in_place(tmp_path):
+    """A capture started before the mesh registers: the first frames (one sensor's skeleton,
+    here 30 % too big) do not set the bone lengths once registered frames come."""
+    import dataclasses
+
+    from fusionkit.export.bvh_writer import estimate_bone_lengths
+    from fusionkit.export.frame_v1 import Marker
+
+    def frame(seq: int, registered: bool, scale: float):
+        f = _moving(seq, 1)
+        root = f.users[0].positions[0]
+        u = dataclasses.replace(f.users[0], positions=root + (f.users[0].positions - root) * scale)
+        return dataclasses.replace(f, registered=registered, users=(u,))
+
+    files = CaptureFiles(tmp_path, "reg", length_window_s=0.5)
+    early = [frame(s, False, 1.3) for s in range(20)]
+    later = [frame(s, True, 1.0) for s in range(20, 60)]
+    files.write(early)
+    bvh = tmp_path / "reg" / "user-1.bvh"
+    size = len(bvh.read_bytes())
+    first = read_bvh(bvh)
+    files.write(later[:10], [([Marker(7, (0.1, 0.2, 0.3), 0.4)], ())] * 10)
+    files.write(later[10:])
+    files.close()
+    motion = read_bvh(bvh)
+    assert motion.n_frames == 60 and len(bvh.read_bytes()) > size
+    truth = estimate_bone_lengths(np.stack([u.positions for f in later for u in f.users]))
+    got = np.linalg.norm(motion.offsets[[motion.names.index(n) for n in JOINT_NAMES]], axis=-1)
+    np.testing.assert_allclose(got[1:], truth[1:], atol=1e-5)  # the registered frames' lengths
+    early_got = np.linalg.norm(first.offsets[[first.names.index(n) for n in JOINT_NAMES]], axis=-1)
+    np.testing.assert_allclose(early_got[1:], 1.3 * truth[1:], atol=1e-5)
+    # the rotations did not change with the lengths: the first lines are as first written
+    np.testing.assert_array_equal(motion.motion[:20], first.motion)
+    cap = read_capture(tmp_path / "reg" / "frames.jsonl")
+    assert [len(f["markers"]) for f in cap.frames] == [0] * 20 + [1] * 10 + [0] * 30
+    assert cap.frames[20]["markers"][0]["id"] == 7

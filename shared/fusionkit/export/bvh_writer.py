@@ -34,9 +34,11 @@ The file (read back by :mod:`fusionkit.formats.bvh`, and by Blender's importer):
   decimals). Bone *lengths* are the skeleton's fixed offsets, so a joint sits where the fused
   skeleton has it up to the difference of the fused bone lengths from the user's estimate,
   summed along its chain (exact for a skeleton of constant bone lengths).
-* Bone lengths: :func:`estimate_bone_lengths`, the median over the frames given (a capture uses
-  its user's first second) of every bone's finite lengths; a bone never seen takes
-  :data:`DEFAULT_BONE_LENGTHS`.
+* Bone lengths: :func:`estimate_bone_lengths`, the median over the frames given of every bone's
+  finite lengths; a bone never seen takes :data:`DEFAULT_BONE_LENGTHS`. The rotations do not
+  depend on them (they come from bone directions), and an offset always prints in the same
+  width (lengths within :data:`BONE_LENGTH_RANGE`), so a capture can rewrite the hierarchy
+  with better lengths in place, its size unchanged, while lines are appended.
 * A bone the frame cannot give (a NaN joint at either end, or a degenerate twist) holds its
   previous local rotation (identity before any), counted in :attr:`BvhEncoder.held`; a NaN root
   holds the previous root position.
@@ -64,6 +66,8 @@ __all__ = [
     "bvh_header",
     "bvh_text",
     "estimate_bone_lengths",
+    "frame_bone_lengths",
+    "median_bone_lengths",
     "frames_field",
     "frames_field_offset",
     "motion_lines",
@@ -99,6 +103,7 @@ def _table(values: dict[int, tuple[float, float, float]] | dict[int, float], wid
     out = np.zeros((JOINT_COUNT, width) if width > 1 else JOINT_COUNT)
     for j, v in values.items():
         out[j] = _unit(v) if width > 1 else v
+    out += 0.0  # no -0.0 (a mirrored zero): offsets print as 0.00000
     out.setflags(write=False)
     return out
 
@@ -289,23 +294,40 @@ class KinectBvhSkeleton:
         return "\n".join(out) + "\n"
 
 
-def estimate_bone_lengths(positions) -> np.ndarray:
-    """A user's bone lengths from fused positions (F, 25, 3) metres (NaN where not fused).
+#: Bone lengths are kept within this range (metres): a BVH offset prints with one integer
+#: digit, so a header rewritten with new lengths keeps its size.
+BONE_LENGTH_RANGE = (0.01, 1.5)
 
-    Returns (25,) metres: per bone (parent -> joint, indexed by the joint) the median of its
-    finite lengths over the frames (robust to a few wrong frames); a bone with no finite
-    length takes :data:`DEFAULT_BONE_LENGTHS`; the root's entry is 0.
-    """
+
+def frame_bone_lengths(positions) -> np.ndarray:
+    """(F, 25) metres: each joint's distance to its parent per frame of (F, 25, 3) positions
+    (NaN where either is not fused; the root's column NaN)."""
     X = np.asarray(positions, dtype=np.float64).reshape(-1, JOINT_COUNT, 3)
+    L = np.full(X.shape[:2], np.nan)
     child = np.arange(JOINT_COUNT) != ROOT
-    L = np.linalg.norm(X[:, child] - X[:, PARENTS[child]], axis=-1)  # (F, 24)
+    L[:, child] = np.linalg.norm(X[:, child] - X[:, PARENTS[child]], axis=-1)
+    return L
+
+
+def median_bone_lengths(lengths) -> np.ndarray:
+    """(25,) metres from per-frame bone lengths (F, 25): each bone's median over its finite
+    values (robust to a few wrong frames), within :data:`BONE_LENGTH_RANGE`; a bone with
+    none takes :data:`DEFAULT_BONE_LENGTHS`; the root's entry is 0."""
+    L = np.asarray(lengths, dtype=np.float64).reshape(-1, JOINT_COUNT)
     out = DEFAULT_BONE_LENGTHS.copy()
     with warnings.catch_warnings():
         warnings.simplefilter("ignore", RuntimeWarning)  # all-NaN bones: the default stays
-        med = np.nanmedian(L, axis=0) if len(L) else np.full(JOINT_COUNT - 1, np.nan)
-    seen = np.isfinite(med) & (med > 0)
-    out[np.flatnonzero(child)[seen]] = med[seen]
+        med = np.nanmedian(L, axis=0) if len(L) else np.full(JOINT_COUNT, np.nan)
+    seen = np.isfinite(med) & (med > 0) & (np.arange(JOINT_COUNT) != ROOT)
+    out[seen] = np.clip(med[seen], *BONE_LENGTH_RANGE)
     return out
+
+
+def estimate_bone_lengths(positions) -> np.ndarray:
+    """A user's bone lengths from fused positions (F, 25, 3) metres (NaN where not fused):
+    :func:`median_bone_lengths` of :func:`frame_bone_lengths`. Returns (25,) metres indexed
+    by the joint the bone ends at."""
+    return median_bone_lengths(frame_bone_lengths(positions))
 
 
 def _cross(a: np.ndarray, b: np.ndarray) -> np.ndarray:

@@ -29,6 +29,7 @@ class UserTimelines:
         self.users = users
         self.first_seq: dict[int, int] = {}
         self._rows: dict[int, list[np.ndarray]] = {}
+        self._registered: dict[int, list[bool]] = {}
         self._last_seq: int | None = None
         self.frames = 0
         self.filled = 0
@@ -37,17 +38,20 @@ class UserTimelines:
         gap = 0 if self._last_seq is None else frame.seq - self._last_seq - 1
         if 0 < gap <= MAX_FILL_FRAMES:
             self.filled += gap
-            for rows in self._rows.values():
+            for uid, rows in self._rows.items():
                 rows.extend([_ABSENT] * gap)
+                self._registered[uid].extend([False] * gap)
         self._last_seq = frame.seq
         present = {u.user_id: u for u in frame.users}
         for uid in present:
             if uid not in self._rows and (self.users is None or uid in self.users):
                 self._rows[uid] = []
+                self._registered[uid] = []
                 self.first_seq[uid] = frame.seq
         for uid, rows in self._rows.items():
             user = present.get(uid)
             rows.append(_ABSENT if user is None else np.asarray(user.positions))
+            self._registered[uid].append(user is not None and frame.registered)
         self.frames += 1
 
     @property
@@ -57,3 +61,8 @@ class UserTimelines:
     def positions(self, user_id: int) -> np.ndarray:
         """(F, 25, 3) metres of ``user_id`` on its time line (KeyError if never seen)."""
         return np.stack(self._rows[user_id])
+
+    def registered(self, user_id: int) -> np.ndarray:
+        """(F,) bool: the user is in the frame and the frame is registered (the mesh places
+        its sensors; before that it fuses one sensor's skeleton at a time)."""
+        return np.array(self._registered[user_id], dtype=bool)
