@@ -6,9 +6,11 @@ the avatar follows one person (:class:`Driver`): the lowest user id present when
 driver, kept while that id is present; when it disappears, the user nearest to where it was
 last (within :data:`SAME_PERSON_M`: the same person under a new id, as the fuser gives after
 an occlusion) takes over, else again the lowest id present. A frame without a driver sends
-only ``/VMC/Ext/OK`` 0 and ``/VMC/Ext/T``. The messages and bones are
-:mod:`fusionkit.export.vmc`'s and :mod:`fusionkit.export.humanoid`'s; the datagrams are OSC
-bundles built with python-osc, at most ``--vmc-max-bytes`` (1472) each.
+only ``/VMC/Ext/OK`` 0 and ``/VMC/Ext/T``. The avatar stands on the floor: ``floor_y`` gives
+its height in the main sensor's frame (e.g. -0.8 for a sensor 0.8 m above it); without it
+the floor is estimated from the driver's feet (:class:`FloorEstimate`). The
+messages and bones are :mod:`fusionkit.export.vmc`'s and :mod:`fusionkit.export.humanoid`'s;
+the datagrams are OSC bundles built with python-osc, at most ``--vmc-max-bytes`` (1472) each.
 
 One bundle set per fused frame, at the fuser's rate; the conversion (about 1 to 10 ms by the
 machine's load) runs in the output's own worker thread on the newest frame only (drop-old,
@@ -22,13 +24,20 @@ import asyncio
 import contextlib
 import logging
 import time
+from collections import deque
 from concurrent.futures import ThreadPoolExecutor
 from typing import Any
 
 import numpy as np
 
 from fusionkit.export.humanoid import humanoid_pose
-from fusionkit.export.vmc import DEFAULT_MAX_BYTES, VMC_PORT, encode_bundles, vmc_messages
+from fusionkit.export.vmc import (
+    DEFAULT_MAX_BYTES,
+    VMC_PORT,
+    encode_bundles,
+    floor_sample,
+    vmc_messages,
+)
 from fusionkit.mesh.messages import FusedFrameMsg, FusedUserMsg
 from fusionkit.skeleton import JointType
 
@@ -39,6 +48,7 @@ __all__ = [
     "DEFAULT_VMC_TARGET",
     "SAME_PERSON_M",
     "Driver",
+    "FloorEstimate",
     "VmcOutput",
     "add_arguments",
     "check_options",
@@ -50,13 +60,20 @@ log = logging.getLogger(__name__)
 DEFAULT_VMC_TARGET = f"127.0.0.1:{VMC_PORT}"
 #: A new id this near (metres, SpineBase) to where the driver was last is the same person.
 SAME_PERSON_M = 0.5
+#: Frames of foot samples the floor estimate keeps (10 s at 30 Hz) and its percentile.
+FLOOR_WINDOW = 300
+FLOOR_PERCENTILE = 5.0
 #: The smallest bundle size accepted: a bundle must hold the longest single message.
 MIN_MAX_BYTES = 256
 
 
-def check_options(target: str, user_id: int | None, max_bytes: int) -> tuple[str, int]:
+def check_options(
+    target: str, user_id: int | None, max_bytes: int, floor_y: float | None = None
+) -> tuple[str, int]:
     """The VMC output's options checked (ValueError naming the option); the parsed target."""
     parsed = parse_target(target, "vmc_target (--vmc-target)")
+    if floor_y is not None and not (np.isfinite(floor_y) and abs(floor_y) <= 10.0):
+        raise ValueError(f"vmc_floor_y (--vmc-floor-y): expected metres within +-10, got {floor_y}")
     if user_id is not None and user_id < 0:
         raise ValueError(f"vmc_user (--vmc-user): a user id is >= 0, got {user_id}")
     if not MIN_MAX_BYTES <= max_bytes <= MAX_UDP_PAYLOAD:
@@ -152,11 +169,33 @@ class Driver:
         return best
 
 
+class FloorEstimate:
+    """The floor's height (m, y of the world frame) under the avatar: ``fixed`` if given, else
+    the FLOOR_PERCENTILE-th percentile of the last FLOOR_WINDOW frames' foot samples
+    (:func:`~fusionkit.export.vmc.floor_sample`: a low percentile, so a jump does not lift the
+    floor and a foot joint tracked too low now and then does not sink it); 0 before any."""
+
+    def __init__(self, fixed: float | None = None, window: int = FLOOR_WINDOW):
+        self.fixed = fixed
+        self._samples: deque[float] = deque(maxlen=window)
+        self.value = 0.0 if fixed is None else float(fixed)
+
+    def update(self, positions: np.ndarray) -> float:
+        """Add one skeleton's feet (25, 3); the estimate."""
+        if self.fixed is None:
+            sample = floor_sample(positions)
+            if sample is not None:
+                self._samples.append(sample)
+                self.value = float(np.percentile(self._samples, FLOOR_PERCENTILE))
+        return self.value
+
+
 class VmcOutput:
     """The VMC output (``name`` "vmc").
 
     target: (host, port) of the Marionette. user_id: the driving user (None: the lowest id
-    present). max_bytes: each bundle's size at most.
+    present). max_bytes: each bundle's size at most. floor_y: the floor's height in the world
+    frame (None: estimated from the driver's feet).
     """
 
     name = "vmc"
@@ -166,10 +205,12 @@ class VmcOutput:
         target: tuple[str, int],
         user_id: int | None = None,
         max_bytes: int = DEFAULT_MAX_BYTES,
+        floor_y: float | None = None,
     ):
-        check_options(f"{target[0]}:{target[1]}", user_id, max_bytes)
+        check_options(f"{target[0]}:{target[1]}", user_id, max_bytes, floor_y)
         self.user_id, self.max_bytes = user_id, max_bytes
-        self.driver = Driver(user_id)  # used by the worker thread only
+        self.driver = Driver(user_id)  # these two: by the worker thread only
+        self.floor = FloorEstimate(floor_y)
         self.sender = DatagramSender(*target, "--vmc-target")
         self._slot: LatestSlot[FusedFrameMsg] = LatestSlot()
         self._task: asyncio.Task | None = None
@@ -229,5 +270,6 @@ class VmcOutput:
         """(whether the driving user was tracked, the frame's bundles). Thread-safe."""
         user = self.driver.choose(frame)
         pose = None if user is None else humanoid_pose(user.positions, user.errors_cm)
-        messages = vmc_messages(pose, time.monotonic() - self._t0)
+        floor = self.floor.value if user is None else self.floor.update(user.positions)
+        messages = vmc_messages(pose, time.monotonic() - self._t0, floor)
         return pose is not None, encode_bundles(messages, self.max_bytes)

@@ -14,7 +14,7 @@ import pytest
 from pythonosc.osc_bundle import OscBundle
 
 from fusionkit.export.humanoid import BONE_NAMES, kinect_to_unity
-from fusionkit.export.vmc import BONE_POS, OK, TIME
+from fusionkit.export.vmc import BONE_POS, OK, TIME, floor_sample
 from fusionkit.skeleton import JOINT_NAMES, JointType
 from fusionkit_services.exporter.service import ExporterConfig
 from tests.integration.exporter_mesh import MISSING, ExporterMesh, standing_joints
@@ -123,5 +123,6 @@ def test_vmc_bundles_at_the_output_rate_with_user_1_driving(received):
     handled = sent["vmc_frames_sent"] + sent["vmc_frames_dropped"]
     assert abs(sent["vmc_frames_offered"] - handled) <= 2
     hips = np.array(whole[-1]["Hips"][:3])
-    expected = kinect_to_unity(standing_joints(x=-0.5)[JointType.SpineBase])
-    assert hips == pytest.approx(expected, abs=1e-3)  # user 1 stands at x = -0.5 m
+    user_1 = standing_joints(x=-0.5)  # user 1 stands at x = -0.5 m
+    expected = kinect_to_unity(user_1[JointType.SpineBase]) - [0.0, floor_sample(user_1), 0.0]
+    assert hips == pytest.approx(expected, abs=1e-3)  # its height above the floor under it

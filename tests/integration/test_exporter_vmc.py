@@ -17,7 +17,12 @@ from scipy.spatial.transform import Rotation
 
 from fusionkit.export.humanoid import BONE_NAMES
 from fusionkit.export.vmc import BONE_POS, OK, ROOT_POS, TIME
-from fusionkit_services.exporter.outputs_vmc import Driver, VmcOutput, check_options
+from fusionkit_services.exporter.outputs_vmc import (
+    Driver,
+    FloorEstimate,
+    VmcOutput,
+    check_options,
+)
 from tests.integration.exporter_datagrams import (
     open_receiver,
     posed_frame,
@@ -131,7 +136,8 @@ def test_a_t_pose_arrives_as_identity_rotations(t_pose_stream):
     for name, args in bones.items():
         assert len(args) == 7 and all(isinstance(x, float) for x in args)
         assert args[3:] == pytest.approx([0.0, 0.0, 0.0, 1.0], abs=1e-6), name
-    assert bones["Hips"][:3] == pytest.approx([0.0, 0.05, -2.5], abs=1e-6)
+    # the floor under the person's feet (estimated): the hips at the T-pose's height above it
+    assert bones["Hips"][:3] == pytest.approx([0.0, 0.95, -2.5], abs=1e-6)
 
 
 def test_the_lowest_user_drives_and_a_raised_arm_arrives_as_90_degrees():
@@ -179,6 +185,20 @@ def test_the_avatar_follows_one_person_through_a_new_id():
     fixed = Driver(user_id=4)
     assert fixed.choose(posed_frame(0, [posed_user(1, 0), posed_user(4, 0, x=1.0)])).user_id == 4
     assert fixed.choose(posed_frame(1, [posed_user(1, 1)])) is None
+
+
+def test_the_floor_estimate_ignores_jumps_and_takes_a_fixed_floor():
+    floor = FloorEstimate(window=100)
+    standing = posed_user(0, 0).positions
+    for k in range(100):
+        p = standing.copy()
+        if k % 4 == 0:  # a jump now and then: the feet 0.4 m up
+            p[:, 1] += 0.4
+        floor.update(p)
+    assert floor.value == pytest.approx(-0.9, abs=1e-9)
+    assert FloorEstimate(fixed=-0.75).update(standing) == -0.75
+    with pytest.raises(ValueError, match="vmc_floor_y"):
+        check_options("127.0.0.1:39539", None, 1472, float("nan"))
 
 
 def test_datagrams_are_osc_bundles_of_at_most_the_set_size():

@@ -11,8 +11,10 @@ from fusionkit.export.vmc import (
     ROOT_POS,
     TIME,
     encode_bundles,
+    floor_sample,
     vmc_messages,
 )
+from fusionkit.skeleton import JointType
 
 
 @pytest.fixture(scope="module")
@@ -66,3 +68,18 @@ def test_a_message_larger_than_a_bundle_is_refused(pose):
         encode_bundles(vmc_messages(pose, 1.0), 64)
     with pytest.raises(TypeError, match="argument"):
         encode_bundles([(OK, [True])])
+
+
+def test_the_feet_give_the_floor_and_the_hips_stand_above_it(pose):
+    standing = unity_to_kinect(np.array(T_POSE) + [0.2, -0.9, -2.5])
+    assert floor_sample(standing) == pytest.approx(-0.9)
+    lifted = standing.copy()
+    lifted[JointType.FootLeft, 1] += 0.3  # one foot up: the other still stands
+    assert floor_sample(lifted) == pytest.approx(-0.9)
+    no_feet = standing.copy()
+    no_feet[
+        [JointType.FootLeft, JointType.FootRight, JointType.AnkleLeft, JointType.AnkleRight]
+    ] = np.nan
+    assert floor_sample(no_feet) is None
+    hips = next(a for ad, a in vmc_messages(pose, 0.0, floor_y=-0.9) if ad == BONE_POS)
+    assert hips[0] == "Hips" and hips[2] == pytest.approx(0.95)  # the T-pose's hip height

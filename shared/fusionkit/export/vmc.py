@@ -13,11 +13,13 @@ Bone positions and rotations are *local* (the parent bone's frame), rotations re
 humanoid T-pose, in Unity's axes: :mod:`fusionkit.export.humanoid`. The root stays at the
 origin with no rotation: the whole placement of the person (position in the main sensor's
 frame, turned to Unity axes, and heading) is in the Hips bone, so a Marionette that ignores
-the root still places the avatar. When nobody is tracked only ``/VMC/Ext/OK`` (0) and
-``/VMC/Ext/T`` are sent: the avatar keeps its last pose. ``/VMC/Ext/OK`` has the protocol's
-first form, one int, which every Marionette reads (the later forms add calibration and
-tracking states that a Performer without calibration has nothing to say in, and that the
-protocol's own reference does not implement yet).
+the root still places the avatar. The Hips' height is measured from the floor (``floor_y``:
+the floor's height in the world frame, which the Kinect does not know; :func:`floor_sample`
+is what one skeleton's feet say of it), so the avatar stands on its own floor. When nobody
+is tracked only ``/VMC/Ext/OK`` (0) and ``/VMC/Ext/T`` are sent: the avatar keeps its last
+pose. ``/VMC/Ext/OK`` has the protocol's first form, one int, which every Marionette reads
+(the later forms add calibration and tracking states that a Performer without calibration has
+nothing to say in, and that the protocol's own reference does not implement yet).
 
 The messages go in OSC bundles (time tag "immediately") of at most ``max_bytes`` each, by
 default :data:`DEFAULT_MAX_BYTES` (1472: one Ethernet frame's UDP payload, so no IP
@@ -30,21 +32,25 @@ from __future__ import annotations
 from collections.abc import Sequence
 from typing import Any
 
+import numpy as np
 from pythonosc.osc_bundle_builder import IMMEDIATELY, OscBundleBuilder
 from pythonosc.osc_message import OscMessage
 from pythonosc.osc_message_builder import OscMessageBuilder
 
-from fusionkit.export.humanoid import BONE_NAMES, HumanoidPose
+from fusionkit.export.humanoid import BONE_NAMES, T_POSE, HumanoidPose
+from fusionkit.skeleton import JointType
 
 __all__ = [
     "BONE_POS",
     "DEFAULT_MAX_BYTES",
+    "FEET",
     "OK",
     "ROOT_POS",
     "TIME",
     "VMC_PORT",
     "VmcMessage",
     "encode_bundles",
+    "floor_sample",
     "vmc_messages",
 ]
 
@@ -67,11 +73,30 @@ _BUNDLE_HEADER = 16
 _ELEMENT_SIZE = 4
 
 
-def vmc_messages(pose: HumanoidPose | None, time_s: float) -> list[VmcMessage]:
+#: The joints that stand on the floor, and their height above it in the T-pose (m).
+FEET = (JointType.FootLeft, JointType.FootRight, JointType.AnkleLeft, JointType.AnkleRight)
+_FOOT_HEIGHTS = T_POSE[list(FEET), 1]
+_HIPS = BONE_NAMES.index("Hips")
+
+
+def floor_sample(positions: np.ndarray) -> float | None:
+    """The floor's height (m, y of the world frame) one skeleton's feet suggest: over its foot
+    and ankle joints, the lowest of (joint height - that joint's height above the floor in the
+    T-pose). None without a foot joint. positions: (25, 3) Kinect camera space, NaN: missing.
+    """
+    y = np.asarray(positions, dtype=np.float64)[list(FEET), 1] - _FOOT_HEIGHTS
+    y = y[np.isfinite(y)]
+    return float(y.min()) if y.size else None
+
+
+def vmc_messages(
+    pose: HumanoidPose | None, time_s: float, floor_y: float = 0.0
+) -> list[VmcMessage]:
     """The VMC messages of one frame: OK, T, and (with a pose) the root and every bone.
 
     pose: the driving user's humanoid pose, None when nobody is tracked. time_s: the sender's
-    relative time (seconds since the output started).
+    relative time (seconds since the output started). floor_y: the floor's height in the world
+    frame (m): the Hips' height is sent above it.
     """
     tracked = pose is not None
     out: list[VmcMessage] = [
@@ -82,6 +107,7 @@ def vmc_messages(pose: HumanoidPose | None, time_s: float) -> list[VmcMessage]:
         return out
     out.append((ROOT_POS, list(_ROOT)))
     positions = pose.local_positions.tolist()
+    positions[_HIPS][1] -= float(floor_y)  # the Hips' height: above the floor
     rotations = pose.local_rotations.tolist()
     for name, p, q in zip(BONE_NAMES, positions, rotations, strict=True):
         out.append((BONE_POS, [name, *p, *q]))
