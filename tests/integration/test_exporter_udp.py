@@ -74,13 +74,15 @@ def streamed():
     return asyncio.run(_stream())
 
 
-def test_every_packet_parses_as_strict_json_within_the_mtu(streamed):
+def test_every_packet_parses_as_strict_json_within_the_mtu_one_person_each(streamed):
     _out, receivers = streamed
     for rx in receivers:
         assert rx.datagrams
         for d in rx.datagrams:
             assert len(d) <= MTU
-            _strict(d)
+            doc = _strict(d)
+            if "pose_tracks" in doc:  # one person (or part of one) per datagram
+                assert len(doc["pose_tracks"]) == 1
 
 
 def test_every_sent_frame_carries_every_person_whole_and_nan_joints_left_out(streamed):

@@ -133,12 +133,14 @@ def test_packets_never_exceed_the_mtu_and_carry_every_joint_of_everyone(mtu, joi
         assert len(n) == 1 and {k for k, _ in seen} == set(range(1, n.pop() + 1)), uid
 
 
-def test_people_share_a_packet_when_they_fit_and_are_split_only_when_they_do_not():
-    people = [user(uid) for uid in range(3)]
-    one = pose_packets(frame(people), {}, mtu=60_000)
-    assert len(one) == 1 and len(_parse(one[0])["pose_tracks"]) == 3
-    alone = pose_packets(frame(people[:1]), {}, mtu=1472)
-    assert len(alone) == 1 and "parts" not in _parse(alone[0])["pose_tracks"][0]
+def test_one_person_per_packet_and_split_only_when_too_big():
+    people = [user(uid) for uid in (4, 1, 2)]
+    packets = pose_packets(frame(people), {}, mtu=60_000)
+    tracks = [_parse(p)["pose_tracks"] for p in packets]
+    assert [[t["id"] for t in ts] for ts in tracks] == [[1], [2], [4]]  # as OpenPTrack sends
+    assert all("parts" not in ts[0] for ts in tracks)
+    split = pose_packets(frame(people[:1]), {}, mtu=MIN_MTU)
+    assert len(split) > 1 and all(len(_parse(p)["pose_tracks"]) == 1 for p in split)
 
 
 def test_bad_settings_are_refused_by_name():

@@ -30,11 +30,11 @@ ids alive; receivers written for it read both. We send the same documents::
   OpenPTrack leaves out its empty joints), a number that cannot be computed is null.
 
 Packets. A datagram holds at most ``mtu`` bytes of payload (default :data:`DEFAULT_MTU`, 1472:
-one Ethernet frame). Tracks are packed whole, in id order, as many per datagram as fit under
-one header (OpenPTrack sends one person per document; several in the array are equally
-valid). A person too big for one datagram is split by joints into parts, each a track of its
-own with the same id and two extra members ``"part"`` (1-based) and ``"parts"``. No packet
-is sent for a frame without people; the heartbeat says who is alive. Pure: no socket here.
+one Ethernet frame) and one person, in id order, as OpenPTrack sends them (its receivers read
+``pose_tracks[0]`` of every datagram). A person too big for one datagram is split by joints
+into parts, a datagram each, the track carrying two extra members ``"part"`` (1-based) and
+``"parts"``. No packet is sent for a frame without people; the heartbeat says who is alive.
+Pure: no socket here.
 """
 
 from __future__ import annotations
@@ -221,20 +221,10 @@ def pose_packets(
     prefix = b'{"header":' + orjson.dumps(_header(frame, frame_id)) + b',"pose_tracks":['
     suffix = b"]}"
     room = mtu - len(prefix) - len(suffix)
-    pieces: list[bytes] = []
+    packets: list[bytes] = []
     for user in sorted(frame.users, key=lambda u: u.user_id):
         track = pose_track(user, ages_s.get(user.user_id, 0.0), joint_set)
         encoded = orjson.dumps(track)
-        pieces.extend([encoded] if len(encoded) <= room else _split(track, room))
-    packets: list[bytes] = []
-    batch: list[bytes] = []
-    used = 0
-    for piece in pieces:
-        extra = len(piece) + (1 if batch else 0)  # the comma between tracks
-        if batch and used + extra > room:
-            packets.append(prefix + b",".join(batch) + suffix)
-            batch, used, extra = [], 0, len(piece)
-        batch.append(piece)
-        used += extra
-    packets.append(prefix + b",".join(batch) + suffix)
+        for piece in [encoded] if len(encoded) <= room else _split(track, room):
+            packets.append(prefix + piece + suffix)
     return packets
