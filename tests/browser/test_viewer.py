@@ -34,9 +34,11 @@ from fusionkit.mesh.keys import KeySpace
 from fusionkit.mesh.messages import (
     Diversity,
     FusedFrameMsg,
+    FusedMarkersMsg,
     FusedUserMsg,
     RegistrationMsg,
     RegistrationStateMsg,
+    RigidBodyMsg,
 )
 from fusionkit.skeleton import BONES, JOINT_COUNT, JOINT_NAMES, JointType
 from fusionkit_services.exporter.http_app import STATIC_DIR
@@ -145,17 +147,60 @@ def _registration_state() -> RegistrationStateMsg:
     )
 
 
+#: A wand of 3 markers held in the user's right hand (offsets from the hand, m, world), one
+#: of them rated 12 cm; the rigid body they define, turned 30 degrees about y.
+WAND_OFFSETS = np.array([[0.0, 0.06, 0.0], [0.09, 0.12, 0.0], [-0.07, 0.15, 0.02]])
+WAND_ERRORS_CM = np.array([1.0, 1.2, 12.0])
+WAND = "wand"
+
+
+def _markers(seq: int, t_ns: int) -> tuple[FusedMarkersMsg, RigidBodyMsg]:
+    hand = _user(seq, t_ns).positions[JointType.HandRight]
+    points = hand + WAND_OFFSETS
+    markers = FusedMarkersMsg(
+        t_ns=t_ns,
+        seq=seq,
+        t_published_ns=time.time_ns(),
+        sensors=("kinect-0",),
+        ids=np.array([4, 5, 6]),
+        positions=points,
+        errors_cm=WAND_ERRORS_CM,
+        contributors=np.array([2, 2, 1]),
+    )
+    w, x, y, z = Rotation.from_euler("y", 30, degrees=True).as_quat(scalar_first=True)
+    body = RigidBodyMsg(
+        name=WAND,
+        t_ns=t_ns,
+        seq=seq,
+        position=points.mean(axis=0),
+        orientation=np.array([w, x, y, z]),
+        error_cm=1.5,
+        marker_ids=np.array([4, 5, 6]),
+        confidence=0.9,
+    )
+    return markers, body
+
+
 class FakeFuser:
-    """Publishes a fused frame every 1/RATE_HZ s on ``{p}/fused/frame``; ``seq`` counts them."""
+    """Publishes, every 1/RATE_HZ s, a fused frame on ``{p}/fused/frame``, the fused markers
+    on ``{p}/fused/markers`` and the wand's pose on ``{p}/fused/rigid/wand`` (latched), all of
+    one tick; ``seq`` counts the ticks."""
 
     def __init__(self, session):
         self.pub = stream_publisher(session, KEYS.fused_frame())
+        self.markers = stream_publisher(session, KEYS.fused_markers())
+        self.wand = LatchedPublisher(session, KEYS.fused_rigid(WAND))
         self.seq = 0
         self._task = asyncio.ensure_future(self._run())
 
     async def _run(self) -> None:
         while True:
-            self.pub.put(_frame(self.seq).encode())
+            frame = _frame(self.seq)
+            markers, body = _markers(self.seq, frame.t_ns)
+            # the fuser's order: the frame, then the tick's markers and rigid bodies
+            self.pub.put(frame.encode())
+            self.markers.put(markers.encode())
+            self.wand.put(body.encode())
             self.seq += 1
             await asyncio.sleep(1 / RATE_HZ)
 
@@ -163,6 +208,8 @@ class FakeFuser:
         self._task.cancel()
         await asyncio.gather(self._task, return_exceptions=True)
         self.pub.undeclare()
+        self.markers.undeclare()
+        self.wand.close()
 
 
 async def _serving(http: aiohttp.ClientSession, url: str) -> None:
@@ -340,26 +387,35 @@ MILESTONES = (
     "stream",
     "tFirstFrame",
     "sensors",
+    "markers",
+    "rigidBodies",
     "tFirstUser",
 )
 
 
 async def _wait_shown(page: Chromium) -> dict:
-    """The page's state once it draws the user and the 3 registered sensors' frusta; fails
-    after 15 s without a new milestone (however slowly a loaded machine loads the page)."""
+    """The page's state once it draws the user, the 3 placed sensors' frusta, the 3 markers
+    and the wand's axes; fails after 15 s without a new milestone (however slowly a loaded
+    machine loads the page)."""
     seen: dict = {}
 
     async def shown() -> dict | None:
         state = await _page_state(page)
         seen.update(state, readyState=await page.evaluate("document.readyState"))
-        ok = state.get("users") == "1" and state.get("sensors") == "3" and state.get("bbox")
+        ok = (
+            state.get("users") == "1"
+            and state.get("sensors") == "3"
+            and state.get("markers") == "3"
+            and state.get("rigidBodies") == "1"
+            and state.get("bbox")
+        )
         return state if ok else None
 
     return await async_wait_until(
         shown,
         15.0,
         0.1,
-        what="the viewer to draw 1 user and 3 sensor frusta",
+        what="the viewer to draw 1 user, 3 sensor frusta, 3 markers and 1 rigid body",
         progress=lambda: tuple(seen.get(k) for k in MILESTONES),
     )
 
@@ -475,14 +531,24 @@ COMPAT_CLIENT_JS = """
 
 
 async def _check_compat_client(page: Chromium, port: int, polls: int = 20) -> None:
-    """A FusionKit client in the browser gets skeletons with all 25 joint names and markers,
-    one reply per request at its polling rate, and the same skeleton from GET /frame."""
+    """A FusionKit client in the browser gets skeletons with all 25 joint names and the wand's
+    markers, one reply per request at its polling rate, and the same skeleton from GET /frame."""
     got = await page.evaluate(f"{COMPAT_CLIENT_JS}({port}, {polls})")
     types = [r["type"] for r in got["replies"]]
     assert types == [32, 4] * (polls // 2), f"one reply per request, in order: {types}"
     for r in got["replies"][::2]:
         assert r["names"] == [list(JOINT_NAMES)], r["names"]
-    assert all(r["markers"] == [] for r in got["replies"][1::2])
+    # markers travel on their own key, after the frame: a reply between the two may have none
+    # (the exporter pairs a frame with its tick's markers or the tick before's)
+    wand = sorted((_user(0, 0).positions[JointType.HandRight] + WAND_OFFSETS).tolist())
+    with_markers = [r["markers"] for r in got["replies"][1::2] if r["markers"]]
+    assert len(with_markers) >= polls // 4, (
+        f"markers in {len(with_markers)} of {polls // 2} replies"
+    )
+    for markers in with_markers:
+        assert sorted(m["Id"] for m in markers) == [4, 5, 6], markers
+        got_xyz = sorted([m["Position"][k] for k in "XYZ"] for m in markers)
+        assert np.allclose(got_xyz, wand, atol=1e-3), got_xyz
     assert got["rest_type"] == 32 and got["rest_names"] == [list(JOINT_NAMES)]
     head = _user(0, 0).positions[JointType.Head]
     assert np.allclose([got["head"][k] for k in "XYZ"], head, atol=1e-3), got["head"]
@@ -493,27 +559,43 @@ async def _check_compat_client(page: Chromium, port: int, polls: int = 20) -> No
     )
 
 
-async def _check_screenshot(page: Chromium, box: str) -> None:
-    """The skeleton is drawn inside its screen box: hiding the users changes many pixels
-    there and hardly any outside it, and the changed pixels hold green (1.5 cm) and red
-    (12 cm) joints."""
-    png = await page.screenshot()
-    shown = _decode(png).astype(int)
-    assert shown.shape[:2] == (page.height, page.width)
-    await page.evaluate("document.getElementById('show-users').click()")
-    # two animation frames: one drawn without the users, one to be sure it reached the screen
-    await page.evaluate("new Promise(r => requestAnimationFrame(() => requestAnimationFrame(r)))")
-    assert (await _page_state(page))["users"] == "0"
+async def _drawn_by(page: Chromium, toggle: str, shown: np.ndarray) -> np.ndarray:
+    """(H, W) the pixels of the 3-D view that change when the ``toggle`` check box hides its
+    layer (``shown``: a screenshot with everything shown, (H, W, 3) int)."""
+    next_frame = "new Promise(r => requestAnimationFrame(() => requestAnimationFrame(r)))"
+    await page.evaluate(f"document.getElementById('{toggle}').click()")
+    # two animation frames: one drawn without the layer, one to be sure it reached the screen
+    await page.evaluate(next_frame)
     hidden = _decode(await page.screenshot()).astype(int)
-    await page.evaluate("document.getElementById('show-users').click()")
-
-    skeleton = np.abs(shown - hidden).max(axis=2) > 40  # (H, W) pixels the users drew
+    await page.evaluate(f"document.getElementById('{toggle}').click()")
+    await page.evaluate(next_frame)
+    drawn = np.abs(shown - hidden).max(axis=2) > 40
     # ... in the 3-D view: the panel's figures (seq, rates) change between the two shots
     x0, y0, x1, y1 = await page.evaluate(
         "(r => [r.left, r.top, r.right, r.bottom].map(Math.round))"
         "(document.getElementById('panel').getBoundingClientRect())"
     )
-    skeleton[max(y0, 0) : y1, max(x0, 0) : x1] = False
+    drawn[max(y0, 0) : y1, max(x0, 0) : x1] = False
+    return drawn
+
+
+async def _check_screenshot(page: Chromium, box: str) -> None:
+    """The skeleton is drawn inside its screen box: hiding the users changes many pixels
+    there and hardly any outside it, and the changed pixels hold green (1.5 cm) and red
+    (12 cm) joints. The markers (green and red) and the wand's axes are drawn too."""
+    shot: list = [None]
+
+    async def everything_shown() -> bool:  # a screenshot of a frame with markers and the wand
+        shot[0] = await page.screenshot()
+        state = await _page_state(page)
+        return state.get("markers") == "3" and state.get("rigidBodies") == "1"
+
+    await async_wait_until(everything_shown, 10.0, 0.0, what="a frame with the markers shown")
+    png = shot[0]
+    shown = _decode(png).astype(int)
+    assert shown.shape[:2] == (page.height, page.width)
+
+    skeleton = await _drawn_by(page, "show-users", shown)
     rows, cols = _box(shown, box)
     inside = skeleton[rows, cols]
     n_in, n_out = int(inside.sum()), int(skeleton.sum() - inside.sum())
@@ -528,6 +610,13 @@ async def _check_screenshot(page: Chromium, box: str) -> None:
     assert n_out < 0.05 * n_in, f"{n_out} px drawn by the users outside their box ({n_in} in it)"
     assert green > 50, f"too few green (low error) joint px in the box: {green}"
     assert red > 20, f"too few red (high error) joint px in the box: {red}"
+
+    markers = shown[await _drawn_by(page, "show-markers", shown)]
+    axes = int((await _drawn_by(page, "show-rigid", shown)).sum())
+    m_green, m_red = int(_green(markers).sum()), int(_red(markers).sum())
+    print(f"viewer: markers {len(markers)} px ({m_green} green, {m_red} red); wand axes {axes} px")
+    assert m_green > 10 and m_red > 3, f"markers: {m_green} green, {m_red} red px"
+    assert axes > 20, f"the wand's axes drew {axes} px"
     if os.environ.get("FUSIONKIT_UPDATE_DOCS") == "1":
         DOCS_IMAGE.write_bytes(png)
     elif os.environ.get("FUSIONKIT_VIEWER_SHOT"):  # a look at the page without touching docs

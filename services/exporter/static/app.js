@@ -103,7 +103,7 @@ for (const [id, layer] of [['show-users', 'users'], ['show-sensors', 'sensors'],
 }
 
 const jointGeometry = new THREE.SphereGeometry(0.03, 16, 12);
-const markerGeometry = new THREE.SphereGeometry(0.015, 12, 8);
+const markerGeometry = new THREE.SphereGeometry(0.02, 12, 8);
 const boneGeometry = new THREE.CylinderGeometry(0.012, 0.012, 1, 8); // along +y, height 1
 // Bones tell users apart: one of these light, cool colours per user id (never green or red,
 // which are the error scale's).
@@ -203,7 +203,7 @@ function drawMarkers(markers) {
 function drawRigidBodies(bodies) {
   const shown = (bodies || []).filter((b) => b.position);
   // x red, y green, z blue
-  const axes = pooled(layers.rigid, () => new THREE.AxesHelper(0.15), shown.length);
+  const axes = pooled(layers.rigid, () => new THREE.AxesHelper(0.2), shown.length);
   shown.forEach((b, i) => {
     axes[i].position.fromArray(b.position);
     fromWxyz(b.orientation, axes[i].quaternion);
@@ -372,6 +372,12 @@ function animate() {
   stateEl.dataset.bbox = box;
   stateEl.dataset.frames = framesSeen;
   stateEl.dataset.sensors = drawnSensors;
+  stateEl.dataset.markers = layers.markers.visible ? visibleCount(layers.markers) : 0;
+  stateEl.dataset.rigidBodies = layers.rigid.visible ? visibleCount(layers.rigid) : 0;
+}
+
+function visibleCount(layer) {
+  return layer.children.filter((o) => o.visible).length;
 }
 
 // ---- the side panel ------------------------------------------------------------------------
