@@ -16,7 +16,9 @@ Subscribes:
 Publishes:
   ``{p}/sensors/{sensor}/markers``  ``MarkerFrameMsg``: every image frame, also with no marker
 Answers:
-  nothing beyond the stats every service answers (``{p}/stats/marker-extract/{instance}``)
+  ``{p}/markers/mask``              ``MarkerMaskMsg``: each sensor's mask state; a query whose
+                                    payload is a ``learn`` or ``clear`` command applies it first
+                                    (learn: the next N frames, no marker meant to be in view)
 
 Malformed input is counted and dropped, never fatal: undecodable or wrong-size image frames in
 ``decode_errors``, frames the core fails on in ``frames_refused``. Slow extraction never

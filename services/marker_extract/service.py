@@ -24,7 +24,7 @@ from fusionkit.markers.mask import MaskLearner, MaskRegion, keep_image
 from fusionkit.mesh.keys import validate_id
 from fusionkit.mesh.messages import MessageError, SensorInfoMsg
 from fusionkit.mesh.messages.images import ImageFrameMsg
-from fusionkit.mesh.messages.markers import MarkerFrameMsg
+from fusionkit.mesh.messages.markers import MarkerFrameMsg, MarkerMaskMsg
 from fusionkit.mesh.queries import aget
 from fusionkit.mesh.service import ServiceContext
 
@@ -81,13 +81,21 @@ class ExtractConfig:
 
 @dataclass
 class _Sensor:
-    """What the service knows of one sensor."""
+    """What the service knows of one sensor. learner: the mask being learned (its frames up to
+    learn_frames), None when none is; learned: the automatic mask; keep: what extraction uses."""
 
     intrinsics: Intrinsics | None = None
     asked_at: float = -1e9
     asking: bool = False
     learner: MaskLearner | None = None
+    learn_frames: int = 0
+    learned: np.ndarray | None = None
     keep: np.ndarray | None = None
+
+    @property
+    def shape(self) -> tuple[int, int]:
+        assert self.intrinsics is not None
+        return (self.intrinsics.height, self.intrinsics.width)
 
 
 class Extractor:
@@ -105,9 +113,48 @@ class Extractor:
         s = self.sensors.get(sid)
         if s is None:
             s = self.sensors[sid] = _Sensor()
-            if self.cfg.learn_mask_frames:
-                s.learner = MaskLearner((0, 0))  # sized when the intrinsics arrive
         return s
+
+    def learn(self, s: _Sensor, frames: int) -> None:
+        """Learn the sensor's automatic mask afresh from its next ``frames`` frames."""
+        s.learner, s.learn_frames = MaskLearner(s.shape, self.params.extract), frames
+
+    def clear(self, s: _Sensor) -> None:
+        """Drop the learned mask (and any learning); the manual regions stay."""
+        s.learner, s.learned = None, None
+        s.keep = keep_image(s.shape, self._regions())
+
+    def state(self, sid: str, s: _Sensor) -> MarkerMaskMsg:
+        left = s.learn_frames - s.learner.frames if s.learner is not None else 0
+        masked = 0 if s.keep is None else int((s.keep == 0).sum())
+        return MarkerMaskMsg("state", sid, left, masked, len(self.cfg.mask_regions))
+
+    async def answer_mask(self, q) -> list[tuple[str, bytes]]:
+        """``{p}/markers/mask``: a MarkerMaskMsg command (learn / clear) for one sensor or all,
+        then every sensor's state; no payload: the state only. A bad one raises (reply_err)."""
+        if q.payload:
+            cmd = MarkerMaskMsg.decode(q.payload)
+            chosen = [
+                (sid, s)
+                for sid, s in self.sensors.items()
+                if s.intrinsics is not None and cmd.sensor in ("*", sid)
+            ]
+            if cmd.action != "state" and not chosen and cmd.sensor != "*":
+                raise ValueError(f"sensor {cmd.sensor!r}: no frames from it here yet")
+            for _sid, s in chosen:
+                if cmd.action == "learn":
+                    self.learn(s, cmd.frames)
+                elif cmd.action == "clear":
+                    self.clear(s)
+            if cmd.action != "state":
+                self.ctx.stats.count("mask_commands")
+                self.ctx.log.info("mask %s for %s", cmd.action, cmd.sensor)
+        key = self.ctx.keys.markers_mask()
+        return [
+            (key, self.state(sid, s).encode())
+            for sid, s in self.sensors.items()
+            if s.intrinsics is not None
+        ]
 
     async def ask_info(self, sid: str, s: _Sensor) -> None:
         """Query the sensor's info for its intrinsics (one query in flight per sensor)."""
@@ -124,11 +171,10 @@ class Extractor:
                     self.ctx.log.warning("bad sensor info from %s: %s", reply.key, exc)
                     continue
                 s.intrinsics = info.intrinsics
-                shape = (info.intrinsics.height, info.intrinsics.width)
-                if s.learner is not None:
-                    s.learner = MaskLearner(shape, self.params.extract)
-                s.keep = keep_image(shape, self._regions())
-                self.ctx.log.info("intrinsics of %s: %dx%d", sid, shape[1], shape[0])
+                s.keep = keep_image(s.shape, self._regions())
+                if self.cfg.learn_mask_frames:
+                    self.learn(s, self.cfg.learn_mask_frames)
+                self.ctx.log.info("intrinsics of %s: %dx%d", sid, s.shape[1], s.shape[0])
                 return
         finally:
             s.asking = False
@@ -162,16 +208,19 @@ class Extractor:
         self.pending[frame.sensor_id] = frame
         self.ready.set()
 
-    def _work(self, frame: ImageFrameMsg, s: _Sensor) -> MarkerCandidates | None:
-        """Worker thread: learn the mask from the frame, or extract its markers."""
-        assert s.intrinsics is not None
-        learner = s.learner
-        if learner is not None and learner.frames < self.cfg.learn_mask_frames:
+    def _work(
+        self,
+        frame: ImageFrameMsg,
+        intr: Intrinsics,
+        learner: MaskLearner | None,
+        keep: np.ndarray | None,
+    ) -> MarkerCandidates | MaskLearner:
+        """Worker thread: add the frame to the mask being learned, or extract its markers.
+        Only reads the service's state (the loop applies what comes back)."""
+        if learner is not None:
             learner.add(frame.ir)
-            if learner.frames == self.cfg.learn_mask_frames:
-                s.keep = keep_image(learner.hits.shape, self._regions(), learner.mask())
-            return None
-        return detect_markers(frame.ir, frame.depth, s.intrinsics, self.params, s.keep)
+            return learner
+        return detect_markers(frame.ir, frame.depth, intr, self.params, keep)
 
     async def run(self) -> None:
         """Take the waiting frames (oldest sensor first) through the worker and publish."""
@@ -182,16 +231,25 @@ class Extractor:
                 continue
             sid, frame = self.pending.popitem(last=False)
             s = self.sensors[sid]
+            assert s.intrinsics is not None
             t0 = time.perf_counter()
+            learner = s.learner
             try:
-                found = await asyncio.to_thread(self._work, frame, s)
+                found = await asyncio.to_thread(self._work, frame, s.intrinsics, learner, s.keep)
             except Exception as exc:  # a frame the core fails on: counted, never fatal
                 self.ctx.stats.count("frames_refused")
                 self.ctx.log.warning("could not extract %s seq %d: %s", sid, frame.seq, exc)
                 continue
             self.ctx.stats.latency.add_ns(int((time.perf_counter() - t0) * 1e9))
-            if found is None:
+            if isinstance(found, MaskLearner):
                 self.ctx.stats.count("mask_frames")
+                # done, unless a command replaced or cleared this learning meanwhile
+                if s.learner is found and found.frames >= s.learn_frames:
+                    s.learned, s.learner = found.mask(), None
+                    s.keep = keep_image(s.shape, self._regions(), s.learned)
+                    self.ctx.log.info(
+                        "learned the mask of %s: %d pixels", sid, int(s.learned.sum())
+                    )
                 continue
             self.publish(frame, found)
 
@@ -222,6 +280,7 @@ class Extractor:
 
 async def main(ctx: ServiceContext, cfg: ExtractConfig) -> None:
     ex = Extractor(ctx, cfg)
+    ctx.queryable(ctx.keys.markers_mask(), ex.answer_mask)
     ctx.spawn(ex.run(), "extract")
     # a small drop-oldest buffer: frames are 850 kB each and only the newest one matters
     sub = ctx.subscribe(ctx.keys.sensor_images(cfg.sensor_filter), maxlen=8)

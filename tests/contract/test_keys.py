@@ -21,6 +21,7 @@ BUILDERS: dict[str, tuple[tuple[str, ...], str]] = {
     "sensor_markers": (("sensor",), "fusionkit/sensors/*/markers"),
     "sensor_images": (("sensor",), "fusionkit/sensors/*/images"),
     "truth_world": ((), "fusionkit/truth/world"),
+    "markers_mask": ((), "fusionkit/markers/mask"),
     "clock": ((), "fusionkit/clock"),
     "stats": (("service", "instance"), "fusionkit/stats/*/*"),
     "alive": (("service", "instance"), "fusionkit/alive/*/*"),

@@ -189,3 +189,28 @@ def test_image_encode_refuses_what_a_reader_would_refuse() -> None:
         with pytest.raises(MessageError) as err:
             dataclasses.replace(msg, **bad).encode()
         assert err.value.field == field
+
+
+def test_mask_commands_and_states_round_trip_and_refuse_what_is_wrong() -> None:
+    from fusionkit.mesh.messages import MarkerMaskMsg
+
+    for msg in (
+        MarkerMaskMsg("learn", "*", 30),
+        MarkerMaskMsg("clear", "kinect-2"),
+        MarkerMaskMsg("state", "kinect-0", 12, 340, 2),
+    ):
+        assert MarkerMaskMsg.decode(msg.encode()) == msg
+        assert isinstance(decode_message(msg.encode()), MarkerMaskMsg)
+    good = orjson.loads(MarkerMaskMsg("learn", "*", 30).encode())
+    for field, value in (
+        ("action", "forget"),
+        ("sensor", "a/b"),
+        ("frames", 0),  # learn needs frames
+        ("frames", 10_000),
+        ("masked_px", -1),
+        ("regions", 1.5),
+    ):
+        d = dict(good, **{field: value})
+        with pytest.raises(MessageError) as err:
+            MarkerMaskMsg.decode(orjson.dumps(d))
+        assert err.value.field == field

@@ -412,6 +412,7 @@ def test_type_tags_and_version() -> None:
         "fused_frame": "FusedFrameMsg",
         "fuser_config": "FuserConfigMsg",
         "markers": "MarkerFrameMsg",
+        "marker_mask": "MarkerMaskMsg",
         "fused_markers": "FusedMarkersMsg",
         "rigid_body": "RigidBodyMsg",
         "rigid_command": "RigidCommandMsg",

@@ -227,3 +227,49 @@ def test_from_simulated_capture_images_to_marker_candidates():
     for m in got:
         assert ((m.positions[:, 2] > 0.4) & (m.positions[:, 2] < 6.0)).all()
         assert (m.errors_cm > 0).all()
+
+
+def test_a_mask_learned_on_command_hides_a_stray_and_clear_brings_it_back(imager):
+    from fusionkit.mesh.messages import MarkerMaskMsg
+
+    async def command(session, msg: MarkerMaskMsg) -> list[MarkerMaskMsg]:
+        replies = await aget(session, KEYS.markers_mask(), payload=msg.encode())
+        assert all(r.ok for r in replies), [r.error for r in replies]
+        return [MarkerMaskMsg.decode(r.payload) for r in replies]
+
+    async def run():
+        peer_a, peer_b = loopback_pair()
+        async with (
+            run_service("marker-extract", peer_b, partial(extract_main, cfg=ExtractConfig())),
+            _capture_side(peer_a, imager) as (session, cap, got),
+        ):
+            both = np.stack([SPOT, MARKER])
+            await _exchange(cap, cap.frame(both), got)
+            before = got[-1]
+            # a bad command is refused, naming what is wrong; the service goes on
+            bad = await aget(session, KEYS.markers_mask(), payload=b'{"type":"marker_mask"}')
+            assert bad and not bad[0].ok and "v: missing" in (bad[0].error or "")
+            states = await command(session, MarkerMaskMsg("learn", SENSOR, 5))
+            assert states[0].frames == 5
+
+            async def learned():
+                (state,) = await command(session, MarkerMaskMsg("state", SENSOR))
+                if state.frames == 0:
+                    return state
+                cap.pub.put(cap.frame(SPOT[None]))
+                await asyncio.sleep(0.1)
+                return None
+
+            state = await async_wait_until(learned, STALL_S, what="the mask learned")
+            await _exchange(cap, cap.frame(both), got)
+            masked = got[-1]
+            (cleared,) = await command(session, MarkerMaskMsg("clear", SENSOR))
+            await _exchange(cap, cap.frame(both), got)
+            return before, state, masked, cleared, got[-1]
+
+    before, state, masked, cleared, after = asyncio.run(run())
+    assert len(before) == 2  # the spot looks like a marker
+    assert state.masked_px > 0
+    assert len(masked) == 1 and np.linalg.norm(masked.positions[0] - MARKER[:3]) < 0.02
+    assert cleared.masked_px == 0
+    assert len(after) == 2

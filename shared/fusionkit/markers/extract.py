@@ -126,7 +126,7 @@ def _components(binary: np.ndarray) -> tuple[int, np.ndarray, np.ndarray]:
         n, labels, stats, _ = cv2.connectedComponentsWithStats(binary, connectivity=8)
         return n, labels, stats
     labels = np.zeros(binary.shape, np.int32)
-    all_stats = [np.zeros((1, 5), np.int32)]
+    all_stats: list[np.ndarray] = [np.zeros((1, 5), np.int32)]
     n = 1
     for r0, r1 in zip(starts, ends, strict=True):
         in_band = (ys >= r0) & (ys <= r1)
@@ -137,7 +137,7 @@ def _components(binary: np.ndarray) -> tuple[int, np.ndarray, np.ndarray]:
             continue
         lab[lab > 0] += n - 1  # renumber after the bands before
         labels[r0 : r1 + 1, c0 : c1 + 1] = lab
-        st = st[1:].copy()
+        st = np.array(st[1:])
         st[:, cv2.CC_STAT_LEFT] += c0
         st[:, cv2.CC_STAT_TOP] += r0
         all_stats.append(st)

@@ -104,6 +104,12 @@ class KeySpace:
 
     # -- mesh-wide ------------------------------------------------------------------------------
 
+    def markers_mask(self) -> str:
+        """``{p}/markers/mask``: marker-extract's queryable for its automatic masks
+        (MarkerMaskMsg: a learn / clear command as the query's payload, each sensor's state as
+        the replies)."""
+        return f"{self.prefix}/markers/mask"
+
     def truth_world(self) -> str:
         """``{p}/truth/world``: simulated ground truth (TruthFrameMsg); evaluation only."""
         return f"{self.prefix}/truth/world"
@@ -312,6 +318,7 @@ KEY_TABLE: tuple[KeyRow, ...] = (
     ),
     KeyRow("{p}/sensors/{sensor}/images", None, "kinect-capture", ("marker-extract", "exporter")),
     KeyRow("{p}/truth/world", "TruthFrameMsg", "kinect-capture", ("evaluation", "training")),
+    KeyRow("{p}/markers/mask", "MarkerMaskMsg", "marker-extract", ("fusionkit get", "operators")),
     KeyRow(
         "{p}/clock",
         "ClockReplyMsg",

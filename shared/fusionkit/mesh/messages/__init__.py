@@ -15,7 +15,8 @@ docstring giving its wire format (all times int nanoseconds of MESH time, positi
 * :mod:`~fusionkit.mesh.messages.registration`: ``registration``, ``registration_state``,
   ``registration_command``;
 * :mod:`~fusionkit.mesh.messages.fusion`: ``fused_user``, ``fused_frame``, ``fuser_config``;
-* :mod:`~fusionkit.mesh.messages.markers`: ``markers`` (a sensor's marker candidates);
+* :mod:`~fusionkit.mesh.messages.markers`: ``markers`` (a sensor's marker candidates),
+  ``marker_mask`` (marker-extract's masks);
 * :mod:`~fusionkit.mesh.messages.rigid`: ``fused_markers``, ``rigid_body``, ``rigid_command``,
   ``rigid_definitions``;
 * :mod:`~fusionkit.mesh.messages.images`: IR + depth image frames, binary (not JSON, so not
@@ -56,7 +57,7 @@ from fusionkit.mesh.messages.fusion import (
     FusedUserMsg,
     FuserConfigMsg,
 )
-from fusionkit.mesh.messages.markers import MAX_MARKERS, MarkerFrameMsg
+from fusionkit.mesh.messages.markers import MAX_MARKERS, MarkerFrameMsg, MarkerMaskMsg
 from fusionkit.mesh.messages.models import (
     MAX_METRICS_BYTES,
     ModelInfoMsg,
@@ -145,6 +146,7 @@ __all__ = [
     "FusedUserMsg",
     "FuserConfigMsg",
     "MarkerFrameMsg",
+    "MarkerMaskMsg",
     "Message",
     "MessageError",
     "ModelInfoMsg",
@@ -183,6 +185,7 @@ Message = (
     | FusedFrameMsg
     | FuserConfigMsg
     | MarkerFrameMsg
+    | MarkerMaskMsg
     | FusedMarkersMsg
     | RigidBodyMsg
     | RigidCommandMsg
@@ -210,6 +213,7 @@ MESSAGE_TYPES: Mapping[str, type[Message]] = MappingProxyType(
             FusedFrameMsg,
             FuserConfigMsg,
             MarkerFrameMsg,
+            MarkerMaskMsg,
             FusedMarkersMsg,
             RigidBodyMsg,
             RigidCommandMsg,

@@ -12,6 +12,9 @@ space: X left, Y up, Z forward)::
 (0.01 cm); ``blob``: the 2-D blob for debugging, sub-pixel centre (px, rounded to 0.001),
 pixels over the threshold and the corona's depth samples kept. At most :data:`MAX_MARKERS`
 markers; a frame with none is sent too (``"markers": []``: the sensor looked and saw none).
+
+``marker_mask`` (:class:`MarkerMaskMsg`): the commands and states of marker-extract's
+automatic masks on the queryable ``{p}/markers/mask``.
 """
 
 from __future__ import annotations
@@ -25,7 +28,14 @@ from fusionkit.mesh.messages import wire
 from fusionkit.mesh.messages.sensors import POSITION_DECIMALS
 from fusionkit.mesh.messages.wire import ERROR_DECIMALS, SCHEMA_VERSION, MessageError
 
-__all__ = ["MAX_MARKERS", "PIXEL_DECIMALS", "MarkerFrameMsg"]
+__all__ = [
+    "MASK_ACTIONS",
+    "MAX_MARKERS",
+    "MAX_MASK_FRAMES",
+    "PIXEL_DECIMALS",
+    "MarkerFrameMsg",
+    "MarkerMaskMsg",
+]
 
 #: At most this many candidates per frame (the extraction keeps at most 64 blobs).
 MAX_MARKERS = 128
@@ -126,3 +136,63 @@ class MarkerFrameMsg(wire.Wire):
             area[i] = wire.integer(wire.req(blob, "area", b), f"{b}.area", lo=1)
             samples[i] = wire.integer(wire.req(blob, "samples", b), f"{b}.samples", lo=0)
         return cls(sensor, seq, t_capture, pos, err, uv, area, samples, t_sent)
+
+
+#: What a ``marker_mask`` message asks or tells.
+MASK_ACTIONS = ("learn", "clear", "state")
+#: A mask is learned from at most this many frames (30 s at 30 fps).
+MAX_MASK_FRAMES = 900
+
+
+@dataclass(frozen=True)
+class MarkerMaskMsg(wire.Wire):
+    """The automatic mask of marker-extract, on the queryable ``{p}/markers/mask``.
+
+    As a query's payload, a command: ``learn`` (learn ``sensor``'s mask afresh from its next
+    ``frames`` frames, while no marker is meant to be in view; ``"*"``: every sensor) or
+    ``clear`` (drop the learned mask; manual regions stay); no payload asks for the state. Each
+    reply is a ``state`` per sensor: ``frames`` still to learn from (0: learned or none),
+    ``masked_px`` masked pixels now (learned and manual), ``regions`` manual regions.
+
+    Wire format::
+
+        marker_mask  {"type":"marker_mask","v":1,"action":"learn"|"clear"|"state",
+                      "sensor":id|"*","frames":int 0..900,"masked_px":int>=0,
+                      "regions":int>=0}
+    """
+
+    TYPE: ClassVar[str] = "marker_mask"
+
+    action: str
+    sensor: str = "*"
+    frames: int = 0
+    masked_px: int = 0
+    regions: int = 0
+
+    def _to_wire(self) -> dict:
+        return {
+            "type": self.TYPE,
+            "v": SCHEMA_VERSION,
+            "action": self.action,
+            "sensor": self.sensor,
+            "frames": self.frames,
+            "masked_px": self.masked_px,
+            "regions": self.regions,
+        }
+
+    @classmethod
+    def _from_wire(cls, d: dict) -> Self:
+        action = wire.choice(wire.req(d, "action"), "action", MASK_ACTIONS)
+        sensor = wire.req(d, "sensor")
+        if sensor != "*":
+            wire.ident(sensor, "sensor")
+        frames = wire.integer(wire.req(d, "frames"), "frames", lo=0, hi=MAX_MASK_FRAMES)
+        if action == "learn" and frames < 1:
+            raise MessageError("frames", "learn needs at least 1 frame")
+        return cls(
+            action,
+            sensor,
+            frames,
+            wire.integer(wire.req(d, "masked_px"), "masked_px", lo=0),
+            wire.integer(wire.req(d, "regions"), "regions", lo=0),
+        )
