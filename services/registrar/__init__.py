@@ -9,6 +9,9 @@ get 'fusionkit/registration/**'`` lists every sensor.
 
 Subscribes:
   ``{p}/sensors/{sensors}/rated``   ``RatedFrameMsg`` (capture times are mesh time)
+  ``{p}/sensors/{sensors}/markers`` ``MarkerFrameMsg``: frames with exactly one marker register
+                                    too (``markers.py``; ``--method``/``--methods`` choose
+                                    skeleton, marker or both per sensor)
 Publishes:
   ``{p}/registration/{sensor}``     ``RegistrationMsg`` (latched): on every change
   ``{p}/registrar/state``           ``RegistrationStateMsg`` (latched): after every change

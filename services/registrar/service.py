@@ -15,7 +15,7 @@ from pathlib import Path
 
 import zenoh
 
-from fusionkit.mesh.bridge import LatchedPublisher, QueryRequest, put_blocking
+from fusionkit.mesh.bridge import AsyncSubscriber, LatchedPublisher, QueryRequest, put_blocking
 from fusionkit.mesh.keys import validate_id
 from fusionkit.mesh.messages import (
     MAX_NOTES,
@@ -34,6 +34,13 @@ from fusionkit.registration.registrar import (
     SensorRegistration,
 )
 from fusionkit.registration.store import StateFileError, load_state, save_state
+from fusionkit_services.registrar.markers import (
+    MARKER_BUFFER,
+    REGISTRATION_METHODS,
+    consume_markers,
+    parse_methods,
+    takes,
+)
 
 SERVICE = "registrar"
 STATE_FILE_NAME = "registration.json"
@@ -63,6 +70,8 @@ class RegistrarConfig:
     user_mode: "single" (one user in the area) or "pose" (several users, told apart by their
     bones and pose). solve_interval_s: wall seconds between solves. state_file: the
     persistence file (None: :func:`default_state_file`). sensor_filter: which sensors ("*").
+    method: what registers a sensor, skeleton, marker or both (markers.py); methods: per
+    sensor, "kinect-2=marker,kinect-3=skeleton".
     """
 
     main_sensor: str | None = None
@@ -70,8 +79,13 @@ class RegistrarConfig:
     solve_interval_s: float = 1.0
     state_file: str | None = None
     sensor_filter: str = "*"
+    method: str = "both"
+    methods: str = ""
 
     def __post_init__(self) -> None:
+        if self.method not in REGISTRATION_METHODS:
+            raise ValueError(f"method: expected one of {REGISTRATION_METHODS}, got {self.method!r}")
+        parse_methods(self.methods)  # a ValueError naming the bad item
         if self.main_sensor is not None:
             validate_id("main_sensor", self.main_sensor)
         if self.user_mode not in USER_MODES:
@@ -393,9 +407,22 @@ class RegistrarService:
                 await self.publish(changed)
                 self.save()
 
+    async def heard(self, sensor: str, t_ns: int) -> None:
+        """A frame of ``sensor`` captured at t_ns was used: the solve clock, and a sensor first
+        heard of listed at once."""
+        if self._newest_ns is None or t_ns > self._newest_ns:
+            self._newest_ns = t_ns
+            self._newest_at = asyncio.get_running_loop().time()
+        if sensor not in self._pubs:
+            await self.publish([sensor])
+
     async def consume(self, sub) -> None:
+        methods = parse_methods(self.cfg.methods)
         async for rec, msg in self.ctx.decoded(sub, RatedFrameMsg.decode):
             f = msg.frame
+            if not takes(methods, self.cfg.method, f.sensor_id, "skeleton"):
+                self.ctx.stats.count("frames_unused")
+                continue
             try:
                 self.registrar.add_body_frame(f, msg.errors_cm)
             except ValueError as exc:
@@ -403,11 +430,7 @@ class RegistrarService:
                 self.ctx.log.warning("could not use %s seq %d: %s", f.sensor_id, f.seq, exc)
                 continue
             self.ctx.stats.count("frames_in")
-            if self._newest_ns is None or f.t_capture_ns > self._newest_ns:
-                self._newest_ns = f.t_capture_ns
-                self._newest_at = asyncio.get_running_loop().time()
-            if f.sensor_id not in self._pubs:  # first heard of: list it at once
-                await self.publish([f.sensor_id])
+            await self.heard(f.sensor_id, f.t_capture_ns)
             self.ctx.stats.latency.add_ns(time.time_ns() - rec.t_received_ns)
 
 
@@ -416,8 +439,11 @@ async def main(ctx: ServiceContext, cfg: RegistrarConfig) -> None:
     restored = svc.restore()
     # The registrar's own subscriber before anything is announced (no frame is missed).
     sub = ctx.subscribe(ctx.keys.sensor_rated(cfg.sensor_filter), maxlen=FRAME_BUFFER)
-    # (marker frames, ctx.keys.sensor_markers(), go to registrar.add_markers once they have
-    # a message type)
+    marker_sub = AsyncSubscriber(
+        ctx.session, ctx.keys.sensor_markers(cfg.sensor_filter), maxlen=MARKER_BUFFER
+    )
+    ctx.on_close(marker_sub.close)
+    ctx.stats.gauge("marker_frames_dropped", lambda: marker_sub.dropped)
     # Every sensor known at start (the configured main sensor, those restored) at once.
     await svc.publish(sorted({*restored, *svc.registrar.sensors}))
     ctx.queryable(ctx.keys.registration("*"), svc.answer_registration)
@@ -425,6 +451,10 @@ async def main(ctx: ServiceContext, cfg: RegistrarConfig) -> None:
     ctx.queryable(ctx.keys.registrar_command(), svc.answer_command)
     ctx.on_close(svc.save)  # once more on the way out
     ctx.spawn(svc.solve_periodically(), "solve")
+    methods = parse_methods(cfg.methods)
+    ctx.spawn(
+        consume_markers(ctx, svc.registrar, marker_sub, methods, cfg.method, svc.heard), "markers"
+    )
     ctx.log.info(
         "serving",
         extra={
@@ -449,6 +479,8 @@ def build(args) -> partial:
         "solve_interval_s": args.solve_interval,
         "state_file": args.state_file,
         "sensor_filter": args.sensors,
+        "method": args.method,
+        "methods": args.methods,
     }
     cfg = load_config(RegistrarConfig, file=args.config, env=os.environ, flags=flags)
     return partial(main, cfg=cfg)
@@ -474,3 +506,5 @@ def add_arguments(parser) -> None:
         "~/.local/state/fusionkit/registration.json)",
     )
     g.add_argument("--sensors", help="which sensors: an id or '*' (all)")
+    g.add_argument("--method", help="what registers the sensors: skeleton, marker or both (both)")
+    g.add_argument("--methods", metavar="S=M,...", help="per sensor, e.g. kinect-2=marker")
