@@ -1,20 +1,21 @@
 """The exporter's live viewer in a real headless Chromium, against a loopback mesh.
 
-A small publisher on a real Zenoh session plays the fuser (one standing user, 30 Hz, errors
-from 1.5 cm to 12 cm and one joint not fused) and the registrar (four sensors: registered,
-converging, unregistered); the real exporter serves the viewer; Chromium loads it from the
-exporter, and only from it (no CDN). The page says what it drew in data attributes of
-``#viewer-state`` (users, the skeleton's screen box); the screenshot must show the skeleton
-inside that box (pixels the users draw, green and red joints among them), the panel's capture
-buttons must start and stop a capture, and the page must take up the stream again when the
-exporter restarts. ``FUSIONKIT_UPDATE_DOCS=1`` saves the screenshot as docs/img/viewer.png.
+A small publisher on a real Zenoh session plays the fuser and the registrar (the scene of
+``viewer_scene``: one user, a wand of markers and its rigid body, four sensors); the real
+exporter serves the viewer; Chromium loads it from the exporter, and only from it (no CDN).
+The page says what it drew in data attributes of ``#viewer-state`` (users, the skeleton's
+screen box, markers, rigid bodies, frusta); the screenshot must show the skeleton inside that
+box (pixels the users draw, green and red joints among them) and the markers and the wand's
+axes, the panel's capture buttons must start and stop a capture, a FusionKit client written in
+the page's JavaScript must poll the compatible port, and the page must take up the stream again
+when the exporter restarts. ``FUSIONKIT_UPDATE_DOCS=1`` saves the screenshot as
+docs/img/viewer.png.
 """
 
 from __future__ import annotations
 
 import asyncio
 import glob
-import math
 import os
 import re
 import time
@@ -26,24 +27,12 @@ import aiohttp
 import cv2
 import numpy as np
 import pytest
-from scipy.spatial.transform import Rotation
 
-from fusionkit.geometry import RigidTransform
-from fusionkit.mesh.bridge import LatchedPublisher, stream_publisher
-from fusionkit.mesh.keys import KeySpace
-from fusionkit.mesh.messages import (
-    Diversity,
-    FusedFrameMsg,
-    FusedMarkersMsg,
-    FusedUserMsg,
-    RegistrationMsg,
-    RegistrationStateMsg,
-    RigidBodyMsg,
-)
+from fusionkit.mesh.bridge import LatchedPublisher
 from fusionkit.skeleton import BONES, JOINT_COUNT, JOINT_NAMES, JointType
 from fusionkit_services.exporter.http_app import STATIC_DIR
 from fusionkit_services.exporter.service import ExporterConfig, main
-from tests.bodyutil import standing
+from tests.browser import viewer_scene as scene
 from tests.browser.chromium import Chromium, find_chromium
 from tests.integration.meshutil import (
     async_wait_until,
@@ -55,161 +44,15 @@ from tests.integration.meshutil import (
 
 pytestmark = pytest.mark.integration
 
-KEYS = KeySpace()
 REPO = Path(__file__).resolve().parents[2]
 DOCS_IMAGE = REPO / "docs" / "img" / "viewer.png"
-RATE_HZ = 30.0
 #: The 3-D view's background (app.js scene.background).
 BACKGROUND = np.array([21, 23, 28])  # RGB
-#: The user stands this far in front of the main sensor, which is this high above the floor.
-USER_Z_M, SENSOR_HEIGHT_M = 2.6, 1.0
-#: Joints drawn red (12 cm, over the scale's 10 cm top) and one the fuser could not give.
-RED_JOINTS = ("HandLeft", "HandTipLeft", "ThumbLeft", "WristLeft")
-MISSING_JOINT = "ThumbRight"
 #: "A user is shown within a few seconds": of the first frame reaching the page (measured
 #: 0.1 to 2.5 s: software WebGL compiles the joints' shader), and of the page's script starting
 #: (measured 2.3 to 9.7 s with a load average of 11 on 2 cores; the first draw compiles too).
 SHOWN_WITHIN_S = 5.0
 STARTED_WITHIN_S = 20.0
-
-
-def _user(seq: int, t_ns: int) -> FusedUserMsg:
-    """One standing user facing the main sensor, in its camera space (y up, floor at -1 m)."""
-    pos = standing((0.0, USER_Z_M), heading=math.pi) - [0.0, SENSOR_HEIGHT_M, 0.0]
-    err = np.full(JOINT_COUNT, 1.5)
-    for name in RED_JOINTS:
-        err[JointType[name]] = 12.0
-    missing = JointType[MISSING_JOINT]
-    pos[missing], err[missing] = np.nan, np.nan
-    quats = np.tile([1.0, 0.0, 0.0, 0.0], (JOINT_COUNT, 1))
-    contributors = np.where(np.isnan(err), 0, 2)
-    return FusedUserMsg(7, t_ns, seq, pos, quats, err, contributors, ("kinect-0", "kinect-1"))
-
-
-def _frame(seq: int) -> FusedFrameMsg:
-    t = time.time_ns()
-    return FusedFrameMsg(
-        t_ns=t - 100_000_000,
-        seq=seq,
-        t_published_ns=t,
-        delay_ns=100_000_000,
-        rate_hz=RATE_HZ,
-        data_model="joint",
-        approach="weighted",
-        registered=True,
-        sensors=("kinect-0", "kinect-1"),
-        users=(_user(seq, t - 100_000_000),),
-    )
-
-
-#: The rig: sensor id -> status; sensor k sits at 90 k degrees around the user, facing them.
-SENSORS = {
-    "kinect-0": "registered",
-    "kinect-1": "registered",
-    "kinect-2": "converging",
-    "kinect-3": "unregistered",
-}
-
-
-def _registration_state() -> RegistrationStateMsg:
-    centre = np.array([0.0, 0.0, USER_Z_M])
-    regs = []
-    for k, (sid, status) in enumerate(SENSORS.items()):
-        # sensor2main: turned k * 90 deg about y around the user, p = c + R (0 - c)
-        R = Rotation.from_euler("y", 90 * k, degrees=True).as_matrix()
-        t = centre + R @ (-centre)
-        regs.append(
-            RegistrationMsg(
-                sensor_id=sid,
-                main_sensor="kinect-0",
-                status=status,
-                transform=None
-                if status == "unregistered"
-                else RigidTransform(R, t, sid, "kinect-0"),
-                source="main" if k == 0 else "none" if status == "unregistered" else "skeleton",
-                path=() if status == "unregistered" else (sid,) if k == 0 else (sid, "kinect-0"),
-                rms_cm=None if k == 0 or status == "unregistered" else 1.8,
-                samples=0 if k == 0 else 500,
-                diversity=Diversity((0.5, 0.3, 0.1), 6, False),
-                frozen=False,
-                revision=1,
-                t_updated_ns=time.time_ns(),
-            )
-        )
-    return RegistrationStateMsg(
-        main_sensor="kinect-0",
-        user_mode="pose",
-        frozen=False,
-        sensors=tuple(regs),
-        t_ns=time.time_ns(),
-        service="registrar",
-        instance="t",
-    )
-
-
-#: A wand of 3 markers held in the user's right hand (offsets from the hand, m, world), one
-#: of them rated 12 cm; the rigid body they define, turned 30 degrees about y.
-WAND_OFFSETS = np.array([[0.0, 0.06, 0.0], [0.09, 0.12, 0.0], [-0.07, 0.15, 0.02]])
-WAND_ERRORS_CM = np.array([1.0, 1.2, 12.0])
-WAND = "wand"
-
-
-def _markers(seq: int, t_ns: int) -> tuple[FusedMarkersMsg, RigidBodyMsg]:
-    hand = _user(seq, t_ns).positions[JointType.HandRight]
-    points = hand + WAND_OFFSETS
-    markers = FusedMarkersMsg(
-        t_ns=t_ns,
-        seq=seq,
-        t_published_ns=time.time_ns(),
-        sensors=("kinect-0",),
-        ids=np.array([4, 5, 6]),
-        positions=points,
-        errors_cm=WAND_ERRORS_CM,
-        contributors=np.array([2, 2, 1]),
-    )
-    w, x, y, z = Rotation.from_euler("y", 30, degrees=True).as_quat(scalar_first=True)
-    body = RigidBodyMsg(
-        name=WAND,
-        t_ns=t_ns,
-        seq=seq,
-        position=points.mean(axis=0),
-        orientation=np.array([w, x, y, z]),
-        error_cm=1.5,
-        marker_ids=np.array([4, 5, 6]),
-        confidence=0.9,
-    )
-    return markers, body
-
-
-class FakeFuser:
-    """Publishes, every 1/RATE_HZ s, a fused frame on ``{p}/fused/frame``, the fused markers
-    on ``{p}/fused/markers`` and the wand's pose on ``{p}/fused/rigid/wand`` (latched), all of
-    one tick; ``seq`` counts the ticks."""
-
-    def __init__(self, session):
-        self.pub = stream_publisher(session, KEYS.fused_frame())
-        self.markers = stream_publisher(session, KEYS.fused_markers())
-        self.wand = LatchedPublisher(session, KEYS.fused_rigid(WAND))
-        self.seq = 0
-        self._task = asyncio.ensure_future(self._run())
-
-    async def _run(self) -> None:
-        while True:
-            frame = _frame(self.seq)
-            markers, body = _markers(self.seq, frame.t_ns)
-            # the fuser's order: the frame, then the tick's markers and rigid bodies
-            self.pub.put(frame.encode())
-            self.markers.put(markers.encode())
-            self.wand.put(body.encode())
-            self.seq += 1
-            await asyncio.sleep(1 / RATE_HZ)
-
-    async def close(self) -> None:
-        self._task.cancel()
-        await asyncio.gather(self._task, return_exceptions=True)
-        self.pub.undeclare()
-        self.markers.undeclare()
-        self.wand.close()
 
 
 async def _serving(http: aiohttp.ClientSession, url: str) -> None:
@@ -325,9 +168,9 @@ async def _viewer_in_chromium(tmp_path: Path) -> None:
     )
     exporter = partial(main, cfg=cfg)
     async with open_sessions(pair.a) as (session,), aiohttp.ClientSession() as http:
-        fuser = FakeFuser(session)
-        registrar = LatchedPublisher(session, KEYS.registrar_state())
-        registrar.put(_registration_state().encode())
+        fuser = scene.FakeFuser(session)
+        registrar = LatchedPublisher(session, scene.KEYS.registrar_state())
+        registrar.put(scene.registration_state().encode())
         try:
             async with Chromium(tmp_path / "chromium") as page:
                 async with run_service("exporter", pair.b, exporter):
@@ -540,7 +383,7 @@ async def _check_compat_client(page: Chromium, port: int, polls: int = 20) -> No
         assert r["names"] == [list(JOINT_NAMES)], r["names"]
     # markers travel on their own key, after the frame: a reply between the two may have none
     # (the exporter pairs a frame with its tick's markers or the tick before's)
-    wand = sorted((_user(0, 0).positions[JointType.HandRight] + WAND_OFFSETS).tolist())
+    wand = sorted((scene.user(0, 0).positions[JointType.HandRight] + scene.WAND_OFFSETS).tolist())
     with_markers = [r["markers"] for r in got["replies"][1::2] if r["markers"]]
     assert len(with_markers) >= polls // 4, (
         f"markers in {len(with_markers)} of {polls // 2} replies"
@@ -550,7 +393,7 @@ async def _check_compat_client(page: Chromium, port: int, polls: int = 20) -> No
         got_xyz = sorted([m["Position"][k] for k in "XYZ"] for m in markers)
         assert np.allclose(got_xyz, wand, atol=1e-3), got_xyz
     assert got["rest_type"] == 32 and got["rest_names"] == [list(JOINT_NAMES)]
-    head = _user(0, 0).positions[JointType.Head]
+    head = scene.user(0, 0).positions[JointType.Head]
     assert np.allclose([got["head"][k] for k in "XYZ"], head, atol=1e-3), got["head"]
     waits = np.array(got["waits"])
     print(
