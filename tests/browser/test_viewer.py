@@ -49,8 +49,9 @@ DOCS_IMAGE = REPO / "docs" / "img" / "viewer.png"
 #: The 3-D view's background (app.js scene.background).
 BACKGROUND = np.array([21, 23, 28])  # RGB
 #: "A user is shown within a few seconds": of the first frame reaching the page (measured
-#: 0.1 to 2.5 s: software WebGL compiles the joints' shader), and of the page's script starting
-#: (measured 2.3 to 9.7 s with a load average of 11 on 2 cores; the first draw compiles too).
+#: 0.1 to 2.8 s: software WebGL compiles the joints' shader), and of the page's script starting
+#: (measured 2.4 to 9.7 s with a load average of 6 to 14 on 2 cores; the first draw compiles
+#: too). docs/exporter.md, "Viewer", has the figures.
 SHOWN_WITHIN_S = 5.0
 STARTED_WITHIN_S = 20.0
 
