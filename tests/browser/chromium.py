@@ -219,6 +219,22 @@ class Chromium:
             with contextlib.suppress(ProcessLookupError):
                 os.killpg(proc.pid, signal.SIGKILL)
             await proc.wait()
-        # Helpers (renderer, GPU process) may outlive the browser: the group goes at once.
+        # Helpers (renderer, GPU process) may outlive the browser: the group goes at once,
+        # and the test waits until none is left (a zombie of another parent would not count).
         with contextlib.suppress(ProcessLookupError):
             os.killpg(proc.pid, signal.SIGKILL)
+        await async_wait_until(
+            lambda: not _group_alive(proc.pid), 10.0, 0.05, what="chromium's processes to end"
+        )
+
+
+def _group_alive(pgid: int) -> bool:
+    """Whether a process of group ``pgid`` (other than a zombie) is left."""
+    for stat in Path("/proc").glob("[0-9]*/stat"):
+        try:
+            fields = stat.read_text().rsplit(")", 1)[1].split()
+        except OSError:
+            continue  # gone meanwhile
+        if int(fields[2]) == pgid and fields[0] != "Z":  # state, ppid, pgrp
+            return True
+    return False
