@@ -372,31 +372,33 @@ def _repair_bvh(path: Path) -> int:
 def repair_capture(folder: Path) -> dict[str, Any]:
     """Make a capture a killed exporter left (manifest state ``recording``) whole: cut partial
     last lines, set each BVH's Frames: count, count the frames, and mark it ``interrupted``.
-    Returns the new manifest."""
+    Returns the new manifest. Parses only the lines it needs (header, first, last, and each
+    user's first frame), so a long capture is repaired in about the time it takes to read."""
     folder = Path(folder)
     manifest = read_manifest(folder)
     frames_path = folder / FRAMES_FILE
-    frames: list[dict[str, Any]] = []
-    if frames_path.exists():
-        lines = _cut_to_last_line(frames_path).split(b"\n")[1:-1]
-        frames = [orjson.loads(line) for line in lines if line.strip()]
+    lines: list[bytes] = []
     rate = None
     if frames_path.exists():
-        with open(frames_path, "rb") as f:
-            rate = orjson.loads(f.readline() or b"{}").get("rate_hz")
+        header, *lines = _cut_to_last_line(frames_path).split(b"\n")[:-1]
+        rate = orjson.loads(header).get("rate_hz") if header.strip() else None
+    lines = [line for line in lines if line.strip()]
     users = []
     for path in sorted(folder.glob("user-*.bvh")):
         uid = int(path.stem.removeprefix("user-"))
-        first = next((f["seq"] for f in frames if any(u["user_id"] == uid for u in f["users"])), 0)
+        # the first frame with this user: orjson writes '"user_id":<id>,' with no spaces
+        tag = b'"user_id":%d,' % uid
+        first = next((orjson.loads(x)["seq"] for x in lines if tag in x), 0)
         users.append({"user_id": uid, "bvh": path.name, "first_seq": first, "frames": 0})
         users[-1]["frames"] = _repair_bvh(path)
     duration = 0.0
-    if frames and rate:
-        duration = (frames[-1]["t_ns"] - frames[0]["t_ns"]) / 1e9 + 1.0 / rate
+    if lines and rate:
+        t0, t1 = (orjson.loads(lines[k])["t_ns"] for k in (0, -1))
+        duration = (t1 - t0) / 1e9 + 1.0 / rate
     manifest.update(
         state="interrupted",
         rate_hz=rate,
-        frames=len(frames),
+        frames=len(lines),
         duration_s=round(duration, 3),
         json=FRAMES_FILE if frames_path.exists() else None,
         users=users,
