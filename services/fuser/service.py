@@ -334,10 +334,12 @@ class FuserService:
 
     # -- output -----------------------------------------------------------------------------
 
-    def tick(self, loop_now: float) -> None:
-        """Fuse at the tick's mesh time minus the delay and publish."""
+    def tick(self, loop_now: float, late_ns: int = 0) -> None:
+        """Fuse at the tick's mesh time minus the delay and publish. late_ns: how long after
+        its due time the tick runs (a busy loop): the tick is fused at its due time, so the
+        fused times keep the schedule's steps, as offline (`in_arrival_order`)."""
         settings = self.fuser.settings
-        t_fuse = fuse_time_ns(self.now_ns(), settings.delay_s)
+        t_fuse = fuse_time_ns(self.now_ns() - max(late_ns, 0), settings.delay_s)
         t0 = time.perf_counter_ns()
         try:
             frame = self.fuser.fuse(t_fuse)
@@ -411,7 +413,7 @@ class FuserService:
                 continue
             if tick.missed:
                 self.ctx.stats.count("ticks_missed", tick.missed)
-            self.tick(loop.time())
+            self.tick(loop.time(), loop_ns() - tick.due_ns)
             await asyncio.sleep(0)  # frames get their turn even when a tick was late
 
     async def report(self) -> None:

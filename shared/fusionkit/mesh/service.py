@@ -23,13 +23,14 @@ from __future__ import annotations
 import argparse
 import asyncio
 import contextlib
+import io
 import logging
 import os
 import signal
 import socket
 import sys
 import time
-from collections.abc import AsyncIterator, Awaitable, Callable, Coroutine
+from collections.abc import AsyncIterator, Awaitable, Callable
 from dataclasses import dataclass, field
 from typing import Any
 
@@ -204,11 +205,14 @@ async def serve(
     stats_period_s: float = 5.0,
     stop: asyncio.Event | None = None,
     handle_signals: bool = True,
+    on_stuck: Callable[[], None] | None = None,
 ) -> int:
     """The lifecycle as a coroutine (``run_service`` runs it; tests await it in one loop).
 
     ``stop``: an event the caller sets to stop the service (tests); signals set it too when
-    ``handle_signals``.
+    ``handle_signals``. ``on_stuck``: called when ``main`` did not finish within
+    :data:`MAIN_STOP_S` of its cancellation (the session is closed anyway and 1 returned; the
+    task is left running, so the caller must not wait for the loop's remaining tasks).
     """
     logger = logging.getLogger(name)
     keys = KeySpace(settings.prefix)
@@ -260,8 +264,10 @@ async def serve(
                 code = 1
         else:
             main_task.cancel()
-            with contextlib.suppress(asyncio.CancelledError):
-                await main_task
+            if not await _until_cancelled(main_task, logger):
+                code = 1  # stopped, closed and logged, but main is still running: a bug
+                if on_stuck is not None:
+                    on_stuck()
         stop_task.cancel()
         return 1 if ctx.failed else code
     finally:
@@ -271,6 +277,29 @@ async def serve(
                 token.undeclare()
         await close_session(session)
         logger.info("stopped")
+
+
+#: How long a cancelled ``main`` may take to finish before the service closes without it (s);
+#: well inside the supervisor's grace (10 s), so that a stop is clean and logged, not a kill.
+MAIN_STOP_S = 5.0
+
+
+async def _until_cancelled(task: asyncio.Task, logger: logging.Logger) -> bool:
+    """Wait for a cancelled ``task`` to finish, at most :data:`MAIN_STOP_S`; False (and where
+    it is, logged: what kept the stop from being prompt) if it is still running then."""
+    done, _ = await asyncio.wait({task}, timeout=MAIN_STOP_S)
+    if not done:
+        where = io.StringIO()
+        task.print_stack(file=where)  # the await chain it is suspended in
+        logger.error(
+            "main did not stop within %.0f s of its cancellation; closing without it. %s",
+            MAIN_STOP_S,
+            where.getvalue(),
+        )
+        return False
+    if not task.cancelled() and task.exception() is not None:
+        logger.warning("main raised while stopping: %r", task.exception())
+    return True
 
 
 def run_service(
@@ -284,18 +313,36 @@ def run_service(
     """Run one service instance to completion; returns the process exit code."""
     validate_id("service", name)
     validate_id("instance", instance)
-    runner: Callable[[Coroutine[Any, Any, int]], int]
+    loop_factory: Callable[[], asyncio.AbstractEventLoop] | None
     try:
         import uvloop
 
-        runner = uvloop.run
+        loop_factory = uvloop.new_event_loop
     except ImportError:  # not on Windows; the default loop works, a little slower
-        runner = asyncio.run
+        loop_factory = None
+    stuck: list[bool] = []
+    runner = asyncio.Runner(loop_factory=loop_factory)
     try:
-        return runner(serve(name, instance, settings, main, stats_period_s=stats_period_s))
+        code = runner.run(
+            serve(
+                name,
+                instance,
+                settings,
+                main,
+                stats_period_s=stats_period_s,
+                on_stuck=lambda: stuck.append(True),
+            )
+        )
     except Exception as exc:  # startup failed (bad Zenoh config, unreachable mesh...)
         logging.getLogger(name).error("could not start: %s", exc)
-        return 1
+        code = 1
+    if stuck:
+        # closing the runner would wait for the task that ignores its cancellation: forever.
+        # The session is closed and the error logged; leave without it.
+        logging.shutdown()
+        os._exit(code)
+    runner.close()
+    return code
 
 
 def service_cli(
