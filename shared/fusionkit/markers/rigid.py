@@ -182,6 +182,7 @@ class _Match:
     body: int
     index: np.ndarray  # (n,) fused marker index per definition marker, -1 not matched
     rms_dev: float
+    agree: int = 0  # markers it shares with the body's last frame
 
     @property
     def used(self) -> int:
@@ -250,36 +251,37 @@ def _consistent(d: np.ndarray, D: np.ndarray, thr: float, index: np.ndarray) -> 
 
 def _identify(
     d: np.ndarray, D: np.ndarray, thr: float, prior: np.ndarray, max_per_triangle: int = 8
-) -> tuple[np.ndarray, float]:
+) -> tuple[np.ndarray, float, int]:
     """Definition distances d (n, n), fused distances D (N, N) (inf on the diagonal and for
     markers not allowed), prior (n,) last frame's fused index per marker (-1: none) ->
-    (index (n,) per definition marker, -1 unmatched; rms connection deviation m).
+    (index (n,) per definition marker, -1 unmatched; rms connection deviation m; how many
+    markers it shares with ``prior``).
 
     Hypotheses: last frame's markers where they still agree, then every triangle of the
     definition matched by three fused markers (the pairs with connection (i, j), then a third
     with (i, k) and (j, k): ``max_per_triangle`` of them, least deviation first), each extended
-    to the body's other markers (:func:`_extend`). The best has the most markers, then is last
-    frame's, then has the least rms deviation. No triangle is tried when last frame's markers
-    all still agree; triangles stop once a hypothesis has every marker.
+    to the body's other markers (:func:`_extend`). The best has the most markers, then shares
+    the most with last frame's, then has the least rms deviation. No triangle is tried when last
+    frame's markers all still agree; triangles stop once a hypothesis has every marker.
     """
     n, N = len(d), len(D)
     none = np.full(n, -1)
     if N < 3:
-        return none, math.inf
+        return none, math.inf, 0
+
+    def key(h: np.ndarray) -> tuple[int, int, float]:
+        return int((h >= 0).sum()), int(((h == prior) & (h >= 0)).sum()), -_rms(d, D, h)
+
     best: tuple[int, int, float] = (0, 0, -math.inf)
     best_index = none
-    hypotheses: list[tuple[np.ndarray, int]] = []
     if (prior >= 0).sum() >= 3:
         kept = _consistent(d, D, thr, prior)
         if (kept >= 0).sum() >= 3:
-            hypotheses.append((_extend(d, D, thr, kept), 1))
-    for h, is_prior in hypotheses:
-        key = (int((h >= 0).sum()), is_prior, -_rms(d, D, h))
-        if key > best:
-            best, best_index = key, h
-    # last frame's markers all still agree (and any back in view are added): the same body
-    if best[0] == n or (hypotheses and best[0] >= int((prior >= 0).sum())):
-        return best_index, -best[2]
+            best_index = _extend(d, D, thr, kept)
+            best = key(best_index)
+            # last frame's markers all still agree (and any back in view are added): the body
+            if best[0] == n or best[1] >= int((prior >= 0).sum()):
+                return best_index, -best[2], best[1]
     cn = _Connections(d, D, thr)
     for i, j, k in combinations(range(n), 3):
         a, c = np.nonzero(cn.edge(i, j))
@@ -298,14 +300,14 @@ def _identify(
             h = none.copy()
             h[[i, j, k]] = a[p[q]], c[p[q]], e[q]
             h = _extend(d, D, thr, h)
-            key = (int((h >= 0).sum()), 0, -_rms(d, D, h))
-            if key > best:
-                best, best_index = key, h
+            k_h = key(h)
+            if k_h > best:
+                best, best_index = k_h, h
         if best[0] == n:
             break
     if best[0] < 3:
-        return none, math.inf
-    return best_index, -best[2]
+        return none, math.inf, 0
+    return best_index, -best[2], best[1]
 
 
 class RigidBodyTracker:
@@ -377,8 +379,9 @@ class RigidBodyTracker:
         ]
         found: dict[int, _Match] = {}
         while pending:
-            # the most markers, then the smallest deviation, claims first
-            pending.sort(key=lambda m: (-m.used, m.rms_dev))
+            # the most markers, then the most kept from the last frame, then the smallest
+            # deviation claims first
+            pending.sort(key=lambda m: (-m.used, -m.agree, m.rms_dev))
             best = pending.pop(0)
             if best.used < 3:
                 break
