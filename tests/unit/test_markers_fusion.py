@@ -198,3 +198,16 @@ def test_settings_are_checked_naming_the_field():
         MarkerFusionSettings(approach="mean")
     with pytest.raises(ValueError, match="match_threshold_m"):
         MarkerFusionSettings(match_threshold_m=0.0)
+
+
+def test_a_flood_of_candidates_keeps_at_most_max_markers():
+    from fusionkit.markers.fusion import MAX_MARKERS
+
+    rng = np.random.default_rng(4)
+    f = make_fuser()
+    for k in range(5):
+        for s in range(3):
+            f.add_frame(f"kinect-{s}", k * PERIOD_NS, rng.uniform(-3, 3, (200, 3)), np.ones(200))
+        fused = f.fuse(k * PERIOD_NS)
+        assert len(fused) <= MAX_MARKERS and f.tracked <= MAX_MARKERS
+    assert f.dropped > 0

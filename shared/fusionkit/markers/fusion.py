@@ -38,6 +38,7 @@ from fusionkit.geometry import RigidTransform
 
 __all__ = [
     "MAX_CANDIDATES",
+    "MAX_MARKERS",
     "FusedMarkers",
     "MarkerFuser",
     "MarkerFusionSettings",
@@ -46,6 +47,9 @@ __all__ = [
 
 #: At most this many candidates in one sensor frame (a frame with more is refused).
 MAX_CANDIDATES = 256
+#: At most this many markers are kept; candidates that would make more are dropped (counted in
+#: ``MarkerFuser.dropped``): a flood of phantom candidates cannot grow the state without bound.
+MAX_MARKERS = 256
 #: Candidate frames kept per sensor (the one nearest the fused time is used).
 _FRAMES_KEPT = 4
 #: How far a marker's position is predicted along its velocity, at most (s).
@@ -242,14 +246,16 @@ class MarkerFuser:
         per_sensor = self._observe(t_ns)
         groups = self._assign(per_sensor, t_ns)
         if not groups:
-            return FusedMarkers(
-                t_ns,
-                np.zeros(0, np.int64),
-                np.zeros((0, 3)),
-                np.zeros(0),
-                np.zeros(0, np.int64),
-                (),
-            )
+            return self._none(t_ns)
+        room = MAX_MARKERS - len(self._tracks)
+        fresh = [g for g in groups if g.track is None]
+        if len(fresh) > room:  # the nearest-rated candidates first; the rest dropped
+            fresh.sort(key=lambda g: min(o.error_cm for o in g.obs))
+            cut = {id(g) for g in fresh[max(room, 0) :]}
+            self.dropped += sum(len(g.obs) for g in fresh[max(room, 0) :])
+            groups = [g for g in groups if id(g) not in cut]
+        if not groups:
+            return self._none(t_ns)
         for g in groups:
             if g.track is None:
                 g.track = _Track(self._next_id, t_ns, g.obs[0].position, np.zeros(3))
@@ -306,6 +312,11 @@ class MarkerFuser:
         )
 
     # -- the steps --------------------------------------------------------------------------
+
+    @staticmethod
+    def _none(t_ns: int) -> FusedMarkers:
+        empty = np.zeros(0, np.int64)
+        return FusedMarkers(t_ns, empty, np.zeros((0, 3)), np.zeros(0), empty, ())
 
     def _observe(self, t_ns: int) -> list[list[_Observation]]:
         """Per placed, active sensor: its frame nearest t_ns, in the world."""
