@@ -31,6 +31,8 @@ HOST_CLOCK = "host"
 
 #: Start the simulated rig this far in the future, so the first clock sync is done by then.
 _START_LEAD_S = 1.0
+#: A given start time further in the past than this is not caught up with (ns).
+_MAX_START_BEHIND_NS = 60_000_000_000
 
 
 @dataclass(frozen=True)
@@ -51,6 +53,13 @@ class CaptureConfig:
     #: sim: also publish every frame's IR + depth images on {p}/sensors/{sensor}/images (for
     #: marker-extract; 868 kB a frame, about 6 ms of CPU to render: off by default)
     images: bool = False
+    #: publish the body frames (off: an instance that only renders images, beside one that
+    #: publishes the bodies of the same rig: the rendering then never slows the bodies)
+    bodies: bool = True
+    #: sim: the host wall time (ns) the simulation starts at, so two instances of one rig (one
+    #: for the bodies, one for the images) play the same people at the same moments; None: 1 s
+    #: from now. One more than a minute in the past starts from now instead (a restart).
+    start_wall_ns: int | None = None
     clock_period_s: float = 10.0
     clock_samples: int = 16
     #: A paced frame whose publication is already this late (s) is skipped, not sent: a real
@@ -153,7 +162,16 @@ async def _next_event(source: CaptureSource, events):
 
 
 async def main(ctx: ServiceContext, cfg: CaptureConfig) -> None:
-    start_wall_ns = time.time_ns() + int(_START_LEAD_S * 1e9)
+    now = time.time_ns()
+    start_wall_ns = now + int(_START_LEAD_S * 1e9)
+    if cfg.start_wall_ns is not None:
+        if cfg.start_wall_ns >= now - _MAX_START_BEHIND_NS:
+            start_wall_ns = cfg.start_wall_ns
+        else:  # a restart long after the start: catching up would take minutes
+            ctx.log.warning(
+                "start_wall_ns is %.0f s in the past; starting from now",
+                (now - cfg.start_wall_ns) / 1e9,
+            )
     source = await asyncio.to_thread(open_capture_source, cfg, start_wall_ns)
     try:
         await _run(ctx, cfg, source)
@@ -170,16 +188,7 @@ async def _run(ctx: ServiceContext, cfg: CaptureConfig, source: CaptureSource) -
     sync.add_clock(HOST_CLOCK, time.time_ns)
     pubs = {i.sensor_id: ctx.publisher(ctx.keys.sensor_bodies(i.sensor_id)) for i in source.sensors}
     truth_pub = ctx.publisher(ctx.keys.truth_world()) if cfg.truth else None
-    image_pubs = {}
-    if cfg.images:
-        for i in source.sensors:
-            pub = stream_publisher(
-                ctx.session,
-                ctx.keys.sensor_images(i.sensor_id),
-                encoding=zenoh.Encoding.APPLICATION_OCTET_STREAM,
-            )
-            ctx.on_close(pub.undeclare)
-            image_pubs[i.sensor_id] = pub
+    images = _ImagePublisher(ctx, cfg, sync, source) if cfg.images else None
     ctx.queryable(ctx.keys.sensor_info("*"), _info_handler(ctx, source, sync))
     ctx.spawn(sync.run(), "clock-sync")
     ctx.log.info(
@@ -193,6 +202,8 @@ async def _run(ctx: ServiceContext, cfg: CaptureConfig, source: CaptureSource) -
         extra={"fields": {"sensors": ",".join(pubs), "offset_ms": _offsets_ms(sync, pubs)}},
     )
     ctx.spawn(_report_rates(ctx, sent), "rates")
+    if images is not None:
+        ctx.spawn(images.run(), "images")
     events = iter(source.events())
     while True:
         ev = await _next_event(source, events)
@@ -208,20 +219,10 @@ async def _run(ctx: ServiceContext, cfg: CaptureConfig, source: CaptureSource) -
             ctx.stats.count("frames_stale")  # skipped: the CPU could not keep real time
             continue
         if isinstance(ev, CapturedImages):
-            if _stale(ev.due_ns, now_ns, cfg.max_lateness_s):
-                ctx.stats.count("images_stale")
-                continue
-            sid = ev.sensor_id
-            images = ImageFrameMsg(
-                sid,
-                ev.seq,
-                sync.to_mesh(sid, ev.t_capture_ns),
-                ev.ir,
-                ev.depth,
-                t_sent_ns=sync.to_mesh(HOST_CLOCK, now_ns),
-            )
-            image_pubs[sid].put(images.encode())
-            ctx.stats.count("images_out")
+            if images is not None:
+                images.offer(ev)
+            continue
+        if isinstance(ev, CapturedFrame) and not cfg.bodies:
             continue
         if isinstance(ev, CapturedFrame):
             frame = ev.frame
@@ -240,6 +241,55 @@ async def _run(ctx: ServiceContext, cfg: CaptureConfig, source: CaptureSource) -
         ctx.stats.count("messages_out")
         if ev.due_ns is not None:
             ctx.stats.latency.add_ns(time.time_ns() - ev.due_ns)
+
+
+class _ImagePublisher:
+    """Images off the capture loop: the newest event per sensor waits (an older one is dropped,
+    counted in ``images_dropped``); one worker thread renders and encodes, the loop puts. An
+    image already too late when its turn comes is skipped unrendered (``images_stale``), so
+    rendering never holds up the body frames."""
+
+    def __init__(self, ctx: ServiceContext, cfg: CaptureConfig, sync: ClockSync, source):
+        self.ctx, self.cfg, self.sync = ctx, cfg, sync
+        self.pending: dict[str, CapturedImages] = {}
+        self.ready = asyncio.Event()
+        self.pubs = {}
+        for i in source.sensors:
+            pub = stream_publisher(
+                ctx.session,
+                ctx.keys.sensor_images(i.sensor_id),
+                encoding=zenoh.Encoding.APPLICATION_OCTET_STREAM,
+            )
+            ctx.on_close(pub.undeclare)
+            self.pubs[i.sensor_id] = pub
+
+    def offer(self, ev: CapturedImages) -> None:
+        if self.pending.pop(ev.sensor_id, None) is not None:
+            self.ctx.stats.count("images_dropped")
+        self.pending[ev.sensor_id] = ev
+        self.ready.set()
+
+    def _encode(self, ev: CapturedImages, t_capture: int, t_sent: int) -> bytes:
+        ir, depth = ev.render()
+        return ImageFrameMsg(ev.sensor_id, ev.seq, t_capture, ir, depth, t_sent).encode()
+
+    async def run(self) -> None:
+        while True:
+            await self.ready.wait()
+            if not self.pending:
+                self.ready.clear()
+                continue
+            sid = next(iter(self.pending))  # the one waiting longest
+            ev = self.pending.pop(sid)
+            now_ns = time.time_ns()
+            if _stale(ev.due_ns, now_ns, self.cfg.max_lateness_s):
+                self.ctx.stats.count("images_stale")
+                continue
+            t_capture = self.sync.to_mesh(sid, ev.t_capture_ns)
+            t_sent = self.sync.to_mesh(HOST_CLOCK, now_ns)
+            payload = await asyncio.to_thread(self._encode, ev, t_capture, t_sent)
+            self.pubs[sid].put(payload)
+            self.ctx.stats.count("images_out")
 
 
 def _stale(due_ns: int | None, now_ns: int, max_lateness_s: float | None) -> bool:
@@ -296,6 +346,8 @@ def build(args) -> partial:
         "ntu": tuple(args.ntu) if args.ntu else None,
         "truth": args.truth,
         "images": args.images,
+        "bodies": args.bodies,
+        "start_wall_ns": args.start_at,
         "clock_period_s": args.clock_period,
         "max_lateness_s": args.max_lateness,
     }
@@ -333,6 +385,19 @@ def add_arguments(parser) -> None:
         action="store_const",
         const=True,
         help="sim: also publish IR + depth images per frame (for marker-extract)",
+    )
+    g.add_argument(
+        "--no-bodies",
+        dest="bodies",
+        action="store_const",
+        const=False,
+        help="do not publish body frames (an instance for the images only)",
+    )
+    g.add_argument(
+        "--start-at",
+        type=int,
+        metavar="NS",
+        help="sim: the wall time (ns) the rig starts at (two instances of one rig)",
     )
     g.add_argument("--clock-period", type=float, metavar="S", help="clock poll period (10)")
     g.add_argument(

@@ -266,6 +266,7 @@ def _cmd_up(args: argparse.Namespace) -> int:
         http_port=args.http_port,
         fusionkit_port=args.fusionkit_port,
         sensor_port=args.sensor_port,
+        markers=args.markers,
     )
     print(
         f"fusionkit up: {', '.join(p.name for p in procs)} on tcp/127.0.0.1:{args.port} "
@@ -438,6 +439,11 @@ def build_parser() -> argparse.ArgumentParser:
     up.add_argument("--seed", type=int, default=0)
     up.add_argument("--only", metavar="SERVICE,...", help="start only these services")
     up.add_argument("--log-format", choices=("text", "json"), default="text")
+    up.add_argument(
+        "--markers",
+        action="store_true",
+        help="also render IR + depth images and run marker-extract (docs/markers.md)",
+    )
     up.add_argument(
         "--http-port", type=int, default=8083, help="the exporter's viewer and REST API (8083)"
     )

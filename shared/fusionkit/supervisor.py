@@ -34,6 +34,7 @@ __all__ = ["SERVICE_MODULES", "ServiceProcess", "Supervisor", "embedded_default"
 SERVICE_MODULES: tuple[tuple[str, str], ...] = (
     ("mesh-clock", "fusionkit_services.mesh_clock"),
     ("kinect-capture", "fusionkit_services.kinect_capture"),
+    ("marker-extract", "fusionkit_services.marker_extract"),
     ("error-predict", "fusionkit_services.error_predict"),
     ("registrar", "fusionkit_services.registrar"),
     ("fuser", "fusionkit_services.fuser"),
@@ -76,11 +77,18 @@ def embedded_default(
     http_port: int = 8083,
     fusionkit_port: int = 8082,
     sensor_port: int = 8081,
+    markers: bool = False,
 ) -> list[ServiceProcess]:
     """The services of the embedded default, wired for loopback; the exporter serves on
     ``http_port`` (the viewer, REST), ``fusionkit_port`` and ``sensor_port`` (the FusionKit
-    WebSockets), on 127.0.0.1."""
+    WebSockets), on 127.0.0.1. markers: a second kinect-capture of the same rig
+    ("kinect-images", instance ``images``) renders the IR + depth images (``--images
+    --no-bodies``) and marker-extract runs on them (about one more core); without it
+    marker-extract is not started."""
     seed_ep = f"tcp/127.0.0.1:{port}"
+    # with markers a second kinect-capture of the same rig renders the images in a process of
+    # its own (the rendering never slows the bodies); both start the rig at the same moment
+    start_at = ("--start-at", str(time.time_ns() + 8_000_000_000)) if markers else ()
     common = ("--no-multicast", "--instance", "local", "--log-format", log_format)
     peer = ("--listen", "tcp/127.0.0.1:0", "--connect", seed_ep, *common)
     extra = {
@@ -97,6 +105,7 @@ def embedded_default(
             motion,
             "--seed",
             str(seed),
+            *start_at,
         ),
         # The registration persists in the default state file ($FUSIONKIT_STATE_DIR, else
         # $XDG_STATE_HOME/fusionkit, else ~/.local/state/fusionkit): a later `fusionkit up`
@@ -124,9 +133,18 @@ def embedded_default(
     for name, module in SERVICE_MODULES:
         if only and name not in only:
             continue
+        if name == "marker-extract" and not markers:
+            continue  # it would wait for images that only --markers renders
         if not available(module):
             continue
         procs.append(ServiceProcess(name, module, extra.get(name, peer)))
+        if name == "kinect-capture" and markers:
+            images = [a if a != "local" else "images" for a in extra[name]]  # its own instance
+            procs.append(
+                ServiceProcess(
+                    "kinect-images", module, (*images, "--images", "--no-bodies", "--no-truth")
+                )
+            )
     return procs
 
 

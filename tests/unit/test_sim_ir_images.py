@@ -85,3 +85,18 @@ def test_a_facing_sensor_is_a_static_bright_spot_and_raises_the_depth_noise():
     for i in range(4):
         assert len(sim.static[i]) == len(sim.scene.stray_spots) + 1
         assert sim.imagers[i].noise_gain > 1.0
+
+
+def test_lazy_frames_render_when_asked_and_only_then():
+    spec = default_rig(1, 1, seed=6)
+    eager, lazy = MarkerRigSim(spec), MarkerRigSim(spec)
+    e, z = eager.step(0.2), lazy.step(0.2, lazy=True)
+    sid = spec.sensors[0].sensor_id
+    assert all(f.ir is None and f.depth is None for f in z.frames[sid])
+    assert np.isnan(z.visible[sid]).all()
+    assert np.array_equal(z.markers_cam[sid], e.markers_cam[sid])  # the same truth
+    # asked in order, they are the eager frames (the same render noise, drawn in order)
+    for fe, fz in zip(e.frames[sid], z.frames[sid], strict=True):
+        ir, depth = fz.images()
+        assert np.array_equal(ir, fe.ir) and np.array_equal(depth, fe.depth)
+        assert fz.images()[0] is ir  # rendered once

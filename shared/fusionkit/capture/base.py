@@ -83,15 +83,16 @@ class CapturedTruth:
 class CapturedImages:
     """One exposure's IR and depth images (simulated sources with images on; docs/markers.md).
 
-    t_capture_ns: the sensor's LOCAL clock, like a frame's. ir, depth: (H, W) uint16 (IR in
-    13 bits, depth in mm). due_ns: host wall time at which to publish; None = at once.
+    t_capture_ns: the sensor's LOCAL clock, like a frame's. render: () -> (ir, depth), each
+    (H, W) uint16 (IR in 13 bits, depth in mm), rendered when called (a few ms: a shell
+    renders only the images it will send, off its event loop). due_ns: host wall time at which
+    to publish; None = at once.
     """
 
     sensor_id: str
     seq: int
     t_capture_ns: int
-    ir: np.ndarray
-    depth: np.ndarray
+    render: Callable[[], tuple[np.ndarray, np.ndarray]]
     due_ns: int | None
 
 

@@ -48,8 +48,8 @@ class SimulatedRigSource(OneStream):
     sensor_ids: the rig's sensors to publish (None = all), in this order in ``sensors``.
     publish_truth: also yield the truth frames (world joints at ``spec.truth_hz``).
     images: also yield every sensor frame's IR and depth images (:class:`CapturedImages`,
-    rendered by :class:`fusionkit.sim.marker_rig.MarkerRigSim` with its default props; about
-    6 ms of CPU per frame), due with the frame.
+    rendered by :class:`fusionkit.sim.marker_rig.MarkerRigSim` with its default props when
+    the event's ``render`` is called: 4-6 ms of CPU each), due with the frame.
     chunk_s: simulated seconds per simulator step (smaller = less work per ``next()``).
     wall_clock: the host wall clock, int ns (injectable for tests).
 
@@ -124,7 +124,7 @@ class SimulatedRigSource(OneStream):
         order = itertools.count()
         horizon: int | None = None  # every event due at or before this is final (wall ns)
         while not self._closed:
-            marked = image_sim.step(self._chunk_s) if image_sim is not None else None
+            marked = image_sim.step(self._chunk_s, lazy=True) if image_sim is not None else None
             chunk = marked.sim if marked is not None else sim.step(self._chunk_s)
             for sid in self._ids:
                 sc = chunk.sensors[sid]
@@ -135,9 +135,8 @@ class SimulatedRigSource(OneStream):
                 if marked is not None:
                     for img, arrival in zip(marked.frames[sid], sc.t_arrival_ns, strict=True):
                         due = self.to_wall_ns(arrival)
-                        ev = CapturedImages(
-                            sid, img.seq, self.to_wall_ns(img.t_capture_ns), img.ir, img.depth, due
-                        )
+                        t_cap = self.to_wall_ns(img.t_capture_ns)
+                        ev = CapturedImages(sid, img.seq, t_cap, img.images, due)
                         heapq.heappush(pending, (due, next(order), ev))
             if len(chunk.truth_t_ns):
                 if self._publish_truth:

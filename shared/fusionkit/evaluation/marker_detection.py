@@ -111,9 +111,8 @@ def detection_study(
         for s in spec.sensors:
             cam, vis = chunk.markers_cam[s.sensor_id], chunk.visible[s.sensor_id]
             for k, frame in enumerate(chunk.frames[s.sensor_id]):
-                found = detect_markers(
-                    frame.ir, frame.depth, s.intrinsics, params, keeps[s.sensor_id], model
-                )
+                ir, depth = frame.images()
+                found = detect_markers(ir, depth, s.intrinsics, params, keeps[s.sensor_id], model)
                 _score(study, found, cam[k], vis[k] >= 0.5, match_m)
     return study
 

@@ -10,7 +10,9 @@ which markers each sensor could see; the images themselves are all a sensor repo
 
 from __future__ import annotations
 
+from collections.abc import Callable
 from dataclasses import dataclass, field
+from functools import partial
 
 import numpy as np
 
@@ -52,14 +54,30 @@ def default_scene(n_people: int = 1, seed: int = 0) -> MarkerScene:
 @dataclass(frozen=True)
 class ImageFrame:
     """One sensor frame: seq, capture time on the node's clock (what the sensor stamps), true
-    capture time, IR (424, 512) uint16 and depth (424, 512) uint16 mm."""
+    capture time, IR (424, 512) uint16 and depth (424, 512) uint16 mm.
+
+    A lazy frame (``MarkerRigSim.step(..., lazy=True)``) has ``ir`` and ``depth`` None and
+    renders them when :meth:`images` is first called: a live source renders only the frames it
+    will send."""
 
     sensor_id: str
     seq: int
     t_capture_ns: int
     t_true_ns: int
-    ir: np.ndarray
-    depth: np.ndarray
+    ir: np.ndarray | None
+    depth: np.ndarray | None
+    render: Callable[[], tuple[np.ndarray, np.ndarray]] | None = field(default=None, repr=False)
+
+    def images(self) -> tuple[np.ndarray, np.ndarray]:
+        """(ir, depth), rendered now if the frame is lazy (once; later calls reuse them)."""
+        if self.ir is None or self.depth is None:
+            assert self.render is not None
+            ir, depth = self.render()
+            object.__setattr__(self, "ir", ir)
+            object.__setattr__(self, "depth", depth)
+            object.__setattr__(self, "render", None)
+        assert self.ir is not None and self.depth is not None
+        return self.ir, self.depth
 
 
 @dataclass
@@ -118,8 +136,12 @@ class MarkerRigSim:
                     self.imagers[i].noise_gain = sc.image.interference_gain
         return np.concatenate(out)
 
-    def step(self, duration_s: float) -> MarkerChunk:
-        """Simulate the next ``duration_s`` seconds, with every sensor's images."""
+    def step(self, duration_s: float, lazy: bool = False) -> MarkerChunk:
+        """Simulate the next ``duration_s`` seconds, with every sensor's images.
+
+        lazy: leave each frame's images to be rendered when asked for (``ImageFrame.images``);
+        their ``visible`` rows are then NaN, and the render noise follows the order they are
+        asked for (eager frames are rendered in order: same seed, same images)."""
         sc = self.scene
         chunk = self.rig.step(duration_s)
         R, t = prop_poses(sc.props, chunk.truth_positions)
@@ -148,20 +170,22 @@ class MarkerRigSim:
                 )
                 seg, rad = body_capsules(joints[k], self.torso)
                 seg_cam = _to_cam(w2c, seg.reshape(-1, 3)).reshape(seg.shape)
+                head = (s.sensor_id, int(sch.seq[k]), int(sch.t_capture_ns[k]))
+                if lazy:
+                    vis[k] = np.nan
+                    render = partial(_render_images, self.imagers[i], refl, seg_cam, rad)
+                    out.append(ImageFrame(*head, int(sch.t_true_ns[k]), None, None, render))
+                    continue
                 ir, depth, v = self.imagers[i].render(refl, seg_cam, rad)
                 vis[k] = v[: cam.shape[1]]
-                out.append(
-                    ImageFrame(
-                        s.sensor_id,
-                        int(sch.seq[k]),
-                        int(sch.t_capture_ns[k]),
-                        int(sch.t_true_ns[k]),
-                        ir,
-                        depth,
-                    )
-                )
+                out.append(ImageFrame(*head, int(sch.t_true_ns[k]), ir, depth))
             frames[s.sensor_id], visible[s.sensor_id] = out, vis
         return MarkerChunk(chunk, chunk.truth_t_ns, world, R, t, owner, dia, frames, cams, visible)
+
+
+def _render_images(imager: SensorImager, refl, seg_cam, rad) -> tuple[np.ndarray, np.ndarray]:
+    ir, depth, _ = imager.render(refl, seg_cam, rad)
+    return ir, depth
 
 
 def _to_cam(world2cam, points: np.ndarray) -> np.ndarray:
