@@ -13,13 +13,15 @@ predicted errors 0.3-1 cm, the fused markers shuffled each frame with stable ids
 every marker seen, and one marker of every body hidden (a different one each frame; n >= 4
 keeps the body).
 
-Timed (``time.perf_counter_ns``), per frame: one ``RigidBodyTracker.solve`` over all fused
-markers (identification of every body, claims, one weighted Kabsch each), alternating with the
-floor, B bare ``fusionkit.geometry.kabsch`` calls on the bodies' true correspondences (what the
-poses alone cost when nobody has to find the markers). Checked for every frame: each body
-found, with its own markers only (identification), its position and orientation error
-against the truth. Target: 10 bodies, every marker seen, under 2 ms per frame (p99) on this
-machine: a fuser ticking at 30 Hz spends at most 6 % of a core on it.
+Timed per frame, in this thread's CPU time (``time.thread_time_ns``: on a machine shared
+with other sessions the wall time mostly measures how long the scheduler kept us waiting; the
+wall times, ``time.perf_counter_ns``, are in the JSON beside): one ``RigidBodyTracker.solve``
+over all fused markers (identification of every body, claims, one weighted Kabsch each),
+alternating with the floor, B bare ``fusionkit.geometry.kabsch`` calls on the bodies' true
+correspondences (what the poses alone cost when nobody has to find the markers). Checked for
+every frame: each body found, with its own markers only (identification), its position and
+orientation error against the truth. Target: 10 bodies, every marker seen, under 2 ms of CPU
+per frame (p99): a fuser ticking at 30 Hz spends at most 6 % of a core on it.
 """
 
 from __future__ import annotations
@@ -92,7 +94,7 @@ def frames(rng, bodies, count: int, strays: int, hide: bool):
 
 def run_case(bodies, data) -> dict:
     tracker = RigidBodyTracker(bodies, THRESHOLD_M)
-    solve_ns, floor_ns = [], []
+    solve_ns, floor_ns, solve_wall, floor_wall = [], [], [], []
     found = right = 0
     pos_err, ang_err = [], []
     for f, (ids, X, e, truth) in enumerate(data):
@@ -102,16 +104,20 @@ def run_case(bodies, data) -> dict:
         ]
 
         def timed_floor(pairs=pairs):
-            t0 = time.perf_counter_ns()
+            w0, t0 = time.perf_counter_ns(), time.thread_time_ns()
             for P, Q in pairs:
                 kabsch(P, Q)
-            return time.perf_counter_ns() - t0
+            t1, w1 = time.thread_time_ns(), time.perf_counter_ns()
+            floor_wall.append(w1 - w0)
+            return t1 - t0
 
         if f % 2:
             floor_ns.append(timed_floor())
-        t0 = time.perf_counter_ns()
+        w0, t0 = time.perf_counter_ns(), time.thread_time_ns()
         poses = tracker.solve(ids, X, e)
-        solve_ns.append(time.perf_counter_ns() - t0)
+        t1, w1 = time.thread_time_ns(), time.perf_counter_ns()
+        solve_ns.append(t1 - t0)
+        solve_wall.append(w1 - w0)
         if not f % 2:
             floor_ns.append(timed_floor())
         by_name = {p.name: p for p in poses}
@@ -128,6 +134,8 @@ def run_case(bodies, data) -> dict:
     return {
         "solve": benchutil.stats(solve_ns, 1e3, "us"),
         "floor": benchutil.stats(floor_ns, 1e3, "us"),
+        "solve_wall": benchutil.stats(solve_wall, 1e3, "us"),
+        "floor_wall": benchutil.stats(floor_wall, 1e3, "us"),
         "ratio_mean": float(np.mean(solve_ns) / np.mean(floor_ns)),
         "ratio_p50": float(np.median(solve_ns) / np.median(floor_ns)),
         "found_rate": found / n,
@@ -198,18 +206,19 @@ def main() -> None:
     res["load"] = {**load, "loadavg_end": benchutil.rounded_loadavg(), **meter.stop()}
     print(
         f"RigidBodyTracker.solve per frame, {args.frames} frames per case, {args.strays} strays, "
-        f"noise {NOISE_M * 1e3:.0f} mm, threshold {THRESHOLD_M * 100:.1f} cm; us, beside B bare "
-        "kabsch on the true correspondences timed alternately:"
+        f"noise {NOISE_M * 1e3:.0f} mm, threshold {THRESHOLD_M * 100:.1f} cm; us of CPU (wall p50 "
+        "beside), beside B bare kabsch on the true correspondences timed alternately:"
     )
     print(
-        f"  {'bodies':>6} {'case':<20} {'markers':>7} {'solve p50':>9} {'p99':>8} {'max':>8} "
+        f"  {'bodies':>6} {'case':<20} {'markers':>7} {'solve p50':>9} {'p99':>8} {'wall p50':>8} "
         f"{'floor p50':>9} {'ratio':>6} {'found':>6} {'right':>6} {'pos mm':>6} {'deg':>5}"
     )
     for r in res["runs"]:
         s, fl = r["solve"], r["floor"]
         print(
             f"  {r['bodies']:>6} {r['case']:<20} {r['markers']:>7} {s['p50_us']:>9.0f} "
-            f"{s['p99_us']:>8.0f} {s['max_us']:>8.0f} {fl['p50_us']:>9.0f} {r['ratio_p50']:>5.1f}x "
+            f"{s['p99_us']:>8.0f} {r['solve_wall']['p50_us']:>8.0f} {fl['p50_us']:>9.0f} "
+            f"{r['ratio_p50']:>5.1f}x "
             f"{r['found_rate']:>6.3f} {r['identified_rate']:>6.3f} {r['position_mean_mm']:>6.2f} "
             f"{r['orientation_mean_deg']:>5.2f}"
         )

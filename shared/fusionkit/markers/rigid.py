@@ -231,9 +231,11 @@ def _rms(d: np.ndarray, D: np.ndarray, index: np.ndarray) -> float:
     """The rms deviation (m) of the assigned markers' distances from their connections."""
     used = np.flatnonzero(index >= 0)
     a = index[used]
-    iu = np.triu_indices(len(used), 1)
-    err = np.abs(D[np.ix_(a, a)] - d[np.ix_(used, used)])[iu]
-    return float(np.sqrt(np.mean(err**2)))
+    err = D[a[:, None], a[None]] - d[used[:, None], used[None]]
+    np.fill_diagonal(err, 0.0)
+    k = len(used)
+    # each connection is in err twice (symmetric), the k diagonal zeros not at all
+    return math.sqrt(float(np.sum(err * err)) / max(k * (k - 1), 1))
 
 
 def _consistent(d: np.ndarray, D: np.ndarray, thr: float, index: np.ndarray) -> np.ndarray:
@@ -242,7 +244,7 @@ def _consistent(d: np.ndarray, D: np.ndarray, thr: float, index: np.ndarray) -> 
     while True:
         used = np.flatnonzero(index >= 0)
         a = index[used]
-        bad = np.abs(D[np.ix_(a, a)] - d[np.ix_(used, used)]) >= thr
+        bad = np.abs(D[a[:, None], a[None]] - d[used[:, None], used[None]]) >= thr
         np.fill_diagonal(bad, False)
         if not bad.any():
             return index
