@@ -32,7 +32,17 @@ import numpy as np
 
 from fusionkit.frames import Intrinsics
 
-__all__ = ["CoronaParams", "Corona", "corona_depths", "back_project", "marker_centres", "sizes_ok"]
+__all__ = [
+    "CoronaParams",
+    "Corona",
+    "corona_depths",
+    "back_project",
+    "marker_centres",
+    "bloom_px",
+    "blob_diameters_m",
+    "sizes_ok",
+    "marker_radii",
+]
 
 
 @dataclass(frozen=True)

@@ -44,6 +44,7 @@ __all__ = [
     "SensorImager",
     "body_capsules",
     "project_points",
+    "pixel_rays",
     "camera_to_cv",
 ]
 
