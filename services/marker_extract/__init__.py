@@ -19,6 +19,8 @@ Answers:
   ``{p}/markers/mask``              ``MarkerMaskMsg``: each sensor's mask state; a query whose
                                     payload is a ``learn`` or ``clear`` command applies it first
                                     (learn: the next N frames, no marker meant to be in view)
+  ``{p}/markers/debug/{sensor}``    ``ImageFrameMsg`` (binary), on request only: the sensor's last
+                                    frame thresholded and masked (IR 0 / 8191) with its depth
 
 Malformed input is counted and dropped, never fatal: undecodable or wrong-size image frames in
 ``decode_errors``, frames the core fails on in ``frames_refused``. Slow extraction never

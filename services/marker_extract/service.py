@@ -15,11 +15,12 @@ from dataclasses import dataclass
 from functools import partial
 
 import numpy as np
+import zenoh
 
 from fusionkit.frames import Intrinsics
 from fusionkit.markers.corona import CoronaParams
 from fusionkit.markers.detect import DetectParams, MarkerCandidates, detect_markers
-from fusionkit.markers.extract import ExtractParams
+from fusionkit.markers.extract import IR_FULL_SCALE, ExtractParams, amplified_binary
 from fusionkit.markers.mask import MaskLearner, MaskRegion, keep_image
 from fusionkit.mesh.keys import validate_id
 from fusionkit.mesh.messages import MessageError, SensorInfoMsg
@@ -108,6 +109,7 @@ class Extractor:
         self.pending: OrderedDict[str, ImageFrameMsg] = OrderedDict()  # at most one per sensor
         self.ready = asyncio.Event()
         self.pubs: dict[str, object] = {}
+        self.latest: dict[str, ImageFrameMsg] = {}  # the last frame extracted, per sensor
 
     def sensor(self, sid: str) -> _Sensor:
         s = self.sensors.get(sid)
@@ -251,7 +253,27 @@ class Extractor:
                         "learned the mask of %s: %d pixels", sid, int(s.learned.sum())
                     )
                 continue
+            self.latest[sid] = frame
             self.publish(frame, found)
+
+    def _debug_image(self, frame: ImageFrameMsg, keep: np.ndarray | None) -> bytes:
+        """Worker thread: the frame as the extraction saw it (thresholded, masked: 0 / 8191)."""
+        binary = amplified_binary(np.asarray(frame.ir), self.params.extract, keep)
+        seen = np.where(binary > 0, IR_FULL_SCALE, 0).astype(np.uint16)
+        depth = np.asarray(frame.depth)
+        return ImageFrameMsg(frame.sensor_id, frame.seq, frame.t_capture_ns, seen, depth).encode()
+
+    async def answer_debug(self, q) -> list[tuple[str, bytes]]:
+        """``{p}/markers/debug/{sensor}``: each asked sensor's last frame, thresholded and
+        masked (computed on request only)."""
+        asked = zenoh.KeyExpr(q.key_expr)
+        out = []
+        for sid, frame in list(self.latest.items()):
+            key = self.ctx.keys.markers_debug(sid)
+            if zenoh.KeyExpr(key).intersects(asked):
+                keep = self.sensors[sid].keep
+                out.append((key, await asyncio.to_thread(self._debug_image, frame, keep)))
+        return out
 
     def publish(self, frame: ImageFrameMsg, found: MarkerCandidates) -> None:
         msg = MarkerFrameMsg(
@@ -281,6 +303,7 @@ class Extractor:
 async def main(ctx: ServiceContext, cfg: ExtractConfig) -> None:
     ex = Extractor(ctx, cfg)
     ctx.queryable(ctx.keys.markers_mask(), ex.answer_mask)
+    ctx.queryable(ctx.keys.markers_debug("*"), ex.answer_debug)
     ctx.spawn(ex.run(), "extract")
     # a small drop-oldest buffer: frames are 850 kB each and only the newest one matters
     sub = ctx.subscribe(ctx.keys.sensor_images(cfg.sensor_filter), maxlen=8)

@@ -22,6 +22,7 @@ BUILDERS: dict[str, tuple[tuple[str, ...], str]] = {
     "sensor_images": (("sensor",), "fusionkit/sensors/*/images"),
     "truth_world": ((), "fusionkit/truth/world"),
     "markers_mask": ((), "fusionkit/markers/mask"),
+    "markers_debug": (("sensor",), "fusionkit/markers/debug/*"),
     "clock": ((), "fusionkit/clock"),
     "stats": (("service", "instance"), "fusionkit/stats/*/*"),
     "alive": (("service", "instance"), "fusionkit/alive/*/*"),

@@ -140,10 +140,16 @@ def test_candidates_come_back_and_bad_frames_are_counted_and_dropped(imager):
             # the service keeps running: the next good frames come back
             for _ in range(3):
                 await _exchange(cap, cap.frame(MARKER[None]), got)
-            return list(got), await _stats(session)
+            # the debug image, on request: the last frame as the extraction saw it
+            replies = await aget(session, KEYS.markers_debug(SENSOR))
+            debug = ImageFrameMsg.decode(replies[0].payload)
+            return list(got), await _stats(session), debug
 
-    got, stats = asyncio.run(run())
+    got, stats, debug = asyncio.run(run())
     assert all(len(m) == 1 for m in got)
+    assert debug.seq == got[-1].seq and set(np.unique(debug.ir)) <= {0, 8191}
+    u, v = np.round(got[-1].blob_uv[0]).astype(int)
+    assert debug.ir[v, u] == 8191 and (debug.ir > 0).sum() == got[-1].blob_area[0]
     for m in got:
         assert np.linalg.norm(m.positions[0] - MARKER[:3]) < 0.01
         assert m.errors_cm[0] > 0 and m.corona_samples[0] >= 4

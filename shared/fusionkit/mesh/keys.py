@@ -104,6 +104,11 @@ class KeySpace:
 
     # -- mesh-wide ------------------------------------------------------------------------------
 
+    def markers_debug(self, sensor: str = WILDCARD) -> str:
+        """``{p}/markers/debug/{sensor}``: marker-extract's queryable for a sensor's debug
+        image (ImageFrameMsg, binary: the thresholded, masked IR image of its last frame)."""
+        return f"{self.prefix}/markers/debug/{_id_or_wildcard('sensor', sensor)}"
+
     def markers_mask(self) -> str:
         """``{p}/markers/mask``: marker-extract's queryable for its automatic masks
         (MarkerMaskMsg: a learn / clear command as the query's payload, each sensor's state as
@@ -319,6 +324,7 @@ KEY_TABLE: tuple[KeyRow, ...] = (
     KeyRow("{p}/sensors/{sensor}/images", None, "kinect-capture", ("marker-extract", "exporter")),
     KeyRow("{p}/truth/world", "TruthFrameMsg", "kinect-capture", ("evaluation", "training")),
     KeyRow("{p}/markers/mask", "MarkerMaskMsg", "marker-extract", ("fusionkit get", "operators")),
+    KeyRow("{p}/markers/debug/{sensor}", None, "marker-extract", ("debugging tools",)),
     KeyRow(
         "{p}/clock",
         "ClockReplyMsg",
