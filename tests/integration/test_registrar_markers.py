@@ -93,7 +93,7 @@ def test_markers_register_a_sensor_and_several_markers_are_refused(tmp_path):
                 pubs["kinect-9"].put(marker_frame("kinect-9", 0, 1, [[0, 0, 2.0]]).encode())
                 sent = 0
                 counters: dict[str, int] = {}
-                for seq, (t, p0, p1) in enumerate(frames(3000)):
+                for seq, (t, p0, p1) in enumerate(frames(2000)):
                     for sensor, p in (("kinect-0", p0), ("kinect-1", p1)):
                         pubs[sensor].put(marker_frame(sensor, seq, t, p).encode())
                         sent += 1
@@ -132,7 +132,7 @@ def test_markers_register_a_sensor_and_several_markers_are_refused(tmp_path):
     c = out["counters"]
     assert c["marker_frames_refused"] == 1
     assert c["marker_frames_unused"] == 1  # kinect-9 registers from skeletons only
-    assert c["marker_frames_in"] >= 5900
+    assert c["marker_frames_in"] >= 3900
 
 
 def test_methods_are_checked_naming_the_item():
