@@ -659,13 +659,18 @@ def test_a_killed_capture_process_leaves_fused_output_from_the_others_within_a_s
             regs = Registrations(session)
             regs.put(*(registration(feed.rig, s) for s in SENSORS))
             watch = Watch(session)
+
+            def seen() -> set[str]:
+                return {s for m in watch.since(0) for u in m.users for s in u.sensors}
+
+            # four processes start on a machine of any load: the wait follows their progress
+            # (sensors seen, lines the processes print while they start), not a fixed guess
             ok = await async_wait_until(
-                lambda: (
-                    {s for m in watch.since(0) for u in m.users for s in u.sensors} >= set(SENSORS)
-                ),
-                60,
+                lambda: seen() >= set(SENSORS),
+                30,
                 0.1,
                 what="users from all four sensors",
+                progress=lambda: (len(seen()), sum(len(p.lines) for p in procs)),
             )
             assert ok
             victim = procs[-1]

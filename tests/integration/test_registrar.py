@@ -160,7 +160,7 @@ async def _publish(session, frames, *, burst: int = 120) -> None:
         pub.undeclare()
 
 
-async def _taken(session, n: int, stall_s: float = 10.0) -> None:
+async def _taken(session, n: int, stall_s: float = 30.0) -> None:
     """Wait until the registrar has taken ``n`` frames; fails only after ``stall_s`` without a
     frame taken (however slow a loaded machine makes the whole)."""
     seen = {"frames_in": -1}
