@@ -13,7 +13,8 @@ subscribes the sensor's images, so it, and any before an image has arrived, gets
 reply: ask again). Whitespace around a letter is ignored. Anything
 else (another letter, longer text, a binary message) gets ``{"type": -1, "error": ...}`` and
 the connection stays open; a message over 64 KiB closes that connection (1009), never the
-server. A request waits only for its own reply: a client that does not read blocks itself.
+server. Each port takes at most ``--max-clients`` connections (more get 503). A request
+waits only for its own reply: a client that does not read blocks itself.
 """
 
 from __future__ import annotations
@@ -55,7 +56,12 @@ async def _poll_loop(ws: web.WebSocketResponse, state: ExporterState, answer) ->
         if msg.type == WSMsgType.TEXT:
             letter = msg.data.strip()
             state.stats.count("compat_requests")
-            reply = answer(letter) if len(letter) == 1 else None
+            try:
+                reply = answer(letter) if len(letter) == 1 else None
+            except Exception as exc:  # a bug costs this reply, not the connection
+                state.stats.count("errors")
+                state.log.exception("request %r failed", letter)
+                reply = _dumps(error_reply(f"internal error: {exc!r:.200}", letter))
             if reply is None:
                 state.stats.count("bad_requests")
                 shown = letter if len(letter) <= 16 else letter[:16] + "..."
@@ -68,8 +74,35 @@ async def _poll_loop(ws: web.WebSocketResponse, state: ExporterState, answer) ->
         await ws.send_str(reply)
 
 
-def make_fused_app(state: ExporterState) -> web.Application:
+class _Connections:
+    """The open WebSockets of one port: at most ``limit`` (another gets 503), closed (1001)
+    when the exporter stops."""
+
+    def __init__(self, state: ExporterState, limit: int, counter: str):
+        self.state, self.limit, self.counter = state, limit, counter
+        self.open: set[web.WebSocketResponse] = set()
+
+    async def accept(self, request: web.Request, hint: str) -> web.StreamResponse:
+        """The prepared WebSocket, or the JSON error reply to send instead."""
+        ws = web.WebSocketResponse(max_msg_size=MAX_MESSAGE, heartbeat=20.0)
+        if not ws.can_prepare(request).ok:
+            return json_error(400, f"this port speaks WebSocket: connect and send {hint}")
+        if len(self.open) >= self.limit:
+            self.state.stats.count("refused")
+            return json_error(503, f"too many connections ({self.limit}; --max-clients)")
+        await ws.prepare(request)
+        self.state.stats.count(self.counter)
+        self.open.add(ws)
+        return ws
+
+    async def close_all(self, _app: web.Application) -> None:
+        for ws in list(self.open):
+            await ws.close(code=1001, message=b"exporter stopping")
+
+
+def make_fused_app(state: ExporterState, max_clients: int = 256) -> web.Application:
     """The fused compat port: ``"s"`` and ``"m"`` on a WebSocket at any path."""
+    conns = _Connections(state, max_clients, "compat_clients")
 
     def answer(letter: str) -> str | None:
         f = state.frame
@@ -80,15 +113,17 @@ def make_fused_app(state: ExporterState) -> web.Application:
         return None
 
     async def handle(request: web.Request) -> web.StreamResponse:
-        ws = web.WebSocketResponse(max_msg_size=MAX_MESSAGE, heartbeat=20.0)
-        if not ws.can_prepare(request).ok:
-            return json_error(400, "this port speaks WebSocket: connect and send 's' or 'm'")
-        await ws.prepare(request)
-        state.stats.count("compat_clients")
-        await _poll_loop(ws, state, answer)
+        ws = await conns.accept(request, "'s' or 'm'")
+        if not isinstance(ws, web.WebSocketResponse):
+            return ws
+        try:
+            await _poll_loop(ws, state, answer)
+        finally:
+            conns.open.discard(ws)
         return ws
 
     app = web.Application()
+    app.on_shutdown.append(conns.close_all)
     app.router.add_get("/{tail:.*}", handle)
     return app
 
@@ -136,9 +171,10 @@ def _sensor_markers(state: ExporterState, sensor: str, letter: str) -> str:
         return _dumps(error_reply(f"sensor {sensor!r} sent malformed markers: {exc}", letter))
 
 
-def make_sensor_app(state: ExporterState) -> web.Application:
+def make_sensor_app(state: ExporterState, max_clients: int = 256) -> web.Application:
     """The per-sensor compat port: ``/sensor/<id>`` or ``/?sensor=<id>``."""
     images = ImageFeeds(state)
+    conns = _Connections(state, max_clients, "sensor_clients")
 
     def answer(sensor: str, letter: str, wants_images: list[bool]) -> str | None:
         if letter == "s":
@@ -163,15 +199,14 @@ def make_sensor_app(state: ExporterState) -> web.Application:
             validate_id("sensor", sensor)
         except ValueError as exc:
             return json_error(400, str(exc))
-        ws = web.WebSocketResponse(max_msg_size=MAX_MESSAGE, heartbeat=20.0)
-        if not ws.can_prepare(request).ok:
-            return json_error(400, "this port speaks WebSocket: connect and send 's'")
-        await ws.prepare(request)
-        state.stats.count("sensor_clients")
+        ws = await conns.accept(request, "'s'")
+        if not isinstance(ws, web.WebSocketResponse):
+            return ws
         wants_images = [False]
         try:
             await _poll_loop(ws, state, lambda letter: answer(sensor, letter, wants_images))
         finally:
+            conns.open.discard(ws)
             if wants_images[0]:
                 images.release(sensor)
         return ws
@@ -180,6 +215,7 @@ def make_sensor_app(state: ExporterState) -> web.Application:
         images.close()
 
     app = web.Application()
+    app.on_shutdown.append(conns.close_all)
     app.on_cleanup.append(close_images)
     app.router.add_get("/sensor/{sensor}", handle)
     app.router.add_get("/", handle)

@@ -37,20 +37,33 @@ ROUTE_HOOKS: list[RouteHook] = [
 Handler = Callable[[web.Request], Awaitable[web.StreamResponse]]
 
 
-@web.middleware
-async def json_errors(request: web.Request, handler: Handler) -> web.StreamResponse:
-    """HTTP errors as JSON ``{"error": ...}`` (an error that already is JSON passes)."""
-    try:
-        return await handler(request)
-    except web.HTTPException as exc:
-        if exc.content_type == "application/json" or exc.status < 400:
-            raise
-        if exc.status == 404:
-            return json_error(404, f"no such resource: {request.path[:200]}")
-        if exc.status == 405:
-            where = request.path[:200]
-            return json_error(405, f"method {request.method} is not allowed on {where}")
-        return json_error(exc.status, exc.reason)
+def json_errors(state: ExporterState) -> Callable:
+    """The middleware that turns every error into JSON ``{"error": ...}``: HTTP errors with
+    their status (one that already is JSON passes), a handler's bug into a 500 that is counted
+    in ``errors`` and logged (the first few in full): the server keeps serving."""
+    logged = [0]
+
+    @web.middleware
+    async def middleware(request: web.Request, handler: Handler) -> web.StreamResponse:
+        try:
+            return await handler(request)
+        except web.HTTPException as exc:
+            if exc.content_type == "application/json" or exc.status < 400:
+                raise
+            if exc.status == 404:
+                return json_error(404, f"no such resource: {request.path[:200]}")
+            if exc.status == 405:
+                where = request.path[:200]
+                return json_error(405, f"method {request.method} is not allowed on {where}")
+            return json_error(exc.status, exc.reason)
+        except Exception as exc:
+            state.stats.count("errors")
+            if logged[0] < 5:
+                logged[0] += 1
+                state.log.exception("%s %s failed", request.method, request.path[:200])
+            return json_error(500, f"internal error on {request.path[:200]}: {exc!r:.200}")
+
+    return middleware
 
 
 def add_static_routes(app: web.Application, static_dir: Path = STATIC_DIR) -> None:
@@ -73,7 +86,7 @@ def add_static_routes(app: web.Application, static_dir: Path = STATIC_DIR) -> No
 
 def make_app(state: ExporterState, static_dir: Path = STATIC_DIR) -> web.Application:
     """The HTTP app: every hook's routes, then the viewer's files."""
-    app = web.Application(middlewares=[json_errors], client_max_size=64 * 1024)
+    app = web.Application(middlewares=[json_errors(state)], client_max_size=64 * 1024)
     for hook in ROUTE_HOOKS:
         hook(app, state)
     add_static_routes(app, static_dir)

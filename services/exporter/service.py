@@ -54,7 +54,7 @@ class ExporterConfig:
     (the original's 82). sensor_port: the compatible per-sensor WebSocket (the original's 81).
     http_port: REST ``/api/v1``, the v1 stream, ``GET /frame`` and the viewer.
     compat, sensor_ws, http: each server on or off (``--no-compat``, ``--no-sensor-ws``,
-    ``--no-http``). max_clients: stream clients at most (more are refused with 503).
+    ``--no-http``). max_clients: WebSocket connections at most per port (more: 503).
     captures: BVH / JSON captures on or off (``--no-captures``); capture_dir: where they are
     written (``--capture-dir``, relative to the working directory).
     udp_targets: HOST:PORT targets of the OpenPTrack-style UDP JSON (none: off); udp_mtu: its
@@ -179,8 +179,20 @@ async def main(ctx: ServiceContext, cfg: ExporterConfig) -> None:
             for name in out.stats():
                 ctx.stats.gauge(f"{out.name}_{name}", partial(_stat, out, name))
         servers = (
-            (cfg.compat, make_fused_app, cfg.fusionkit_port, "--fusionkit-port", "--no-compat"),
-            (cfg.sensor_ws, make_sensor_app, cfg.sensor_port, "--sensor-port", "--no-sensor-ws"),
+            (
+                cfg.compat,
+                partial(make_fused_app, max_clients=cfg.max_clients),
+                cfg.fusionkit_port,
+                "--fusionkit-port",
+                "--no-compat",
+            ),
+            (
+                cfg.sensor_ws,
+                partial(make_sensor_app, max_clients=cfg.max_clients),
+                cfg.sensor_port,
+                "--sensor-port",
+                "--no-sensor-ws",
+            ),
             (cfg.http, make_app, cfg.http_port, "--http-port", "--no-http"),
         )
         for use, make, port, flag, off in servers:
@@ -223,7 +235,7 @@ def _spawn_views(ctx: ServiceContext, state: ExporterState, stats, latched, mark
         return lambda msg: setattr(state, name, msg)
 
     ctx.spawn(follow(stats, ServiceStatsMsg.decode, state.on_stats), "stats-view")
-    ctx.spawn(follow(markers, FusedMarkersMsg.decode, set_attr("fused_markers")), "markers-view")
+    ctx.spawn(follow(markers, FusedMarkersMsg.decode, state.on_fused_markers), "markers-view")
     ctx.spawn(
         follow(latched["rigid"], RigidBodyMsg.decode, state.on_rigid_body), "rigid-bodies-view"
     )
@@ -292,7 +304,9 @@ def add_arguments(parser) -> None:
     g.add_argument(
         "--http-port", type=int, metavar="PORT", help="REST, v1 stream and viewer (8083)"
     )
-    g.add_argument("--max-clients", type=int, metavar="N", help="v1 stream clients at most (256)")
+    g.add_argument(
+        "--max-clients", type=int, metavar="N", help="WebSocket connections per port at most (256)"
+    )
     g.add_argument("--capture-dir", metavar="DIR", help="where captures are written (captures)")
     outputs_udp.add_arguments(g)
     outputs_vmc.add_arguments(g)

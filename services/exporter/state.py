@@ -74,8 +74,8 @@ class ExporterState:
     bodies: dict[str, RawFrame] = field(default_factory=dict)
     rated: dict[str, RawFrame] = field(default_factory=dict)
     sensor_markers: dict[str, RawFrame] = field(default_factory=dict)
-    fused_markers: FusedMarkersMsg | None = None
-    rigid_bodies: dict[str, RigidBodyMsg] = field(default_factory=dict)
+    fused_markers: tuple[FusedMarkersMsg, ...] = ()  # the two newest
+    rigid_bodies: dict[str, tuple[RigidBodyMsg, ...]] = field(default_factory=dict)
     registration_state: RegistrationStateMsg | None = None
     registrations: dict[str, RegistrationMsg] = field(default_factory=dict)
     service_stats: dict[tuple[str, str], ServiceStatsMsg] = field(default_factory=dict)
@@ -120,24 +120,30 @@ class ExporterState:
         return frame_v1(frame, select, self.markers_for(frame), self.rigid_bodies_for(frame))
 
     def markers_for(self, frame: FusedFrameMsg | None) -> list[Marker]:
-        """The fused markers to show with ``frame``: those of its tick, or of the tick before
-        (markers and frame travel on separate keys; either may arrive first); none when the
-        newest are older (a fuser that stopped tracking markers)."""
-        m = self.fused_markers
-        if frame is None or m is None or not 0 <= frame.seq - m.seq <= STALE_TICKS:
-            return []
-        return fused_markers(m)
+        """The fused markers to show with ``frame``: those of its tick, else of the nearest
+        tick at most STALE_TICKS away (markers and frame travel on separate keys: either may
+        arrive first); none when there are only older ones (no marker tracked lately)."""
+        m = _nearest(frame, *self.fused_markers)
+        return [] if m is None else fused_markers(m)
 
     def rigid_bodies_for(self, frame: FusedFrameMsg | None) -> list[RigidBody]:
-        """The rigid bodies found at ``frame``'s tick or the one before, by name (a body's key
-        is latched: one not found lately is left out, not shown at its last pose)."""
-        if frame is None:
-            return []
-        return [
-            rigid_body(b)
-            for _name, b in sorted(self.rigid_bodies.items())
-            if 0 <= frame.seq - b.seq <= STALE_TICKS
-        ]
+        """The rigid bodies found at ``frame``'s tick (or the nearest at most STALE_TICKS away),
+        by name; a body not found lately is left out, not shown at its last pose."""
+        out = []
+        for _name, poses in sorted(self.rigid_bodies.items()):
+            b = _nearest(frame, *poses)
+            if b is not None:
+                out.append(rigid_body(b))
+        return out
+
+    def on_fused_markers(self, msg: FusedMarkersMsg) -> None:
+        self.fused_markers = (msg, *self.fused_markers[:1])
+
+    def on_rigid_body(self, msg: RigidBodyMsg) -> None:
+        """A rigid body's newest pose (the two newest kept; at most MAX_RIGID_BODIES names)."""
+        old = self.rigid_bodies.get(msg.name)
+        if old is not None or len(self.rigid_bodies) < MAX_RIGID_BODIES:
+            self.rigid_bodies[msg.name] = (msg, *(old or ())[:1])
 
     # -- the rest of the mesh ---------------------------------------------------------------
 
@@ -154,11 +160,6 @@ class ExporterState:
         self.registration_state = msg
         for reg in msg.sensors:
             self.registrations[reg.sensor_id] = reg
-
-    def on_rigid_body(self, msg: RigidBodyMsg) -> None:
-        """A rigid body's newest pose (at most MAX_RIGID_BODIES names are kept)."""
-        if msg.name in self.rigid_bodies or len(self.rigid_bodies) < MAX_RIGID_BODIES:
-            self.rigid_bodies[msg.name] = msg
 
     def on_stats(self, msg: ServiceStatsMsg) -> None:
         self.service_stats[(msg.service, msg.instance)] = msg
@@ -193,3 +194,12 @@ class ExporterState:
             for k, v in o.stats().items():
                 out[f"{o.name}_{k}"] = v
         return out
+
+
+def _nearest(frame: FusedFrameMsg | None, *msgs: Any) -> Any:
+    """Of messages with a ``seq``, the one of ``frame``'s tick, else the nearest at most
+    STALE_TICKS ticks away (None: none is)."""
+    if frame is None:
+        return None
+    near = [m for m in msgs if abs(frame.seq - m.seq) <= STALE_TICKS]
+    return min(near, key=lambda m: abs(frame.seq - m.seq), default=None)

@@ -453,3 +453,53 @@ def test_a_port_in_use_names_the_port_and_the_flag():
 
     port, message = run(bind_twice())
     assert f"127.0.0.1:{port}" in message and "--http-port" in message and "--no-http" in message
+
+
+def test_each_port_takes_at_most_max_clients_connections():
+    """No mesh needed: the servers on a state that has no frames yet."""
+    import logging
+
+    from fusionkit.mesh.keys import KeySpace
+    from fusionkit.mesh.stats import ServiceStats
+    from fusionkit_services.exporter.compat_ws import make_fused_app, make_sensor_app
+    from fusionkit_services.exporter.http_app import make_app
+    from fusionkit_services.exporter.state import ExporterState
+    from fusionkit_services.exporter.stream import StreamHub
+
+    async def over_the_limit():
+        state = ExporterState(KeySpace(), None, ServiceStats("exporter", "t"), logging.getLogger())
+        state.outputs = [StreamHub(state, max_clients=1)]
+        apps = {
+            "/": make_fused_app(state, max_clients=1),
+            f"/sensor/{SENSOR}": make_sensor_app(state, max_clients=1),
+            "/api/v1/stream": make_app(state),
+        }
+        runners, statuses = [], {}
+        try:
+            async with aiohttp.ClientSession() as http:
+                for path, app in apps.items():
+                    port = free_port()
+                    runners.append(await _listen(app, "127.0.0.1", port, "--x", "--no-x"))
+                    url = f"ws://127.0.0.1:{port}{path}"
+                    async with http.ws_connect(url) as first:
+                        with pytest.raises(aiohttp.WSServerHandshakeError) as err:
+                            await http.ws_connect(url)
+                        statuses[path] = err.value.status
+                        if path != "/api/v1/stream":  # (no frame to push here)
+                            await first.send_str("s")
+                            statuses[path + " first"] = (await first.receive()).type
+                    # the first has gone: there is room again
+                    async with http.ws_connect(url) as again:
+                        statuses[path + " again"] = again.closed
+        finally:
+            for runner in runners:
+                await runner.cleanup()
+        return statuses, state.stats.counters()
+
+    # a hang guard, not a speed claim
+    statuses, counters = run(asyncio.wait_for(over_the_limit(), 60))
+    for path in ("/", f"/sensor/{SENSOR}", "/api/v1/stream"):
+        assert statuses[path] == 503, (path, statuses)
+        assert statuses[path + " again"] is False
+    assert statuses["/ first"] == aiohttp.WSMsgType.TEXT  # the first one is still served
+    assert counters["refused"] == 2
