@@ -91,7 +91,10 @@ class PatchSpec:
 def default_props(n_people: int = 1) -> tuple[PropSpec, ...]:
     """Three props: a 3-marker wand in the first person's right hand, a 4-marker tool in the
     left hand of the second person (the first when alone) and a 5-marker headset on the head of
-    the first person. Every pair of markers of a prop is a distinct distance (> 1.5 cm apart)."""
+    the first person. Every two connections (marker pairs) of a prop differ in length by more
+    than 1.5 cm, and no three markers of one prop form another's triangle: the rigid-body
+    rules of :mod:`fusionkit.markers.rigid` at its default threshold (the tool and headset
+    layouts from ``random_definition``)."""
     other = 1 if n_people > 1 else 0
     wand = PropSpec(
         "wand",
@@ -103,7 +106,12 @@ def default_props(n_people: int = 1) -> tuple[PropSpec, ...]:
     )
     tool = PropSpec(
         "tool",
-        ((0.0, 0.0, 0.0), (0.11, 0.0, 0.0), (0.0, 0.07, 0.02), (0.04, 0.02, 0.15)),
+        (
+            (0.044, 0.097, -0.008),
+            (-0.068, -0.048, 0.013),
+            (-0.02, -0.043, 0.017),
+            (0.044, -0.006, -0.023),
+        ),
         (0.02, 0.02, 0.02, 0.025),
         person=other,
         joint=int(J.HandLeft),
@@ -112,11 +120,11 @@ def default_props(n_people: int = 1) -> tuple[PropSpec, ...]:
     headset = PropSpec(
         "headset",
         (
-            (0.0, 0.0, 0.0),
-            (0.09, 0.02, 0.0),
-            (-0.06, 0.03, 0.0),
-            (0.0, 0.10, -0.04),
-            (0.03, -0.04, 0.05),
+            (-0.01, -0.027, -0.041),
+            (0.009, -0.036, -0.068),
+            (0.046, 0.045, 0.114),
+            (-0.11, -0.03, -0.057),
+            (0.065, 0.048, 0.052),
         ),
         (0.015, 0.015, 0.015, 0.02, 0.015),
         person=0,
