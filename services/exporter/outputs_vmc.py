@@ -6,9 +6,9 @@ the avatar follows one person (:class:`Driver`): the lowest user id present when
 driver, kept while that id is present; when it disappears, the user nearest to where it was
 last (within :data:`SAME_PERSON_M`: the same person under a new id, as the fuser gives after
 an occlusion) takes over, else again the lowest id present. A frame without a driver sends
-only ``/VMC/Ext/OK`` 0 and ``/VMC/Ext/T``. The avatar stands on the floor: ``floor_y`` gives
-its height in the main sensor's frame (e.g. -0.8 for a sensor 0.8 m above it); without it
-the floor is estimated from the driver's feet (:class:`FloorEstimate`). The
+only ``/VMC/Ext/OK`` 0 and ``/VMC/Ext/T``. The avatar stands on the floor: ``--vmc-floor-y M``
+gives its height in the main sensor's frame (e.g. -0.8 for a sensor 0.8 m above it); without
+it the floor is estimated from the driver's feet (:class:`FloorEstimate`). The
 messages and bones are :mod:`fusionkit.export.vmc`'s and :mod:`fusionkit.export.humanoid`'s;
 the datagrams are OSC bundles built with python-osc, at most ``--vmc-max-bytes`` (1472) each.
 
@@ -101,6 +101,12 @@ def add_arguments(group: argparse._ArgumentGroup) -> None:
         help="the fused user who drives the avatar (the lowest id present)",
     )
     group.add_argument(
+        "--vmc-floor-y",
+        type=float,
+        metavar="M",
+        help="the floor's height in the main sensor's frame, e.g. -0.8 (estimated from the feet)",
+    )
+    group.add_argument(
         "--vmc-max-bytes",
         type=int,
         metavar="BYTES",
@@ -116,6 +122,7 @@ def flags(args: argparse.Namespace) -> dict[str, Any]:
         "vmc_target": args.vmc_target,
         "vmc_user": args.vmc_user,
         "vmc_max_bytes": args.vmc_max_bytes,
+        "vmc_floor_y": args.vmc_floor_y,
     }
 
 

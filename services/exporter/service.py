@@ -60,7 +60,8 @@ class ExporterConfig:
     udp_targets: HOST:PORT targets of the OpenPTrack-style UDP JSON (none: off); udp_mtu: its
     datagrams' payload at most; udp_joints: "opt" or "kinect" names (outputs_udp.py). vmc: the
     VMC avatar output on or off; vmc_target: its Marionette; vmc_user: the driving user (None:
-    the lowest id present); vmc_max_bytes: each bundle at most (outputs_vmc.py).
+    the lowest id present); vmc_max_bytes: each bundle at most; vmc_floor_y: the floor's height
+    in the main sensor's frame (None: estimated from the feet) (outputs_vmc.py).
     """
 
     bind: str = "127.0.0.1"
@@ -80,6 +81,7 @@ class ExporterConfig:
     vmc_target: str = outputs_vmc.DEFAULT_VMC_TARGET
     vmc_user: int | None = None
     vmc_max_bytes: int = outputs_vmc.DEFAULT_MAX_BYTES
+    vmc_floor_y: float | None = None
 
     def __post_init__(self) -> None:
         try:
@@ -96,7 +98,9 @@ class ExporterConfig:
         if not 1 <= self.max_clients <= 10_000:
             raise ValueError(f"max_clients: expected 1..10000, got {self.max_clients}")
         outputs_udp.check_options(self.udp_targets, self.udp_mtu, self.udp_joints)
-        outputs_vmc.check_options(self.vmc_target, self.vmc_user, self.vmc_max_bytes)
+        outputs_vmc.check_options(
+            self.vmc_target, self.vmc_user, self.vmc_max_bytes, self.vmc_floor_y
+        )
 
     def _servers(self) -> list[tuple[int, bool]]:
         return [
@@ -118,7 +122,9 @@ def build_outputs(cfg: ExporterConfig, state: ExporterState) -> list[Output]:
         outputs.append(outputs_udp.UdpOutput(targets, cfg.udp_mtu, cfg.udp_joints))
     if cfg.vmc:
         target = outputs_vmc.check_options(cfg.vmc_target, cfg.vmc_user, cfg.vmc_max_bytes)
-        outputs.append(outputs_vmc.VmcOutput(target, cfg.vmc_user, cfg.vmc_max_bytes))
+        outputs.append(
+            outputs_vmc.VmcOutput(target, cfg.vmc_user, cfg.vmc_max_bytes, cfg.vmc_floor_y)
+        )
     return outputs
 
 
