@@ -5,16 +5,18 @@ A capture is a folder ``<capture dir>/<name>/``:
 
 * ``capture.json``: the manifest (written atomically at the start and at the stop): name,
   state (``recording``, ``finished``, ``interrupted`` once repaired after a kill, ``failed``),
-  start and stop times, frames, duration, and per user its BVH file, first ``seq`` and frames.
+  start and stop times, frames, duration, and per user its BVH file, first ``seq``, first frame
+  on the time line and frames.
 * ``frames.jsonl``: every fused frame received, as v1 JSON lines (fusionkit.export.capture_json).
 * ``user-<id>.bvh``: one per user (fusionkit.export.bvh_writer), from the frame the user first
   appears in, created by the first write after ``length_window_s`` of the user's frames. Its
   bone lengths are the median over the user's frames so far (the registered ones once there
   are ``length_window_s`` of them; at most :data:`MAX_LENGTH_FRAMES`), the header rewritten
-  with them at every write (the rotations do not depend on them). On the
-  capture's time line: a frame the exporter missed (a ``seq`` gap, at most
+  with them at every write (the rotations do not depend on them). The files share the
+  capture's time line (:class:`fusionkit.export.take.TimeLine`, by fused time): a tick the
+  fuser skipped or a frame the exporter missed (whole periods, at most
   :data:`MAX_FILL_FRAMES`) and a frame without the user repeat the user's last pose (counted),
-  so frame ``k`` of the file is always ``first_seq + k``.
+  so frame ``k`` of a user's file is the time line's frame ``first_frame + k``.
 
 Every :meth:`CaptureFiles.write` appends whole lines (one ``pwrite`` per file), then rewrites
 each BVH's header in place (one ``pwrite``: its size never changes, the ``Frames:`` field is
@@ -50,6 +52,7 @@ from fusionkit.export.bvh_writer import (
 )
 from fusionkit.export.capture_json import capture_header, frame_line
 from fusionkit.export.frame_v1 import Marker, RigidBody
+from fusionkit.export.take import MAX_FILL_FRAMES, TimeLine
 from fusionkit.mesh.messages import FusedFrameMsg
 from fusionkit.skeleton import JOINT_COUNT
 
@@ -64,9 +67,6 @@ __all__ = [
 
 MANIFEST = "capture.json"
 FRAMES_FILE = "frames.jsonl"
-#: The longest seq gap filled with held poses (10 s at 30 Hz); a longer one (a fuser that
-#: restarted) is not filled.
-MAX_FILL_FRAMES = 300
 _NAN_POSE = np.full((JOINT_COUNT, 3), np.nan)
 #: The markers and rigid bodies that go with a frame (fusionkit.export.frame_v1).
 Extras = tuple[Sequence[Marker], Sequence[RigidBody]]
@@ -112,6 +112,7 @@ class _UserTrack:
 
     user_id: int
     first_seq: int
+    first_frame: int  # its frame 0 on the capture's time line
     batch: list[np.ndarray] = field(default_factory=list)  # this write's poses
     pending: list[np.ndarray] = field(default_factory=list)  # poses before the window filled
     lengths: list[np.ndarray] = field(default_factory=list)  # (25,) per frame with the user
@@ -122,7 +123,7 @@ class _UserTrack:
     frame_time_s: float = 0.0
     frames: int = 0  # motion lines made (the Frames: count once flushed)
     written: int = 0  # motion lines on disk
-    held: int = 0  # frames that repeat the last pose (user absent, or a seq gap)
+    held: int = 0  # frames that repeat the last pose (user absent, or filled)
     text: list[str] = field(default_factory=list)  # motion lines of the batch being written
 
     def add(self, positions: np.ndarray, registered: bool) -> None:
@@ -133,7 +134,7 @@ class _UserTrack:
             self.registered.append(registered)
 
     def repeat(self, n: int) -> None:
-        """``n`` frames holding the last pose (a seq gap)."""
+        """``n`` frames holding the last pose (frames missing from the time line)."""
         self.batch.extend([_NAN_POSE] * n)
         self.held += n
 
@@ -193,6 +194,7 @@ class _UserTrack:
             "user_id": self.user_id,
             "bvh": _bvh_file(self.user_id) if self.file is not None else None,
             "first_seq": self.first_seq,
+            "first_frame": self.first_frame,
             "frames": self.written,
             "held_frames": self.held,
         }
@@ -227,7 +229,7 @@ class CaptureFiles:
         self.frames_filled = 0
         self.first_t_ns: int | None = None
         self.last_t_ns: int | None = None
-        self._last_seq: int | None = None
+        self._line: TimeLine | None = None  # the BVH files' time line
         self._tracks: dict[int, _UserTrack] = {}
         self._json: _AppendFile | None = None
         self._write_manifest()
@@ -249,16 +251,16 @@ class CaptureFiles:
         window = max(1, round(self.length_window_s * rate))
         lines = []
         for i, frame in enumerate(frames):
-            gap = 0 if self._last_seq is None else frame.seq - self._last_seq - 1
-            if 0 < gap <= MAX_FILL_FRAMES:  # frames the exporter missed: hold the poses
-                self.frames_filled += gap
-                for track in self._tracks.values():
-                    track.repeat(gap)
-            self._last_seq = frame.seq
+            if self._line is None:
+                self._line = TimeLine(rate)
+            missing = self._line.place(frame.t_ns)  # ticks skipped or frames missed: held
+            self.frames_filled += missing
+            for track in self._tracks.values():
+                track.repeat(missing)
             present = {u.user_id: u for u in frame.users}
             for uid in present:
                 if uid not in self._tracks and (self.users is None or uid in self.users):
-                    self._tracks[uid] = _UserTrack(uid, frame.seq)
+                    self._tracks[uid] = _UserTrack(uid, frame.seq, self._line.length - 1)
             for uid, track in self._tracks.items():
                 user = present.get(uid)
                 if user is None:

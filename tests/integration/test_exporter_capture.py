@@ -82,23 +82,22 @@ def test_capture_over_rest_writes_json_and_a_bvh_per_user(mesh, root):
     assert stopped["duration_s"] == pytest.approx(cap.duration_s, abs=1e-3)
     assert stopped["duration_s"] >= 45 / 30.0
     assert read_manifest(folder)["frames"] == stopped["frames"]
-    by_seq = {f["seq"]: f for f in cap.frames}
     for user in stopped["users"]:
         uid = user["user_id"]
         motion = read_bvh(folder / user["bvh"])
         assert motion.n_frames == user["frames"]
         assert motion.frame_time == pytest.approx(1 / 30.0)
+        # one BVH frame per period of fused time from the user's first frame (the feeder's
+        # times are its wall clock: a late put is a missed period, held)
+        with_user = [f for f in cap.frames if f["seq"] >= user["first_seq"]]
+        assert motion.n_frames >= len(with_user)
         idx = [motion.names.index(n) for n in JOINT_NAMES]
         P = motion.global_positions()[:, idx]
-        for k in range(motion.n_frames):
-            frame = by_seq.get(user["first_seq"] + k)
-            if frame is None:  # a frame the exporter missed: held, not in the JSON
-                continue
-            X = _positions(frame, uid)
-            ok = np.isfinite(X).all(-1)
-            assert np.abs(P[k][ok] - X[ok]).max() < 1e-3, (uid, k)
-            if uid == 3:
-                assert not ok[list(MISSING)].any()
+        X = _positions(with_user[0], uid)  # the feeder's users stand still
+        ok = np.isfinite(X).all(-1)
+        assert np.abs(P[:, ok] - X[ok]).max() < 1e-3, uid
+        if uid == 3:
+            assert not ok[list(MISSING)].any()
     assert {u["user_id"] for u in stopped["users"]} == {1, 3}
 
 

@@ -44,8 +44,11 @@ def _walk(n: int) -> np.ndarray:
     return X - (0.0, 0.8, -2.5) - X[0, 0] * (1, 0, 1)  # in front of a camera 0.8 m up
 
 
+T0_NS = time.time_ns()
+
+
 def _frame(seq: int, positions: np.ndarray) -> FusedFrameMsg:
-    t_ns = time.time_ns()
+    t_ns = T0_NS + round(seq * 1e9 / RATE_HZ)  # the fuser's fused times: its tick schedule
     user = FusedUserMsg(
         USER,
         t_ns,
