@@ -116,8 +116,10 @@ def build_outputs(cfg: ExporterConfig, state: ExporterState) -> list[Output]:
     if cfg.http:
         outputs.append(StreamHub(state, cfg.max_clients))
     if cfg.captures:
-        # the JSON holds the markers and rigid bodies that go with each frame
-        extras = lambda f: (state.markers_for(f), state.rigid_bodies_for(f))  # noqa: E731
+
+        def extras(frame: FusedFrameMsg):  # the markers and rigid bodies that go with a frame
+            return state.markers_for(frame), state.rigid_bodies_for(frame)
+
         outputs.append(CaptureOutput(cfg.capture_dir, log=state.log, extras=extras))
     if cfg.udp_targets:
         targets = outputs_udp.check_options(cfg.udp_targets, cfg.udp_mtu, cfg.udp_joints)
