@@ -170,7 +170,9 @@ CASES = [
 ]
 
 
-@pytest.mark.parametrize(("cls", "path", "value", "field"), CASES, ids=lambda v: str(v)[:30])
+@pytest.mark.parametrize(
+    ("cls", "path", "value", "field"), CASES, ids=[f"{c[0].__name__}-{c[3]}" for c in CASES]
+)
 def test_malformed_field_is_refused_naming_it(cls, path, value, field) -> None:
     d = wire(cls)
     if cls is FusedMarkersMsg and path[:2] == ["markers", 1]:
