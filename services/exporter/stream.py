@@ -155,4 +155,9 @@ def add_stream_routes(app: web.Application, state: ExporterState) -> None:
     if hub is None:
         return
     app[HUB] = hub
+
+    async def close_clients(_app: web.Application) -> None:
+        await hub.stop()  # the server's shutdown waits for open handlers: close them first
+
+    app.on_shutdown.append(close_clients)
     app.router.add_get("/api/v1/stream", hub.handle)
