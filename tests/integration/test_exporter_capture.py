@@ -18,7 +18,13 @@ from fusionkit.formats.bvh import BvhError, read_bvh
 from fusionkit.skeleton import JOINT_NAMES
 from fusionkit_services.exporter.capture_files import CaptureFiles, read_manifest, repair_capture
 from fusionkit_services.exporter.service import ExporterConfig
-from tests.integration.exporter_mesh import MISSING, ExporterMesh, fused_frame
+from tests.integration.exporter_mesh import (
+    FUSED_MARKERS,
+    MISSING,
+    RIGID,
+    ExporterMesh,
+    fused_frame,
+)
 from tests.integration.meshutil import async_wait_until, free_port, wait_until
 
 
@@ -82,6 +88,14 @@ def test_capture_over_rest_writes_json_and_a_bvh_per_user(mesh, root):
     assert stopped["duration_s"] == pytest.approx(cap.duration_s, abs=1e-3)
     assert stopped["duration_s"] >= 45 / 30.0
     assert read_manifest(folder)["frames"] == stopped["frames"]
+    # the fuser's markers and rigid body of each tick go with its frame (the feeder puts them
+    # just before the frame; the first frame may have come before any)
+    with_markers = [f for f in cap.frames if f["markers"]]
+    assert len(with_markers) >= len(cap.frames) - 2
+    assert sorted(m["id"] for m in with_markers[-1]["markers"]) == sorted(
+        m[0] for m in FUSED_MARKERS
+    )
+    assert [b["name"] for b in with_markers[-1]["rigid_bodies"]] == [RIGID]
     for user in stopped["users"]:
         uid = user["user_id"]
         motion = read_bvh(folder / user["bvh"])
