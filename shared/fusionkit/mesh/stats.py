@@ -9,6 +9,7 @@ published its result, kept over a sliding window of the last ``window`` measurem
 
 from __future__ import annotations
 
+import logging
 import time
 from collections import Counter, deque
 from collections.abc import Callable
@@ -16,6 +17,8 @@ from collections.abc import Callable
 import numpy as np
 
 __all__ = ["STANDARD_COUNTERS", "LatencyWindow", "ServiceStats"]
+
+log = logging.getLogger(__name__)
 
 STANDARD_COUNTERS = ("messages_in", "messages_out", "dropped", "decode_errors", "errors")
 
@@ -53,6 +56,7 @@ class ServiceStats:
         self._t_start_ns = clock()
         self._counts: Counter[str] = Counter({name: 0 for name in STANDARD_COUNTERS})
         self._gauges: list[tuple[str, Callable[[], int]]] = []
+        self._bad_gauges: set[str] = set()
         self.latency = LatencyWindow()
 
     def count(self, name: str, n: int = 1) -> None:
@@ -62,9 +66,22 @@ class ServiceStats:
         self._gauges.append((name, read))
 
     def counters(self) -> dict[str, int]:
+        """Every counter, the gauges read now. A gauge that raises or reads negative (a bug
+        in what it reads) is left out and counted in ``gauge_errors``, with its first failure
+        logged: a bad figure must not stop the stats, let alone the service."""
         out = dict(self._counts)
         for name, read in self._gauges:
-            out[name] = out.get(name, 0) + int(read())
+            try:
+                value = int(read())
+                if value < 0:
+                    raise ValueError(f"negative value {value}")
+            except Exception as exc:
+                out["gauge_errors"] = out.get("gauge_errors", 0) + 1
+                if name not in self._bad_gauges:
+                    self._bad_gauges.add(name)
+                    log.error("stats gauge %s of %s/%s: %r", name, self.service, self.instance, exc)
+                continue
+            out[name] = out.get(name, 0) + value
         return out
 
     def snapshot(self):
