@@ -6,9 +6,11 @@
    a bare ``cv2.convertScaleAbs`` + ``cv2.threshold`` + ``cv2.connectedComponentsWithStats``.
    Wall time per frame and the thread's CPU time (the machine is shared: CPU time is what a
    frame costs, wall time what it cost in this run's contention).
-2. **transport**: an ``ImageFrameMsg`` (IR + depth, 848 kB) encoded, put on a Zenoh publisher,
+2. **transport**: an ``ImageFrameMsg`` (IR + depth, 868 kB) encoded, put on a Zenoh publisher,
    received by a subscriber of a second session on loopback and decoded, beside a bare put of
-   the same bytes between the same sessions; and what zlib (level 1) would make of it.
+   the same bytes between the same sessions; again with the publisher on
+   ``deploy/zenoh/capture-host.json5`` (the access-control rule that keeps images on the host);
+   and what zlib (level 1) would make of it.
 3. **image generation**: ``MarkerRigSim`` (4 sensors, 2 people, 3 props, strays, a patch)
    producing every sensor's frames at 30 fps: CPU seconds per simulated second (below 1.0: one
    core keeps up in real time) and the wall-clock factor.
@@ -27,7 +29,9 @@ import zlib
 
 import cv2
 import numpy as np
+import zenoh
 from benchutil import (
+    ROOT,
     LoadMeter,
     add_output_args,
     output_paths,
@@ -109,7 +113,15 @@ def bench_extraction(n_frames: int, repeat: int) -> dict:
     return out
 
 
-async def _transport(n_frames: int) -> dict:
+PEER = str(ROOT / "deploy" / "zenoh" / "peer.json5")
+CAPTURE_HOST = str(ROOT / "deploy" / "zenoh" / "capture-host.json5")
+IMAGE_KEY = "fusionkit/sensors/kinect-0/images"
+
+
+async def _transport(n_frames: int, config: str | None = None) -> dict:
+    """Per frame: message vs bare put of the same bytes; ``config``: the publishing session's
+    Zenoh config file (deploy/zenoh/peer.json5, capture-host.json5: the same plus the
+    access-control rule on the images), None: Zenoh's defaults."""
     sensor = default_rig(4, 1).sensors[0]
     imager = SensorImager(sensor.intrinsics, sensor.cam2world, seed=2)
     ir, depth = imager.render(np.array([[0.1, 0.0, 2.0, 0.02], [-0.3, 0.2, 3.0, 0.015]]))[:2]
@@ -117,7 +129,7 @@ async def _transport(n_frames: int) -> dict:
         s.bind(("127.0.0.1", 0))
         port = s.getsockname()[1]
     seed = f"tcp/127.0.0.1:{port}"
-    a = await open_session(MeshSettings(listen=(seed,), multicast=False))
+    a = await open_session(MeshSettings(listen=(seed,), multicast=False, config_file=config))
     b = await open_session(
         MeshSettings(listen=("tcp/127.0.0.1:0",), connect=(seed,), multicast=False)
     )
@@ -130,14 +142,21 @@ async def _transport(n_frames: int) -> dict:
             box["t"] = time.perf_counter_ns()
             got.set()
 
-        sub = b.declare_subscriber("bench/markers/images", on_sample)
-        pub = a.declare_publisher("bench/markers/images")
+        sub = b.declare_subscriber(IMAGE_KEY, on_sample)
+        # BLOCK: every frame is awaited here; the services' stream publishers drop instead
+        pub = a.declare_publisher(IMAGE_KEY, congestion_control=zenoh.CongestionControl.BLOCK)
         for _ in range(200):  # wait for the subscription to reach the publisher
             if pub.matching_status.matching:
                 break
             await asyncio.sleep(0.02)
         results: dict[str, list[int]] = {"message": [], "bare": [], "encode": [], "decode": []}
         raw = ImageFrameMsg("kinect-0", 0, 0, ir, depth).encode()
+        # warm up: matching can be reported a moment before the route carries a frame
+        for _ in range(50):
+            got.clear()
+            pub.put(raw)
+            if got.wait(0.1):
+                break
         for i in range(n_frames):
             for kind in ("message", "bare"):
                 got.clear()
@@ -150,7 +169,7 @@ async def _transport(n_frames: int) -> dict:
                     payload = raw
                 pub.put(payload)
                 if not got.wait(5.0):
-                    raise RuntimeError("a frame was lost on loopback")
+                    raise RuntimeError(f"frame {i} ({kind}) was lost on loopback")
                 if kind == "message":
                     t_dec = time.perf_counter_ns()
                     ImageFrameMsg.decode(box["payload"])
@@ -227,7 +246,14 @@ def main() -> None:
     with LoadMeter(name="bench") as lm:
         res = result_header("bench_markers.py", "opencv-python-headless", "eclipse-zenoh")
         res["extraction"] = bench_extraction(n_frames, repeat)
-        res["transport"] = asyncio.run(_transport(20 if args.quick else 200))
+        n = 20 if args.quick else 200
+        res["transport"] = asyncio.run(_transport(n))
+        for name, config in (("peer_json5", PEER), ("capture_host_json5", CAPTURE_HOST)):
+            c = res[f"transport_{name}"] = asyncio.run(_transport(n, config))
+            progress(
+                f"transport with {name}: {c['message_ms']['p50_ms']:.2f} ms p50, bare put "
+                f"{c['bare_put_ms']['p50_ms']:.2f} ms"
+            )
         t = res["transport"]
         share = t["zlib1_bytes"] / t["payload_bytes"]
         progress(
