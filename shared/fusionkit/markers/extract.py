@@ -128,15 +128,20 @@ def _components(binary: np.ndarray) -> tuple[int, np.ndarray, np.ndarray]:
     labels = np.zeros(binary.shape, np.int32)
     all_stats: list[np.ndarray] = [np.zeros((1, 5), np.int32)]
     n = 1
-    for r0, r1 in zip(starts, ends, strict=True):
-        in_band = (ys >= r0) & (ys <= r1)
-        c0, c1 = int(xs[in_band].min()), int(xs[in_band].max())
-        crop = binary[r0 : r1 + 1, c0 : c1 + 1]
-        k, lab, st, _ = cv2.connectedComponentsWithStats(crop, connectivity=8)
+    # findNonZero lists the pixels row by row: each band is a run of them, and its columns
+    # span the run's smallest to largest x
+    first = np.searchsorted(ys, starts)
+    c0s, c1s = np.minimum.reduceat(xs, first), np.maximum.reduceat(xs, first)
+    for r0, r1, c0, c1 in zip(
+        starts.tolist(), ends.tolist(), c0s.tolist(), c1s.tolist(), strict=True
+    ):
+        k, lab, st, _ = cv2.connectedComponentsWithStats(
+            binary[r0 : r1 + 1, c0 : c1 + 1], connectivity=8
+        )
         if k <= 1:
             continue
-        lab[lab > 0] += n - 1  # renumber after the bands before
-        labels[r0 : r1 + 1, c0 : c1 + 1] = lab
+        # renumber after the bands before: lab + (n - 1) where labelled
+        labels[r0 : r1 + 1, c0 : c1 + 1] = np.where(lab > 0, lab + (n - 1), 0)
         st = np.array(st[1:])
         st[:, cv2.CC_STAT_LEFT] += c0
         st[:, cv2.CC_STAT_TOP] += r0
