@@ -231,7 +231,7 @@ async def _rest(client, http: str, n: int, t_start: int, t_end: int) -> dict:
 # -- this process ---------------------------------------------------------------------------
 
 
-def _exporter(seed: str, http_port: int) -> subprocess.Popen:
+def _exporter(seed: str, http_port: int, nice: int = 0) -> subprocess.Popen:
     argv = [
         sys.executable, "-m", "fusionkit_services.exporter", "--connect", seed,
         "--listen", "tcp/127.0.0.1:0", "--no-multicast", "--instance", "bench",
@@ -239,6 +239,8 @@ def _exporter(seed: str, http_port: int) -> subprocess.Popen:
         "--sensor-port", str(free_port()), "--max-clients", "1000",
     ]  # fmt: skip
     log = tempfile.TemporaryFile()  # noqa: SIM115 (closed with the process, by the OS)
+    if nice:  # nice(1) execs the exporter: the same pid
+        argv = ["nice", "-n", str(nice), *argv]
     proc = subprocess.Popen(argv, stdout=log, stderr=subprocess.STDOUT)
     proc.log = log  # type: ignore[attr-defined]
     url = f"http://127.0.0.1:{http_port}/api/v1/health"
@@ -315,6 +317,12 @@ def main() -> int:
     p.add_argument(
         "--procs", type=int, default=4, help="processes the fanout's clients are spread over (4)"
     )
+    p.add_argument(
+        "--exporter-nice",
+        type=int,
+        default=0,
+        help="run the exporter at this niceness (negative: before other work; needs root)",
+    )
     p.add_argument("--quick", action="store_true", help="4 s phases, 20 clients, temp dir")
     p.add_argument("--json", type=Path, help="result file (docs/bench-exporter.json)")
     a = p.parse_args()
@@ -334,9 +342,10 @@ def main() -> int:
     publisher.start()
     http_port = free_port()
     progress(f"starting the exporter (seed {seed}, http {http_port})")
-    exporter = _exporter(seed, http_port)
+    exporter = _exporter(seed, http_port, a.exporter_nice)
     http = f"http://127.0.0.1:{http_port}"
     res = {**result_header("bench_exporter.py", "aiohttp", "eclipse-zenoh", "uvloop")}
+    res["exporter_nice"] = a.exporter_nice
     base = {"seed": seed, "http": http, "duration": a.duration, "exporter_pid": exporter.pid}
     try:
         rounds = []
