@@ -37,10 +37,11 @@ from fusionkit.mesh.messages import (
     MessageError,
     RatedFrameMsg,
     RegistrationMsg,
+    fused_messages,
 )
 from fusionkit.mesh.service import ServiceContext
 from fusionkit.pipeline.placement import usable_transform
-from fusionkit.pipeline.schedule import TickSchedule, delay_ns, fuse_time_ns
+from fusionkit.pipeline.schedule import TickSchedule, fuse_time_ns
 from fusionkit.skeleton import JOINT_COUNT
 from fusionkit_services.fuser.markers import MarkerStage, default_rigid_file
 
@@ -136,33 +137,9 @@ def registration_transform(msg: RegistrationMsg) -> RigidTransform | None:
 def to_message(
     frame: FusedFrame, settings: FuserSettings, t_published_ns: int
 ) -> tuple[FusedFrameMsg, tuple[FusedUserMsg, ...]]:
-    """The core's fused frame as the wire's frame and per-user messages (the one converter)."""
-    users = tuple(
-        FusedUserMsg(
-            user_id=int(u.user_id),
-            t_ns=int(frame.t_ns),
-            seq=int(frame.seq),
-            positions=u.positions,
-            orientations=u.orientations,
-            errors_cm=u.errors_cm,
-            contributors=np.asarray(u.contributors),
-            sensors=tuple(u.sensors),
-        )
-        for u in frame.users
-    )
-    msg = FusedFrameMsg(
-        t_ns=int(frame.t_ns),
-        seq=int(frame.seq),
-        t_published_ns=int(t_published_ns),
-        delay_ns=delay_ns(settings.delay_s),
-        rate_hz=float(settings.rate_hz),
-        data_model=settings.data_model,
-        approach=settings.approach,
-        registered=bool(frame.registered),
-        sensors=tuple(frame.sensors),
-        users=users,
-    )
-    return msg, users
+    """The core's fused frame as the wire's frame and per-user messages
+    (fusionkit.mesh.messages.fused_messages, the one converter)."""
+    return fused_messages(frame, settings, t_published_ns)
 
 
 def _changes(old: dict, new: dict, at: str = "") -> list[str]:

@@ -140,40 +140,6 @@ def _cmd_list(args: argparse.Namespace) -> int:
 # -- export -----------------------------------------------------------------------------------
 
 
-def _message(frame, settings):
-    """The Fuser core's frame as the fused-frame message the fuser would publish."""
-    import numpy as np
-
-    from fusionkit.mesh.messages import FusedFrameMsg, FusedUserMsg
-    from fusionkit.pipeline.schedule import delay_ns
-
-    users = tuple(
-        FusedUserMsg(
-            int(u.user_id),
-            int(frame.t_ns),
-            int(frame.seq),
-            u.positions,
-            u.orientations,
-            u.errors_cm,
-            np.asarray(u.contributors),
-            tuple(u.sensors),
-        )
-        for u in frame.users
-    )
-    return FusedFrameMsg(
-        t_ns=int(frame.t_ns),
-        seq=int(frame.seq),
-        t_published_ns=int(frame.t_ns) + delay_ns(settings.delay_s),
-        delay_ns=delay_ns(settings.delay_s),
-        rate_hz=float(settings.rate_hz),
-        data_model=settings.data_model,
-        approach=settings.approach,
-        registered=bool(frame.registered),
-        sensors=tuple(frame.sensors),
-        users=users,
-    )
-
-
 def _arrivals(source):
     """(arrival ns, body frame) of a replay at speed 1 (every event has its due time)."""
     from fusionkit.frames import BodyFrame
@@ -201,7 +167,9 @@ def export_recording(
     from fusionkit.export.capture_json import capture_header, frame_line
     from fusionkit.export.take import UserTimelines
     from fusionkit.fusion.fuser import FuserSettings
+    from fusionkit.mesh.messages import fused_messages
     from fusionkit.pipeline.offline import fuse_frames
+    from fusionkit.pipeline.schedule import delay_ns
 
     settings = FuserSettings() if rate_hz is None else FuserSettings(rate_hz=rate_hz)
     model = load_error_model_file(Path(model_path)) if model_path else load_default_model()
@@ -218,7 +186,8 @@ def export_recording(
     first_t = last_t = None
     try:
         for frame in fuse_frames(arrivals, model, settings):
-            msg = _message(frame, settings)
+            # published one delay after the fused time, as the fuser does
+            msg = fused_messages(frame, settings, frame.t_ns + delay_ns(settings.delay_s))[0]
             timelines.add(msg)
             first_t = msg.t_ns if first_t is None else first_t
             last_t = msg.t_ns
@@ -245,7 +214,9 @@ def export_recording(
         lengths = median_bone_lengths(L[reg] if reg.sum() >= settings.rate_hz else L)
         write_atomic(path, bvh_text(X, 1.0 / settings.rate_hz, lengths).encode())
         written[uid] = str(path)
-    duration = 0.0 if first_t is None else (last_t - first_t) / 1e9 + 1.0 / settings.rate_hz
+    duration = 0.0
+    if first_t is not None and last_t is not None:
+        duration = (last_t - first_t) / 1e9 + 1.0 / settings.rate_hz
     return {
         "frames": timelines.frames,
         "duration_s": round(duration, 3),

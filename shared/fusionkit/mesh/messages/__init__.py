@@ -56,6 +56,7 @@ from fusionkit.mesh.messages.fusion import (
     FusedFrameMsg,
     FusedUserMsg,
     FuserConfigMsg,
+    fused_messages,
 )
 from fusionkit.mesh.messages.markers import MAX_MARKERS, MarkerFrameMsg, MarkerMaskMsg
 from fusionkit.mesh.messages.models import (
@@ -141,6 +142,7 @@ __all__ = [
     "ClockStatus",
     "Diversity",
     "ERROR_DECIMALS",
+    "fused_messages",
     "FusedFrameMsg",
     "FusedMarkersMsg",
     "FusedUserMsg",

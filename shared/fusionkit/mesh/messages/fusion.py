@@ -27,7 +27,7 @@ from __future__ import annotations
 import re
 from collections.abc import Mapping
 from dataclasses import dataclass
-from typing import Any, ClassVar, Self
+from typing import TYPE_CHECKING, Any, ClassVar, Self
 
 import numpy as np
 
@@ -35,7 +35,11 @@ from fusionkit.formats.recording import POSITION_DECIMALS, QUAT_DECIMALS
 from fusionkit.fusion.settings import APPROACHES, DATA_MODELS
 from fusionkit.mesh.messages import wire
 from fusionkit.mesh.messages.wire import ERROR_DECIMALS, MAX_SENSORS, SCHEMA_VERSION, MessageError
+from fusionkit.pipeline.schedule import delay_ns
 from fusionkit.skeleton import JOINT_COUNT
+
+if TYPE_CHECKING:  # the core's types, for the converter's signature only
+    from fusionkit.fusion.fuser import FusedFrame, FuserSettings
 
 #: The fuser's data models and fusion approaches: the fusion core's (FuserSettings).
 FUSION_DATA_MODELS = DATA_MODELS
@@ -272,6 +276,40 @@ class FusedFrameMsg(wire.Wire):
             sensors=_sensor_ids(wire.req(d, "sensors"), "sensors"),
             users=tuple(users),
         )
+
+
+def fused_messages(
+    frame: FusedFrame, settings: FuserSettings, t_published_ns: int
+) -> tuple[FusedFrameMsg, tuple[FusedUserMsg, ...]]:
+    """The Fuser core's fused frame as the wire's frame and per-user messages (the one
+    converter: the fuser service publishes them, ``fusionkit export`` writes them).
+    t_published_ns: the mesh time of publication."""
+    users = tuple(
+        FusedUserMsg(
+            user_id=int(u.user_id),
+            t_ns=int(frame.t_ns),
+            seq=int(frame.seq),
+            positions=u.positions,
+            orientations=u.orientations,
+            errors_cm=u.errors_cm,
+            contributors=np.asarray(u.contributors),
+            sensors=tuple(u.sensors),
+        )
+        for u in frame.users
+    )
+    msg = FusedFrameMsg(
+        t_ns=int(frame.t_ns),
+        seq=int(frame.seq),
+        t_published_ns=int(t_published_ns),
+        delay_ns=delay_ns(settings.delay_s),
+        rate_hz=float(settings.rate_hz),
+        data_model=settings.data_model,
+        approach=settings.approach,
+        registered=bool(frame.registered),
+        sensors=tuple(frame.sensors),
+        users=users,
+    )
+    return msg, users
 
 
 def _config_value(v: Any, field: str, nested: bool) -> Any:
