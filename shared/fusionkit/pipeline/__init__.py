@@ -11,6 +11,8 @@ scheduled in one place:
   :class:`~.schedule.SolveSchedule`, when the registrar solves.
 * :mod:`.placement` — :func:`~.placement.usable_transform`, which registrations place a sensor
   in the world (registered -> its transform, the main sensor -> the identity, else none).
+* :mod:`.offline` — :func:`~.offline.fuse_frames`, the live mesh's pipeline in one process over
+  captured body frames (rating, registrar, fuser on the output ticks): ``fusionkit export``.
 
 Pure and synchronous: no I/O, no mesh, no environment (``tests/unit/test_architecture.py``).
 """
