@@ -491,6 +491,15 @@ def test_each_port_takes_at_most_max_clients_connections():
                     # the first has gone: there is room again
                     async with http.ws_connect(url) as again:
                         statuses[path + " again"] = again.closed
+                # a stop closes the connections still open (1001), it does not wait for them
+                held = [await http.ws_connect(f"ws://127.0.0.1:{runner.addresses[0][1]}{path}")
+                        for runner, path in zip(runners, apps, strict=True)]  # fmt: skip
+                reads = [asyncio.ensure_future(ws.receive()) for ws in held]  # clients read
+                for runner in runners:
+                    await runner.cleanup()
+                runners.clear()
+                for ws, read in zip(held, reads, strict=True):
+                    statuses.setdefault("closed", []).append(((await read).type, ws.close_code))
         finally:
             for runner in runners:
                 await runner.cleanup()
@@ -503,3 +512,4 @@ def test_each_port_takes_at_most_max_clients_connections():
         assert statuses[path + " again"] is False
     assert statuses["/ first"] == aiohttp.WSMsgType.TEXT  # the first one is still served
     assert counters["refused"] == 2
+    assert statuses["closed"] == [(aiohttp.WSMsgType.CLOSE, 1001)] * 3, statuses["closed"]
