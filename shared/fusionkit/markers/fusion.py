@@ -10,10 +10,12 @@ predicted error in cm. Per fused frame (:meth:`MarkerFuser.fuse` at a mesh time 
    frame's capture time, within ``match_threshold_m`` (widened by twice the candidate's
    predicted error and while the marker is unseen); what is left is grouped across sensors
    within the threshold, each group a new marker with a new id;
-3. each observation is carried from its capture time to t along the marker's velocity (the
-   sensors capture out of phase), then fused by the skeletons' approaches over the one model
-   markers have, the absolute position (:func:`fusionkit.fusion.fuse.fuse_vectors`: best /
-   weighted / outlier with the predicted errors);
+3. each sensor's observations are brought to t: interpolated between its frames before and
+   after t where it has both (the sensors capture out of phase: at 1 m/s, 33 ms are 3 cm),
+   else carried from the capture time along the marker's velocity; then fused by the
+   skeletons' approaches over the one model markers have, the absolute position
+   (:func:`fusionkit.fusion.fuse.fuse_vectors`: best / weighted / outlier with the predicted
+   errors);
 4. where enabled, a constant-velocity Kalman filter per marker smooths the fused position
    (:class:`fusionkit.fusion.filters.ConstantVelocityKalman`).
 
@@ -57,8 +59,9 @@ _HORIZON_S = 0.3
 #: How fast the match gate of an unseen marker widens (m per s unseen, for at most 1 s).
 _REACQUIRE_M_S = 0.5
 _FAR = 1e6
-#: The weight of the newest step in a marker's smoothed velocity.
-_VELOCITY_GAIN = 0.25
+#: The weight of the newest step in a marker's velocity (0.25 lost fast hands on the
+#: simulated rig: 1.5 cm fused error at the wand, 0.8 with 0.7).
+_VELOCITY_GAIN = 0.7
 
 
 def _check_range(name: str, v: object, lo: float, hi: float) -> None:
@@ -262,17 +265,13 @@ class MarkerFuser:
                 self._next_id += 1
                 self._tracks.append(g.track)
         K = len(groups)
-        S = max(len(g.obs) for g in groups)
+        at_t = [self._at(g, t_ns) for g in groups]
+        S = max(len(a) for a in at_t)
         V = np.full((S, K, 3), np.nan)
         E = np.full((S, K), np.inf)
-        for k, g in enumerate(groups):
-            track = g.track
-            assert track is not None
-            for s, o in enumerate(g.obs):
-                # carried to the fused time along the marker's velocity: x + v (t - t_capture)
-                dt = min(max((t_ns - o.t_ns) / 1e9, -_HORIZON_S), _HORIZON_S)
-                V[s, k] = o.position + track.velocity * dt
-                E[s, k] = o.error_cm
+        for k, rows in enumerate(at_t):
+            for s, (x, e) in enumerate(rows):
+                V[s, k], E[s, k] = x, e
         valid = np.isfinite(E)
         X, fe, n = fuse_vectors(
             V,
@@ -296,9 +295,10 @@ class MarkerFuser:
             X = X[:, 0]
         for k, t in enumerate(tracks):
             if 0 < dt_track[k] <= _HORIZON_S:
-                # v = (1 - a) v + a (x - x_last) / dt: smoothed well (a = 0.25), for it carries
-                # every observation to the fused time, and a noisy velocity there would feed
-                # back into the next one
+                # v = (1 - a) v + a (x - x_last) / dt, a = 0.7: it predicts where the next
+                # frames find the marker (a hand moves 6 cm between two frames at 2 m/s: a
+                # velocity that lags loses it) and carries an observation only where the
+                # sensor has no frame on the other side of t
                 step = (X[k] - t.position) / dt_track[k]
                 t.velocity = (1 - _VELOCITY_GAIN) * t.velocity + _VELOCITY_GAIN * step
             elif dt_track[k] > _HORIZON_S:
@@ -318,11 +318,50 @@ class MarkerFuser:
         empty = np.zeros(0, np.int64)
         return FusedMarkers(t_ns, empty, np.zeros((0, 3)), np.zeros(0), empty, ())
 
+    @staticmethod
+    def _at(g: _Group, t_ns: int) -> list[tuple[np.ndarray, float]]:
+        """Per sensor, the group's observation at t_ns: (position (3,) m, error cm). A sensor
+        seen in its frames before and after t_ns is interpolated between them,
+        x = x0 + (x1 - x0) (t - t0) / (t1 - t0), rated by the worse of the two; one seen in
+        one frame is carried along the marker's velocity, x + v (t - t_capture)."""
+        track = g.track
+        assert track is not None
+        by_sensor: dict[str, list[_Observation]] = {}
+        for o in g.obs:
+            by_sensor.setdefault(o.sensor_id, []).append(o)
+        out = []
+        for obs in by_sensor.values():
+            if len(obs) == 2 and obs[0].t_ns != obs[1].t_ns:
+                a, b = sorted(obs, key=lambda o: o.t_ns)
+                w = (t_ns - a.t_ns) / (b.t_ns - a.t_ns)
+                out.append(
+                    (a.position + (b.position - a.position) * w, max(a.error_cm, b.error_cm))
+                )
+                continue
+            o = min(obs, key=lambda o: abs(o.t_ns - t_ns))
+            dt = min(max((t_ns - o.t_ns) / 1e9, -_HORIZON_S), _HORIZON_S)
+            out.append((o.position + track.velocity * dt, o.error_cm))
+        return out
+
+    def _frames_around(self, sensor: str, t_ns: int) -> list[_Frame]:
+        """The sensor's frames to read at t_ns: the newest at or before it and the oldest after
+        it (both within ``max_age_s``), or the one of them there is."""
+        max_age = int(self.settings.max_age_s * 1e9)
+        frames = [f for f in self._frames[sensor] if abs(f.t_ns - t_ns) <= max_age]
+        before = [f for f in frames if f.t_ns <= t_ns]
+        after = [f for f in frames if f.t_ns > t_ns]
+        out = []
+        if before:
+            out.append(max(before, key=lambda f: f.t_ns))
+        if after:
+            out.append(min(after, key=lambda f: f.t_ns))
+        return out
+
     def _observe(self, t_ns: int) -> list[list[_Observation]]:
-        """Per placed, active sensor: its frame nearest t_ns, in the world."""
+        """Per placed, active sensor, its frames around t_ns (see :meth:`_frames_around`), in
+        the world: one list of observations per frame."""
         st = self.settings
         timeout = int(st.sensor_timeout_s * 1e9)
-        max_age = int(st.max_age_s * 1e9)
         active = sorted(s for s, fr in self._frames.items() if fr and t_ns - fr[-1].t_ns <= timeout)
         placements = self._placements
         if not placements and active:
@@ -333,18 +372,18 @@ class MarkerFuser:
             place = placements.get(sensor)
             if place is None:
                 continue
-            frame = min(self._frames[sensor], key=lambda f: abs(f.t_ns - t_ns))
-            if abs(frame.t_ns - t_ns) > max_age or not len(frame.positions):
-                continue
             R, T = place
-            # p_world = R p_cam + T
-            W = frame.positions @ R.T + T
-            out.append(
-                [
-                    _Observation(sensor, frame.t_ns, W[m], float(frame.errors_cm[m]))
-                    for m in range(len(W))
-                ]
-            )
+            for frame in self._frames_around(sensor, t_ns):
+                if not len(frame.positions):
+                    continue
+                # p_world = R p_cam + T
+                W = frame.positions @ R.T + T
+                out.append(
+                    [
+                        _Observation(sensor, frame.t_ns, W[m], float(frame.errors_cm[m]))
+                        for m in range(len(W))
+                    ]
+                )
         return out
 
     def _gate(self, track: _Track, t_ns: int) -> float:
