@@ -30,7 +30,8 @@ Publishes:
 Answers:
   ``{p}/stats/exporter/{instance}`` its counters: ``frames_in``, ``compat_requests``,
                                     ``bad_requests``, ``compat_clients``, ``sensor_clients``,
-                                    ``ws_clients``, ``ws_sent``, ``ws_dropped``, ... and each
+                                    ``refused`` (over --max-clients), ``ws_clients``,
+                                    ``ws_sent``, ``ws_dropped``, ... and each
                                     output's as ``{output}_{counter}``; latency: the time to
                                     hand a frame to every output
 Queries:
