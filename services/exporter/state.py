@@ -35,6 +35,7 @@ from fusionkit.mesh.messages import (
     ServiceStatsMsg,
 )
 from fusionkit.mesh.messages.rigid import MAX_RIGID_BODIES
+from fusionkit.mesh.messages.wire import MAX_SENSORS
 from fusionkit.mesh.stats import ServiceStats
 
 from .output import Output
@@ -43,6 +44,8 @@ __all__ = ["STALE_TICKS", "ExporterState", "RawFrame"]
 
 #: Markers and rigid bodies of this many ticks before a frame still go with it.
 STALE_TICKS = 1
+#: At most this many service instances' stats are kept (the sensors: MAX_SENSORS per table).
+MAX_INSTANCES = 256
 
 
 @dataclass
@@ -154,6 +157,9 @@ class ExporterState:
         except ValueError:
             self.stats.count("decode_errors")
             return
+        if sensor not in table and len(table) >= MAX_SENSORS:
+            self.stats.count("sensors_ignored")  # a bounded table, whatever is published
+            return
         table[sensor] = RawFrame(payload, time.monotonic_ns())
 
     def on_registration_state(self, msg: RegistrationStateMsg) -> None:
@@ -162,7 +168,11 @@ class ExporterState:
             self.registrations[reg.sensor_id] = reg
 
     def on_stats(self, msg: ServiceStatsMsg) -> None:
-        self.service_stats[(msg.service, msg.instance)] = msg
+        key = (msg.service, msg.instance)
+        if key not in self.service_stats and len(self.service_stats) >= MAX_INSTANCES:
+            self.stats.count("stats_ignored")
+            return
+        self.service_stats[key] = msg
 
     def decode_raw(self, raw: RawFrame, decode: Callable[[bytes], Any]) -> Any:
         """The decoded message of ``raw`` (decoded once); raises MessageError when malformed."""

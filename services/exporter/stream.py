@@ -6,8 +6,9 @@ a :class:`~.output.LatestSlot` and a sender task of its own: a client that reads
 never) only blocks its own sender, which skips to the newest frame when it can send again; the
 frames it missed are counted (``ws_dropped``). Frames are encoded once per filter, not per
 client. A bad query is refused before the upgrade (400, JSON error); text the client sends is
-ignored, a binary message gets an error message back (documented in docs/exporter.md); the
-number of clients is bounded (``--max-clients``; 503 beyond).
+ignored, a binary message gets an error message back, a message over 4 KiB closes that
+connection (1009; documented in docs/exporter.md); the number of clients is bounded
+(``--max-clients``; 503 beyond).
 """
 
 from __future__ import annotations

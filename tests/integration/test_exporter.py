@@ -513,3 +513,22 @@ def test_each_port_takes_at_most_max_clients_connections():
     assert statuses["/ first"] == aiohttp.WSMsgType.TEXT  # the first one is still served
     assert counters["refused"] == 2
     assert statuses["closed"] == [(aiohttp.WSMsgType.CLOSE, 1001)] * 3, statuses["closed"]
+
+
+def test_the_per_sensor_tables_are_bounded_whatever_is_published():
+    import logging
+
+    from fusionkit.mesh.keys import KeySpace
+    from fusionkit.mesh.messages.wire import MAX_SENSORS
+    from fusionkit.mesh.stats import ServiceStats
+    from fusionkit_services.exporter.state import ExporterState
+
+    keys = KeySpace()
+    state = ExporterState(keys, None, ServiceStats("exporter", "t"), logging.getLogger())
+    for i in range(MAX_SENSORS + 10):
+        state.on_raw(state.bodies, keys.sensor_bodies(f"s{i}"), b"{}")
+    state.on_raw(state.bodies, "not/a/sensor/key", b"{}")
+    state.on_raw(state.bodies, keys.sensor_bodies("s0"), b"newer")  # a known one: replaced
+    assert len(state.bodies) == MAX_SENSORS and state.bodies["s0"].payload == b"newer"
+    counters = state.stats.counters()
+    assert counters["sensors_ignored"] == 10 and counters["decode_errors"] == 1
