@@ -1,8 +1,9 @@
 """What the exporter knows of the mesh, kept current by its subscriptions, read by its servers.
 
-One :class:`ExporterState` per service: the latest fused frame (handed to every output), the
-latest raw frame of each sensor (kept as received bytes, decoded only when a client asks), the
-registrar's state, every service's last stats, the error model's status and who is alive.
+One :class:`ExporterState` per service: the latest fused frame (handed to every output) with
+the fuser's markers and rigid bodies, the latest raw frames and marker candidates of each
+sensor (kept as received bytes, decoded only when a client asks), the registrar's state, every
+service's last stats, the error model's status and who is alive. Every table is bounded.
 Replies that every client gets alike are encoded once per fused frame (:meth:`encoded`).
 Loop thread only.
 """
@@ -42,7 +43,7 @@ from .output import Output
 
 __all__ = ["STALE_TICKS", "ExporterState", "RawFrame"]
 
-#: Markers and rigid bodies of this many ticks before a frame still go with it.
+#: Markers and rigid bodies at most this many ticks from a frame still go with it.
 STALE_TICKS = 1
 #: At most this many service instances' stats are kept (the sensors: MAX_SENSORS per table).
 MAX_INSTANCES = 256
