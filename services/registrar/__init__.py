@@ -35,9 +35,10 @@ command). A file that cannot be used (not JSON, or refused by the core) is moved
 ``<file>.corrupt-<UTC time>`` with an error in the log, and the registrar starts empty.
 
 Threading: the core is not thread-safe, so frames, commands, saves and the two ends of a solve
-run on the event loop; only a solve's pure middle runs in one worker thread. The solve loop
-follows the core's schedule (``Registrar.solve_due``) on the mesh clock (the newest capture
-time, advanced by the loop's clock): it copies the clouds on the loop
+run on the event loop; only a solve's pure middle runs in a worker thread (a daemon thread per
+solve: a stop never waits for a solve in flight, which is abandoned). The solve loop follows
+the core's schedule (``Registrar.solve_due``) on the mesh clock (the newest capture time,
+advanced by the loop's clock): it copies the clouds on the loop
 (``Registrar.begin_solve``), computes in the worker while frames keep being taken, and applies
 the result on the loop (``Registrar.finish_solve``; a pair reset or restarted meanwhile is left
 alone). At most one solve is in flight; one that fell due meanwhile waits for the next schedule

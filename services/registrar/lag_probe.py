@@ -5,7 +5,7 @@ A registrar of 4 sensors gets full clouds (``--points`` correspondences per pair
 from known transforms with 1 cm noise); a probe task sleeps 10 ms again and again and records
 how late it wakes, while the loop runs ``--solves`` solves either inline (``Registrar.solve``,
 what the service did) or split as the service does now (snapshot on the loop, compute in a
-one-thread executor, apply on the loop). Prints one JSON line per mode.
+worker thread of its own, apply on the loop). Prints one JSON line per mode.
 """
 
 from __future__ import annotations
@@ -14,13 +14,13 @@ import argparse
 import asyncio
 import json
 import time
-from concurrent.futures import ThreadPoolExecutor
 
 import numpy as np
 from scipy.spatial.transform import Rotation
 
 from fusionkit.registration.registrar import Registrar, RegistrarSettings
 from fusionkit.skeleton import JOINT_COUNT
+from fusionkit_services.registrar.service import in_daemon_thread
 
 SENSORS = ("k0", "k1", "k2", "k3")
 PROBE_S = 0.010
@@ -54,20 +54,18 @@ async def _probe(lags: list[float], stop: asyncio.Event) -> None:
 
 
 async def _run(reg: Registrar, solves: int, worker: bool) -> dict:
-    loop = asyncio.get_running_loop()
     lags, stop, solve_ms = [], asyncio.Event(), []
     probe = asyncio.ensure_future(_probe(lags, stop))
-    with ThreadPoolExecutor(max_workers=1) as pool:
-        for k in range(solves):
-            await asyncio.sleep(0.05)
-            t_ns = (k + 1) * 1_000_000_000
-            a = time.perf_counter()
-            if worker:
-                job = reg.begin_solve(t_ns)
-                reg.finish_solve(await loop.run_in_executor(pool, job.compute))
-            else:
-                reg.solve(t_ns)
-            solve_ms.append((time.perf_counter() - a) * 1e3)
+    for k in range(solves):
+        await asyncio.sleep(0.05)
+        t_ns = (k + 1) * 1_000_000_000
+        a = time.perf_counter()
+        if worker:
+            job = reg.begin_solve(t_ns)
+            reg.finish_solve(await in_daemon_thread(job.compute, "probe-solve"))
+        else:
+            reg.solve(t_ns)
+        solve_ms.append((time.perf_counter() - a) * 1e3)
     stop.set()
     await probe
     lag = np.array(lags)

@@ -4,14 +4,16 @@
 from __future__ import annotations
 
 import asyncio
+import contextlib
 import math
 import os
+import threading
 import time
-from collections.abc import Iterable, Mapping
-from concurrent.futures import ThreadPoolExecutor
+from collections.abc import Callable, Iterable, Mapping
 from dataclasses import dataclass, replace
 from functools import partial
 from pathlib import Path
+from typing import TypeVar
 
 import zenoh
 
@@ -42,6 +44,8 @@ from fusionkit_services.registrar.markers import (
     takes,
 )
 
+T = TypeVar("T")
+
 SERVICE = "registrar"
 STATE_FILE_NAME = "registration.json"
 #: The subscriber's buffer: over 30 s of 4 sensors at 30 fps, so a solve never drops frames.
@@ -60,6 +64,37 @@ def default_state_file(env: Mapping[str, str] | None = None) -> Path:
     if env.get("XDG_STATE_HOME"):
         return Path(env["XDG_STATE_HOME"]) / "fusionkit" / STATE_FILE_NAME
     return Path.home() / ".local" / "state" / "fusionkit" / STATE_FILE_NAME
+
+
+def in_daemon_thread(compute: Callable[[], T], name: str) -> asyncio.Future[T]:
+    """``compute()`` in a daemon thread of its own, as a future of the loop.
+
+    Not an executor: a pool's worker threads are joined when the process exits, so a stop
+    during a long solve (seconds on a loaded machine) waited for it, past the supervisor's
+    grace. A solve still running at the stop is simply abandoned (its result would be
+    discarded anyway); the state saved is the one applied on the loop.
+    """
+    loop = asyncio.get_running_loop()
+    future: asyncio.Future[T] = loop.create_future()
+
+    def settle(result: T | None, exc: BaseException | None) -> None:  # loop thread
+        if future.done():  # cancelled: the service is stopping
+            return
+        if exc is not None:
+            future.set_exception(exc)
+        else:
+            future.set_result(result)  # type: ignore[arg-type]
+
+    def work() -> None:
+        try:
+            result, exc = compute(), None
+        except BaseException as e:  # handed to the awaiting coroutine
+            result, exc = None, e
+        with contextlib.suppress(RuntimeError):  # the loop closed meanwhile: nobody waits
+            loop.call_soon_threadsafe(settle, result, exc)
+
+    threading.Thread(target=work, name=name, daemon=True).start()
+    return future
 
 
 @dataclass(frozen=True)
@@ -160,9 +195,6 @@ class RegistrarService:
         self._status: dict[str, str] = {}
         self._newest_ns: int | None = None
         self._newest_at: float = 0.0  # the loop's time when the newest frame was taken
-        # One worker: at most one solve in flight (the solve loop awaits it).
-        self._solver = ThreadPoolExecutor(max_workers=1, thread_name_prefix="registrar-solve")
-        ctx.on_close(self._solver.shutdown)
         self._save_failing = False
         self._publishing = asyncio.Lock()
         self.solve_ms_max = 0
@@ -382,7 +414,8 @@ class RegistrarService:
         r = self.registrar
         job = r.begin_solve(now_ns)
         t0 = time.perf_counter()
-        result = await asyncio.get_running_loop().run_in_executor(self._solver, job.compute)
+        # at most one solve in flight: the solve loop awaits it
+        result = await in_daemon_thread(job.compute, "registrar-solve")
         ms = (time.perf_counter() - t0) * 1e3
         changed = r.finish_solve(result)
         self.solve_ms_max = max(self.solve_ms_max, math.ceil(ms))
