@@ -154,9 +154,11 @@ def test_the_error_model_fit_recovers_its_coefficients():
     errors = np.sqrt(feats @ true) * np.abs(rng.standard_normal(n))
     model = fit(feats, errors)
     assert len(model.coef) == len(FEATURE_NAMES) and min(model.coef) >= 0
-    pred = MarkerErrorModel(tuple(true)).predict_cm(feats)
+    # the fit predicts the mean error: for |N(0, s^2)| that is s sqrt(2 / pi)
+    pred = MarkerErrorModel(tuple(true)).predict_cm(feats) * np.sqrt(2 / np.pi)
     got = model.predict_cm(feats)
     assert np.median(np.abs(got - pred) / pred) < 0.1
+    assert abs(got.mean() / (errors.mean() * 100) - 1) < 0.05
 
 
 @pytest.mark.parametrize("speckle", [0, 400], ids=["sparse", "speckled"])

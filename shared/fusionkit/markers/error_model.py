@@ -13,7 +13,8 @@ causes of a marker's error in the IR and depth images:
 
 The expected squared error is a non-negative combination of these (plus a constant):
 ``E[e^2] = sum_k c_k f_k`` (m^2), fitted by non-negative least squares (:func:`fit`) on
-simulated frames whose truth is known; the prediction is ``100 sqrt(E[e^2])`` cm.
+simulated frames whose truth is known, then scaled so that the prediction ``100 sqrt(c . f)``
+cm matches the errors themselves (the mean square alone is dominated by the heavy tail).
 :data:`FITTED` holds the shipped coefficients (docs/markers.md says how they were fitted: on
 simulator seeds kept apart from the evaluation's).
 """
@@ -31,10 +32,10 @@ __all__ = ["FEATURE_NAMES", "FITTED", "MarkerErrorModel", "fit", "marker_feature
 
 FEATURE_NAMES = ("const", "z2", "z4", "z2_per_area", "spread2", "spread2_per_sample", "edge2")
 
-#: Coefficients (m^2 per feature unit) fitted on simulator seeds 100-103, 5 s each, 18794
+#: Coefficients (m^2 per feature unit) fitted on simulator seeds 100-103, 5 s each, 15391
 #: matched detections (``python -m fusionkit.evaluation.marker_detection --fit --seeds 100 101
 #: 102 103 --duration 5``; docs/markers.md).
-FITTED: tuple[float, ...] = (0.0, 0.0, 0.0, 8.243e-06, 0.0, 52.45, 0.0)
+FITTED: tuple[float, ...] = (0.0, 0.0, 0.0, 7.529e-06, 0.0, 23.29, 0.0)
 
 
 def marker_features(
@@ -85,5 +86,11 @@ def fit(features: np.ndarray, errors_m: np.ndarray) -> MarkerErrorModel:
     # scale the columns to unit RMS so NNLS is well conditioned, then undo the scaling
     scale = np.sqrt(np.mean(features**2, axis=0))
     scale[scale == 0] = 1.0
-    coef, _ = nnls(features / scale, np.asarray(errors_m, float) ** 2)
-    return MarkerErrorModel(tuple(float(c) for c in coef / scale))
+    e = np.asarray(errors_m, float)
+    coef, _ = nnls(features / scale, e**2)
+    coef = coef / scale
+    # NNLS fits the mean square, which the heavy tail dominates; scale the prediction p to the
+    # errors themselves: the least-squares k of e ~ k p, i.e. coef * k^2 (p grows as sqrt(coef))
+    p = np.sqrt(np.maximum(features @ coef, 0.0))
+    k = float(e @ p / max(p @ p, 1e-300))
+    return MarkerErrorModel(tuple(float(c) for c in coef * k * k))
