@@ -17,6 +17,7 @@ from functools import partial
 from aiohttp import web
 
 from fusionkit.mesh.bridge import AsyncSubscriber
+from fusionkit.mesh.config import state_dir
 from fusionkit.mesh.liveliness import AliveWatcher
 from fusionkit.mesh.messages import (
     FusedFrameMsg,
@@ -56,7 +57,8 @@ class ExporterConfig:
     compat, sensor_ws, http: each server on or off (``--no-compat``, ``--no-sensor-ws``,
     ``--no-http``). max_clients: WebSocket connections at most per port (more: 503).
     captures: BVH / JSON captures on or off (``--no-captures``); capture_dir: where they are
-    written (``--capture-dir``, relative to the working directory).
+    written (``--capture-dir``; empty: ``captures/`` in the state directory,
+    ``$FUSIONKIT_STATE_DIR`` else ``~/.local/state/fusionkit``, as the registrar's file).
     udp_targets: HOST:PORT targets of the OpenPTrack-style UDP JSON (none: off); udp_mtu: its
     datagrams' payload at most; udp_joints: "opt" or "kinect" names (outputs_udp.py). vmc: the
     VMC avatar output on or off; vmc_target: its Marionette; vmc_user: the driving user (None:
@@ -73,7 +75,7 @@ class ExporterConfig:
     http: bool = True
     max_clients: int = 256
     captures: bool = True
-    capture_dir: str = "captures"
+    capture_dir: str = ""
     udp_targets: tuple[str, ...] = ()
     udp_mtu: int = outputs_udp.DEFAULT_MTU
     udp_joints: str = "opt"
@@ -120,7 +122,9 @@ def build_outputs(cfg: ExporterConfig, state: ExporterState) -> list[Output]:
         def extras(frame: FusedFrameMsg):  # the markers and rigid bodies that go with a frame
             return state.markers_for(frame), state.rigid_bodies_for(frame)
 
-        outputs.append(CaptureOutput(cfg.capture_dir, log=state.log, extras=extras))
+        # not the working directory by default: `fusionkit up` may be started anywhere
+        root = cfg.capture_dir or str(state_dir(os.environ) / "captures")
+        outputs.append(CaptureOutput(root, log=state.log, extras=extras))
     if cfg.udp_targets:
         targets = outputs_udp.check_options(cfg.udp_targets, cfg.udp_mtu, cfg.udp_joints)
         outputs.append(outputs_udp.UdpOutput(targets, cfg.udp_mtu, cfg.udp_joints))

@@ -18,6 +18,7 @@ from typing import TypeVar
 import zenoh
 
 from fusionkit.mesh.bridge import AsyncSubscriber, LatchedPublisher, QueryRequest, put_blocking
+from fusionkit.mesh.config import state_dir
 from fusionkit.mesh.keys import validate_id
 from fusionkit.mesh.messages import (
     MAX_NOTES,
@@ -54,16 +55,11 @@ FRAME_BUFFER = 4096
 
 def default_state_file(env: Mapping[str, str] | None = None) -> Path:
     """Where the registration is kept when ``--state-file`` is not given:
-    ``$FUSIONKIT_STATE_DIR/registration.json``, else
-    ``$XDG_STATE_HOME/fusionkit/registration.json``, else
-    ``~/.local/state/fusionkit/registration.json``.
+    ``registration.json`` in the state directory (:func:`fusionkit.mesh.config.state_dir`:
+    ``$FUSIONKIT_STATE_DIR``, else ``$XDG_STATE_HOME/fusionkit``, else
+    ``~/.local/state/fusionkit``).
     """
-    env = os.environ if env is None else env
-    if env.get("FUSIONKIT_STATE_DIR"):
-        return Path(env["FUSIONKIT_STATE_DIR"]) / STATE_FILE_NAME
-    if env.get("XDG_STATE_HOME"):
-        return Path(env["XDG_STATE_HOME"]) / "fusionkit" / STATE_FILE_NAME
-    return Path.home() / ".local" / "state" / "fusionkit" / STATE_FILE_NAME
+    return state_dir(os.environ if env is None else env) / STATE_FILE_NAME
 
 
 def in_daemon_thread(compute: Callable[[], T], name: str) -> asyncio.Future[T]:

@@ -29,6 +29,7 @@ import orjson
 from fusionkit.mesh.session import MeshSettings
 
 __all__ = [
+    "state_dir",
     "ConfigError",
     "CommonOptions",
     "add_common_arguments",
@@ -215,3 +216,15 @@ def mesh_settings(opts: CommonOptions, **defaults: Any) -> MeshSettings:
     merged = {k: v for k, v in defaults.items() if v is not None}
     merged.update({k: v for k, v in given.items() if v is not None})
     return MeshSettings(**merged)
+
+
+def state_dir(env: Mapping[str, str]) -> Path:
+    """Where a service keeps its state and files when not told otherwise:
+    ``$FUSIONKIT_STATE_DIR``, else ``$XDG_STATE_HOME/fusionkit``, else
+    ``~/.local/state/fusionkit`` (not the working directory: ``fusionkit up`` may be started
+    anywhere)."""
+    if env.get("FUSIONKIT_STATE_DIR"):
+        return Path(env["FUSIONKIT_STATE_DIR"])
+    if env.get("XDG_STATE_HOME"):
+        return Path(env["XDG_STATE_HOME"]) / "fusionkit"
+    return Path.home() / ".local" / "state" / "fusionkit"
