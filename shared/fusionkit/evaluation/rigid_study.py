@@ -17,8 +17,9 @@ camera frame): each fused marker's distance to the nearest true prop marker (a f
 farther than ``match_m`` from every one is a phantom, counted); the same for the markers fused
 from one sensor alone (each sensor's own run); each body's position (the centroid of its true
 markers) and orientation error; identification: per body and fused frame where at least three
-of its true markers have a fused marker near them, whether the body is reported with exactly
-markers of its own; a swap is a body reported with a marker of another body.
+of its true markers have a fused marker near them, whether the body is reported with each of
+its definition markers on the fused marker of that very marker; a swap is a body reported
+with a marker of another body; mislabelled, with its own markers in the wrong places.
 
     python -m fusionkit.evaluation.rigid_study --seed 0 --duration 10
 """
@@ -171,15 +172,17 @@ def rigid_study(
 
     fused_run = _run(spec, dets, sensors, settings, rate_hz, delay_s, start, end)
     fused_err, phantoms = marker_errors(fused_run)
-    single = {}
+    single, single_n = {}, {}
     for s in sensors:
         e, _ = marker_errors(_run(spec, dets, [s], settings, rate_hz, delay_s, start, end))
         single[s] = round(float(np.mean(e)) * 100, 3) if e else None
+        single_n[s] = len(e)
     tracker = RigidBodyTracker(defs, threshold_m)
     pos_err: dict[str, list[float]] = {b.name: [] for b in defs}
     ang_err: dict[str, list[float]] = {b.name: [] for b in defs}
     eligible = {b.name: 0 for b in defs}
     right = {b.name: 0 for b in defs}
+    mislabelled = {b.name: 0 for b in defs}
     swaps = 0
     for t, fused in fused_run:
         truth = _interp(t_truth, X_main, t)
@@ -196,13 +199,20 @@ def rigid_study(
             mine = np.flatnonzero(owner == b_i)
             seen = int(np.isin(who, mine).sum())
             p = poses.get(b.name)
-            ids = [] if p is None else [int(i) for i in p.marker_ids if i >= 0]
-            truths = [int(who[row[i]]) for i in ids]
-            if any(w >= 0 and owner[w] != b_i for w in truths):
+            # (definition marker, the true marker its fused marker is) of the markers used
+            pairs = (
+                []
+                if p is None
+                else [(m, int(who[row[int(i)]])) for m, i in enumerate(p.marker_ids) if i >= 0]
+            )
+            if any(w >= 0 and owner[w] != b_i for _, w in pairs):
                 swaps += 1
+            elif any(w != mine[m] for m, w in pairs):
+                mislabelled[b.name] += 1
             if seen >= 3:
                 eligible[b.name] += 1
-                right[b.name] += p is not None and all(w in mine for w in truths)
+                # right: the body, each of its markers the fused marker of that very marker
+                right[b.name] += p is not None and all(w == mine[m] for m, w in pairs)
             if p is None:
                 continue
             pos_err[b.name].append(float(np.linalg.norm(p.position - truth[mine].mean(0))))
@@ -226,7 +236,9 @@ def rigid_study(
             "fused_mean_cm": round(float(np.mean(fused_err)) * 100, 3) if fused_err else None,
             "fused_median_cm": round(float(np.median(fused_err)) * 100, 3) if fused_err else None,
             "fused_phantoms": phantoms,
+            "fused_count": len(fused_err),
             "single_mean_cm": single,
+            "single_count": single_n,
             "best_single_mean_cm": best_single,
             "frames": len(fused_run),
         },
@@ -239,6 +251,7 @@ def rigid_study(
                 b.name: {
                     "frames_found": len(pos_err[b.name]),
                     "frames_with_3_seen": eligible[b.name],
+                    "frames_mislabelled": mislabelled[b.name],
                     "identification_rate": round(right[b.name] / eligible[b.name], 4)
                     if eligible[b.name]
                     else None,
