@@ -372,12 +372,13 @@ async def _live(spec: OnlineSpec, progress: Progress, log, state_dir: Path) -> L
     from fusionkit.supervisor import Supervisor, embedded_default
 
     port = _free_port()
+    # the skeleton pipeline only: the exporter (fixed default ports, which a `fusionkit up` or
+    # another evaluation on this machine may hold) and marker-extract do not take part
+    pipeline = ("mesh-clock", "kinect-capture", "error-predict", "registrar", "fuser")
     procs = embedded_default(
-        port=port, sensors=SENSORS, people=PEOPLE, motion=MOTION, seed=spec.seed
+        port=port, sensors=SENSORS, people=PEOPLE, motion=MOTION, seed=spec.seed, only=pipeline
     )
-    missing = {"mesh-clock", "kinect-capture", "error-predict", "registrar", "fuser"} - {
-        p.name for p in procs
-    }
+    missing = set(pipeline) - {p.name for p in procs}
     if missing:
         raise RuntimeError(f"eval --online: services not installed: {', '.join(sorted(missing))}")
     procs = [dataclasses.replace(p, args=(*p.args, "--prefix", spec.prefix)) for p in procs]
