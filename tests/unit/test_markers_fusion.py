@@ -163,14 +163,14 @@ def test_two_markers_close_together_stay_two():
 
 
 def test_without_a_registration_the_first_sensor_is_the_world():
-    f = MarkerFuser()
+    f = MarkerFuser(MarkerFusionSettings(confirm_frames=1))
     f.add_frame("kinect-0", 0, [[0.1, 0.2, 2.0]], [1.0])
     fused = f.fuse(0)
     assert np.allclose(fused.positions, [[0.1, 0.2, 2.0]]) and fused.sensors == ("kinect-0",)
 
 
 def test_a_stale_sensor_frame_is_not_used():
-    f = make_fuser(max_age_s=0.05)
+    f = make_fuser(max_age_s=0.05, confirm_frames=1)
     f.add_frame("kinect-0", 0, [[0.1, 0.2, 2.0]], [1.0])
     assert len(f.fuse(40_000_000)) == 1
     assert len(f.fuse(60_000_000)) == 0
@@ -211,3 +211,18 @@ def test_a_flood_of_candidates_keeps_at_most_max_markers():
         fused = f.fuse(k * PERIOD_NS)
         assert len(fused) <= MAX_MARKERS and f.tracked <= MAX_MARKERS
     assert f.dropped > 0
+
+
+def test_a_marker_one_sensor_sees_is_output_from_its_third_frame_two_sensors_at_once():
+    f = make_fuser()  # confirm_frames 3
+    one = np.array([[0.1, 0.2, 2.0]])
+    shown = []
+    for k in range(4):
+        f.add_frame("kinect-0", k * PERIOD_NS, one, [1.0])
+        shown.append(len(f.fuse(k * PERIOD_NS)))
+    assert shown == [0, 0, 1, 1]
+    g = make_fuser()
+    W = RIG[0].apply(one)  # the same point in the world, seen by kinect-1 too
+    g.add_frame("kinect-0", 0, one, [1.0])
+    g.add_frame("kinect-1", 0, RIG[1].inverse().apply(W), [1.0])
+    assert len(g.fuse(0)) == 1
