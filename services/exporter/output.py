@@ -13,11 +13,12 @@ handled yet (drop-old) and counts the ones it replaced. :class:`LatestSlot` is t
 from __future__ import annotations
 
 import asyncio
+import contextlib
 from typing import Generic, Protocol, TypeVar, runtime_checkable
 
 from fusionkit.mesh.messages import FusedFrameMsg
 
-__all__ = ["LatestSlot", "Output"]
+__all__ = ["LatestSlot", "Output", "SlotTask"]
 
 T = TypeVar("T")
 
@@ -85,3 +86,25 @@ class LatestSlot(Generic[T]):
     @property
     def pending(self) -> bool:
         return self._full
+
+
+class SlotTask:
+    """The common half of an output that works in a task of its own: ``offer`` hands the
+    frame to the slot the task reads (drop-old), ``_stop_task`` cancels the task and waits for
+    it; ``_slot_stats`` are the slot's counters."""
+
+    def __init__(self) -> None:
+        self._slot: LatestSlot[FusedFrameMsg] = LatestSlot()
+        self._task: asyncio.Task | None = None
+
+    def offer(self, frame: FusedFrameMsg) -> None:
+        self._slot.put(frame)
+
+    async def _stop_task(self) -> None:
+        if self._task is not None:
+            self._task.cancel()
+            with contextlib.suppress(asyncio.CancelledError):
+                await self._task
+
+    def _slot_stats(self) -> dict[str, int | float]:
+        return {"frames_offered": self._slot.put_count, "frames_dropped": self._slot.dropped}

@@ -17,7 +17,6 @@ from __future__ import annotations
 
 import argparse
 import asyncio
-import contextlib
 import logging
 from collections.abc import Sequence
 from typing import Any
@@ -33,7 +32,7 @@ from fusionkit.export.udp_json import (
 )
 from fusionkit.mesh.messages import FusedFrameMsg
 
-from .output import LatestSlot
+from .output import SlotTask
 
 __all__ = [
     "MAX_UDP_PAYLOAD",
@@ -164,7 +163,7 @@ class DatagramSender:
             self._transport = None
 
 
-class UdpOutput:
+class UdpOutput(SlotTask):
     """The UDP JSON output (``name`` "udp"): every target gets the same datagrams.
 
     targets: (host, port) pairs. mtu: bytes of payload per datagram at most. joint_set: a
@@ -184,8 +183,7 @@ class UdpOutput:
         check_options([], mtu, joint_set)
         self.mtu, self.joint_set = mtu, joint_set
         self.senders = [DatagramSender(h, p, "--udp-target") for h, p in targets]
-        self._slot: LatestSlot[FusedFrameMsg] = LatestSlot()
-        self._task: asyncio.Task | None = None
+        super().__init__()
         self._first_seen: dict[int, int] = {}  # user id -> t_ns first sent (present ids only)
         self._max_id = -1
         self._last_heartbeat_ns: int | None = None
@@ -201,22 +199,15 @@ class UdpOutput:
             raise
         self._task = asyncio.create_task(self._run(), name="udp output")
 
-    def offer(self, frame: FusedFrameMsg) -> None:
-        self._slot.put(frame)
-
     async def stop(self) -> None:
-        if self._task is not None:
-            self._task.cancel()
-            with contextlib.suppress(asyncio.CancelledError):
-                await self._task
+        await self._stop_task()
         for s in self.senders:
             s.close()
 
     def stats(self) -> dict[str, int | float]:
         return {
             "targets": len(self.senders),
-            "frames_offered": self._slot.put_count,
-            "frames_dropped": self._slot.dropped,
+            **self._slot_stats(),
             "frames_sent": self.frames_sent,
             "packets": self.packets,
             "heartbeats": self.heartbeats,

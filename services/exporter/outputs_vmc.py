@@ -21,7 +21,6 @@ from __future__ import annotations
 
 import argparse
 import asyncio
-import contextlib
 import logging
 import time
 from collections import deque
@@ -41,7 +40,7 @@ from fusionkit.export.vmc import (
 from fusionkit.mesh.messages import FusedFrameMsg, FusedUserMsg
 from fusionkit.skeleton import JointType
 
-from .output import LatestSlot
+from .output import SlotTask
 from .outputs_udp import MAX_UDP_PAYLOAD, DatagramSender, parse_target
 
 __all__ = [
@@ -197,7 +196,7 @@ class FloorEstimate:
         return self.value
 
 
-class VmcOutput:
+class VmcOutput(SlotTask):
     """The VMC output (``name`` "vmc").
 
     target: (host, port) of the Marionette. user_id: the driving user (None: the lowest id
@@ -219,8 +218,7 @@ class VmcOutput:
         self.driver = Driver(user_id)  # these two: by the worker thread only
         self.floor = FloorEstimate(floor_y)
         self.sender = DatagramSender(*target, "--vmc-target")
-        self._slot: LatestSlot[FusedFrameMsg] = LatestSlot()
-        self._task: asyncio.Task | None = None
+        super().__init__()
         self._worker: ThreadPoolExecutor | None = None
         self._t0 = time.monotonic()
         self.frames_sent = self.bundles = self.frames_untracked = self.encode_errors = 0
@@ -231,22 +229,15 @@ class VmcOutput:
         self._t0 = time.monotonic()
         self._task = asyncio.create_task(self._run(), name="vmc output")
 
-    def offer(self, frame: FusedFrameMsg) -> None:
-        self._slot.put(frame)
-
     async def stop(self) -> None:
-        if self._task is not None:
-            self._task.cancel()
-            with contextlib.suppress(asyncio.CancelledError):
-                await self._task
+        await self._stop_task()
         if self._worker is not None:
             self._worker.shutdown(wait=True)
         self.sender.close()
 
     def stats(self) -> dict[str, int | float]:
         return {
-            "frames_offered": self._slot.put_count,
-            "frames_dropped": self._slot.dropped,
+            **self._slot_stats(),
             "frames_sent": self.frames_sent,
             "frames_untracked": self.frames_untracked,
             "driver_changes": self.driver.changes,
