@@ -16,7 +16,8 @@ as error-predict rates it, given to the registrar core (a solve every second) an
 :class:`~fusionkit.fusion.fuser.Fuser` core, which places a sensor while it is
 ``registered`` and fuses at its rate from the start. Ticks whose fused time falls in the
 live window ``[T_reg, T_reg + duration_s)`` simulated seconds are scored (``T_reg``: the
-simulated second by which the live registrar had registered every sensor, rounded up).
+simulated second by which the live registrar had registered every sensor and the live fuser
+had fused a frame from every sensor, rounded up).
 
 Both are scored alike: the user nearest the truth, the truth interpolated at the fused time
 and moved into the main sensor's frame with its true pose, per-joint errors -> ``summarise``.
@@ -285,6 +286,10 @@ def evaluate_online(
         "rig": {"sensors": SENSORS, "people": PEOPLE, "motion": MOTION, "seed": spec.seed},
         "settings": live.settings.to_dict(),
         "seconds_to_registered": round(live.registered_s, 3),
+        # when the fuser first fused every sensor (the registrations had reached it)
+        "seconds_to_fused_by_all": (
+            None if live.fused_by_all_s is None else round(live.fused_by_all_s, 3)
+        ),
         "window_s": [live.registration_s, live.registration_s + spec.duration_s],
         "online": online,
         "offline": offline or None,

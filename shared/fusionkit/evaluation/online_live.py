@@ -33,6 +33,8 @@ __all__ = ["LiveRun", "OnlineSpec", "run_live"]
 #: The default rig of ``fusionkit up`` (what kinect-capture simulates from its defaults).
 SENSORS, PEOPLE, MOTION = 4, 1, "natural"
 STAGES = {"starting": (0.0, 0.05), "registering": (0.05, 0.55), "measuring": (0.55, 0.8)}
+#: How long (s) the window waits, once all are registered, for a fused frame of every sensor.
+PLACED_TIMEOUT_S = 10.0
 SHIFT_FRAMES = 30  # body frames of the main sensor to read the mesh <-> simulation shift from
 
 Progress = Callable[[str, float], None]
@@ -66,8 +68,11 @@ class LiveRun:
     """What the evaluator saw of the live mesh (mesh ns unless said otherwise).
 
     shift_ns: mesh time of the rig's epoch (simulated second 0); registered_s: simulated
-    seconds at which every sensor was registered; registration_s: that rounded up (the
-    window's start); frames: (t_ns, seq, [user positions (25, 3)]) of every fused frame;
+    seconds at which every sensor was registered; fused_by_all_s: the fused time (simulated s)
+    of the first fused frame to which every sensor contributed after that (None: none within
+    :data:`PLACED_TIMEOUT_S`): the registrations reached the fuser; registration_s: the later
+    of the two rounded up (the window's start); frames: (t_ns, seq, [user positions (25, 3)])
+    of every fused frame;
     truth_t_ns / truth_world: the truth key's frames (person 0, world frame);
     registrations: {"at_registered": ..., "final": ...}: sensor -> sensor2main of every
     registered sensor when all were registered and at the end; settings: the live fuser's.
@@ -75,6 +80,7 @@ class LiveRun:
 
     shift_ns: int
     registered_s: float
+    fused_by_all_s: float | None
     registration_s: int
     window_ns: tuple[int, int]
     frames: list[tuple[int, int, list[np.ndarray]]]
@@ -125,6 +131,8 @@ class _Watch:
         self.shifts: list[int] = []
         self.regs: dict = {}  # sensor -> the latest RegistrationMsg
         self.registered_ns: int | None = None
+        #: fused time of the first frame after registered_ns with every sensor in it
+        self.fused_by_all_ns: int | None = None
         self.status_changes: list[str] = []
         #: (mesh ns of the snapshot, service, counters) of every stats message the services put
         self.stats: list[tuple[int, str, dict[str, int]]] = []
@@ -174,6 +182,10 @@ async def _consume(sub, decode, handle) -> None:
 def _handlers(watch: _Watch, main: str):
     def frame(msg, _r) -> None:
         watch.frames.append((msg.t_ns, msg.seq, [u.positions for u in msg.users]))
+        reg = watch.registered_ns
+        late = watch.fused_by_all_ns is None and reg is not None and msg.t_ns >= reg
+        if late and set(watch.sensors) <= set(msg.sensors):
+            watch.fused_by_all_ns = msg.t_ns
 
     def truth(msg, _r) -> None:
         f = msg.frame
@@ -292,7 +304,14 @@ async def _measure(spec: OnlineSpec, port: int, progress: Progress) -> LiveRun:
         at_registered = watch.transforms()
         assert watch.registered_ns is not None  # all_registered() returned true
         registered_s = (watch.registered_ns - shift) / 1e9
-        reg_s = max(math.ceil(registered_s), 1)
+        # the window opens once the fuser fuses every sensor too: a registration can reach
+        # it seconds after the registrar published it (measured: 1.5 s per sensor at load 4),
+        # and a window begun before would score a fuser missing sensors the offline one has
+        with contextlib.suppress(TimeoutError):
+            await _until(lambda: watch.fused_by_all_ns is not None, PLACED_TIMEOUT_S, "")
+        fused_all = watch.fused_by_all_ns
+        fused_by_all_s = None if fused_all is None else (fused_all - shift) / 1e9
+        reg_s = max(math.ceil(max(registered_s, fused_by_all_s or 0.0)), 1)
         window = (shift + reg_s * 1_000_000_000, shift + int((reg_s + spec.duration_s) * 1e9))
         lo, hi = STAGES["measuring"]
 
@@ -344,6 +363,7 @@ async def _measure(spec: OnlineSpec, port: int, progress: Progress) -> LiveRun:
     return LiveRun(
         shift_ns=shift,
         registered_s=registered_s,
+        fused_by_all_s=fused_by_all_s,
         registration_s=reg_s,
         window_ns=window,
         frames=sorted(watch.frames, key=lambda f: f[0]),
