@@ -67,10 +67,9 @@ from fusionkit.evaluation.online_scoring import (
     real_time,
     verdict,
 )
-from fusionkit.fusion.fuser import Fuser, InputTiming
+from fusionkit.fusion.fuser import InputTiming
 from fusionkit.fusion.settings import FuserSettings
-from fusionkit.geometry import RigidTransform
-from fusionkit.pipeline.placement import usable_transform
+from fusionkit.pipeline.offline import OfflinePipeline
 from fusionkit.pipeline.schedule import (
     Tick,
     TickSchedule,
@@ -153,10 +152,7 @@ def run_offline(
     """
     from fusionkit.capture.base import CapturedFrame, CapturedTruth
     from fusionkit.capture.sim import SimulatedRigSource
-    from fusionkit.errormodel.rating import rate_frame
-    from fusionkit.frames import body_arrays
-    from fusionkit.heuristics import HeuristicsTracker
-    from fusionkit.registration.registrar import Registrar, RegistrarSettings
+    from fusionkit.registration.registrar import RegistrarSettings
 
     main = rig.sensors[0].sensor_id
     clocks = {x.sensor_id: x.clock for x in rig.sensors}
@@ -167,23 +163,12 @@ def run_offline(
     first_tick = epoch + period_ns(settings.rate_hz) + delay_ns(settings.delay_s)
     schedule = TickSchedule(settings.rate_hz, first_tick)
     source = SimulatedRigSource(rig, start_wall_ns=epoch)  # wall time = simulated time
-    tracker = HeuristicsTracker()
-    reg_settings = RegistrarSettings(main_sensor=main)
-    registrar = Registrar(reg_settings)
-    fuser = Fuser(settings)
-    placed: dict[str, RigidTransform | None] = {}
+    pipeline = OfflinePipeline(model, settings, RegistrarSettings(main_sensor=main))
+    fuser, placed = pipeline.fuser, pipeline.placed
     tt, tx, fused_t, fused_users = [], [], [], []
     registered_ns: int | None = None
     shown = epoch  # the progress shown
     timing_at_window = None  # the fuser's input timing when the window opened
-
-    def place() -> None:
-        for s in registrar.sensors:
-            r = registrar.registration(s)
-            t = usable_transform(s, main, r.status, r.transform)
-            if s not in placed or placed[s] is not t:
-                fuser.set_registration(s, t)
-                placed[s] = t
 
     # every event and tick in time order, up to the tick that fuses at b
     for ev in in_arrival_order(schedule, source.events(), _due_ns, b + delay_ns(settings.delay_s)):
@@ -205,17 +190,9 @@ def run_offline(
         if not isinstance(ev, CapturedFrame):  # images: this source has them off
             continue
         t_cap = clocks[ev.frame.sensor_id].true_ns(ev.frame.t_capture_ns)
-        frame = dataclasses.replace(ev.frame, t_capture_ns=t_cap)
-        errors = rate_frame(tracker, model, frame)
-        n_known = len(registrar.sensors)
-        registrar.add_body_frame(frame, errors, t_cap)
-        fuser.add_frame(frame.sensor_id, t_cap, *body_arrays(frame), errors)
-        if registrar.solve_if_due(t_cap) is not None:
-            place()
-            if registered_ns is None and all(placed.get(s) is not None for s in clocks):
-                registered_ns = t_cap
-        elif len(registrar.sensors) != n_known:
-            place()
+        changed = pipeline.add(dataclasses.replace(ev.frame, t_capture_ns=t_cap))
+        if changed and registered_ns is None and all(placed.get(s) is not None for s in clocks):
+            registered_ns = t_cap
         if progress is not None and _due_ns(ev) - shown >= 1_000_000_000:  # every simulated s
             shown = _due_ns(ev)
             progress(min(max((shown - epoch) / (b - epoch), 0.0), 1.0))

@@ -25,7 +25,7 @@ from fusionkit.pipeline.placement import usable_transform
 from fusionkit.pipeline.schedule import Tick, TickSchedule, delay_ns, in_arrival_order, period_ns
 from fusionkit.registration.registrar import Registrar, RegistrarSettings
 
-__all__ = ["fuse_frames"]
+__all__ = ["OfflinePipeline", "fuse_frames"]
 
 #: in_arrival_order's end: none (the stream's end ends the run).
 _NO_END = 2**62
@@ -54,20 +54,7 @@ def fuse_frames(
         last[0] = max(last[0], event[0])
         return event[0]
 
-    tracker = HeuristicsTracker()
-    registrar = Registrar(registrar_settings or RegistrarSettings())
-    fuser = Fuser(settings)
-    placed: dict[str, RigidTransform | None] = {}
-
-    def place() -> None:
-        main = registrar.main_sensor
-        for s in registrar.sensors:
-            r = registrar.registration(s)
-            t = usable_transform(s, main, r.status, r.transform) if main is not None else None
-            if s not in placed or placed[s] is not t:
-                fuser.set_registration(s, t)
-                placed[s] = t
-
+    pipeline = OfflinePipeline(model, settings, registrar_settings)
     # the first tick one period after the first arrival; each fuses delay_s behind its tick
     schedule = TickSchedule(settings.rate_hz, first[0] + period_ns(settings.rate_hz))
     lag = delay_ns(settings.delay_s)
@@ -77,13 +64,52 @@ def fuse_frames(
             # this tick, so this holds only once the stream is drained
             if ev.due_ns - lag > last[0]:
                 return
-            yield fuser.fuse(ev.due_ns - lag)
+            yield pipeline.fuser.fuse(ev.due_ns - lag)
             continue
-        _t_arr, frame = ev
-        errors = rate_frame(tracker, model, frame)
-        n_known = len(registrar.sensors)
-        registrar.add_body_frame(frame, errors, frame.t_capture_ns)
-        fuser.add_frame(frame.sensor_id, frame.t_capture_ns, *body_arrays(frame), errors)
-        solved = registrar.solve_if_due(frame.t_capture_ns) is not None
-        if solved or len(registrar.sensors) != n_known:
-            place()
+        pipeline.add(ev[1])
+
+
+class OfflinePipeline:
+    """The live mesh's work on one body frame, in one process: rated as error-predict rates
+    it (the heuristics, then the error model), given to the registrar core (a solve whenever
+    its schedule says so, as the registrar service) and to the Fuser core, which gets each
+    sensor's registration by the placement rule (as the fuser service).
+
+    model: an error model (``rate_frame``'s). ``fuser`` fuses at the caller's ticks;
+    ``placed``: sensor -> the transform the fuser has (None: not placed).
+    """
+
+    def __init__(
+        self,
+        model,
+        settings: FuserSettings | None = None,
+        registrar_settings: RegistrarSettings | None = None,
+    ):
+        self.model = model
+        self.tracker = HeuristicsTracker()
+        self.registrar = Registrar(registrar_settings or RegistrarSettings())
+        self.fuser = Fuser(settings or FuserSettings())
+        self.placed: dict[str, RigidTransform | None] = {}
+
+    def add(self, frame: BodyFrame) -> bool:
+        """One frame (``t_capture_ns`` its capture time); True when a solve or a new sensor
+        changed what the fuser may place (the placements were applied)."""
+        errors = rate_frame(self.tracker, self.model, frame)
+        n_known = len(self.registrar.sensors)
+        self.registrar.add_body_frame(frame, errors, frame.t_capture_ns)
+        self.fuser.add_frame(frame.sensor_id, frame.t_capture_ns, *body_arrays(frame), errors)
+        solved = self.registrar.solve_if_due(frame.t_capture_ns) is not None
+        if solved or len(self.registrar.sensors) != n_known:
+            self.place()
+            return True
+        return False
+
+    def place(self) -> None:
+        """Every known sensor's usable transform to the fuser (only what changed)."""
+        main = self.registrar.main_sensor
+        for s in self.registrar.sensors:
+            r = self.registrar.registration(s)
+            t = usable_transform(s, main, r.status, r.transform) if main is not None else None
+            if s not in self.placed or self.placed[s] is not t:
+                self.fuser.set_registration(s, t)
+                self.placed[s] = t
