@@ -15,6 +15,7 @@ from fusionkit.heuristics import HeuristicsTracker
 from fusionkit.mesh.bridge import LatchedPublisher, Received
 from fusionkit.mesh.buffer import DropOldestBuffer
 from fusionkit.mesh.clock import ClockPoll, ClockSync
+from fusionkit.mesh.config import bind_config, config_group
 from fusionkit.mesh.keys import validate_id
 from fusionkit.mesh.messages import (
     BodyFrameMsg,
@@ -255,9 +256,6 @@ async def _publish(ctx: ServiceContext, results: DropOldestBuffer) -> None:
 
 
 def build(args) -> partial:
-    import os
-
-    from fusionkit.mesh.config import load_config
 
     flags = {
         "sensor_filter": args.sensors,
@@ -265,13 +263,11 @@ def build(args) -> partial:
         "models_dir": args.models_dir,
         "clock_period_s": args.clock_period,
     }
-    cfg = load_config(PredictConfig, file=args.config, env=os.environ, flags=flags)
-    return partial(main, cfg=cfg)
+    return bind_config(main, PredictConfig, args, flags)
 
 
 def add_arguments(parser) -> None:
-    g = parser.add_argument_group("error-predict")
-    g.add_argument("--config", metavar="FILE.json", help="options as a JSON object")
+    g = config_group(parser, "error-predict")
     g.add_argument("--sensors", help="which sensors: an id or '*' (all)")
     g.add_argument("--model", help="model file in the models directory (error-boosting.onnx)")
     g.add_argument("--models-dir", help="the models directory (default: the shipped models)")

@@ -17,7 +17,7 @@ from functools import partial
 from aiohttp import web
 
 from fusionkit.mesh.bridge import AsyncSubscriber
-from fusionkit.mesh.config import state_dir
+from fusionkit.mesh.config import bind_config, config_group, state_dir
 from fusionkit.mesh.liveliness import AliveWatcher
 from fusionkit.mesh.messages import (
     FusedFrameMsg,
@@ -281,7 +281,6 @@ def _log_serving(ctx: ServiceContext, cfg: ExporterConfig) -> None:
 
 
 def build(args) -> partial:
-    from fusionkit.mesh.config import load_config
 
     flags = {
         "bind": args.bind,
@@ -297,13 +296,11 @@ def build(args) -> partial:
         **outputs_udp.flags(args),
         **outputs_vmc.flags(args),
     }
-    cfg = load_config(ExporterConfig, file=args.config, env=os.environ, flags=flags)
-    return partial(main, cfg=cfg)
+    return bind_config(main, ExporterConfig, args, flags)
 
 
 def add_arguments(parser) -> None:
-    g = parser.add_argument_group("exporter")
-    g.add_argument("--config", metavar="FILE.json", help="options as a JSON object")
+    g = config_group(parser, "exporter")
     g.add_argument(
         "--bind",
         metavar="ADDR",

@@ -29,6 +29,7 @@ from fusionkit.mesh.bridge import (
     aget,
 )
 from fusionkit.mesh.clock import ClockPoll, ClockSync, clock_handler
+from fusionkit.mesh.config import config_group
 from fusionkit.mesh.keys import validate_id
 from fusionkit.mesh.messages import (
     FusedFrameMsg,
@@ -557,8 +558,7 @@ def build(args) -> partial:
 
 def add_arguments(parser) -> None:
     d = FuserSettings()
-    g = parser.add_argument_group("fuser (defaults: the fusion core's)")
-    g.add_argument("--config", metavar="FILE.json", help="options as a JSON object")
+    g = config_group(parser, "fuser (defaults: the fusion core's)")
     for f in dataclasses.fields(FuserSettings):
         if f.name != "filters":
             _add_setting(g, f, getattr(d, f.name), f.name)

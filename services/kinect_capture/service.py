@@ -18,7 +18,9 @@ from fusionkit.capture import (
     CaptureSource,
     open_source,
 )
+from fusionkit.mesh.buffer import LatestPerKey
 from fusionkit.mesh.clock import ClockPoll, ClockSync
+from fusionkit.mesh.config import bind_config, config_group
 from fusionkit.mesh.messages import BodyFrameMsg, SensorInfoMsg, TruthFrameMsg
 from fusionkit.mesh.messages.images import ImageFrameMsg
 from fusionkit.mesh.publishers import stream_publisher
@@ -251,8 +253,7 @@ class _ImagePublisher:
 
     def __init__(self, ctx: ServiceContext, cfg: CaptureConfig, sync: ClockSync, source):
         self.ctx, self.cfg, self.sync = ctx, cfg, sync
-        self.pending: dict[str, CapturedImages] = {}
-        self.ready = asyncio.Event()
+        self.pending: LatestPerKey[str, CapturedImages] = LatestPerKey()
         self.pubs = {}
         for i in source.sensors:
             pub = stream_publisher(
@@ -264,10 +265,8 @@ class _ImagePublisher:
             self.pubs[i.sensor_id] = pub
 
     def offer(self, ev: CapturedImages) -> None:
-        if self.pending.pop(ev.sensor_id, None) is not None:
+        if self.pending.put(ev.sensor_id, ev):
             self.ctx.stats.count("images_dropped")
-        self.pending[ev.sensor_id] = ev
-        self.ready.set()
 
     def _encode(self, ev: CapturedImages, t_capture: int, t_sent: int) -> bytes:
         ir, depth = ev.render()
@@ -275,12 +274,7 @@ class _ImagePublisher:
 
     async def run(self) -> None:
         while True:
-            await self.ready.wait()
-            if not self.pending:
-                self.ready.clear()
-                continue
-            sid = next(iter(self.pending))  # the one waiting longest
-            ev = self.pending.pop(sid)
+            sid, ev = await self.pending.get()  # the sensor waiting longest
             now_ns = time.time_ns()
             if _stale(ev.due_ns, now_ns, self.cfg.max_lateness_s):
                 self.ctx.stats.count("images_stale")
@@ -329,9 +323,6 @@ def _offsets_ms(sync: ClockSync, sensors) -> str:
 
 def build(args) -> partial:
     """``main`` bound to the CaptureConfig from file, env and flags."""
-    import os
-
-    from fusionkit.mesh.config import load_config
 
     flags = {
         "source": args.source,
@@ -351,13 +342,11 @@ def build(args) -> partial:
         "clock_period_s": args.clock_period,
         "max_lateness_s": args.max_lateness,
     }
-    cfg = load_config(CaptureConfig, file=args.config, env=os.environ, flags=flags)
-    return partial(main, cfg=cfg)
+    return bind_config(main, CaptureConfig, args, flags)
 
 
 def add_arguments(parser) -> None:
-    g = parser.add_argument_group("capture")
-    g.add_argument("--config", metavar="FILE.json", help="options as a JSON object")
+    g = config_group(parser, "capture")
     g.add_argument("--source", choices=SOURCES, help="sim (default), replay, ntu or kinect")
     g.add_argument("--sensors", type=int, help="sim: sensors in the rig (4)")
     g.add_argument("--people", type=int, help="sim: people in the area (1)")

@@ -10,7 +10,6 @@ from __future__ import annotations
 
 import asyncio
 import time
-from collections import OrderedDict
 from dataclasses import dataclass
 from functools import partial
 
@@ -22,6 +21,8 @@ from fusionkit.markers.corona import CoronaParams
 from fusionkit.markers.detect import DetectParams, MarkerCandidates, detect_markers
 from fusionkit.markers.extract import IR_FULL_SCALE, ExtractParams, amplified_binary
 from fusionkit.markers.mask import MaskLearner, MaskRegion, keep_image
+from fusionkit.mesh.buffer import LatestPerKey
+from fusionkit.mesh.config import bind_config, config_group
 from fusionkit.mesh.keys import validate_id
 from fusionkit.mesh.messages import MessageError, SensorInfoMsg
 from fusionkit.mesh.messages.images import ImageFrameMsg
@@ -106,8 +107,7 @@ class Extractor:
         self.ctx, self.cfg = ctx, cfg
         self.params = cfg.detect_params()
         self.sensors: dict[str, _Sensor] = {}
-        self.pending: OrderedDict[str, ImageFrameMsg] = OrderedDict()  # at most one per sensor
-        self.ready = asyncio.Event()
+        self.pending: LatestPerKey[str, ImageFrameMsg] = LatestPerKey()  # one per sensor
         self.pubs: dict[str, object] = {}
         self.latest: dict[str, ImageFrameMsg] = {}  # the last frame extracted, per sensor
 
@@ -204,11 +204,8 @@ class Extractor:
                 intr.height,
             )
             return
-        if frame.sensor_id in self.pending:
+        if self.pending.put(frame.sensor_id, frame):
             self.ctx.stats.count("frames_dropped")  # the worker is behind: keep the newest
-            del self.pending[frame.sensor_id]
-        self.pending[frame.sensor_id] = frame
-        self.ready.set()
 
     def _work(
         self,
@@ -227,11 +224,7 @@ class Extractor:
     async def run(self) -> None:
         """Take the waiting frames (oldest sensor first) through the worker and publish."""
         while True:
-            await self.ready.wait()
-            if not self.pending:
-                self.ready.clear()
-                continue
-            sid, frame = self.pending.popitem(last=False)
+            sid, frame = await self.pending.get()
             s = self.sensors[sid]
             assert s.intrinsics is not None
             t0 = time.perf_counter()
@@ -314,29 +307,24 @@ async def main(ctx: ServiceContext, cfg: ExtractConfig) -> None:
 
 
 def build(args) -> partial:
-    import os
-
-    from fusionkit.mesh.config import load_config
-
-    flags = {
-        "sensor_filter": args.sensors,
-        "threshold": args.threshold,
-        "learn_mask_frames": args.learn_mask_frames,
-        "marker_radius_m": args.marker_radius,
-    }
-    cfg = load_config(ExtractConfig, file=args.config, env=os.environ, flags=flags)
-    return partial(main, cfg=cfg)
+    """``main`` bound to the ExtractConfig from file, env and flags."""
+    return bind_config(
+        main,
+        ExtractConfig,
+        args,
+        {
+            "sensor_filter": args.sensors,
+            "threshold": args.threshold,
+            "learn_mask_frames": args.learn_mask_frames,
+            "marker_radius_m": args.marker_radius,
+        },
+    )
 
 
 def add_arguments(parser) -> None:
-    g = parser.add_argument_group("marker-extract")
-    g.add_argument("--config", metavar="FILE.json", help="options as a JSON object")
+    g = config_group(parser, "marker-extract")
     g.add_argument("--sensors", help="which sensors: an id or '*' (all)")
     g.add_argument("--threshold", type=int, help="IR threshold 1..255 after amplification (128)")
-    g.add_argument(
-        "--learn-mask-frames",
-        type=int,
-        metavar="N",
-        help="learn the stray-reflection mask from each sensor's first N frames (0)",
-    )
+    learn = "learn the stray-reflection mask from each sensor's first N frames (0)"
+    g.add_argument("--learn-mask-frames", type=int, metavar="N", help=learn)
     g.add_argument("--marker-radius", type=float, metavar="M", help="markers' radius (m)")

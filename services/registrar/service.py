@@ -18,7 +18,7 @@ from typing import TypeVar
 import zenoh
 
 from fusionkit.mesh.bridge import AsyncSubscriber, LatchedPublisher, QueryRequest, put_blocking
-from fusionkit.mesh.config import state_dir
+from fusionkit.mesh.config import bind_config, config_group, state_dir
 from fusionkit.mesh.keys import validate_id
 from fusionkit.mesh.messages import (
     MAX_NOTES,
@@ -500,7 +500,6 @@ async def main(ctx: ServiceContext, cfg: RegistrarConfig) -> None:
 
 
 def build(args) -> partial:
-    from fusionkit.mesh.config import load_config
 
     flags = {
         "main_sensor": args.main_sensor,
@@ -511,13 +510,11 @@ def build(args) -> partial:
         "method": args.method,
         "methods": args.methods,
     }
-    cfg = load_config(RegistrarConfig, file=args.config, env=os.environ, flags=flags)
-    return partial(main, cfg=cfg)
+    return bind_config(main, RegistrarConfig, args, flags)
 
 
 def add_arguments(parser) -> None:
-    g = parser.add_argument_group("registrar")
-    g.add_argument("--config", metavar="FILE.json", help="options as a JSON object")
+    g = config_group(parser, "registrar")
     g.add_argument(
         "--main-sensor", metavar="ID", help="the sensor defining the world frame (first heard)"
     )

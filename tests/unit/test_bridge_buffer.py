@@ -38,3 +38,24 @@ def test_drop_oldest_keeps_the_newest_and_counts():
 
     items, dropped, received = asyncio.run(run())
     assert items == [7, 8, 9] and dropped == 7 and received == 10
+
+
+def test_latest_per_key_keeps_the_newest_per_key_and_serves_the_oldest_key_first():
+    import asyncio
+
+    from fusionkit.mesh.buffer import LatestPerKey
+
+    async def run():
+        box: LatestPerKey[str, int] = LatestPerKey()
+        replaced = [box.put("a", 1), box.put("b", 1), box.put("a", 2)]  # a's 1 is stale
+        first, second = await box.get(), await box.get()
+        waiting = asyncio.ensure_future(box.get())  # empty: waits for the next put
+        await asyncio.sleep(0)
+        assert not waiting.done()
+        box.put("c", 3)
+        return replaced, first, second, await waiting, len(box)
+
+    replaced, first, second, third, left = asyncio.run(run())
+    assert replaced == [False, False, True]
+    # "b" waited longest once "a" was put again
+    assert (first, second, third, left) == (("b", 1), ("a", 2), ("c", 3), 0)

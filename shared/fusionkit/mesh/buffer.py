@@ -13,7 +13,7 @@ from collections import deque
 from collections.abc import Callable
 from typing import Generic, TypeVar
 
-__all__ = ["BufferClosed", "DropOldestBuffer"]
+__all__ = ["BufferClosed", "DropOldestBuffer", "LatestPerKey"]
 
 log = logging.getLogger(__name__)
 
@@ -168,3 +168,35 @@ class DropOldestBuffer(Generic[T]):
             self._evicted = []
         self._event.set()
         return leftover
+
+
+K = TypeVar("K")
+
+
+class LatestPerKey(Generic[K, T]):
+    """The newest item per key (e.g. per sensor), taken oldest key first: ``put`` replaces
+    an item of the same key not taken yet (returning True: the caller counts the drop);
+    ``get`` waits for an item. Loop thread only. So one worker serves every sensor fairly
+    and never works on a frame a newer one of its sensor has made stale."""
+
+    def __init__(self) -> None:
+        self._items: dict[K, T] = {}  # insertion order: the key waiting longest first
+        self._ready = asyncio.Event()
+
+    def __len__(self) -> int:
+        return len(self._items)
+
+    def put(self, key: K, item: T) -> bool:
+        """Hand over ``item`` for ``key``; True when it replaced one not taken yet."""
+        replaced = self._items.pop(key, None) is not None
+        self._items[key] = item
+        self._ready.set()
+        return replaced
+
+    async def get(self) -> tuple[K, T]:
+        """The (key, item) waiting longest; waits while there is none."""
+        while not self._items:
+            self._ready.clear()
+            await self._ready.wait()
+        key = next(iter(self._items))
+        return key, self._items.pop(key)

@@ -20,7 +20,8 @@ import dataclasses
 import os
 import types
 import typing
-from collections.abc import Mapping
+from collections.abc import Callable, Mapping
+from functools import partial
 from pathlib import Path
 from typing import Any
 
@@ -29,6 +30,8 @@ import orjson
 from fusionkit.mesh.session import MeshSettings
 
 __all__ = [
+    "bind_config",
+    "config_group",
     "state_dir",
     "ConfigError",
     "CommonOptions",
@@ -228,3 +231,18 @@ def state_dir(env: Mapping[str, str]) -> Path:
     if env.get("XDG_STATE_HOME"):
         return Path(env["XDG_STATE_HOME"]) / "fusionkit"
     return Path.home() / ".local" / "state" / "fusionkit"
+
+
+def config_group(parser: argparse.ArgumentParser, title: str) -> argparse._ArgumentGroup:
+    """A service's flag group ``title``, starting with ``--config FILE.json``."""
+    group = parser.add_argument_group(title)
+    group.add_argument("--config", metavar="FILE.json", help="options as a JSON object")
+    return group
+
+
+def bind_config(
+    main: Callable[..., Any], config: type, args: argparse.Namespace, flags: Mapping[str, Any]
+) -> partial:
+    """``main`` bound to its ``config`` (a dataclass) loaded from ``--config``, the
+    ``FUSIONKIT_*`` environment and the flags (:func:`load_config`)."""
+    return partial(main, cfg=load_config(config, file=args.config, env=os.environ, flags=flags))

@@ -53,16 +53,6 @@ MAX_CONFIG_ARRAY = 16
 _CONFIG_NAME_RE = re.compile(r"[a-z][a-z0-9_]{0,63}")
 
 
-def _sensor_ids(v: Any, field: str) -> tuple[str, ...]:
-    """At most MAX_SENSORS distinct sensor ids."""
-    raw = wire.array(v, field, MAX_SENSORS, "sensor ids")
-    seen: dict[str, int] = {}
-    for i, s in enumerate(raw):
-        wire.ident(s, f"{field}[{i}]")
-        wire.distinct(seen, s, i, f"{field}[{i}]", "sensor id", field)
-    return tuple(raw)
-
-
 def _contributors(v: Any, field: str) -> np.ndarray:
     """(25,) int64 counts of contributing sensors, each 0..MAX_SENSORS."""
     if isinstance(v, np.ndarray):  # encoding: the core's array
@@ -189,7 +179,7 @@ class FusedUserMsg(wire.Wire):
             orientations=wire.orientations(wire.req(d, "orientations", at), f"{f}orientations"),
             errors_cm=_errors(wire.req(d, "errors_cm", at), f"{f}errors_cm"),
             contributors=_contributors(wire.req(d, "contributors", at), f"{f}contributors"),
-            sensors=_sensor_ids(wire.req(d, "sensors", at), f"{f}sensors"),
+            sensors=wire.sensor_ids(wire.req(d, "sensors", at), f"{f}sensors"),
         )
 
 
@@ -273,7 +263,7 @@ class FusedFrameMsg(wire.Wire):
             data_model=wire.choice(wire.req(d, "data_model"), "data_model", FUSION_DATA_MODELS),
             approach=wire.choice(wire.req(d, "approach"), "approach", FUSION_APPROACHES),
             registered=wire.boolean(wire.req(d, "registered"), "registered"),
-            sensors=_sensor_ids(wire.req(d, "sensors"), "sensors"),
+            sensors=wire.sensor_ids(wire.req(d, "sensors"), "sensors"),
             users=tuple(users),
         )
 

@@ -102,21 +102,15 @@ class MarkerFrameMsg(wire.Wire):
             for i in range(m)
         ]
         return {
-            "type": self.TYPE,
-            "v": SCHEMA_VERSION,
-            "sensor": self.sensor_id,
-            "seq": self.seq,
-            "t_capture_ns": self.t_capture_ns,
-            "t_sent_ns": self.t_sent_ns,
+            **wire.sensor_frame_header(
+                self.TYPE, self.sensor_id, self.seq, self.t_capture_ns, self.t_sent_ns
+            ),
             "markers": markers,
         }
 
     @classmethod
     def _from_wire(cls, d: dict) -> Self:
-        sensor = wire.ident(wire.req(d, "sensor"), "sensor")
-        seq = wire.integer(wire.req(d, "seq"), "seq", lo=0)
-        t_capture = wire.integer(wire.req(d, "t_capture_ns"), "t_capture_ns")
-        t_sent = wire.opt_integer(wire.req(d, "t_sent_ns"), "t_sent_ns")
+        sensor, seq, t_capture, t_sent = wire.read_sensor_frame_header(d)
         raw = wire.array(wire.req(d, "markers"), "markers", MAX_MARKERS, "markers")
         m = len(raw)
         pos, err = np.zeros((m, 3)), np.zeros(m)

@@ -42,7 +42,6 @@ from fusionkit.mesh.messages.sensors import POSITION_DECIMALS, QUAT_DECIMALS
 from fusionkit.mesh.messages.wire import (
     ERROR_DECIMALS,
     MAX_SENSORS,
-    SCHEMA_VERSION,
     MessageError,
 )
 
@@ -66,15 +65,6 @@ MAX_BODY_MARKERS = 16
 MAX_RIGID_BODIES = 64
 RIGID_COMMANDS = ("list", "define", "remove")
 CONFIDENCE_DECIMALS = 4
-
-
-def _sensor_ids(v: Any, field: str) -> tuple[str, ...]:
-    raw = wire.array(v, field, MAX_SENSORS, "sensor ids")
-    seen: dict[str, int] = {}
-    for i, s in enumerate(raw):
-        wire.ident(s, f"{field}[{i}]")
-        wire.distinct(seen, s, i, f"{field}[{i}]", "sensor id", field)
-    return tuple(raw)
 
 
 def _points(v: Any, field: str, lo: int, hi: int) -> np.ndarray:
@@ -125,8 +115,7 @@ class FusedMarkersMsg(wire.Wire):
         err = wire.rounded(self.errors_cm, ERROR_DECIMALS).tolist()
         ids, n = _as_list(self.ids), _as_list(self.contributors)
         return {
-            "type": self.TYPE,
-            "v": SCHEMA_VERSION,
+            **wire.envelope(self.TYPE),
             "t_ns": self.t_ns,
             "seq": self.seq,
             "t_published_ns": self.t_published_ns,
@@ -158,7 +147,7 @@ class FusedMarkersMsg(wire.Wire):
             t_ns=wire.integer(wire.req(d, "t_ns"), "t_ns"),
             seq=wire.integer(wire.req(d, "seq"), "seq", lo=0),
             t_published_ns=wire.integer(wire.req(d, "t_published_ns"), "t_published_ns"),
-            sensors=_sensor_ids(wire.req(d, "sensors"), "sensors"),
+            sensors=wire.sensor_ids(wire.req(d, "sensors"), "sensors"),
             ids=ids,
             positions=pos,
             errors_cm=err,
@@ -194,8 +183,7 @@ class RigidBodyMsg(wire.Wire):
     def _to_wire(self) -> dict:
         ids = _as_list(self.marker_ids)
         return {
-            "type": self.TYPE,
-            "v": SCHEMA_VERSION,
+            **wire.envelope(self.TYPE),
             "name": self.name,
             "t_ns": self.t_ns,
             "seq": self.seq,
@@ -254,8 +242,7 @@ class RigidCommandMsg(wire.Wire):
 
     def _to_wire(self) -> dict:
         return {
-            "type": self.TYPE,
-            "v": SCHEMA_VERSION,
+            **wire.envelope(self.TYPE),
             "command": self.command,
             "name": self.name,
             "markers": wire.rounded(np.reshape(self.markers, (-1, 3)), POSITION_DECIMALS).tolist(),
@@ -294,8 +281,7 @@ class RigidDefinitionsMsg(wire.Wire):
 
     def _to_wire(self) -> dict:
         return {
-            "type": self.TYPE,
-            "v": SCHEMA_VERSION,
+            **wire.envelope(self.TYPE),
             "threshold_m": self.threshold_m,
             "bodies": [
                 {"name": b.name, "markers": wire.rounded(b.markers, POSITION_DECIMALS).tolist()}

@@ -96,21 +96,15 @@ class BodyFrameMsg(wire.Wire):
                 }
             )
         return {
-            "type": self.TYPE,
-            "v": SCHEMA_VERSION,
-            "sensor": f.sensor_id,
-            "seq": f.seq,
-            "t_capture_ns": f.t_capture_ns,
-            "t_sent_ns": self.t_sent_ns,
+            **wire.sensor_frame_header(
+                self.TYPE, f.sensor_id, f.seq, f.t_capture_ns, self.t_sent_ns
+            ),
             "bodies": bodies,
         }
 
     @classmethod
     def _from_wire(cls, d: dict) -> Self:
-        sensor = wire.ident(wire.req(d, "sensor"), "sensor")
-        seq = wire.integer(wire.req(d, "seq"), "seq", lo=0)
-        t_capture = wire.integer(wire.req(d, "t_capture_ns"), "t_capture_ns")
-        t_sent = wire.opt_integer(wire.req(d, "t_sent_ns"), "t_sent_ns")
+        sensor, seq, t_capture, t_sent = wire.read_sensor_frame_header(d)
         raw = wire.array(wire.req(d, "bodies"), "bodies", MAX_BODIES, "bodies")
         bodies = []
         seen: dict[int, int] = {}

@@ -272,6 +272,45 @@ def distinct(seen: dict, key: Any, i: int, field: str, what: str, items: str) ->
     seen[key] = i
 
 
+def sensor_ids(v: Any, field: str) -> tuple[str, ...]:
+    """At most MAX_SENSORS distinct sensor ids."""
+    raw = array(v, field, MAX_SENSORS, "sensor ids")
+    seen: dict[str, int] = {}
+    for i, s in enumerate(raw):
+        ident(s, f"{field}[{i}]")
+        distinct(seen, s, i, f"{field}[{i}]", "sensor id", field)
+    return tuple(raw)
+
+
+def envelope(kind: str) -> dict:
+    """What every message's wire object starts with: its type and the schema version."""
+    return {"type": kind, "v": SCHEMA_VERSION}
+
+
+def sensor_frame_header(
+    kind: str, sensor: str, seq: int, t_capture_ns: int, t_sent_ns: int | None
+) -> dict:
+    """The members every per-sensor frame starts with (bodies, markers): its type, version,
+    sensor, seq, capture and send times."""
+    return {
+        **envelope(kind),
+        "sensor": sensor,
+        "seq": seq,
+        "t_capture_ns": t_capture_ns,
+        "t_sent_ns": t_sent_ns,
+    }
+
+
+def read_sensor_frame_header(d: dict) -> tuple[str, int, int, int | None]:
+    """(sensor, seq >= 0, t_capture_ns, t_sent_ns or None) of a per-sensor frame."""
+    return (
+        ident(req(d, "sensor"), "sensor"),
+        integer(req(d, "seq"), "seq", lo=0),
+        integer(req(d, "t_capture_ns"), "t_capture_ns"),
+        opt_integer(req(d, "t_sent_ns"), "t_sent_ns"),
+    )
+
+
 # --------------------------------------------------------------------------------------------
 # Payload framing
 # --------------------------------------------------------------------------------------------
