@@ -25,6 +25,7 @@ import argparse
 import json
 import queue
 import re
+import signal
 import sys
 import time
 from typing import Any
@@ -362,6 +363,9 @@ def parse_args(argv: list[str] | None = None) -> argparse.Namespace:
 
 def main(argv: list[str] | None = None) -> int:
     args = parse_args(argv)
+    # Ctrl-C ends the client even when it was started with SIGINT ignored (a background job
+    # of a non-interactive shell inherits that, and Python then installs no KeyboardInterrupt)
+    signal.signal(signal.SIGINT, signal.default_int_handler)
     sys.stdout.reconfigure(line_buffering=True)  # one line per event, also into a pipe
     try:
         return run(args)

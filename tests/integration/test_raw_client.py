@@ -16,6 +16,7 @@ import contextlib
 import importlib.util
 import re
 import signal
+import subprocess
 import sys
 from dataclasses import dataclass
 from functools import partial
@@ -339,3 +340,25 @@ def test_a_malformed_endpoint_is_refused_with_exit_code_2():
     code, _lines, err = asyncio.run(main())
     assert code == 2, err
     assert "'127.0.0.1:7447' is not a Zenoh endpoint <protocol>/<address>" in err
+
+
+def test_ctrl_c_stops_it_even_when_it_was_started_with_sigint_ignored():
+    """A background job of a non-interactive shell (a script, CI) starts with SIGINT ignored,
+    and Python installs no KeyboardInterrupt then: the client must still stop on Ctrl-C."""
+    proc = subprocess.Popen(
+        [sys.executable, str(EXAMPLE), "--connect", f"tcp/127.0.0.1:{free_port()}"],
+        stdout=subprocess.PIPE,
+        stderr=subprocess.PIPE,
+        cwd=ROOT,
+        preexec_fn=lambda: signal.signal(signal.SIGINT, signal.SIG_IGN),
+    )
+    try:
+        assert proc.stdout is not None
+        first = proc.stdout.readline().decode()  # it is running (joined, or waiting for peers)
+        assert first.startswith("note"), first
+        proc.send_signal(signal.SIGINT)
+        assert proc.wait(timeout=60) == 0  # a guard against a hang, not a speed claim
+    finally:
+        if proc.poll() is None:
+            proc.kill()
+            proc.wait()
