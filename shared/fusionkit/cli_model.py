@@ -59,7 +59,12 @@ async def _model_swap(args: argparse.Namespace) -> int:
 
     import zenoh
 
-    from fusionkit.mesh.bridge import control_publisher, latched_subscriber, put_blocking
+    from fusionkit.mesh.bridge import (
+        control_publisher,
+        latched_subscriber,
+        put_blocking,
+        wait_matching,
+    )
     from fusionkit.mesh.keys import KeySpace
     from fusionkit.mesh.messages import MessageError, ModelStatusMsg, ModelSwapMsg
     from fusionkit.mesh.session import close_session, open_session, wait_for_peers
@@ -87,10 +92,19 @@ async def _model_swap(args: argparse.Namespace) -> int:
             key,
             **({} if args.in_models_dir else {"encoding": zenoh.Encoding.APPLICATION_OCTET_STREAM}),
         )
-        t_sent = time.time_ns()
-        await put_blocking(pub, payload, attachment=attachment)
+        loop = asyncio.get_running_loop()
+        deadline = loop.time() + args.timeout
         try:
-            async with asyncio.timeout(args.timeout):
+            if not await wait_matching(pub, args.timeout):
+                print(
+                    f"fusionkit model swap: no service subscribes to {key} "
+                    f"(waited {args.timeout:.0f} s; is error-predict running?)",
+                    file=sys.stderr,
+                )
+                return 1
+            t_sent = time.time_ns()
+            await put_blocking(pub, payload, attachment=attachment)
+            async with asyncio.timeout(max(deadline - loop.time(), 1.0)):
                 async for r in status:
                     try:
                         m = ModelStatusMsg.decode(r.payload)

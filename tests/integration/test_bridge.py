@@ -25,6 +25,7 @@ from fusionkit.mesh.bridge import (
     latched_subscriber,
     put_blocking,
     stream_publisher,
+    wait_matching,
 )
 from fusionkit.mesh.liveliness import AliveEvent, AliveWatcher, declare_alive, list_alive
 from fusionkit.mesh.queries import BUSY, CLOSING
@@ -130,6 +131,23 @@ def test_samples_arrive_in_order_with_their_metadata(mesh_pair: MeshPair):
     assert all(t0 <= r.t_received_ns <= time.time_ns() for r in got)
     assert [r.t_received_ns for r in got] == sorted(r.t_received_ns for r in got)
     assert (received, dropped) == (50, 0)
+
+
+def test_wait_matching_is_false_without_a_subscriber_and_true_once_one_is_declared(
+    mesh_pair: MeshPair,
+):
+    async def main():
+        async with mesh_pair.open() as (sa, sb):
+            pub = control_publisher(sa, f"{P}/matching/s1")
+            alone = await wait_matching(pub, 0.3)  # nobody subscribes: the timeout
+            async with AsyncSubscriber(sb, f"{P}/matching/**") as sub:
+                matched = await wait_matching(pub, HANG_S)
+                await put_blocking(pub, b'{"i":1}')  # a put after the match is not lost
+                got = await _next(sub)
+            pub.undeclare()
+            return alone, matched, got.payload
+
+    assert asyncio.run(main()) == (False, True, b'{"i":1}')
 
 
 def test_a_flood_into_a_small_buffer_keeps_the_newest_samples(mesh_pair: MeshPair):

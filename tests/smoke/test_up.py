@@ -111,10 +111,12 @@ def test_up_serves_four_sensors_at_30_fps_and_stops_cleanly():
         assert r.returncode == 0 and "error-boosting" in r.stdout.decode(), r.stderr.decode()
         # hot-swap to the shipped gamma model from the command line, then back
         for name in ("error-gamma", "error-boosting"):
-            r = _cli("model", "swap", f"{ROOT}/models/{name}.onnx", *seed)
+            # a bound, not a deadline: rating four sensors keeps a loaded machine busy
+            r = _cli("model", "swap", f"{ROOT}/models/{name}.onnx", *seed, "--timeout", "90")
             assert r.returncode == 0, r.stdout.decode() + r.stderr.decode()
             assert f"serving {name}" in r.stdout.decode()
-        r = _cli("model", "swap", __file__, *seed)  # not a model: refused, the old one stays
+        # not a model: refused, the old one stays
+        r = _cli("model", "swap", __file__, *seed, "--timeout", "90")
         assert r.returncode == 1 and "refused" in r.stdout.decode()
         assert up.interrupt() == 0, up.output()
         assert "restarting" not in up.output()

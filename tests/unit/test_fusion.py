@@ -388,6 +388,39 @@ def test_unmirror_swaps_back_a_skeleton_seen_from_behind():
     assert np.abs(plain.fuse(0).users[0].positions - truth).max() > 0.03
 
 
+def test_a_mirrored_skeleton_stays_unmirrored_through_an_unclear_frame():
+    # k2 alone sees the user from behind; the SDK mirrors its skeleton for the whole episode.
+    # One frame in it is unclear (the limbs part way between the two labellings, as in a turn:
+    # neither fits the prediction clearly better): the skeleton keeps its state, so the user
+    # does not switch to the mirrored labelling when the clear frames come back (a per-frame
+    # vote falls back to "plain" there and the track then follows the mirrored skeleton, 20 cm
+    # off for as long as the episode lasts; seen on seed 0 at 81-85 s).
+    cams = _cams(4)
+    truth = _skeleton(heading=0.0)
+    unclear = 0.6 * truth[MIRROR] + 0.4 * truth  # 0.4 of the way back from the mirrored
+    fuser = Fuser(_plain(filters={"unmirror": True}))
+    for i, c in enumerate(cams):
+        fuser.set_registration(f"k{i}", c)
+    k = 0
+    for _ in range(3):  # every sensor sees the user: the track is the truth
+        for i, c in enumerate(cams):
+            w = truth[MIRROR] if i == 2 else truth
+            fuser.add_frame(f"k{i}", k * FRAME_NS, *_frame(c, [w], [i + 1]))
+        fuser.fuse(k * FRAME_NS)
+        k += 1
+    errors = []
+    for w in [truth[MIRROR]] * 3 + [unclear] + [truth[MIRROR]] * 5:  # k2 alone
+        for i, c in enumerate(cams):  # the others see no one
+            fuser.add_frame(f"k{i}", k * FRAME_NS, *_frame(c, [w] if i == 2 else [], [3][: i == 2]))
+        u = fuser.fuse(k * FRAME_NS).users[0]
+        errors.append(np.abs(u.positions - truth).max())
+        k += 1
+    mirrored_off = np.abs(truth[MIRROR] - truth).max()  # the error of the wrong labelling
+    assert max(errors[:3]) < 1e-6, errors
+    assert max(errors[3:]) < 0.5 * mirrored_off, errors
+    assert max(errors[5:]) < 0.01, errors
+
+
 def test_kalman_smooths_noise_and_follows_constant_velocity():
     rng = np.random.default_rng(2)
     kf = ConstantVelocityKalman(q=0.5)

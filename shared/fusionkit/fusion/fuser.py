@@ -132,6 +132,8 @@ class Fuser:
         self._tracks: list[Track] = []
         self._error_filters: dict[tuple[str, int], tuple[RandomWalkKalman, int]] = {}
         self._input_filters: dict[tuple[str, int], tuple[ConstantVelocityKalman, int]] = {}
+        # per skeleton (sensor, tracking id): whether the SDK mirrors it, and when last seen
+        self._mirror_states: dict[tuple[str, int], tuple[bool, int]] = {}
         self._next_user = 1
         self._seq = 0
         self.input_timing = InputTiming()
@@ -233,7 +235,7 @@ class Fuser:
     def _prune(self, t_ns: int) -> None:
         keep_ns = int(self.settings.user_timeout_s * 1e9)
         self._tracks = [t for t in self._tracks if t_ns - t.t_ns <= keep_ns]
-        for d in (self._error_filters, self._input_filters):
+        for d in (self._error_filters, self._input_filters, self._mirror_states):
             for k in [k for k, (_, t) in d.items() if t_ns - t > 2_000_000_000]:
                 del d[k]
 
@@ -332,7 +334,16 @@ class Fuser:
             ]
         )
         if f.unmirror:
-            swap = _mirrored(P, E, real, ref, has_ref)
+            keys = [[o.key for o in obs] for _, obs, _ in groups]
+            prior = np.full((S, U), -1, dtype=np.int8)  # -1 unknown, 0 plain, 1 mirrored
+            for u, ks in enumerate(keys):
+                for i, key in enumerate(ks):
+                    if key in self._mirror_states:
+                        prior[i, u] = self._mirror_states[key][0]
+            swap = _mirrored(P, E, real, ref, has_ref, prior)
+            for u, ks in enumerate(keys):
+                for i, key in enumerate(ks):
+                    self._mirror_states[key] = (bool(swap[i, u]), t_ns)
             if swap.any():
                 m = swap[:, :, None]
                 P = np.where(m[..., None], P[:, :, MIRROR], P)
@@ -474,15 +485,25 @@ class _Stack:
         )
 
 
-def _mirrored(P, E, real, ref, has_ref, margin: float = 0.6) -> np.ndarray:
-    """(S, U) which observations the SDK mirrored: for a user with a prediction, those that fit
-    it clearly better with left and right swapped (mean distance over the lateral joints below
-    ``margin`` times the unswapped one); for a new user seen by several sensors, those whose
-    facing is against the facing the sensors agree on (weighted by their predicted errors)."""
+def _mirrored(P, E, real, ref, has_ref, prior, margin: float = 0.6) -> np.ndarray:
+    """(S, U) which observations the SDK mirrored (it fits a frontal body to a user's back).
+
+    The SDK mirrors a skeleton for a whole episode, so each skeleton keeps its state
+    (``prior`` (S, U): 1 mirrored, 0 plain, -1 not seen before) until the evidence is clear:
+    for a user with a prediction, a skeleton flips when it fits the prediction clearly better
+    the other way round (mean distance over the lateral joints below ``margin`` times the
+    other's); an unclear frame (a turn, a fast limb, a prediction off) keeps the state, where a
+    per-frame vote would fall back to "plain" and the user's track would then follow the
+    mirrored skeleton. A skeleton not seen before of a new user seen by several sensors is
+    mirrored when its facing is against the facing the sensors agree on (weighted by their
+    predicted errors)."""
     r = ref[None, :, LATERAL]
     d_plain = np.sqrt(((P[:, :, LATERAL] - r) ** 2).sum(-1)).mean(-1)
     d_mirror = np.sqrt(((P[:, :, MIRRORED_LATERAL] - r) ** 2).sum(-1)).mean(-1)
-    swap = real & has_ref[None] & (d_mirror < margin * d_plain)
+    was = prior == 1
+    # keep the state unless the other labelling is clearly better
+    flip = np.where(was, d_plain < margin * d_mirror, d_mirror < margin * d_plain)
+    swap = real & np.where(has_ref[None], was ^ flip, was)
     new = ~has_ref & (real.sum(0) >= 2)
     if new.any():
         F = facing(np.nan_to_num(P))  # (S, U, 3)
@@ -491,7 +512,7 @@ def _mirrored(P, E, real, ref, has_ref, margin: float = 0.6) -> np.ndarray:
         )
         consensus = (F * w[..., None]).sum(0)
         against = np.einsum("suk,uk->su", F, consensus) < 0
-        swap |= real & new[None] & against
+        swap |= real & new[None] & (prior < 0) & against
     return swap
 
 

@@ -21,7 +21,13 @@ The pieces live in small modules, re-exported here (import from ``fusionkit.mesh
 from __future__ import annotations
 
 from .buffer import BufferClosed, DropOldestBuffer
-from .publishers import LatchedPublisher, control_publisher, put_blocking, stream_publisher
+from .publishers import (
+    LatchedPublisher,
+    control_publisher,
+    put_blocking,
+    stream_publisher,
+    wait_matching,
+)
 from .queries import AsyncQueryable, QueryHandler, QueryRequest, Reply, aget
 from .subscriber import AsyncSubscriber, Received, latched_subscriber
 
@@ -40,4 +46,5 @@ __all__ = [
     "latched_subscriber",
     "put_blocking",
     "stream_publisher",
+    "wait_matching",
 ]

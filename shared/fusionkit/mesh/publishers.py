@@ -14,7 +14,13 @@ import zenoh.ext as zext
 
 from .entity import _key_expr
 
-__all__ = ["LatchedPublisher", "control_publisher", "put_blocking", "stream_publisher"]
+__all__ = [
+    "LatchedPublisher",
+    "control_publisher",
+    "put_blocking",
+    "stream_publisher",
+    "wait_matching",
+]
 
 log = logging.getLogger(__name__)
 
@@ -57,6 +63,26 @@ def control_publisher(
         encoding=encoding,
         congestion_control=zenoh.CongestionControl.BLOCK,
     )
+
+
+async def wait_matching(publisher: zenoh.Publisher, timeout_s: float) -> bool:
+    """Loop thread: wait until ``publisher`` has a matching subscriber (True) or ``timeout_s``
+    passes (False). A session that just joined learns the others' subscribers some time after
+    its peers (declarations travel after the links): a one-shot put sent before that reaches
+    no one, and nothing tells the sender."""
+    loop = asyncio.get_running_loop()
+    deadline = loop.time() + timeout_s
+    # a MatchingStatus whose truth value is always True (the stub says bool): read .matching
+    while not _matching(publisher):
+        if loop.time() >= deadline:
+            return False
+        await asyncio.sleep(0.02)
+    return True
+
+
+def _matching(publisher: zenoh.Publisher) -> bool:
+    status: Any = publisher.matching_status
+    return bool(status.matching)
 
 
 class _Putter(Protocol):
