@@ -98,15 +98,16 @@ class RegistrarConfig:
     """registrar options (``--config`` JSON, ``FUSIONKIT_<NAME>`` env, flags).
 
     main_sensor: the sensor whose camera frame is the world (None: the first one heard).
-    user_mode: "single" (one user in the area) or "pose" (several users, told apart by their
-    bones and pose). solve_interval_s: wall seconds between solves. state_file: the
+    user_mode: "auto" (default: one user's rule while each sensor sees one skeleton, pose
+    matching when several), "single" (one user in the area) or "pose" (several users, told
+    apart by their bones and pose). solve_interval_s: wall seconds between solves. state_file: the
     persistence file (None: :func:`default_state_file`). sensor_filter: which sensors ("*").
     method: what registers a sensor, skeleton, marker or both (markers.py); methods: per
     sensor, "kinect-2=marker,kinect-3=skeleton".
     """
 
     main_sensor: str | None = None
-    user_mode: str = "single"
+    user_mode: str = "auto"
     solve_interval_s: float = 1.0
     state_file: str | None = None
     sensor_filter: str = "*"
@@ -195,6 +196,13 @@ class RegistrarService:
         self._publishing = asyncio.Lock()
         self.solve_ms_max = 0
         ctx.stats.gauge("solve_ms_max", lambda: self.solve_ms_max)
+        # how the user modes matched the unregistered pairs' frames (registration.state)
+        for name in ("pose_matched", "ignored_multi_user"):
+            ctx.stats.gauge(f"frames_{name}", partial(self._pair_frames, name))
+
+    def _pair_frames(self, name: str) -> int:
+        """A PairStats counter summed over the pairs."""
+        return sum(getattr(p.stats, name) for p in list(self.registrar.pairs.values()))
 
     def _close_publishers(self) -> None:
         for pub in self._pubs.values():
@@ -521,7 +529,8 @@ def add_arguments(parser) -> None:
     g.add_argument(
         "--user-mode",
         metavar="MODE",
-        help="single (one user; default) or pose (several users, matched by bones and pose)",
+        help="auto (default: single while each sensor sees one skeleton, pose when several), "
+        "single (one user) or pose (several users, matched by bones and pose)",
     )
     g.add_argument("--solve-interval", type=float, metavar="S", help="seconds between solves (1)")
     g.add_argument(

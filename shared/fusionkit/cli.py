@@ -517,7 +517,8 @@ def build_parser() -> argparse.ArgumentParser:
     ev.add_argument("--people", type=_positive(int), default=1)
     ev.add_argument("--motion", choices=(*MOTION_TYPES, "mocap"), default="natural")
     ev.add_argument("--seed", type=int, default=0)
-    ev.add_argument("--user-mode", choices=("single", "pose"), default="single")
+    # registration.state.USER_MODES, spelt out: importing it costs every command 0.6 s (scipy)
+    ev.add_argument("--user-mode", choices=("auto", "single", "pose"), default="auto")
     ev.add_argument(
         "--depth-bias",
         choices=("prior", "pooled", "per-pair", "off"),

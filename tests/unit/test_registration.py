@@ -321,11 +321,30 @@ def test_the_registrar_solves_on_its_own_schedule():
 def test_single_user_mode_ignores_frames_with_two_people(poses):
     sim = RigSimulator(default_rig(seed=4, n_people=2))
     two = sim.step(20.0).truth_positions
-    reg = Registrar(_fast())
+    reg = Registrar(_fast(user_mode="single"))
     _feed(reg, two[:, 0], CAMS, people=[two[:, 0], two[:, 1]])
     assert reg.pair_stats("k0", "k1").ignored_multi_user > 0
     assert reg.pair_stats("k0", "k1").compared == 0
     assert all(r.transform is None for s, r in reg.registrations().items() if s != "k0")
+
+
+def test_auto_mode_matches_one_user_singly_and_a_crowd_by_pose(poses):
+    # the default: the one-user rule while each sensor sees one skeleton, pose matching when
+    # either sees several, so two people register without a flag
+    assert RegistrarSettings().user_mode == "auto"
+    sim = RigSimulator(default_rig(seed=4, n_people=2))
+    two = sim.step(40.0).truth_positions
+    reg = Registrar(_fast())
+    _feed(reg, two[:, 0], CAMS, people=[two[:, 0], two[:, 1]])
+    stats = reg.pair_stats("k0", "k1")
+    assert stats.ignored_multi_user == 0 and stats.pose_matched > 0
+    for sid in ("k1", "k2"):
+        rot, trans = _err(reg, sid)
+        assert rot < 0.5 and trans < 0.02
+    alone = Registrar(_fast())
+    _feed(alone, two[:, 0], CAMS)
+    assert alone.pair_stats("k0", "k1").pose_matched == 0
+    assert alone.pair_stats("k0", "k1").compared > 0
 
 
 def test_pose_mode_registers_with_two_people(poses):

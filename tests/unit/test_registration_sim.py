@@ -7,7 +7,7 @@ import pytest
 
 from fusionkit.errormodel.rating import load_default_model
 from fusionkit.evaluation.registration import evaluate
-from fusionkit.registration.registrar import POOR_DIVERSITY_NOTE
+from fusionkit.registration.registrar import POOR_DIVERSITY_NOTE, RegistrarSettings
 from fusionkit.sim.rig import default_rig
 
 
@@ -38,7 +38,8 @@ def test_a_user_who_stays_in_place_is_flagged_and_never_called_registered(model)
 
 
 def test_two_people_in_single_user_mode_are_ignored_not_registered_wrongly(model):
-    result = evaluate(default_rig(seed=0, n_people=2), 30.0, model)
+    single = RegistrarSettings(main_sensor="kinect-0", user_mode="single")
+    result = evaluate(default_rig(seed=0, n_people=2), 30.0, model, single)
     reg = result.registrar
     assert reg.pair_stats("kinect-0", "kinect-1").ignored_multi_user > 100
     for sid, v in result.to_json()["sensors"].items():

@@ -124,7 +124,10 @@ def compare_skeletons(
             # One user each, but not where the registration puts them: compare the poses
             # anyway, so that a sensor that was moved shows up (see _watch_stale).
             matches = match_single(src, dst)
-    elif state.user_mode == "pose":
+    elif state.user_mode == "pose" or (
+        state.user_mode == "auto" and (len(src) > 1 or len(dst) > 1)
+    ):
+        pair.stats.pose_matched += state.user_mode == "auto"
         matches = match_pose(
             src,
             dst,

@@ -41,7 +41,7 @@ __all__ = [
 ]
 
 STATUSES = ("unregistered", "converging", "registered", "stale")
-USER_MODES = ("single", "pose")
+USER_MODES = ("auto", "single", "pose")
 #: How the joints' depth bias is handled (see solve.solve_pair): corrected by the camera
 #: model's prior; estimated per pair and pooled with the prior by inverse variance (all
 #: sensors are the same camera model); estimated per pair; or not corrected.
@@ -74,8 +74,11 @@ class RegistrarSettings:
     """Tuning of the registrar (defaults from the paper where it gives them).
 
     main_sensor: the sensor defining the world frame (None: the first one heard).
-    user_mode: "single" (a sensor seeing several skeletons is ignored while its pair is
-    unregistered) or "pose" (skeletons matched by bone lengths and pose; multi-user).
+    user_mode: how the skeletons of an unregistered pair are matched. "single": one user in
+    the area (a frame in which a sensor sees several skeletons is ignored); "pose": by bone
+    lengths and pose (several users); "auto" (default): per frame, "single" while both
+    sensors see one skeleton each, "pose" when either sees several (counted per pair in
+    ``pose_matched``), so a crowd registers without a flag and one user keeps the simpler rule.
     max_translation_m, min_bones, max_bone_residual_m: the relative-skeleton filter.
     solve_interval_s: how often clouds are solved. min_samples: pairs before a first solve.
     registered_samples, max_rms_m, stable_deg, stable_m: a pair counts as registered when its
@@ -95,7 +98,7 @@ class RegistrarSettings:
     """
 
     main_sensor: str | None = None
-    user_mode: str = "single"
+    user_mode: str = "auto"
     max_translation_m: float = 0.02
     min_bones: int = 8
     max_bone_residual_m: float | None = 0.08
@@ -170,6 +173,7 @@ class PairStats:
     compared: int = 0  # user matches put through the relative-skeleton filter
     accepted: int = 0  # ... that passed and fed the cloud
     ignored_multi_user: int = 0  # frames ignored: single-user mode and several skeletons
+    pose_matched: int = 0  # frames of several skeletons matched by pose (auto mode)
     mirrored: int = 0  # matches left out: one skeleton mirrored relative to the other
     solves: int = 0
 

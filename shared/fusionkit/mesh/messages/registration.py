@@ -8,7 +8,7 @@ Wire format (times are int nanoseconds of MESH time, translations metres)::
                   "diversity":{"extent_m":[float>=0]*3,"floor_cells":int>=0,"poor":bool},
                   "frozen":bool,"revision":int>=0,"t_updated_ns":int|null,"notes":[text]*<=8}
     registration_state   {"type":"registration_state","v":1,"main_sensor":id|null,
-                  "user_mode":"single"|"pose","frozen":bool,"sensors":[registration]*<=64,
+                  "user_mode":"auto"|"single"|"pose","frozen":bool,"sensors":[registration]*<=64,
                   "t_ns":int,"service":id,"instance":id}  (sensors without their type and v)
     registration_command {"type":"registration_command","v":1,"command":str,"sensor":id|null,
                   "transform":transform|null}
