@@ -9,6 +9,7 @@ fusionkit registration eval [--json PATH] [--png PATH] [--duration S] [--seed N]
 fusionkit eval [--json PATH] [--md PATH] [--png-dir DIR] [--seed N] [--participants N]
                [--duration S] [--rig default|wide] [--registration registrar|truth] [--quick]
 fusionkit eval --online [--duration S] [--seed N] [--json PATH] [--md PATH]
+fusionkit eval markers [--json PATH] [--md PATH] [--png-dir DIR] [--seed N] [--quick] ...
 fusionkit train [--out DIR] [--json PATH] ...       fusionkit model ship DIR_OR_FILE
 fusionkit capture start|stop|list [--url URL]     fusionkit export RECORDING --bvh DIR [--json DIR]
 """
@@ -496,6 +497,9 @@ def build_parser() -> argparse.ArgumentParser:
         "frames after registration, and compare with the same run offline",
     )
     fe.set_defaults(func=_cmd_eval)
+    from fusionkit.evaluation.markers_cli import add_eval_markers  # argparse only: lazy
+
+    add_eval_markers(fe, _stage_bar)
 
     from fusionkit.cli_capture import add_capture_commands
     from fusionkit.cli_mesh import add_mesh_commands
