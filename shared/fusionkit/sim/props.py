@@ -89,16 +89,33 @@ class PatchSpec:
 
 
 def default_props(n_people: int = 1) -> tuple[PropSpec, ...]:
-    """Three props: a 3-marker wand in the first person's right hand, a 4-marker tool in the
-    left hand of the second person (the first when alone) and a 5-marker headset on the head of
-    the first person. Every two connections (marker pairs) of a prop differ in length by more
-    than 1.5 cm, and no three markers of one prop form another's triangle: the rigid-body
-    rules of :mod:`fusionkit.markers.rigid` at its default threshold (the tool and headset
-    layouts from ``random_definition``)."""
+    """Three props laid out like real mocap props: a 3-marker wand in the first person's right
+    hand, a 4-marker tool in the left hand of the second person (the first when alone) and a
+    5-marker headset on the head of the first person.
+
+    What real props do, and these too (``tests/unit/test_sim_props.py`` holds each):
+
+    * **well spread, not on a line**: the wand is a 22 cm stick with a third marker 8 cm off
+      its axis (an L, as a calibration wand), so its roll is as well determined as its other
+      turns; every three markers of the tool and every four of the headset are at least 2 cm
+      (rms) off a line, so the pose survives the loss of any one marker;
+    * **apart in the image**: markers at least 6 cm apart (at 4 m a Kinect v2 pixel is 1.1 cm
+      and a blob 2-4 px: closer markers merge into one blob at the far end of the room);
+    * **distinct distances**: every two connections of a prop differ by at least 1.6 cm, more
+      than the rigid bodies' 1.5 cm matching threshold (the wand's by 4.1 cm, the tool's by
+      2.1 cm; five markers' ten connections in 24 cm leave the headset 1.65 cm), and no three
+      markers of one prop form another's triangle within 1.6 cm;
+    * **10-24 cm across** (the tool 19 cm, the wand 22 cm, the headset 24 cm), 1.5-2.5 cm
+      spheres.
+
+    The tool and headset layouts come from a hill climb on those margins (random starts,
+    moving one marker at a time). Earlier layouts had the wand's markers within 0.6 cm (rms)
+    of a line (roll off by 23-26 degrees where its fused markers were poor) and the tool's and
+    headset's 3-5 cm apart (their markers merged in the image: detection recall 70-76 %)."""
     other = 1 if n_people > 1 else 0
     wand = PropSpec(
         "wand",
-        ((0.0, 0.0, 0.0), (0.0, 0.12, 0.0), (0.03, 0.30, 0.0)),
+        ((0.0, 0.0, 0.0), (0.0, 0.22, 0.0), (0.08, 0.06, 0.0)),
         (0.015, 0.015, 0.02),
         person=0,
         joint=int(J.HandRight),
@@ -107,10 +124,10 @@ def default_props(n_people: int = 1) -> tuple[PropSpec, ...]:
     tool = PropSpec(
         "tool",
         (
-            (0.044, 0.097, -0.008),
-            (-0.068, -0.048, 0.013),
-            (-0.02, -0.043, 0.017),
-            (0.044, -0.006, -0.023),
+            (-0.06, 0.077, -0.023),
+            (-0.02, 0.043, 0.025),
+            (0.009, -0.096, 0.009),
+            (0.071, -0.024, -0.011),
         ),
         (0.02, 0.02, 0.02, 0.025),
         person=other,
@@ -120,17 +137,17 @@ def default_props(n_people: int = 1) -> tuple[PropSpec, ...]:
     headset = PropSpec(
         "headset",
         (
-            (-0.01, -0.027, -0.041),
-            (0.009, -0.036, -0.068),
-            (0.046, 0.045, 0.114),
-            (-0.11, -0.03, -0.057),
-            (0.065, 0.048, 0.052),
+            (0.089, 0.082, 0.021),
+            (-0.074, -0.002, -0.026),
+            (0.084, -0.053, 0.015),
+            (-0.124, -0.018, 0.008),
+            (0.025, -0.009, -0.019),
         ),
         (0.015, 0.015, 0.015, 0.02, 0.015),
         person=0,
         joint=int(J.Head),
-        reach_m=0.12,
-        mount_rpy_deg=(0.0, 0.0, 0.0),
+        reach_m=0.14,  # the lowest marker 9 cm above the head joint, clear of the head
+        mount_rpy_deg=(-20.0, 0.0, 0.0),
     )
     return (wand, tool, headset)
 
