@@ -43,7 +43,7 @@ CUBE = np.array(
         [-0.161, -0.147, 0.037],
         [0.008, -0.003, -0.029],
         [0.131, 0.115, 0.034],
-        [0.022, 0.035, -0.042],
+        [0.017, 0.057, -0.013],  # off the line of markers 1 and 2 (any three give a turn)
     ]
 )
 CUBE = CUBE - CUBE.mean(0)

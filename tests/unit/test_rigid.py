@@ -20,7 +20,8 @@ from fusionkit.markers.rigid import (
 )
 
 THR = 0.015
-#: Three props (random_definition, seed 0): a 3-marker wand, a 4- and a 5-marker body.
+#: Three props (random_definition, seed 0; the cube's marker 3 moved off the line of 1 and 2):
+#: a 3-marker wand, a 4- and a 5-marker body.
 WAND = RigidBodyDefinition(
     "wand", [[0.063, -0.083, -0.095], [-0.12, 0.07, 0.083], [0.057, 0.013, 0.012]]
 )
@@ -30,7 +31,7 @@ CUBE = RigidBodyDefinition(
         [-0.161, -0.147, 0.037],
         [0.008, -0.003, -0.029],
         [0.131, 0.115, 0.034],
-        [0.022, 0.035, -0.042],
+        [0.017, 0.057, -0.013],  # moved 3.3 cm: markers 1-3 were 1.3 cm (rms) off a line
     ],
 )
 STAR = RigidBodyDefinition(
@@ -98,6 +99,64 @@ def test_a_body_that_repeats_another_ones_triangle_is_refused_naming_both():
     copy = RigidBodyDefinition("copy", np.vstack([WAND.points, [[0.3, 0.2, 0.1]]]))
     with pytest.raises(ValueError, match="copy: markers .* form the triangle of wand's"):
         RigidBodyTracker([WAND, copy], THR)
+
+
+def test_a_definition_with_its_markers_on_a_line_is_refused():
+    """The old simulated wand: its third marker 3 cm off a 30 cm stick, 0.56 cm (rms) off the
+    line; its roll about that line was 23-26 degrees off on the simulated rig."""
+    wand = RigidBodyDefinition("stick", [[0, 0, 0], [0, 0.12, 0], [0.03, 0.30, 0]])
+    with pytest.raises(
+        ValueError, match=r"stick: its markers lie within 0\.56 cm \(rms\) of a line"
+    ):
+        check_definition(wand, THR)
+
+
+def test_a_four_marker_body_with_three_on_a_line_is_refused_naming_them():
+    """A body of 4 keeps its pose through the loss of any one marker: the other three must
+    give an orientation (here losing marker 3 leaves 0, 1, 2 on a line)."""
+    body = RigidBodyDefinition(
+        "tee", [[0, 0, 0], [0.075, 0.002, 0.0], [0.20, -0.001, 0.002], [-0.016, 0.132, 0.061]]
+    )
+    with pytest.raises(ValueError, match=r"tee: markers \[0, 1, 2\] lie within"):
+        check_definition(body, THR)
+
+
+#: Five markers, three of them (0, 1, 2) within 1.2 mm of a line: valid (any four are off a
+#: line), but seen as those three alone it has no orientation.
+FIVE = RigidBodyDefinition(
+    "five",
+    [
+        [0.0, 0.0, 0.0],
+        [0.075, 0.002, 0.0],
+        [0.2, -0.001, 0.002],
+        [-0.077, 0.094, -0.133],
+        [-0.131, 0.183, -0.115],
+    ],
+)
+
+
+def test_a_body_seen_only_by_markers_on_a_line_is_not_reported():
+    rng = np.random.default_rng(14)
+    R, t = Rotation.random(random_state=15).as_matrix(), np.array([0.1, 1.0, 2.2])
+    tracker = RigidBodyTracker([FIVE], THR)
+    ids, X, e, _ = scene(rng, {FIVE: (R, t)}, 0.0005, {("five", 3), ("five", 4)})
+    assert tracker.solve(ids, X, e) == []
+    ids, X, e, _ = scene(rng, {FIVE: (R, t)}, 0.0005, {("five", 4)})
+    (p,) = tracker.solve(ids, X, e)  # with a marker off the line: found, turn and all
+    assert rotation_angle_deg(quat_to_matrix(p.orientation), R) < 2.0
+
+
+def test_a_mirror_image_of_a_body_matches_its_distances_but_not_its_confidence():
+    """The mirror image of a non-planar body has every one of its distances, but no turn
+    puts the body on it: the fit's residual lowers the confidence (the distances alone kept
+    it at 1)."""
+    mirrored = STAR.points * np.array([-1.0, 1.0, 1.0]) + [0.0, 1.0, 2.5]
+    real = STAR.points + [0.0, 1.0, 2.5]
+    tracker = RigidBodyTracker([STAR], THR)
+    (m,) = tracker.solve(np.arange(5), mirrored, np.full(5, 0.5))
+    (r,) = RigidBodyTracker([STAR], THR).solve(np.arange(5), real, np.full(5, 0.5))
+    assert r.confidence > 0.99
+    assert m.confidence < 0.5, m.confidence
 
 
 def test_bad_definitions_are_refused_naming_the_field():
@@ -187,6 +246,29 @@ def test_two_bodies_crossing_never_swap_markers():
             assert names == {b.name}, f"frame {k}: {b.name} took {names}"
             assert np.linalg.norm(p.position - t) < 0.01, f"frame {k}: {b.name}"
         assert len(found) == 2 or k in range(30, 60), f"frame {k}: found {sorted(found)}"
+
+
+def test_a_kept_body_holds_a_marker_rated_poor_that_a_new_body_would_not_take():
+    """The cube is tracked with its four markers; then marker 0 is hidden and marker 1 is
+    2 cm off (one far sensor sees it, rating it 1.2 cm): the body keeps its identity on its
+    three markers, the fused ids saying it is the same. A tracker seeing that frame first does
+    not identify it (its distances are off by more than the 1.5 cm threshold)."""
+    R, t = Rotation.from_rotvec([0.2, 0.5, 0.1]).as_matrix(), np.array([0.1, 1.0, 2.4])
+    X = place(CUBE, R, t)
+    ids = np.array([11, 12, 13, 14])
+    tracker = RigidBodyTracker([CUBE], THR)
+    (p,) = tracker.solve(ids, X, np.full(4, 0.4))
+    off = X.copy()
+    # 2 cm off, away from markers 2 and 3: its connections to them 1.6-2 cm longer
+    away = X[1] - (X[2] + X[3]) / 2
+    off[1] += 0.02 * away / np.linalg.norm(away)
+    errors = np.array([0.4, 1.2, 0.4, 0.4])
+    held = tracker.solve(ids[1:], off[1:], errors[1:])
+    assert [b.marker_ids.tolist() for b in held] == [[-1, 12, 13, 14]]
+    # three markers, one 2 cm off: the origin within that (1.7 cm), the confidence says so
+    assert np.linalg.norm(held[0].position - t) < 0.02
+    assert held[0].confidence < 0.6
+    assert RigidBodyTracker([CUBE], THR).solve(ids[1:], off[1:], errors[1:]) == []
 
 
 def test_pose_error_of_a_noisy_body_is_within_the_noise():

@@ -45,6 +45,7 @@ __all__ = [
     "RigidBodyTracker",
     "check_definition",
     "check_distinct_bodies",
+    "off_line_m",
     "random_definition",
 ]
 
@@ -123,6 +124,29 @@ def check_definition(defn: RigidBodyDefinition, threshold_m: float) -> None:
                 f"{k}-{m} ({b * 100:.2f} cm) differ by {(b - a) * 100:.2f} cm, less than the "
                 f"matching threshold {threshold_m * 100:.1f} cm; move a marker"
             )
+    # the orientation needs markers off a line: all of them, and for n >= 4 every n - 1 (the
+    # body is meant to keep its pose through the loss of any one marker)
+    subsets = [tuple(range(defn.n))]
+    if defn.n >= 4:
+        subsets += [tuple(k for k in range(defn.n) if k != gone) for gone in range(defn.n)]
+    for sub in subsets:
+        off = off_line_m(defn.points[list(sub)])
+        if off < threshold_m:
+            which = "its markers" if len(sub) == defn.n else f"markers {list(sub)}"
+            raise ValueError(
+                f"{defn.name}: {which} lie within {off * 100:.2f} cm (rms) of a line, less "
+                f"than the matching threshold {threshold_m * 100:.1f} cm: the turn about that "
+                "line is ill-determined; move a marker off the line"
+            )
+
+
+def off_line_m(points: np.ndarray) -> float:
+    """How far (m, rms) the points (k, 3) lie from their best line: sqrt((s_2^2 + s_3^2) / k)
+    with s the singular values of the centred points (0 for collinear points, whose turn
+    about that line no fit can tell)."""
+    P = np.asarray(points, dtype=np.float64)
+    s = np.linalg.svd(P - P.mean(0), compute_uv=False)
+    return math.sqrt(float(np.sum(s[1:] ** 2)) / len(P))
 
 
 def _triangles(defn: RigidBodyDefinition) -> list[tuple[tuple[int, int, int], np.ndarray]]:
@@ -159,9 +183,9 @@ class RigidBodyPose:
 
     position (3,) m: the body's origin in the world; orientation (4,) unit quaternion (w, x,
     y, z), body -> world; error_cm: fused predicted error; marker_ids (n,) the fused marker id
-    of each definition marker (-1: not seen); confidence: 1 - rms deviation of the matched
-    connections / threshold, in [0, 1]; residual_cm: rms distance of the used markers from the
-    fitted definition.
+    of each definition marker (-1: not seen); confidence: 1 - (the larger of the rms deviation
+    of the matched connections and the fit's rms residual) / threshold, in [0, 1];
+    residual_cm: rms distance of the used markers from the fitted definition.
     """
 
     name: str
@@ -238,13 +262,20 @@ def _rms(d: np.ndarray, D: np.ndarray, index: np.ndarray) -> float:
     return math.sqrt(float(np.sum(err * err)) / max(k * (k - 1), 1))
 
 
-def _consistent(d: np.ndarray, D: np.ndarray, thr: float, index: np.ndarray) -> np.ndarray:
-    """``index`` with the marker that breaks most connections dropped until all agree."""
+def _consistent(
+    d: np.ndarray, D: np.ndarray, thr: float | np.ndarray, index: np.ndarray
+) -> np.ndarray:
+    """``index`` with the marker that breaks most connections dropped until all agree (within
+    ``thr``, m, or per fused pair (N, N))."""
     index = index.copy()
+    tol = np.broadcast_to(np.asarray(thr, dtype=np.float64), D.shape)
     while True:
         used = np.flatnonzero(index >= 0)
         a = index[used]
-        bad = np.abs(D[a[:, None], a[None]] - d[used[:, None], used[None]]) >= thr
+        bad = (
+            np.abs(D[a[:, None], a[None]] - d[used[:, None], used[None]])
+            >= tol[a[:, None], a[None]]
+        )
         np.fill_diagonal(bad, False)
         if not bad.any():
             return index
@@ -252,14 +283,21 @@ def _consistent(d: np.ndarray, D: np.ndarray, thr: float, index: np.ndarray) -> 
 
 
 def _identify(
-    d: np.ndarray, D: np.ndarray, thr: float, prior: np.ndarray, max_per_triangle: int = 8
+    d: np.ndarray,
+    D: np.ndarray,
+    thr: float,
+    prior: np.ndarray,
+    max_per_triangle: int = 8,
+    hold: np.ndarray | None = None,
 ) -> tuple[np.ndarray, float, int]:
     """Definition distances d (n, n), fused distances D (N, N) (inf on the diagonal and for
     markers not allowed), prior (n,) last frame's fused index per marker (-1: none) ->
     (index (n,) per definition marker, -1 unmatched; rms connection deviation m; how many
     markers it shares with ``prior``).
 
-    Hypotheses: last frame's markers where they still agree, then every triangle of the
+    Hypotheses: last frame's markers where they still agree (within ``hold`` (N, N) m per
+    fused pair where given: the body's identity is known from the stable fused ids, so a marker
+    rated poor may be further off than a new body's would be), then every triangle of the
     definition matched by three fused markers (the pairs with connection (i, j), then a third
     with (i, k) and (j, k): ``max_per_triangle`` of them, least deviation first), each extended
     to the body's other markers (:func:`_extend`). The best has the most markers, then shares
@@ -277,7 +315,7 @@ def _identify(
     best: tuple[int, int, float] = (0, 0, -math.inf)
     best_index = none
     if (prior >= 0).sum() >= 3:
-        kept = _consistent(d, D, thr, prior)
+        kept = _consistent(d, D, thr if hold is None else hold, prior)
         if (kept >= 0).sum() >= 3:
             best_index = _extend(d, D, thr, kept)
             best = key(best_index)
@@ -375,9 +413,15 @@ class RigidBodyTracker:
             for b in self._defs
         ]
         thr = self.threshold_m
+        # a body kept from the last frame holds a connection within thr + 2 sqrt(e_a^2 + e_c^2)
+        # of its two markers' predicted errors (at most twice thr): one far marker seen by a
+        # single sensor (1-2 cm off, rated so) does not lose a body whose ids say it is the same
+        ef = np.where(np.isfinite(e), e, 10.0) / 100.0
+        hold = thr + np.minimum(2.0 * np.sqrt(ef[:, None] ** 2 + ef[None] ** 2), thr)
         claimed = np.zeros(len(ids), dtype=bool)
         pending = [
-            _Match(k, *_identify(self._d[k], D, thr, priors[k])) for k in range(len(self._defs))
+            _Match(k, *_identify(self._d[k], D, thr, priors[k], hold=hold))
+            for k in range(len(self._defs))
         ]
         found: dict[int, _Match] = {}
         while pending:
@@ -388,6 +432,8 @@ class RigidBodyTracker:
             if best.used < 3:
                 break
             idx = best.index[best.index >= 0]
+            if off_line_m(self._defs[best.body].points[best.index >= 0]) < thr:
+                continue  # markers on a line (3 of 5, say): no orientation, no pose
             if claimed[idx].any():
                 # solve it again without the markers other bodies claimed
                 Dk = D.copy()
@@ -398,7 +444,9 @@ class RigidBodyTracker:
                     priors[best.body],
                     -1,
                 )
-                pending.append(_Match(best.body, *_identify(self._d[best.body], Dk, thr, prior)))
+                pending.append(
+                    _Match(best.body, *_identify(self._d[best.body], Dk, thr, prior, hold=hold))
+                )
                 continue
             claimed[idx] = True
             found[best.body] = best
@@ -451,17 +499,24 @@ class RigidBodyTracker:
             # e_f^2 = (sum_i e_i^-2)^-1 + residual^2: the markers' combined error and the misfit
             error_cm = math.sqrt(1.0 / float(np.sum(ea**-2.0)) + residual_cm**2)
             marker_ids = np.where(m.index >= 0, ids[np.maximum(m.index, 0)], -1).astype(np.int64)
-            confidence = float(np.clip(1.0 - m.rms_dev / self.threshold_m, 0.0, 1.0))
+            # the worse of the connections' rms deviation and the fit's rms residual, against
+            # the threshold: the distances can agree while the shape does not (a mirror image)
+            misfit = max(m.rms_dev, residual_cm / 100.0)
+            confidence = float(np.clip(1.0 - misfit / self.threshold_m, 0.0, 1.0))
             out.append(RigidBodyPose(b.name, t, q, error_cm, marker_ids, confidence, residual_cm))
         return out
 
 
 def _margin(defn: RigidBodyDefinition, others: Iterable[RigidBodyDefinition]) -> float:
     """How far (m) ``defn`` is from breaking a rule: the smallest of its shortest connection,
-    its smallest gap between two connections and, against every other body, the smallest
+    its smallest gap between two connections, how far (rms) its markers (and any n - 1 of
+    them, n >= 4) are off a line and, against every other body, the smallest
     largest side difference between a triangle of each."""
     lengths = [c[2] for c in defn.connections()]
     out = min(lengths[0], float(np.diff(lengths).min()) if len(lengths) > 1 else math.inf)
+    n = defn.n
+    sets = [range(n)] + ([[k for k in range(n) if k != g] for g in range(n)] if n >= 4 else [])
+    out = min(out, min(off_line_m(defn.points[list(s)]) for s in sets))
     mine = np.stack([s for _, s in _triangles(defn)])
     for other in others:
         theirs = np.stack([s for _, s in _triangles(other)])
