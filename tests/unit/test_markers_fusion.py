@@ -226,3 +226,81 @@ def test_a_marker_one_sensor_sees_is_output_from_its_third_frame_two_sensors_at_
     g.add_frame("kinect-0", 0, one, [1.0])
     g.add_frame("kinect-1", 0, RIG[1].inverse().apply(W), [1.0])
     assert len(g.fuse(0)) == 1
+
+
+def test_a_sensor_predicted_under_half_a_centimetre_weighs_by_its_error():
+    """One near, precise sensor (1 mm sd, rated 0.17 cm) beside two poor ones (6 mm, rated
+    about 1 cm): the fused markers beat the precise sensor alone. With the skeletons' error
+    floor of 0.5 cm the precise one would weigh only 4 x a poor one, and the fused markers
+    would be a third worse than it alone."""
+
+    def mean_error(sensors):
+        rng = np.random.default_rng(11)
+        f = make_fuser(kalman=False)
+        frames = run(f, rng, moving, 3.0, sensors=sensors, sigma=(0.0004, 0.0024, 0.0024))
+        return float(np.mean(errors_against_truth(frames[10:])))
+
+    precise = mean_error((0,))
+    assert mean_error((0, 1, 2)) < precise, precise
+
+
+def _seen_by_three(offset_m: np.ndarray, rated_cm: float = 0.5):
+    """A marker still at CENTRE seen by the three sensors every frame, kinect-2's candidate
+    ``offset_m`` (world, m) off the marker though rated ``rated_cm``: [fused frame]."""
+    f = make_fuser(kalman=False)
+    rng = np.random.default_rng(12)
+    out = []
+    for k in range(30):
+        for s in range(3):
+            W = CENTRE[None] + (offset_m[None] if s == 2 else 0.0)
+            cam, _ = observe(rng, W, s, 0.0002)  # 0.5 mm sd at 2.5 m
+            f.add_frame(f"kinect-{s}", k * PERIOD_NS + s * 11_000_000, cam, [rated_cm])
+        out.append(f.fuse(k * PERIOD_NS + 25_000_000))
+    return out
+
+
+def test_a_sensor_far_off_its_predicted_error_is_left_out():
+    """kinect-2 puts the marker 2.5 cm off (a corona on another surface) while rating it
+    0.5 cm like the others: it is left out, the fused marker stays within 3 mm (the three
+    weighted alike would put it 8 mm off)."""
+    frames = _seen_by_three(np.array([0.025, 0.0, 0.0]))
+    err = [np.linalg.norm(f.positions[0] - CENTRE) for f in frames[3:]]
+    assert all(len(f) == 1 for f in frames[3:])
+    assert max(err) < 0.003, max(err)
+    assert all(f.contributors[0] == 2 for f in frames[3:])
+
+
+def test_sensors_that_agree_within_their_errors_are_all_kept():
+    frames = _seen_by_three(np.array([0.004, 0.0, 0.0]))
+    assert all(f.contributors[0] == 3 for f in frames[3:])
+
+
+def test_a_marker_made_twice_is_merged_into_the_older_id():
+    """kinect-1's registration is 8 cm off at first: the marker both see becomes two fused
+    markers, each fed by one sensor. The registration then comes nearer over a second (as a
+    registrar converging does) and the two fused markers come together: once nearer than the
+    match threshold, one is left, with the older id, fed by both sensors (without the merge
+    both stay, each fed by its sensor)."""
+    f = make_fuser(kalman=False)
+    rng = np.random.default_rng(13)
+    W = CENTRE[None]
+    counts, ids = [], []
+    for k in range(70):
+        # 8 cm until frame 10, then less, down to 1.5 cm from frame 40 (a registration's
+        # error left, or two sensors' biases): two fused markers 1.5 cm apart, each fed by one
+        shift = 0.015 + 0.065 * min(max((40 - k) / 30, 0.0), 1.0)
+        f.set_registration(
+            "kinect-1",
+            RigidTransform(RIG[1].rotation, RIG[1].translation + [shift, 0.0, 0.0], "kinect-1"),
+        )
+        for s in (0, 1):
+            cam, _ = observe(rng, W, s, 0.0002)
+            f.add_frame(f"kinect-{s}", k * PERIOD_NS + s * 11_000_000, cam, [0.5])
+        fused = f.fuse(k * PERIOD_NS + 20_000_000)
+        counts.append(len(fused))
+        ids.append(fused.ids.tolist())
+    assert counts[8] == 2
+    first = min(ids[8])
+    assert all(c == 1 for c in counts[45:]), counts
+    assert all(i == [first] for i in ids[45:]), ids[45:]
+    assert fused.contributors.tolist() == [2]

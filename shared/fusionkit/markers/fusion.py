@@ -16,8 +16,13 @@ predicted error in cm. Per fused frame (:meth:`MarkerFuser.fuse` at a mesh time 
    skeletons' approaches over the one model markers have, the absolute position
    (:func:`fusionkit.fusion.fuse.fuse_vectors`: best / weighted / outlier with the predicted
    errors);
+   Before that, of a marker seen by three sensors or more the observation farthest from the
+   others, in its predicted errors, is left out beyond ``outlier_sigma`` (:func:`reject_outliers`),
+   and the predicted errors weigh with a floor of 0.1 cm, not the skeletons' 0.5 cm;
 4. where enabled, a constant-velocity Kalman filter per marker smooths the fused position
-   (:class:`fusionkit.fusion.filters.ConstantVelocityKalman`).
+   (:class:`fusionkit.fusion.filters.ConstantVelocityKalman`);
+5. two fused markers nearer than the match threshold are one under two ids: the one seen in
+   more frames keeps it (:meth:`MarkerFuser._duplicates`).
 
 A marker unseen for at most ``timeout_s`` keeps its id (a short occlusion); after that it is
 forgotten. Only markers seen in this frame are output.
@@ -34,17 +39,19 @@ import numpy.typing as npt
 from scipy.optimize import linear_sum_assignment
 
 from fusionkit.fusion.filters import ConstantVelocityKalman
-from fusionkit.fusion.fuse import fuse_vectors
+from fusionkit.fusion.fuse import ERROR_FLOOR_CM, fuse_vectors
 from fusionkit.fusion.settings import APPROACHES
 from fusionkit.geometry import RigidTransform
 
 __all__ = [
+    "MARKER_ERROR_FLOOR_CM",
     "MAX_CANDIDATES",
     "MAX_MARKERS",
     "FusedMarkers",
     "MarkerFuser",
     "MarkerFusionSettings",
     "check_candidates",
+    "reject_outliers",
 ]
 
 #: At most this many candidates in one sensor frame (a frame with more is refused).
@@ -59,6 +66,9 @@ _HORIZON_S = 0.3
 #: How fast the match gate of an unseen marker widens (m per s unseen, for at most 1 s).
 _REACQUIRE_M_S = 0.5
 _FAR = 1e6
+#: Markers' predicted errors are floored here before they weight an observation (cm): the
+#: simulated rig's near markers are predicted at 0.2-0.5 cm.
+MARKER_ERROR_FLOOR_CM = 0.1
 #: The weight of the newest step in a marker's velocity (0.25 lost fast hands on the
 #: simulated rig: 1.5 cm fused error at the wand, 0.8 with 0.7).
 _VELOCITY_GAIN = 0.7
@@ -83,7 +93,10 @@ class MarkerFusionSettings:
     kalman_q: its white-acceleration density (m^2/s^3). confirm_frames: a new marker seen by
     one sensor is output from its confirm_frames-th frame on (one seen by two sensors at once):
     a stray candidate of one frame makes no phantom (simulated rig, seed 1: phantoms 205 -> 98,
-    fused error 0.54 -> 0.49 cm, wrong rigid-body poses 41 -> 21 of 6 s).
+    fused error 0.54 -> 0.49 cm, wrong rigid-body poses 41 -> 21 of 6 s). outlier_sigma: an
+    observation of a marker seen by three sensors or more is left out when it lies farther than
+    outlier_sigma x sqrt(e_i^2 + e_rest^2) from the others' weighted middle
+    (:func:`reject_outliers`; every approach but best).
     """
 
     approach: str = "weighted"
@@ -97,6 +110,7 @@ class MarkerFusionSettings:
     kalman: bool = True
     kalman_q: float = 50.0
     confirm_frames: int = 3
+    outlier_sigma: float = 3.0
 
     def __post_init__(self) -> None:
         if self.approach not in APPROACHES:
@@ -111,6 +125,7 @@ class MarkerFusionSettings:
         _check_range("max_age_s", self.max_age_s, 0.0, 1.0)
         _check_range("sensor_timeout_s", self.sensor_timeout_s, 0.05, 10.0)
         _check_range("kalman_q", self.kalman_q, 0.0, 1e6)
+        _check_range("outlier_sigma", self.outlier_sigma, 1.0, 100.0)
         if isinstance(self.confirm_frames, bool) or not isinstance(self.confirm_frames, int):
             raise ValueError(f"confirm_frames: expected an integer, got {self.confirm_frames!r}")
         if not 1 <= self.confirm_frames <= 30:
@@ -164,6 +179,38 @@ def check_candidates(
     if not np.all(np.isfinite(e)) or np.any(e < 0):
         raise ValueError("errors_cm: expected finite values >= 0")
     return P, e
+
+
+def reject_outliers(V: np.ndarray, E: np.ndarray, valid: np.ndarray, sigma: float) -> np.ndarray:
+    """The observations to keep (S, K) of K markers seen by up to S sensors: V (S, K, 3) m,
+    E (S, K) predicted errors cm, valid (S, K). Where three or more are valid, the one farthest
+    (in its own predicted errors) from the weighted middle of the others is left out when
+
+        |V_i - M_-i| > sigma * sqrt(e_i^2 + e_-i^2),   M_-i = sum_j!=i w_j V_j / sum_j!=i w_j,
+
+    with w_j = e_j^-2 and e_-i = (sum_j!=i w_j)^-1/2 (the rest's combined error): a sensor
+    whose marker is off by more than its predicted error says (a covered blob, a corona on
+    another surface, a reflection merged into the blob) no longer drags the fused marker.
+    One observation per marker and frame at most, so two sensors always remain."""
+    keep = valid.copy()
+    if V.shape[0] < 3:
+        return keep
+    e = np.maximum(np.where(valid, E, 1.0), MARKER_ERROR_FLOOR_CM) / 100.0  # m
+    w = np.where(valid, e**-2.0, 0.0)  # (S, K)
+    Vz = np.where(valid[..., None], V, 0.0)
+    total_w = w.sum(0)  # (K,)
+    total = np.einsum("sk,skc->kc", w, Vz)  # (K, 3)
+    rest_w = total_w[None] - w  # (S, K): the others' weight
+    M = (total[None] - w[..., None] * Vz) / np.maximum(rest_w, 1e-300)[..., None]
+    d = np.linalg.norm(Vz - M, axis=-1)
+    # z = |V_i - M_-i| / sqrt(e_i^2 + e_-i^2)
+    z = d / np.sqrt(e * e + 1.0 / np.maximum(rest_w, 1e-300))
+    z = np.where(valid & (valid.sum(0) >= 3)[None], z, 0.0)
+    worst = np.argmax(z, axis=0)
+    cols = np.arange(V.shape[1])
+    out = z[worst, cols] > sigma
+    keep[worst[out], cols[out]] = False
+    return keep
 
 
 @dataclass
@@ -282,15 +329,22 @@ class MarkerFuser:
             for s, (x, e) in enumerate(rows):
                 V[s, k], E[s, k] = x, e
         valid = np.isfinite(E)
+        if st.approach != "best":
+            valid = reject_outliers(V, E, valid, st.outlier_sigma)
+        # the skeletons' error floor (ERROR_FLOOR_CM, 0.5 cm) would give a marker seen at
+        # 0.2 cm the weight of one at 0.5: scaled so that markers are floored at 0.1 cm (a
+        # common factor of every error cancels in the weights, w_i = e_i^-p / sum e_j^-p)
+        scale = ERROR_FLOOR_CM / MARKER_ERROR_FLOOR_CM
         X, fe, n = fuse_vectors(
             V,
-            E,
+            E * scale,
             valid,
             st.approach,
             power=st.weight_power,
             error_factor=st.outlier_error_factor,
             min_distance_m=st.outlier_min_distance_m,
         )
+        fe = fe / scale
         tracks = [g.track for g in groups if g.track is not None]
         dt_track = np.array([max((t_ns - t.t_ns) / 1e9, 0.0) for t in tracks])
         if st.kalman:
@@ -315,9 +369,13 @@ class MarkerFuser:
             t.position, t.t_ns = X[k].copy(), t_ns
         for t in tracks:
             t.hits += 1
+        gone = self._duplicates(X, tracks)
+        if gone.any():
+            lost = {id(t) for t, g in zip(tracks, gone, strict=True) if g}
+            self._tracks = [t for t in self._tracks if id(t) not in lost]
         ids = np.array([t.marker_id for t in tracks], dtype=np.int64)
         # a marker is output once seen in confirm_frames frames, or by two sensors at once
-        shown = np.array([t.hits >= st.confirm_frames for t in tracks]) | (n >= 2)
+        shown = (np.array([t.hits >= st.confirm_frames for t in tracks]) | (n >= 2)) & ~gone
         order = np.argsort(ids)
         order = order[shown[order]]
         sensors = tuple(sorted({o.sensor_id for g in groups for o in g.obs}))
@@ -356,6 +414,28 @@ class MarkerFuser:
             dt = min(max((t_ns - o.t_ns) / 1e9, -_HORIZON_S), _HORIZON_S)
             out.append((o.position + track.velocity * dt, o.error_cm))
         return out
+
+    def _duplicates(self, X: np.ndarray, tracks: list[_Track]) -> np.ndarray:
+        """(K,) which fused markers X (K, 3) m are another's duplicate: two nearer than the
+        match threshold are one marker under two ids (a new marker made while its track had
+        lost it, both then fed by different sensors); the one seen in more frames (then the
+        older id) keeps it, the other is forgotten. No new marker is made that near a kept
+        one (:meth:`_assign`), so two real markers are never merged this way unless they
+        come that close, where no sensor tells them apart either."""
+        K = len(X)
+        gone = np.zeros(K, dtype=bool)
+        if K < 2:
+            return gone
+        D = np.linalg.norm(X[:, None] - X[None], axis=-1)
+        near = self.settings.match_threshold_m > D
+        a, b = np.nonzero(np.triu(near, 1))
+        for i, j in sorted(zip(a.tolist(), b.tolist(), strict=True), key=lambda p: D[p]):
+            if gone[i] or gone[j]:
+                continue
+            ti, tj = tracks[i], tracks[j]
+            keep_i = (ti.hits, -ti.marker_id) >= (tj.hits, -tj.marker_id)
+            gone[j if keep_i else i] = True
+        return gone
 
     def _frames_around(self, sensor: str, t_ns: int) -> list[_Frame]:
         """The sensor's frames to read at t_ns: the newest at or before it and the oldest after
