@@ -43,6 +43,13 @@ HOST_CLOCK = "host"
 #: a quarter second of 4 sensors at 30 fps, which bounds how stale a rated frame can get when
 #: rating falls behind; beyond it the oldest is dropped (counted in ``dropped``).
 RATING_QUEUE = 32
+#: A frame that waited longer than this for the rating thread is skipped, not rated (counted
+#: in ``frames_stale``): the fuser reads each sensor 35 ms behind its ticks, extrapolates at
+#: most 0.1 s past a sensor's newest frame and drops a sensor silent for 0.5 s, so a frame
+#: rated later only makes it extrapolate, and rating it takes the CPU the fresh frames need.
+#: When the machine cannot rate every frame, the rated stream thins out but stays fresh (the
+#: queue bounds the wait only at full speed: 32 frames are 1 s at 30 frames/s).
+MAX_WAIT_S = 0.2
 
 
 @dataclass(frozen=True)
@@ -200,18 +207,27 @@ class Rated:
     sensor_id: str
     payload: bytes | None
     problem: str | None = None
+    stale: bool = False  # skipped: it waited longer than MAX_WAIT_S
 
 
 def _rate(
-    tracker: HeuristicsTracker, slot: ModelSlot, sync: ClockSync, item: tuple[Received, object]
+    tracker: HeuristicsTracker,
+    slot: ModelSlot,
+    sync: ClockSync,
+    item: tuple[Received, object],
+    *,
+    max_wait_s: float | None = MAX_WAIT_S,
 ) -> Rated:
-    """The rating thread's work on one frame: heuristics, the model, the encoded RatedFrameMsg.
+    """The rating thread's work on one frame: heuristics, the model, the encoded RatedFrameMsg;
+    nothing (``stale``) for a frame received more than ``max_wait_s`` ago (None: no bound).
 
     ``slot.current`` is read once per frame: a swap (one assignment on the loop) takes effect
     between two frames, and a frame is rated by exactly one model, named in its message.
     """
     r, msg = item
     frame = msg.frame
+    if max_wait_s is not None and time.time_ns() - r.t_received_ns > max_wait_s * 1e9:
+        return Rated(r, frame.sensor_id, None, stale=True)
     serving = slot.current
     try:
         errors = rate_frame(tracker, serving.model, frame)
@@ -243,6 +259,9 @@ async def _publish(ctx: ServiceContext, results: DropOldestBuffer) -> None:
         rated = await results.get()
         if isinstance(rated, WorkerFailed):
             raise rated.error
+        if rated.stale:
+            ctx.stats.count("frames_stale")  # the CPU could not rate it in time
+            continue
         if rated.payload is None:
             ctx.stats.count("errors")
             ctx.log.warning("%s", rated.problem)

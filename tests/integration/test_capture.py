@@ -242,22 +242,23 @@ def test_malformed_messages_are_counted_and_dropped_while_good_ones_flow():
             n_before = len(received)
 
             async def stats():
+                seen = len(received)  # before the snapshot, which counted at least these
                 replies = await aget(session, KEYS.stats("consumer", "t"))
                 m = ServiceStatsMsg.decode(replies[0].payload) if replies else None
-                return m if m and m.counters["decode_errors"] >= 10 else None
+                return (m, seen) if m and m.counters["decode_errors"] >= 10 else None
 
-            m = await async_wait_until(stats, STALL_S, interval_s=0.1)
+            m, seen = await async_wait_until(stats, STALL_S, interval_s=0.1)
             await async_wait_until(
                 lambda: len(received) >= n_before + 10,
                 STALL_S,
                 what="good frames after the bad ones",
                 progress=lambda: len(received),
             )
-            return m
+            return m, seen
 
-    m = asyncio.run(run())
+    m, seen = asyncio.run(run())
     assert m.counters["decode_errors"] == 2 * len(bad_payloads)
-    assert m.counters["messages_in"] >= len(received)
+    assert m.counters["messages_in"] >= seen
     assert received == sorted(received)
 
 

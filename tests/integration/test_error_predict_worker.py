@@ -21,7 +21,7 @@ from fusionkit.mesh.buffer import DropOldestBuffer
 from fusionkit.mesh.messages import BodyFrameMsg, RatedFrameMsg
 from fusionkit.sim.rig import RigSimulator, default_rig
 from fusionkit_services.error_predict.models import ModelSlot, Serving
-from fusionkit_services.error_predict.service import Rated, _info, _rate
+from fusionkit_services.error_predict.service import MAX_WAIT_S, Rated, _info, _rate
 from fusionkit_services.error_predict.worker import RatingWorker, WorkerFailed
 from tests.modelutil import handmade
 
@@ -118,7 +118,8 @@ def test_a_swap_during_rating_takes_effect_between_frames(frames):
         slot = ModelSlot(Serving(a, describe(a)), describe)
         servings = [Serving(a, describe(a)), Serving(b, describe(b))]
         sync = SimpleNamespace(synced=asyncio.Event())
-        rate = partial(_rate, HeuristicsTracker(), slot, sync)
+        # every frame submitted at once: no bound on the wait, all of them are rated
+        rate = partial(_rate, HeuristicsTracker(), slot, sync, max_wait_s=None)
         worker = RatingWorker(rate, DropOldestBuffer(len(frames)), maxlen=len(frames))
         worker.start()
         try:
@@ -145,3 +146,24 @@ def test_a_swap_during_rating_takes_effect_between_frames(frames):
         want = rate_frame(check, model, f)
         np.testing.assert_allclose(msg.errors_cm, want, rtol=1e-3, atol=0.02)
     assert used == set(by_sha), "both models rated frames"
+
+
+def test_a_frame_that_waited_too_long_is_skipped_as_stale_not_rated(frames):
+    """A frame received longer than MAX_WAIT_S before the rating thread takes it is skipped
+    (the fuser could only extrapolate from it); a fresh one is rated."""
+    model = load_error_model(handmade(1.0), source="m")
+
+    async def run():
+        slot = ModelSlot(Serving(model, _info(CTX, model)), lambda m: _info(CTX, m))
+        sync = SimpleNamespace(synced=asyncio.Event())
+        rate = partial(_rate, HeuristicsTracker(), slot, sync)
+        now = time.time_ns()
+        old = Received("k", b"", None, now - int((MAX_WAIT_S + 0.5) * 1e9))
+        fresh = Received("k", b"", None, now)
+        msg = BodyFrameMsg(frame=frames[0])
+        return rate((old, msg)), rate((fresh, msg))
+
+    old, fresh = asyncio.run(run())
+    assert old.stale and old.payload is None and old.problem is None
+    assert not fresh.stale and fresh.payload is not None
+    assert RatedFrameMsg.decode(fresh.payload).frame.seq == frames[0].seq

@@ -255,10 +255,17 @@ def _mean_error_m(user: FusedUserMsg, truth: np.ndarray) -> float:
     return float(np.linalg.norm(user.positions[ok] - truth[ok], axis=1).mean())
 
 
-def _tick_rate(frames: list[FusedFrameMsg]) -> float:
-    """The output rate (Hz) the fused times show: one over the median tick interval, so a tick
-    a loaded machine made late or skipped does not read as another rate."""
-    return 1e9 / float(np.median(np.diff([m.t_ns for m in frames])))
+def _assert_on_ticks(frames: list[FusedFrameMsg], rate: float, missed: int) -> None:
+    """The fused times are the ticks of ``rate``: every interval a whole number of periods.
+    A tick the machine was too busy to make is skipped and counted (the fuser's
+    ``ticks_missed``, ``missed`` here), never made up: a loaded machine lowers the count of
+    frames, not the rate (at load 13 on 2 cores a 120 Hz fuser made every other tick)."""
+    period_ns = 1e9 / rate
+    dt = np.diff([m.t_ns for m in frames])
+    ticks = np.round(dt / period_ns)
+    assert ticks.min() >= 1 and np.abs(dt - ticks * period_ns).max() <= 0.05 * period_ns, dt
+    skipped = int(ticks.sum()) - len(dt)
+    assert skipped <= missed, f"{skipped} ticks skipped, {missed} counted missed"
 
 
 def _jitter_bound_ns(arrivals: list[int], periods: float, rate: float) -> float:
@@ -319,10 +326,8 @@ def test_fused_frames_arrive_at_the_configured_rate_with_users_once_registered(f
 
     unregistered, window, truth, counters = asyncio.run(run())
     assert all(m.users == () and not m.registered for m in unregistered)
-    assert abs(_tick_rate(window) - rate) <= 0.15 * rate, f"{_tick_rate(window):.1f} Hz"
     _assert_no_gap(window, "2 s window")
-    dt = np.diff([m.t_ns for m in window]) / 1e9
-    assert abs(np.median(dt) - 1 / rate) <= 0.05 / rate  # the fused times are the ticks'
+    _assert_on_ticks(window, rate, counters.get("ticks_missed", 0))
     for m in window:
         assert m.rate_hz == rate and m.delay_ns == round(DEFAULTS.delay_s * 1e9) and m.registered
         assert (m.data_model, m.approach) == (DEFAULTS.data_model, DEFAULTS.approach)
@@ -605,10 +610,12 @@ def test_config_changes_rate_and_approach_at_run_time_and_a_bad_one_is_refused(f
 
     out = asyncio.run(run())
     fast = out["fast"]
-    assert abs(_tick_rate(fast) - 60) <= 0.15 * 60, f"{_tick_rate(fast):.1f} Hz"
+    missed = out["counters"].get("ticks_missed", 0)
+    _assert_on_ticks(fast, 60, missed)
     assert all((m.rate_hz, m.approach) == (60.0, "best") for m in fast)
     kept = out["kept"]
-    assert abs(_tick_rate(kept) - 60) <= 0.15 * 60 and all(m.rate_hz == 60 for m in kept)
+    _assert_on_ticks(kept, 60, missed)
+    assert all(m.rate_hz == 60 for m in kept)
     assert out["query"]["rate_hz"] == 60 and out["query"]["approach"] == "best"
     assert out["query"]["filters"]["kalman_output"] is True  # the whole settings
     ok, error = out["query_refused"]

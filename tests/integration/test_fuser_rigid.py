@@ -93,6 +93,17 @@ async def _counters(session) -> dict[str, int]:
     return ServiceStatsMsg.decode(r.payload).counters
 
 
+async def _take(sub: AsyncSubscriber, decode, into: list, timeout_s: float = 0.5) -> None:
+    """Append the next message of ``sub``, decoded, if one comes within ``timeout_s``; else
+    nothing (the caller's wait goes by the feed's progress: a loaded machine is slower)."""
+    try:
+        async with asyncio.timeout(timeout_s):
+            r = await anext(aiter(sub))
+    except TimeoutError:
+        return
+    into.append(decode(r.payload))
+
+
 def test_markers_and_a_rigid_body_defined_at_run_time(tmp_path):
     path = tmp_path / "rigid.toml"
     cfg = FuserConfig(rigid_file=str(path))
@@ -115,9 +126,7 @@ def test_markers_and_a_rigid_body_defined_at_run_time(tmp_path):
                 seen: list[FusedMarkersMsg] = []
 
                 async def five_markers():
-                    async with asyncio.timeout(0.5):
-                        r = await anext(aiter(markers))
-                        seen.append(FusedMarkersMsg.decode(r.payload))
+                    await _take(markers, FusedMarkersMsg.decode, seen)
                     return len(seen) >= 10 and all(len(m) == 5 for m in seen[-10:])
 
                 await async_wait_until(five_markers, 10, 0, progress=lambda: sent[0])
@@ -145,9 +154,7 @@ def test_markers_and_a_rigid_body_defined_at_run_time(tmp_path):
                 pub.put(b'{"type":"markers","v":1,"sensor":"k0"}')
 
                 async def poses():
-                    async with asyncio.timeout(0.5):
-                        r = await anext(aiter(bodies))
-                        got.append(RigidBodyMsg.decode(r.payload))
+                    await _take(bodies, RigidBodyMsg.decode, got)
                     return len(got) >= 20
 
                 await async_wait_until(poses, 10, 0, progress=lambda: sent[0])

@@ -183,21 +183,21 @@ def test_up_registers_all_four_sensors_and_a_restart_restores_them(state_dir, re
         assert r.returncode == 0, r.stderr.decode()
         rows = [ln.split() for ln in r.stdout.decode().splitlines() if ln.startswith("kinect-")]
         assert [row[1] for row in rows] == ["registered"] * 4
-        # the fuser (polling mesh-clock's clock): the fused frame and the fused user, registered;
-        # ~5 s of them: on a loaded machine a sensor's rated frames can miss the fuser's delay
-        # (35 ms) for a while, and a frame fuses only what has arrived by then
-        r = _cli("sub", "fusionkit/fused/**", *seed, "--count", "300", "--timeout", "60")
+        # the fuser (polling mesh-clock's clock): fused frames, registered, and the fused user.
+        # A frame fuses only the rated frames that reached the fuser within its delay and
+        # extrapolation: on a machine too busy to rate in time (load 13 on 2 cores: 10 s of
+        # frames without a user were seen) users come later, so they are waited for by count
+        r = _cli("sub", "fusionkit/fused/frame", *seed, "--count", "30", "--timeout", "60")
         assert r.returncode == 0, r.stderr.decode()
-        fused = [orjson.loads(line) for line in r.stdout.splitlines()]
-        frames = [m["payload"] for m in fused if m["key"] == "fusionkit/fused/frame"]
-        users = [m for m in fused if m["key"].startswith("fusionkit/fused/users/")]
-        assert len(frames) >= 20 and all(f["type"] == "fused_frame" for f in frames)
-        assert all(f["registered"] for f in frames) and sum(bool(f["users"]) for f in frames) > 10
-        assert users and all(m["payload"]["type"] == "fused_user" for m in users)
-        assert {m["key"] for m in users} <= {
-            f"fusionkit/fused/users/{u['user_id']}" for f in frames for u in f["users"]
-        }
-        assert len({s for f in frames for s in f["sensors"]}) >= 2
+        frames = [orjson.loads(line)["payload"] for line in r.stdout.splitlines()]
+        assert len(frames) == 30 and all(f["type"] == "fused_frame" for f in frames)
+        assert all(f["registered"] for f in frames)
+        r = _cli("sub", "fusionkit/fused/users/*", *seed, "--count", "10", "--timeout", "100")
+        assert r.returncode == 0, r.stderr.decode()
+        users = [orjson.loads(line) for line in r.stdout.splitlines()]
+        assert len(users) == 10 and all(m["payload"]["type"] == "fused_user" for m in users)
+        assert all(m["key"] == f"fusionkit/fused/users/{m['payload']['user_id']}" for m in users)
+        assert len({s for m in users for s in m["payload"]["sensors"]}) >= 2
         r = _cli("fuser", "config", *seed)
         assert r.returncode == 0 and "rate_hz" in r.stdout.decode(), r.stderr.decode()
         assert "fuser/local" in up.output() and "clock=polling" in up.output()
