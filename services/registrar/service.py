@@ -216,9 +216,9 @@ class RegistrarService:
 
     # -- persistence ------------------------------------------------------------------------
 
-    def _move_aside(self, reason: str) -> None:
+    def _move_aside(self, reason: str, why: str = "corrupt") -> None:
         path = self.state_file
-        aside = path.with_name(f"{path.name}.corrupt-{_utc_stamp()}")
+        aside = path.with_name(f"{path.name}.{why}-{_utc_stamp()}")
         try:
             os.replace(path, aside)
         except OSError as exc:
@@ -248,6 +248,8 @@ class RegistrarService:
         if snap is None:
             self.ctx.log.info("no registration file at %s yet: starting empty", self.state_file)
             return []
+        if self._other_main(snap):
+            return []
         try:
             self.registrar.restore(snap, self.now_ns())
         except ValueError as exc:
@@ -259,6 +261,33 @@ class RegistrarService:
             "restored the registration of %d sensor(s) from %s", len(restored), self.state_file
         )
         return restored
+
+    def _other_main(self, snap: dict) -> bool:
+        """Whether the file's main sensor differs from ``--main-sensor`` (said, never silent).
+
+        A file that does not know the sensor asked for is another rig's (or an old simulator
+        run's): it is moved aside, not overwritten, and registration starts empty (True). One
+        that knows it was re-based by a ``registration main`` command, the more recent choice:
+        it is kept, with a warning naming both and the command that changes it (False)."""
+        saved, asked = snap.get("main_sensor"), self.cfg.main_sensor
+        if saved is None or asked is None or saved == asked:
+            return False
+        sensors = snap.get("sensors")
+        where = f"registration file {self.state_file}: its main sensor is {saved!r}"
+        if isinstance(sensors, dict) and asked in sensors:
+            self.ctx.log.warning(
+                "%s (a `fusionkit registration main` command), not %r as --main-sensor asks: "
+                "keeping it; `fusionkit registration main %s` changes it",
+                where,
+                asked,
+                asked,
+            )
+            return False
+        self._move_aside(
+            f"{where} and it does not know --main-sensor {asked!r} (another rig's state?)",
+            "other-main",
+        )
+        return True
 
     def save(self) -> None:
         """Write the state file (atomically). A failure is logged once and counted."""

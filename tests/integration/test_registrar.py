@@ -525,19 +525,35 @@ def test_an_unusable_state_file_is_moved_aside_and_the_registrar_starts_empty(
     assert list(load_state(path)["sensors"]) == ["kinect-0"]  # saved anew on the way out
 
 
-def test_the_state_files_main_sensor_wins_over_the_configured_one(tmp_path):
-    """`fusionkit registration main kinect-1` is more recent than `--main-sensor kinect-0`."""
-    cfg = _cfg(tmp_path, solve_interval_s=600)
-    path = tmp_path / "state" / "registration.json"
-    path.parent.mkdir()
-    snap = {
+def _saved(main: str, sensors: tuple[str, ...]) -> dict:
+    """A state file's content: ``main`` and ``sensors`` unregistered (their entries as saved)."""
+    entry = {
+        "status": "unregistered",
+        "transform": None,
+        "source": "none",
+        "path": [],
+        "rms_cm": None,
+        "samples": 0,
+        "diversity": {"extent_m": [0.0, 0.0, 0.0], "floor_cells": 0, "poor": True},
+        "frozen": False,
+        "revision": 0,
+        "t_updated_ns": None,
+        "notes": [],
+    }
+    return {
         "format": "fusionkit-registration",
         "version": 1,
-        "main_sensor": "kinect-1",
+        "main_sensor": main,
         "user_mode": "single",
         "frozen": False,
-        "sensors": {},
+        "sensors": {s: entry for s in sensors},
     }
+
+
+def _restored(tmp_path, snap: dict, caplog):
+    cfg = _cfg(tmp_path, solve_interval_s=600)  # --main-sensor kinect-0
+    path = tmp_path / "state" / "registration.json"
+    path.parent.mkdir()
     path.write_bytes(orjson.dumps(snap))
 
     async def run():
@@ -549,10 +565,33 @@ def test_the_state_files_main_sensor_wins_over_the_configured_one(tmp_path):
         finally:
             await close_session(session)
 
-    state = asyncio.run(run())
+    with caplog.at_level(logging.WARNING, logger=SERVICE):
+        state = asyncio.run(run())
+    said = [r.getMessage() for r in caplog.records if r.name == SERVICE and r.levelno >= 30]
+    return state, path, said
+
+
+def test_a_state_file_re_based_by_a_command_keeps_its_main_sensor_and_says_so(tmp_path, caplog):
+    """`fusionkit registration main kinect-1` is more recent than `--main-sensor kinect-0`:
+    the file (which knows kinect-0) is kept, and a warning names both and the way back."""
+    snap = _saved("kinect-1", ("kinect-0", "kinect-1"))
+    state, path, said = _restored(tmp_path, snap, caplog)
     assert state.main_sensor == "kinect-1"
-    assert [r.sensor_id for r in state.sensors] == ["kinect-1"]
-    assert not list(path.parent.glob("registration.json.corrupt-*"))
+    assert sorted(r.sensor_id for r in state.sensors) == ["kinect-0", "kinect-1"]
+    assert not list(path.parent.glob("registration.json.*-*"))
+    assert any("'kinect-1'" in m and "'kinect-0'" in m and "registration main" in m for m in said)
+
+
+def test_another_rigs_state_file_is_moved_aside_not_preferred(tmp_path, caplog):
+    """A file left by another rig (it does not know --main-sensor kinect-0) is neither used
+    nor overwritten: it is moved aside, the reason logged, and registration starts empty."""
+    snap = _saved("cam-a", ("cam-a", "cam-b"))
+    state, path, said = _restored(tmp_path, snap, caplog)
+    assert state.main_sensor == "kinect-0"
+    assert [r.sensor_id for r in state.sensors] == ["kinect-0"]
+    (aside,) = path.parent.glob("registration.json.other-main-*")
+    assert orjson.loads(aside.read_bytes()) == snap
+    assert any("'cam-a'" in m and "'kinect-0'" in m and str(aside) in m for m in said)
 
 
 # -- the command line -------------------------------------------------------------------------

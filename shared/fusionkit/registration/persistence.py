@@ -90,7 +90,8 @@ def restore(state: RegistrarState, snap: dict, t_ns: int) -> list[str]:
     if main is not None and not isinstance(main, str):
         raise ValueError(f"registration state: main_sensor: expected a sensor id, got {main!r}")
     # The file's main sensor wins over the configured one: it is the more recent choice
-    # (a `fusionkit registration main` command); the caller may say so.
+    # (a `fusionkit registration main` command). The registrar service says so, and does not
+    # restore a file that does not know the configured main sensor (another rig's).
     sensors = snap.get("sensors", {})
     if not isinstance(sensors, dict):
         raise ValueError("registration state: sensors: expected an object of sensor ids")
