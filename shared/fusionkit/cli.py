@@ -432,7 +432,14 @@ def build_parser() -> argparse.ArgumentParser:
     tr.add_argument("--seed", type=int, default=0)
     tr.set_defaults(func=_cmd_train)
 
-    up = sub.add_parser("up", help="run every service on this machine (the embedded default)")
+    up = sub.add_parser(
+        "up",
+        help="run every service on this machine (the embedded default)",
+        epilog="State (the registration, rigid bodies, captures) is kept in $FUSIONKIT_STATE_DIR, "
+        "else $XDG_STATE_HOME/fusionkit, else ~/.local/state/fusionkit (registration.json: "
+        "docs/registration.md); delete it, or point FUSIONKIT_STATE_DIR elsewhere, to start "
+        "unregistered.",
+    )
     up.add_argument("--port", type=int, default=7447, help="the seed's loopback port (7447)")
     up.add_argument("--sensors", type=_positive(int), default=4)
     up.add_argument("--people", type=_positive(int), default=1)
