@@ -79,6 +79,8 @@ def _acceptance_rows(report: dict) -> list[str]:
         shown = _figure(_get(report, key), unit)
         if isinstance(bound, str):
             shown += f" vs {_figure(_get(report, bound), unit)}"
+            if bound == "markers.best_single_mean_cm":
+                shown += f" ({report['markers']['best_single_sensor']})"
         ok = _holds(report, key, op, bound)
         rows.append(f"| {name} | {shown} | {'yes' if ok else '**no**'} |")
     return rows
