@@ -112,6 +112,30 @@ def test_two_markers_closer_than_a_blob_diameter_are_one_not_a_phantom(imager):
     assert np.linalg.norm(p - b) < np.linalg.norm(b - a) + 0.01
 
 
+def test_a_marker_cut_in_two_blobs_by_a_thin_occluder_is_one_candidate(imager):
+    """A 6 mm rod 20 cm in front of a 2.5 cm marker, off its centre, cuts its blob into a
+    large part and a sliver (15 and 4 px): two candidates 1-3 cm apart without the merge
+    (the simulated rig's second largest source of false positives); one, the larger part,
+    counted as ``split``."""
+    intr = imager.intr
+    centre = np.array([0.0, 0.1, 2.0])
+    free = detect_markers(*imager.render(np.array([[*centre, 0.025]]))[:2], intr)
+    rod = np.array([[[0.0045, -0.5, 1.8], [0.0045, 0.6, 1.8]]])
+    ir, depth, _ = imager.render(np.array([[*centre, 0.025]]), rod, np.array([0.003]))
+    assert len(extract_blobs(ir)) == 2
+    found = detect_markers(ir, depth, intr)
+    assert len(found) == 1 and found.rejected["split"] == 1
+    assert np.linalg.norm(found.positions[0] - centre) < 0.01
+    assert found.errors_cm[0] >= free.errors_cm[0]
+
+
+def test_two_markers_of_a_prop_apart_in_the_image_stay_two(imager):
+    intr = imager.intr
+    a, b = np.array([0.1, 0.0, 3.5]), np.array([0.16, 0.0, 3.5])  # 6 cm apart at 3.5 m
+    found = detect_markers(*imager.render(np.array([[*a, 0.015], [*b, 0.015]]))[:2], intr)
+    assert len(found) == 2 and found.rejected["split"] == 0
+
+
 def test_a_partly_covered_marker_is_biased_and_predicted_worse(imager):
     intr = imager.intr
     centre = np.array([0.0, 0.1, 2.0])

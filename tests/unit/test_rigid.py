@@ -271,6 +271,18 @@ def test_a_kept_body_holds_a_marker_rated_poor_that_a_new_body_would_not_take():
     assert RigidBodyTracker([CUBE], THR).solve(ids[1:], off[1:], errors[1:]) == []
 
 
+def test_the_pose_weighs_markers_by_their_predicted_errors_below_half_a_centimetre():
+    """Three of the cube's markers exact and rated 0.1 cm, the fourth 1 cm off and rated
+    0.45 cm: the fit follows the three (weights 1 / e^2: 100 against 5). With the skeletons'
+    0.5 cm floor all four weighed alike and the origin moved 2.5 mm."""
+    R, t = Rotation.from_rotvec([0.3, -0.2, 0.4]).as_matrix(), np.array([0.0, 1.0, 2.0])
+    X = place(CUBE, R, t)
+    X[3] += [0.01, 0.0, 0.0]
+    (p,) = RigidBodyTracker([CUBE], THR).solve(np.arange(4), X, [0.1, 0.1, 0.1, 0.45])
+    assert np.linalg.norm(p.position - t) < 0.001
+    assert rotation_angle_deg(quat_to_matrix(p.orientation), R) < 0.5
+
+
 def test_pose_error_of_a_noisy_body_is_within_the_noise():
     rng = np.random.default_rng(6)
     sigma = 0.003  # 3 mm per axis and marker

@@ -53,8 +53,10 @@ __all__ = [
 MAX_BODY_MARKERS = 16
 #: A body's name: a single key chunk (``{p}/fused/rigid/{name}``), the mesh's id rule.
 NAME_RE = re.compile(r"[A-Za-z0-9][A-Za-z0-9_.-]{0,63}")
-#: Predicted errors are floored here before they weight a marker (cm).
-_ERROR_FLOOR_CM = 0.5
+#: Predicted errors are floored here before they weight a marker (cm): as the marker fusion's
+#: (0.5 cm, the skeletons', weighed a marker rated 0.2 cm like one rated 0.5; simulated rig,
+#: seeds 0-2: orientation 1.28 / 2.20 / 2.55 -> 1.17 / 2.15 / 2.51 degrees).
+_ERROR_FLOOR_CM = 0.1
 
 
 @dataclass(frozen=True, eq=False)
