@@ -241,13 +241,18 @@ def test_malformed_messages_are_counted_and_dropped_while_good_ones_flow():
                 session.put(KEYS.sensor_bodies("rogue"), p)
             n_before = len(received)
 
+            counted = [0]  # decode_errors of the last snapshot: the progress of the wait
+
             async def stats():
                 seen = len(received)  # before the snapshot, which counted at least these
                 replies = await aget(session, KEYS.stats("consumer", "t"))
                 m = ServiceStatsMsg.decode(replies[0].payload) if replies else None
+                counted[0] = m.counters["decode_errors"] if m else counted[0]
                 return (m, seen) if m and m.counters["decode_errors"] >= 10 else None
 
-            m, seen = await async_wait_until(stats, STALL_S, interval_s=0.1)
+            m, seen = await async_wait_until(
+                stats, STALL_S, interval_s=0.1, progress=lambda: (counted[0], len(received))
+            )
             await async_wait_until(
                 lambda: len(received) >= n_before + 10,
                 STALL_S,

@@ -192,10 +192,12 @@ def test_up_registers_all_four_sensors_and_a_restart_restores_them(state_dir, re
         frames = [orjson.loads(line)["payload"] for line in r.stdout.splitlines()]
         assert len(frames) == 30 and all(f["type"] == "fused_frame" for f in frames)
         assert all(f["registered"] for f in frames)
-        r = _cli("sub", "fusionkit/fused/users/*", *seed, "--count", "10", "--timeout", "100")
+        # 3 s of the user: in the wide area of `up` a person at its fringe is seen by one
+        # sensor for a while (10 user messages from kinect-1 alone were seen at load 15)
+        r = _cli("sub", "fusionkit/fused/users/*", *seed, "--count", "90", "--timeout", "100")
         assert r.returncode == 0, r.stderr.decode()
         users = [orjson.loads(line) for line in r.stdout.splitlines()]
-        assert len(users) == 10 and all(m["payload"]["type"] == "fused_user" for m in users)
+        assert len(users) == 90 and all(m["payload"]["type"] == "fused_user" for m in users)
         assert all(m["key"] == f"fusionkit/fused/users/{m['payload']['user_id']}" for m in users)
         assert len({s for m in users for s in m["payload"]["sensors"]}) >= 2
         r = _cli("fuser", "config", *seed)
