@@ -10,6 +10,9 @@ evaluation does); nothing below it imports it.
   (its plots in :mod:`.fusion_plots`, the paper's figures in :mod:`.fusion_paper`).
 * :mod:`.online` — ``fusionkit eval --online``: the live mesh (:mod:`.online_live`) against the
   same cores offline, scored alike (:mod:`.online_scoring`).
+* :mod:`.markers_eval`, :mod:`.markers_report` — ``fusionkit eval markers`` (options in
+  :mod:`.markers_cli`): marker detection (:mod:`.marker_detection`), marker fusion and rigid
+  bodies (:mod:`.rigid_study`), marker registration beside skeleton registration.
 
 Ground truth is read here (and in training) only, never by a service.
 """
