@@ -129,7 +129,11 @@ def test_markers_and_a_rigid_body_defined_at_run_time(tmp_path):
                     await _take(markers, FusedMarkersMsg.decode, seen)
                     return len(seen) >= 10 and all(len(m) == 5 for m in seen[-10:])
 
-                await async_wait_until(five_markers, 10, 0, progress=lambda: sent[0])
+                # progress: the fused frames seen, up to 300 (10 s of them without ten good
+                # ones in a row fails; the feed's own count would wait forever)
+                await async_wait_until(
+                    five_markers, 10, 0, progress=lambda: min(len(seen), 300), what="5 markers"
+                )
                 out["ids"] = {tuple(m.ids) for m in seen[-10:]}
                 # 2) the body defined from the markers seen now, held still: `fusionkit rigid
                 # define` with the four fused ids near the body's markers (not the stray)
@@ -157,7 +161,7 @@ def test_markers_and_a_rigid_body_defined_at_run_time(tmp_path):
                     await _take(bodies, RigidBodyMsg.decode, got)
                     return len(got) >= 20
 
-                await async_wait_until(poses, 10, 0, progress=lambda: sent[0])
+                await async_wait_until(poses, 10, 0, progress=lambda: len(got), what="20 poses")
                 out["poses"] = got
                 out["t_fed"] = time.monotonic() - t_start
                 out["query"] = await aget(session, KEYS.fused_rigid("*"), timeout_s=2)
@@ -196,8 +200,9 @@ def test_markers_and_a_rigid_body_defined_at_run_time(tmp_path):
         # the fused time lags the capture (delay); the body turns 0.3 rad/s: 1 cm is loose
         assert p.markers_used == 4 and p.name == "cube"
         assert np.linalg.norm(p.position - CENTRE) < 0.01
-        # 1 - rms deviation / threshold (1.5 cm): inside the threshold in every frame
-        assert 0 < p.confidence <= 1
+        # 1 - deviation / threshold (1.5 cm), 0 for a body held through a frame whose
+        # markers were off by more (a kept body tolerates up to twice the threshold)
+        assert 0 <= p.confidence <= 1
     # and well inside it at best: on a loaded machine the sensors' marker frames are
     # extrapolated apart in some frames (0.21 seen at load 15), not in all
     assert max(p.confidence for p in out["poses"]) > 0.5
