@@ -431,6 +431,30 @@ def report_json(report: dict) -> bytes:
     )
 
 
+def write_text_reports(
+    report: dict,
+    markdown: str,
+    json_path: str | Path | None,
+    md_path: str | Path | None,
+    png_dir: str | Path | None,
+    default_stem: str,
+) -> tuple[list[Path], Path | None, str]:
+    """An evaluation's JSON (atomically) to ``json_path`` and its ``markdown`` to ``md_path``;
+    returns (the paths written, where its PNGs go: ``png_dir``, else beside the JSON, else
+    beside the Markdown, None without any of the three; their stem: the JSON's or the
+    Markdown's, else ``default_stem``)."""
+    written = []
+    if json_path is not None:
+        written.append(write_atomic(Path(json_path), report_json(report)))
+    if md_path is not None:
+        written.append(write_atomic(Path(md_path), markdown.encode()))
+    first = next((Path(x) for x in (json_path, md_path) if x is not None), None)
+    if png_dir is None and first is not None:
+        png_dir = first.parent
+    stem = first.stem if first is not None else default_stem
+    return written, None if png_dir is None else Path(png_dir), stem
+
+
 def write_report(
     report: dict,
     json_path: str | Path | None = None,
@@ -442,15 +466,10 @@ def write_report(
     into ``png_dir`` (default: beside the JSON, else beside the Markdown; none without any of
     the three), named after ``stem`` (default: the JSON's or the Markdown's stem, else
     "fusion-eval"). Returns the paths written."""
-    written = []
-    if json_path is not None:
-        written.append(write_atomic(Path(json_path), report_json(report)))
-    if md_path is not None:
-        written.append(write_atomic(Path(md_path), format_report(report).encode()))
-    first = next((Path(x) for x in (json_path, md_path) if x is not None), None)
-    if png_dir is None and first is not None:
-        png_dir = first.parent
+    markdown = format_report(report) if md_path is not None else ""
+    written, png_dir, default = write_text_reports(
+        report, markdown, json_path, md_path, png_dir, "fusion-eval"
+    )
     if png_dir is not None:
-        stem = stem or (first.stem if first is not None else "fusion-eval")
-        written += plot_report(report, png_dir, stem)
+        written += plot_report(report, png_dir, stem or default)
     return written

@@ -8,8 +8,6 @@ from __future__ import annotations
 
 from pathlib import Path
 
-from fusionkit.atomic import write_atomic
-
 __all__ = ["PNG_SUFFIXES", "TARGETS", "acceptance", "format_report", "write_report"]
 
 #: File name suffixes of the PNGs (``{stem}-{suffix}.png``).
@@ -258,25 +256,19 @@ def write_report(
     """Write the JSON (atomically), the Markdown and the PNGs (into ``png_dir``, default
     beside the JSON, else the Markdown; named ``{stem}-{suffix}.png`` after the first of
     them, else ``markers-eval``). Returns the paths written."""
-    from fusionkit.evaluation.fusion_report import report_json
+    from fusionkit.evaluation.fusion_report import write_text_reports
 
-    written = []
-    if json_path is not None:
-        written.append(write_atomic(Path(json_path), report_json(report)))
-    if md_path is not None:
-        written.append(write_atomic(Path(md_path), format_report(report).encode()))
-    first = next((Path(x) for x in (json_path, md_path) if x is not None), None)
-    if png_dir is None and first is not None:
-        png_dir = first.parent
-    if png_dir is None:
+    markdown = format_report(report) if md_path is not None else ""
+    written, out, stem = write_text_reports(
+        report, markdown, json_path, md_path, png_dir, "markers-eval"
+    )
+    if out is None:
         return written
     import matplotlib
 
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
 
-    stem = first.stem if first is not None else "markers-eval"
-    out = Path(png_dir)
     out.mkdir(parents=True, exist_ok=True)
     for suffix, plot in zip(PNG_SUFFIXES, (_plot_error_vs_depth, _plot_bodies), strict=True):
         path = out / f"{stem}-{suffix}.png"
