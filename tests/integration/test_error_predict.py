@@ -165,15 +165,20 @@ def _check_against_recomputation(rec: _Recorder, models: dict[str, bytes]) -> di
 
 
 async def _service_drops(session) -> int:
-    """Frames the mesh says it did not rate: error-predict's drops (its subscriber's and its
-    rating hand-over's drop-oldest buffers: ``dropped``) and kinect-capture's frames skipped
-    as too late to send (``frames_stale``), from a query of their stats."""
+    """Frames the mesh says it did not rate, from a query of the services' stats:
+    error-predict's drops (its subscriber's and its rating hand-over's drop-oldest buffers:
+    ``dropped``) and frames it skipped as waiting too long for the rating thread
+    (``frames_stale``), and kinect-capture's frames skipped as too late to send
+    (``frames_stale``)."""
     total = 0
-    for service, counter in (("error-predict", "dropped"), ("kinect-capture", "frames_stale")):
+    for service, counters in (
+        ("error-predict", ("dropped", "frames_stale")),
+        ("kinect-capture", ("frames_stale",)),
+    ):
         replies = await aget(session, KEYS.stats(service, "*"))
         stats = [ServiceStatsMsg.decode(r.payload) for r in replies if r.ok]
         assert stats, f"{service} answered no stats query"
-        total += sum(int(s.counters.get(counter, 0)) for s in stats)
+        total += sum(int(s.counters.get(c, 0)) for s in stats for c in counters)
     return total
 
 
