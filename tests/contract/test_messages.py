@@ -1024,6 +1024,7 @@ def _fused_user_cases(cls: type, at: tuple, f: str) -> list[tuple[type, tuple, A
         (cls, (*N, 3), 1.5, f"{f}contributors[3]"),
         (cls, (*N, 3), 2.0, f"{f}contributors[3]"),
         (cls, (*N, 3), True, f"{f}contributors[3]"),
+        (cls, (*N, 3), True, f"{f}contributors[3]"),
         (cls, (*at, "sensors"), DELETE, f"{f}sensors"),
         (cls, (*at, "sensors"), "kinect-0", f"{f}sensors"),
         (cls, (*at, "sensors"), ["k"] * (MAX_SENSORS + 1), f"{f}sensors"),

@@ -134,18 +134,20 @@ def _finite_or_none(x: float) -> float | None:
 
 def user_v1(user: FusedUserMsg, joints: Sequence[int] | None = None) -> dict[str, Any]:
     """One fused user as the v1 JSON object (``joints``: JointType indices to keep, None: all)."""
-    pos = np.asarray(user.positions).tolist()
+    P = np.asarray(user.positions)
+    E = np.asarray(user.errors_cm)
+    # a joint not fused is NaN in the message: null here (one numpy test per array, not per joint)
+    fused = np.isfinite(P).all(axis=1).tolist()
+    rated = np.isfinite(E).tolist()
+    pos, err = P.tolist(), E.tolist()
     quat = np.asarray(user.orientations).tolist()
-    err = np.asarray(user.errors_cm).tolist()
     con = np.asarray(user.contributors).tolist()
     out = {}
     for j in range(len(JOINT_NAMES)) if joints is None else joints:
-        p = pos[j]
         out[JOINT_NAMES[j]] = {
-            # a joint not fused is NaN in the message: null here
-            "position": p if all(map(math.isfinite, p)) else None,
+            "position": pos[j] if fused[j] else None,
             "orientation": quat[j],
-            "error_cm": _finite_or_none(err[j]),
+            "error_cm": err[j] if rated[j] else None,
             "contributors": con[j],
         }
     return {"user_id": user.user_id, "sensors": list(user.sensors), "joints": out}

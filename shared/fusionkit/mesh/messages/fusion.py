@@ -64,6 +64,10 @@ def _contributors(v: Any, field: str) -> np.ndarray:
         raise MessageError(field, f"expected an array of {JOINT_COUNT} counts, got {wire.brief(v)}")
     if len(v) != JOINT_COUNT:
         raise MessageError(field, f"expected {JOINT_COUNT} counts, got {len(v)}")
+    # fast path, whole-list checks (the exporter decodes every frame); a failure walks the list
+    # to name the bad element (type(True) is bool, so a boolean count takes the walk)
+    if set(map(type, v)) == {int} and min(v) >= 0 and max(v) <= MAX_SENSORS:
+        return np.array(v, dtype=np.int64)
     return np.array(
         [wire.integer(c, f"{field}[{j}]", lo=0, hi=MAX_SENSORS) for j, c in enumerate(v)],
         dtype=np.int64,
@@ -72,7 +76,8 @@ def _contributors(v: Any, field: str) -> np.ndarray:
 
 def _nulls(v: Any) -> bool:
     """A JSON list of JOINT_COUNT items with at least one null (a joint not fused)."""
-    return type(v) is list and len(v) == JOINT_COUNT and any(x is None for x in v)
+    # ``None in v`` compares by identity first: no element's __eq__ decides it
+    return type(v) is list and len(v) == JOINT_COUNT and None in v
 
 
 def _joints_or_null(v: Any, width: int, field: str) -> np.ndarray:
