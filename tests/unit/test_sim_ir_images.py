@@ -100,3 +100,14 @@ def test_lazy_frames_render_when_asked_and_only_then():
         ir, depth = fz.images()
         assert np.array_equal(ir, fe.ir) and np.array_equal(depth, fe.depth)
         assert fz.images()[0] is ir  # rendered once
+
+
+def test_a_walk_is_its_steps_in_chunks_of_at_most_the_step():
+    spec = default_rig(1, 1, seed=6)
+    walked, stepped = MarkerRigSim(spec), MarkerRigSim(spec)
+    chunks = list(walked.walk(0.5, step_s=0.2, lazy=True))
+    assert [round(done, 9) for _, done in chunks] == [0.2, 0.4, 0.5]
+    t = np.concatenate([c.truth_t_ns for c, _ in chunks])
+    assert np.all(np.diff(t) > 0)  # one run of time, no chunk repeated or skipped
+    for (c, _), s in zip(chunks, (0.2, 0.2, 0.1), strict=True):
+        assert np.array_equal(c.markers_world, stepped.step(s, lazy=True).markers_world)

@@ -103,11 +103,7 @@ def detection_study(
                 learner.add(empty.imagers[i].render(_cam(empty, i))[0])
             keeps[s.sensor_id] = keep_image(learner.hits.shape, learned=learner.mask())
     sim = MarkerRigSim(spec, default_scene(n_people, seed))
-    done = 0.0
-    while done < duration_s - 1e-9:
-        step = min(2.0, duration_s - done)
-        chunk = sim.step(step)
-        done += step
+    for chunk, _done in sim.walk(duration_s):
         for s in spec.sensors:
             cam, vis = chunk.markers_cam[s.sensor_id], chunk.visible[s.sensor_id]
             for k, frame in enumerate(chunk.frames[s.sensor_id]):

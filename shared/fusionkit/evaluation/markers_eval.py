@@ -37,7 +37,7 @@ import numpy as np
 from fusionkit.evaluation.marker_detection import DetectionStudy, _score
 from fusionkit.evaluation.registration import evaluate as evaluate_skeleton_registration
 from fusionkit.evaluation.registration import transform_error, true_sensor2main
-from fusionkit.evaluation.rigid_study import Detection, _interp, _masks, _run
+from fusionkit.evaluation.rigid_study import Detection, PropTruth, _interp, _masks, _run
 from fusionkit.geometry import matrix_to_quat, quat_to_matrix, rotation_angle_deg
 from fusionkit.markers.detect import detect_markers
 from fusionkit.markers.fusion import MarkerFusionSettings
@@ -190,17 +190,9 @@ def _props_run(rig: RigSpec, spec: MarkersEvalSpec, keeps: dict, progress) -> di
     sim = MarkerRigSim(rig, default_scene(spec.n_people, spec.seed))
     studies = {s.sensor_id: DetectionStudy() for s in rig.sensors}
     dets: list[Detection] = []
-    t, X, Rp = [], [], []
-    owner = np.zeros(0, int)
-    done = 0.0
-    while done < spec.duration_s - 1e-9:
-        step = min(2.0, spec.duration_s - done)
-        chunk = sim.step(step)
-        done += step
-        t.append(chunk.truth_t_ns)
-        X.append(chunk.markers_world)
-        Rp.append(chunk.prop_rotation)
-        owner = chunk.marker_prop
+    gathered = PropTruth()
+    for chunk, done in sim.walk(spec.duration_s):
+        gathered.add(chunk)
         for s in rig.sensors:
             sid = s.sensor_id
             cam, vis = chunk.markers_cam[sid], chunk.visible[sid]
@@ -211,10 +203,10 @@ def _props_run(rig: RigSpec, spec: MarkersEvalSpec, keeps: dict, progress) -> di
                 dets.append(Detection(sid, frame.t_true_ns, found.positions, found.errors_cm))
         progress(done / spec.duration_s)
     dets.sort(key=lambda d: d.t_ns)
-    t_truth = np.concatenate(t)
+    t_truth, X_world, owner, R_world = gathered.arrays()
     w2m = rig.sensors[0].cam2world.inverse()  # world -> kinect-0's camera (the fused world)
-    X_main = np.concatenate(X) @ w2m.rotation.T + w2m.translation
-    R_main = np.einsum("ij,nbjk->nbik", w2m.rotation, np.concatenate(Rp))
+    X_main = X_world @ w2m.rotation.T + w2m.translation
+    R_main = np.einsum("ij,nbjk->nbik", w2m.rotation, R_world)
     truth = _Truth(t_truth, X_main, R_main, owner)
     start, end = int(t_truth[0] + spec.settle_s * 1e9), int(t_truth[-1])
     settings = MarkerFusionSettings()
@@ -495,11 +487,7 @@ def _marker_registration(rig: RigSpec, spec: MarkersEvalSpec, keeps: dict, progr
     main = rig.sensors[0].sensor_id
     counts = {s.sensor_id: {"used": 0, "refused": 0, "empty": 0} for s in rig.sensors}
     first: dict[str, float] = {}
-    done = 0.0
-    while done < spec.registration_s - 1e-9:
-        step = min(1.0, spec.registration_s - done)
-        chunk = sim.step(step, lazy=True)
-        done += step
+    for chunk, done in sim.walk(spec.registration_s, step_s=1.0, lazy=True):
         frames = sorted(
             ((f, s) for s in rig.sensors for f in chunk.frames[s.sensor_id]),
             key=lambda fs: fs[0].t_true_ns,

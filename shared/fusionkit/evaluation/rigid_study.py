@@ -38,7 +38,7 @@ from fusionkit.markers.detect import detect_markers
 from fusionkit.markers.fusion import MarkerFuser, MarkerFusionSettings
 from fusionkit.markers.mask import MaskLearner, keep_image
 from fusionkit.markers.rigid import RigidBodyDefinition, RigidBodyTracker
-from fusionkit.sim.marker_rig import MarkerRigSim, default_scene
+from fusionkit.sim.marker_rig import MarkerChunk, MarkerRigSim, default_scene
 from fusionkit.sim.rig import default_rig
 
 __all__ = ["Detection", "rigid_study"]
@@ -80,25 +80,43 @@ def _simulate(seed: int, duration_s: float, n_sensors: int, n_people: int, mask_
     keeps = _masks(spec, n_people, seed, mask_frames) if mask_frames else {}
     sim = MarkerRigSim(spec, default_scene(n_people, seed))
     dets: list[Detection] = []
-    t, X, Rp = [], [], []
-    owner = None
-    done = 0.0
-    while done < duration_s - 1e-9:
-        step = min(2.0, duration_s - done)
-        chunk = sim.step(step)
-        done += step
-        t.append(chunk.truth_t_ns)
-        X.append(chunk.markers_world)
-        Rp.append(chunk.prop_rotation)
-        owner = chunk.marker_prop
+    truth = PropTruth()
+    for chunk, _done in sim.walk(duration_s):
+        truth.add(chunk)
         for s in spec.sensors:
             for frame in chunk.frames[s.sensor_id]:
                 ir, depth = frame.images()
                 c = detect_markers(ir, depth, s.intrinsics, keep=keeps.get(s.sensor_id))
                 dets.append(Detection(s.sensor_id, frame.t_true_ns, c.positions, c.errors_cm))
     dets.sort(key=lambda d: d.t_ns)
-    assert owner is not None
-    return spec, dets, np.concatenate(t), np.concatenate(X), owner, np.concatenate(Rp)
+    return spec, dets, *truth.arrays()
+
+
+class PropTruth:
+    """The props' truth gathered chunk by chunk (:meth:`add`), as arrays (:meth:`arrays`)."""
+
+    def __init__(self) -> None:
+        self._t: list[np.ndarray] = []
+        self._X: list[np.ndarray] = []
+        self._R: list[np.ndarray] = []
+        self._owner: np.ndarray | None = None
+
+    def add(self, chunk: MarkerChunk) -> None:
+        self._t.append(chunk.truth_t_ns)
+        self._X.append(chunk.markers_world)
+        self._R.append(chunk.prop_rotation)
+        self._owner = chunk.marker_prop
+
+    def arrays(self) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+        """t_ns (N,), markers (N, M, 3) world, marker_prop (M,), prop rotations (N, B, 3, 3)."""
+        if self._owner is None:
+            raise ValueError("no chunk was added: the run was empty")
+        return (
+            np.concatenate(self._t),
+            np.concatenate(self._X),
+            self._owner,
+            np.concatenate(self._R),
+        )
 
 
 def _interp(t_truth: np.ndarray, values: np.ndarray, t: int) -> np.ndarray:

@@ -10,7 +10,7 @@ which markers each sensor could see; the images themselves are all a sensor repo
 
 from __future__ import annotations
 
-from collections.abc import Callable
+from collections.abc import Callable, Iterator
 from dataclasses import dataclass, field
 from functools import partial
 
@@ -135,6 +135,18 @@ class MarkerRigSim:
                     out.append(np.array([[*other.position, sc.emitter_diameter_m]]))
                     self.imagers[i].noise_gain = sc.image.interference_gain
         return np.concatenate(out)
+
+    def walk(
+        self, duration_s: float, step_s: float = 2.0, lazy: bool = False
+    ) -> Iterator[tuple[MarkerChunk, float]]:
+        """The next ``duration_s`` seconds in chunks of at most ``step_s`` (memory: a chunk
+        holds every sensor's images): yields (chunk, seconds simulated so far)."""
+        done = 0.0
+        while done < duration_s - 1e-9:
+            step = min(step_s, duration_s - done)
+            chunk = self.step(step, lazy)
+            done += step
+            yield chunk, done
 
     def step(self, duration_s: float, lazy: bool = False) -> MarkerChunk:
         """Simulate the next ``duration_s`` seconds, with every sensor's images.
