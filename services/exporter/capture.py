@@ -6,10 +6,14 @@ must not skip frames (a capture is a record), so ``offer`` appends to a bounded 
 gap with held poses); every ``flush_interval_s`` one task hands the backlog to a worker thread
 that encodes and appends it (:class:`~.capture_files.CaptureFiles`) and fsyncs. With the
 defaults (a flush every 0.4 s, bone lengths from a user's first 0.5 s) a killed exporter loses
-at most the last 0.4 s of frames, 0.9 s for a user who had just appeared.
+at most the last 0.4 s of frames and the held one (below), 0.9 s for a user who had just
+appeared.
 
 ``extras(frame)`` (optional, on the loop) gives the markers and rigid bodies that go with a
-frame (the exporter's state: those of its tick or the one before); the JSON holds them.
+frame (the exporter's state: those of its tick or the nearest); the JSON holds them. They
+travel on keys of their own and the fuser publishes them just after the frame, so a frame is
+held until the next one comes (or the capture stops) and only then joined with its extras: each
+frame gets those of its own tick, not the tick before.
 
 One capture records at a time. When the output starts, captures a killed exporter left
 ``recording`` are repaired and listed as ``interrupted`` (:func:`~.capture_files.repair_capture`).
@@ -70,6 +74,7 @@ class CaptureOutput:
         self._received = 0  # frames offered to the recording capture
         self._backlog: deque[tuple[FusedFrameMsg, Extras | None]] = deque()
         self._max_backlog = 300
+        self._held: FusedFrameMsg | None = None  # the newest frame, waiting for its extras
         self._lock = asyncio.Lock()
         self._task: asyncio.Task | None = None
         self._closing = asyncio.Event()
@@ -113,6 +118,13 @@ class CaptureOutput:
             return
         self._counts["offered"] += 1
         self._received += 1
+        # the held frame's markers and rigid bodies have come by now (published after it)
+        if self._held is not None:
+            self._append(self._held)
+        self._held = frame
+
+    def _append(self, frame: FusedFrameMsg) -> None:
+        """Into the backlog with its extras (bounded: the oldest dropped, counted)."""
         self._max_backlog = max(1, round(self.backlog_s * frame.rate_hz))
         while len(self._backlog) >= self._max_backlog:
             self._backlog.popleft()  # the writer fell behind by backlog_s: drop the oldest
@@ -166,6 +178,7 @@ class CaptureOutput:
                     500, f"cannot write captures to {self.root} (--capture-dir): {exc}"
                 ) from None
             self._backlog.clear()
+            self._held = None
             self._active = files
             self._received = 0
             self._counts["started"] += 1
@@ -184,6 +197,9 @@ class CaptureOutput:
                 )
                 why = "is not recording" if known else "does not exist"
                 raise CaptureError(404 if not known else 409, f"capture {name[:80]!r} {why}")
+            if self._held is not None:  # the last frame: with what has come for it
+                self._append(self._held)
+                self._held = None
             await self._write(files)
             if self._active is None:  # the last write failed: closed as failed already
                 return self._located(files.summary())
