@@ -137,9 +137,10 @@ async def _status(status, about: Callable[[ModelStatusMsg], bool]) -> ModelStatu
 def _check_against_recomputation(rec: _Recorder, models: dict[str, bytes]) -> dict[str, int]:
     """Every rated frame's errors equal its named model's prediction; returns frames per model.
 
-    The service's tracker saw every body frame of a sensor in order, so a fresh tracker fed
-    the same frames in the same order computes the same heuristics. Frames the test missed at
-    its start (before its subscriber was live) are skipped together with everything before.
+    The service's tracker sees the body frames it rates, in order (a frame dropped by its
+    hand-over or skipped as stale never reaches the tracker), so a fresh tracker fed the rated
+    frames in the same order computes the same heuristics. Frames the test missed at its start
+    (before its subscriber was live) are skipped together with everything before.
     """
     loaded = {sha: load_error_model(data, source=sha[:8]) for sha, data in models.items()}
     rated = {(m.frame.sensor_id, m.frame.seq): m for m in rec.rated}
@@ -148,10 +149,12 @@ def _check_against_recomputation(rec: _Recorder, models: dict[str, bytes]) -> di
     first_seq: dict[str, int] = {}
     for key in rec.order:
         sid, seq = key
+        if key not in rated:  # not rated: the service's tracker never saw it either
+            continue
         first_seq.setdefault(sid, seq)
         body = rec.bodies[key]
         features = tracker.features(body.frame)
-        if key not in rated or seq < first_seq[sid] + 3:  # the tracker's history warms up
+        if seq < first_seq[sid] + 3:  # the tracker's history warms up
             continue
         m = rated[key]
         assert m.frame.t_capture_ns == body.frame.t_capture_ns
