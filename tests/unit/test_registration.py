@@ -16,7 +16,7 @@ from fusionkit.registration.relative import relative_skeleton_filter
 from fusionkit.registration.solve import correct_depth, diversity, solve_pair
 from fusionkit.registration.store import StateFileError, load_state, save_state
 from fusionkit.sim.rig import RigSimulator, default_rig
-from fusionkit.skeleton import JOINT_COUNT, JointType
+from fusionkit.skeleton import JOINT_COUNT, MIRROR, JointType
 
 J = JointType
 TRACKED = np.full(JOINT_COUNT, 2, dtype=np.int8)
@@ -225,8 +225,9 @@ def test_diversity_flags_a_user_who_stood_still(poses):
 # -- the registrar on clean synthetic views ---------------------------------------------------
 
 
-def _feed(reg: Registrar, poses, cams: dict, *, t0_ns=0, people=None, drop=None, step=4):
-    """Frames of every camera at 30 Hz out of phase, from the 120 Hz poses (no tracker)."""
+def _feed(reg: Registrar, poses, cams: dict, *, t0_ns=0, people=None, drop=None, step=4, mirror=()):
+    """Frames of every camera at 30 Hz out of phase, from the 120 Hz poses (no tracker);
+    the sensors in ``mirror`` report every skeleton left-right mirrored (a back view)."""
     rng = np.random.default_rng(5)
     for k in range(0, len(poses), step):
         for i, (sid, cam) in enumerate(cams.items()):
@@ -235,6 +236,8 @@ def _feed(reg: Registrar, poses, cams: dict, *, t0_ns=0, people=None, drop=None,
             bodies = [poses[kk]] if people is None else [p[kk] for p in people]
             if drop is not None and drop(sid, bodies[0]):
                 bodies = []
+            if sid in mirror:
+                bodies = [b[MIRROR] for b in bodies]
             pos = np.array([cam.inverse().apply(b) + rng.normal(0, 0.004, (25, 3)) for b in bodies])
             n = len(bodies)
             reg.add_frame(
@@ -356,6 +359,28 @@ def test_pose_mode_registers_with_two_people(poses):
         assert reg.registration(sid).transform is not None
         rot, trans = _err(reg, sid)
         assert rot < 0.5 and trans < 0.02
+
+
+def test_a_sensor_behind_a_crowd_registers_from_its_mirrored_skeletons(poses):
+    # k2 sees both people from behind: the SDK reports them mirrored (left for right). Pose
+    # matching tries src's labels swapped too, so k2 registers from its back views.
+    sim = RigSimulator(default_rig(seed=4, n_people=2))
+    two = sim.step(40.0).truth_positions
+    reg = Registrar(_fast(user_mode="pose"))
+    _feed(reg, two[:, 0], CAMS, people=[two[:, 0], two[:, 1]], mirror=("k2",))
+    assert reg.pair_stats("k0", "k2").mirrored > 0
+    for sid in ("k1", "k2"):
+        assert reg.registration(sid).transform is not None, sid
+        rot, trans = _err(reg, sid)
+        assert rot < 0.5 and trans < 0.02, (sid, rot, trans)
+
+
+def test_one_user_mirrored_by_a_sensor_is_left_out_not_swapped(poses):
+    # with one user each the rule stays: a mirrored frame is not used (counted)
+    reg = Registrar(_fast())
+    _feed(reg, poses[:2400], CAMS, mirror=("k2",))
+    stats = reg.pair_stats("k0", "k2")
+    assert stats.mirrored > 0 and stats.pose_matched == 0
 
 
 def test_a_sensor_without_overlap_is_registered_through_a_neighbour(poses):

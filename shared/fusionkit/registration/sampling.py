@@ -95,7 +95,16 @@ def compare_skeletons(
     state: RegistrarState, s: str, obs_s: Observation, o: str, obs_o: Observation
 ):
     """Put matched users of two skeleton observations through the relative-skeleton filter
-    and feed the joints that pass to the pair's cloud."""
+    and feed the joints that pass to the pair's cloud.
+
+    A user who faces away from one sensor is reported left-right mirrored by it (the SDK
+    assumes a frontal user). With one user each, such a frame is left out (``_mirrored``).
+    When users are matched by pose (several people, no transform yet) the back views are what
+    is missing most: a sensor behind the group sees everyone mirrored, so none would pass.
+    There each candidate pair is tried with src's left and right labels swapped too; a
+    swapped pair that fits clearly better names the same body points as dst's (left for right
+    alike) and is fed at half weight (back views are the SDK's poorer estimates).
+    """
     if not len(obs_s) or not len(obs_o):
         return
     pair, src, dst = _orient(state, s, obs_s, o, obs_o)
@@ -104,19 +113,28 @@ def compare_skeletons(
     tracked = int(TrackingState.Tracked)
     results = {}
 
-    def filtered(i: int, j: int):
-        if (i, j) not in results:
-            usable = (src.states[i] >= tracked) & (dst.states[j] >= tracked)
-            results[(i, j)] = relative_skeleton_filter(
-                src.positions[i],
+    def filtered(i: int, j: int, swap: bool = False):
+        """The relative-skeleton filter of src user i against dst user j (swap: with src's
+        left and right labels swapped), computed once."""
+        if (i, j, swap) not in results:
+            lab = MIRROR if swap else slice(None)
+            usable = (src.states[i][lab] >= tracked) & (dst.states[j] >= tracked)
+            results[(i, j, swap)] = relative_skeleton_filter(
+                src.positions[i][lab],
                 dst.positions[j],
                 usable,
-                bone_weights(src.errors_cm[i], dst.errors_cm[j]),
+                bone_weights(src.errors_cm[i][lab], dst.errors_cm[j]),
                 max_translation_m=st.max_translation_m,
                 min_bones=st.min_bones,
                 max_bone_residual_m=st.max_bone_residual_m,
             )
-        return results[(i, j)]
+        return results[(i, j, swap)]
+
+    def either_labelling(i: int, j: int) -> float:
+        """The pose match's distance: the better of the two labellings."""
+        return min(filtered(i, j).translation_m, filtered(i, j, True).translation_m)
+
+    by_pose = False
 
     if known is not None:
         matches = match_position(src, dst, known, max_distance_m=st.match_distance_m)
@@ -128,10 +146,11 @@ def compare_skeletons(
         state.user_mode == "auto" and (len(src) > 1 or len(dst) > 1)
     ):
         pair.stats.pose_matched += state.user_mode == "auto"
+        by_pose = True
         matches = match_pose(
             src,
             dst,
-            lambda i, j: filtered(i, j).translation_m,
+            either_labelling,
             bone_tolerance_m=st.pose_bone_tolerance_m,
             max_translation_m=st.max_translation_m,
         )
@@ -141,19 +160,25 @@ def compare_skeletons(
             pair.stats.ignored_multi_user += 1
     for i, j in matches:
         pair.stats.compared += 1
-        res = filtered(i, j)
+        res, trust = filtered(i, j), 1.0
+        lab: slice | np.ndarray = slice(None)  # src's labels as they are, or MIRROR
+        if by_pose:
+            alt = filtered(i, j, True)
+            if alt.passed and (not res.passed or _fits_better(alt, res)):
+                pair.stats.mirrored += 1
+                res, lab, trust = alt, MIRROR, 0.5
         if not res.passed:
             continue
-        if _mirrored(st, src, dst, i, j, res):
+        if not by_pose and _mirrored(st, src, dst, i, j, res):
             pair.stats.mirrored += 1
             continue
         keep = res.joints
-        e_s, e_d = src.errors_cm[i][keep], dst.errors_cm[j][keep]
-        w = 1.0 / (np.maximum(e_s, 0.5) ** 2 + np.maximum(e_d, 0.5) ** 2)
+        e_s, e_d = src.errors_cm[i][lab][keep], dst.errors_cm[j][keep]
+        w = trust / (np.maximum(e_s, 0.5) ** 2 + np.maximum(e_d, 0.5) ** 2)
         _feed(
             st,
             pair,
-            src.positions[i][keep],
+            src.positions[i][lab][keep],
             dst.positions[j][keep],
             w,
             np.flatnonzero(keep),
@@ -186,7 +211,12 @@ def _mirrored(
         min_bones=st.min_bones,
         max_bone_residual_m=st.max_bone_residual_m,
     )
-    return alt.passed and int(alt.joints.sum()) > int(res.joints.sum()) + 2
+    return alt.passed and _fits_better(alt, res)
+
+
+def _fits_better(alt, res) -> bool:
+    """One labelling fits clearly better than another: more than 2 more joints pass."""
+    return int(alt.joints.sum()) > int(res.joints.sum()) + 2
 
 
 def compare_markers(state: RegistrarState, s: str, obs_s: Observation, o: str, obs_o: Observation):
