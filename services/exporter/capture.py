@@ -6,14 +6,15 @@ must not skip frames (a capture is a record), so ``offer`` appends to a bounded 
 gap with held poses); every ``flush_interval_s`` one task hands the backlog to a worker thread
 that encodes and appends it (:class:`~.capture_files.CaptureFiles`) and fsyncs. With the
 defaults (a flush every 0.4 s, bone lengths from a user's first 0.5 s) a killed exporter loses
-at most the last 0.4 s of frames and the held one (below), 0.9 s for a user who had just
+at most the last 0.4 s of frames and the held ones (below), 0.9 s for a user who had just
 appeared.
 
 ``extras(frame)`` (optional, on the loop) gives the markers and rigid bodies that go with a
 frame (the exporter's state: those of its tick or the nearest); the JSON holds them. They
-travel on keys of their own and the fuser publishes them just after the frame, so a frame is
-held until the next one comes (or the capture stops) and only then joined with its extras: each
-frame gets those of its own tick, not the tick before.
+travel on keys of their own (another subscriber, another thread) and the fuser publishes them
+just after the frame, so a frame is held for HOLD_FRAMES more frames (or until the capture
+stops) and only then joined with its extras: each frame gets those of its own tick, not the
+tick before, also when they come a few ticks late on a loaded machine.
 
 One capture records at a time. When the output starts, captures a killed exporter left
 ``recording`` are repaired and listed as ``interrupted`` (:func:`~.capture_files.repair_capture`).
@@ -37,6 +38,10 @@ from fusionkit.mesh.messages import FusedFrameMsg
 from .capture_files import CaptureFiles, Extras, read_manifest, repair_capture
 
 __all__ = ["CaptureError", "CaptureOutput", "NAME_RE"]
+
+#: Frames held back before being joined with their extras (100 ms at 30 Hz; the exporter's
+#: state keeps more ticks than this, HISTORY_TICKS).
+HOLD_FRAMES = 3
 
 #: A capture's name: a folder name, no path, no leading dot.
 NAME_RE = re.compile(r"[A-Za-z0-9][A-Za-z0-9._-]{0,63}")
@@ -74,7 +79,7 @@ class CaptureOutput:
         self._received = 0  # frames offered to the recording capture
         self._backlog: deque[tuple[FusedFrameMsg, Extras | None]] = deque()
         self._max_backlog = 300
-        self._held: FusedFrameMsg | None = None  # the newest frame, waiting for its extras
+        self._held: deque[FusedFrameMsg] = deque()  # the newest frames, awaiting their extras
         self._lock = asyncio.Lock()
         self._task: asyncio.Task | None = None
         self._closing = asyncio.Event()
@@ -118,10 +123,10 @@ class CaptureOutput:
             return
         self._counts["offered"] += 1
         self._received += 1
-        # the held frame's markers and rigid bodies have come by now (published after it)
-        if self._held is not None:
-            self._append(self._held)
-        self._held = frame
+        self._held.append(frame)
+        # the oldest held frame's markers and rigid bodies have come by now (published after it)
+        while len(self._held) > HOLD_FRAMES:
+            self._append(self._held.popleft())
 
     def _append(self, frame: FusedFrameMsg) -> None:
         """Into the backlog with its extras (bounded: the oldest dropped, counted)."""
@@ -178,7 +183,7 @@ class CaptureOutput:
                     500, f"cannot write captures to {self.root} (--capture-dir): {exc}"
                 ) from None
             self._backlog.clear()
-            self._held = None
+            self._held.clear()
             self._active = files
             self._received = 0
             self._counts["started"] += 1
@@ -197,9 +202,8 @@ class CaptureOutput:
                 )
                 why = "is not recording" if known else "does not exist"
                 raise CaptureError(404 if not known else 409, f"capture {name[:80]!r} {why}")
-            if self._held is not None:  # the last frame: with what has come for it
-                self._append(self._held)
-                self._held = None
+            while self._held:  # the last frames: with what has come for them
+                self._append(self._held.popleft())
             await self._write(files)
             if self._active is None:  # the last write failed: closed as failed already
                 return self._located(files.summary())

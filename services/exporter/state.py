@@ -45,6 +45,9 @@ __all__ = ["STALE_TICKS", "ExporterState", "RawFrame"]
 
 #: Markers and rigid bodies at most this many ticks from a frame still go with it.
 STALE_TICKS = 1
+#: The newest this many ticks of fused markers, and of each rigid body's poses, are kept: a
+#: capture joins a frame with its tick's a few ticks later (services/exporter/capture.py).
+HISTORY_TICKS = 8
 #: At most this many service instances' stats are kept (the sensors: MAX_SENSORS per table).
 MAX_INSTANCES = 256
 
@@ -78,7 +81,7 @@ class ExporterState:
     bodies: dict[str, RawFrame] = field(default_factory=dict)
     rated: dict[str, RawFrame] = field(default_factory=dict)
     sensor_markers: dict[str, RawFrame] = field(default_factory=dict)
-    fused_markers: tuple[FusedMarkersMsg, ...] = ()  # the two newest
+    fused_markers: tuple[FusedMarkersMsg, ...] = ()  # the HISTORY_TICKS newest, newest first
     rigid_bodies: dict[str, tuple[RigidBodyMsg, ...]] = field(default_factory=dict)
     registration_state: RegistrationStateMsg | None = None
     registrations: dict[str, RegistrationMsg] = field(default_factory=dict)
@@ -141,13 +144,14 @@ class ExporterState:
         return out
 
     def on_fused_markers(self, msg: FusedMarkersMsg) -> None:
-        self.fused_markers = (msg, *self.fused_markers[:1])
+        self.fused_markers = (msg, *self.fused_markers[: HISTORY_TICKS - 1])
 
     def on_rigid_body(self, msg: RigidBodyMsg) -> None:
-        """A rigid body's newest pose (the two newest kept; at most MAX_RIGID_BODIES names)."""
+        """A rigid body's newest pose (the HISTORY_TICKS newest kept; at most MAX_RIGID_BODIES
+        names)."""
         old = self.rigid_bodies.get(msg.name)
         if old is not None or len(self.rigid_bodies) < MAX_RIGID_BODIES:
-            self.rigid_bodies[msg.name] = (msg, *(old or ())[:1])
+            self.rigid_bodies[msg.name] = (msg, *(old or ())[: HISTORY_TICKS - 1])
 
     # -- the rest of the mesh ---------------------------------------------------------------
 

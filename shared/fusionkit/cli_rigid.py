@@ -2,7 +2,8 @@
 
 ``rigid list`` queries ``{p}/rigid/definitions`` and prints each body: its markers and its
 connections' lengths. ``rigid define NAME`` captures a body from the markers seen now: hold the
-body still in view; for ``--seconds`` (1) it reads ``{p}/fused/markers`` and the bodies on
+body still in view; for ``--seconds`` (1) from the first fused markers (waited for at most
+``--timeout``) it reads ``{p}/fused/markers`` and the bodies on
 ``{p}/fused/rigid/*``, keeps the markers seen in every frame of that window and held by no
 other body (or exactly the fused marker ``--ids``), refuses if one of them strayed more than
 half the matching threshold from its mean (rms: the body was not still) or the definition
@@ -156,8 +157,10 @@ async def _remove(args: argparse.Namespace) -> int:
     return _print_reply(replies, "remove", args.json)
 
 
-async def _capture(session, keys, seconds: float):
-    """The fused markers [(ids, positions)] and the ids other bodies held, for ``seconds``."""
+async def _capture(session, keys, seconds: float, timeout_s: float):
+    """The fused markers [(ids, positions)] and the ids other bodies held, for ``seconds``
+    from the first fused markers (waited for at most ``timeout_s``: a new subscriber gets
+    nothing until the fuser has heard of it, a while on a loaded machine)."""
     import asyncio
 
     from fusionkit.mesh.bridge import AsyncSubscriber
@@ -165,6 +168,7 @@ async def _capture(session, keys, seconds: float):
 
     frames: list[tuple[np.ndarray, np.ndarray]] = []  # (ids, positions) per fused frame
     held: set[int] = set()
+    first = asyncio.Event()
     markers = AsyncSubscriber(session, keys.fused_markers(), maxlen=512)
     bodies = AsyncSubscriber(session, keys.fused_rigid(), maxlen=512)
 
@@ -175,6 +179,7 @@ async def _capture(session, keys, seconds: float):
             except MessageError:
                 continue
             frames.append((m.ids, m.positions))
+            first.set()
 
     async def read_bodies():
         async for r in bodies:
@@ -186,6 +191,10 @@ async def _capture(session, keys, seconds: float):
 
     tasks = [asyncio.ensure_future(read_markers()), asyncio.ensure_future(read_bodies())]
     try:
+        try:
+            await asyncio.wait_for(first.wait(), timeout_s)
+        except TimeoutError:
+            return frames, held  # none: the caller says so
         await asyncio.sleep(seconds)
     finally:
         for t in tasks:
@@ -212,7 +221,7 @@ async def _define(args: argparse.Namespace) -> int:
         except MessageError as exc:
             print(f"fusionkit rigid define: malformed definitions: {exc}", file=sys.stderr)
             return 1
-        frames, held = await _capture(session, keys, args.seconds)
+        frames, held = await _capture(session, keys, args.seconds, args.timeout)
         try:
             ids = [int(x) for x in args.ids.split(",")] if args.ids else None
             chosen, mean = markers_to_define(frames, held, threshold, ids)

@@ -145,6 +145,8 @@ def test_markers_and_a_rigid_body_defined_at_run_time(tmp_path):
                 out["cli_define"] = await asyncio.to_thread(
                     _cli, "define", "cube", "--ids", ids, *at
                 )
+                # at once: the poses below would only time out without the body
+                assert out["cli_define"].returncode == 0, out["cli_define"].stderr
                 out["define"] = await _command(session, RigidCommandMsg("list"))
                 out["file"] = defs_file.load_definitions(path, 0.015)
                 move.set()
