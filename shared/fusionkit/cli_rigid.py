@@ -3,12 +3,11 @@
 ``rigid list`` queries ``{p}/rigid/definitions`` and prints each body: its markers and its
 connections' lengths. ``rigid define NAME`` captures a body from the markers seen now: hold the
 body still in view; for ``--seconds`` (1) from the first fused markers (waited for at most
-``--timeout``) it reads ``{p}/fused/markers`` and the bodies on
-``{p}/fused/rigid/*``, keeps the markers seen in every frame of that window and held by no
-other body (or exactly the fused marker ``--ids``), refuses if one of them strayed more than
-half the matching threshold from its mean (rms: the body was not still) or the definition
-breaks a rule (two connections closer than the threshold, named), and sends their mean
-positions as a
+``--timeout``) it reads ``{p}/fused/markers`` and the bodies on ``{p}/fused/rigid/*``, keeps
+the markers seen in at least 90 % of the frames of that window and held by no other body (or
+exactly the fused marker ``--ids``), refuses if one of them strayed more than half the
+matching threshold from its mean (rms: the body was not still) or the definition breaks a rule
+(two connections closer than the threshold, named), and sends their mean positions as a
 ``RigidCommandMsg`` on ``{p}/rigid/command``; the fuser checks it again, saves its file and
 answers with every definition. ``rigid remove NAME`` removes one. A refusal is printed and the
 exit code is 1; no fuser answering is exit code 1 too.
@@ -17,6 +16,7 @@ exit code is 1; no fuser answering is exit code 1 too.
 from __future__ import annotations
 
 import argparse
+import math
 import sys
 from collections.abc import Iterable, Sequence
 from typing import TYPE_CHECKING
@@ -32,6 +32,10 @@ if TYPE_CHECKING:
 __all__ = ["add_rigid_commands", "definition_lines", "markers_to_define"]
 
 
+#: A marker is taken as seen when it is in at least this share of the window's frames.
+PRESENT_SHARE = 0.9
+
+
 def markers_to_define(
     frames: Sequence[tuple[np.ndarray, np.ndarray]],
     held: Iterable[int],
@@ -40,31 +44,44 @@ def markers_to_define(
 ) -> tuple[np.ndarray, np.ndarray]:
     """The markers a body is defined from: frames [(ids (K,), positions (K, 3) m)] of the
     window, ``held`` the fused marker ids other bodies use, ``ids`` the ones asked for (None:
-    every marker in every frame and not held). Returns (ids (n,), mean positions (n, 3));
-    ValueError saying what is wrong (too few, one missing, one that moved)."""
+    every marker seen and not held). A marker counts as seen when it is in at least
+    PRESENT_SHARE of the frames (a frame or two without one, a sensor's frame late on a
+    loaded machine, is no reason to refuse). Returns (ids (n,), mean positions (n, 3) over
+    the frames that have them); ValueError saying what is wrong (too few, one missing, one
+    that moved)."""
     import numpy as np
 
     if not frames:
         raise ValueError("no fused markers arrived (is the fuser running? see `fusionkit ps`)")
-    present = set.intersection(*(set(int(i) for i in f[0]) for f in frames))
+    counts: dict[int, int] = {}
+    for f in frames:
+        for i in set(int(i) for i in f[0]):
+            counts[i] = counts.get(i, 0) + 1
+    need = math.ceil(PRESENT_SHARE * len(frames) - 1e-9)  # 27 of 30, not 27.000000000000004
+    present = {i for i, c in counts.items() if c >= need}
+    share = f"{PRESENT_SHARE:.0%} of the {len(frames)} frames of the window"
     if ids is not None:
         missing = sorted(set(ids) - present)
         if missing:
-            raise ValueError(f"markers {missing} were not seen in every frame of the window")
+            seen = ", ".join(f"{i}: {counts.get(i, 0)}" for i in missing)
+            raise ValueError(f"markers {missing} were not seen in {share} (frames seen {seen})")
         chosen = sorted(set(ids))
     else:
         chosen = sorted(present - set(held))
     if len(chosen) < 3:
         raise ValueError(
-            f"a rigid body needs at least 3 markers seen all the time and held by no other "
+            f"a rigid body needs at least 3 markers seen in {share} and held by no other "
             f"body; there were {len(chosen)} ({chosen})"
         )
-    tracks = np.stack(
-        [np.stack([f[1][list(f[0]).index(i)] for i in chosen]) for f in frames]
-    )  # (frames, n, 3)
-    mean = tracks.mean(0)
+    tracks = np.full((len(frames), len(chosen), 3), np.nan)  # (frames, n, 3), NaN: not seen
+    for k, (fid, X) in enumerate(frames):
+        where = {int(i): r for r, i in enumerate(fid)}
+        for n, i in enumerate(chosen):
+            if i in where:
+                tracks[k, n] = X[where[i]]
+    mean = np.nanmean(tracks, axis=0)
     # how far each marker strayed from its mean: rms over the window (noise ~ a few mm)
-    moved = np.sqrt((np.linalg.norm(tracks - mean[None], axis=-1) ** 2).mean(0))
+    moved = np.sqrt(np.nanmean(np.linalg.norm(tracks - mean[None], axis=-1) ** 2, axis=0))
     worst = int(np.argmax(moved))
     if moved[worst] > threshold_m / 2:
         raise ValueError(

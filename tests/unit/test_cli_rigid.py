@@ -38,8 +38,18 @@ def test_asked_ids_are_taken_and_a_missing_one_is_named():
     fr = frames(rng)
     ids, _ = markers_to_define(fr, held=(), threshold_m=THR, ids=[5, 6, 7])
     assert ids.tolist() == [5, 6, 7]
-    fr[3] = (fr[3][0][fr[3][0] != 6], fr[3][1][fr[3][0] != 6])
-    with pytest.raises(ValueError, match=r"markers \[6\] were not seen in every frame"):
+
+    def without_6(f):
+        return f[0][f[0] != 6], f[1][f[0] != 6]
+
+    # missing from 3 of 30 frames (a late sensor frame): still seen, at its mean elsewhere
+    for k in (3, 11, 20):
+        fr[k] = without_6(fr[k])
+    ids, mean = markers_to_define(fr, held=(), threshold_m=THR, ids=[5, 6, 7])
+    assert ids.tolist() == [5, 6, 7] and np.abs(mean - BODY[1:]).max() < 0.003
+    # from 4 of 30: below 90 %, named with how often it was seen
+    fr[25] = without_6(fr[25])
+    with pytest.raises(ValueError, match=r"markers \[6\] were not seen in 90% of the 30 frames"):
         markers_to_define(fr, held=(), threshold_m=THR, ids=[5, 6, 7])
 
 
