@@ -18,6 +18,7 @@ from __future__ import annotations
 import argparse
 import math
 import sys
+from collections import Counter
 from collections.abc import Iterable, Sequence
 from typing import TYPE_CHECKING
 
@@ -53,10 +54,7 @@ def markers_to_define(
 
     if not frames:
         raise ValueError("no fused markers arrived (is the fuser running? see `fusionkit ps`)")
-    counts: dict[int, int] = {}
-    for f in frames:
-        for i in set(int(i) for i in f[0]):
-            counts[i] = counts.get(i, 0) + 1
+    counts = Counter(i for f in frames for i in {int(x) for x in f[0]})  # frames with each id
     need = math.ceil(PRESENT_SHARE * len(frames) - 1e-9)  # 27 of 30, not 27.000000000000004
     present = {i for i, c in counts.items() if c >= need}
     share = f"{PRESENT_SHARE:.0%} of the {len(frames)} frames of the window"

@@ -98,7 +98,7 @@ def compare_skeletons(
     and feed the joints that pass to the pair's cloud.
 
     A user who faces away from one sensor is reported left-right mirrored by it (the SDK
-    assumes a frontal user). With one user each, such a frame is left out (``_mirrored``).
+    assumes a frontal user). With one user each, such a frame is left out.
     When users are matched by pose (several people, no transform yet) the back views are what
     is missing most: a sensor behind the group sees everyone mirrored, so none would pass.
     There each candidate pair is tried with src's left and right labels swapped too; a
@@ -162,15 +162,17 @@ def compare_skeletons(
         pair.stats.compared += 1
         res, trust = filtered(i, j), 1.0
         lab: slice | np.ndarray = slice(None)  # src's labels as they are, or MIRROR
-        if by_pose:
+        # Mirrored: swapping src's left and right labels fits clearly better (the two disagree
+        # on every lateral joint, and in a symmetric pose the filter alone can let that
+        # through). One user each: the frame is left out; matched by pose: used swapped.
+        if by_pose or res.passed:
             alt = filtered(i, j, True)
             if alt.passed and (not res.passed or _fits_better(alt, res)):
                 pair.stats.mirrored += 1
+                if not by_pose:
+                    continue
                 res, lab, trust = alt, MIRROR, 0.5
         if not res.passed:
-            continue
-        if not by_pose and _mirrored(st, src, dst, i, j, res):
-            pair.stats.mirrored += 1
             continue
         keep = res.joints
         e_s, e_d = src.errors_cm[i][lab][keep], dst.errors_cm[j][keep]
@@ -186,32 +188,6 @@ def compare_skeletons(
             known,
         )
         pair.stats.accepted += 1
-
-
-def _mirrored(
-    st: RegistrarSettings, src: Observation, dst: Observation, i: int, j: int, res
-) -> bool:
-    """Whether one of the two skeletons is left-right mirrored relative to the other.
-
-    The SDK reports a user who faces away from a sensor mirrored (it assumes a frontal
-    user); against a sensor that sees them frontally the two disagree on every lateral
-    joint, and in a symmetric pose the relative-skeleton filter can let that through. When
-    swapping one skeleton's left and right labels fits clearly better, the frame is not
-    used.
-    """
-    tracked = int(TrackingState.Tracked)
-    swapped = src.positions[i][MIRROR]
-    usable = (src.states[i][MIRROR] >= tracked) & (dst.states[j] >= tracked)
-    alt = relative_skeleton_filter(
-        swapped,
-        dst.positions[j],
-        usable,
-        bone_weights(src.errors_cm[i][MIRROR], dst.errors_cm[j]),
-        max_translation_m=st.max_translation_m,
-        min_bones=st.min_bones,
-        max_bone_residual_m=st.max_bone_residual_m,
-    )
-    return alt.passed and _fits_better(alt, res)
 
 
 def _fits_better(alt, res) -> bool:
