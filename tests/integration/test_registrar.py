@@ -226,6 +226,7 @@ def test_rated_frames_register_every_sensor_near_the_truth_and_a_restart_keeps_i
                 async def feed_all():
                     await _publish(session, feed.frames)
                     fed["s"] = loop.time() - t0
+                    await _taken(session, len(feed.frames))  # the last burst too
 
                 feeding = asyncio.ensure_future(feed_all())
                 seen = {}

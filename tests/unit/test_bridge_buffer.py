@@ -1,6 +1,7 @@
 """The drop-oldest buffer of the asyncio bridge, without Zenoh."""
 
 import asyncio
+import time
 
 from fusionkit.mesh.bridge import DropOldestBuffer
 
@@ -27,6 +28,34 @@ def test_a_consumer_with_a_backlog_does_not_starve_the_loop():
     got, turns = asyncio.run(run())
     assert got == list(range(5_000))
     assert turns >= 5_000 // 64 - 1  # the other task ran while the backlog was drained
+
+
+def test_a_consumer_of_slow_items_gives_the_loop_a_turn_every_few_milliseconds():
+    # A registrar's body frame costs milliseconds: 64 of them between turns held a Ctrl-C for
+    # seconds on a loaded machine. The consumer yields after 20 ms of items too, so with
+    # 5 ms items the loop gets a turn every 4 items or sooner, however loaded the machine.
+    async def run():
+        buf: DropOldestBuffer[int] = DropOldestBuffer(1_000)
+        for i in range(60):
+            buf.push(i)
+        turns = 0
+
+        async def other():
+            nonlocal turns
+            while True:
+                turns += 1
+                await asyncio.sleep(0)
+
+        task = asyncio.ensure_future(other())
+        await asyncio.sleep(0)
+        start = turns
+        for _ in range(60):
+            await buf.get()
+            time.sleep(0.005)  # the item's work, holding the loop
+        task.cancel()
+        return turns - start
+
+    assert asyncio.run(run()) >= 60 // 5
 
 
 def test_drop_oldest_keeps_the_newest_and_counts():

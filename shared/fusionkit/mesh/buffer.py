@@ -19,8 +19,11 @@ log = logging.getLogger(__name__)
 
 T = TypeVar("T")
 
-#: A consumer taking items without ever waiting yields to the loop this often.
+#: A consumer taking items without ever waiting yields to the loop after this many items or
+#: this long (s), whichever comes first: items may cost microseconds (a fused frame) or
+#: milliseconds each (a registrar's body frame), and a signal or a query must not wait long.
 _YIELD_EVERY = 64
+_YIELD_AFTER_S = 0.02
 
 
 class BufferClosed(Exception):
@@ -57,6 +60,7 @@ class DropOldestBuffer(Generic[T]):
         self._closed = False
         self._event = asyncio.Event()
         self._streak = 0  # items returned since the consumer last waited
+        self._turn_at = 0.0  # loop time the consumer last gave the loop a turn
         self._received = 0
         self._dropped = 0
 
@@ -127,13 +131,13 @@ class DropOldestBuffer(Generic[T]):
         """Loop thread: the oldest item, waiting for one. Raises BufferClosed when closed.
 
         A consumer that never catches up would never suspend here, and would starve every
-        other task of its loop (stats, queries, stop): every ``_YIELD_EVERY`` items taken
-        without waiting, it gives the loop a turn first.
+        other task of its loop (stats, queries, stop): after ``_YIELD_EVERY`` items or
+        ``_YIELD_AFTER_S`` taken without waiting, it gives the loop a turn first.
         """
         self._streak += 1
-        if self._streak >= _YIELD_EVERY:
-            self._streak = 0
+        if self._streak >= _YIELD_EVERY or self._loop.time() - self._turn_at >= _YIELD_AFTER_S:
             await asyncio.sleep(0)
+            self._streak, self._turn_at = 0, self._loop.time()
         while True:
             with self._lock:
                 if self._items:
@@ -144,6 +148,7 @@ class DropOldestBuffer(Generic[T]):
             # No await between the check and clear(): _wake runs on this same thread.
             self._event.clear()
             await self._event.wait()
+            self._turn_at = self._loop.time()
 
     def drain_nowait(self) -> list[T]:
         """Loop thread: take every buffered item at once (oldest first), without waiting."""
