@@ -421,6 +421,67 @@ def test_a_mirrored_skeleton_stays_unmirrored_through_an_unclear_frame():
     assert max(errors[5:]) < 0.01, errors
 
 
+def _seen(fuser, cams, k, views):
+    """One frame at k * FRAME_NS: views {sensor index: world skeleton}; the others see no one."""
+    for i, c in enumerate(cams):
+        w = views.get(i)
+        fuser.add_frame(
+            f"k{i}", k * FRAME_NS, *_frame(c, [] if w is None else [w], [i + 1][: w is not None])
+        )
+    return fuser.fuse(k * FRAME_NS).users[0]
+
+
+def test_a_track_that_began_mirrored_is_turned_round_when_side_views_contradict_it():
+    # k2 alone first sees the user, from behind: its skeleton is mirrored and no one disagrees,
+    # so the track begins mirrored. Then every sensor sees them: left as it is, the track makes
+    # the front and side views follow it (seen under load as one user 20 cm off for good). The
+    # side views face 90 degrees from their sensors, which a mirrored skeleton never does, so
+    # the track is turned round within a fraction of a second.
+    cams = _cams(4)
+    truth = _skeleton(heading=0.0)  # faces k0; k1, k3 at the sides, k2 behind
+    fuser = Fuser(_plain(filters={"unmirror": True, "velocity_limit": True}))
+    for i, c in enumerate(cams):
+        fuser.set_registration(f"k{i}", c)
+    for k in range(5):
+        u = _seen(fuser, cams, k, {2: truth[MIRROR]})
+    mirrored_off = np.abs(truth[MIRROR] - truth).max()
+    assert np.abs(u.positions - truth).max() > 0.9 * mirrored_off  # begun the wrong way round
+    errors = [
+        np.abs(
+            _seen(fuser, cams, k, {0: truth, 1: truth, 2: truth[MIRROR], 3: truth}).positions
+            - truth
+        ).max()
+        for k in range(5, 35)
+    ]
+    assert errors[0] > 0.9 * mirrored_off, errors
+    assert max(errors[15:]) < 1e-6, errors  # turned round within 0.5 s, limbs and all
+
+
+def test_a_user_seen_only_from_behind_and_the_side_keeps_its_labelling():
+    # The other way: a track with the right labelling, seen by the sensor behind (mirrored,
+    # facing it) and the two at the sides (plain, facing away from them): nothing breaks the
+    # SDK's rule, so the track is never turned round.
+    cams = _cams(4)
+    truth = _skeleton(heading=0.0)
+    fuser = Fuser(_plain(filters={"unmirror": True}))
+    for i, c in enumerate(cams):
+        fuser.set_registration(f"k{i}", c)
+    for k in range(3):
+        assert (
+            np.abs(
+                _seen(fuser, cams, k, {0: truth, 1: truth, 2: truth[MIRROR]}).positions - truth
+            ).max()
+            < 1e-6
+        )
+    errors = [
+        np.abs(
+            _seen(fuser, cams, k, {1: truth, 2: truth[MIRROR], 3: truth}).positions - truth
+        ).max()
+        for k in range(3, 40)
+    ]
+    assert max(errors) < 1e-6, errors
+
+
 def test_kalman_smooths_noise_and_follows_constant_velocity():
     rng = np.random.default_rng(2)
     kf = ConstantVelocityKalman(q=0.5)

@@ -18,23 +18,20 @@ import numpy as np
 import numpy.typing as npt
 
 from fusionkit.fusion.filters import (
-    LATERAL,
-    MIRRORED_LATERAL,
     BoneLengths,
     ConstantVelocityKalman,
     RandomWalkKalman,
     align_shoulders,
-    facing,
     limit_velocity,
 )
 from fusionkit.fusion.fuse import fuse_bone_model, fuse_joint_model
+from fusionkit.fusion.mirroring import back_facing, impossible_mirrors, mirrored
 from fusionkit.fusion.settings import FuserSettings
 from fusionkit.fusion.sync import SensorBuffer, check_frame
 from fusionkit.fusion.users import Observation, Track, assign
 from fusionkit.geometry import RigidTransform, matrix_to_quat
 from fusionkit.registration.solve import correct_depth
 from fusionkit.skeleton import BONES, JOINT_COUNT, MIRROR, PARENTS, ROOT, TOPOLOGICAL_ORDER
-from fusionkit.skeleton import JointType as J
 
 __all__ = ["FusedFrame", "FusedUser", "Fuser", "FuserSettings", "InputTiming", "quat_multiply"]
 
@@ -42,7 +39,10 @@ _MIN_BONE_FRAMES = 30  # frames of a user before its bone lengths are trusted
 #: White-acceleration density (m^2/s^3) of the output Kalman filter: human limbs reach tens of
 #: m/s^2, so it smooths jitter without trailing motion.
 _OUTPUT_Q = 400.0
-_TORSO = np.array([J.SpineBase, J.SpineMid, J.SpineShoulder])
+#: How long (s, frames) a user's labelling must break the SDK's mirroring rule before the
+#: track is turned round: longer than a turn's unclear frames.
+_TURN_ROUND_S = 0.25
+_TURN_ROUND_FRAMES = 4
 
 
 @dataclass(frozen=True)
@@ -306,6 +306,26 @@ class Fuser:
             return [(self._tracks[0], obs)], []
         return [], [obs]
 
+    @staticmethod
+    def _turn_round(track: Track, doubt: bool, t_ns: int) -> bool:
+        """Whether the user's track is mirrored as a whole and is turned round now: its
+        labelling has broken the SDK's rule (:func:`impossible_mirrors`) in every frame for
+        ``_TURN_ROUND_S`` and ``_TURN_ROUND_FRAMES``. The track's state is mirrored with it, so
+        the velocity limit and the output filter do not drag the user across."""
+        if not doubt:
+            track.mirror_doubt = None
+            return False
+        since, frames = track.mirror_doubt or (t_ns, 0)
+        frames += 1
+        if t_ns - since < _TURN_ROUND_S * 1e9 or frames < _TURN_ROUND_FRAMES:
+            track.mirror_doubt = (since, frames)
+            return False
+        track.mirror_doubt = None
+        track.positions = track.positions[MIRROR]
+        track.velocity = track.velocity[MIRROR]
+        track.kalman = None
+        return True
+
     def _fuse_users(self, groups, stack: _Stack, t_ns: int) -> list[FusedUser]:
         """Every user of this frame at once: arrays (S, U, 25, ...) over the users' up to S
         observations (padded)."""
@@ -340,7 +360,11 @@ class Fuser:
                 for i, key in enumerate(ks):
                     if key in self._mirror_states:
                         prior[i, u] = self._mirror_states[key][0]
-            swap = _mirrored(P, E, real, ref, has_ref, prior)
+            swap = mirrored(P, E, real, ref, has_ref, prior)
+            broken = impossible_mirrors(P, real, stack.sensor_positions[idx], swap)
+            for u, (track, _, _) in enumerate(groups):
+                if self._turn_round(track, bool(broken[0, u] > broken[1, u]), t_ns):
+                    swap[:, u] = real[:, u] & ~swap[:, u]
             for u, ks in enumerate(keys):
                 for i, key in enumerate(ks):
                     self._mirror_states[key] = (bool(swap[i, u]), t_ns)
@@ -352,7 +376,7 @@ class Fuser:
                 Q = np.where(m[..., None], Q[:, :, MIRROR], Q)
         valid = real[:, :, None] & (states > 0) & np.all(np.isfinite(P), axis=-1)
         if f.drop_back_facing:
-            back = _back_facing(
+            back = back_facing(
                 P, real, ref, has_ref, stack.sensor_positions[idx], f.back_facing_deg
             )
             front = real & ~back
@@ -483,52 +507,6 @@ class _Stack:
             np.concatenate([T, np.zeros((1, 3))]),
             np.concatenate([q, np.array([[1.0, 0, 0, 0]])]),
         )
-
-
-def _mirrored(P, E, real, ref, has_ref, prior, margin: float = 0.6) -> np.ndarray:
-    """(S, U) which observations the SDK mirrored (it fits a frontal body to a user's back).
-
-    The SDK mirrors a skeleton for a whole episode, so each skeleton keeps its state
-    (``prior`` (S, U): 1 mirrored, 0 plain, -1 not seen before) until the evidence is clear:
-    for a user with a prediction, a skeleton flips when it fits the prediction clearly better
-    the other way round (mean distance over the lateral joints below ``margin`` times the
-    other's); an unclear frame (a turn, a fast limb, a prediction off) keeps the state, where a
-    per-frame vote would fall back to "plain" and the user's track would then follow the
-    mirrored skeleton. A skeleton not seen before of a new user seen by several sensors is
-    mirrored when its facing is against the facing the sensors agree on (weighted by their
-    predicted errors)."""
-    r = ref[None, :, LATERAL]
-    d_plain = np.sqrt(((P[:, :, LATERAL] - r) ** 2).sum(-1)).mean(-1)
-    d_mirror = np.sqrt(((P[:, :, MIRRORED_LATERAL] - r) ** 2).sum(-1)).mean(-1)
-    was = prior == 1
-    # keep the state unless the other labelling is clearly better
-    flip = np.where(was, d_plain < margin * d_mirror, d_mirror < margin * d_plain)
-    swap = real & np.where(has_ref[None], was ^ flip, was)
-    new = ~has_ref & (real.sum(0) >= 2)
-    if new.any():
-        F = facing(np.nan_to_num(P))  # (S, U, 3)
-        w = np.where(
-            real, 1.0 / np.maximum(np.where(real[..., None], E, 1.0).mean(-1), 0.5) ** 2, 0.0
-        )
-        consensus = (F * w[..., None]).sum(0)
-        against = np.einsum("suk,uk->su", F, consensus) < 0
-        swap |= real & new[None] & (prior < 0) & against
-    return swap
-
-
-def _back_facing(P, real, ref, has_ref, sensor_pos, limit_deg: float) -> np.ndarray:
-    """(S, U) observations whose sensor sees the user from behind: the angle between the
-    user's facing and the direction to the sensor above ``limit_deg``."""
-    with np.errstate(invalid="ignore"):
-        mean = np.nanmean(np.where(real[..., None, None], P, np.nan), axis=0)
-    X = np.where(has_ref[:, None, None], ref, mean)  # (U, 25, 3)
-    f = facing(np.nan_to_num(X))
-    centre = np.nan_to_num(X[:, _TORSO].mean(1))
-    d = sensor_pos - centre[None]
-    d[..., 1] = 0.0
-    n = np.linalg.norm(d, axis=-1)
-    cos = np.einsum("suk,uk->su", d, f) / np.maximum(n, 1e-9)
-    return real & (n > 1e-6) & np.any(f != 0, axis=-1)[None] & (cos < np.cos(np.radians(limit_deg)))
 
 
 _BONE_PARENT = np.array([p for p, _ in BONES])

@@ -68,6 +68,8 @@ class Track:
     members: set[tuple[str, int]] = field(default_factory=set)
     bone_lengths: BoneLengths = field(default_factory=BoneLengths)  # the user's bones
     kalman: ConstantVelocityKalman | None = None  # the output filter, while one runs
+    #: (since ns, frames) while the track's left/right labelling looks turned round
+    mirror_doubt: tuple[int, int] | None = None
 
     def predict(self, t_ns: int, horizon_s: float = 0.3) -> np.ndarray:
         """The user's positions (25, 3) m at ``t_ns`` (mesh ns), at constant velocity:
