@@ -37,7 +37,13 @@ import numpy as np
 from fusionkit.evaluation.marker_detection import DetectionStudy, _score
 from fusionkit.evaluation.registration import evaluate as evaluate_skeleton_registration
 from fusionkit.evaluation.registration import transform_error, true_sensor2main
-from fusionkit.evaluation.rigid_study import Detection, PropTruth, _interp, _masks, _run
+from fusionkit.evaluation.rigid_study import (
+    Detection,
+    PropTruth,
+    empty_room_masks,
+    fuse_detections,
+    interpolate_truth,
+)
 from fusionkit.geometry import matrix_to_quat, quat_to_matrix, rotation_angle_deg
 from fusionkit.markers.detect import detect_markers
 from fusionkit.markers.fusion import MarkerFusionSettings
@@ -120,7 +126,11 @@ def evaluate_markers(spec: MarkersEvalSpec, model=None, progress: Progress | Non
 
     rig = default_rig(spec.n_sensors, spec.n_people, seed=spec.seed)
     report_progress("learning the masks", 0.0)
-    keeps = _masks(rig, spec.n_people, spec.seed, spec.mask_frames) if spec.mask_frames else {}
+    keeps = (
+        empty_room_masks(rig, spec.n_people, spec.seed, spec.mask_frames)
+        if spec.mask_frames
+        else {}
+    )
     props = _props_run(rig, spec, keeps, stage("props: images -> markers", 0.0, spec.duration_s))
     start = spec.duration_s
     reg = _marker_registration(
@@ -213,7 +223,7 @@ def _props_run(rig: RigSpec, spec: MarkersEvalSpec, keeps: dict, progress) -> di
     sensors = [s.sensor_id for s in rig.sensors]
 
     def fuse(which: list[str]):
-        return _run(rig, dets, which, settings, 30.0, 0.035, start, end)
+        return fuse_detections(rig, dets, which, settings, 30.0, 0.035, start, end)
 
     fused_run = fuse(sensors)
     fused = _marker_errors(fused_run, truth)
@@ -297,7 +307,7 @@ class _Truth:
     owner: np.ndarray
 
     def at(self, t: int) -> np.ndarray:
-        return _interp(self.t_ns, self.markers, t)
+        return interpolate_truth(self.t_ns, self.markers, t)
 
 
 @dataclass
@@ -352,7 +362,7 @@ def _score_bodies(run, truth: _Truth, defs: list[RigidBodyDefinition], match_m=0
                 who[k] = int(np.argmin(d))
         row = {int(i): k for k, i in enumerate(fused.ids)}
         poses = {p.name: p for p in tracker.solve(fused.ids, fused.positions, fused.errors_cm)}
-        Rt = _interp(truth.t_ns, truth.rotations, t)
+        Rt = interpolate_truth(truth.t_ns, truth.rotations, t)
         for b, body in enumerate(defs):
             mine = np.flatnonzero(truth.owner == b)
             p = poses.get(body.name)

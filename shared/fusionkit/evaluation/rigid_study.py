@@ -41,7 +41,14 @@ from fusionkit.markers.rigid import RigidBodyDefinition, RigidBodyTracker
 from fusionkit.sim.marker_rig import MarkerChunk, MarkerRigSim, default_scene
 from fusionkit.sim.rig import default_rig
 
-__all__ = ["Detection", "rigid_study"]
+__all__ = [
+    "Detection",
+    "PropTruth",
+    "empty_room_masks",
+    "fuse_detections",
+    "interpolate_truth",
+    "rigid_study",
+]
 
 #: Arrival latency of a candidate frame after its capture (ns).
 _LATENCY_NS = 6_000_000
@@ -58,7 +65,7 @@ class Detection:
     errors_cm: np.ndarray
 
 
-def _masks(spec, n_people: int, seed: int, frames: int) -> dict:
+def empty_room_masks(spec, n_people: int, seed: int, frames: int) -> dict:
     """Each sensor's automatic mask, learned from ``frames`` renders of the empty room."""
     empty = MarkerRigSim(spec, default_scene(n_people, seed))
     keeps = {}
@@ -77,7 +84,7 @@ def _simulate(seed: int, duration_s: float, n_sensors: int, n_people: int, mask_
     """(spec, detections in arrival order, truth: t_ns (N,), markers (N, M, 3) world,
     marker_prop (M,), prop rotations (N, B, 3, 3))."""
     spec = default_rig(n_sensors, n_people, seed=seed)
-    keeps = _masks(spec, n_people, seed, mask_frames) if mask_frames else {}
+    keeps = empty_room_masks(spec, n_people, seed, mask_frames) if mask_frames else {}
     sim = MarkerRigSim(spec, default_scene(n_people, seed))
     dets: list[Detection] = []
     truth = PropTruth()
@@ -119,7 +126,7 @@ class PropTruth:
         )
 
 
-def _interp(t_truth: np.ndarray, values: np.ndarray, t: int) -> np.ndarray:
+def interpolate_truth(t_truth: np.ndarray, values: np.ndarray, t: int) -> np.ndarray:
     """values (N, ...) linearly interpolated to t (ns), clamped to the ends."""
     k = int(np.searchsorted(t_truth, t))
     if k <= 0:
@@ -130,7 +137,7 @@ def _interp(t_truth: np.ndarray, values: np.ndarray, t: int) -> np.ndarray:
     return (1 - a) * values[k - 1] + a * values[k]
 
 
-def _run(spec, dets, sensors, settings, rate_hz, delay_s, start_ns, end_ns):
+def fuse_detections(spec, dets, sensors, settings, rate_hz, delay_s, start_ns, end_ns):
     """Fuse the detections of ``sensors``: [(fused time, FusedMarkers)]."""
     fuser = MarkerFuser(settings)
     main = spec.sensors[0].sensor_id
@@ -179,7 +186,7 @@ def rigid_study(
     def marker_errors(run) -> tuple[list[float], int]:
         errs, phantoms = [], 0
         for t, fused in run:
-            truth = _interp(t_truth, X_main, t)
+            truth = interpolate_truth(t_truth, X_main, t)
             for x in fused.positions:
                 d = float(np.linalg.norm(truth - x, axis=1).min())
                 if d <= match_m:
@@ -188,11 +195,13 @@ def rigid_study(
                     phantoms += 1
         return errs, phantoms
 
-    fused_run = _run(spec, dets, sensors, settings, rate_hz, delay_s, start, end)
+    fused_run = fuse_detections(spec, dets, sensors, settings, rate_hz, delay_s, start, end)
     fused_err, phantoms = marker_errors(fused_run)
     single, single_n = {}, {}
     for s in sensors:
-        e, _ = marker_errors(_run(spec, dets, [s], settings, rate_hz, delay_s, start, end))
+        e, _ = marker_errors(
+            fuse_detections(spec, dets, [s], settings, rate_hz, delay_s, start, end)
+        )
         single[s] = round(float(np.mean(e)) * 100, 3) if e else None
         single_n[s] = len(e)
     tracker = RigidBodyTracker(defs, threshold_m)
@@ -203,7 +212,7 @@ def rigid_study(
     mislabelled = {b.name: 0 for b in defs}
     swaps = 0
     for t, fused in fused_run:
-        truth = _interp(t_truth, X_main, t)
+        truth = interpolate_truth(t_truth, X_main, t)
         # which true marker each fused marker is (within match_m), -1 none
         who = np.full(len(fused), -1)
         for k, x in enumerate(fused.positions):
@@ -212,7 +221,7 @@ def rigid_study(
                 who[k] = int(np.argmin(d))
         row = {int(i): k for k, i in enumerate(fused.ids)}
         poses = {p.name: p for p in tracker.solve(fused.ids, fused.positions, fused.errors_cm)}
-        Rt = _interp(t_truth, R_prop, t)
+        Rt = interpolate_truth(t_truth, R_prop, t)
         for b_i, b in enumerate(defs):
             mine = np.flatnonzero(owner == b_i)
             seen = int(np.isin(who, mine).sum())
