@@ -47,17 +47,31 @@ def _describe(predicate: Callable[[], object], what: str | None) -> str:
     return getattr(predicate, "__qualname__", None) or repr(predicate)
 
 
+#: A gap between two polls longer than this (s) means the waiter itself was not running (a
+#: loaded machine descheduled the process, or something held its event loop): that time does
+#: not count against the deadline, since nothing could be seen to progress in it.
+_ASLEEP_S = 1.0
+
+
 class _Deadline:
     """`timeout_s` from now, pushed back to `timeout_s` from now whenever `progress()` (if
     given) returns a new value: the wait then fails only after `timeout_s` s without progress,
-    however slow a loaded machine makes the whole."""
+    however slow a loaded machine makes the whole. Time the waiter spent not running (a gap
+    between polls over ``_ASLEEP_S``) is added back; the failure names the longest gap."""
 
     def __init__(self, now: float, timeout_s: float, progress: Callable[[], object] | None):
         self._timeout_s, self._progress = timeout_s, progress
         self._at = now + timeout_s
         self._last = progress() if progress is not None else None
+        self._polled = now
+        self._longest_gap = 0.0
 
     def passed(self, now: float) -> bool:
+        gap = now - self._polled
+        self._polled = now
+        self._longest_gap = max(self._longest_gap, gap)
+        if gap > _ASLEEP_S:
+            self._at += gap
         if self._progress is not None:
             value = self._progress()
             if value != self._last:
@@ -68,7 +82,8 @@ class _Deadline:
         stalled = f" (progress stuck at {self._last!r})" if self._progress is not None else ""
         return (
             f"timed out after {self._timeout_s:.2f} s{' without progress' if stalled else ''} "
-            f"waiting for {_describe(predicate, what)}{stalled} (last value: {value!r})"
+            f"waiting for {_describe(predicate, what)}{stalled} (last value: {value!r}; "
+            f"longest gap between polls {self._longest_gap:.2f} s)"
         )
 
 

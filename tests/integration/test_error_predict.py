@@ -106,13 +106,20 @@ class _Recorder:
             self.rated.append(RatedFrameMsg.decode(r.payload))
 
     async def rated_at_least(self, n: int) -> None:
-        """Wait for `n` rated frames in all; fails only after STALL_S s without a new one."""
-        await async_wait_until(
-            lambda: len(self.rated) >= n,
-            STALL_S,
-            what=f"{n} rated frames",
-            progress=lambda: len(self.rated),
-        )
+        """Wait for `n` rated frames in all; fails only after STALL_S s without a new one,
+        saying whether body frames still came (which service stopped)."""
+        bodies = len(self.order)
+        try:
+            await async_wait_until(
+                lambda: len(self.rated) >= n,
+                STALL_S,
+                what=f"{n} rated frames",
+                progress=lambda: len(self.rated),
+            )
+        except AssertionError as exc:
+            raise AssertionError(
+                f"{exc}; body frames seen meanwhile: {len(self.order) - bodies}"
+            ) from None
 
     def close(self):
         for t in self._tasks:

@@ -185,6 +185,30 @@ def test_the_error_model_fit_recovers_its_coefficients():
     assert abs(got.mean() / (errors.mean() * 100) - 1) < 0.05
 
 
+def test_the_error_model_fit_is_not_set_by_the_tail():
+    # 6 % of candidates are blunders (1-4 cm whatever their situation: a flying pixel, a blob
+    # merged with a stray reflection), as the simulator's corona depth gives: they must not
+    # set the coefficients, or near, good markers are predicted at several times their error
+    # and the fusion's weights flatten (issue 13: 0.35 cm predicted, 0.12 cm measured).
+    rng = np.random.default_rng(1)
+    n = 6000
+    z = rng.uniform(1.2, 4.5, n)
+    feats = np.column_stack(
+        [np.ones(n), z**2, z**4, z**4 / 400, np.zeros(n), np.zeros(n), np.zeros(n)]
+    )
+    true = np.array([0.0, 0.0, 2e-7, 0.0, 0.0, 0.0, 0.0])  # rms 0.2 cm at 1 m, x z^2
+    core = np.sqrt(feats @ true) * np.abs(rng.standard_normal(n))
+    blunder = rng.random(n) < 0.06
+    errors = np.where(blunder, rng.uniform(0.01, 0.04, n), core)
+    pred = MarkerErrorModel(tuple(true)).predict_cm(feats) * np.sqrt(2 / np.pi)
+    robust = fit(feats, errors).predict_cm(feats)
+    plain = fit(feats, errors, rounds=1, trim=np.inf).predict_cm(feats)
+    near = z < 2.0
+    assert np.median(np.abs(robust - pred) / pred) < 0.15
+    assert np.median(robust[near] / pred[near]) < 1.2
+    assert np.median(plain[near] / pred[near]) > 1.5  # what the untrimmed fit does
+
+
 @pytest.mark.parametrize("speckle", [0, 400], ids=["sparse", "speckled"])
 def test_banded_components_equal_opencvs_on_the_whole_image(speckle):
     import cv2

@@ -13,8 +13,9 @@ causes of a marker's error in the IR and depth images:
 
 The expected squared error is a non-negative combination of these (plus a constant):
 ``E[e^2] = sum_k c_k f_k`` (m^2), fitted by non-negative least squares (:func:`fit`) on
-simulated frames whose truth is known, then scaled so that the prediction ``100 sqrt(c . f)``
-cm matches the errors themselves (the mean square alone is dominated by the heavy tail).
+simulated frames whose truth is known, with the tail (errors over 3 times the prediction)
+trimmed round by round, then scaled so that the prediction ``100 sqrt(c . f)`` cm matches the
+errors themselves.
 :data:`FITTED` holds the shipped coefficients (docs/markers.md says how they were fitted: on
 simulator seeds kept apart from the evaluation's).
 """
@@ -78,19 +79,36 @@ class MarkerErrorModel:
         return 100.0 * np.sqrt(np.maximum(features @ np.asarray(self.coef), 0.0))
 
 
-def fit(features: np.ndarray, errors_m: np.ndarray) -> MarkerErrorModel:
+def fit(
+    features: np.ndarray, errors_m: np.ndarray, trim: float = 3.0, rounds: int = 5
+) -> MarkerErrorModel:
     """Fit the coefficients on N observations: features (N, 7), true errors (N,) m (the
-    distance from each candidate to its true marker), by NNLS on the squared errors."""
+    distance from each candidate to its true marker), by NNLS on the squared errors.
+
+    Robust to the tail: a candidate whose error is over ``trim`` times the model's RMS
+    prediction (a flying pixel, a blob merged with a stray reflection: what the fusion's
+    outlier rule leaves out) is left out of the next round's fit, for ``rounds`` rounds. A
+    mean-square fit on everything lets those few set every coefficient, which blurs the
+    weights: near markers were predicted at 3 times their error, far ones near theirs."""
     if len(features) < len(FEATURE_NAMES):
         raise ValueError(f"fit: need at least {len(FEATURE_NAMES)} observations")
-    # scale the columns to unit RMS so NNLS is well conditioned, then undo the scaling
-    scale = np.sqrt(np.mean(features**2, axis=0))
-    scale[scale == 0] = 1.0
+    F = np.asarray(features, float)
     e = np.asarray(errors_m, float)
-    coef, _ = nnls(features / scale, e**2)
-    coef = coef / scale
-    # NNLS fits the mean square, which the heavy tail dominates; scale the prediction p to the
-    # errors themselves: the least-squares k of e ~ k p, i.e. coef * k^2 (p grows as sqrt(coef))
-    p = np.sqrt(np.maximum(features @ coef, 0.0))
-    k = float(e @ p / max(p @ p, 1e-300))
+    # scale the columns to unit RMS so NNLS is well conditioned, then undo the scaling
+    scale = np.sqrt(np.mean(F**2, axis=0))
+    scale[scale == 0] = 1.0
+    core = np.ones(len(e), bool)
+    for _ in range(max(rounds, 1)):
+        coef, _ = nnls(F[core] / scale, e[core] ** 2)
+        coef = coef / scale
+        # rms prediction: sqrt(E[e^2]); the core is within trim of it
+        rms = np.sqrt(np.maximum(F @ coef, 0.0))
+        kept = e <= trim * rms
+        if kept.sum() < len(FEATURE_NAMES) or np.array_equal(kept, core):
+            break
+        core = kept
+    # the mean square fits the RMS; scale the prediction p to the errors themselves: the
+    # least-squares k of e ~ k p over the core, i.e. coef * k^2 (p grows as sqrt(coef))
+    p = np.sqrt(np.maximum(F[core] @ coef, 0.0))
+    k = float(e[core] @ p / max(p @ p, 1e-300))
     return MarkerErrorModel(tuple(float(c) for c in coef * k * k))
