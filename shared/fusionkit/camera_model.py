@@ -13,9 +13,11 @@ take them as defaults). They are the pipeline's *beliefs*; the simulator has its
 - ``KINECT_V2_HALF_FOV_DEG`` (degrees, horizontal, vertical): half of the depth camera's
   70.6 x 60 degree field of view.
 
-Both the depth bias and the lag still equal the simulator's defaults (docs/simulator.md) and
-must be measured once on real Kinects; docs/fusion.md and docs/registration.md say what each
-is worth.
+The simulator does not share them: it draws each sensor's lag from 20-45 ms and each sensor
+and person's surface bias from 1.6-3.4 cm at the torso (docs/simulator.md), so every evaluation
+scores the pipeline with priors that are off by an unknown amount, as on real Kinects. They
+must still be measured once on real Kinects; docs/fusion.md and docs/registration.md say what
+each is worth.
 """
 
 from __future__ import annotations

@@ -52,6 +52,23 @@ def frames_of(events: list, sensor_id: str | None = None) -> list[CapturedFrame]
     ]
 
 
+def _contents(frames: list[CapturedFrame]) -> list[tuple]:
+    """What each frame says, comparable with == (a Body holds arrays)."""
+    return [
+        (
+            e.due_ns,
+            e.frame.sensor_id,
+            e.frame.seq,
+            e.frame.t_capture_ns,
+            tuple(
+                (b.tracking_id, b.positions.tobytes(), b.states.tobytes(), b.orientations.tobytes())
+                for b in e.frame.bodies
+            ),
+        )
+        for e in frames
+    ]
+
+
 def _body(rng: np.random.Generator, tracking_id: int = 7) -> Body:
     q = rng.normal(size=(25, 4))
     q /= np.linalg.norm(q, axis=1, keepdims=True)
@@ -251,7 +268,8 @@ def test_replay_of_a_simulation_yields_truth_only_when_asked(tmp_path: Path) -> 
     events = list(ReplaySource(path, start_wall_ns=START, include_truth=True).events())
     truth = [e for e in events if isinstance(e, CapturedTruth)]
     assert len(truth) == 60  # 0.5 s at 120 Hz
-    assert frames_of(events) == plain
+    assert any(e.frame.bodies for e in plain)  # bodies in it, not only empty frames
+    assert _contents(frames_of(events)) == _contents(plain)
     dues = [e.due_ns for e in events]
     assert dues == sorted(dues)
     # arrival and truth are both true time: the truth keeps its offset to the frames

@@ -223,22 +223,22 @@ def test_fast_motion_trails_behind_with_whole_chunks():
     (the tracker's temporal smoothing), so the sideways error regresses on velocity with slope
     -lag_s."""
     W, v = _swaying()
-    params = TrackerParams()
-    out = observe(W, seed=3, params=params)
-    slope = _lag_slope(out.positions[:, 0], out.tracked[:, 0], W, v)
-    assert slope == pytest.approx(-params.lag_s, abs=0.008)
+    for lag in (0.025, 0.045):
+        out = observe(W, seed=3, params=TrackerParams(lag_s=(lag, lag)))
+        slope = _lag_slope(out.positions[:, 0], out.tracked[:, 0], W, v)
+        assert slope == pytest.approx(-lag, abs=0.008)
 
 
 def test_fast_motion_trails_behind_when_observed_frame_by_frame():
     """The same sway observed one frame per observe() call must lag just as much: the error
     model must not depend on how frames are batched."""
     W, v = _swaying()
-    params = TrackerParams()
-    tracker = KinectTrackerSim(CAM, 1, np.random.default_rng(3), params, FPS)
+    tracker = KinectTrackerSim(CAM, 1, np.random.default_rng(3), TrackerParams(), FPS)
+    assert 0.02 <= tracker.lag_s <= 0.045  # drawn for this sensor from the default range
     outs = [tracker.observe(W[k : k + 1]) for k in range(len(W))]
     tracked = np.concatenate([o.tracked[:, 0] for o in outs])
     positions = np.concatenate([o.positions[:, 0] for o in outs])
-    assert _lag_slope(positions, tracked, W, v) == pytest.approx(-params.lag_s, abs=0.008)
+    assert _lag_slope(positions, tracked, W, v) == pytest.approx(-tracker.lag_s, abs=0.008)
 
 
 # --- tracking: loss, re-acquisition, body limit ----------------------------------------------

@@ -173,10 +173,14 @@ class TrackerParams:
     mirror_on_deg: tuple[float, float] = (160.0, 160.0)  # per-episode threshold range
     mirror_hysteresis_deg: float = 15.0
     mirror_noise_gain: float = 1.4
-    lag_s: float = 0.03  # the tracker's temporal smoothing trails fast motion by this much
+    #: the tracker's temporal smoothing trails fast motion by this much (s), drawn per sensor
+    #: from this range: the fuser's prior (camera_model, 30 ms) is not told the value
+    lag_s: tuple[float, float] = (0.02, 0.045)
     blur_sigma_s: float = 0.006  # extra noise per m/s of joint speed (motion blur), in seconds
     bone_sigma: float = 0.02  # relative bone-length variation
-    surface_bias_m: float = 0.025  # joints pulled toward the camera (ToF sees the body's surface)
+    #: joints pulled toward the camera (ToF sees the body's surface; m, at the torso), drawn
+    #: per sensor and person from this range (builds differ): not the fuser's prior either
+    surface_bias_m: tuple[float, float] = (0.016, 0.034)
     bone_tau_s: float = 1.5
     torso_occluder_radius_m: float = 0.16
     person_occluder_radius_m: float = 0.2
@@ -210,6 +214,10 @@ class TrackerParams:
                 raise ValueError(
                     f"tracker.{name}: a probability in [0, 1], got {getattr(self, name)}"
                 )
+        for name in ("lag_s", "surface_bias_m"):
+            lo, hi = getattr(self, name)
+            if not 0 <= lo <= hi:
+                raise ValueError(f"tracker.{name}: need a range 0 <= lo <= hi, got {lo}, {hi}")
         lo, hi = self.mirror_on_deg
         if not 0 <= lo <= hi <= 180:
             raise ValueError(f"tracker.mirror_on_deg: need 0 <= lo <= hi <= 180, got {lo}, {hi}")
@@ -322,6 +330,9 @@ class KinectTrackerSim:
         self._bones = _OU((P, len(BONES)), self.p.bone_tau_s, self.dt, rng)
         self._mirrored = np.zeros(P, bool)
         self._mirror_on = rng.uniform(*self.p.mirror_on_deg, P)
+        #: this sensor's smoothing lag (s) and each person's surface bias here (P,) m: truth
+        self.lag_s = float(rng.uniform(*self.p.lag_s))
+        self.surface_bias_m = rng.uniform(*self.p.surface_bias_m, P)
         self._tracked = np.zeros(P, bool)
         self._visible_run = np.zeros(P, int)
         self._acquire_after = rng.integers(*self.p.acquire_frames, P)
@@ -469,7 +480,7 @@ class KinectTrackerSim:
         # The depth camera sees the body's surface, so the fitted joints sit in front of the
         # true joint centres, by about the body's half-thickness there (torso more than limbs).
         ray = C / np.maximum(np.linalg.norm(C, axis=-1, keepdims=True), 1e-9)
-        reported -= p.surface_bias_m * _SURFACE_DEPTH[:, None] * ray
+        reported -= self.surface_bias_m[:, None, None] * _SURFACE_DEPTH[:, None] * ray
         # Fast joints: the tracker's smoothing trails them and motion blur blurs them.
         # Backward differences, continued from the previous call, so that how frames are
         # batched (a 10 s chunk or one frame at a time) does not change the result.
@@ -477,7 +488,7 @@ class KinectTrackerSim:
         velocity = np.diff(np.concatenate([prev, C]), axis=0) / self.dt
         self._prev_C = C[-1].copy()
         speed = np.linalg.norm(velocity, axis=-1, keepdims=True)
-        reported += -p.lag_s * velocity + p.blur_sigma_s * speed * rng.standard_normal(C.shape)
+        reported += -self.lag_s * velocity + p.blur_sigma_s * speed * rng.standard_normal(C.shape)
 
         # Tracking states: inferred where hidden, but only loosely.
         still = rng.random((K, P, JOINT_COUNT)) < p.occluded_still_tracked
