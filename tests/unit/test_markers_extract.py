@@ -171,9 +171,10 @@ def test_the_error_model_fit_recovers_its_coefficients():
             rng.uniform(0, 1e-4, n),
             rng.uniform(0, 1e-5, n),
             rng.uniform(0, 1, n),
+            rng.uniform(0.001, 0.04, n),
         ]
     )
-    true = np.array([1e-6, 2e-6, 0.0, 4e-6, 0.5, 0.0, 3e-5])
+    true = np.array([1e-6, 2e-6, 0.0, 4e-6, 0.5, 0.0, 3e-5, 2e-4])
     # errors whose mean square is features @ true: |N(0, 1)| scaled (E[x^2] = 1)
     errors = np.sqrt(feats @ true) * np.abs(rng.standard_normal(n))
     model = fit(feats, errors)
@@ -194,9 +195,9 @@ def test_the_error_model_fit_is_not_set_by_the_tail():
     n = 6000
     z = rng.uniform(1.2, 4.5, n)
     feats = np.column_stack(
-        [np.ones(n), z**2, z**4, z**4 / 400, np.zeros(n), np.zeros(n), np.zeros(n)]
+        [np.ones(n), z**2, z**4, z**4 / 400, np.zeros(n), np.zeros(n), np.zeros(n), z**2 / 900]
     )
-    true = np.array([0.0, 0.0, 2e-7, 0.0, 0.0, 0.0, 0.0])  # rms 0.2 cm at 1 m, x z^2
+    true = np.array([0.0, 0.0, 2e-7, 0.0, 0.0, 0.0, 0.0, 0.0])  # rms 0.2 cm at 1 m, x z^2
     core = np.sqrt(feats @ true) * np.abs(rng.standard_normal(n))
     blunder = rng.random(n) < 0.06
     errors = np.where(blunder, rng.uniform(0.01, 0.04, n), core)

@@ -9,7 +9,11 @@ causes of a marker's error in the IR and depth images:
 * ``spread^2`` and ``spread^2 / samples``: a corona whose inliers disagree (noise, flying
   pixels, a body covering part of it) gives a z of that uncertainty, the more so with few;
 * ``edge^2``: blobs near the image border (distortion, a blob cut by the border), with
-  ``edge = max(0, 1 - border_px / 40)``.
+  ``edge = max(0, 1 - border_px / 40)``;
+* ``z^2 / samples^2``: a corona of few valid depth pixels is a marker partly covered (a hand,
+  the body behind it) or at a grazing angle, whose depth is off by a share of its distance: on
+  the simulator's frames the inlier count ranks a marker's error better than any other cause
+  (Spearman -0.6 within a depth band).
 
 The expected squared error is a non-negative combination of these (plus a constant):
 ``E[e^2] = sum_k c_k f_k`` (m^2), fitted by non-negative least squares (:func:`fit`) on
@@ -31,12 +35,21 @@ from fusionkit.frames import Intrinsics
 
 __all__ = ["FEATURE_NAMES", "FITTED", "MarkerErrorModel", "fit", "marker_features"]
 
-FEATURE_NAMES = ("const", "z2", "z4", "z2_per_area", "spread2", "spread2_per_sample", "edge2")
+FEATURE_NAMES = (
+    "const",
+    "z2",
+    "z4",
+    "z2_per_area",
+    "spread2",
+    "spread2_per_sample",
+    "edge2",
+    "z2_per_sample2",
+)
 
-#: Coefficients (m^2 per feature unit) fitted on simulator seeds 100-103, 5 s each, 15391
+#: Coefficients (m^2 per feature unit) fitted on simulator seeds 100-103, 5 s each, 16913
 #: matched detections (``python -m fusionkit.evaluation.marker_detection --fit --seeds 100 101
 #: 102 103 --duration 5``; docs/markers.md).
-FITTED: tuple[float, ...] = (0.0, 0.0, 0.0, 7.529e-06, 0.0, 23.29, 0.0)
+FITTED: tuple[float, ...] = (0.0, 0.0, 0.0, 0.0, 0.0, 4.514, 0.0, 0.003472)
 
 
 def marker_features(
@@ -47,7 +60,7 @@ def marker_features(
     border_px: np.ndarray,
     intr: Intrinsics | None = None,
 ) -> np.ndarray:
-    """(M, 7) features of M candidates: z (m), blob area (px), corona inliers, corona spread
+    """(M, 8) features of M candidates: z (m), blob area (px), corona inliers, corona spread
     (m), distance of the blob to the image border (px). ``intr`` is accepted for models that
     scale by the focal length (unused by these features)."""
     z = np.asarray(z, float)
@@ -57,14 +70,15 @@ def marker_features(
     spread = np.where(np.isfinite(spread), spread, 0.0)
     edge = np.clip(1.0 - np.asarray(border_px, float) / 40.0, 0.0, 1.0)
     s2 = spread * spread
+    z2 = z * z
     return np.column_stack(
-        [np.ones_like(z), z * z, z**4, z * z / area, s2, s2 / samples, edge * edge]
+        [np.ones_like(z), z2, z2 * z2, z2 / area, s2, s2 / samples, edge * edge, z2 / samples**2]
     )
 
 
 @dataclass(frozen=True)
 class MarkerErrorModel:
-    """``predict_cm(features) = 100 sqrt(features @ coef)``; coef: (7,) non-negative."""
+    """``predict_cm(features) = 100 sqrt(features @ coef)``; coef: (8,) non-negative."""
 
     coef: tuple[float, ...] = FITTED
 
@@ -73,7 +87,7 @@ class MarkerErrorModel:
             raise ValueError(f"coef: need {len(FEATURE_NAMES)} non-negative coefficients")
 
     def predict_cm(self, features: np.ndarray) -> np.ndarray:
-        """(M,) predicted errors in cm of the features (M, 7)."""
+        """(M,) predicted errors in cm of the features (M, 8)."""
         if len(features) == 0:
             return np.zeros(0)
         return 100.0 * np.sqrt(np.maximum(features @ np.asarray(self.coef), 0.0))
@@ -82,7 +96,7 @@ class MarkerErrorModel:
 def fit(
     features: np.ndarray, errors_m: np.ndarray, trim: float = 3.0, rounds: int = 5
 ) -> MarkerErrorModel:
-    """Fit the coefficients on N observations: features (N, 7), true errors (N,) m (the
+    """Fit the coefficients on N observations: features (N, 8), true errors (N,) m (the
     distance from each candidate to its true marker), by NNLS on the squared errors.
 
     Robust to the tail: a candidate whose error is over ``trim`` times the model's RMS
