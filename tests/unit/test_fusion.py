@@ -64,6 +64,7 @@ def _plain(**kw) -> FuserSettings:
             "bone_lengths",
             "shoulders",
             "velocity_limit",
+            "lag_estimate",
         )
     }
     d = {"sensor_lag_s": 0.0, "depth_bias_m": [0.0, 0.0, 0.0], "filters": off}
@@ -480,6 +481,42 @@ def test_a_user_seen_only_from_behind_and_the_side_keeps_its_labelling():
         for k in range(3, 40)
     ]
     assert max(errors) < 1e-6, errors
+
+
+def test_a_sensor_that_lags_the_others_is_found_and_read_at_its_own_lag():
+    # Four sensors see a user swaying sideways (up to 2.6 m/s); k2's skeletons trail the truth
+    # by 60 ms, the others' by 30 ms (the prior). The estimator finds k2 30 ms later than the
+    # others within 10 ms, and the fused error falls once k2 is read at its own lag.
+    cams = _cams(4)
+    base = _skeleton(heading=0.0)
+    lag = {"k0": 0.03, "k1": 0.03, "k2": 0.06, "k3": 0.03}
+
+    def at(t):
+        return base + [0.5 * np.sin(2 * np.pi * t / 1.2), 0.0, 0.0]
+
+    def run(estimate):
+        fuser = Fuser(_plain(sensor_lag_s=0.03, filters={"lag_estimate": estimate}))
+        for i, c in enumerate(cams):
+            fuser.set_registration(f"k{i}", c)
+        errors = []
+        for k in range(360):  # 12 s at 30 fps
+            t = k * FRAME_NS
+            for i, c in enumerate(cams):
+                sid = f"k{i}"
+                fuser.add_frame(sid, t, *_frame(c, [at(t / 1e9 - lag[sid])], [i + 1]))
+            if k > 3:
+                u = fuser.fuse(t - 2 * FRAME_NS).users[0]  # the frames on both sides are in
+                errors.append(
+                    np.linalg.norm(u.positions - at((t - 2 * FRAME_NS) / 1e9), axis=-1).mean()
+                )
+        return fuser.lags.offsets(), np.mean(errors[-90:])
+
+    offsets, err_on = run(True)
+    _, err_off = run(False)
+    others = [offsets.get(s, 0.0) for s in ("k0", "k1", "k3")]
+    assert offsets["k2"] - np.median(others) == pytest.approx(0.03, abs=0.01), offsets
+    assert max(abs(o) for o in others) < 0.005, offsets  # the median sensors stay put
+    assert err_on < 0.5 * err_off, (err_on, err_off)
 
 
 def test_kalman_smooths_noise_and_follows_constant_velocity():

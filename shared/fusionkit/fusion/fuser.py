@@ -25,6 +25,7 @@ from fusionkit.fusion.filters import (
     limit_velocity,
 )
 from fusionkit.fusion.fuse import fuse_bone_model, fuse_joint_model
+from fusionkit.fusion.lag import LagEstimator
 from fusionkit.fusion.mirroring import back_facing, impossible_mirrors, mirrored
 from fusionkit.fusion.settings import FuserSettings
 from fusionkit.fusion.sync import SensorBuffer, check_frame
@@ -137,6 +138,8 @@ class Fuser:
         self._next_user = 1
         self._seq = 0
         self.input_timing = InputTiming()
+        #: each sensor's read-time offset from sensor_lag_s, estimated from the motion
+        self.lags = LagEstimator()
 
     # -- input ------------------------------------------------------------------------------
 
@@ -243,7 +246,8 @@ class Fuser:
         """Every placed, active sensor's bodies at t_ns in the world, as Observations over one
         stack of arrays (the last row of each array is padding: NaN positions, invalid)."""
         st = self.settings
-        t_read = t_ns + int(st.sensor_lag_s * 1e9)
+        t_lag = t_ns + int(st.sensor_lag_s * 1e9)
+        estimate = st.filters.lag_estimate
         samples, places, sensors = [], [], []
         active = self.sensors_active(t_ns)
         placements = self._placements
@@ -256,6 +260,7 @@ class Fuser:
             if place is None:
                 continue
             buf = self._buffers[sensor]
+            t_read = t_lag + (int(self.lags.offset_s(sensor) * 1e9) if estimate else 0)
             sample = buf.sample(t_read, int(st.max_extrapolation_s * 1e9))
             if sample is None or not len(sample.ids):
                 continue
@@ -305,6 +310,18 @@ class Fuser:
         if self._tracks:
             return [(self._tracks[0], obs)], []
         return [], [obs]
+
+    def _feed_lags(self, groups, P, X, valid, real, has_ref, t_ns: int) -> None:
+        """The residuals (S, U, 25, 3) of this frame's observations against the fused users,
+        along each user's velocity, to the lag estimator (users with a track only)."""
+        keep = real & has_ref[None]
+        s_idx, u_idx = np.nonzero(keep)
+        if not len(s_idx):
+            return
+        sensors = [groups[u][1][i].sensor_id for i, u in zip(s_idx, u_idx, strict=True)]
+        V = np.stack([tr.velocity for tr, _, _ in groups])  # (U, 25, 3)
+        R = P[s_idx, u_idx] - X[u_idx]
+        self.lags.add(t_ns, sensors, R, V[u_idx], valid[s_idx, u_idx])
 
     @staticmethod
     def _turn_round(track: Track, doubt: bool, t_ns: int) -> bool:
@@ -405,6 +422,8 @@ class Fuser:
             )
         else:
             X, fe, n = fuse_joint_model(P, E, valid, st.approach, **kw)
+        if f.lag_estimate and has_ref.any():
+            self._feed_lags(groups, P, X, valid, real, has_ref, t_ns)
         L, w = BoneLengths.samples(X, fe)
         for u in range(U):
             bones[u].add_sample(L[u], w[u])

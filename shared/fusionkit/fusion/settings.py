@@ -78,6 +78,8 @@ class FilterSettings:
     bone_lengths: hold bones to the user's robust running lengths (Yeung et al.).
     shoulders: align the shoulders through the spine-shoulder joint.
     velocity_limit: no joint moves faster than ``max_speed_m_s``.
+    lag_estimate: read each sensor at its own lag, estimated against the others from the
+        residuals along the users' motion (:mod:`.lag`; ours): ``sensor_lag_s`` is a prior.
     """
 
     drop_back_facing: bool = setting(False, "leave out skeletons seen from behind")
@@ -89,6 +91,7 @@ class FilterSettings:
     bone_lengths: bool = setting(True, "hold bones to the user's running lengths")
     shoulders: bool = setting(False, "align the shoulders through the spine-shoulder joint")
     velocity_limit: bool = setting(True, "no joint faster than max_speed_m_s")
+    lag_estimate: bool = setting(True, "estimate each sensor's lag against the others (ours)")
     back_facing_deg: float = setting(150.0, "facing angle from which a skeleton is from behind")
     max_speed_m_s: float = setting(10.0, "the velocity limit")
 
