@@ -91,7 +91,7 @@ class FilterSettings:
     bone_lengths: bool = setting(True, "hold bones to the user's running lengths")
     shoulders: bool = setting(False, "align the shoulders through the spine-shoulder joint")
     velocity_limit: bool = setting(True, "no joint faster than max_speed_m_s")
-    lag_estimate: bool = setting(True, "estimate each sensor's lag against the others (ours)")
+    lag_estimate: bool = setting(False, "estimate each sensor's lag against the others (ours)")
     back_facing_deg: float = setting(150.0, "facing angle from which a skeleton is from behind")
     max_speed_m_s: float = setting(10.0, "the velocity limit")
 
