@@ -47,31 +47,39 @@ def _describe(predicate: Callable[[], object], what: str | None) -> str:
     return getattr(predicate, "__qualname__", None) or repr(predicate)
 
 
-#: A gap between two polls longer than this (s) means the waiter itself was not running (a
-#: loaded machine descheduled the process, or something held its event loop): that time does
-#: not count against the deadline, since nothing could be seen to progress in it.
+#: Oversleeping a poll's interval by more than this (s) means the waiter itself was not
+#: running (a loaded machine descheduled the process, or something held its event loop): that
+#: time does not count against the deadline, since nothing could be seen to progress in it.
+#: The predicate's own time (an awaited query) is not oversleep and counts.
 _ASLEEP_S = 1.0
 
 
 class _Deadline:
     """`timeout_s` from now, pushed back to `timeout_s` from now whenever `progress()` (if
     given) returns a new value: the wait then fails only after `timeout_s` s without progress,
-    however slow a loaded machine makes the whole. Time the waiter spent not running (a gap
-    between polls over ``_ASLEEP_S``) is added back; the failure names the longest gap."""
+    however slow a loaded machine makes the whole. Time the waiter overslept its poll interval
+    by more than ``_ASLEEP_S`` is added back; the failure names the longest oversleep."""
 
     def __init__(self, now: float, timeout_s: float, progress: Callable[[], object] | None):
         self._timeout_s, self._progress = timeout_s, progress
         self._at = now + timeout_s
         self._last = progress() if progress is not None else None
-        self._polled = now
-        self._longest_gap = 0.0
+        self._sleep: tuple[float, float] | None = None  # (went to sleep at, for how long)
+        self._longest_oversleep = 0.0
+
+    def sleeping(self, now: float, interval_s: float) -> None:
+        self._sleep = (now, interval_s)
+
+    def awake(self, now: float) -> None:
+        if self._sleep is not None:
+            at, interval = self._sleep
+            over = now - at - interval
+            self._longest_oversleep = max(self._longest_oversleep, over)
+            if over > _ASLEEP_S:
+                self._at += over
+            self._sleep = None
 
     def passed(self, now: float) -> bool:
-        gap = now - self._polled
-        self._polled = now
-        self._longest_gap = max(self._longest_gap, gap)
-        if gap > _ASLEEP_S:
-            self._at += gap
         if self._progress is not None:
             value = self._progress()
             if value != self._last:
@@ -83,7 +91,7 @@ class _Deadline:
         return (
             f"timed out after {self._timeout_s:.2f} s{' without progress' if stalled else ''} "
             f"waiting for {_describe(predicate, what)}{stalled} (last value: {value!r}; "
-            f"longest gap between polls {self._longest_gap:.2f} s)"
+            f"longest oversleep of a poll {self._longest_oversleep:.2f} s)"
         )
 
 
@@ -103,11 +111,13 @@ def wait_until(
     """
     deadline = _Deadline(time.monotonic(), timeout_s, progress)
     while True:
+        deadline.awake(time.monotonic())
         value = predicate()
         if value:
             return value
         if deadline.passed(time.monotonic()):
             raise AssertionError(deadline.failure(predicate, what, value))
+        deadline.sleeping(time.monotonic(), interval_s)
         time.sleep(interval_s)
 
 
@@ -127,6 +137,7 @@ async def async_wait_until(
     loop = asyncio.get_running_loop()
     deadline = _Deadline(loop.time(), timeout_s, progress)
     while True:
+        deadline.awake(loop.time())
         value = predicate()
         if inspect.isawaitable(value):
             value = await value
@@ -134,6 +145,7 @@ async def async_wait_until(
             return value
         if deadline.passed(loop.time()):
             raise AssertionError(deadline.failure(predicate, what, value))
+        deadline.sleeping(loop.time(), interval_s)
         await asyncio.sleep(interval_s)
 
 

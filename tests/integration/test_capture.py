@@ -250,8 +250,9 @@ def test_malformed_messages_are_counted_and_dropped_while_good_ones_flow():
                 counted[0] = m.counters["decode_errors"] if m else counted[0]
                 return (m, seen) if m and m.counters["decode_errors"] >= 10 else None
 
+            # progress is the count waited for: frames that keep coming are not progress
             m, seen = await async_wait_until(
-                stats, STALL_S, interval_s=0.1, progress=lambda: (counted[0], len(received))
+                stats, STALL_S, interval_s=0.1, what="10 decode errors", progress=lambda: counted[0]
             )
             await async_wait_until(
                 lambda: len(received) >= n_before + 10,
