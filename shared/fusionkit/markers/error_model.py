@@ -101,9 +101,9 @@ def fit(
 
     Robust to the tail: a candidate whose error is over ``trim`` times the model's RMS
     prediction (a flying pixel, a blob merged with a stray reflection: what the fusion's
-    outlier rule leaves out) is left out of the next round's fit, for ``rounds`` rounds. A
-    mean-square fit on everything lets those few set every coefficient, which blurs the
-    weights: near markers were predicted at 3 times their error, far ones near theirs."""
+    outlier rule leaves out) is left out of the next round's fit, for ``rounds`` rounds, so
+    those few do not set the coefficients (on the shipped data it moved them little; the
+    inlier-count feature is what sharpened the near/far contrast)."""
     if len(features) < len(FEATURE_NAMES):
         raise ValueError(f"fit: need at least {len(FEATURE_NAMES)} observations")
     F = np.asarray(features, float)
