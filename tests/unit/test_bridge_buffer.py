@@ -6,37 +6,13 @@ import time
 from fusionkit.mesh.bridge import DropOldestBuffer
 
 
-def test_a_consumer_with_a_backlog_does_not_starve_the_loop():
+def _drain(n: int, work_s: float = 0.0) -> tuple[list[int], int]:
+    """n items pushed at once, then taken by a consumer that works ``work_s`` on each while
+    holding the loop, beside a task that counts its turns: (items taken, turns it got)."""
+
     async def run():
-        buf: DropOldestBuffer[int] = DropOldestBuffer(10_000)
-        for i in range(5_000):
-            buf.push(i)
-        turns = 0
-
-        async def other():
-            nonlocal turns
-            while True:
-                turns += 1
-                await asyncio.sleep(0)
-
-        task = asyncio.ensure_future(other())
-        await asyncio.sleep(0)
-        got = [await buf.get() for _ in range(5_000)]
-        task.cancel()
-        return got, turns
-
-    got, turns = asyncio.run(run())
-    assert got == list(range(5_000))
-    assert turns >= 5_000 // 64 - 1  # the other task ran while the backlog was drained
-
-
-def test_a_consumer_of_slow_items_gives_the_loop_a_turn_every_few_milliseconds():
-    # A registrar's body frame costs milliseconds: 64 of them between turns held a Ctrl-C for
-    # seconds on a loaded machine. The consumer yields after 20 ms of items too, so with
-    # 5 ms items the loop gets a turn every 4 items or sooner, however loaded the machine.
-    async def run():
-        buf: DropOldestBuffer[int] = DropOldestBuffer(1_000)
-        for i in range(60):
+        buf: DropOldestBuffer[int] = DropOldestBuffer(2 * n)
+        for i in range(n):
             buf.push(i)
         turns = 0
 
@@ -49,13 +25,29 @@ def test_a_consumer_of_slow_items_gives_the_loop_a_turn_every_few_milliseconds()
         task = asyncio.ensure_future(other())
         await asyncio.sleep(0)
         start = turns
-        for _ in range(60):
-            await buf.get()
-            time.sleep(0.005)  # the item's work, holding the loop
+        got = []
+        for _ in range(n):
+            got.append(await buf.get())
+            if work_s:
+                time.sleep(work_s)  # the item's work, holding the loop
         task.cancel()
-        return turns - start
+        return got, turns - start
 
-    assert asyncio.run(run()) >= 60 // 5
+    return asyncio.run(run())
+
+
+def test_a_consumer_with_a_backlog_does_not_starve_the_loop():
+    got, turns = _drain(5_000)
+    assert got == list(range(5_000))
+    assert turns >= 5_000 // 64 - 1  # the other task ran while the backlog was drained
+
+
+def test_a_consumer_of_slow_items_gives_the_loop_a_turn_every_few_milliseconds():
+    # A registrar's body frame costs milliseconds: 64 of them between turns held a Ctrl-C for
+    # seconds on a loaded machine. The consumer yields after 20 ms of items too, so with
+    # 5 ms items the loop gets a turn every 4 items or sooner, however loaded the machine.
+    _, turns = _drain(60, work_s=0.005)
+    assert turns >= 60 // 5
 
 
 def test_drop_oldest_keeps_the_newest_and_counts():

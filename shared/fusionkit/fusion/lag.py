@@ -42,12 +42,12 @@ class LagEstimator:
         min_speed_m_s: float = 0.3,
         max_offset_s: float = 0.03,
     ):
-        self.window_s, self.update_every_s, self.gain = window_s, update_every_s, gain
-        self.min_motion, self.min_speed_m_s, self.max_offset_s = (
-            min_motion,
-            min_speed_m_s,
-            max_offset_s,
-        )
+        self.window_s = window_s
+        self.update_every_s = update_every_s
+        self.gain = gain
+        self.min_motion = min_motion
+        self.min_speed_m_s = min_speed_m_s
+        self.max_offset_s = max_offset_s
         self._rv: dict[str, float] = {}  # sum r . v (m^2/s), decayed
         self._vv: dict[str, float] = {}  # sum v . v ((m/s)^2), decayed
         self._offsets: dict[str, float] = {}

@@ -64,14 +64,9 @@ def impossible_mirrors(P, real, sensor_pos, swap, limit_deg: float = 70.0) -> np
     is a side or back view the SDK left plain. A track that began mirrored labels the side
     views mirrored to fit; its opposite labelling breaks nothing, since a plain skeleton may
     face anywhere. Skeletons with no clear facing count for neither."""
-    F = facing(np.nan_to_num(P))  # (S, U, 3) the raw skeleton's facing
     centre = np.nan_to_num(P[:, :, _TORSO].mean(2))
-    d = sensor_pos - centre
-    d[..., 1] = 0.0
-    n = np.linalg.norm(d, axis=-1)
-    cos = np.einsum("suk,suk->su", F, d) / np.maximum(n, 1e-9)
-    clear = real & (n > 1e-6) & np.any(F != 0, axis=-1)
-    away = clear & (cos < np.cos(np.radians(limit_deg)))
+    cos, clear = _facing_cos(facing(np.nan_to_num(P)), centre, sensor_pos)
+    away = real & clear & (cos < np.cos(np.radians(limit_deg)))
     return np.stack([(away & swap).sum(0), (away & ~swap).sum(0)])
 
 
@@ -81,10 +76,17 @@ def back_facing(P, real, ref, has_ref, sensor_pos, limit_deg: float) -> np.ndarr
     with np.errstate(invalid="ignore"):
         mean = np.nanmean(np.where(real[..., None, None], P, np.nan), axis=0)
     X = np.where(has_ref[:, None, None], ref, mean)  # (U, 25, 3)
-    f = facing(np.nan_to_num(X))
     centre = np.nan_to_num(X[:, _TORSO].mean(1))
-    d = sensor_pos - centre[None]
+    cos, clear = _facing_cos(facing(np.nan_to_num(X)), centre, sensor_pos)
+    return real & clear & (cos < np.cos(np.radians(limit_deg)))
+
+
+def _facing_cos(f, centre, sensor_pos) -> tuple[np.ndarray, np.ndarray]:
+    """(S, U) cosine of the angle between a facing f and the horizontal direction from the
+    body's centre to its sensor (f, centre (S, U, 3) or (U, 3); sensor_pos (S, U, 3)), and
+    whether both are defined (the sensor not above the centre, the facing not zero)."""
+    d = sensor_pos - centre
     d[..., 1] = 0.0
     n = np.linalg.norm(d, axis=-1)
-    cos = np.einsum("suk,uk->su", d, f) / np.maximum(n, 1e-9)
-    return real & (n > 1e-6) & np.any(f != 0, axis=-1)[None] & (cos < np.cos(np.radians(limit_deg)))
+    cos = (d * f).sum(-1) / np.maximum(n, 1e-9)
+    return cos, (n > 1e-6) & np.any(f != 0, axis=-1)
