@@ -54,15 +54,24 @@ services:
 
   # The whole simulated rig in one process: 4 Kinect v2 around a 4 x 4 m area, one person in
   # natural movement, body frames on fusionkit/sensors/kinect-{0..3}/bodies, ground truth on
-  # fusionkit/truth/world. The embedded default.
+  # fusionkit/truth/world; with --images also each frame's IR + depth images on
+  # fusionkit/sensors/kinect-{0..3}/images for marker-extract (the props carried by the
+  # people; rendered on a worker thread 5 nicer than the body frames' loop: the images thin
+  # out first when the CPU is short). The embedded default.
   # Rates every joint of every body frame with the ONNX error model (models/ in the image:
   # the shipped error-boosting.onnx). Scalable: instances can split the sensors with --sensors.
+  # error-predict keeps the model of its last accepted swap in the named volume
+  # error-predict-state (FUSIONKIT_STATE_DIR): a restarted container serves it again.
   error-predict:
     <<: *fusionkit-service
     command: ["python", "-m", "fusionkit_services.error_predict"]
     environment:
       <<: *mesh-env
       FUSIONKIT_MODELS_DIR: /opt/fusionkit/models
+      FUSIONKIT_STATE_DIR: /var/lib/fusionkit
+    volumes:
+      - ./deploy/zenoh/peer.json5:/etc/fusionkit/zenoh.json5:ro
+      - error-predict-state:/var/lib/fusionkit
     depends_on:
       - mesh-clock
 
@@ -76,9 +85,24 @@ services:
       - sim
       - --sensors
       - "4"
+      - --images
+      - --worker-nice
+      - "5"
     environment:
       <<: *mesh-env
       FUSIONKIT_INSTANCE: rig
+    depends_on:
+      - mesh-clock
+
+  # Marker candidates from every sensor's IR + depth images (docs/markers.md): threshold,
+  # components, sub-pixel centroids, corona depth, on fusionkit/sensors/kinect-{0..3}/markers.
+  # The images (850 kB each) cross this host's compose network only; on several machines run
+  # it beside its capture node. Its worker thread runs 5 nicer than its loop.
+  marker-extract:
+    <<: *fusionkit-service
+    command: ["python", "-m", "fusionkit_services.marker_extract", "--worker-nice", "5"]
+    environment:
+      <<: *mesh-env
     depends_on:
       - mesh-clock
 
@@ -136,12 +160,17 @@ services:
   # (a restarted fuser, e.g. with other options, must not take the seed or a second clock with
   # it); the fuser polls the clock like a capture node. Start-time options as flags here or
   # FUSIONKIT_RATE_HZ, FUSIONKIT_DELAY_S, ... in `environment`; at run time
-  # `fusionkit fuser config --set rate_hz=60`.
+  # `fusionkit fuser config --set rate_hz=60`. Its rigid-body definitions (`fusionkit rigid
+  # define NAME`, rigid_bodies.toml) persist in the named volume fuser-state.
   fuser:
     <<: *fusionkit-service
     command: ["python", "-m", "fusionkit_services.fuser", "--no-clock"]
     environment:
       <<: *mesh-env
+      FUSIONKIT_STATE_DIR: /var/lib/fusionkit
+    volumes:
+      - ./deploy/zenoh/peer.json5:/etc/fusionkit/zenoh.json5:ro
+      - fuser-state:/var/lib/fusionkit
     depends_on:
       - mesh-clock
 
@@ -167,4 +196,6 @@ services:
 
 volumes:
   registrar-state:
+  fuser-state:                        # the fuser's rigid-body definitions
+  error-predict-state:                # the model of error-predict's last accepted swap
   exporter-captures:                  # the exporter's captures

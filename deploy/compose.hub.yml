@@ -10,8 +10,8 @@
 # machines, and Zenoh peers gossip the addresses they listen on, so the hub's services listen
 # on the hub's own LAN address instead. They share the host's ports, so each one gets a port
 # of its own: 7447 is the seed; the others take the next ones (7448 the simulated rig,
-# 7449 error-predict, 7450 the registrar, 7451 the fuser, 7452 the exporter; open
-# 7447-7457/tcp on the hub).
+# 7449 error-predict, 7450 the registrar, 7451 the fuser, 7452 the exporter, 7453
+# marker-extract; open 7447-7457/tcp on the hub).
 # Camera PCs need only 7447/tcp open.
 #
 # Paths in an overlay are relative to the project directory (the first file's), so this file
@@ -36,6 +36,17 @@ services:
       - mesh-clock
     environment:
       FUSIONKIT_LISTEN: tcp/${FUSIONKIT_HUB:?set FUSIONKIT_HUB to this hub machine's IP address on the network the camera PCs reach}:7448
+      FUSIONKIT_CONNECT: tcp/${FUSIONKIT_HUB:?set FUSIONKIT_HUB to this hub machine's IP address on the network the camera PCs reach}:7447
+
+  # Markers from the simulated rig's images, beside it (profile hub-sim too: the images stay on
+  # this host). With cameras, marker-extract runs on each camera PC beside its capture.
+  marker-extract:
+    profiles: ["hub-sim"]
+    network_mode: host
+    depends_on:
+      - mesh-clock
+    environment:
+      FUSIONKIT_LISTEN: tcp/${FUSIONKIT_HUB:?set FUSIONKIT_HUB to this hub machine's IP address on the network the camera PCs reach}:7453
       FUSIONKIT_CONNECT: tcp/${FUSIONKIT_HUB:?set FUSIONKIT_HUB to this hub machine's IP address on the network the camera PCs reach}:7447
 
   # Scaled replicas on one host share its ports: each listens on a port the system picks.

@@ -27,5 +27,6 @@ Hot-swap: a new model is validated off the event loop (ONNX checks, input and ou
 metadata, the golden probe, finite outputs on edge rows) and then swapped between two frames
 (the rating thread reads the served model once per frame); a frame is rated by exactly one
 model, named in its message. A bad model is refused with the reason on the status key and in
-the log, and the old model keeps serving.
+the log, and the old model keeps serving. An accepted model is saved in the state directory
+and served again after a restart (``active``).
 """

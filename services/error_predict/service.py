@@ -8,6 +8,7 @@ import asyncio
 import time
 from dataclasses import dataclass
 from functools import partial
+from pathlib import Path
 
 from fusionkit.errormodel.onnx_model import ErrorModel, ModelRefused
 from fusionkit.errormodel.rating import rate_frame
@@ -27,6 +28,7 @@ from fusionkit.mesh.messages import (
 )
 from fusionkit.mesh.service import ServiceContext
 
+from .active import active_model_file, save_active, saved_active, set_aside
 from .models import (
     Candidate,
     ModelSlot,
@@ -98,8 +100,10 @@ class Swapper:
         models_dir,
         status: LatchedPublisher,
         first: Candidate,
+        keep: Path | None = None,
     ):
         self.ctx, self.slot, self.models_dir, self.status = ctx, slot, models_dir, status
+        self.keep = keep  # where an accepted model is saved for the next start (None: nowhere)
         i = slot.current.info
         started = f"serving {i.name} {i.version} ({i.kind}) from {first.label} since start"
         self.last = self._status(True, first.label, f"{started} (no swap yet)")
@@ -135,6 +139,15 @@ class Swapper:
         self._report(
             True, candidate.label, f"serving {i.name} {i.version} ({i.kind}) from {candidate.label}"
         )
+        if self.keep is not None:
+            try:
+                await asyncio.to_thread(save_active, self.keep, candidate)
+            except OSError as exc:  # serving goes on; only the next start would not have it
+                self.ctx.log.error(
+                    "could not save the model to %s (%s): a restart would serve --model again",
+                    self.keep,
+                    exc.strerror or exc,
+                )
 
     async def from_uploads(self) -> None:
         sub = self.ctx.subscribe(self.ctx.keys.model_upload(), maxlen=4)
@@ -156,14 +169,14 @@ class Swapper:
 
 async def main(ctx: ServiceContext, cfg: PredictConfig) -> None:
     models_dir = models_dir_from(cfg.models_dir)
-    first = await asyncio.to_thread(read_candidate, models_dir, cfg.model)
-    model = await asyncio.to_thread(load_candidate, first)
+    keep = active_model_file(ctx.instance)
+    first, model = await _first_model(ctx, models_dir, cfg.model, keep)
     describe = partial(_info, ctx)
     slot = ModelSlot(Serving(model, describe(model)), describe)
     ctx.on_close(slot.close)
     status = LatchedPublisher(ctx.session, ctx.keys.model_status())
     ctx.on_close(status.close)
-    swapper = Swapper(ctx, slot, models_dir, status, first)
+    swapper = Swapper(ctx, slot, models_dir, status, first, keep)
     info = slot.current.info
     ctx.log.info(
         "serving",
@@ -197,6 +210,29 @@ async def main(ctx: ServiceContext, cfg: PredictConfig) -> None:
     sub = ctx.subscribe(ctx.keys.sensor_bodies(cfg.sensor_filter))
     async for r, msg in ctx.decoded(sub, BodyFrameMsg.decode):
         worker.submit((r, msg))
+
+
+async def _first_model(
+    ctx: ServiceContext, models_dir: Path, configured: str, keep: Path
+) -> tuple[Candidate, ErrorModel]:
+    """The model to serve at start: the one saved at the last accepted swap (``keep``), else
+    ``--model``. A saved one that no longer validates is set aside and said."""
+    try:
+        saved = await asyncio.to_thread(saved_active, keep)
+        if saved is not None:
+            model = await asyncio.to_thread(load_candidate, saved)
+            ctx.log.info("serving the model of the last swap before the restart: %s", saved.label)
+            return saved, model
+    except (ModelRefused, OSError) as exc:
+        why = str(exc)
+        try:
+            aside = await asyncio.to_thread(set_aside, keep)
+            where = f"moved it to {aside}"
+        except OSError as err:
+            where = f"could not move it aside ({err.strerror or err})"
+        ctx.log.error("the saved model %s is refused (%s); %s; serving --model", keep, why, where)
+    first = await asyncio.to_thread(read_candidate, models_dir, configured)
+    return first, await asyncio.to_thread(load_candidate, first)
 
 
 @dataclass(frozen=True)

@@ -8,7 +8,7 @@ import os
 import tempfile
 from pathlib import Path
 
-__all__ = ["write_atomic"]
+__all__ = ["free_name", "remove_leftovers", "write_atomic"]
 
 
 def _umask() -> int:
@@ -42,3 +42,29 @@ def write_atomic(path: str | os.PathLike, data: bytes) -> Path:
     except OSError:
         pass
     return path
+
+
+def remove_leftovers(path: str | os.PathLike) -> list[Path]:
+    """Delete the temporary files :func:`write_atomic` left beside ``path`` when its process
+    was killed mid-write (``.NAME.*.tmp``): call it at start, before writing ``path`` again
+    (one writer per file). Returns those deleted."""
+    path = Path(path)
+    gone = []
+    for tmp in path.parent.glob(f".{path.name}.*.tmp"):
+        try:
+            tmp.unlink()
+            gone.append(tmp)
+        except FileNotFoundError:
+            pass
+    return gone
+
+
+def free_name(path: str | os.PathLike) -> Path:
+    """``path``, or the first of ``path-2``, ``path-3``, ... that does not exist: a file
+    moved aside never replaces one moved aside before (two in one second share a stamp)."""
+    path = Path(path)
+    candidate, k = path, 1
+    while candidate.exists():
+        k += 1
+        candidate = path.with_name(f"{path.name}-{k}")
+    return candidate

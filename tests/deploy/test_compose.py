@@ -295,6 +295,26 @@ def test_the_registrar_keeps_its_state_in_a_named_volume_the_service_user_owns()
     assert f"--home-dir {state_dir}" in useradd and "--create-home" in useradd
 
 
+def test_the_single_host_mesh_tracks_markers_beside_the_rig():
+    """The simulated rig renders its images (the rendering nicer than its body frames) and
+    marker-extract reads them; the fuser keeps its rigid-body definitions in a named volume."""
+    services = load(SINGLE_HOST)["services"]
+    capture = services["kinect-capture"]["command"]
+    assert "--images" in capture and capture[capture.index("--worker-nice") + 1] == "5"
+    extract = services["marker-extract"]["command"]
+    assert extract[2] == "fusionkit_services.marker_extract" and "--worker-nice" in extract
+    fuser = services["fuser"]
+    assert environment(fuser).get("FUSIONKIT_STATE_DIR") == "/var/lib/fusionkit"
+    assert "fuser-state:/var/lib/fusionkit" in fuser["volumes"]
+    assert mounted_zenoh_config(SINGLE_HOST, fuser) is not None
+    # error-predict keeps the model of its last accepted swap across a container's restart
+    predict = services["error-predict"]
+    assert environment(predict).get("FUSIONKIT_STATE_DIR") == "/var/lib/fusionkit"
+    assert "error-predict-state:/var/lib/fusionkit" in predict["volumes"]
+    assert mounted_zenoh_config(SINGLE_HOST, predict) is not None
+    assert "marker-extract" in merged_hub_services()
+
+
 def test_the_exporter_is_reachable_from_the_host_only():
     """In its container the exporter listens on every interface (the container's loopback is
     unreachable through a mapping); the host publishes its ports on its own loopback only, the
@@ -624,12 +644,15 @@ def test_compose_validates_the_single_host_mesh():
         "fuser",
         "kinect-capture",
         "kinect-capture-node",
+        "marker-extract",
         "mesh-clock",
         "registrar",
     ]
     assert ok(compose("-f", "docker-compose.yml", "config", "--profiles")).split() == ["per-sensor"]
     assert sorted(ok(compose("-f", "docker-compose.yml", "config", "--volumes")).split()) == [
+        "error-predict-state",
         "exporter-captures",
+        "fuser-state",
         "registrar-state",
     ]
     ok(compose("-f", "docker-compose.yml", "--profile", "per-sensor", "config", "-q"))
@@ -640,10 +663,11 @@ def test_compose_validates_the_hub_overlay_and_requires_the_hub_address():
     files = ("-f", "docker-compose.yml", "-f", "deploy/compose.hub.yml")
     out = ok(compose(*files, "config", FUSIONKIT_HUB="192.0.2.10"))
     assert "FUSIONKIT_LISTEN: tcp/192.0.2.10:7447" in out
-    assert out.count("network_mode: host") == 7, out
+    assert out.count("network_mode: host") == 8, out
     assert "FUSIONKIT_LISTEN: tcp/192.0.2.10:7450" in out  # the registrar's port
     assert "FUSIONKIT_LISTEN: tcp/192.0.2.10:7451" in out  # the fuser's
     assert "FUSIONKIT_LISTEN: tcp/192.0.2.10:7452" in out  # the exporter's
+    assert "FUSIONKIT_LISTEN: tcp/192.0.2.10:7453" in out  # marker-extract's (hub-sim)
     missing = compose(*files, "config")
     assert missing.returncode != 0
     assert "set FUSIONKIT_HUB" in missing.stderr, missing.stderr

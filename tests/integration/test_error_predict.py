@@ -141,6 +141,19 @@ async def _status(status, about: Callable[[ModelStatusMsg], bool]) -> ModelStatu
     return await asyncio.wait_for(first(), STALL_S)
 
 
+async def _upload(session, data: bytes, name: str) -> ModelStatusMsg:
+    """Upload the model ``data`` as ``name`` (``fusionkit model swap FILE``'s key) and wait
+    for the status of its swap."""
+    status = latched_subscriber(session, KEYS.model_status())
+    pub = control_publisher(session, KEYS.model_upload())
+    try:
+        pub.put(data, attachment=name.encode())
+        return await _status(status, lambda m: _sha(data)[:12] in m.candidate)
+    finally:
+        pub.undeclare()
+        status.close()
+
+
 def _check_against_recomputation(rec: _Recorder, models: dict[str, bytes]) -> dict[str, int]:
     """Every rated frame's errors equal its named model's prediction; returns frames per model.
 
@@ -240,16 +253,11 @@ def test_a_swap_during_the_stream_loses_no_frame_and_never_mixes_models(models):
     async def run():
         async with _mesh(models_dir, sensors=4) as session:
             rec = _Recorder(session)
-            status = latched_subscriber(session, KEYS.model_status())
             await rec.rated_at_least(120)
-            pub = control_publisher(session, KEYS.model_upload())
-            pub.put(b, attachment=b"b.onnx")
-            m = await _status(status, lambda m: _sha(b)[:12] in m.candidate)
+            m = await _upload(session, b, "b.onnx")
             await rec.rated_at_least(len(rec.rated) + 120)
             rec.close()
             drops = await _service_drops(session)
-            pub.undeclare()
-            status.close()
             return rec, m, drops
 
     rec, status, drops = asyncio.run(run())
@@ -309,3 +317,40 @@ def test_bad_models_are_refused_and_the_old_one_keeps_serving(models, tmp_path):
     assert outcomes["queried"] == outcomes["escape"]
     assert {m.model.sha256 for m in rec.rated} == {_sha(a)}
     _gap_free(rec.rated, counted_drops=drops)
+
+
+def test_a_restart_serves_the_model_of_the_last_swap_and_a_spoilt_save_is_set_aside(
+    models, state_dir
+):
+    """Issue 17: a restarted error-predict went back to its start-time model after a swap.
+    The accepted model is saved in the state dir; the next start serves it (and rates with
+    it); a saved file that no longer validates is moved aside, said, and ``--model`` served."""
+    models_dir, a, b = models
+    saved = state_dir / "error-predict-t.onnx"
+
+    async def swap_to_b() -> ModelStatusMsg:
+        async with _mesh(models_dir, sensors=1) as session:
+            rec = _Recorder(session)
+            await rec.rated_at_least(10)
+            m = await _upload(session, b, "b.onnx")
+            rec.close()
+            return m
+
+    async def restarted() -> tuple[ModelInfoMsg, list[RatedFrameMsg]]:
+        async with _mesh(models_dir, sensors=1) as session:
+            rec = _Recorder(session)
+            await rec.rated_at_least(10)
+            active = ModelInfoMsg.decode((await aget(session, KEYS.model_active()))[0].payload)
+            rec.close()
+            return active, rec.rated
+
+    assert asyncio.run(swap_to_b()).accepted
+    assert saved.read_bytes() == b and "b.onnx" in saved.with_suffix(".source").read_text()
+    active, rated = asyncio.run(restarted())  # --model is a.onnx: the swap wins
+    assert active.sha256 == _sha(b) and "saved at a swap" in active.source
+    assert {m.model.sha256 for m in rated} == {_sha(b)}
+    saved.write_bytes(b[: len(b) // 2])  # a save spoilt on the disk
+    active, rated = asyncio.run(restarted())
+    assert active.sha256 == _sha(a) and {m.model.sha256 for m in rated} == {_sha(a)}
+    assert not saved.exists()
+    assert saved.with_suffix(".onnx.refused").read_bytes() == b[: len(b) // 2]
