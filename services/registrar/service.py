@@ -17,6 +17,7 @@ from typing import TypeVar
 
 import zenoh
 
+from fusionkit.atomic import free_name, remove_leftovers
 from fusionkit.mesh.bridge import AsyncSubscriber, LatchedPublisher, QueryRequest, put_blocking
 from fusionkit.mesh.config import bind_config, config_group, state_dir
 from fusionkit.mesh.keys import validate_id
@@ -218,7 +219,7 @@ class RegistrarService:
 
     def _move_aside(self, reason: str, why: str = "corrupt") -> None:
         path = self.state_file
-        aside = path.with_name(f"{path.name}.{why}-{_utc_stamp()}")
+        aside = free_name(path.with_name(f"{path.name}.{why}-{_utc_stamp()}"))
         try:
             os.replace(path, aside)
         except OSError as exc:
@@ -240,6 +241,8 @@ class RegistrarService:
         """Resume from the state file, if there is one; the sensors it restored."""
         if self.state_file is None:
             return []
+        for tmp in remove_leftovers(self.state_file):  # a save cut short by a kill
+            self.ctx.log.warning("removed %s, left by a save that was cut short", tmp)
         try:
             snap = load_state(self.state_file)
         except StateFileError as exc:

@@ -134,6 +134,26 @@ def test_cloud_keeps_a_bounded_sample_per_cell():
     assert len(cloud) == 1000
 
 
+def test_cloud_index_is_bounded_by_its_capacity_however_many_cells_were_visited():
+    """A user walking through ever new places for a long time (issue 17: the registrar grew
+    8 MB a minute with 3 people): the cells whose pairs were all replaced are forgotten, so
+    the index holds at most ``capacity`` cells; the pairs and cells stay consistent while
+    slots are reused, also when a reused slot was its own cell's last."""
+    rng = np.random.default_rng(1)
+    cloud = PairCloud(capacity=200, cell_m=0.2, per_cell=3)
+    for k in range(5000):
+        q = rng.uniform(-50.0, 50.0, (4, 3))  # 4 pairs in (mostly) new cells every frame
+        cloud.add(q, q, np.ones(4), rng.integers(0, 25, 4), k)
+        if k % 500 == 0:
+            assert cloud.cell_count <= len(cloud) <= 200
+    assert len(cloud) == 200 and cloud.cell_count <= 200
+    # a few cells visited again and again while the rest is replaced: still consistent
+    for k in range(3000):
+        q = np.array([[0.05, 0.05, 0.05]]) + (k % 2) * 0.3
+        cloud.add(q, q, np.ones(1), np.array([k % 3]), 10_000 + k)
+    assert cloud.cell_count <= 200 and len(cloud) == 200
+
+
 def test_cloud_refuses_bad_sizes():
     with pytest.raises(ValueError, match="capacity"):
         PairCloud(capacity=0)
@@ -421,6 +441,32 @@ def test_a_moved_sensor_goes_stale_and_registers_again(poses):
     assert np.linalg.norm(T.translation - truth.translation) < 0.02
 
 
+def test_a_registered_pair_compares_one_frame_in_registered_every(poses):
+    """Once registered, a pair compares a third of its frames (the comparisons are most of the
+    registrar's work; 4.6-5.0 ms a frame before, 1.4-2.3 after on the simulated rig): the
+    skipped ones are counted, none before registration, and the registration holds."""
+    half = poses[: len(poses) // 2]
+    every = {}
+    for n in (1, 3):
+        reg = Registrar(_fast(registered_every=n))
+        t = _feed(reg, half, CAMS)
+        assert reg.registration("k1").status == "registered"
+        before = reg.pair_stats("k0", "k1")
+        compared, thinned = before.compared, before.thinned
+        _feed(reg, poses[len(poses) // 2 :], CAMS, t0_ns=t + 10**9)
+        after = reg.pair_stats("k0", "k1")
+        every[n] = (after.compared - compared, after.thinned - thinned)
+        assert reg.registration("k1").status == "registered"
+        rot, trans = _err(reg, "k1")
+        assert rot < 0.5 and trans < 0.015
+    assert every[1][1] == 0
+    # a third of the comparisons, two of every three frames counted as thinned
+    assert every[3][0] == pytest.approx(every[1][0] / 3, rel=0.15)
+    assert every[3][1] == pytest.approx(2 * every[3][0], rel=0.15)
+    with pytest.raises(ValueError, match="registered_every"):
+        RegistrarSettings(registered_every=0)
+
+
 def test_markers_register_a_pair_without_skeletons():
     rng = np.random.default_rng(6)
     reg = Registrar(_fast(min_samples=100, registered_samples=200))
@@ -511,6 +557,25 @@ def test_a_saved_extent_of_other_than_three_numbers_is_refused(poses):
     snap["sensors"]["k1"]["diversity"]["extent_m"] = [0.1, 0.2]
     with pytest.raises(ValueError, match="sensors.k1.*3 numbers"):
         Registrar(_fast()).restore(snap, 0)
+
+
+def test_a_sensor_farther_than_a_mesh_can_be_is_refused_by_command_and_in_a_file(poses):
+    """Issue 17: a state file with a 10^9 m translation was restored as registered; a command
+    could set one too. Both are refused naming the translation, and nothing changes."""
+    reg = Registrar(_fast())
+    _feed(reg, poses[:400], CAMS)
+    before = reg.registration("k2")
+    far = RigidTransform(np.eye(3), [1e9, 0.0, 0.0], "k2", "k0")
+    with pytest.raises(CommandError, match=r"translation: 1e\+09 m from the main sensor"):
+        reg.set_transform("k2", far, 1)
+    assert reg.registration("k2") == before
+    reg.set_transform("k2", RigidTransform(np.eye(3), [60.0, 0.0, 0.0], "k2", "k0"), 2)  # fine
+    snap = reg.snapshot()
+    snap["sensors"]["k2"]["transform"]["translation"] = [0.0, 0.0, 1e9]
+    fresh = Registrar(_fast())
+    with pytest.raises(ValueError, match=r"sensors.k2: transform: translation 1e\+09 m"):
+        fresh.restore(snap, 0)
+    assert "k2" not in fresh.sensors  # a bad file changes nothing
 
 
 def test_state_files_are_refused_with_a_reason(tmp_path):

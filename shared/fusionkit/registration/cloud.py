@@ -6,12 +6,11 @@ at most ``per_cell`` pairs per joint per ``cell_m`` cube of the target frame, ke
 uniform random sample of every pair that fell in the cell (reservoir sampling). A user who
 stands still therefore fills a few cells instead of washing out the places visited earlier,
 the samples of a cell still span the whole time spent there (so the sensor's slowly varying
-errors average out), and memory stays bounded by the space covered, not by the run time.
+errors average out), and memory stays bounded by the capacity, not by the run time or the
+space covered (a cell whose pairs were all replaced is forgotten).
 """
 
 from __future__ import annotations
-
-from collections import deque
 
 import numpy as np
 
@@ -42,13 +41,20 @@ class PairCloud:
     def _clear_index(self) -> None:
         self._n = 0
         self._next_reuse = 0
-        self._cells: dict[tuple[int, int, int, int], deque[int]] = {}
+        # (joint, cell) -> the slots of its pairs (a list: at most per_cell, and a tenth of a
+        # deque's memory; a cell is dropped with its last pair, see _allocate)
+        self._cells: dict[tuple[int, int, int, int], list[int]] = {}
         self._seen: dict[tuple[int, int, int, int], int] = {}
         self._slot_cell: list[tuple[int, int, int, int] | None] = [None] * self.capacity
         self.added = 0
 
     def __len__(self) -> int:
         return self._n
+
+    @property
+    def cell_count(self) -> int:
+        """The (joint, cell) pairs indexed: those holding a pair, so at most ``capacity``."""
+        return len(self._cells)
 
     def clear(self) -> None:
         self._clear_index()
@@ -61,7 +67,12 @@ class PairCloud:
         self._next_reuse = (slot + 1) % self.capacity
         cell = self._slot_cell[slot]
         if cell is not None:
-            self._cells[cell].remove(slot)
+            ring = self._cells[cell]
+            ring.remove(slot)
+            if not ring:
+                # the cell's last pair is gone: forget the cell (its count too, so a later
+                # visit samples it afresh), or the index grows with every cell ever visited
+                del self._cells[cell], self._seen[cell]
         return slot
 
     def add(self, p: np.ndarray, q: np.ndarray, w: np.ndarray, joints: np.ndarray, t_ns: int):
@@ -73,7 +84,7 @@ class PairCloud:
             key = (int(joints[i]), int(cells[i, 0]), int(cells[i, 1]), int(cells[i, 2]))
             ring = self._cells.get(key)
             if ring is None:
-                ring = self._cells[key] = deque()
+                ring = self._cells[key] = []
             seen = self._seen[key] = self._seen.get(key, 0) + 1
             if len(ring) >= self.per_cell:
                 # Reservoir sampling: the k-th pair of a full cell replaces one of its slots
@@ -84,6 +95,9 @@ class PairCloud:
                 slot = ring[k]
             else:
                 slot = self._allocate()
+                # the slot reused may have been this very cell's last pair: index it again
+                ring = self._cells.setdefault(key, ring)
+                self._seen.setdefault(key, seen)
                 ring.append(slot)
             self._slot_cell[slot] = key
             self._p[slot], self._q[slot] = p[i], q[i]

@@ -11,7 +11,12 @@ from dataclasses import replace
 
 from fusionkit.geometry import RigidTransform
 from fusionkit.registration.graph import recompose
-from fusionkit.registration.state import CommandError, RegistrarState, SensorRegistration
+from fusionkit.registration.state import (
+    CommandError,
+    RegistrarState,
+    SensorRegistration,
+    too_far,
+)
 
 __all__ = ["reset", "set_transform", "freeze", "unfreeze", "set_main"]
 
@@ -49,6 +54,9 @@ def set_transform(
     _known(state, sensor)
     if sensor == state.main_sensor:
         raise CommandError(f"sensor {sensor!r} is the main sensor; its transform is identity")
+    why = too_far(transform)
+    if why is not None:
+        raise CommandError(f"translation: {why}")
     T = replace(transform, source=sensor, target=state.main_sensor)
     state.fixed[sensor] = SensorRegistration(
         sensor,

@@ -12,7 +12,12 @@ from typing import Any
 from fusionkit.geometry import RigidTransform
 from fusionkit.registration.graph import recompose
 from fusionkit.registration.solve import Diversity, float3
-from fusionkit.registration.state import STATUSES, RegistrarState, SensorRegistration
+from fusionkit.registration.state import (
+    STATUSES,
+    RegistrarState,
+    SensorRegistration,
+    too_far,
+)
 from fusionkit.registration.status import see
 
 __all__ = ["snapshot", "restore"]
@@ -21,6 +26,9 @@ __all__ = ["snapshot", "restore"]
 def _parse_saved(s: str, d: Any, main: str) -> SensorRegistration:
     try:
         T = None if d["transform"] is None else RigidTransform.from_dict(d["transform"])
+        why = None if T is None else too_far(T)
+        if why is not None:
+            raise ValueError(f"transform: translation {why}")
         div = d["diversity"]
         status = d["status"]
         if status not in STATUSES:

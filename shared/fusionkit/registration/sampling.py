@@ -76,9 +76,17 @@ def ingest(state: RegistrarState, sensor: str, obs: Observation, history: dict, 
     prev = mine[-1] if mine else None
     gap = state.settings.max_gap_s * 1e9
     if prev is not None and obs.t_ns - prev.t_ns <= gap:
+        every = state.settings.registered_every
         for other, theirs in history.items():
             if other == sensor:
                 continue
+            pair = state.pairs.get((min(sensor, other), max(sensor, other)))
+            if every > 1 and pair is not None and pair.registered:
+                # a settled pair needs a sample of its frames, not all: one in `every`
+                pair.tick += 1
+                if pair.tick % every:
+                    pair.stats.thinned += 1
+                    continue
             for f in theirs:
                 if prev.t_ns < f.t_ns <= obs.t_ns:
                     compare(state, sensor, interpolate(prev, obs, f.t_ns), other, f)

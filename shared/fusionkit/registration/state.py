@@ -25,7 +25,9 @@ from fusionkit.registration.solve import Diversity, PairSolution
 from fusionkit.skeleton import JOINT_COUNT
 
 __all__ = [
+    "MAX_SENSOR_DISTANCE_M",
     "STATUSES",
+    "too_far",
     "USER_MODES",
     "DEPTH_BIAS_MODES",
     "MARKER_JOINT",
@@ -41,6 +43,24 @@ __all__ = [
 ]
 
 STATUSES = ("unregistered", "converging", "registered", "stale")
+#: No sensor of one mesh stands farther than this from the main sensor (m): a transform that
+#: says so (a command, a state file) is refused, not applied (issue 17: a restored 10^9 m).
+MAX_SENSOR_DISTANCE_M = 100.0
+
+
+def too_far(transform: RigidTransform) -> str | None:
+    """Why ``transform``'s translation (a sensor to the main sensor) cannot be one mesh's,
+    or None: ``"<d> m from the main sensor, over the 100 m ..."`` beyond
+    ``MAX_SENSOR_DISTANCE_M``; the caller names the field."""
+    far = float(np.linalg.norm(transform.translation))
+    if far <= MAX_SENSOR_DISTANCE_M:
+        return None
+    return (
+        f"{far:.4g} m from the main sensor, over the {MAX_SENSOR_DISTANCE_M:g} m a sensor of "
+        "one mesh can be (translations are in metres)"
+    )
+
+
 USER_MODES = ("auto", "single", "pose")
 #: How the joints' depth bias is handled (see solve.solve_pair): corrected by the camera
 #: model's prior; estimated per pair and pooled with the prior by inverse variance (all
@@ -94,7 +114,11 @@ class RegistrarSettings:
     angle can, but on 30 s of one user the estimate is poor (docs/registration.md), hence
     the default "prior".
     joint_refinement: after chaining, refine every registered sensor over all registered
-    pairs at once (solve.refine_jointly) rather than along its one path.
+    pairs at once (solve.refine_jointly) rather than along its one path. registered_every: a
+    registered pair compares one of every N frames that could be compared (counted in
+    ``PairStats.thinned``): its solution has settled, the stale watch and the slow refinement
+    need no more, and the comparisons are most of the registrar's work (0.4 core for 4
+    sensors at 30 fps, docs/registration.md); 1 compares every frame.
     """
 
     main_sensor: str | None = None
@@ -124,6 +148,7 @@ class RegistrarSettings:
     depth_bias_prior_m: tuple[float, float, float] = KINECT_V2_DEPTH_BIAS_M
     depth_bias_prior_sd_m: tuple[float, float, float] = (0.005, 0.005, 0.005)
     joint_refinement: bool = True
+    registered_every: int = 3
 
     def __post_init__(self) -> None:
         if self.user_mode not in USER_MODES:
@@ -139,6 +164,11 @@ class RegistrarSettings:
             raise ValueError(f"min_bones: must be >= 3, got {self.min_bones}")
         if self.min_samples < 3 or self.registered_samples < self.min_samples:
             raise ValueError("min_samples must be >= 3 and registered_samples >= min_samples")
+        every = self.registered_every
+        if isinstance(every, bool) or not isinstance(every, int):
+            raise ValueError(f"registered_every: expected an integer, got {every!r}")
+        if not 1 <= every <= 30:
+            raise ValueError(f"registered_every: expected 1..30, got {every}")
 
 
 @dataclass(frozen=True)
@@ -176,6 +206,7 @@ class PairStats:
     pose_matched: int = 0  # frames of several skeletons matched by pose (auto mode)
     mirrored: int = 0  # matches left out: one skeleton mirrored relative to the other
     solves: int = 0
+    thinned: int = 0  # frames not compared while registered (RegistrarSettings.registered_every)
 
 
 @dataclass
@@ -200,6 +231,7 @@ class PairState:
     link: tuple[np.ndarray, np.ndarray, np.ndarray] | None = None
     generation: int = 0
     epoch: int = 0
+    tick: int = 0  # frames that could be compared while registered (registered_every)
 
     @property
     def registered(self) -> bool:
