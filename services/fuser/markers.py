@@ -27,9 +27,11 @@ import zenoh
 from fusionkit.fusion.settings import FuserSettings
 from fusionkit.geometry import RigidTransform
 from fusionkit.markers import definitions as rigid_file
+from fusionkit.markers.definitions import RIGID_FILE_NAME
 from fusionkit.markers.fusion import MarkerFuser, MarkerFusionSettings
 from fusionkit.markers.rigid import RigidBodyDefinition, RigidBodyTracker
 from fusionkit.mesh.bridge import AsyncSubscriber, LatchedPublisher, QueryRequest
+from fusionkit.mesh.config import state_dir
 from fusionkit.mesh.messages import (
     FusedMarkersMsg,
     MarkerFrameMsg,
@@ -50,20 +52,14 @@ __all__ = [
 
 #: Candidate frames buffered while a tick runs: 2 s of 4 sensors at 30 fps.
 MARKER_BUFFER = 256
-RIGID_FILE_NAME = "rigid_bodies.toml"
 
 
 def default_rigid_file(env: Mapping[str, str] | None = None) -> Path:
     """Where the rigid-body definitions are kept without ``--rigid-file``: beside the
-    registration, ``$FUSIONKIT_STATE_DIR/rigid_bodies.toml``, else
-    ``$XDG_STATE_HOME/fusionkit/rigid_bodies.toml``, else
-    ``~/.local/state/fusionkit/rigid_bodies.toml``."""
-    env = os.environ if env is None else env
-    if env.get("FUSIONKIT_STATE_DIR"):
-        return Path(env["FUSIONKIT_STATE_DIR"]) / RIGID_FILE_NAME
-    if env.get("XDG_STATE_HOME"):
-        return Path(env["XDG_STATE_HOME"]) / "fusionkit" / RIGID_FILE_NAME
-    return Path.home() / ".local" / "state" / "fusionkit" / RIGID_FILE_NAME
+    registration, in the state folder (:func:`fusionkit.mesh.config.state_dir`:
+    ``$FUSIONKIT_STATE_DIR``, else ``$XDG_STATE_HOME/fusionkit``, else
+    ``~/.local/state/fusionkit``)."""
+    return state_dir(os.environ if env is None else env) / RIGID_FILE_NAME
 
 
 def marker_settings(s: FuserSettings) -> MarkerFusionSettings:

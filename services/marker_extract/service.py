@@ -29,6 +29,7 @@ from fusionkit.mesh.messages.images import ImageFrameMsg
 from fusionkit.mesh.messages.markers import MarkerFrameMsg, MarkerMaskMsg
 from fusionkit.mesh.queries import aget
 from fusionkit.mesh.service import ServiceContext
+from fusionkit.mesh.workers import MAX_WORKER_NICE, low_priority_executor
 
 SERVICE = "marker-extract"
 
@@ -54,12 +55,17 @@ class ExtractConfig:
     learn_mask_frames: int = 0
     info_retry_s: float = 1.0
     info_timeout_s: float = 2.0
+    #: How much nicer (0..19) than the service its worker thread runs: the extraction yields
+    #: the CPU to the rest of the mesh, the loop (signals, queries, stats) does not
+    worker_nice: int = 0
 
     def __post_init__(self) -> None:
         if self.sensor_filter != "*":
             validate_id("sensor_filter", self.sensor_filter)
         if self.learn_mask_frames < 0:
             raise ValueError(f"learn_mask_frames: must be >= 0, got {self.learn_mask_frames}")
+        if not 0 <= self.worker_nice <= MAX_WORKER_NICE:
+            raise ValueError(f"worker_nice: must be 0..{MAX_WORKER_NICE}, got {self.worker_nice}")
         for r in self.mask_regions:
             MaskRegion(*r)  # ValueError naming the region
         self.detect_params()  # the core's own checks, at start
@@ -110,6 +116,8 @@ class Extractor:
         self.pending: LatestPerKey[str, ImageFrameMsg] = LatestPerKey()  # one per sensor
         self.pubs: dict[str, object] = {}
         self.latest: dict[str, ImageFrameMsg] = {}  # the last frame extracted, per sensor
+        self.worker = low_priority_executor(cfg.worker_nice, "extract")
+        ctx.on_close(lambda: self.worker.shutdown(wait=False, cancel_futures=True))
 
     def sensor(self, sid: str) -> _Sensor:
         s = self.sensors.get(sid)
@@ -230,7 +238,9 @@ class Extractor:
             t0 = time.perf_counter()
             learner = s.learner
             try:
-                found = await asyncio.to_thread(self._work, frame, s.intrinsics, learner, s.keep)
+                found = await asyncio.get_running_loop().run_in_executor(
+                    self.worker, self._work, frame, s.intrinsics, learner, s.keep
+                )
             except Exception as exc:  # a frame the core fails on: counted, never fatal
                 self.ctx.stats.count("frames_refused")
                 self.ctx.log.warning("could not extract %s seq %d: %s", sid, frame.seq, exc)
@@ -317,6 +327,7 @@ def build(args) -> partial:
             "threshold": args.threshold,
             "learn_mask_frames": args.learn_mask_frames,
             "marker_radius_m": args.marker_radius,
+            "worker_nice": args.worker_nice,
         },
     )
 
@@ -328,3 +339,5 @@ def add_arguments(parser) -> None:
     learn = "learn the stray-reflection mask from each sensor's first N frames (0)"
     g.add_argument("--learn-mask-frames", type=int, metavar="N", help=learn)
     g.add_argument("--marker-radius", type=float, metavar="M", help="markers' radius (m)")
+    nice = "extract on a thread N nicer than the service (0..19; 0)"
+    g.add_argument("--worker-nice", type=int, metavar="N", help=nice)

@@ -207,7 +207,8 @@ async def _capture(session, keys, seconds: float, timeout_s: float):
     tasks = [asyncio.ensure_future(read_markers()), asyncio.ensure_future(read_bodies())]
     try:
         try:
-            await asyncio.wait_for(first.wait(), timeout_s)
+            async with asyncio.timeout(timeout_s):  # not wait_for: see mesh.queries
+                await first.wait()
         except TimeoutError:
             return frames, held  # none: the caller says so
         await asyncio.sleep(seconds)

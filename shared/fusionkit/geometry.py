@@ -16,6 +16,7 @@ from scipy.spatial.transform import Rotation
 __all__ = [
     "RigidTransform",
     "kabsch",
+    "kabsch_many",
     "quat_to_matrix",
     "matrix_to_quat",
     "rotation_about_y",
@@ -215,20 +216,32 @@ def kabsch(
     w = np.ones(len(P)) if weights is None else np.asarray(weights, dtype=np.float64).reshape(-1)
     if w.shape != (len(P),) or np.any(w < 0) or not np.all(np.isfinite(w)) or w.sum() <= 0:
         raise ValueError("kabsch: weights must be N finite non-negative values with a positive sum")
-    # weights normalised, sum w_i = 1, so the centroids are plain weighted sums:
-    #   c_P = sum w_i p_i,  c_Q = sum w_i q_i
+    # weights normalised, sum w_i = 1, so the centroids are plain weighted sums (c_P here
+    # for the check; both in kabsch_many)
     w = w / w.sum()
-    c_P, c_Q = w @ P, w @ Q
     used = w > 0
-    if np.linalg.matrix_rank(P[used] - c_P, tol=1e-9) < 2:
+    if np.linalg.matrix_rank(P[used] - w @ P, tol=1e-9) < 2:
         raise ValueError("kabsch: the weighted points of P are collinear; rotation is undefined")
-    # cross-covariance (3, 3): H = sum w_i (p_i - c_P)(q_i - c_Q)^T
-    H = (P - c_P).T @ ((Q - c_Q) * w[:, None])
+    R, t = kabsch_many(P[None], Q[None], w[None])
+    return R[0], t[0]
+
+
+def kabsch_many(P: np.ndarray, Q: np.ndarray, w: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """:func:`kabsch` for B point sets at once, unchecked: P, Q (B, M, 3) m, w (B, M)
+    weights summing to 1 per set (0 for a padded point). Returns (R (B, 3, 3), t (B, 3))."""
+    # centroids c_P = sum w_i p_i, c_Q = sum w_i q_i
+    c_P, c_Q = np.einsum("bm,bmc->bc", w, P), np.einsum("bm,bmc->bc", w, Q)
+    # cross-covariance (B, 3, 3): H = sum w_i (p_i - c_P)(q_i - c_Q)^T
+    H = np.einsum("bmi,bmj->bij", P - c_P[:, None], (Q - c_Q[:, None]) * w[..., None])
     # H = U S V^T (numpy returns V^T)
     U, _, Vt = np.linalg.svd(H)
+    V, Ut = np.swapaxes(Vt, 1, 2), np.swapaxes(U, 1, 2)
     # reflection guard: d = sign(det(V U^T)), and d = 1 where the determinant is exactly 0
-    d = np.sign(np.linalg.det(Vt.T @ U.T)) or 1.0
+    d = np.sign(np.linalg.det(V @ Ut))
+    d[d == 0] = 1.0
     # R = V diag(1, 1, d) U^T
-    R = Vt.T @ np.diag([1.0, 1.0, d]) @ U.T
+    S = np.tile(np.eye(3), (len(H), 1, 1))
+    S[:, 2, 2] = d
+    R = V @ S @ Ut
     # t = c_Q - R c_P
-    return R, c_Q - R @ c_P
+    return R, c_Q - np.einsum("bij,bj->bi", R, c_P)

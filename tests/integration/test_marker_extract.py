@@ -203,7 +203,17 @@ def test_from_simulated_capture_images_to_marker_candidates():
 
     async def run():
         clock, peer = loopback_pair()
-        cap = CaptureConfig(sensors=1, people=1, seed=3, clock_samples=4, truth=False, images=True)
+        # every image sent however late (max_lateness_s None): the path from the images to the
+        # candidates is under test, not the pacing, and a loaded machine renders late
+        cap = CaptureConfig(
+            sensors=1,
+            people=1,
+            seed=3,
+            clock_samples=4,
+            truth=False,
+            images=True,
+            max_lateness_s=None,
+        )
         async with (
             run_service("mesh-clock", clock, clock_main),
             run_service("marker-extract", peer, partial(extract_main, cfg=ExtractConfig())),

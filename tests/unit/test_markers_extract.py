@@ -9,7 +9,7 @@ import pytest
 
 from fusionkit.markers.corona import CoronaParams
 from fusionkit.markers.detect import DetectParams, detect_markers
-from fusionkit.markers.error_model import FEATURE_NAMES, MarkerErrorModel, fit
+from fusionkit.markers.error_model import FEATURE_NAMES, MarkerErrorModel, fit, marker_features
 from fusionkit.markers.extract import extract_blobs
 from fusionkit.markers.mask import MaskLearner, MaskRegion, keep_image
 from fusionkit.sim.ir_images import IR_SATURATION, SensorImager, project_points
@@ -159,59 +159,60 @@ def test_images_of_the_wrong_size_or_type_are_refused_naming_them(imager):
         detect_markers(ir.astype(np.float32), depth, imager.intr)
 
 
+def _measurements(rng, n):
+    """n candidates' situations: z (m), area (px), corona inliers, spread (m), border (px)."""
+    return (
+        rng.uniform(1.2, 4.5, n),
+        rng.uniform(2, 120, n),
+        rng.integers(12, 70, n),
+        rng.uniform(0.0, 0.01, n),
+        rng.uniform(0, 250, n),
+    )
+
+
 def test_the_error_model_fit_recovers_its_coefficients():
+    # errors that follow the power law exactly, times log-normal scatter (sd 0.5 in ln e)
     rng = np.random.default_rng(0)
     n = 4000
-    feats = np.column_stack(
-        [
-            np.ones(n),
-            rng.uniform(1, 16, n),
-            rng.uniform(1, 256, n),
-            rng.uniform(0.05, 10, n),
-            rng.uniform(0, 1e-4, n),
-            rng.uniform(0, 1e-5, n),
-            rng.uniform(0, 1, n),
-            rng.uniform(0.001, 0.04, n),
-        ]
-    )
-    true = np.array([1e-6, 2e-6, 0.0, 4e-6, 0.5, 0.0, 3e-5, 2e-4])
-    # errors whose mean square is features @ true: |N(0, 1)| scaled (E[x^2] = 1)
-    errors = np.sqrt(feats @ true) * np.abs(rng.standard_normal(n))
-    model = fit(feats, errors)
-    assert len(model.coef) == len(FEATURE_NAMES) and min(model.coef) >= 0
-    # the fit predicts the mean error: for |N(0, s^2)| that is s sqrt(2 / pi)
-    pred = MarkerErrorModel(tuple(true)).predict_cm(feats) * np.sqrt(2 / np.pi)
+    feats = marker_features(*_measurements(rng, n))
+    true = np.array([9.0, 1.0, -3.0, 0.5, 0.4, 0.3])
+    errors_m = np.exp(feats @ true + 0.5 * rng.standard_normal(n)) / 100.0
+    model = fit(feats, errors_m)
+    assert len(model.coef) == len(FEATURE_NAMES)
+    # the slopes (exponents of z, inliers, area, spread; the edge's factor) come back
+    np.testing.assert_allclose(model.coef[1:], true[1:], atol=0.08)
+    # and the prediction is scaled to the mean error, not its median
     got = model.predict_cm(feats)
-    assert np.median(np.abs(got - pred) / pred) < 0.1
-    assert abs(got.mean() / (errors.mean() * 100) - 1) < 0.05
+    assert abs(got.mean() / (errors_m.mean() * 100) - 1) < 0.05
 
 
 def test_the_error_model_fit_is_not_set_by_the_tail():
     # 6 % of candidates are blunders (1-4 cm whatever their situation: a flying pixel, a blob
     # merged with a stray reflection), as the simulator's corona depth gives: they must not
-    # set the coefficients, or near, good markers are predicted at several times their error
-    # and the fusion's weights flatten (issue 13: 0.35 cm predicted, 0.12 cm measured).
+    # flatten the model, or near, good markers are predicted at several times their error and
+    # the fusion's weights flatten (issue 13: 0.35 cm predicted, 0.12 cm measured). A fit of
+    # the logarithm weighs a blunder like any other candidate.
     rng = np.random.default_rng(1)
     n = 6000
-    z = rng.uniform(1.2, 4.5, n)
-    feats = np.column_stack(
-        [np.ones(n), z**2, z**4, z**4 / 400, np.zeros(n), np.zeros(n), np.zeros(n), z**2 / 900]
-    )
-    true = np.array([0.0, 0.0, 2e-7, 0.0, 0.0, 0.0, 0.0, 0.0])  # rms 0.2 cm at 1 m, x z^2
-    core = np.sqrt(feats @ true) * np.abs(rng.standard_normal(n))
+    feats = marker_features(*_measurements(rng, n))
+    true = np.array([9.0, 1.0, -3.0, 0.5, 0.4, 0.0])
+    core = np.exp(feats @ true + 0.4 * rng.standard_normal(n)) / 100.0
     blunder = rng.random(n) < 0.06
-    errors = np.where(blunder, rng.uniform(0.01, 0.04, n), core)
-    pred = MarkerErrorModel(tuple(true)).predict_cm(feats) * np.sqrt(2 / np.pi)
-    robust = fit(feats, errors).predict_cm(feats)
-    plain = fit(feats, errors, rounds=1, trim=np.inf).predict_cm(feats)
-    near = z < 2.0
-    assert np.median(np.abs(robust - pred) / pred) < 0.15
-    assert np.median(robust[near] / pred[near]) < 1.2
-    assert np.median(plain[near] / pred[near]) > 1.5  # what the untrimmed fit does
+    errors_m = np.where(blunder, rng.uniform(0.01, 0.04, n), core)
+    want = MarkerErrorModel(tuple(true)).predict_cm(feats)
+    lo, hi = want < np.percentile(want, 10), want > np.percentile(want, 90)
+
+    def contrast(p):  # the worst rated tenth's median error over the best rated tenth's
+        return np.median(p[hi]) / np.median(p[lo])
+
+    robust = contrast(fit(feats, errors_m).predict_cm(feats))
+    plain = contrast(fit(feats, errors_m, rounds=1, trim=np.inf).predict_cm(feats))
+    assert robust > 0.9 * contrast(want), (robust, contrast(want))
+    assert plain < 0.8 * contrast(want)  # what the untrimmed fit does (measured: 0.69)
 
 
 @pytest.mark.parametrize("speckle", [0, 400], ids=["sparse", "speckled"])
-def test_banded_components_equal_opencvs_on_the_whole_image(speckle):
+def test_stacked_components_equal_opencvs_on_the_whole_image(speckle):
     import cv2
 
     from fusionkit.markers.extract import _components
@@ -225,7 +226,10 @@ def test_banded_components_equal_opencvs_on_the_whole_image(speckle):
     n1, l1, s1, _ = cv2.connectedComponentsWithStats(binary, connectivity=8)
     n2, l2, s2 = _components(binary)
     assert n1 == n2
+    # the same boxes and areas (OpenCV labels 2 x 2 blocks, so the order may differ; the
+    # background's row is the stacked image's) ...
     assert sorted(map(tuple, s1[1:].tolist())) == sorted(map(tuple, s2[1:].tolist()))
-    # the same partition of the pixels: each of ours is exactly one of OpenCV's
+    # ... and the same partition of the pixels: each of ours is exactly one of OpenCV's
+    assert ((l1 > 0) == (l2 > 0)).all()
     for lab in range(1, n2):
         assert len(np.unique(l1[l2 == lab])) == 1

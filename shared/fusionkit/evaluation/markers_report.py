@@ -27,8 +27,17 @@ def _pct(v) -> str:
 TARGETS = (
     ("fused marker error <= 1.0 cm", "markers.fused_mean_cm", "<=", 1.0, "cm"),
     (
-        "fused below the best single sensor",
+        "fused below the best single sensor (all fused markers vs its own)",
         "markers.fused_mean_cm",
+        "<",
+        "markers.best_single_mean_cm",
+        "cm",
+    ),
+    # the like-for-like comparison: the fused error on the (frame, marker) pairs the best
+    # sensor gave alone; the row above also counts the markers only poorer sensors see
+    (
+        "fused below the best single sensor (on the markers it sees)",
+        "markers.fused_on_best_single_markers_cm",
         "<",
         "markers.best_single_mean_cm",
         "cm",

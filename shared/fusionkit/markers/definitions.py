@@ -40,6 +40,7 @@ from fusionkit.markers.rigid import (
 __all__ = [
     "FILE_VERSION",
     "MAX_BODIES",
+    "RIGID_FILE_NAME",
     "define",
     "dumps_definitions",
     "load_definitions",
@@ -50,6 +51,10 @@ __all__ = [
 ]
 
 FILE_VERSION = 1
+#: The definitions' file name in the state folder (``fusionkit.mesh.config.state_dir``).
+RIGID_FILE_NAME = "rigid_bodies.toml"
+
+
 #: At most this many bodies in one file (and in one fuser).
 MAX_BODIES = 64
 

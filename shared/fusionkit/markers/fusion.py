@@ -8,14 +8,19 @@ predicted error in cm. Per fused frame (:meth:`MarkerFuser.fuse` at a mesh time 
 2. the candidates are matched to the fused markers of the last frames by registered position:
    per sensor an assignment (Hungarian, scipy) to each marker's position predicted at the
    frame's capture time, within ``match_threshold_m`` (widened by twice the candidate's
-   predicted error and while the marker is unseen); what is left is grouped across sensors
-   within the threshold, each group a new marker with a new id;
+   predicted error, while the marker is unseen, and by half the way the marker moves between
+   its last fused time and the frame's: a fast hand's path bends); what is left is grouped
+   across sensors within the threshold, each group a new marker with a new id (but for a
+   candidate that is a marker seen badly or a reflection beside one: :meth:`_assign`);
 3. each sensor's observations are brought to t: interpolated between its frames before and
    after t where it has both (the sensors capture out of phase: at 1 m/s, 33 ms are 3 cm),
-   else carried from the capture time along the marker's velocity; then fused by the
-   skeletons' approaches over the one model markers have, the absolute position
-   (:func:`fusionkit.fusion.fuse.fuse_vectors`: best / weighted / outlier with the predicted
-   errors);
+   else carried from the capture time along the marker's velocity, measured in this frame by
+   the sensors that saw it twice (:meth:`MarkerFuser._velocity`); then fused by the
+   skeletons' approaches over the one model markers have, the absolute position: best /
+   weighted / outlier choose the observations (:func:`fusionkit.fusion.fuse.kept_vectors`);
+   those kept are combined along the sensors' rays (:mod:`fusionkit.markers.rays`: a camera's
+   marker errs less along its ray than across it, ``ray_ratio``), or with the paper's
+   isotropic weights where ``ray_ratio`` is 1 (:func:`fusionkit.fusion.fuse.fuse_vectors`);
    Before that, of a marker seen by three sensors or more the observation farthest from the
    others, in its predicted errors, is left out beyond ``outlier_sigma`` (:func:`reject_outliers`),
    and the predicted errors weigh with a floor of 0.1 cm, not the skeletons' 0.5 cm;
@@ -39,9 +44,10 @@ import numpy.typing as npt
 from scipy.optimize import linear_sum_assignment
 
 from fusionkit.fusion.filters import ConstantVelocityKalman
-from fusionkit.fusion.fuse import ERROR_FLOOR_CM, fuse_vectors
+from fusionkit.fusion.fuse import ERROR_FLOOR_CM, fuse_vectors, kept_vectors
 from fusionkit.fusion.settings import APPROACHES
 from fusionkit.geometry import RigidTransform
+from fusionkit.markers.rays import fuse_along_rays
 
 __all__ = [
     "MARKER_ERROR_FLOOR_CM",
@@ -65,6 +71,10 @@ _FRAMES_KEPT = 4
 _HORIZON_S = 0.3
 #: How fast the match gate of an unseen marker widens (m per s unseen, for at most 1 s).
 _REACQUIRE_M_S = 0.5
+#: The share of a marker's way between its fused time and an observation's that widens the
+#: gate: a fast hand's path bends away from the straight prediction (simulated rig, seeds
+#: 0-4: 0.5 halved the phantoms and the wand's orientation error; 1.0 let strays in).
+_SPEED_GATE = 0.5
 _FAR = 1e6
 #: Markers' predicted errors are floored here before they weight an observation (cm): the
 #: simulated rig's near markers are predicted at 0.2-0.5 cm.
@@ -72,6 +82,9 @@ MARKER_ERROR_FLOOR_CM = 0.1
 #: The weight of the newest step in a marker's velocity (0.25 lost fast hands on the
 #: simulated rig: 1.5 cm fused error at the wand, 0.8 with 0.7).
 _VELOCITY_GAIN = 0.7
+#: The sd (m/s) of a track's velocity as a prior for the next frame (:meth:`MarkerFuser.
+#: _velocity`): a swing at 30 m/s^2 turns it by 1 m/s in a frame.
+_VELOCITY_PRIOR_M_S = 1.0
 
 
 def _check_range(name: str, v: object, lo: float, hi: float) -> None:
@@ -96,14 +109,18 @@ class MarkerFusionSettings:
     fused error 0.54 -> 0.49 cm, wrong rigid-body poses 41 -> 21 of 6 s). outlier_sigma: an
     observation of a marker seen by three sensors or more is left out when it lies farther than
     outlier_sigma x sqrt(e_i^2 + e_rest^2) from the others' weighted middle
-    (:func:`reject_outliers`; every approach but best).
+    (:func:`reject_outliers`; every approach but best). ray_ratio: a sensor's marker error
+    along its ray over the error across it (:mod:`fusionkit.markers.rays`; 1: isotropic, the
+    paper's weighted mean). Measured on the simulated rig's detections, errors across the ray
+    are about 3 times those along it; as a prior 0.6 did best on seeds 0-2 and held on 3-4
+    (0.35 and below let the along-ray depth of a partly covered marker pull too hard).
     """
 
     approach: str = "weighted"
     weight_power: float = 2.0
     outlier_error_factor: float = 2.0
     outlier_min_distance_m: float = 0.03
-    match_threshold_m: float = 0.03
+    match_threshold_m: float = 0.04
     timeout_s: float = 0.5
     max_age_s: float = 0.1
     sensor_timeout_s: float = 0.5
@@ -111,6 +128,7 @@ class MarkerFusionSettings:
     kalman_q: float = 50.0
     confirm_frames: int = 3
     outlier_sigma: float = 3.0
+    ray_ratio: float = 0.6
 
     def __post_init__(self) -> None:
         if self.approach not in APPROACHES:
@@ -126,6 +144,7 @@ class MarkerFusionSettings:
         _check_range("sensor_timeout_s", self.sensor_timeout_s, 0.05, 10.0)
         _check_range("kalman_q", self.kalman_q, 0.0, 1e6)
         _check_range("outlier_sigma", self.outlier_sigma, 1.0, 100.0)
+        _check_range("ray_ratio", self.ray_ratio, 0.05, 1.0)
         if isinstance(self.confirm_frames, bool) or not isinstance(self.confirm_frames, int):
             raise ValueError(f"confirm_frames: expected an integer, got {self.confirm_frames!r}")
         if not 1 <= self.confirm_frames <= 30:
@@ -223,6 +242,7 @@ class _Track:
     velocity: np.ndarray  # (3,) m/s
     kalman: ConstantVelocityKalman | None = None
     hits: int = 0  # fused frames it was seen in
+    moving: bool = False  # whether velocity is an estimate yet (a new marker's is unknown)
 
     def predict(self, t_ns: int) -> np.ndarray:
         """Its position (3,) at t_ns: x + v dt, dt clamped to [-horizon, horizon] s."""
@@ -243,6 +263,7 @@ class _Observation:
     t_ns: int
     position: np.ndarray  # (3,) world
     error_cm: float
+    centre: np.ndarray  # (3,) world: the observing sensor's optical centre (its T)
 
 
 @dataclass
@@ -321,13 +342,20 @@ class MarkerFuser:
                 self._next_id += 1
                 self._tracks.append(g.track)
         K = len(groups)
-        at_t = [self._at(g, t_ns) for g in groups]
+        # each marker's velocity, corrected by this frame's own observations where it can be
+        tracks = [g.track for g in groups if g.track is not None]  # every group has one now
+        measured = [self._velocity(g) for g in groups]
+        at_t = [
+            self._at(g, t_ns, t.velocity if v is None else v)
+            for g, t, v in zip(groups, tracks, measured, strict=True)
+        ]
         S = max(len(a) for a in at_t)
         V = np.full((S, K, 3), np.nan)
         E = np.full((S, K), np.inf)
+        C = np.zeros((S, K, 3))  # the observing sensor's optical centre in the world
         for k, rows in enumerate(at_t):
-            for s, (x, e) in enumerate(rows):
-                V[s, k], E[s, k] = x, e
+            for s, (x, e, centre) in enumerate(rows):
+                V[s, k], E[s, k], C[s, k] = x, e, centre
         valid = np.isfinite(E)
         if st.approach != "best":
             valid = reject_outliers(V, E, valid, st.outlier_sigma)
@@ -335,17 +363,18 @@ class MarkerFuser:
         # 0.2 cm the weight of one at 0.5: scaled so that markers are floored at 0.1 cm (a
         # common factor of every error cancels in the weights, w_i = e_i^-p / sum e_j^-p)
         scale = ERROR_FLOOR_CM / MARKER_ERROR_FLOOR_CM
-        X, fe, n = fuse_vectors(
-            V,
-            E * scale,
-            valid,
-            st.approach,
-            power=st.weight_power,
-            error_factor=st.outlier_error_factor,
-            min_distance_m=st.outlier_min_distance_m,
-        )
-        fe = fe / scale
-        tracks = [g.track for g in groups if g.track is not None]
+        rule = {
+            "power": st.weight_power,
+            "error_factor": st.outlier_error_factor,
+            "min_distance_m": st.outlier_min_distance_m,
+        }
+        if st.approach != "best" and st.ray_ratio < 1.0:
+            keep = kept_vectors(V, E * scale, valid, st.approach, **rule)
+            X, fe = fuse_along_rays(V, E, keep, C, st.ray_ratio, MARKER_ERROR_FLOOR_CM)
+            n = keep.sum(0)
+        else:
+            X, fe, n = fuse_vectors(V, E * scale, valid, st.approach, **rule)
+            fe = fe / scale
         dt_track = np.array([max((t_ns - t.t_ns) / 1e9, 0.0) for t in tracks])
         if st.kalman:
             kfs = []
@@ -357,15 +386,21 @@ class MarkerFuser:
             X = ConstantVelocityKalman.update_many(kfs, X[:, None], fe[:, None] / 100.0, dt_track)
             X = X[:, 0]
         for k, t in enumerate(tracks):
-            if 0 < dt_track[k] <= _HORIZON_S:
+            v = measured[k]
+            if v is not None:
+                # this frame's measurement (simulated rig, seed 2: rigid bodies' orientation
+                # error 1.8 -> 1.1 deg, the wand's identification 95 -> 100 %)
+                t.velocity, t.moving = v, True
+            elif 0 < dt_track[k] <= _HORIZON_S:
                 # v = (1 - a) v + a (x - x_last) / dt, a = 0.7: it predicts where the next
                 # frames find the marker (a hand moves 6 cm between two frames at 2 m/s: a
                 # velocity that lags loses it) and carries an observation only where the
                 # sensor has no frame on the other side of t
                 step = (X[k] - t.position) / dt_track[k]
                 t.velocity = (1 - _VELOCITY_GAIN) * t.velocity + _VELOCITY_GAIN * step
+                t.moving = True
             elif dt_track[k] > _HORIZON_S:
-                t.velocity = np.zeros(3)
+                t.velocity, t.moving = np.zeros(3), False
             t.position, t.t_ns = X[k].copy(), t_ns
         for t in tracks:
             t.hits += 1
@@ -391,13 +426,49 @@ class MarkerFuser:
         return FusedMarkers(t_ns, empty, np.zeros((0, 3)), np.zeros(0), empty, ())
 
     @staticmethod
-    def _at(g: _Group, t_ns: int) -> list[tuple[np.ndarray, float]]:
-        """Per sensor, the group's observation at t_ns: (position (3,) m, error cm). A sensor
-        seen in its frames before and after t_ns is interpolated between them,
-        x = x0 + (x1 - x0) (t - t0) / (t1 - t0), rated by the worse of the two; one seen in
-        one frame is carried along the marker's velocity, x + v (t - t_capture)."""
+    def _velocity(g: _Group) -> np.ndarray | None:
+        """The marker's velocity (3,) m/s in this frame: its track's, corrected by the sensors
+        that saw it in two frames (None when none did).
+
+        Each such sensor's own difference, v_s = (x_1 - x_0) / (t_1 - t_0), is free of that
+        sensor's bias (a corona on another surface, a covered blob: both frames err alike),
+        with variance var_s = (e_0^2 + e_1^2) / (t_1 - t_0)^2 (predicted errors, m). They
+        and the track's velocity (a prior of sd ``_VELOCITY_PRIOR_M_S``: how far a swing's
+        velocity turns in a frame; none for a new marker, whose velocity is unknown, not 0)
+        are combined by inverse variance,
+
+            v = (v_track / var_0 + sum_s v_s / var_s) / (1 / var_0 + sum_s 1 / var_s).
+
+        It follows a fast swing (3-4 m/s at the wand's tip) that the fused positions'
+        smoothed differences lag: on the simulated rig, seed 2, observations carried by the
+        track's velocity alone were 2-3 cm off."""
         track = g.track
         assert track is not None
+        by_sensor: dict[str, list[_Observation]] = {}
+        for o in g.obs:
+            by_sensor.setdefault(o.sensor_id, []).append(o)
+        # a new marker's velocity is unknown, not zero: no prior until it has one
+        prior = 1.0 / _VELOCITY_PRIOR_M_S**2 if track.moving else 0.0
+        info, total = prior, track.velocity * prior
+        for obs in by_sensor.values():
+            if len(obs) == 2 and obs[0].t_ns != obs[1].t_ns:
+                a, b = sorted(obs, key=lambda o: o.t_ns)
+                dt = (b.t_ns - a.t_ns) / 1e9
+                e0, e1 = (max(o.error_cm, MARKER_ERROR_FLOOR_CM) / 100.0 for o in (a, b))
+                w = dt * dt / (e0 * e0 + e1 * e1)  # 1 / var_s
+                total = total + w * (b.position - a.position) / dt
+                info += w
+        return total / info if info > prior else None
+
+    @staticmethod
+    def _at(
+        g: _Group, t_ns: int, velocity: np.ndarray
+    ) -> list[tuple[np.ndarray, float, np.ndarray]]:
+        """Per sensor, the group's observation at t_ns: (position (3,) m, error cm, the
+        sensor's optical centre (3,) m). A sensor seen in its frames before and after t_ns is
+        interpolated between them, x = x0 + (x1 - x0) (t - t0) / (t1 - t0), rated by the
+        worse of the two; one seen in one frame is carried along ``velocity`` (3,) m/s,
+        x + v (t - t_capture)."""
         by_sensor: dict[str, list[_Observation]] = {}
         for o in g.obs:
             by_sensor.setdefault(o.sensor_id, []).append(o)
@@ -406,13 +477,12 @@ class MarkerFuser:
             if len(obs) == 2 and obs[0].t_ns != obs[1].t_ns:
                 a, b = sorted(obs, key=lambda o: o.t_ns)
                 w = (t_ns - a.t_ns) / (b.t_ns - a.t_ns)
-                out.append(
-                    (a.position + (b.position - a.position) * w, max(a.error_cm, b.error_cm))
-                )
+                x = a.position + (b.position - a.position) * w
+                out.append((x, max(a.error_cm, b.error_cm), a.centre))
                 continue
             o = min(obs, key=lambda o: abs(o.t_ns - t_ns))
             dt = min(max((t_ns - o.t_ns) / 1e9, -_HORIZON_S), _HORIZON_S)
-            out.append((o.position + track.velocity * dt, o.error_cm))
+            out.append((o.position + velocity * dt, o.error_cm, o.centre))
         return out
 
     def _duplicates(self, X: np.ndarray, tracks: list[_Track]) -> np.ndarray:
@@ -474,17 +544,20 @@ class MarkerFuser:
                 W = frame.positions @ R.T + T
                 out.append(
                     [
-                        _Observation(sensor, frame.t_ns, W[m], float(frame.errors_cm[m]))
+                        _Observation(sensor, frame.t_ns, W[m], float(frame.errors_cm[m]), T)
                         for m in range(len(W))
                     ]
                 )
         return out
 
-    def _gate(self, track: _Track, t_ns: int) -> float:
+    def _gate(self, track: _Track, t_ns: int, t_obs_ns: int) -> float:
         """How far from its prediction a marker may be found: the threshold, widened while
-        it is unseen (re-acquisition after an occlusion)."""
+        it is unseen (re-acquisition after an occlusion) and by a share of the way it moves
+        between its last fused time and the observation's (a fast hand's path bends)."""
         unseen_s = min(max((t_ns - track.t_ns) / 1e9, 0.0), 1.0)
-        return self.settings.match_threshold_m + unseen_s * _REACQUIRE_M_S
+        ahead_s = min(abs(t_obs_ns - track.t_ns) / 1e9, _HORIZON_S)
+        moving = _SPEED_GATE * float(np.linalg.norm(track.velocity)) * ahead_s
+        return self.settings.match_threshold_m + unseen_s * _REACQUIRE_M_S + moving
 
     def _assign(self, per_sensor: list[list[_Observation]], t_ns: int) -> list[_Group]:
         """Observations to the markers kept (per sensor, an assignment), the rest grouped into
@@ -499,19 +572,30 @@ class MarkerFuser:
             left = list(range(len(obs)))
             if by_track:
                 pred = np.stack([g.track.predict(obs[0].t_ns) for g in by_track if g.track])
-                gate = np.array([self._gate(g.track, t_ns) for g in by_track if g.track])
+                t_obs = obs[0].t_ns
+                gate = np.array([self._gate(g.track, t_ns, t_obs) for g in by_track if g.track])
                 D = np.linalg.norm(P[:, None] - pred[None], axis=-1)
                 C = np.where(gate[None] + slack[:, None] >= D, D, _FAR)
                 rows, cols = linear_sum_assignment(C)
-                taken = set()
+                taken, found = set(), np.zeros(len(by_track), dtype=bool)
                 for r, c in zip(rows, cols, strict=True):
                     if C[r, c] < _FAR:
                         by_track[c].obs.append(obs[r])
                         taken.add(int(r))
-                # a candidate left near a marker (within twice its gate) is that marker seen
-                # badly, or a reflection beside it: dropped, never a new marker that would
-                # compete with the real one for its id
-                near = (2.0 * (gate[None] + slack[:, None]) >= D).any(1)
+                        found[c] = True
+                # a candidate left near a marker this frame did not find (within twice its
+                # gate) is that marker seen badly, or a reflection beside it; one left within
+                # the threshold of a candidate this frame gave a marker, a reflection or a
+                # split blob beside it: dropped, never a new marker that would compete with
+                # the real one for its id. Farther from a marker it found, it is another
+                # marker (a frame sees a marker once): the sibling of a fast body's marker
+                # lies within that marker's widened gate (simulated rig, seed 1: the tool at
+                # 3 m/s, its other markers dropped for as long as one was tracked)
+                near = ((2.0 * (gate[None] + slack[:, None]) >= D) & ~found[None]).any(1)
+                mine = [int(r) for r in taken]
+                if mine:
+                    Dc = np.linalg.norm(P[:, None] - P[mine][None], axis=-1)
+                    near |= (thr + slack[:, None] >= Dc).any(1)
                 self.dropped += int(sum(1 for m in left if m not in taken and near[m]))
                 left = [m for m in left if m not in taken and not near[m]]
             if left and new:

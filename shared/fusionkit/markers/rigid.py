@@ -30,12 +30,13 @@ import math
 import re
 from collections.abc import Iterable
 from dataclasses import dataclass
+from functools import cached_property
 from itertools import combinations
 
 import numpy as np
 import numpy.typing as npt
 
-from fusionkit.geometry import matrix_to_quat
+from fusionkit.geometry import kabsch_many, matrix_to_quat
 
 __all__ = [
     "MAX_BODY_MARKERS",
@@ -210,8 +211,8 @@ class _Match:
     rms_dev: float
     agree: int = 0  # markers it shares with the body's last frame
 
-    @property
-    def used(self) -> int:
+    @cached_property
+    def used(self) -> int:  # cached: the claims sort the matches by it again and again
         return int((self.index >= 0).sum())
 
 
@@ -364,6 +365,9 @@ class RigidBodyTracker:
         self._defs: tuple[RigidBodyDefinition, ...] = ()
         self._d: list[np.ndarray] = []
         self._last: dict[str, np.ndarray] = {}  # name -> fused marker id per definition marker
+        # (body, markers seen) -> off_line_m of those definition markers: a property of the
+        # definition, not of the frame
+        self._off: dict[tuple[int, bytes], float] = {}
         self.set_definitions(definitions, threshold_m)
 
     @property
@@ -388,6 +392,7 @@ class RigidBodyTracker:
             check_distinct_bodies(b, defs[:k], thr)
         self._defs, self.threshold_m = defs, float(thr)
         self._d = [b.distances() for b in defs]
+        self._off = {}
         self._last = {
             b.name: self._last[b.name]
             for b in defs
@@ -434,7 +439,7 @@ class RigidBodyTracker:
             if best.used < 3:
                 break
             idx = best.index[best.index >= 0]
-            if off_line_m(self._defs[best.body].points[best.index >= 0]) < thr:
+            if self._off_line(best.body, best.index >= 0) < thr:
                 continue  # markers on a line (3 of 5, say): no orientation, no pose
             if claimed[idx].any():
                 # solve it again without the markers other bodies claimed
@@ -461,6 +466,14 @@ class RigidBodyTracker:
                 matched.append((b, m))
         return self._poses(matched, ids, X, e)
 
+    def _off_line(self, body: int, seen: np.ndarray) -> float:
+        """:func:`off_line_m` of ``body``'s definition markers ``seen`` (n,) bool, cached."""
+        key = (body, np.packbits(seen).tobytes())
+        off = self._off.get(key)
+        if off is None:
+            off = self._off[key] = off_line_m(self._defs[body].points[seen])
+        return off
+
     def _poses(
         self,
         matched: list[tuple[RigidBodyDefinition, _Match]],
@@ -469,43 +482,48 @@ class RigidBodyTracker:
         e: np.ndarray,
     ) -> list[RigidBodyPose]:
         """Every found body's pose: the weighted Kabsch fit of :func:`fusionkit.geometry.kabsch`
-        (see there for the derivation), its SVDs and quaternions batched over the bodies."""
+        (see there for the derivation), batched over the bodies (padded to the most markers,
+        a marker not used weighing 0)."""
         if not matched:
             return []
-        fits = []
-        for b, m in matched:
-            used = np.flatnonzero(m.index >= 0)
-            P, Q = b.points[used], X[m.index[used]]
-            ea = m.index[used]
-            ea = np.maximum(np.where(np.isfinite(e[ea]), e[ea], 10.0), _ERROR_FLOOR_CM)
-            # weights w_i = 1 / e_i^2 (inverse variance), normalised: sum w_i = 1
-            w = ea**-2.0 / np.sum(ea**-2.0)
-            c_P, c_Q = w @ P, w @ Q
-            # H = sum w_i (p_i - c_P)(q_i - c_Q)^T
-            H = (P - c_P).T @ ((Q - c_Q) * w[:, None])
-            fits.append((P, Q, ea, c_P, c_Q, H))
-        U, _, Vt = np.linalg.svd(np.stack([f[5] for f in fits]))
-        V = np.swapaxes(Vt, 1, 2)
-        # R = V diag(1, 1, d) U^T, d = sign(det(V U^T)) against a reflection
-        d = np.sign(np.linalg.det(V @ np.swapaxes(U, 1, 2)))
-        d[d == 0] = 1.0
-        S = np.tile(np.eye(3), (len(fits), 1, 1))
-        S[:, 2, 2] = d
-        Rs = V @ S @ np.swapaxes(U, 1, 2)
+        # the bodies padded to the most markers (B, M): a marker not used weighs 0
+        B, M = len(matched), max(b.n for b, _ in matched)
+        P, Q = np.zeros((B, M, 3)), np.zeros((B, M, 3))
+        used = np.zeros((B, M), dtype=bool)
+        ea = np.ones((B, M))
+        for k, (b, m) in enumerate(matched):
+            seen = m.index >= 0
+            used[k, : b.n] = seen
+            P[k, : b.n][seen] = b.points[seen]
+            Q[k, : b.n][seen] = X[m.index[seen]]
+            ek = e[m.index[seen]]
+            ea[k, : b.n][seen] = np.maximum(np.where(np.isfinite(ek), ek, 10.0), _ERROR_FLOOR_CM)
+        # weights w_i = 1 / e_i^2 (inverse variance), normalised: sum w_i = 1
+        inv = np.where(used, ea**-2.0, 0.0)
+        Rs, t = kabsch_many(P, Q, inv / inv.sum(1, keepdims=True))
         quats = matrix_to_quat(Rs)
+        res = np.linalg.norm(np.einsum("bij,bmj->bmi", Rs, P) + t[:, None] - Q, axis=-1)
+        residual_cm = np.sqrt((np.where(used, res, 0.0) ** 2).sum(1) / used.sum(1)) * 100.0
+        # e_f^2 = (sum_i e_i^-2)^-1 + residual^2: the markers' combined error and the misfit
+        error_cm = np.sqrt(1.0 / inv.sum(1) + residual_cm**2)
         out = []
-        for (b, m), (P, Q, ea, c_P, c_Q, _), R, q in zip(matched, fits, Rs, quats, strict=True):
-            t = c_Q - R @ c_P  # t = c_Q - R c_P
-            res = np.linalg.norm(P @ R.T + t - Q, axis=-1)
-            residual_cm = float(np.sqrt(np.mean(res**2))) * 100.0
-            # e_f^2 = (sum_i e_i^-2)^-1 + residual^2: the markers' combined error and the misfit
-            error_cm = math.sqrt(1.0 / float(np.sum(ea**-2.0)) + residual_cm**2)
+        for k, (b, m) in enumerate(matched):
             marker_ids = np.where(m.index >= 0, ids[np.maximum(m.index, 0)], -1).astype(np.int64)
             # the worse of the connections' rms deviation and the fit's rms residual, against
             # the threshold: the distances can agree while the shape does not (a mirror image)
-            misfit = max(m.rms_dev, residual_cm / 100.0)
+            misfit = max(m.rms_dev, float(residual_cm[k]) / 100.0)
             confidence = float(np.clip(1.0 - misfit / self.threshold_m, 0.0, 1.0))
-            out.append(RigidBodyPose(b.name, t, q, error_cm, marker_ids, confidence, residual_cm))
+            out.append(
+                RigidBodyPose(
+                    b.name,
+                    t[k],
+                    quats[k],
+                    float(error_cm[k]),
+                    marker_ids,
+                    confidence,
+                    float(residual_cm[k]),
+                )
+            )
         return out
 
 

@@ -107,10 +107,11 @@ class MarkerChunk:
 class MarkerRigSim:
     """A :class:`RigSimulator` with images; ``step`` like it. Same seed, same images."""
 
-    def __init__(self, spec: RigSpec, scene: MarkerScene | None = None):
+    def __init__(self, spec: RigSpec, scene: MarkerScene | None = None, observe: bool = True):
+        """observe: also the sensors' body frames (:class:`RigSimulator`)."""
         self.spec = spec
         self.scene = scene or default_scene(len(spec.people), spec.seed)
-        self.rig = RigSimulator(spec)
+        self.rig = RigSimulator(spec, observe)
         self.torso = np.array([p.build.torso_radius_m for p in spec.people], float)
         self.imagers = [
             SensorImager(s.intrinsics, s.cam2world, self.scene.image, seed=spec.seed * 100 + i)
