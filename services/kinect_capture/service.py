@@ -25,6 +25,7 @@ from fusionkit.mesh.messages import BodyFrameMsg, SensorInfoMsg, TruthFrameMsg
 from fusionkit.mesh.messages.images import ImageFrameMsg
 from fusionkit.mesh.publishers import stream_publisher
 from fusionkit.mesh.service import ServiceContext
+from fusionkit.mesh.workers import MAX_WORKER_NICE, low_priority_executor
 from fusionkit.sim.motion import MOTION_TYPES
 
 SERVICE = "kinect-capture"
@@ -56,7 +57,8 @@ class CaptureConfig:
     #: marker-extract; 868 kB a frame, about 6 ms of CPU to render: off by default)
     images: bool = False
     #: publish the body frames (off: an instance that only renders images, beside one that
-    #: publishes the bodies of the same rig: the rendering then never slows the bodies)
+    #: publishes the bodies of the same rig: the rendering then never slows the bodies; it
+    #: does not answer {p}/sensors/*/info then, the bodies instance does)
     bodies: bool = True
     #: sim: the host wall time (ns) the simulation starts at, so two instances of one rig (one
     #: for the bodies, one for the images) play the same people at the same moments; None: 1 s
@@ -69,6 +71,9 @@ class CaptureConfig:
     #: ago, and a frame later than the fuser's delay plus its extrapolation only costs the
     #: mesh work. None: send every frame however late (a recording read for the record).
     max_lateness_s: float | None = 0.1
+    #: How much nicer (0..19) than the service the image rendering thread runs: the images
+    #: yield the CPU to the rest of the mesh, the loop (signals, clock, queries) does not
+    worker_nice: int = 0
 
     def __post_init__(self) -> None:
         if self.source not in SOURCES:
@@ -85,9 +90,13 @@ class CaptureConfig:
             raise ValueError("source ntu needs at least one --ntu PATH")
         if self.images and self.source != "sim":
             raise ValueError(f"images: only the sim source renders images, not {self.source!r}")
+        if not (self.bodies or self.images):
+            raise ValueError("bodies: an instance without bodies (--no-bodies) needs --images")
         self.speed_factor()  # validates
         if self.max_lateness_s is not None and not 0 < self.max_lateness_s <= 60:
             raise ValueError(f"max_lateness_s must be in (0, 60] s, got {self.max_lateness_s!r}")
+        if not 0 <= self.worker_nice <= MAX_WORKER_NICE:
+            raise ValueError(f"worker_nice must be 0..{MAX_WORKER_NICE}, got {self.worker_nice}")
 
     def speed_factor(self) -> float | None:
         """Replay speed: a factor > 0, or None for as fast as possible (``fast``)."""
@@ -119,6 +128,7 @@ def open_capture_source(cfg: CaptureConfig, start_wall_ns: int) -> CaptureSource
             sensor_ids=cfg.sensor_id or None,
             publish_truth=cfg.truth,
             images=cfg.images,
+            bodies=cfg.bodies,
         )
     if cfg.source == "replay":
         return open_source(
@@ -191,7 +201,10 @@ async def _run(ctx: ServiceContext, cfg: CaptureConfig, source: CaptureSource) -
     pubs = {i.sensor_id: ctx.publisher(ctx.keys.sensor_bodies(i.sensor_id)) for i in source.sensors}
     truth_pub = ctx.publisher(ctx.keys.truth_world()) if cfg.truth else None
     images = _ImagePublisher(ctx, cfg, sync, source) if cfg.images else None
-    ctx.queryable(ctx.keys.sensor_info("*"), _info_handler(ctx, source, sync))
+    if cfg.bodies:
+        # an images-only instance leaves the sensors' info to the one publishing their
+        # bodies: one answer per sensor (marker-extract reads the intrinsics from it)
+        ctx.queryable(ctx.keys.sensor_info("*"), _info_handler(ctx, source, sync))
     ctx.spawn(sync.run(), "clock-sync")
     ctx.log.info(
         "waiting for the mesh clock",
@@ -247,13 +260,15 @@ async def _run(ctx: ServiceContext, cfg: CaptureConfig, source: CaptureSource) -
 
 class _ImagePublisher:
     """Images off the capture loop: the newest event per sensor waits (an older one is dropped,
-    counted in ``images_dropped``); one worker thread renders and encodes, the loop puts. An
-    image already too late when its turn comes is skipped unrendered (``images_stale``), so
-    rendering never holds up the body frames."""
+    counted in ``images_dropped``); one worker thread (``worker_nice`` nicer than the loop)
+    renders and encodes, the loop puts. An image already too late when its turn comes is
+    skipped unrendered (``images_stale``), so rendering never holds up the body frames."""
 
     def __init__(self, ctx: ServiceContext, cfg: CaptureConfig, sync: ClockSync, source):
         self.ctx, self.cfg, self.sync = ctx, cfg, sync
         self.pending: LatestPerKey[str, CapturedImages] = LatestPerKey()
+        self.worker = low_priority_executor(cfg.worker_nice, "render")
+        ctx.on_close(lambda: self.worker.shutdown(wait=False, cancel_futures=True))
         self.pubs = {}
         for i in source.sensors:
             pub = stream_publisher(
@@ -281,7 +296,8 @@ class _ImagePublisher:
                 continue
             t_capture = self.sync.to_mesh(sid, ev.t_capture_ns)
             t_sent = self.sync.to_mesh(HOST_CLOCK, now_ns)
-            payload = await asyncio.to_thread(self._encode, ev, t_capture, t_sent)
+            loop = asyncio.get_running_loop()
+            payload = await loop.run_in_executor(self.worker, self._encode, ev, t_capture, t_sent)
             self.pubs[sid].put(payload)
             self.ctx.stats.count("images_out")
 
@@ -341,6 +357,7 @@ def build(args) -> partial:
         "start_wall_ns": args.start_at,
         "clock_period_s": args.clock_period,
         "max_lateness_s": args.max_lateness,
+        "worker_nice": args.worker_nice,
     }
     return bind_config(main, CaptureConfig, args, flags)
 
@@ -394,4 +411,10 @@ def add_arguments(parser) -> None:
         type=float,
         metavar="S",
         help="skip a paced frame already this late instead of sending it (0.1)",
+    )
+    g.add_argument(
+        "--worker-nice",
+        type=int,
+        metavar="N",
+        help="images: render on a thread N nicer than the service (0..19; 0)",
     )

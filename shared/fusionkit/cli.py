@@ -252,8 +252,11 @@ def _cmd_simulate(args: argparse.Namespace) -> int:
 
 def _cmd_up(args: argparse.Namespace) -> int:
     import asyncio
+    import os
 
-    from fusionkit.supervisor import Supervisor, embedded_default
+    from fusionkit.markers.definitions import RIGID_FILE_NAME
+    from fusionkit.mesh.config import state_dir
+    from fusionkit.supervisor import Supervisor, define_simulated_props, embedded_default
 
     only = [s.strip() for s in args.only.split(",") if s.strip()] if args.only else None
     procs = embedded_default(
@@ -268,12 +271,22 @@ def _cmd_up(args: argparse.Namespace) -> int:
         fusionkit_port=args.fusionkit_port,
         sensor_port=args.sensor_port,
         markers=args.markers,
+        **({} if args.images_nice is None else {"images_nice": args.images_nice}),
     )
     print(
         f"fusionkit up: {', '.join(p.name for p in procs)} on tcp/127.0.0.1:{args.port} "
         "(Ctrl-C stops all)",
         file=sys.stderr,
     )
+    if args.markers and any(p.name == "fuser" for p in procs):
+        rigid = state_dir(os.environ) / RIGID_FILE_NAME  # where the fuser reads them
+        defined = define_simulated_props(rigid, args.people)
+        if defined:
+            print(
+                f"fusionkit up: defined the simulated props {', '.join(defined)} as rigid bodies "
+                f"in {rigid} (`fusionkit rigid list`, `fusionkit rigid remove NAME`)",
+                file=sys.stderr,
+            )
     if any(p.name == "exporter" for p in procs):
         print(f"fusionkit up: open http://127.0.0.1:{args.http_port}/", file=sys.stderr)
     return asyncio.run(Supervisor(procs).run())
@@ -449,8 +462,20 @@ def build_parser() -> argparse.ArgumentParser:
     up.add_argument("--log-format", choices=("text", "json"), default="text")
     up.add_argument(
         "--markers",
-        action="store_true",
-        help="also render IR + depth images and run marker-extract (docs/markers.md)",
+        action=argparse.BooleanOptionalAction,
+        default=True,
+        help="render the IR + depth images, run marker-extract and track the simulated props "
+        "as rigid bodies (on; about one more core: --no-markers for the skeletons alone; "
+        "docs/markers.md)",
+    )
+    up.add_argument(
+        "--images-nice",
+        type=int,
+        choices=range(20),
+        metavar="N",
+        help="how much nicer (0..19) the image processes run than the rest (5: on a loaded "
+        "machine the images thin out, the skeletons keep real time; 0 on a machine with "
+        "cores to spare)",
     )
     up.add_argument(
         "--http-port", type=int, default=8083, help="the exporter's viewer and REST API (8083)"

@@ -74,7 +74,10 @@ async def _sub(args: argparse.Namespace) -> int:
             sub.close()
     finally:
         await close_session(session)
-    return 0 if n or not args.count else 1
+    if args.count and not n:
+        print(f"fusionkit sub: no message on {args.keyexpr} in {args.timeout:g} s", file=sys.stderr)
+        return 1
+    return 0
 
 
 async def _get(args: argparse.Namespace) -> int:

@@ -25,10 +25,19 @@ import sys
 import time
 from collections.abc import Mapping, Sequence
 from dataclasses import dataclass
+from functools import partial
 
-from fusionkit.mesh.service import SUPERVISOR_PID_ENV
+from fusionkit.mesh.service import STACKS_SIGNAL, SUPERVISOR_PID_ENV
+from fusionkit.mesh.workers import MAX_WORKER_NICE, lower_process_priority
 
-__all__ = ["SERVICE_MODULES", "ServiceProcess", "Supervisor", "embedded_default"]
+__all__ = [
+    "IMAGES_NICE",
+    "SERVICE_MODULES",
+    "ServiceProcess",
+    "Supervisor",
+    "define_simulated_props",
+    "embedded_default",
+]
 
 #: Mesh services in start order: (service name, module). Only those whose module exists run.
 SERVICE_MODULES: tuple[tuple[str, str], ...] = (
@@ -45,18 +54,30 @@ BACKOFF_START_S = 0.5
 BACKOFF_MAX_S = 30.0
 BACKOFF_RESET_S = 60.0
 STOP_GRACE_S = 10.0
+#: How long a child that outlived the grace has to print its threads' stacks before the kill.
+STACKS_WAIT_S = 1.0
 
 
 @dataclass(frozen=True)
 class ServiceProcess:
-    """One supervised child: ``python -m {module} {args}``."""
+    """One supervised child: ``python -m {module} {args}``, ``nice`` (0..19) nicer than the
+    supervisor against the other children (:func:`~fusionkit.mesh.workers.lower_process_priority`:
+    a higher one yields the CPU to them)."""
 
     name: str
     module: str
     args: tuple[str, ...] = ()
+    nice: int = 0
 
     def argv(self) -> list[str]:
         return [sys.executable, "-m", self.module, *self.args]
+
+
+#: How much nicer than the mesh the image processes (the rendering kinect-capture and
+#: marker-extract) run in the embedded default, and inside them their worker threads than
+#: their event loops (``--worker-nice``: a stop, a query or a clock poll is not kept waiting
+#: by the process's own rendering).
+IMAGES_NICE = 5
 
 
 def available(module: str) -> bool:
@@ -77,14 +98,20 @@ def embedded_default(
     http_port: int = 8083,
     fusionkit_port: int = 8082,
     sensor_port: int = 8081,
-    markers: bool = False,
+    markers: bool = True,
+    images_nice: int = IMAGES_NICE,
 ) -> list[ServiceProcess]:
     """The services of the embedded default, wired for loopback; the exporter serves on
     ``http_port`` (the viewer, REST), ``fusionkit_port`` and ``sensor_port`` (the FusionKit
     WebSockets), on 127.0.0.1. markers: a second kinect-capture of the same rig
     ("kinect-images", instance ``images``) renders the IR + depth images (``--images
-    --no-bodies``) and marker-extract runs on them (about one more core); without it
-    marker-extract is not started."""
+    --no-bodies``) and marker-extract runs on them (about one more core), both
+    ``images_nice`` nicer than the rest (0..19); without it, or when ``only`` leaves
+    marker-extract out, neither is started."""
+    if not 0 <= images_nice <= MAX_WORKER_NICE:
+        raise ValueError(f"images_nice: must be 0..{MAX_WORKER_NICE}, got {images_nice}")
+    # the images are for marker-extract: not rendered when --only leaves it out
+    markers = markers and (not only or "marker-extract" in only)
     seed_ep = f"tcp/127.0.0.1:{port}"
     # with markers a second kinect-capture of the same rig renders the images in a process of
     # its own (the rendering never slows the bodies); both start the rig at the same moment
@@ -129,23 +156,51 @@ def embedded_default(
         unknown = sorted(set(only) - set(known))
         if unknown:
             raise ValueError(f"unknown service(s) {', '.join(unknown)}; known: {', '.join(known)}")
+    # inside the image processes their worker threads yield to their own loops, whatever the
+    # processes' priority against the rest
+    worker_nice = ("--worker-nice", str(IMAGES_NICE))
     procs = []
     for name, module in SERVICE_MODULES:
         if only and name not in only:
             continue
         if name == "marker-extract" and not markers:
-            continue  # it would wait for images that only --markers renders
+            continue  # it would wait for images that only markers on renders
         if not available(module):
             continue
-        procs.append(ServiceProcess(name, module, extra.get(name, peer)))
+        # the images are best effort: where the machine cannot keep up with both, the body
+        # frames (and the skeletons fused from them) keep real time and the images thin out
+        args = extra.get(name, peer)
+        if name == "marker-extract":
+            procs.append(ServiceProcess(name, module, (*args, *worker_nice), images_nice))
+        else:
+            procs.append(ServiceProcess(name, module, args))
         if name == "kinect-capture" and markers:
             images = [a if a != "local" else "images" for a in extra[name]]  # its own instance
-            procs.append(
-                ServiceProcess(
-                    "kinect-images", module, (*images, "--images", "--no-bodies", "--no-truth")
-                )
-            )
+            args = (*images, "--images", "--no-bodies", "--no-truth", *worker_nice)
+            procs.append(ServiceProcess("kinect-images", module, args, images_nice))
     return procs
+
+
+def define_simulated_props(path: os.PathLike | str, people: int) -> list[str]:
+    """The embedded default's rigid bodies: when there is no definitions file at ``path`` yet,
+    write the simulated rig's props (their marker layouts as a maker's drawing gives them,
+    :func:`fusionkit.sim.props.default_props`), as ``fusionkit rigid define`` would from the
+    props held still. Returns the names written ([] when the file exists: a user's own
+    definitions are never replaced)."""
+    from pathlib import Path
+
+    import numpy as np
+
+    from fusionkit.markers.definitions import save_definitions
+    from fusionkit.markers.rigid import RigidBodyDefinition
+    from fusionkit.sim.props import default_props
+
+    target = Path(path)
+    if target.exists():
+        return []
+    defs = [RigidBodyDefinition(p.name, np.array(p.markers)) for p in default_props(people)]
+    save_definitions(target, defs)
+    return [d.name for d in defs]
 
 
 class Supervisor:
@@ -180,6 +235,8 @@ class Supervisor:
                 stdout=asyncio.subprocess.PIPE,
                 stderr=asyncio.subprocess.STDOUT,
                 start_new_session=True,  # Ctrl-C goes to the supervisor, which forwards it
+                # in the child before exec (after its setsid), so every thread inherits it
+                preexec_fn=partial(lower_process_priority, proc.nice) if proc.nice else None,
                 # the child stops by itself if this process dies (mesh.service)
                 env={
                     **(os.environ if self._env is None else self._env),
@@ -199,8 +256,9 @@ class Supervisor:
             self._print(
                 proc.name, f"[exited with code {child.returncode}; restarting in {backoff:.1f} s]"
             )
-            with contextlib.suppress(TimeoutError):
-                await asyncio.wait_for(self._stopping.wait(), backoff)
+            with contextlib.suppress(TimeoutError):  # not wait_for: see mesh.queries
+                async with asyncio.timeout(backoff):
+                    await self._stopping.wait()
             backoff = min(backoff * 2, BACKOFF_MAX_S)
 
     def _signal_all(self, sig: int) -> None:
@@ -245,8 +303,11 @@ class Supervisor:
             still = [n for n, c in self._children.items() if c.returncode is None]
             self._print(
                 "up",
-                f"still running after {STOP_GRACE_S:.0f} s: {', '.join(still) or '-'}; killing",
+                f"still running after {STOP_GRACE_S:.0f} s: {', '.join(still) or '-'}; "
+                "their threads' stacks, then killing",
             )
+            self._signal_all(STACKS_SIGNAL)  # where each was: printed through its pipe
+            await asyncio.sleep(STACKS_WAIT_S)
             self._signal_all(signal.SIGKILL)
             _done, pending = await asyncio.wait(pending, timeout=STOP_GRACE_S)
             for task in pending:  # an output pipe still held open: stop reading it

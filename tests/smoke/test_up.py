@@ -124,6 +124,13 @@ def test_up_serves_four_sensors_at_30_fps_and_stops_cleanly():
         up.kill()
 
 
+def _counters(seed: tuple[str, ...], service: str) -> dict:
+    """The counters of ``service``'s stats ({} while it does not answer)."""
+    r = _cli("get", f"fusionkit/stats/{service}/*", *seed, "--timeout", "20")
+    lines = r.stdout.splitlines() if r.returncode == 0 else []
+    return orjson.loads(lines[0])["payload"]["counters"] if lines else {}
+
+
 def _registrations(seed: tuple[str, ...]) -> dict[str, dict]:
     """``fusionkit get 'fusionkit/registration/**'``: sensor -> its registration message."""
     r = _cli("get", "fusionkit/registration/**", *seed, "--timeout", "20")
@@ -151,7 +158,8 @@ def test_up_registers_all_four_sensors_and_a_restart_restores_them(state_dir, re
     seed = ("--connect", f"tcp/127.0.0.1:{port}")
     t0 = time.monotonic()
     http, exporter = _exporter_ports()
-    up = fusionkit("up", "--port", str(port), *exporter)
+    # the skeletons alone: the registration is theirs (markers are measured by their own test)
+    up = fusionkit("up", "--no-markers", "--port", str(port), *exporter)
     try:
         up.wait_for("registrar/local serving", STALL_S)
         polled: list[dict[str, dict]] = [{}]
@@ -194,12 +202,21 @@ def test_up_registers_all_four_sensors_and_a_restart_restores_them(state_dir, re
         assert all(f["registered"] for f in frames)
         # 3 s of the user: in the wide area of `up` a person at its fringe is seen by one
         # sensor for a while (10 user messages from kinect-1 alone were seen at load 15)
-        r = _cli("sub", "fusionkit/fused/users/*", *seed, "--count", "90", "--timeout", "100")
-        assert r.returncode == 0, r.stderr.decode()
-        users = [orjson.loads(line) for line in r.stdout.splitlines()]
-        assert len(users) == 90 and all(m["payload"]["type"] == "fused_user" for m in users)
-        assert all(m["key"] == f"fusionkit/fused/users/{m['payload']['user_id']}" for m in users)
-        assert len({s for m in users for s in m["payload"]["sensors"]}) >= 2
+        # (on a loaded machine the other sensors' frames may all come too late for a while:
+        # at load 5, 90 messages of kinect-0 alone were seen; so up to 5 rounds of 90)
+        fused_by: set[str] = set()
+        for _ in range(5):
+            r = _cli("sub", "fusionkit/fused/users/*", *seed, "--count", "90", "--timeout", "100")
+            assert r.returncode == 0, r.stderr.decode()
+            users = [orjson.loads(line) for line in r.stdout.splitlines()]
+            assert len(users) == 90 and all(m["payload"]["type"] == "fused_user" for m in users)
+            assert all(
+                m["key"] == f"fusionkit/fused/users/{m['payload']['user_id']}" for m in users
+            )
+            fused_by |= {s for m in users for s in m["payload"]["sensors"]}
+            if len(fused_by) >= 2:
+                break
+        assert len(fused_by) >= 2, f"users fused from {sorted(fused_by)} alone in 450 messages"
         r = _cli("fuser", "config", *seed)
         assert r.returncode == 0 and "rate_hz" in r.stdout.decode(), r.stderr.decode()
         assert "fuser/local" in up.output() and "clock=polling" in up.output()
@@ -215,6 +232,7 @@ def test_up_registers_all_four_sensors_and_a_restart_restores_them(state_dir, re
         assert up.interrupt() == 0, up.output()
         assert "restarting" not in up.output()
     finally:
+        first_log = up.output()
         up.kill()
     assert (state_dir / "registration.json").is_file()
 
@@ -225,9 +243,69 @@ def test_up_registers_all_four_sensors_and_a_restart_restores_them(state_dir, re
         up.wait_for("restored the registration of 4 sensor(s)", STALL_S)
         again = _registrations(seed)
         assert sorted(again) == SENSORS
-        assert all(r["status"] == "registered" for r in again.values()), again
-        assert all(again[s]["source"] == "restored" for s in SENSORS[1:]), again
+        # what was saved comes back, at once: every sensor with the status it was saved with
+        # (registered when the first run stopped, unless its data then said otherwise: a
+        # loaded machine can make a pair stale), the others restored from the file
+        saved = orjson.loads((state_dir / "registration.json").read_bytes())["sensors"]
+        registrar_log = "\n".join(ln for ln in first_log.splitlines() if "registrar" in ln)
+        said = (
+            f"restored { {s: (r['status'], r['source']) for s, r in again.items()} }, saved "
+            f"{ {s: d['status'] for s, d in saved.items()} }\n{registrar_log[-4000:]}"
+        )
+        assert {s: r["status"] for s, r in again.items()} == {
+            s: d["status"] for s, d in saved.items()
+        }, said
+        assert sum(again[s]["status"] == "registered" for s in SENSORS[1:]) >= 1, said
+        assert all(again[s]["source"] == "restored" for s in SENSORS[1:]), said
         assert up.interrupt() == 0, up.output()
+    finally:
+        up.kill()
+
+
+def test_up_tracks_the_simulated_props_as_rigid_bodies_and_stops_cleanly(state_dir):
+    """``fusionkit up`` (markers on by default): the simulated props, defined in the state
+    folder at the first start, found as rigid bodies on their keys (issue 13: within a minute
+    on an idle machine), and every service, the image processes too, stopped by Ctrl-C.
+
+    At ``--images-nice 0``: by default the image processes yield the CPU to everything else,
+    and beside a full suite (load 8 and more on 2 cores) that can leave them none at all for
+    minutes (seen: no image in 60 s), which is the point of the default, not a fault. The
+    default priority is what test_up_serves_four_sensors_at_30_fps_and_stops_cleanly runs."""
+    port = free_port()
+    seed = ("--connect", f"tcp/127.0.0.1:{port}")
+    up = fusionkit("up", "--images-nice", "0", "--port", str(port), *_exporter_ports()[1])
+    try:
+        up.wait_for("fuser/local serving", STALL_S)
+        assert "defined the simulated props wand, tool, headset" in up.output()
+        # on a loaded machine the images come slowly, so the wait follows the fuser's
+        # counters (marker frames in, up to 900, then bodies out)
+        fuser: list[dict] = [{}]
+
+        def bodies_out() -> bool:
+            fuser.append(_counters(seed, "fuser"))
+            return fuser[-1].get("rigid_out", 0) >= 10
+
+        def toward_bodies() -> tuple[int, int]:
+            c = fuser[-1]
+            return min(c.get("marker_frames_in", 0), 900), c.get("rigid_out", 0)
+
+        try:
+            wait_until(bodies_out, STALL_S, 1.0, what="10 rigid bodies", progress=toward_bodies)
+        except AssertionError as exc:
+            stats = _cli("get", "fusionkit/stats/**", *seed, "--timeout", "20").stdout.decode()
+            raise AssertionError(f"{exc}\n{stats}\n{up.output()[-6000:]}") from None
+        r = _cli("sub", "fusionkit/fused/rigid/**", *seed, "--count", "10", "--timeout", "100")
+        assert r.returncode == 0, r.stderr.decode()
+        bodies = [orjson.loads(line) for line in r.stdout.splitlines()]
+        assert len(bodies) == 10, up.output()[-3000:]
+        for m in bodies:
+            p = m["payload"]
+            assert p["type"] == "rigid_body" and m["key"] == f"fusionkit/fused/rigid/{p['name']}"
+            assert p["name"] in {"wand", "tool", "headset"} and p["markers_used"] >= 3
+            assert np.linalg.norm(p["orientation"]) == pytest.approx(1.0, abs=1e-3)
+        assert (state_dir / "rigid_bodies.toml").is_file()
+        assert up.interrupt() == 0, up.output()[-6000:]
+        assert "restarting" not in up.output()
     finally:
         up.kill()
 

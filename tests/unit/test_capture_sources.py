@@ -11,6 +11,7 @@ import pytest
 
 from fusionkit.capture import (
     CapturedFrame,
+    CapturedImages,
     CapturedTruth,
     CaptureSource,
     CaptureSourceError,
@@ -160,6 +161,35 @@ def test_sim_sensor_subset_and_truth_only_when_asked(rig) -> None:
     # The same rig publishes the same frames whichever subset is selected.
     k0 = [e.frame.t_capture_ns for e in frames_of(events, "kinect-0")[:10]]
     assert k0 == [e.frame.t_capture_ns for e in frames_of(with_truth, "kinect-0")[:10]]
+
+
+def test_an_images_only_sim_renders_the_same_people_at_the_same_moments(rig) -> None:
+    """Two instances of one rig, one for the bodies and one for the images (``fusionkit up``):
+    the images-only one runs no tracker and yields no body frame, and its images are the
+    ones the full source renders, frame for frame."""
+    full = take(SimulatedRigSource(rig, start_wall_ns=START, images=True), 300)
+    only = take(
+        SimulatedRigSource(
+            rig, start_wall_ns=START, images=True, bodies=False, publish_truth=False
+        ),
+        60,
+    )
+    assert all(isinstance(e, CapturedImages) for e in only)
+    full_images = [e for e in full if isinstance(e, CapturedImages)][: len(only)]
+    assert len(full_images) == len(only)
+    for a, b in zip(full_images, only, strict=True):
+        assert (a.sensor_id, a.seq, a.t_capture_ns, a.due_ns) == (
+            b.sensor_id,
+            b.seq,
+            b.t_capture_ns,
+            b.due_ns,
+        )
+    for k in (0, len(only) - 1):  # rendered in the same order: the same noise too
+        ir_a, depth_a = full_images[k].render()
+        ir_b, depth_b = only[k].render()
+        assert np.array_equal(ir_a, ir_b) and np.array_equal(depth_a, depth_b)
+    with pytest.raises(ValueError, match="without bodies must yield the images"):
+        SimulatedRigSource(rig, start_wall_ns=START, bodies=False)
 
 
 def test_sim_refuses_unknown_sensors_naming_the_valid_ones(rig) -> None:

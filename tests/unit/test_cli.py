@@ -11,6 +11,7 @@ from fusionkit.cli import main
 from fusionkit.formats.recording import read_recording
 from fusionkit.sim.mocap import MocapPlayer, load_clip
 from fusionkit.skeleton import JOINT_NAMES
+from tests.integration.meshutil import free_port
 
 
 def test_sim_report_writes_json_with_the_paper_figures_and_a_png(tmp_path, capsys):
@@ -72,3 +73,15 @@ def test_mocap_player_plays_the_bundled_clip_without_jumps():
     step = np.linalg.norm(np.diff(frames, axis=0), axis=-1).max()
     assert step < 0.05
     assert frames[:, :, 1].min() > -0.05  # on the floor, not below it
+
+
+def test_sub_that_hears_nothing_says_so_and_fails(capsys):
+    """A real peer session on loopback (no multicast, nobody to hear): `fusionkit sub --count`
+    that gets nothing exits 1 naming the key and the wait, not silently."""
+    port = free_port()
+    rc = main(
+        ["sub", "fusionkit/nothing/here", "--count", "1", "--timeout", "0.5",
+         "--listen", f"tcp/127.0.0.1:{port}", "--no-multicast"]
+    )  # fmt: skip
+    assert rc == 1
+    assert "no message on fusionkit/nothing/here in 0.5 s" in capsys.readouterr().err

@@ -1,5 +1,6 @@
-"""The supervisor's stop path (fusionkit.supervisor): a child that outlives the grace period is
-killed with everything it started, and the supervisor reports it instead of crashing."""
+"""The supervisor's stop path (fusionkit.supervisor): a child that outlives the grace period
+prints where it is, is killed with everything it started, and the supervisor reports it
+instead of crashing."""
 
 from __future__ import annotations
 
@@ -11,10 +12,12 @@ import time
 from fusionkit import supervisor
 from fusionkit.supervisor import ServiceProcess, Supervisor
 
-# A service that ignores Ctrl-C and starts a helper holding its output pipe open.
+# A service that ignores Ctrl-C and starts a helper holding its output pipe open; it prints
+# its stacks on SIGUSR1 as every service does (fusionkit.mesh.service.run_service).
 STUBBORN = """
-import pathlib, signal, subprocess, sys, time
+import faulthandler, pathlib, signal, subprocess, sys, time
 signal.signal(signal.SIGINT, signal.SIG_IGN)
+faulthandler.register(signal.SIGUSR1, all_threads=True)
 helper = subprocess.Popen([sys.executable, "-c", "import time; time.sleep(120)"])
 pathlib.Path(sys.argv[1]).write_text(str(helper.pid))
 print("ready", flush=True)
@@ -56,8 +59,12 @@ def test_a_child_past_the_grace_is_killed_with_its_helpers_and_reported(tmp_path
     code = asyncio.run(run())
     text = out.getvalue()
     assert code == 1, text  # killed, not a clean stop
-    assert "still running after 1 s: stubborn; killing" in text
-    assert "[exited with code -9]" in text
+    assert "still running after 1 s: stubborn; their threads' stacks, then killing" in text
+    # where it was, through its own pipe, before the kill: the sleep on the script's last line
+    where = f'stubborn.py", line {len(STUBBORN.splitlines())} in <module>'
+    assert where in text, text
+    stack = text.index(where)
+    assert stack < text.index("[exited with code -9]"), text
     helper = int(pid_file.read_text())
     deadline = time.monotonic() + 10
     while _alive(helper):

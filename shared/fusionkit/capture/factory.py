@@ -39,6 +39,7 @@ SOURCE_OPTIONS: Mapping[str, tuple[str, ...]] = {
         "sensor_ids",
         "publish_truth",
         "images",
+        "bodies",
         "chunk_s",
         "start_wall_ns",
         "wall_clock",

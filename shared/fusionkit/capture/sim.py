@@ -50,6 +50,7 @@ class SimulatedRigSource(OneStream):
     images: also yield every sensor frame's IR and depth images (:class:`CapturedImages`,
     rendered by :class:`fusionkit.sim.marker_rig.MarkerRigSim` with its default props when
     the event's ``render`` is called: 4-6 ms of CPU each), due with the frame.
+    bodies: yield the body frames (off: an images-only source, whose trackers do not run).
     chunk_s: simulated seconds per simulator step (smaller = less work per ``next()``).
     wall_clock: the host wall clock, int ns (injectable for tests).
 
@@ -68,6 +69,7 @@ class SimulatedRigSource(OneStream):
         sensor_ids: Sequence[str] | None = None,
         publish_truth: bool = True,
         images: bool = False,
+        bodies: bool = True,
         chunk_s: float = 0.1,
         wall_clock: Callable[[], int] = time.time_ns,
     ) -> None:
@@ -87,6 +89,9 @@ class SimulatedRigSource(OneStream):
         self._start_wall_ns = start_wall_ns
         self._publish_truth = bool(publish_truth)
         self._images = bool(images)
+        self._bodies = bool(bodies)
+        if not (self._images or self._bodies):
+            raise ValueError("a sim source without bodies must yield the images")
         self._chunk_s = float(chunk_s)
         self._wall_clock = wall_clock
         self._closed = False
@@ -117,7 +122,7 @@ class SimulatedRigSource(OneStream):
         if self._images:
             from fusionkit.sim.marker_rig import MarkerRigSim
 
-            image_sim: MarkerRigSim | None = MarkerRigSim(self.spec)
+            image_sim: MarkerRigSim | None = MarkerRigSim(self.spec, observe=self._bodies)
         else:
             image_sim, sim = None, RigSimulator(self.spec)
         pending: list[tuple[int, int, CaptureEvent]] = []  # (due, tiebreak, event)
@@ -128,7 +133,9 @@ class SimulatedRigSource(OneStream):
             chunk = marked.sim if marked is not None else sim.step(self._chunk_s)
             for sid in self._ids:
                 sc = chunk.sensors[sid]
-                for frame, arrival in zip(sc.body_frames(), sc.t_arrival_ns, strict=True):
+                bodies = sc.body_frames() if self._bodies else ()
+                arrivals = sc.t_arrival_ns if self._bodies else ()
+                for frame, arrival in zip(bodies, arrivals, strict=True):
                     due = self.to_wall_ns(arrival)
                     frame = replace(frame, t_capture_ns=self.to_wall_ns(frame.t_capture_ns))
                     heapq.heappush(pending, (due, next(order), CapturedFrame(frame, due)))

@@ -78,7 +78,11 @@ async def _collect_replies(
     start(zenoh.handlers.Callback(on_reply, on_done, indirect=False))
     try:
         # Zenoh enforces timeout_s itself; the grace only guards against a lost "done".
-        await asyncio.wait_for(done, timeout_s + _DONE_GRACE_S)
+        # asyncio.timeout, not wait_for: on Python 3.11 wait_for swallows a cancellation that
+        # comes in the loop turn its future completes (CPython gh-86296), which a query that
+        # matches nothing (its "done" at once) hits: a stopping service's task then polled on.
+        async with asyncio.timeout(timeout_s + _DONE_GRACE_S):
+            await done
     except TimeoutError:
         log.warning("%s: no completion from Zenoh within %.1f s", what, timeout_s + _DONE_GRACE_S)
     return list(results)

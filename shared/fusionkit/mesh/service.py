@@ -16,6 +16,10 @@ where ``main(ctx)`` is the service's coroutine. The lifecycle:
    withdrawn and the session closed — also when ``main`` raised.
 
 Exit codes: 0 after a signal or a normal return, 1 when ``main`` or startup failed.
+
+SIGUSR1 (:data:`STACKS_SIGNAL`) prints every thread's stack to stderr without stopping the
+process, even when its event loop is blocked: ``fusionkit up`` asks it of a child that did not
+stop within its grace, before killing it, so the log says where it was.
 """
 
 from __future__ import annotations
@@ -23,6 +27,7 @@ from __future__ import annotations
 import argparse
 import asyncio
 import contextlib
+import faulthandler
 import io
 import logging
 import os
@@ -302,6 +307,10 @@ async def _until_cancelled(task: asyncio.Task, logger: logging.Logger) -> bool:
     return True
 
 
+#: The signal that makes a service print its threads' stacks (faulthandler, C level).
+STACKS_SIGNAL = signal.SIGUSR1
+
+
 def run_service(
     name: str,
     instance: str,
@@ -313,6 +322,7 @@ def run_service(
     """Run one service instance to completion; returns the process exit code."""
     validate_id("service", name)
     validate_id("instance", instance)
+    faulthandler.register(STACKS_SIGNAL, all_threads=True)
     loop_factory: Callable[[], asyncio.AbstractEventLoop] | None
     try:
         import uvloop

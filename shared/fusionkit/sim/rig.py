@@ -151,7 +151,9 @@ class SensorChunk:
 
     seq: (K,) frame numbers; t_true_ns: (K,) true capture times; t_capture_ns: (K,) capture
     times on the node's clock (what the sensor stamps); t_arrival_ns: (K,) true arrival times;
-    output: the tracker's output; truth_world: (K, P, 25, 3) true joints at capture (truth).
+    observed: the tracker's output, None when simulated without observations (see
+    :class:`RigSimulator`; ``output`` then raises); truth_world: (K, P, 25, 3) true joints at
+    capture (truth).
     """
 
     sensor_id: str
@@ -159,8 +161,15 @@ class SensorChunk:
     t_true_ns: np.ndarray
     t_capture_ns: np.ndarray
     t_arrival_ns: np.ndarray
-    output: TrackerOutput
+    observed: TrackerOutput | None
     truth_world: np.ndarray
+
+    @property
+    def output(self) -> TrackerOutput:
+        """The tracker's output (ValueError for a chunk simulated without observations)."""
+        if self.observed is None:
+            raise ValueError(f"{self.sensor_id}: this chunk was simulated without observations")
+        return self.observed
 
     def body_frames(self) -> list[BodyFrame]:
         return [
@@ -188,10 +197,16 @@ class SimChunk:
 
 
 class RigSimulator:
-    """Runs a :class:`RigSpec` chunk after chunk; the same seed gives the same output."""
+    """Runs a :class:`RigSpec` chunk after chunk; the same seed gives the same output.
 
-    def __init__(self, spec: RigSpec):
+    observe: run each sensor's tracker (its body frames). Off, a chunk has the people, the
+    sensors' frame times and the truth at those times, and no body frames: what an images-only
+    source needs, without the trackers' work (the people and the frame times are the same
+    either way: each tracker draws from a random stream of its own)."""
+
+    def __init__(self, spec: RigSpec, observe: bool = True):
         self.spec = spec
+        self.observe = observe
         root = np.random.SeedSequence(spec.seed)
         people_seq, sensor_seq, delay_seq = root.spawn(3)
         self._motions = [
@@ -272,7 +287,7 @@ class RigSimulator:
             self._next_frame[i] = k
             t_true = self._frame_true_ns(i, ks)
             truth = _interp(t_i, W_i, t_true)
-            out = tracker.observe(truth)
+            out = tracker.observe(truth) if self.observe else None
             arrival = t_true + spec.delivery.sample_ns(self._delay_rng, len(t_true))
             sensors[s.sensor_id] = SensorChunk(
                 s.sensor_id, ks, t_true, s.clock.local_ns(t_true), arrival, out, truth
