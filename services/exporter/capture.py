@@ -247,8 +247,9 @@ class CaptureOutput:
 
     async def _flush_loop(self) -> None:
         while not self._closing.is_set():
-            with contextlib.suppress(TimeoutError):
-                await asyncio.wait_for(self._closing.wait(), self.flush_interval_s)
+            with contextlib.suppress(TimeoutError):  # not wait_for: see fusionkit.mesh.queries
+                async with asyncio.timeout(self.flush_interval_s):
+                    await self._closing.wait()
             async with self._lock:
                 if self._active is not None:
                     await self._write(self._active)

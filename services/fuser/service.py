@@ -9,6 +9,7 @@ import math
 import os
 import time
 import typing
+from collections import deque
 from collections.abc import Callable, Mapping
 from dataclasses import dataclass
 from functools import partial
@@ -47,6 +48,8 @@ from fusionkit.skeleton import JOINT_COUNT
 from fusionkit_services.fuser.markers import MarkerStage, default_rigid_file
 
 SERVICE = "fuser"
+#: Ticks over which the least mesh - loop clock offset is taken (FuserService.output).
+OFFSET_TICKS = 30
 HOST_CLOCK = "host"
 #: Rated frames buffered while a tick runs: over 2 s of 4 sensors at 30 fps.
 FRAME_BUFFER = 256
@@ -312,12 +315,12 @@ class FuserService:
 
     # -- output -----------------------------------------------------------------------------
 
-    def tick(self, loop_now: float, late_ns: int = 0) -> None:
-        """Fuse at the tick's mesh time minus the delay and publish. late_ns: how long after
-        its due time the tick runs (a busy loop): the tick is fused at its due time, so the
-        fused times keep the schedule's steps, as offline (`in_arrival_order`)."""
+    def tick(self, loop_now: float, t_tick_ns: int) -> None:
+        """Fuse at the tick's mesh time ``t_tick_ns`` (when it was due, however late it runs)
+        minus the delay, and publish: the fused times keep the schedule's steps, as offline
+        (`in_arrival_order`)."""
         settings = self.fuser.settings
-        t_fuse = fuse_time_ns(self.now_ns() - max(late_ns, 0), settings.delay_s)
+        t_fuse = fuse_time_ns(t_tick_ns, settings.delay_s)
         t0 = time.perf_counter_ns()
         try:
             frame = self.fuser.fuse(t_fuse)
@@ -383,6 +386,11 @@ class FuserService:
             return round(loop.time() * 1e9)
 
         schedule = TickSchedule(self.fuser.settings.rate_hz, loop_ns())
+        # mesh - loop clock offsets of the last ticks: their least is the one read without
+        # the process being preempted between the two reads (on a loaded machine a 5 ms
+        # preemption there moved one fused time off the schedule's steps); a change of the
+        # mesh clock's offset is followed within OFFSET_TICKS ticks (at once when it falls)
+        offsets: deque[int] = deque(maxlen=OFFSET_TICKS)
         while True:
             schedule.set_rate(self.fuser.settings.rate_hz)
             tick = schedule.poll(loop_ns())
@@ -391,7 +399,9 @@ class FuserService:
                 continue
             if tick.missed:
                 self.ctx.stats.count("ticks_missed", tick.missed)
-            self.tick(loop.time(), loop_ns() - tick.due_ns)
+            at_loop = loop_ns()
+            offsets.append(self.now_ns() - at_loop)
+            self.tick(loop.time(), tick.due_ns + min(offsets))
             await asyncio.sleep(0)  # frames get their turn even when a tick was late
 
     async def report(self) -> None:

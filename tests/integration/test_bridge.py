@@ -462,6 +462,28 @@ def test_aget_with_no_queryable_returns_empty_without_waiting(mesh_pair: MeshPai
     assert elapsed < QUERY_TIMEOUT_S / 2
 
 
+def test_a_query_cancelled_as_it_completes_is_cancelled(mesh_pair: MeshPair):
+    """A query that matches nothing completes at once; a task cancelled in that very loop turn
+    (a stopping service's clock poll, once the clock host is gone) must end cancelled, not
+    return the empty reply set and poll on: with ``asyncio.wait_for`` Python 3.11 swallowed
+    the cancellation (CPython gh-86296), and the service hung at its stop."""
+
+    async def main():
+        async with mesh_pair.open() as (_, sb):
+            outcomes = []
+            for _ in range(20):  # the race is deterministic here; a few rounds for certainty
+                task = asyncio.ensure_future(aget(sb, f"{P}/nobody/home", timeout_s=5))
+                await asyncio.sleep(0)  # the task issues the query: its "done" is queued
+                task.cancel()  # in the turn that delivers the "done"
+                try:
+                    outcomes.append(await task)
+                except asyncio.CancelledError:
+                    outcomes.append("cancelled")
+            return outcomes
+
+    assert asyncio.run(main()) == ["cancelled"] * 20
+
+
 def test_aget_rejects_a_bad_selector_by_name(mesh_pair: MeshPair):
     async def main():
         async with mesh_pair.open() as (sa, _):

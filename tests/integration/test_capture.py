@@ -13,6 +13,7 @@ from functools import partial
 
 import numpy as np
 import pytest
+from zenoh import CongestionControl
 
 from fusionkit.mesh.bridge import AsyncSubscriber, aget
 from fusionkit.mesh.keys import KeySpace
@@ -236,9 +237,13 @@ def test_malformed_messages_are_counted_and_dropped_while_good_ones_flow():
                 what="good frames",
                 progress=lambda: len(received),
             )
+            # sent blocking: a loaded machine's full queue would drop a put (Zenoh's default
+            # congestion control), and the test counts every bad message
             for p in bad_payloads:
-                session.put(KEYS.sensor_bodies("kinect-0"), p)
-                session.put(KEYS.sensor_bodies("rogue"), p)
+                for sensor in ("kinect-0", "rogue"):
+                    session.put(
+                        KEYS.sensor_bodies(sensor), p, congestion_control=CongestionControl.BLOCK
+                    )
             n_before = len(received)
 
             counted = [0]  # decode_errors of the last snapshot: the progress of the wait

@@ -346,8 +346,11 @@ def test_a_slow_stream_client_does_not_delay_a_fast_one(mesh):
             return alone, beside, n_dropped
 
     (alone, n_alone), (beside, n_beside), dropped = run(watch())
-    # while the slow client is stuck, the fast one keeps getting the frames as they come ...
-    assert len(beside) >= 0.8 * n_beside, (len(beside), n_beside)
+    # while the slow client is stuck, the fast one keeps getting the frames as they come (as
+    # large a share of them as it got alone: a loaded machine that holds the test's reader
+    # drops some of the fast client's frames too, alone or not) ...
+    share_alone, share_beside = len(alone) / n_alone, len(beside) / n_beside
+    assert share_beside >= 0.8 * min(share_alone, 1.0), (len(beside), n_beside, len(alone), n_alone)
     # ... as soon as it did alone (the floor measured in the same run; a loaded machine moves
     # both)
     med_alone, med_beside = np.median(alone) / 1e6, np.median(beside) / 1e6

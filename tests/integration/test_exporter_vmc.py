@@ -107,11 +107,13 @@ def test_bundles_arrive_at_the_output_rate(t_pose_stream):
     assert len(stamps) == stats["frames_sent"]  # loopback: every frame's bundles arrived
     assert (np.diff(stamps) > 0).all()  # each once, in order
     assert stats["frames_sent"] + stats["frames_dropped"] == stats["frames_offered"]
-    # sent as the frames came, spread over the feed (not held back and sent in a burst): the
-    # rate by the sender's own stamps is the frames it sent over the feed's measured duration,
-    # give or take a frame period at each end
-    send_rate = (len(stamps) - 1) / (stamps[-1] - stamps[0])
-    assert send_rate == pytest.approx(stats["frames_sent"] / fed, rel=0.1, abs=2.0 / fed)
+    # sent as the frames came, spread over the feed (not held back and sent in a burst). On a
+    # loaded machine the loop may be held for a while, and the latest-frame slot then drops
+    # the frames it missed instead of sending them late in a burst: so the sends span most of
+    # the feed, and no faster than the frames were offered (give or take a frame at each end)
+    span = stamps[-1] - stamps[0]
+    assert span >= 0.5 * fed, f"{len(stamps)} frames sent within {span:.2f} s of a {fed:.2f} s feed"
+    assert (len(stamps) - 1) / span <= RATE_HZ * (1.0 + 2.0 / len(stamps)) * 1.1
 
 
 def test_every_frame_has_ok_time_root_and_every_bone_once(t_pose_stream):

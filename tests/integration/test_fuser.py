@@ -449,7 +449,20 @@ def test_malformed_input_is_counted_and_dropped_and_fusing_goes_on(feed):
             )
             regs = Registrations(session)
             regs.put(*(registration(feed.rig, s) for s in SENSORS))
-            await Player(session, feed).play(seconds=1.5)
+            # fusing goes on: played until 40 frames with users came (by their progress, not
+            # a fixed play time, which a loaded machine may spend with no frame fused)
+            player = Player(session, feed)
+            playing = asyncio.ensure_future(player.play())
+            try:
+                await async_wait_until(
+                    lambda: len(watch.with_users()) >= 40,
+                    10,
+                    progress=_frames_growing(watch),
+                    what="40 fused frames with users after the malformed input",
+                )
+            finally:
+                playing.cancel()
+                player.close()
             counters = await _counters(session)
             frames = [m for _, m in watch.frames]
             reg.close()
@@ -461,8 +474,8 @@ def test_malformed_input_is_counted_and_dropped_and_fusing_goes_on(feed):
     counters, frames = asyncio.run(run())
     assert counters["decode_errors"] == len(bad_frames) + 2  # frames, a registration, a config
     assert counters["config_errors"] == 1 and counters["config_changes"] == 1
-    assert counters["frames_in"] > 100 and counters.get("frames_refused", 0) == 0
-    assert len(frames) > 40 and any(m.users for m in frames)
+    assert counters["frames_in"] > 40 and counters.get("frames_refused", 0) == 0
+    assert sum(1 for m in frames if m.users) >= 40
 
 
 async def _counters_at_least(session, name: str, n: int) -> bool:
@@ -488,7 +501,14 @@ def test_a_registration_update_takes_effect_at_the_next_frames_without_a_gap(fee
             )
             playing = asyncio.ensure_future(player.play())
             try:
-                await async_wait_until(lambda: len(watch.with_users()) >= 30, 10)
+                # 60 frames with users first: two seconds of this machine's own tick jitter
+                # to judge the ticks around the updates by
+                await async_wait_until(
+                    lambda: len(watch.with_users()) >= 60,
+                    10,
+                    progress=_frames_growing(watch),
+                    what="60 fused frames with users",
+                )
                 out["t_k2"] = time.time_ns()
                 regs.put(registration(rig, "kinect-2", revision=2))
                 await async_wait_until(
@@ -521,11 +541,17 @@ def test_a_registration_update_takes_effect_at_the_next_frames_without_a_gap(fee
     out = asyncio.run(run())
     frames = [m for t, m in out["frames"] if t >= out["t_k2"] - 1_000_000_000]
     _assert_no_gap(frames, "around the updates")
-    arrivals = np.array([t for t, m in out["frames"] if t >= out["t_k2"] - 1_000_000_000])
+    # the ticks from the first update on, against the largest gap of the run before it
+    # (after its first 10 frames: the mesh's start is not the steady state)
+    arrivals = np.array([t for t, m in out["frames"] if t >= out["t_k2"]])
     bound = _jitter_bound_ns(
-        [t for t, m in out["frames"] if t < out["t_k2"] - 1_000_000_000], 3, DEFAULTS.rate_hz
+        [t for t, m in out["frames"][10:] if t < out["t_k2"]], 3, DEFAULTS.rate_hz
     )
-    assert np.diff(arrivals).max() < bound, "a tick came late around an update"
+    gaps = np.diff(arrivals)
+    assert gaps.max() < bound, (
+        f"a tick came {gaps.max() / 1e6:.0f} ms after the one before it around an update "
+        f"(bound {bound / 1e6:.0f} ms: twice the largest gap before the updates, at least 3 ticks)"
+    )
 
     def sensors(ms):
         return {s for m in ms for u in m.users for s in u.sensors}

@@ -23,7 +23,13 @@ import numpy as np
 
 from fusionkit.skeleton import JOINT_COUNT, PARENTS, ROOT, TOPOLOGICAL_ORDER
 
-__all__ = ["ERROR_FLOOR_CM", "fuse_bone_model", "fuse_joint_model", "fuse_vectors"]
+__all__ = [
+    "ERROR_FLOOR_CM",
+    "fuse_bone_model",
+    "fuse_joint_model",
+    "fuse_vectors",
+    "kept_vectors",
+]
 
 #: Predicted errors are floored here before inverting them (no sensor is perfect).
 ERROR_FLOOR_CM = 0.5
@@ -79,6 +85,48 @@ def _fused_error(e: np.ndarray, keep: np.ndarray) -> np.ndarray:
     return np.where(inv > 0, 1.0 / np.sqrt(np.maximum(inv, 1e-300)), np.nan)
 
 
+def kept_vectors(
+    V: np.ndarray,
+    e: np.ndarray,
+    valid: np.ndarray,
+    approach: str,
+    *,
+    power: float = 2.0,
+    error_factor: float = 2.0,
+    min_distance_m: float = 0.03,
+) -> np.ndarray:
+    """Which of V (S, K, 3), with predicted errors e (S, K) cm, valid (S, K), an approach
+    fuses: (S, K) bool. best: the lowest predicted error; weighted: every valid one; outlier:
+    those within error_factor x the median predicted error (the best stays), then those no
+    farther from the weighted middle than the average (at least min_distance_m; the nearest
+    stays)."""
+    any_valid = np.any(valid, axis=0)
+    best = np.argmin(np.where(valid, e, np.inf), axis=0)
+    cols = np.arange(V.shape[1])
+    if approach == "best":
+        keep = np.zeros_like(valid)
+        keep[best, cols] = any_valid
+        return keep
+    if approach != "outlier":
+        return valid
+    # 1) predicted errors: leave out those above factor x the median of the valid ones
+    keep = valid
+    if valid.any():
+        med = np.nanmedian(np.where(valid, e, np.nan), axis=0)
+        keep = valid & (e <= error_factor * np.nan_to_num(med, nan=np.inf))
+        keep[best, cols] |= any_valid  # the best stays
+    # 2) positions: leave out those farther from the weighted middle than the average
+    M, _ = _weighted(V, e, keep, power)
+    d = np.linalg.norm(V - M[None], axis=-1)
+    nk = np.maximum(keep.sum(0), 1)
+    avg = np.where(keep, d, 0.0).sum(0) / nk
+    near = keep & (d <= np.maximum(avg, min_distance_m))
+    # the nearest kept one stays, so a K never loses every vector here
+    nearest = np.argmin(np.where(keep, d, np.inf), axis=0)
+    near[nearest, cols] |= any_valid
+    return near
+
+
 def fuse_vectors(
     V: np.ndarray,
     e: np.ndarray,
@@ -97,31 +145,22 @@ def fuse_vectors(
     # np.any (not valid.any) for its array result type: numpy's stubs type a method reduction
     # over one axis as a scalar or an array
     any_valid = np.any(valid, axis=0)
-    masked = np.where(valid, e, np.inf)
-    best = np.argmin(masked, axis=0)
-    cols = np.arange(V.shape[1])
     if approach == "best":
+        best = np.argmin(np.where(valid, e, np.inf), axis=0)
+        cols = np.arange(V.shape[1])
         F = V[best, cols]
         fe = np.where(any_valid, e[best, cols], np.nan)
         n = any_valid.astype(np.int64)
     else:
-        keep = valid
-        if approach == "outlier":
-            # 1) predicted errors: leave out those above factor x the median of the valid ones
-            med = np.nanmedian(np.where(valid, e, np.nan), axis=0) if valid.any() else None
-            if med is not None:
-                keep = valid & (e <= error_factor * np.nan_to_num(med, nan=np.inf))
-                keep[best, cols] |= any_valid  # the best stays
-            # 2) positions: leave out those farther from the weighted middle than the average
-            M, _ = _weighted(V, e, keep, power)
-            d = np.linalg.norm(V - M[None], axis=-1)
-            nk = np.maximum(keep.sum(0), 1)
-            avg = np.where(keep, d, 0.0).sum(0) / nk
-            near = keep & (d <= np.maximum(avg, min_distance_m))
-            # the nearest kept one stays, so a K never loses every vector here
-            nearest = np.argmin(np.where(keep, d, np.inf), axis=0)
-            near[nearest, cols] |= any_valid
-            keep = near
+        keep = kept_vectors(
+            V,
+            e,
+            valid,
+            approach,
+            power=power,
+            error_factor=error_factor,
+            min_distance_m=min_distance_m,
+        )
         F, _ = _weighted(V, e, keep, power)
         fe = _fused_error(e, keep)
         n = keep.sum(0)

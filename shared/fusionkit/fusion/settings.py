@@ -156,7 +156,7 @@ class FuserSettings:
         KINECT_V2_DEPTH_BIAS_M, "depth bias toward the camera: trunk, girdle, limbs", "m"
     )
     marker_match_threshold_m: float = setting(
-        0.03, "markers: the same marker across sensors and frames", "m"
+        0.04, "markers: the same marker across sensors and frames", "m"
     )
     marker_timeout_s: float = setting(0.5, "markers: an unseen marker keeps its id this long", "s")
     rigid_threshold_m: float = setting(0.015, "rigid bodies: a connection matches within this", "m")
