@@ -195,6 +195,9 @@ class RegistrarService:
         self._newest_at: float = 0.0  # the loop's time when the newest frame was taken
         self._save_failing = False
         self._publishing = asyncio.Lock()
+        # what commands changed, published after their replies (publish_requested)
+        self._unpublished: set[str] = set()
+        self._publish_wanted = asyncio.Event()
         self.solve_ms_max = 0
         ctx.stats.gauge("solve_ms_max", lambda: self.solve_ms_max)
         # how the user modes matched the unregistered pairs' frames (registration.state)
@@ -359,6 +362,20 @@ class RegistrarService:
         async with self._publishing:
             await self._publish(sensors)
 
+    def publish_soon(self, sensors: Iterable[str]) -> None:
+        """Have :meth:`publish_requested` put ``sensors`` and the state (coalesced: a burst of
+        commands is one publish of all they changed)."""
+        self._unpublished.update(sensors)
+        self._publish_wanted.set()
+
+    async def publish_requested(self) -> None:
+        """Publish what :meth:`publish_soon` was given, one publish at a time."""
+        while True:
+            await self._publish_wanted.wait()
+            self._publish_wanted.clear()
+            sensors, self._unpublished = self._unpublished, set()
+            await self.publish(sorted(sensors))
+
     async def _publish(self, sensors: Iterable[str]) -> None:
         messages = self.messages()
         state = self.state(messages).encode()
@@ -409,7 +426,11 @@ class RegistrarService:
         raise ValueError(f"command: {cmd.command!r} is not handled")  # the schema forbids it
 
     async def answer_command(self, q: QueryRequest) -> list[tuple[str, bytes]]:
-        """Apply a ``RegistrationCommandMsg``; a bad one raises (the querier gets reply_err)."""
+        """Apply a ``RegistrationCommandMsg``, save, and reply with the state after it; a bad
+        one raises (the querier gets reply_err). The changed registrations are published
+        after the reply: a put blocked by a slow subscriber never holds the reply past the
+        querier's timeout (issue 17: an applied unfreeze printed "refused: Timeout"); a query
+        of the registrations answers from the registrar's state at once."""
         if not q.payload:
             raise ValueError("empty query: the payload must be a RegistrationCommandMsg")
         cmd = RegistrationCommandMsg.decode(q.payload)
@@ -421,8 +442,8 @@ class RegistrarService:
             f" {cmd.sensor}" if cmd.sensor else "",
             f"changed {', '.join(changed)}" if changed else "nothing changed",
         )
-        await self.publish(changed)
         self.save()
+        self.publish_soon(changed)
         return [(self.ctx.keys.registrar_command(), self.state().encode())]
 
     # -- the loops --------------------------------------------------------------------------
@@ -520,6 +541,7 @@ async def main(ctx: ServiceContext, cfg: RegistrarConfig) -> None:
     ctx.queryable(ctx.keys.registrar_command(), svc.answer_command)
     ctx.on_close(svc.save)  # once more on the way out
     ctx.spawn(svc.solve_periodically(), "solve")
+    ctx.spawn(svc.publish_requested(), "publish")
     methods = parse_methods(cfg.methods)
     ctx.spawn(
         consume_markers(ctx, svc.registrar, marker_sub, methods, cfg.method, svc.heard), "markers"

@@ -193,12 +193,26 @@ def registration_table(state: RegistrationStateMsg) -> list[str]:
     return lines
 
 
+#: The error payload of the reply Zenoh gives a query that timed out.
+ZENOH_TIMEOUT = "Timeout"
+
+
 def _print_states(replies, what: str, as_json: bool) -> int:
     """Print each registrar's state (or its refusal); the exit code."""
     from fusionkit.mesh.messages import MessageError, RegistrationStateMsg
 
     shown = refused = 0
     for r in replies:
+        if not r.ok and r.error == ZENOH_TIMEOUT:
+            # Zenoh's own reply when the answer did not come in time: not the registrar's
+            print(
+                f"fusionkit registration {what}: no answer within the timeout; the command may "
+                "still have been applied: see `fusionkit registration show` (--timeout to wait "
+                "longer)",
+                file=sys.stderr,
+            )
+            refused += 1
+            continue
         if not r.ok:
             print(f"fusionkit registration {what}: refused: {r.error}", file=sys.stderr)
             refused += 1

@@ -13,6 +13,7 @@ import asyncio
 import dataclasses
 import logging
 import threading
+import time
 from functools import partial
 
 import numpy as np
@@ -700,3 +701,33 @@ def test_cli_show_set_reset_and_refusals(feed, tmp_path, capsys):
     # nobody answers any more
     assert cli(["registration", "show", "--connect", bg.seed, "--timeout", "0.5"]) == 1
     assert "no registrar answered" in capsys.readouterr().err
+
+
+def test_cli_says_an_unanswered_command_may_have_been_applied_not_that_it_was_refused(capsys):
+    """A registrar that answers after the CLI's timeout: Zenoh's own "Timeout" reply is not
+    the registrar's refusal (issue 17: an applied unfreeze printed "refused: Timeout")."""
+    import zenoh
+
+    from fusionkit.cli import main as cli
+    from fusionkit.mesh.session import zenoh_config
+
+    pair = loopback_pair()
+    session = zenoh.open(zenoh_config(pair.a))
+    answered = threading.Event()
+
+    def slow(query) -> None:  # Zenoh's thread: held past the querier's timeout
+        time.sleep(2.0)
+        query.reply(KEYS.registrar_command(), b"{}")
+        answered.set()
+
+    queryable = session.declare_queryable(KEYS.registrar_command(), slow)
+    try:
+        seed = pair.a.listen[0]
+        assert cli(["registration", "unfreeze", "--connect", seed, "--timeout", "0.5"]) == 1
+        err = capsys.readouterr().err
+        assert "no answer within the timeout" in err and "may still have been applied" in err
+        assert "refused" not in err
+        assert answered.wait(30)
+    finally:
+        queryable.undeclare()
+        session.close()
