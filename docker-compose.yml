@@ -174,6 +174,23 @@ services:
     depends_on:
       - mesh-clock
 
+  # A warm standby fuser (`docker compose --profile standby up`; docs/mesh.md, "Standby
+  # fuser"): it fuses the same inputs and publishes nothing while the fuser above lives (the
+  # oldest live fuser is the active one), and takes over within a tick of its death with the
+  # same user ids. Run it on another machine for a mesh without a single point of failure.
+  fuser-standby:
+    <<: *fusionkit-service
+    profiles: ["standby"]
+    command: ["python", "-m", "fusionkit_services.fuser", "--no-clock", "--instance", "standby"]
+    environment:
+      <<: *mesh-env
+      FUSIONKIT_STATE_DIR: /var/lib/fusionkit
+    volumes:
+      - ./deploy/zenoh/peer.json5:/etc/fusionkit/zenoh.json5:ro
+      - fuser-standby-state:/var/lib/fusionkit
+    depends_on:
+      - mesh-clock
+
   # The fused output for non-Zenoh clients (docs/exporter.md): the viewer, GET /frame and the
   # REST API /api/v1 on 8083, the original FusionKit's WebSockets on 82 (fused) and 81 (per
   # sensor). Inside the container it listens on every interface (--bind 0.0.0.0: the
@@ -196,6 +213,7 @@ services:
 
 volumes:
   registrar-state:
-  fuser-state:                        # the fuser's rigid-body definitions
+  fuser-state:                        # the fuser's rigid-body definitions, its user-id block
+  fuser-standby-state:                # the same, of the standby fuser
   error-predict-state:                # the model of error-predict's last accepted swap
   exporter-captures:                  # the exporter's captures

@@ -11,7 +11,7 @@
 # on the hub's own LAN address instead. They share the host's ports, so each one gets a port
 # of its own: 7447 is the seed; the others take the next ones (7448 the simulated rig,
 # 7449 error-predict, 7450 the registrar, 7451 the fuser, 7452 the exporter, 7453
-# marker-extract; open 7447-7457/tcp on the hub).
+# marker-extract, 7454 a standby fuser; open 7447-7457/tcp on the hub).
 # Camera PCs need only 7447/tcp open.
 #
 # Paths in an overlay are relative to the project directory (the first file's), so this file
@@ -85,6 +85,16 @@ services:
       - mesh-clock
     environment:
       FUSIONKIT_LISTEN: tcp/${FUSIONKIT_HUB:?set FUSIONKIT_HUB to this hub machine's IP address on the network the camera PCs reach}:7451
+      FUSIONKIT_CONNECT: tcp/${FUSIONKIT_HUB:?set FUSIONKIT_HUB to this hub machine's IP address on the network the camera PCs reach}:7447
+
+  # The standby fuser (--profile standby), when it runs on the hub too; on a machine of its
+  # own it needs only the seed's address (docs/mesh.md, "Standby fuser").
+  fuser-standby:
+    network_mode: host
+    depends_on:
+      - mesh-clock
+    environment:
+      FUSIONKIT_LISTEN: tcp/${FUSIONKIT_HUB:?set FUSIONKIT_HUB to this hub machine's IP address on the network the camera PCs reach}:7454
       FUSIONKIT_CONNECT: tcp/${FUSIONKIT_HUB:?set FUSIONKIT_HUB to this hub machine's IP address on the network the camera PCs reach}:7447
 
   # The exporter on the hub's own ports (host networking: docker-compose.yml's port mappings

@@ -101,6 +101,8 @@ class MarkerStage:
         self._body_seen: dict[str, float] = {}
         self._markers_payload: bytes | None = None
         self._timeout_s = max(settings.marker_timeout_s, 0.5)
+        #: False while the fuser is a standby: fused, nothing published or answered
+        self.publishing = True
         ctx.on_close(self.close)
         ctx.stats.gauge("markers_tracked", lambda: self.markers.tracked)
         ctx.stats.gauge("marker_candidates_dropped", lambda: self.markers.dropped)
@@ -109,11 +111,18 @@ class MarkerStage:
             self.log.info("rigid bodies from %s: %s", path, ", ".join(b.name for b in defs))
 
     def close(self) -> None:
+        self.withdraw()
+        if self._defs_pub is not None:
+            self._defs_pub.close()
+
+    def withdraw(self) -> None:
+        """Withdraw every body's latched key (the fuser closes, or steps down to standby)."""
         for pub in self._body_pubs.values():
             pub.close()
         self._body_pubs.clear()
-        if self._defs_pub is not None:
-            self._defs_pub.close()
+        self._body_payloads.clear()
+        self._body_seen.clear()
+        self._markers_payload = None
 
     def start(self, sensor_filter: str) -> None:
         """Declare on the mesh: the candidates' subscriber (its task spawned), the latched
@@ -164,9 +173,12 @@ class MarkerStage:
     # -- output -----------------------------------------------------------------------------
 
     def tick(self, t_fuse: int, seq: int, t_published_ns: int, loop_now: float) -> None:
-        """Fuse the markers at t_fuse, find the bodies, publish."""
+        """Fuse the markers at t_fuse, find the bodies, publish (not while a standby: the
+        tracks are kept warm only)."""
         fused = self.markers.fuse(t_fuse)
         poses = self.rigid.solve(fused.ids, fused.positions, fused.errors_cm)
+        if not self.publishing:
+            return
         msg = FusedMarkersMsg(
             t_ns=int(t_fuse),
             seq=int(seq),
@@ -270,7 +282,7 @@ class MarkerStage:
         return [(self.ctx.keys.rigid_definitions(), self.definitions_message().encode())]
 
     async def answer_markers(self, _q: QueryRequest) -> list[tuple[str, bytes]]:
-        if self._markers_payload is None:
+        if self._markers_payload is None or not self.publishing:
             return []
         return [(self.ctx.keys.fused_markers(), self._markers_payload)]
 

@@ -45,6 +45,8 @@ from fusionkit.mesh.service import ServiceContext
 from fusionkit.pipeline.placement import usable_transform
 from fusionkit.pipeline.schedule import TickSchedule, fuse_time_ns
 from fusionkit.skeleton import JOINT_COUNT
+from fusionkit_services.fuser.election import FuserElection
+from fusionkit_services.fuser.identity import UserIdReservation, ids_file
 from fusionkit_services.fuser.markers import MarkerStage, default_rigid_file
 
 SERVICE = "fuser"
@@ -139,11 +141,11 @@ def registration_transform(msg: RegistrationMsg) -> RigidTransform | None:
 
 
 def to_message(
-    frame: FusedFrame, settings: FuserSettings, t_published_ns: int
+    frame: FusedFrame, settings: FuserSettings, t_published_ns: int, epoch_ns: int = 0
 ) -> tuple[FusedFrameMsg, tuple[FusedUserMsg, ...]]:
     """The core's fused frame as the wire's frame and per-user messages
     (fusionkit.mesh.messages.fused_messages, the one converter)."""
-    return fused_messages(frame, settings, t_published_ns)
+    return fused_messages(frame, settings, t_published_ns, epoch_ns)
 
 
 def _changes(old: dict, new: dict, at: str = "") -> list[str]:
@@ -172,10 +174,25 @@ class Limited:
 class FuserService:
     """The core on the event loop, its publishers, queryables and schedule."""
 
-    def __init__(self, ctx: ServiceContext, cfg: FuserConfig, now_ns: Callable[[], int]):
+    def __init__(
+        self,
+        ctx: ServiceContext,
+        cfg: FuserConfig,
+        now_ns: Callable[[], int],
+        election: FuserElection | None = None,
+    ):
+        """election: this fuser's part in choosing the one that publishes (main's; None: a
+        fuser on its own, always active)."""
         self.ctx, self.cfg = ctx, cfg
         self.now_ns = now_ns
-        self.fuser = Fuser(cfg.settings())
+        # user ids never reused across restarts, and an epoch that says a restart happened
+        self.ids = UserIdReservation.start(ids_file(ctx.instance), ctx.log)
+        self.epoch_ns = election.epoch_ns if election else max(int(now_ns()), 0)
+        self.fuser = Fuser(cfg.settings(), first_user_id=self.ids.first_id)
+        # the oldest live fuser publishes, the others are warm standbys (election.py)
+        self.election = election
+        self.active = False  # the role at the last tick
+        ctx.stats.gauge("active", lambda: int(self.active))
         path = Path(cfg.rigid_file) if cfg.rigid_file else default_rigid_file()
         self.markers = MarkerStage(ctx, cfg.settings(), path)
         self.frame_pub = ctx.publisher(ctx.keys.fused_frame())
@@ -202,6 +219,44 @@ class FuserService:
         for pub in self._user_pubs.values():
             pub.close()
         self._user_pubs.clear()
+        self._user_payloads.clear()
+        self._user_seen.clear()
+        self._frame_payload = None
+
+    def _take_role(self, active: bool) -> None:
+        """Become the active fuser (publish from this tick on) or a standby (withdraw every
+        fused key: the active one publishes them)."""
+        if active == self.active:
+            return
+        self.active = active
+        e = self.election
+        others = [k for k in e.candidates() if k != e.key] if e else []
+        if active:
+            self.ctx.stats.count("became_active")
+            self.ctx.log.info("active: publishing the fused output (standbys: %d)", len(others))
+        else:
+            self._close_publishers()
+            self.markers.withdraw()
+            self.ctx.log.info("standby: %s is active; fusing without publishing", others[0])
+        self.markers.publishing = active
+
+    async def follow_active(self, sub: AsyncSubscriber) -> None:
+        """While a standby: the active fuser's frames give their users' ids to this fuser's
+        tracks (``Fuser.adopt_ids``), so a takeover keeps them."""
+        async for r in sub:
+            if self.active:
+                continue  # its own frames: not even decoded
+            try:
+                msg = FusedFrameMsg.decode(r.payload)
+            except MessageError as exc:
+                self.ctx.stats.count("decode_errors")
+                self._refused("refused a fused frame on %s: %s", r.key, exc)
+                continue
+            if msg.epoch_ns == self.epoch_ns:
+                continue  # a frame of its own from before it stepped down
+            changed = self.fuser.adopt_ids(msg.t_ns, [(u.user_id, u.positions) for u in msg.users])
+            if changed:
+                self.ctx.stats.count("ids_adopted", changed)
 
     # -- input ------------------------------------------------------------------------------
 
@@ -327,11 +382,18 @@ class FuserService:
         except Exception as exc:  # a core failure costs this tick, not the service
             self.ctx.stats.count("errors")
             self._failed("fuse(%d) failed: %r", t_fuse, exc, exc_info=True)
+            self.fuser.skip_ticks(1)  # seen as a gap in the fused seq
             return
         took = time.perf_counter_ns() - t0
         self.ctx.stats.latency.add_ns(took)
         self.fuse_ms_max = max(self.fuse_ms_max, math.ceil(took / 1e6))
-        msg, users = to_message(frame, settings, self.now_ns())
+        self._take_role(self.election.active if self.election else True)
+        if not self.active:  # a standby: the markers kept warm too, nothing published
+            self._tick_markers(t_fuse, frame.seq, loop_now)
+            self.ticks += 1
+            return
+        self.ids.cover(self.fuser.next_user_id)  # before any frame holding a new id goes out
+        msg, users = to_message(frame, settings, self.now_ns(), self.epoch_ns)
         try:
             payload = msg.encode()
             user_payloads = [(u, u.encode()) for u in users]
@@ -355,15 +417,18 @@ class FuserService:
             self._user_payloads[uid] = p
             self._user_seen[uid] = loop_now
         self._forget_users(loop_now, settings.user_timeout_s)
-        try:
-            self.markers.tick(t_fuse, frame.seq, self.now_ns(), loop_now)
-        except Exception as exc:  # the markers' failure costs their tick, not the skeletons'
-            self.ctx.stats.count("errors")
-            self._failed("markers at %d failed: %r", t_fuse, exc, exc_info=True)
+        self._tick_markers(t_fuse, frame.seq, loop_now)
         self.ticks += 1
         self.ctx.stats.count("frames_out")
         self.ctx.stats.count("users_out", len(users))
         self.ctx.stats.count("messages_out", 1 + len(users))
+
+    def _tick_markers(self, t_fuse: int, seq: int, loop_now: float) -> None:
+        try:
+            self.markers.tick(t_fuse, seq, self.now_ns(), loop_now)
+        except Exception as exc:  # the markers' failure costs their tick, not the skeletons'
+            self.ctx.stats.count("errors")
+            self._failed("markers at %d failed: %r", t_fuse, exc, exc_info=True)
 
     def _forget_users(self, loop_now: float, timeout_s: float) -> None:
         """Withdraw the keys of users gone longer than the core keeps them."""
@@ -399,6 +464,7 @@ class FuserService:
                 continue
             if tick.missed:
                 self.ctx.stats.count("ticks_missed", tick.missed)
+                self.fuser.skip_ticks(tick.missed)  # a gap in the fused seq shows them
             at_loop = loop_ns()
             offsets.append(self.now_ns() - at_loop)
             self.tick(loop.time(), tick.due_ns + min(offsets))
@@ -437,7 +503,7 @@ class FuserService:
     # -- queries ----------------------------------------------------------------------------
 
     async def answer_frame(self, _q: QueryRequest) -> list[tuple[str, bytes]]:
-        if self._frame_payload is None:
+        if self._frame_payload is None or not self.active:
             return []
         return [(self.ctx.keys.fused_frame(), self._frame_payload)]
 
@@ -472,11 +538,17 @@ async def main(ctx: ServiceContext, cfg: FuserConfig) -> None:
     ctx.stats.gauge("dropped", lambda: regs.dropped)
     configs = ctx.subscribe(ctx.keys.config(SERVICE), maxlen=16)
     now_ns = await _mesh_clock(ctx, cfg)
-    svc = FuserService(ctx, cfg, now_ns)
+    election = FuserElection(ctx.session, ctx.keys, max(now_ns(), 0), ctx.instance)
+    ctx.on_close(election.close)
+    svc = FuserService(ctx, cfg, now_ns, election)
     ctx.queryable(ctx.keys.config(SERVICE), svc.answer_config)
     ctx.queryable(ctx.keys.fused_frame(), svc.answer_frame)
     ctx.queryable(ctx.keys.fused_user("*"), svc.answer_users)
     svc.markers.start(cfg.sensor_filter)
+    active_frames = AsyncSubscriber(ctx.session, ctx.keys.fused_frame(), maxlen=8)
+    ctx.on_close(active_frames.close)
+    ctx.spawn(svc.follow_active(active_frames), "follow-active")
+    await election.settle()  # an older fuser found first: this one starts as a standby
     known = await svc.query_registrations()
     ctx.spawn(svc.registrations(regs), "registrations")
     ctx.spawn(svc.config_puts(configs), "config")
@@ -494,6 +566,7 @@ async def main(ctx: ServiceContext, cfg: FuserConfig) -> None:
                 "sensors": cfg.sensor_filter,
                 "clock": "hosting" if cfg.clock else "polling",
                 "registrations": known,
+                "role": "active" if election.active else "standby",
             }
         },
     )

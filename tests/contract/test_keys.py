@@ -31,6 +31,7 @@ BUILDERS: dict[str, tuple[tuple[str, ...], str]] = {
     "registrar_command": ((), "fusionkit/registrar/command"),
     "fused_frame": ((), "fusionkit/fused/frame"),
     "fused_user": (("user",), "fusionkit/fused/users/*"),
+    "fuser_candidate": (("epoch", "instance"), "fusionkit/fuser/candidates/*/*"),
     "fused_markers": ((), "fusionkit/fused/markers"),
     "fused_rigid": (("name",), "fusionkit/fused/rigid/*"),
     "rigid_command": ((), "fusionkit/rigid/command"),
@@ -326,5 +327,5 @@ def test_key_table_names_real_messages() -> None:
 
 
 def _placeholders(row: KeyRow) -> dict[str, str]:
-    names = ("sensor", "service", "instance", "user", "leaf", "name")
+    names = ("sensor", "service", "instance", "user", "leaf", "name", "epoch")
     return {n: "*" for n in names if "{" + n + "}" in row.template}

@@ -220,6 +220,7 @@ def sample_fused_frame() -> FusedFrameMsg:
         registered=True,
         sensors=("kinect-0", "kinect-1", "kinect-2"),
         users=(sample_user(3, t, 42), sample_user(7, t, 42)),
+        epoch_ns=t - 120_000_000_000,
     )
 
 
@@ -790,7 +791,11 @@ def test_golden_fused_user_frame_and_config() -> None:
         "approach": "outlier",
         "registered": True,
         "sensors": ["kinect-0", "kinect-1", "kinect-2"],
+        "epoch_ns": 1_699_999_880_000_000_000,
     }
+    # a sender of before epochs leaves the field out: decoded as 0, "not said"
+    old = {k: v for k, v in frame.items() if k != "epoch_ns"}
+    assert FusedFrameMsg.decode(orjson.dumps(old)).epoch_ns == 0
     # each user is the per-user message without what the frame already says
     assert frame["users"][0] == {
         k: v for k, v in user.items() if k not in ("type", "v", "t_ns", "seq")
@@ -1246,6 +1251,10 @@ CASES: list[tuple[type, tuple | None, Any, str]] = [
     (FF, ("t_published_ns",), DELETE, "t_published_ns"),
     (FF, ("t_published_ns",), None, "t_published_ns"),
     (FF, ("t_published_ns",), "now", "t_published_ns"),
+    (FF, ("epoch_ns",), -1, "epoch_ns"),
+    (FF, ("epoch_ns",), "1", "epoch_ns"),
+    (FF, ("epoch_ns",), True, "epoch_ns"),
+    (FF, ("epoch_ns",), None, "epoch_ns"),
     (FF, ("delay_ns",), DELETE, "delay_ns"),
     (FF, ("delay_ns",), -1, "delay_ns"),
     (FF, ("delay_ns",), 0.035, "delay_ns"),

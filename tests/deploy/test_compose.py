@@ -642,20 +642,26 @@ def test_compose_validates_the_single_host_mesh():
         "error-predict",
         "exporter",
         "fuser",
+        "fuser-standby",
         "kinect-capture",
         "kinect-capture-node",
         "marker-extract",
         "mesh-clock",
         "registrar",
     ]
-    assert ok(compose("-f", "docker-compose.yml", "config", "--profiles")).split() == ["per-sensor"]
+    profiles = ok(compose("-f", "docker-compose.yml", "config", "--profiles")).split()
+    assert sorted(profiles) == ["per-sensor", "standby"]
     assert sorted(ok(compose("-f", "docker-compose.yml", "config", "--volumes")).split()) == [
         "error-predict-state",
         "exporter-captures",
+        "fuser-standby-state",
         "fuser-state",
         "registrar-state",
     ]
     ok(compose("-f", "docker-compose.yml", "--profile", "per-sensor", "config", "-q"))
+    # the standby fuser: the fuser's command as another instance, its own state volume
+    out = ok(compose("-f", "docker-compose.yml", "--profile", "standby", "config"))
+    assert "--instance" in out and "standby" in out and "fuser-standby-state" in out
 
 
 @needs_compose
@@ -663,11 +669,12 @@ def test_compose_validates_the_hub_overlay_and_requires_the_hub_address():
     files = ("-f", "docker-compose.yml", "-f", "deploy/compose.hub.yml")
     out = ok(compose(*files, "config", FUSIONKIT_HUB="192.0.2.10"))
     assert "FUSIONKIT_LISTEN: tcp/192.0.2.10:7447" in out
-    assert out.count("network_mode: host") == 8, out
+    assert out.count("network_mode: host") == 9, out
     assert "FUSIONKIT_LISTEN: tcp/192.0.2.10:7450" in out  # the registrar's port
     assert "FUSIONKIT_LISTEN: tcp/192.0.2.10:7451" in out  # the fuser's
     assert "FUSIONKIT_LISTEN: tcp/192.0.2.10:7452" in out  # the exporter's
     assert "FUSIONKIT_LISTEN: tcp/192.0.2.10:7453" in out  # marker-extract's (hub-sim)
+    assert "FUSIONKIT_LISTEN: tcp/192.0.2.10:7454" in out  # the standby fuser's
     missing = compose(*files, "config")
     assert missing.returncode != 0
     assert "set FUSIONKIT_HUB" in missing.stderr, missing.stderr

@@ -281,9 +281,15 @@ def _frames_growing(watch: Watch):
     return lambda: len(watch.frames)
 
 
-def _assert_no_gap(frames: list[FusedFrameMsg], what: str) -> None:
-    seqs = [m.seq for m in frames]
-    assert seqs == list(range(seqs[0], seqs[0] + len(seqs))), f"{what}: fused frames lost"
+def _assert_no_gap(frames: list[FusedFrameMsg], what: str, missed: int) -> None:
+    """No fused frame lost between the fuser and the test: ``seq`` counts every tick, the
+    skipped ones too, so the jumps in it are at most the ticks the fuser counted missed."""
+    seqs = np.array([m.seq for m in frames])
+    steps = np.diff(seqs)
+    assert (steps >= 1).all(), f"{what}: seq not increasing: {seqs.tolist()}"
+    jumped = int((steps - 1).sum())
+    assert jumped <= missed, f"{what}: {jumped} seq numbers skipped, {missed} ticks missed"
+    assert len({m.epoch_ns for m in frames}) == 1 and frames[0].epoch_ns > 0, what
 
 
 # -- rate and users ---------------------------------------------------------------------------
@@ -326,7 +332,7 @@ def test_fused_frames_arrive_at_the_configured_rate_with_users_once_registered(f
 
     unregistered, window, truth, counters = asyncio.run(run())
     assert all(m.users == () and not m.registered for m in unregistered)
-    _assert_no_gap(window, "2 s window")
+    _assert_no_gap(window, "2 s window", counters.get("ticks_missed", 0))
     _assert_on_ticks(window, rate, counters.get("ticks_missed", 0))
     for m in window:
         assert m.rate_hz == rate and m.delay_ns == round(DEFAULTS.delay_s * 1e9) and m.registered
@@ -527,6 +533,7 @@ def test_a_registration_update_takes_effect_at_the_next_frames_without_a_gap(fee
                     what="20 frames with users fused from kinect-3 in kinect-1's frame",
                 )
                 out["frames"] = list(watch.frames)
+                out["missed"] = (await _counters(session)).get("ticks_missed", 0)
                 out["truth"] = {
                     id(m): (player.truth("kinect-0", m.t_ns), player.truth("kinect-1", m.t_ns))
                     for _, m in watch.frames
@@ -540,17 +547,21 @@ def test_a_registration_update_takes_effect_at_the_next_frames_without_a_gap(fee
 
     out = asyncio.run(run())
     frames = [m for t, m in out["frames"] if t >= out["t_k2"] - 1_000_000_000]
-    _assert_no_gap(frames, "around the updates")
-    # the ticks from the first update on, against the largest gap of the run before it
-    # (after its first 10 frames: the mesh's start is not the steady state)
-    arrivals = np.array([t for t, m in out["frames"] if t >= out["t_k2"]])
-    bound = _jitter_bound_ns(
-        [t for t, m in out["frames"][10:] if t < out["t_k2"]], 3, DEFAULTS.rate_hz
-    )
-    gaps = np.diff(arrivals)
-    assert gaps.max() < bound, (
-        f"a tick came {gaps.max() / 1e6:.0f} ms after the one before it around an update "
-        f"(bound {bound / 1e6:.0f} ms: twice the largest gap before the updates, at least 3 ticks)"
+    _assert_no_gap(frames, "around the updates", out["missed"])
+    # the gaps between fused frames in the half second after each update, against the
+    # largest gap of the rest of the run (after its first 10 frames: the mesh's start is not
+    # the steady state): an update that held a tick shows there, the machine's own load in
+    # both (a fixed bound failed at load 4: 191 ms against 149 ms, gaps of 116 ms elsewhere)
+    t = np.array([t for t, _ in out["frames"][10:]])
+    gaps, at = np.diff(t), t[1:]
+    near = np.zeros(len(gaps), dtype=bool)
+    for t_update in (out["t_k2"], out["t_main"]):
+        near |= (at >= t_update) & (at <= t_update + 500_000_000)
+    assert near.any() and (~near).sum() > 60
+    bound = _jitter_bound_ns(np.cumsum(np.r_[0, gaps[~near]]).tolist(), 3, DEFAULTS.rate_hz)
+    assert gaps[near].max() < bound, (
+        f"a tick came {gaps[near].max() / 1e6:.0f} ms after the one before it just after an "
+        f"update (bound {bound / 1e6:.0f} ms: twice the largest gap elsewhere, at least 3 ticks)"
     )
 
     def sensors(ms):
@@ -751,3 +762,119 @@ def test_a_killed_capture_process_leaves_fused_output_from_the_others_within_a_s
     assert len(with_users) >= 0.8 * len(settled), "no user from the remaining sensors"
     left = {s for m in settled for u in m.users for s in u.sensors}
     assert left and left <= {"kinect-0", "kinect-1"}, left
+
+
+# -- the fuser restarts -----------------------------------------------------------------------
+
+
+def test_a_restarted_fuser_shows_a_new_epoch_and_never_reuses_a_user_id(feed):
+    """Two runs of the fuser on one state folder (the test's): the consumer sees the restart
+    in ``epoch_ns``, and the second run's users get ids the first never handed out."""
+    cfg = FuserConfig()
+
+    async def one_run() -> list[FusedFrameMsg]:
+        async with _mesh(cfg) as (_seed_ep, session):
+            watch, regs, player = Watch(session), Registrations(session), Player(session, feed)
+            regs.put(*(registration(feed.rig, s) for s in SENSORS))
+            playing = asyncio.ensure_future(player.play())
+            try:
+                await async_wait_until(
+                    lambda: len(watch.with_users()) >= 10,
+                    10,
+                    progress=_frames_growing(watch),
+                    what="10 fused frames with users",
+                )
+                return [m for _, m in watch.frames]
+            finally:
+                playing.cancel()
+                player.close()
+                watch.close()
+                regs.close()
+
+    first, second = asyncio.run(one_run()), asyncio.run(one_run())
+    epochs = [{m.epoch_ns for m in run} for run in (first, second)]
+    assert all(len(e) == 1 for e in epochs) and min(epochs[1]) > max(epochs[0]) > 0, epochs
+    ids = [{u.user_id for m in run for u in m.users} for run in (first, second)]
+    assert ids[0] and ids[1] and max(ids[0]) < min(ids[1]), ids
+    assert second[0].seq < first[-1].seq  # its seq began again: the epoch is what says so
+
+
+# -- a standby fuser --------------------------------------------------------------------------
+
+
+def test_a_standby_fuser_takes_over_within_a_second_of_a_kill_with_the_same_user_ids(feed):
+    """Two fuser processes on the test's mesh: "a" (older, hosting the mesh clock) is active,
+    "b" a warm standby that publishes nothing; "a" is SIGKILLed: "b" publishes from its next
+    tick, its users under the ids "a" gave them."""
+    from tests.smoke.procutil import service
+
+    port = free_port()
+    seed = f"tcp/127.0.0.1:{port}"
+    peer = ("--listen", "tcp/127.0.0.1:0", "--connect", seed, "--no-multicast")
+    procs = []
+
+    async def run():
+        out = {}
+        session = await open_session(MeshSettings(listen=(seed,), multicast=False))
+        regs = Registrations(session)
+        watch, player = Watch(session), Player(session, feed)
+        playing = None
+        try:
+            regs.put(*(registration(feed.rig, s) for s in SENSORS))
+            procs.append(service("fuser", *peer, "--instance", "a"))
+            await asyncio.to_thread(procs[0].wait_for, "serving", 60)
+            procs.append(service("fuser", *peer, "--instance", "b", "--no-clock"))
+            await asyncio.to_thread(procs[1].wait_for, "serving", 60)
+            playing = asyncio.ensure_future(player.play())
+            await async_wait_until(
+                lambda: len(watch.with_users()) >= 60,
+                20,
+                progress=_frames_growing(watch),
+                what="60 fused frames with users",
+            )
+            out["t_kill"] = time.time_ns()
+            procs[0].kill()
+            await async_wait_until(
+                lambda: sum(1 for t, m in watch.frames if t > out["t_kill"] and m.users) >= 60,
+                20,
+                progress=_frames_growing(watch),
+                what="60 fused frames with users after the kill",
+            )
+            out["frames"] = list(watch.frames)
+            out["b"] = await _counters_of(session, "b")
+        finally:
+            if playing is not None:
+                playing.cancel()
+            player.close()
+            watch.close()
+            regs.close()
+            await close_session(session)
+        return out
+
+    try:
+        out = asyncio.run(run())
+    finally:
+        for p in reversed(procs):
+            p.kill()
+    t_kill = out["t_kill"]
+    before = [(t, m) for t, m in out["frames"] if t < t_kill]
+    after = [(t, m) for t, m in out["frames"] if t > t_kill]
+    epochs_before = {m.epoch_ns for _, m in before}
+    assert len(epochs_before) == 1, f"two fusers published at once: {epochs_before}"
+    took_over = [(t, m) for t, m in after if m.epoch_ns not in epochs_before]
+    assert took_over, "the standby never published"
+    # the gap the consumer saw: its last frame from "a" to the first from "b"
+    last_a = max(t for t, m in out["frames"] if m.epoch_ns in epochs_before)
+    gap_ns = took_over[0][0] - last_a
+    bound = _jitter_bound_ns([t for t, _ in before[10:]], 30, DEFAULTS.rate_hz)  # 1 s idle
+    assert gap_ns < bound, f"{gap_ns / 1e6:.0f} ms without fused frames (bound {bound / 1e6:.0f})"
+    ids_a = {u.user_id for _, m in before[-30:] for u in m.users}
+    ids_b = {u.user_id for _, m in took_over[:30] for u in m.users}
+    assert ids_a and ids_b == ids_a, (ids_a, ids_b)  # the one person, under the same id
+    assert out["b"]["active"] == 1 and out["b"]["became_active"] == 1
+    print(f"standby takeover: {gap_ns / 1e6:.0f} ms without fused frames, ids {sorted(ids_b)}")
+
+
+async def _counters_of(session, instance: str) -> dict[str, int]:
+    (r,) = await aget(session, KEYS.stats(SERVICE, instance), timeout_s=2)
+    return ServiceStatsMsg.decode(r.payload).counters

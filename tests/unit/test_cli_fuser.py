@@ -314,7 +314,7 @@ class _Ctx:
         from fusionkit.mesh.keys import KeySpace
         from fusionkit.mesh.stats import ServiceStats
 
-        self.keys, self.stats = KeySpace(), ServiceStats("fuser", "t")
+        self.keys, self.stats, self.instance = KeySpace(), ServiceStats("fuser", "t"), "t"
         self.log = logging.getLogger("fuser-test")
 
     def publisher(self, key):

@@ -244,6 +244,63 @@ def test_a_user_keeps_its_id_through_a_short_occlusion_and_loses_it_after_the_ti
     assert step(2100 * MS, 300).users[0].user_id != first
 
 
+def test_ids_begin_where_the_fuser_is_told_and_skipped_ticks_show_in_the_seq():
+    """A restarted fuser begins past its earlier run's ids (services/fuser/identity.py keeps
+    them); a tick it could not make leaves a gap in ``seq``."""
+    cams = _cams(2)
+    fuser = Fuser(_plain(user_timeout_s=0.1), first_user_id=129)
+    for i, c in enumerate(cams):
+        fuser.set_registration(f"k{i}", c)
+
+    def step(t, tid):
+        for i, c in enumerate(cams):
+            fuser.add_frame(f"k{i}", t, *_frame(c, [_skeleton()], [tid + i]))
+        return fuser.fuse(t)
+
+    first = step(0, 100)
+    assert [u.user_id for u in first.users] == [129] and fuser.next_user_id == 130
+    fuser.skip_ticks(2)
+    assert step(FRAME_NS, 100).seq == first.seq + 3
+    assert step(20 * FRAME_NS, 300).users[0].user_id == 130  # the first one timed out
+    with pytest.raises(ValueError, match="first_user_id"):
+        Fuser(_plain(), first_user_id=-1)
+    with pytest.raises(ValueError, match="n must be >= 0"):
+        fuser.skip_ticks(-1)
+
+
+def test_a_standby_takes_the_active_fusers_ids_and_numbers_new_users_past_them():
+    """Two users; the active fuser calls them 7 and 3, this one 1 and 2: after adopt_ids its
+    tracks carry 7 and 3 (by position, not order), and a third user gets 8."""
+    cams = _cams(2)
+    fuser = Fuser(_plain())
+    for i, c in enumerate(cams):
+        fuser.set_registration(f"k{i}", c)
+    near, far = _skeleton(0.0, 0.0), _skeleton(1.5, 0.5)
+
+    def step(t, people):
+        for i, c in enumerate(cams):
+            fuser.add_frame(
+                f"k{i}", t, *_frame(c, people, [10 * i + k for k in range(len(people))])
+            )
+        return fuser.fuse(t)
+
+    mine = {tuple(np.round(u.positions[0], 3)): u.user_id for u in step(0, [near, far]).users}
+    assert sorted(mine.values()) == [1, 2]
+    assert fuser.adopt_ids(0, [(3, far), (7, near)]) == 2
+    frame = step(FRAME_NS, [near, far])
+    by_place = {u.user_id: u.positions for u in frame.users}
+    np.testing.assert_allclose(by_place[7], near, atol=1e-6)
+    np.testing.assert_allclose(by_place[3], far, atol=1e-6)
+    assert fuser.adopt_ids(FRAME_NS, [(3, far), (7, near)]) == 0  # already theirs
+    third = _skeleton(-1.5, 0.5)
+    ids = {u.user_id for u in step(2 * FRAME_NS, [near, far, third]).users}
+    assert ids == {3, 7, 8}
+    # a user the active fuser does not see keeps its id unless the active one uses it
+    assert fuser.adopt_ids(2 * FRAME_NS, [(8, near)]) == 2  # 7 -> 8, and 8 (the third) -> 9
+    ids = {u.user_id for u in step(3 * FRAME_NS, [near, far, third]).users}
+    assert ids == {3, 8, 9}
+
+
 def test_single_user_mode_while_unregistered_ignores_a_sensor_with_two_bodies():
     cam = _cams(1)[0]
     fuser = Fuser(_plain())

@@ -29,7 +29,7 @@ from fusionkit.fusion.lag import LagEstimator
 from fusionkit.fusion.mirroring import back_facing, impossible_mirrors, mirrored
 from fusionkit.fusion.settings import FuserSettings
 from fusionkit.fusion.sync import SensorBuffer, check_frame
-from fusionkit.fusion.users import Observation, Track, assign
+from fusionkit.fusion.users import Observation, Track, assign, match_reference
 from fusionkit.geometry import RigidTransform, matrix_to_quat
 from fusionkit.registration.solve import correct_depth
 from fusionkit.skeleton import BONES, JOINT_COUNT, MIRROR, PARENTS, ROOT, TOPOLOGICAL_ORDER
@@ -126,7 +126,11 @@ class _Placement:
 class Fuser:
     """See the module docstring. One instance per mesh; not thread-safe."""
 
-    def __init__(self, settings: FuserSettings | None = None):
+    def __init__(self, settings: FuserSettings | None = None, first_user_id: int = 1):
+        """first_user_id: the id of the first user this fuser creates (a restarted fuser
+        starts past the ids its earlier run handed out: they are never reused)."""
+        if type(first_user_id) is not int or first_user_id < 0:
+            raise ValueError(f"first_user_id: must be an int >= 0, got {first_user_id!r}")
         self.settings = settings or FuserSettings()
         self._buffers: dict[str, SensorBuffer] = {}
         self._placements: dict[str, _Placement] = {}
@@ -135,7 +139,7 @@ class Fuser:
         self._input_filters: dict[tuple[str, int], tuple[ConstantVelocityKalman, int]] = {}
         # per skeleton (sensor, tracking id): whether the SDK mirrors it, and when last seen
         self._mirror_states: dict[tuple[str, int], tuple[bool, int]] = {}
-        self._next_user = 1
+        self._next_user = first_user_id
         self._seq = 0
         self.input_timing = InputTiming()
         #: each sensor's read-time offset from sensor_lag_s, estimated from the motion
@@ -209,6 +213,39 @@ class Fuser:
         )
 
     # -- output -----------------------------------------------------------------------------
+
+    @property
+    def next_user_id(self) -> int:
+        """The id the next new user will get (ids are handed out in increasing order)."""
+        return self._next_user
+
+    def adopt_ids(self, t_ns: int, reference: list[tuple[int, np.ndarray]]) -> int:
+        """Take the user ids of another fuser of the same inputs (a standby follows the
+        active one's frame at ``t_ns``: (user id, positions (25, 3) m) each), so that when it
+        takes over its users keep the ids the consumers know. A track matched to a reference
+        user takes its id; an unmatched track whose id the reference uses gets a new one;
+        new users are numbered past every reference id. Returns how many ids changed."""
+        taken = {uid for uid, _ in reference}
+        if taken:
+            self._next_user = max(self._next_user, max(taken) + 1)
+        matched = match_reference(self._tracks, reference, t_ns, self.settings.match_threshold_m)
+        changed = 0
+        for k, track in enumerate(self._tracks):
+            uid = matched.get(k)
+            if uid is None and track.user_id in taken:
+                uid = self._next_user  # another user of the reference has this id
+                self._next_user += 1
+            if uid is not None and uid != track.user_id:
+                track.user_id = uid
+                changed += 1
+        return changed
+
+    def skip_ticks(self, n: int) -> None:
+        """Count ``n`` ticks that were not fused (a late loop skipped them): the next fused
+        frame's ``seq`` jumps by ``n`` more than one, so a consumer sees the gap."""
+        if n < 0:
+            raise ValueError(f"skip_ticks: n must be >= 0, got {n}")
+        self._seq += n
 
     def fuse(self, t_ns: int) -> FusedFrame:
         """The fused frame at ``t_ns`` (the caller passes its tick time minus the delay)."""

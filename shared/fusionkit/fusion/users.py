@@ -180,3 +180,25 @@ def _track_gate(track: Track, t_ns: int, threshold: float) -> float:
     the prediction, growing while the user is unseen (re-acquisition after an occlusion)."""
     unseen_s = max((t_ns - track.t_ns) / 1e9, 0.0)
     return 2.0 * threshold + 0.1 + min(unseen_s, 1.0) * 0.5
+
+
+def match_reference(
+    tracks: list[Track],
+    reference: list[tuple[int, np.ndarray]],
+    t_ns: int,
+    match_threshold_m: float,
+) -> dict[int, int]:
+    """Which of ``tracks`` are which users of another fuser's frame at ``t_ns``: {track index:
+    the other's user id}, one to one (Hungarian on :func:`torso_distances` of the tracks
+    predicted to ``t_ns``), pairs under ``match_threshold_m`` only. reference: (user id,
+    positions (25, 3) m, NaN where not fused), in the same world frame."""
+    if not tracks or not reference:
+        return {}
+    P = np.stack([t.predict(t_ns) for t in tracks])
+    R = np.stack([np.asarray(p, dtype=np.float64) for _, p in reference])
+    C = torso_distances(P, R)
+    return {
+        int(r): int(reference[c][0])
+        for r, c in zip(*linear_sum_assignment(C), strict=True)
+        if C[r, c] < match_threshold_m
+    }

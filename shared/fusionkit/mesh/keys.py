@@ -164,6 +164,13 @@ class KeySpace:
         """
         return f"{self.prefix}/fused/users/{_id_or_wildcard('user', user)}"
 
+    def fuser_candidate(self, epoch: str = WILDCARD, instance: str = WILDCARD) -> str:
+        """``{p}/fuser/candidates/{epoch}/{instance}``: a fuser's liveliness token in the
+        election of the active fuser (services/fuser/election.py); epoch: its run's start,
+        20 decimal digits of mesh ns, so that the keys sort by age."""
+        e = _id_or_wildcard("epoch", epoch)
+        return f"{self.prefix}/fuser/candidates/{e}/{_id_or_wildcard('instance', instance)}"
+
     def fused_markers(self) -> str:
         """``{p}/fused/markers``: the fused markers at every tick (FusedMarkersMsg), queryable."""
         return f"{self.prefix}/fused/markers"
@@ -353,6 +360,7 @@ KEY_TABLE: tuple[KeyRow, ...] = (
     ),
     KeyRow("{p}/fused/frame", "FusedFrameMsg", "fuser", ("exporter", "user programs")),
     KeyRow("{p}/fused/users/{user}", "FusedUserMsg", "fuser", ("exporter", "user programs")),
+    KeyRow("{p}/fuser/candidates/{epoch}/{instance}", None, "fuser", ("the other fusers",)),
     KeyRow("{p}/fused/markers", "FusedMarkersMsg", "fuser", ("exporter", "user programs")),
     KeyRow(
         "{p}/fused/rigid/{name}",

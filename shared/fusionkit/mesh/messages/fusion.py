@@ -9,7 +9,8 @@ Wire format (times are int nanoseconds of MESH time, positions metres)::
     fused_frame  {"type":"fused_frame","v":1,"t_ns":int,"seq":int>=0,"t_published_ns":int,
                   "delay_ns":int>=0,"rate_hz":float>0,"data_model":"joint"|"bone",
                   "approach":"best"|"weighted"|"outlier","registered":bool,"sensors":[id]*<=64,
-                  "users":[fused_user]*<=64}  (users without their type, v, t_ns and seq)
+                  "users":[fused_user]*<=64,"epoch_ns":int>=0}
+                 (users without their type, v, t_ns and seq; epoch_ns optional, 0 when absent)
     fuser_config {"type":"fuser_config","v":1,"settings":{name: value | {name: value}}}
 
 
@@ -201,6 +202,10 @@ class FusedFrameMsg(wire.Wire):
     sensors: the sensors that contributed to this frame (distinct). users: at most
     :data:`MAX_USERS` :class:`FusedUserMsg` with distinct ids; on the wire without their
     ``type``, ``v``, ``t_ns`` and ``seq`` (the frame's), decoded with the frame's.
+    epoch_ns: the mesh time at which this fuser run began (>= 0; 0: not said, a sender of
+    before epochs). ``seq`` counts the ticks of one epoch, the skipped ones too (a gap in
+    ``seq`` is a tick the fuser missed); a new epoch is a restarted fuser, whose ``seq``
+    starts again, while its user ids never repeat the earlier run's.
     """
 
     TYPE: ClassVar[str] = "fused_frame"
@@ -215,6 +220,7 @@ class FusedFrameMsg(wire.Wire):
     registered: bool
     sensors: tuple[str, ...] = ()
     users: tuple[FusedUserMsg, ...] = ()
+    epoch_ns: int = 0
 
     def _to_wire(self) -> dict:
         users = []
@@ -242,6 +248,7 @@ class FusedFrameMsg(wire.Wire):
             "registered": self.registered,
             "sensors": list(self.sensors),
             "users": users,
+            "epoch_ns": wire.integer(self.epoch_ns, "epoch_ns", lo=0),
         }
 
     @classmethod
@@ -270,15 +277,16 @@ class FusedFrameMsg(wire.Wire):
             registered=wire.boolean(wire.req(d, "registered"), "registered"),
             sensors=wire.sensor_ids(wire.req(d, "sensors"), "sensors"),
             users=tuple(users),
+            epoch_ns=wire.integer(d.get("epoch_ns", 0), "epoch_ns", lo=0),
         )
 
 
 def fused_messages(
-    frame: FusedFrame, settings: FuserSettings, t_published_ns: int
+    frame: FusedFrame, settings: FuserSettings, t_published_ns: int, epoch_ns: int = 0
 ) -> tuple[FusedFrameMsg, tuple[FusedUserMsg, ...]]:
     """The Fuser core's fused frame as the wire's frame and per-user messages (the one
     converter: the fuser service publishes them, ``fusionkit export`` writes them).
-    t_published_ns: the mesh time of publication."""
+    t_published_ns: the mesh time of publication; epoch_ns: when the fuser's run began."""
     users = tuple(
         FusedUserMsg(
             user_id=int(u.user_id),
@@ -303,6 +311,7 @@ def fused_messages(
         registered=bool(frame.registered),
         sensors=tuple(frame.sensors),
         users=users,
+        epoch_ns=int(epoch_ns),
     )
     return msg, users
 
