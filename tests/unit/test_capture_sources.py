@@ -122,6 +122,29 @@ def test_sim_times_are_the_simulators_shifted_to_wall(rig) -> None:
         assert np.all(delay > 0) and 0.5e6 < delay.mean() < 10e6
 
 
+def test_a_sim_opened_after_its_rigs_start_rejoins_the_scene_at_now(rig) -> None:
+    """A capture process restarted 40 s into its rig's scene (``--start-at``): its first
+    frames are due about now (not 40 s ago, to be made and skipped one by one), numbered as
+    the rig's, with the people where the scene has them now."""
+    wall = FakeWall(START + 40_000_000_000)
+    source = SimulatedRigSource(rig, start_wall_ns=START, wall_clock=wall)
+    first = frames_of(take(source, 200), "kinect-0")
+    assert wall.t - 1e9 < first[0].due_ns < wall.t + 1e9
+    assert 39 * 30 < first[0].frame.seq < 41 * 30
+    seqs = [e.frame.seq for e in first]
+    assert seqs == list(range(seqs[0], seqs[0] + len(seqs)))
+    events = take(SimulatedRigSource(rig, start_wall_ns=START, wall_clock=wall), 400)
+    late = [e.frame for e in events if isinstance(e, CapturedTruth)]
+    reference = RigSimulator(rig)
+    for _ in range(39):
+        reference.step(1.0)
+    ref = reference.step(2.0)  # 39..41 s: the late source begins half a second before 40
+    t = late[0].t_ns - START + rig.epoch_ns
+    k = int(np.searchsorted(ref.truth_t_ns, t))
+    assert ref.truth_t_ns[k] == t  # the same instant of the scene
+    np.testing.assert_allclose(late[0].positions, ref.truth_positions[k], atol=1e-9)
+
+
 def test_sim_local_clock_reproduces_the_rigs_node_clock_offsets(rig) -> None:
     wall = FakeWall()
     source = SimulatedRigSource(rig, start_wall_ns=START, wall_clock=wall)
@@ -134,6 +157,7 @@ def test_sim_local_clock_reproduces_the_rigs_node_clock_offsets(rig) -> None:
         expected = clock.offset_ns + clock.drift_ppm * 1e-6 * 100e9
         assert read() - wall.t == pytest.approx(expected, abs=1)
     # A frame's capture stamp minus the true capture time is that sensor's offset (+ drift).
+    wall.t = START  # the stream opened at the rig's start (a later one rejoins the scene)
     events = take(source, 50)
     sc = RigSimulator(rig).step(0.5).sensors["kinect-1"]
     f = frames_of(events, "kinect-1")[0]

@@ -749,3 +749,25 @@ def test_calibration_report_on_a_short_run():
     assert r["rig"]["duration_s"] == pytest.approx(60.0)
     assert r["tracked_coverage"] > 0.9
     assert sum(v["frames"] for v in r["per_sensor"].values()) > 0.5 * 4 * 60 * 30
+
+
+def test_a_skipped_stretch_leaves_the_people_and_the_frame_numbers_where_a_full_run_has_them():
+    """RigSimulator.skip (a capture process restarted mid-scene): after skipping 30 s the
+    people are where an uninterrupted run has them, and each sensor's next frame number and
+    time are the same; only the trackers' noise differs."""
+    spec = default_rig(seed=4)
+    full, skipped = RigSimulator(spec), RigSimulator(spec)
+    for _ in range(30):
+        full.step(1.0)
+    skipped.skip(30.0)
+    a, b = full.step(0.5), skipped.step(0.5)
+    np.testing.assert_array_equal(a.truth_t_ns, b.truth_t_ns)
+    np.testing.assert_allclose(a.truth_positions, b.truth_positions, atol=1e-9)
+    for sid, sa in a.sensors.items():
+        sb = b.sensors[sid]
+        np.testing.assert_array_equal(sa.seq, sb.seq)
+        np.testing.assert_array_equal(sa.t_true_ns, sb.t_true_ns)
+        np.testing.assert_allclose(sa.truth_world, sb.truth_world, atol=1e-9)
+    assert skipped.time_s == full.time_s == 30.5
+    skipped.skip(0.0)  # nothing to skip: nothing changes
+    assert skipped.time_s == 30.5

@@ -38,7 +38,11 @@ from fusionkit.capture.base import (
 from fusionkit.frames import SensorInfo
 from fusionkit.sim.rig import RigSimulator, RigSpec
 
-__all__ = ["SimulatedRigSource"]
+__all__ = ["CATCH_UP_MARGIN_S", "SimulatedRigSource"]
+
+#: A source opened this long (s) or more after its rig's start skips the scene up to this long
+#: before now (the frames of the margin are made, and sent when not too late).
+CATCH_UP_MARGIN_S = 0.5
 
 
 class SimulatedRigSource(OneStream):
@@ -125,6 +129,15 @@ class SimulatedRigSource(OneStream):
             image_sim: MarkerRigSim | None = MarkerRigSim(self.spec, observe=self._bodies)
         else:
             image_sim, sim = None, RigSimulator(self.spec)
+        # started after the rig's start (a restarted process of a running rig, --start-at):
+        # the scene is moved on unobserved to shortly before now, so the people are where the
+        # other processes of the rig show them, and no frame long due is made (issue 17)
+        behind_s = (self.to_sim_ns(self._wall_clock()) - self.spec.epoch_ns) / 1e9
+        if behind_s > CATCH_UP_MARGIN_S:
+            if image_sim is not None:
+                image_sim.skip(behind_s - CATCH_UP_MARGIN_S)
+            else:
+                sim.skip(behind_s - CATCH_UP_MARGIN_S)
         pending: list[tuple[int, int, CaptureEvent]] = []  # (due, tiebreak, event)
         order = itertools.count()
         horizon: int | None = None  # every event due at or before this is final (wall ns)

@@ -149,6 +149,11 @@ class MarkerRigSim:
             done += step
             yield chunk, done
 
+    def skip(self, duration_s: float) -> None:
+        """Move the scene on unobserved (:meth:`RigSimulator.skip`; the props follow the
+        people, so they are where they would be)."""
+        self.rig.skip(duration_s)
+
     def step(self, duration_s: float, lazy: bool = False) -> MarkerChunk:
         """Simulate the next ``duration_s`` seconds, with every sensor's images.
 

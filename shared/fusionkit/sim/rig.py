@@ -254,6 +254,35 @@ class RigSimulator:
         period_ns = 1e9 / s.fps / (1 + s.clock.drift_ppm * 1e-6)
         return self.spec.epoch_ns + np.round(s.phase_s * 1e9 + k * period_ns).astype(np.int64)
 
+    def skip(self, duration_s: float) -> None:
+        """Move the scene on by ``duration_s`` seconds without observing it: the people walk
+        on (about 2 ms of CPU per simulated second, a tenth of :meth:`step`'s), the sensors'
+        frame numbers jump past it, no frame is made and no tracker runs (so their noise
+        streams then differ from a run that stepped through). A capture process restarted
+        mid-scene catches up with the others this way: the people are where theirs are."""
+        spec = self.spec
+        n = int(round(duration_s * GRID_HZ))
+        if n <= 0:
+            return
+        # the motion is drawn sample by sample: every skipped sample is drawn, in pieces
+        last = None
+        for piece in range(0, n, GRID_HZ * 10):
+            m = min(GRID_HZ * 10, n - piece)
+            if spec.people:
+                last = np.stack([joints(m)[-1:] for joints in self._motions], axis=1)
+        self._grid_i += n
+        t_end = spec.epoch_ns + round((self._grid_i - 1) * (1e9 / GRID_HZ))
+        self._last = (t_end, last if last is not None else np.zeros((1, 0, 25, 3)))
+        for i, sensor in enumerate(spec.sensors):
+            # the first frame after t_end: k = floor((t_end - epoch - phase) / period) + 1,
+            # then checked against _frame_true_ns itself (its rounding)
+            period_ns = 1e9 / sensor.fps / (1 + sensor.clock.drift_ppm * 1e-6)
+            k = int((t_end - spec.epoch_ns - sensor.phase_s * 1e9) // period_ns) + 1
+            k = max(k - 1, self._next_frame[i])
+            while self._frame_true_ns(i, np.array([k]))[0] <= t_end:
+                k += 1
+            self._next_frame[i] = k
+
     def step(self, duration_s: float) -> SimChunk:
         """Simulate the next ``duration_s`` seconds."""
         spec = self.spec
