@@ -34,8 +34,10 @@ HOST_CLOCK = "host"
 
 #: Start the simulated rig this far in the future, so the first clock sync is done by then.
 _START_LEAD_S = 1.0
-#: A given start time further in the past than this is not caught up with (ns).
-_MAX_START_BEHIND_NS = 60_000_000_000
+#: A given start time further in the past than this is not caught up with (ns): the simulated
+#: scene is moved on unobserved (RigSimulator.skip, about 2 ms of CPU per second: 7 s for
+#: this hour), so a restarted process rejoins its rig's scene.
+_MAX_START_BEHIND_NS = 3_600_000_000_000
 
 
 @dataclass(frozen=True)
@@ -62,14 +64,17 @@ class CaptureConfig:
     bodies: bool = True
     #: sim: the host wall time (ns) the simulation starts at, so two instances of one rig (one
     #: for the bodies, one for the images) play the same people at the same moments; None: 1 s
-    #: from now. One more than a minute in the past starts from now instead (a restart).
+    #: from now. One more than an hour in the past starts from now instead; one less is
+    #: caught up with (the scene moved on unobserved: a restarted process rejoins its rig).
     start_wall_ns: int | None = None
     clock_period_s: float = 10.0
     clock_samples: int = 16
     #: A paced frame whose publication is already this late (s) is skipped, not sent: a real
     #: Kinect's SDK hands a slow reader its newest frame, never one from a third of a second
     #: ago, and a frame later than the fuser's delay plus its extrapolation only costs the
-    #: mesh work. None: send every frame however late (a recording read for the record).
+    #: mesh work; still, each sensor sends a late frame when it sent nothing for this long
+    #: (``LateFrames``: a loop that cannot keep real time sends fewer frames, never none).
+    #: None: send every frame however late (a recording read for the record).
     max_lateness_s: float | None = 0.1
     #: How much nicer (0..19) than the service the image rendering thread runs: the images
     #: yield the CPU to the rest of the mesh, the loop (signals, clock, queries) does not
@@ -220,6 +225,7 @@ async def _run(ctx: ServiceContext, cfg: CaptureConfig, source: CaptureSource) -
     if images is not None:
         ctx.spawn(images.run(), "images")
     events = iter(source.events())
+    late = LateFrames(cfg.max_lateness_s, keep_every_s=cfg.max_lateness_s or 0.0)
     while True:
         ev = await _next_event(source, events)
         if ev is None:
@@ -230,7 +236,7 @@ async def _run(ctx: ServiceContext, cfg: CaptureConfig, source: CaptureSource) -
             # behind schedule, still give the loop a turn (clock polls, queries, signals)
             await asyncio.sleep(wait_ns / 1e9 if wait_ns > 0 else 0)
         now_ns = time.time_ns()
-        if isinstance(ev, CapturedFrame) and _stale(ev.due_ns, now_ns, cfg.max_lateness_s):
+        if isinstance(ev, CapturedFrame) and late.skip(ev.frame.sensor_id, ev.due_ns, now_ns):
             ctx.stats.count("frames_stale")  # skipped: the CPU could not keep real time
             continue
         if isinstance(ev, CapturedImages):
@@ -245,6 +251,7 @@ async def _run(ctx: ServiceContext, cfg: CaptureConfig, source: CaptureSource) -
             stamped = dataclasses.replace(frame, t_capture_ns=sync.to_mesh(sid, frame.t_capture_ns))
             msg = BodyFrameMsg(frame=stamped, t_sent_ns=sync.to_mesh(HOST_CLOCK, now_ns))
             pubs[sid].put(msg.encode())
+            late.sent(sid, now_ns)
             sent[sid] += 1
             ctx.stats.count("frames_out")
         elif isinstance(ev, CapturedTruth):
@@ -262,11 +269,14 @@ class _ImagePublisher:
     """Images off the capture loop: the newest event per sensor waits (an older one is dropped,
     counted in ``images_dropped``); one worker thread (``worker_nice`` nicer than the loop)
     renders and encodes, the loop puts. An image already too late when its turn comes is
-    skipped unrendered (``images_stale``), so rendering never holds up the body frames."""
+    skipped unrendered (``images_stale``), so rendering never holds up the body frames;
+    each sensor still sends one a second when every one is late (``LateFrames``)."""
 
     def __init__(self, ctx: ServiceContext, cfg: CaptureConfig, sync: ClockSync, source):
         self.ctx, self.cfg, self.sync = ctx, cfg, sync
         self.pending: LatestPerKey[str, CapturedImages] = LatestPerKey()
+        # rendering is the costly part: a loaded machine still gets an image a second
+        self.late = LateFrames(cfg.max_lateness_s, keep_every_s=1.0)
         self.worker = low_priority_executor(cfg.worker_nice, "render")
         ctx.on_close(lambda: self.worker.shutdown(wait=False, cancel_futures=True))
         self.pubs = {}
@@ -291,7 +301,7 @@ class _ImagePublisher:
         while True:
             sid, ev = await self.pending.get()  # the sensor waiting longest
             now_ns = time.time_ns()
-            if _stale(ev.due_ns, now_ns, self.cfg.max_lateness_s):
+            if self.late.skip(sid, ev.due_ns, now_ns):
                 self.ctx.stats.count("images_stale")
                 continue
             t_capture = self.sync.to_mesh(sid, ev.t_capture_ns)
@@ -299,6 +309,7 @@ class _ImagePublisher:
             loop = asyncio.get_running_loop()
             payload = await loop.run_in_executor(self.worker, self._encode, ev, t_capture, t_sent)
             self.pubs[sid].put(payload)
+            self.late.sent(sid, now_ns)
             self.ctx.stats.count("images_out")
 
 
@@ -307,6 +318,28 @@ def _stale(due_ns: int | None, now_ns: int, max_lateness_s: float | None) -> boo
     return (
         due_ns is not None and max_lateness_s is not None and now_ns - due_ns > max_lateness_s * 1e9
     )
+
+
+class LateFrames:
+    """Which late frames are skipped: one due more than ``max_lateness_s`` ago is, unless its
+    sensor has sent nothing for ``keep_every_s``. A loop that keeps real time sends every
+    frame; one that no longer can (a loaded machine) drops its backlog but still sends each
+    sensor's newest frame at least every ``keep_every_s``, late, rather than none at all (a
+    test's capture at load 6 skipped every frame for 20 s)."""
+
+    def __init__(self, max_lateness_s: float | None, keep_every_s: float):
+        self.max_lateness_s = max_lateness_s
+        self._keep_ns = int(keep_every_s * 1e9)
+        self._last_sent: dict[str, int] = {}  # sensor -> host ns of its last frame sent
+
+    def skip(self, sensor_id: str, due_ns: int | None, now_ns: int) -> bool:
+        if not _stale(due_ns, now_ns, self.max_lateness_s):
+            return False
+        last = self._last_sent.get(sensor_id)
+        return last is not None and now_ns - last < self._keep_ns
+
+    def sent(self, sensor_id: str, now_ns: int) -> None:
+        self._last_sent[sensor_id] = now_ns
 
 
 async def _report_rates(ctx: ServiceContext, sent: Counter[str], period_s: float = 10.0) -> None:
