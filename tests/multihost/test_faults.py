@@ -1,0 +1,223 @@
+"""Faults across two emulated hosts (issue 17): the mesh recovers, and by how much it is hurt.
+
+Host B (10.77.0.2) runs the cameras: two simulated capture processes of one rig (kinect-0,1
+and kinect-2,3, one scene time base through ``--start-at``). Host A (10.77.0.1) runs the rest:
+mesh-clock (the seed), error-predict, the registrar, an active fuser and a standby one, and a
+``fusionkit sub`` of the fused frames, whose lines are timed as they arrive. One run, in turn:
+
+1. the link between the hosts cut for 5 s and restored (``ip link set ... down / up``);
+2. a capture process SIGKILLed, and started again 1 s later;
+3. the registrar SIGKILLed and started again;
+4. the active fuser SIGKILLed (the standby takes over).
+
+Each fault's figures (the gap in fused frames with users, the time to recover, whether the
+registration and the user ids survived) are printed (``-s``) and docs/reliability.md records
+them; what is asserted is the recovery and what must survive, with deadlines that follow the
+mesh's progress, not the figures' targets (a loaded machine is slower, never wrong).
+"""
+
+from __future__ import annotations
+
+import json
+import sys
+import time
+
+import pytest
+
+from tests.integration.meshutil import wait_until
+from tests.multihost.netns import A_ADDRESS, B_ADDRESS, SEED, Host, diagnostics
+
+pytestmark = [pytest.mark.integration, pytest.mark.slow]
+
+#: Seconds without progress before a wait fails (a hang, not a slow machine).
+STALL_S = 60.0
+CUT_S = 5.0
+SENSORS_1 = ("kinect-0", "kinect-1")
+SENSORS_2 = ("kinect-2", "kinect-3")
+
+
+def _service(host: Host, module: str, instance: str, *args: str) -> list[str]:
+    listen = f"tcp/{host.address}:0"
+    return [
+        sys.executable, "-m", f"fusionkit_services.{module}", "--listen", listen,
+        "--connect", SEED, "--no-multicast", "--instance", instance, *args,
+    ]  # fmt: skip
+
+
+class FusedFrames:
+    """The fused frames ``fusionkit sub`` printed on host A, with their arrival times."""
+
+    def __init__(self, sub):
+        self.sub = sub
+        self._parsed: list[tuple[int, dict]] = []
+
+    def all(self) -> list[tuple[int, dict]]:
+        for t, line in self.sub.timed[len(self._parsed) :]:
+            payload = json.loads(line)["payload"]
+            self._parsed.append((t, json.loads(payload) if isinstance(payload, str) else payload))
+        return self._parsed
+
+    def since(self, t_ns: int) -> list[tuple[int, dict]]:
+        return [(t, f) for t, f in self.all() if t >= t_ns]
+
+    def count(self) -> int:
+        return len(self.sub.timed)
+
+
+def _sensors(frames) -> set[str]:
+    return {s for _, f in frames for u in f["users"] for s in u["sensors"]}
+
+
+def _ids(frames) -> set[int]:
+    return {u["user_id"] for _, f in frames for u in f["users"]}
+
+
+def _first_from_all(frames) -> int:
+    """The arrival (ns) of the first frame fused from all four sensors, registered."""
+    every = {*SENSORS_1, *SENSORS_2}
+    return next(t for t, f in frames if f["registered"] and _sensors([(t, f)]) == every)
+
+
+def _largest_gap_s(frames, t0: int, t1: int) -> float:
+    """The longest time (s) in [t0, t1] between frames with users (the edges count)."""
+    t = [t0, *(t for t, f in frames if f["users"] and t0 <= t <= t1), t1]
+    return max(b - a for a, b in zip(t, t[1:], strict=False)) / 1e9
+
+
+def test_the_mesh_recovers_from_a_cut_link_a_killed_capture_registrar_and_fuser(hosts, processes):
+    a, b = hosts.a, hosts.b
+    start_at = time.time_ns() + 8_000_000_000  # one scene for both capture processes
+    rig = ("--source", "sim", "--seed", "0", "--start-at", str(start_at))
+    seed = processes(
+        "mesh-clock",
+        a,
+        [sys.executable, "-m", "fusionkit_services.mesh_clock", "--listen", SEED,
+         "--no-multicast", "--instance", "clock"],
+    )  # fmt: skip
+    wait_until(lambda: a.listening(7447) or not seed.running(), STALL_S, 0.1, what="the seed")
+    assert seed.running(), seed.tail()
+    sub = processes(
+        "fusionkit sub",
+        a,
+        [sys.executable, "-m", "fusionkit.cli", "sub", "fusionkit/fused/frame", "--connect",
+         SEED, "--listen", f"tcp/{A_ADDRESS}:0", "--no-multicast"],
+    )  # fmt: skip
+    ep = processes("error-predict", a, _service(a, "error_predict", "ep"))
+    registrar_argv = _service(a, "registrar", "reg", "--main-sensor", "kinect-0")
+    registrar = processes("registrar", a, registrar_argv)
+    active = processes("fuser a", a, _service(a, "fuser", "a", "--no-clock"))
+    wait_until(lambda: any("serving" in ln for ln in active.stderr), STALL_S, 0.1, what="fuser a")
+    standby = processes("fuser b", a, _service(a, "fuser", "b", "--no-clock"))
+    capture_argv = [
+        _service(b, "kinect_capture", "c1", *rig, "--sensor-id", SENSORS_1[0], "--sensor-id",
+                 SENSORS_1[1]),
+        _service(b, "kinect_capture", "c2", *rig, "--sensor-id", SENSORS_2[0], "--sensor-id",
+                 SENSORS_2[1], "--no-truth"),
+    ]  # fmt: skip
+    captures = [processes(f"capture c{i + 1}", b, argv) for i, argv in enumerate(capture_argv)]
+    everyone = [seed, sub, ep, registrar, active, standby, *captures]
+    frames = FusedFrames(sub)
+    figures: dict[str, dict] = {}
+
+    def registered_from_all(t0: int) -> bool:
+        fs = [(t, f) for t, f in frames.since(t0) if f["registered"] and f["users"]]
+        return len(fs) >= 30 and _sensors(fs[-30:]) == {*SENSORS_1, *SENSORS_2}
+
+    def until(pred, what: str, cap_s: float = 300.0) -> None:
+        """Wait for ``pred``: fail after STALL_S s without a new fused frame with users, or
+        after ``cap_s`` in all (frames with users keep coming while a sensor stays away)."""
+        cap = time.monotonic() + cap_s
+
+        def capped():
+            assert time.monotonic() < cap, f"{what}: not within {cap_s:.0f} s"
+            return pred()
+
+        def with_users() -> int:
+            return sum(1 for _, f in frames.all() if f["users"])
+
+        try:
+            wait_until(capped, STALL_S, 0.05, what=what, progress=with_users)
+        except AssertionError as exc:
+            print("\nfault figures so far:", json.dumps(figures, indent=1))
+            raise AssertionError(f"{exc}\n{diagnostics(everyone)}") from None
+
+    # every sensor registered and fused (the registrar's first solve: about 25 s here)
+    until(lambda: registered_from_all(0), "users fused from all four sensors, registered")
+    ids_before = _ids(frames.all()[-30:])
+
+    # 1. the link cut for 5 s
+    t_cut = time.time_ns()
+    hosts.set_link(up=False)
+    time.sleep(CUT_S)
+    t_up = time.time_ns()
+    hosts.set_link(up=True)
+    until(lambda: any(f["users"] for _, f in frames.since(t_up)), "fused users after the link")
+    t_fresh = next(t for t, f in frames.since(t_up) if f["users"])
+    until(lambda: registered_from_all(t_up), "all four sensors again after the link")
+    # (5 s without any sensor is past the user timeout: the person comes back under a new id)
+    figures["link cut 5 s"] = {
+        "resumed_after_link_up_s": (t_fresh - t_up) / 1e9,
+        "all_four_after_link_up_s": (_first_from_all(frames.since(t_up)) - t_up) / 1e9,
+        "frames_with_users_while_cut": sum(
+            1 for t, f in frames.all() if t_cut + 1e9 <= t < t_up and f["users"]
+        ),
+        "new_user_id": sorted(_ids(frames.since(t_fresh)[:30]) - ids_before) != [],
+    }
+    ids_before = _ids(frames.all()[-30:])
+
+    # 2. a capture process killed, restarted 1 s later
+    t_kill = time.time_ns()
+    captures[1].kill()
+    time.sleep(1.0)
+    t_restart = time.time_ns()
+    captures[1] = processes("capture c2 again", b, capture_argv[1])
+    everyone.append(captures[1])
+
+    def back(t0: int, sensors) -> bool:
+        return bool(set(sensors) & _sensors(frames.since(t0)))
+
+    until(lambda: back(t_restart, SENSORS_2), "the restarted capture's sensors fused again")
+    t_back = next(t for t, f in frames.since(t_restart) if set(SENSORS_2) & _sensors([(t, f)]))
+    figures["capture process killed"] = {
+        "largest_gap_with_users_s": _largest_gap_s(frames.all(), t_kill, t_restart),
+        "restarted_fused_after_s": (t_back - t_restart) / 1e9,
+        "ids_seen": sorted(_ids(frames.since(t_kill))),  # the others still see the person
+        "users_after": sorted({len(f["users"]) for _, f in frames.all()[-30:]}),
+    }
+
+    # 3. the registrar killed and restarted: the registration survives
+    registrar.kill()
+    t_reg = time.time_ns()
+    registrar = processes("registrar again", a, registrar_argv)
+    everyone.append(registrar)
+    until(
+        lambda: any("serving" in ln for ln in registrar.stderr) and registered_from_all(t_reg),
+        "the registrar restored and every sensor fused, registered",
+    )
+    unregistered = [f for _, f in frames.since(t_reg) if not f["registered"]]
+    figures["registrar killed"] = {"unregistered_frames_after": len(unregistered)}
+
+    # 4. the active fuser killed: the standby publishes, with the same user ids
+    ids_now = _ids(frames.all()[-30:])
+    epoch_a = frames.all()[-1][1]["epoch_ns"]
+    t_fuser = time.time_ns()
+    active.kill()
+    until(
+        lambda: sum(1 for _, f in frames.since(t_fuser) if f["epoch_ns"] != epoch_a) >= 30,
+        "30 fused frames from the standby",
+    )
+    last_a = max(t for t, f in frames.all() if f["epoch_ns"] == epoch_a)
+    from_b = [(t, f) for t, f in frames.since(t_fuser) if f["epoch_ns"] != epoch_a]
+    figures["active fuser killed"] = {
+        "gap_s": (from_b[0][0] - last_a) / 1e9,
+        "ids_kept": _ids(from_b[:30]) == ids_now,
+    }
+
+    print("\nfault figures:", json.dumps(figures, indent=1))
+    # one person: once recovered, one fused user (a restarted sensor joins the track)
+    assert figures["capture process killed"]["users_after"] == [1], figures
+    assert not unregistered, f"{len(unregistered)} frames unregistered after the restart"
+    assert ids_now and _ids(from_b[:30]) == ids_now
+    for proc in (seed, ep, registrar, standby, *captures):
+        assert proc.running(), f"{proc.name} died\n{proc.tail()}"
+    _ = B_ADDRESS  # B's services listen on its address (``_service``)
