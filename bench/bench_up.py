@@ -48,6 +48,7 @@ from benchutil import (
     pyplot,
     result_header,
     save_figure,
+    supervised_services,
     write_results,
 )
 from meshprocs import free_port
@@ -81,25 +82,6 @@ def _counters(port: int) -> dict[str, dict[str, int]]:
     return out
 
 
-def _services(up_pid: int) -> dict[str, int]:
-    """The supervised children of ``up``: name -> pid (kinect-images apart from kinect-capture)."""
-    pids = {}
-    for task in Path(f"/proc/{up_pid}/task").iterdir():
-        children = (task / "children").read_text().split()
-        for pid in map(int, children):
-            try:
-                cmd = Path(f"/proc/{pid}/cmdline").read_bytes().split(b"\0")
-            except OSError:
-                continue
-            module = next((a.decode() for a in cmd if a.startswith(b"fusionkit_services.")), "")
-            name = module.removeprefix("fusionkit_services.").replace("_", "-")
-            if b"--no-bodies" in cmd:
-                name = "kinect-images"
-            if name:
-                pids[name] = pid
-    return pids
-
-
 def _delta(a: dict, b: dict, key: str, counter: str) -> int:
     return b.get(key, {}).get(counter, 0) - a.get(key, {}).get(counter, 0)
 
@@ -126,7 +108,7 @@ def one_run(variant: str, args: argparse.Namespace, workdir: Path) -> dict:
     try:
         time.sleep(args.warmup)
         before = _counters(port)
-        meter = LoadMeter(_services(up.pid)).start()
+        meter = LoadMeter(supervised_services(up.pid)).start()
         time.sleep(args.window)
         load = meter.stop()
         after = _counters(port)

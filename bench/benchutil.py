@@ -36,6 +36,7 @@ __all__ = [
     "rounded_loadavg",
     "save_figure",
     "stats",
+    "supervised_services",
     "system_busy_s",
     "versions",
     "write_results",
@@ -265,3 +266,25 @@ def save_figure(fig, path: Path) -> None:
     path.parent.mkdir(parents=True, exist_ok=True)
     fig.savefig(path, dpi=110)
     pyplot().close(fig)
+
+
+# ============================================================================ fusionkit up
+
+
+def supervised_services(up_pid: int) -> dict[str, int]:
+    """The supervised children of ``up``: name -> pid (kinect-images apart from kinect-capture)."""
+    pids = {}
+    for task in Path(f"/proc/{up_pid}/task").iterdir():
+        children = (task / "children").read_text().split()
+        for pid in map(int, children):
+            try:
+                cmd = Path(f"/proc/{pid}/cmdline").read_bytes().split(b"\0")
+            except OSError:
+                continue
+            module = next((a.decode() for a in cmd if a.startswith(b"fusionkit_services.")), "")
+            name = module.removeprefix("fusionkit_services.").replace("_", "-")
+            if b"--no-bodies" in cmd:
+                name = "kinect-images"
+            if name:
+                pids[name] = pid
+    return pids

@@ -52,6 +52,8 @@ class FuserElection:
         self._watch = AliveWatcher(session, keys.fuser_candidate())
         self._token = declare_alive(session, self.key)
         self._settled = False
+        self._alive_seen: frozenset[str] | None = None
+        self._candidates = [self.key]
 
     async def settle(self, timeout_s: float = 1.0) -> None:
         """Wait for the candidates already on the mesh (a liveliness query), so that a new
@@ -76,8 +78,13 @@ class FuserElection:
         return frozenset(k for k in self._watch.alive if not self._valid(k))
 
     def candidates(self) -> list[str]:
-        """The live candidates' keys, oldest first (this fuser's among them)."""
-        return sorted({self.key, *(k for k in self._watch.alive if self._valid(k))})
+        """The live candidates' keys, oldest first (this fuser's among them); recomputed only
+        when the live set changed (it is read at every tick)."""
+        alive = self._watch.alive  # a new frozenset at each join or leave
+        if alive is not self._alive_seen:
+            self._alive_seen = alive
+            self._candidates = sorted({self.key, *(k for k in alive if self._valid(k))})
+        return self._candidates
 
     @property
     def active(self) -> bool:

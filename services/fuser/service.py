@@ -46,7 +46,7 @@ from fusionkit.pipeline.placement import usable_transform
 from fusionkit.pipeline.schedule import TickSchedule, fuse_time_ns
 from fusionkit.skeleton import JOINT_COUNT
 from fusionkit_services.fuser.election import FuserElection
-from fusionkit_services.fuser.identity import UserIdReservation, ids_file
+from fusionkit_services.fuser.identity import MAX_USER_ID, UserIdReservation, ids_file
 from fusionkit_services.fuser.markers import MarkerStage, default_rigid_file
 
 SERVICE = "fuser"
@@ -237,7 +237,8 @@ class FuserService:
         else:
             self._close_publishers()
             self.markers.withdraw()
-            self.ctx.log.info("standby: %s is active; fusing without publishing", others[0])
+            active_one = others[0] if others else "another fuser"
+            self.ctx.log.info("standby: %s is active; fusing without publishing", active_one)
         self.markers.publishing = active
 
     async def follow_active(self, sub: AsyncSubscriber) -> None:
@@ -254,6 +255,10 @@ class FuserService:
                 continue
             if msg.epoch_ns == self.epoch_ns:
                 continue  # a frame of its own from before it stepped down
+            if any(u.user_id > MAX_USER_ID for u in msg.users):  # would run this fuser's ids up
+                self.ctx.stats.count("frames_refused")
+                self._refused("refused a fused frame with a user id over %d", MAX_USER_ID)
+                continue
             changed = self.fuser.adopt_ids(msg.t_ns, [(u.user_id, u.positions) for u in msg.users])
             if changed:
                 self.ctx.stats.count("ids_adopted", changed)
