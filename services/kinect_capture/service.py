@@ -134,6 +134,7 @@ def open_capture_source(cfg: CaptureConfig, start_wall_ns: int) -> CaptureSource
             publish_truth=cfg.truth,
             images=cfg.images,
             bodies=cfg.bodies,
+            catch_up=True,  # a restart of a running rig rejoins its scene
         )
     if cfg.source == "replay":
         return open_source(

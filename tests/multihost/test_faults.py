@@ -11,14 +11,17 @@ mesh-clock (the seed), error-predict, the registrar, an active fuser and a stand
 4. the active fuser SIGKILLed (the standby takes over).
 
 Each fault's figures (the gap in fused frames with users, the time to recover, whether the
-registration and the user ids survived) are printed (``-s``) and docs/reliability.md records
-them; what is asserted is the recovery and what must survive, with deadlines that follow the
-mesh's progress, not the figures' targets (a loaded machine is slower, never wrong).
+registration and the user ids survived) are printed (``pytest -s -m alone``) and
+docs/reliability.md records them; what is asserted is the recovery and what must survive,
+with deadlines that follow the mesh's progress, not the figures' targets (a loaded machine
+is slower, never wrong). Marked ``alone``: it runs after the suite, by itself.
 """
 
 from __future__ import annotations
 
+import calendar
 import json
+import re
 import sys
 import time
 
@@ -27,7 +30,8 @@ import pytest
 from tests.integration.meshutil import wait_until
 from tests.multihost.netns import A_ADDRESS, B_ADDRESS, SEED, Host, diagnostics
 
-pytestmark = [pytest.mark.integration, pytest.mark.slow]
+#: alone: README's test command runs it in a pass of its own, after the suite (pyproject.toml)
+pytestmark = [pytest.mark.integration, pytest.mark.slow, pytest.mark.alone]
 
 #: Seconds without progress before a wait fails (a hang, not a slow machine).
 STALL_S = 60.0
@@ -70,6 +74,17 @@ def _sensors(frames) -> set[str]:
 
 def _ids(frames) -> set[int]:
     return {u["user_id"] for _, f in frames for u in f["users"]}
+
+
+def _logged_after_s(proc, text: str, t0_ns: int) -> float | None:
+    """Seconds from ``t0_ns`` to the first log line of ``proc`` holding ``text`` (by the
+    line's own UTC time stamp, ``2026-12-21T15:37:01.123Z ...``), None without one."""
+    for line in proc.stderr:
+        stamp = re.match(r"(\d{4}-\d\d-\d\dT\d\d:\d\d:\d\d)\.(\d{3})Z", line)
+        if stamp and text in line:
+            t = calendar.timegm(time.strptime(stamp[1], "%Y-%m-%dT%H:%M:%S")) + int(stamp[2]) / 1e3
+            return t - t0_ns / 1e9
+    return None
 
 
 def _first_from_all(frames) -> int:
@@ -180,6 +195,7 @@ def test_the_mesh_recovers_from_a_cut_link_a_killed_capture_registrar_and_fuser(
     t_back = next(t for t, f in frames.since(t_restart) if set(SENSORS_2) & _sensors([(t, f)]))
     figures["capture process killed"] = {
         "largest_gap_with_users_s": _largest_gap_s(frames.all(), t_kill, t_restart),
+        "restarted_publishing_after_s": _logged_after_s(captures[1], "publishing", t_restart),
         "restarted_fused_after_s": (t_back - t_restart) / 1e9,
         "ids_seen": sorted(_ids(frames.since(t_kill))),  # the others still see the person
         "users_after": sorted({len(f["users"]) for _, f in frames.all()[-30:]}),

@@ -127,13 +127,13 @@ def test_a_sim_opened_after_its_rigs_start_rejoins_the_scene_at_now(rig) -> None
     frames are due about now (not 40 s ago, to be made and skipped one by one), numbered as
     the rig's, with the people where the scene has them now."""
     wall = FakeWall(START + 40_000_000_000)
-    source = SimulatedRigSource(rig, start_wall_ns=START, wall_clock=wall)
+    source = SimulatedRigSource(rig, start_wall_ns=START, wall_clock=wall, catch_up=True)
     first = frames_of(take(source, 200), "kinect-0")
     assert wall.t - 1e9 < first[0].due_ns < wall.t + 1e9
     assert 39 * 30 < first[0].frame.seq < 41 * 30
     seqs = [e.frame.seq for e in first]
     assert seqs == list(range(seqs[0], seqs[0] + len(seqs)))
-    events = take(SimulatedRigSource(rig, start_wall_ns=START, wall_clock=wall), 400)
+    events = take(SimulatedRigSource(rig, start_wall_ns=START, wall_clock=wall, catch_up=True), 400)
     late = [e.frame for e in events if isinstance(e, CapturedTruth)]
     reference = RigSimulator(rig)
     for _ in range(39):
@@ -143,6 +143,10 @@ def test_a_sim_opened_after_its_rigs_start_rejoins_the_scene_at_now(rig) -> None
     k = int(np.searchsorted(ref.truth_t_ns, t))
     assert ref.truth_t_ns[k] == t  # the same instant of the scene
     np.testing.assert_allclose(late[0].positions, ref.truth_positions[k], atol=1e-9)
+    # without catch_up (an evaluation reading the stream as fast as it can) it begins at the
+    # rig's start however late it is read
+    plain = frames_of(take(SimulatedRigSource(rig, start_wall_ns=START, wall_clock=wall), 50))
+    assert plain[0].frame.seq == 0 and plain[0].due_ns < START + 1e9
 
 
 def test_sim_local_clock_reproduces_the_rigs_node_clock_offsets(rig) -> None:
@@ -157,7 +161,6 @@ def test_sim_local_clock_reproduces_the_rigs_node_clock_offsets(rig) -> None:
         expected = clock.offset_ns + clock.drift_ppm * 1e-6 * 100e9
         assert read() - wall.t == pytest.approx(expected, abs=1)
     # A frame's capture stamp minus the true capture time is that sensor's offset (+ drift).
-    wall.t = START  # the stream opened at the rig's start (a later one rejoins the scene)
     events = take(source, 50)
     sc = RigSimulator(rig).step(0.5).sensors["kinect-1"]
     f = frames_of(events, "kinect-1")[0]

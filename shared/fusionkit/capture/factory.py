@@ -4,7 +4,7 @@ Kinds and their options (anything else is refused with the list of valid ones):
 
 * ``sim``: ``spec`` (a RigSpec; else one is built by :func:`fusionkit.sim.rig.default_rig` from
   ``n_sensors`` 4, ``n_people`` 1, ``motion`` "natural", ``seed`` 0), ``sensor_ids``,
-  ``publish_truth``, ``chunk_s``, ``start_wall_ns``, ``wall_clock``;
+  ``publish_truth``, ``chunk_s``, ``start_wall_ns``, ``wall_clock``, ``catch_up``;
 * ``replay``: ``path`` (required), ``speed`` (a number, None or ``"fast"``), ``loop``,
   ``sensor_ids``, ``include_truth``, ``start_wall_ns``, ``wall_clock``;
 * ``ntu``: ``paths`` (required), ``sensor_id``, ``speed`` (as for replay), ``loop``,
@@ -43,6 +43,7 @@ SOURCE_OPTIONS: Mapping[str, tuple[str, ...]] = {
         "chunk_s",
         "start_wall_ns",
         "wall_clock",
+        "catch_up",
     ),
     "replay": (
         "path",

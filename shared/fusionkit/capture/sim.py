@@ -57,6 +57,11 @@ class SimulatedRigSource(OneStream):
     bodies: yield the body frames (off: an images-only source, whose trackers do not run).
     chunk_s: simulated seconds per simulator step (smaller = less work per ``next()``).
     wall_clock: the host wall clock, int ns (injectable for tests).
+    catch_up: a live source opened after its rig's start (a restarted capture process of a
+    running rig) moves the scene on unobserved to ``CATCH_UP_MARGIN_S`` before now, so its
+    people are where the rig's other processes show them (``RigSimulator.skip``). Off (the
+    default), the stream begins at the rig's start however late it is read: an evaluation
+    that reads the source as fast as it can, with wall time = simulated time.
 
     The event stream is infinite, in non-decreasing ``due_ns``; per sensor ``seq`` runs
     0, 1, 2, ... without gaps. Not blocking: a 0.1 s chunk of a 4-sensor rig takes ~10 ms.
@@ -76,6 +81,7 @@ class SimulatedRigSource(OneStream):
         bodies: bool = True,
         chunk_s: float = 0.1,
         wall_clock: Callable[[], int] = time.time_ns,
+        catch_up: bool = False,
     ) -> None:
         if not isinstance(spec, RigSpec):
             raise TypeError(f"spec: expected a RigSpec, got {type(spec).__name__}")
@@ -98,6 +104,7 @@ class SimulatedRigSource(OneStream):
             raise ValueError("a sim source without bodies must yield the images")
         self._chunk_s = float(chunk_s)
         self._wall_clock = wall_clock
+        self._catch_up = bool(catch_up)
         self._closed = False
 
     def to_wall_ns(self, sim_ns: int) -> int:
@@ -133,7 +140,7 @@ class SimulatedRigSource(OneStream):
         # the scene is moved on unobserved to shortly before now, so the people are where the
         # other processes of the rig show them, and no frame long due is made (issue 17)
         behind_s = (self.to_sim_ns(self._wall_clock()) - self.spec.epoch_ns) / 1e9
-        if behind_s > CATCH_UP_MARGIN_S:
+        if self._catch_up and behind_s > CATCH_UP_MARGIN_S:
             if image_sim is not None:
                 image_sim.skip(behind_s - CATCH_UP_MARGIN_S)
             else:
