@@ -47,10 +47,18 @@ def test_a_niceness_out_of_range_is_refused(increment):
         low_priority_executor(increment, "test")
 
 
+# the autogroup's niceness, the last word of /proc/self/autogroup ("/autogroup-42 nice 5");
+# "-" without one: no file, or an empty one (CI's container reads it empty)
 _REPORT = (
     "import os; from pathlib import Path; ag = Path('/proc/self/autogroup');"
-    "print(os.nice(0), ag.read_text().split()[-1] if ag.exists() else '-')"
+    "print(os.nice(0), ((ag.read_text().split() if ag.exists() else []) or ['-'])[-1])"
 )
+
+
+def _own_group() -> str:
+    """This process's autogroup niceness, "-" without one (as ``_REPORT`` prints it)."""
+    mine = Path("/proc/self/autogroup")
+    return ((mine.read_text().split() if mine.exists() else []) or ["-"])[-1]
 
 
 def _child_priority(new_session: bool) -> tuple[int, str]:
@@ -78,15 +86,14 @@ def test_a_session_leader_is_lowered_against_the_other_processes_too():
     base = os.nice(0)
     nice, group = _child_priority(new_session=True)
     assert nice == min(base + 5, MAX_WORKER_NICE)
-    if _autogroups():
+    if _autogroups() and group != "-":  # a group that says its niceness
         assert group == str(nice)
 
 
 def test_a_process_in_its_callers_session_leaves_the_callers_group_alone():
     """Not a session leader (run from a terminal): the group is the terminal's own."""
-    mine = Path("/proc/self/autogroup")
-    before = mine.read_text().split()[-1] if mine.exists() else "-"
+    before = _own_group()
     nice, group = _child_priority(new_session=False)
     assert nice == min(os.nice(0) + 5, MAX_WORKER_NICE)
     assert group == before
-    assert (mine.read_text().split()[-1] if mine.exists() else "-") == before
+    assert _own_group() == before
