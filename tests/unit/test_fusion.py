@@ -222,9 +222,9 @@ def test_users_seen_by_different_numbers_of_sensors_are_fused_apart():
     assert len(ids) == 1
 
 
-def test_a_user_keeps_its_id_through_a_short_occlusion_and_loses_it_after_the_timeout():
-    cams = _cams(2)
-    fuser = Fuser(_plain(user_timeout_s=1.0))
+def _one_person_stepper(cams, fuser: Fuser):
+    """Register ``cams`` as k0, k1, ...; returns step(t, tid): one person seen by every
+    sensor at ``t`` (SDK ids tid, tid + 1, ...), then fused."""
     for i, c in enumerate(cams):
         fuser.set_registration(f"k{i}", c)
 
@@ -232,6 +232,14 @@ def test_a_user_keeps_its_id_through_a_short_occlusion_and_loses_it_after_the_ti
         for i, c in enumerate(cams):
             fuser.add_frame(f"k{i}", t, *_frame(c, [_skeleton()], [tid + i]))
         return fuser.fuse(t)
+
+    return step
+
+
+def test_a_user_keeps_its_id_through_a_short_occlusion_and_loses_it_after_the_timeout():
+    cams = _cams(2)
+    fuser = Fuser(_plain(user_timeout_s=1.0))
+    step = _one_person_stepper(cams, fuser)
 
     first = step(0, 100).users[0].user_id
     for i, c in enumerate(cams):  # nobody for 0.5 s
@@ -247,15 +255,8 @@ def test_a_user_keeps_its_id_through_a_short_occlusion_and_loses_it_after_the_ti
 def test_ids_begin_where_the_fuser_is_told_and_skipped_ticks_show_in_the_seq():
     """A restarted fuser begins past its earlier run's ids (services/fuser/identity.py keeps
     them); a tick it could not make leaves a gap in ``seq``."""
-    cams = _cams(2)
     fuser = Fuser(_plain(user_timeout_s=0.1), first_user_id=129)
-    for i, c in enumerate(cams):
-        fuser.set_registration(f"k{i}", c)
-
-    def step(t, tid):
-        for i, c in enumerate(cams):
-            fuser.add_frame(f"k{i}", t, *_frame(c, [_skeleton()], [tid + i]))
-        return fuser.fuse(t)
+    step = _one_person_stepper(_cams(2), fuser)
 
     first = step(0, 100)
     assert [u.user_id for u in first.users] == [129] and fuser.next_user_id == 130
