@@ -38,6 +38,8 @@ KEYS = KeySpace()
 #: kinect-1 -> kinect-0's camera (the world): 2.5 m to the side, looking at the room's centre.
 CENTRE = np.array([0.0, 0.0, 2.5])
 K1 = RigidTransform(look_at([2.5, 0.3, 2.5], CENTRE), [2.5, 0.3, 2.5], "kinect-1", "kinect-0")
+#: Frames of each sensor at most before kinect-1 must be registered (2,000 are enough quiet).
+MAX_FRAMES = 8000
 
 
 def marker_frame(sensor: str, seq: int, t_ns: int, positions) -> MarkerFrameMsg:
@@ -93,29 +95,41 @@ def test_markers_register_a_sensor_and_several_markers_are_refused(tmp_path):
                 pubs["kinect-9"].put(marker_frame("kinect-9", 0, 1, [[0, 0, 2.0]]).encode())
                 sent = 0
                 counters: dict[str, int] = {}
-                for seq, (t, p0, p1) in enumerate(frames(2000)):
+
+                async def taken(n):
+                    counters.update(await _counters(session))
+                    return counters.get("marker_frames_in", 0) >= n - 50
+
+                async def status():
+                    for r in await aget(session, KEYS.registration("kinect-1"), timeout_s=1):
+                        if r.ok:
+                            return RegistrationMsg.decode(r.payload)
+                    return None
+
+                # The sensors keep capturing until kinect-1 is registered, as real ones do: a
+                # pair settles on two solves in a row that agree, and the registrar solves only
+                # when frames came in since its last solve (a loaded machine may take the
+                # first 2,000 frames in before it solves twice).
+                reg = None
+                for seq, (t, p0, p1) in enumerate(frames(MAX_FRAMES)):
                     for sensor, p in (("kinect-0", p0), ("kinect-1", p1)):
                         pubs[sensor].put(marker_frame(sensor, seq, t, p).encode())
                         sent += 1
                     if sent % 400 == 0:  # paced by what the registrar has taken
-
-                        async def taken(n=sent):
-                            counters.update(await _counters(session))
-                            return counters.get("marker_frames_in", 0) >= n - 50
-
                         await async_wait_until(
-                            taken, 10, 0.02, progress=lambda: counters.get("marker_frames_in")
+                            partial(taken, sent),
+                            10,
+                            0.02,
+                            progress=lambda: counters.get("marker_frames_in"),
                         )
-
-                async def registered():
-                    for r in await aget(session, KEYS.registration("kinect-1"), timeout_s=1):
-                        if r.ok:
-                            m = RegistrationMsg.decode(r.payload)
-                            if m.status == "registered":
-                                return m
-                    return None
-
-                out["reg"] = await async_wait_until(registered, 20, 0.1, what="kinect-1 registered")
+                        reg = await status()
+                        if sent >= 4000 and reg is not None and reg.status == "registered":
+                            break
+                assert reg is not None and reg.status == "registered", (
+                    f"kinect-1 not registered after {sent // 2} frames of each sensor: "
+                    f"{reg and (reg.status, reg.notes)}; counters {counters}"
+                )
+                out["reg"] = reg
                 out["counters"] = await _counters(session)
                 for p in pubs.values():
                     p.undeclare()
