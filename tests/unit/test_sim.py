@@ -771,3 +771,19 @@ def test_a_skipped_stretch_leaves_the_people_and_the_frame_numbers_where_a_full_
     assert skipped.time_s == full.time_s == 30.5
     skipped.skip(0.0)  # nothing to skip: nothing changes
     assert skipped.time_s == 30.5
+
+
+@pytest.mark.parametrize("chunk", [1, 3, 300])
+def test_tracker_noise_keeps_its_correlation_time_whatever_the_chunks(chunk):
+    """The tracker's Ornstein-Uhlenbeck noise has lag-1 autocorrelation a = exp(-dt / tau) and
+    unit variance however it is stepped: the live capture steps 3 frames at a time, the
+    evaluations 300 (a filter state carried wrongly across chunks decayed it once more per
+    chunk, a^2 at every frame for chunks of 1)."""
+    from fusionkit.sim.kinect import _OU
+
+    ou = _OU((64,), tau_s=0.5, dt_s=1 / 30, rng=np.random.default_rng(7))
+    y = np.concatenate([ou.step(chunk) for _ in range(6000 // chunk)])  # (6000, 64)
+    lag1 = np.mean(y[1:] * y[:-1]) / np.mean(y * y)
+    assert lag1 == pytest.approx(ou.a, abs=0.01), (lag1, ou.a, ou.a**2)
+    assert np.var(y) == pytest.approx(1.0, abs=0.1)
+    assert ou.step(0).shape == (0, 64)

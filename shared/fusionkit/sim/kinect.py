@@ -34,7 +34,6 @@ from __future__ import annotations
 from dataclasses import dataclass, field
 
 import numpy as np
-from scipy.signal import lfilter
 
 from fusionkit.frames import Body
 from fusionkit.geometry import RigidTransform, matrix_to_quat
@@ -238,8 +237,15 @@ class _OU:
     def step(self, n: int) -> np.ndarray:
         """(n, *shape) unit-variance samples."""
         e = self.rng.standard_normal((n, *self.state.shape)) * np.sqrt(1.0 - self.a * self.a)
-        y, zf = lfilter([1.0], [1.0, -self.a], e, axis=0, zi=self.a * self.state[None])
-        self.state = zf[0]
+        # the AR(1) recursion y_k = a y_(k-1) + e_k, y_(-1) = state: a loop over the n steps
+        # (vectorised over the processes) rather than scipy.signal.lfilter, the same sums in
+        # the same order, whose import alone costs 1.3 s of a capture process's start
+        y = np.empty_like(e)
+        prev = self.state
+        for k in range(n):
+            prev = y[k] = e[k] + self.a * prev
+        if n:
+            self.state = y[-1].copy()
         return y
 
 
