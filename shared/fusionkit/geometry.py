@@ -2,7 +2,10 @@
 
 Naming follows pytransform3d / tf2: a transform ``cam2world`` maps coordinates expressed in the
 ``cam`` frame to the ``world`` frame, ``p_world = R @ p_cam + t``. Quaternions are scalar-first
-``(w, x, y, z)``, the Kinect SDK's order; conversions use :mod:`scipy.spatial.transform`.
+``(w, x, y, z)``, the Kinect SDK's order. The quaternion conversions are written out here in
+numpy (the textbook formulas, checked against :mod:`scipy.spatial.transform` in the tests)
+rather than taken from scipy: importing ``scipy.spatial`` costs 0.6-0.7 s, a third of a
+restarted capture process's start (issue 17).
 """
 
 from __future__ import annotations
@@ -11,7 +14,6 @@ from dataclasses import dataclass, field
 
 import numpy as np
 import numpy.typing as npt
-from scipy.spatial.transform import Rotation
 
 __all__ = [
     "RigidTransform",
@@ -145,14 +147,53 @@ class RigidTransform:
 
 
 def quat_to_matrix(quat_wxyz: npt.ArrayLike) -> np.ndarray:
-    """Unit quaternion(s) (..., 4) scalar-first -> rotation matrices (..., 3, 3)."""
+    """Quaternion(s) (..., 4) scalar-first -> rotation matrices (..., 3, 3); each quaternion
+    is normalised first (ValueError for one of zero norm)."""
     q = np.asarray(quat_wxyz, dtype=np.float64)
-    return Rotation.from_quat(q[..., [1, 2, 3, 0]]).as_matrix()
+    norm = np.linalg.norm(q, axis=-1, keepdims=True)
+    if np.any(norm == 0):
+        raise ValueError("quat_to_matrix: a quaternion of zero norm is no rotation")
+    w, x, y, z = np.moveaxis(q / norm, -1, 0)
+    # R = I + 2w[v]x + 2[v]x^2 for the unit quaternion (w, v), written out
+    R = np.stack(
+        [
+            [1 - 2 * (y * y + z * z), 2 * (x * y - w * z), 2 * (x * z + w * y)],
+            [2 * (x * y + w * z), 1 - 2 * (x * x + z * z), 2 * (y * z - w * x)],
+            [2 * (x * z - w * y), 2 * (y * z + w * x), 1 - 2 * (x * x + y * y)],
+        ]
+    )
+    return np.moveaxis(R, (0, 1), (-2, -1))
 
 
 def matrix_to_quat(R: npt.ArrayLike) -> np.ndarray:
-    """Rotation matrices (..., 3, 3) -> unit quaternions (..., 4) scalar-first, w >= 0."""
-    q = Rotation.from_matrix(np.asarray(R, dtype=np.float64)).as_quat()[..., [3, 0, 1, 2]]
+    """Rotation matrices (..., 3, 3) -> unit quaternions (..., 4) scalar-first, w >= 0.
+
+    Shepperd's method (Markley 2008, "Unit quaternion from rotation matrix"): of the four
+    quaternion components the largest in magnitude is computed from the diagonal and the
+    others from sums and differences of the off-diagonal terms, which is well conditioned for
+    every rotation; the result is normalised, so a matrix slightly off orthogonal still gives
+    the nearest rotation's quaternion to first order.
+    """
+    M = np.asarray(R, dtype=np.float64)
+    if M.shape[-2:] != (3, 3):
+        raise ValueError(f"matrix_to_quat: expected (..., 3, 3) matrices, got shape {M.shape}")
+    r = {(i, j): M[..., i, j] for i in range(3) for j in range(3)}
+    trace = r[0, 0] + r[1, 1] + r[2, 2]
+    # one candidate (w, x, y, z) per choice of the largest component, 4 times that component
+    candidates = np.stack(
+        [
+            # w largest: 4w^2 = 1 + tr
+            [1 + trace, r[2, 1] - r[1, 2], r[0, 2] - r[2, 0], r[1, 0] - r[0, 1]],
+            # x largest: 4x^2 = 1 - tr + 2 R00
+            [r[2, 1] - r[1, 2], 1 - trace + 2 * r[0, 0], r[1, 0] + r[0, 1], r[2, 0] + r[0, 2]],
+            [r[0, 2] - r[2, 0], r[1, 0] + r[0, 1], 1 - trace + 2 * r[1, 1], r[2, 1] + r[1, 2]],
+            [r[1, 0] - r[0, 1], r[2, 0] + r[0, 2], r[2, 1] + r[1, 2], 1 - trace + 2 * r[2, 2]],
+        ]
+    )  # (4 choices, 4 components, ...)
+    choice = np.argmax(np.stack([trace, r[0, 0], r[1, 1], r[2, 2]]), axis=0)
+    q = np.take_along_axis(candidates, choice[None, None, ...], axis=0)[0]
+    q = np.moveaxis(q, 0, -1)
+    q = q / np.linalg.norm(q, axis=-1, keepdims=True)
     return np.where(q[..., :1] < 0, -q, q)
 
 

@@ -271,6 +271,31 @@ def test_quaternion_is_scalar_first():
     np.testing.assert_allclose(matrix_to_quat(np.eye(3)), [1, 0, 0, 0], atol=1e-15)
 
 
+def test_quaternion_conversions_agree_with_scipy_near_every_singular_case():
+    """The numpy conversions (geometry does not import scipy: its import was a third of a
+    capture's start) give scipy.spatial.transform's rotations, unnormalised quaternions
+    included, and matrix_to_quat stays exact near the 180 degree turns about each axis, where
+    the w-first formula divides by almost zero (Shepperd's choice of the largest component)."""
+    from scipy.spatial.transform import Rotation
+
+    rng = np.random.default_rng(302)
+    q = rng.standard_normal((500, 4)) * rng.uniform(0.1, 10, (500, 1))
+    np.testing.assert_allclose(
+        quat_to_matrix(q), Rotation.from_quat(q[:, [1, 2, 3, 0]]).as_matrix(), atol=1e-12
+    )
+    near_pi = Rotation.from_rotvec(
+        np.pi * (1 - 1e-9) * np.eye(3)[rng.integers(0, 3, 300)] + rng.normal(0, 1e-6, (300, 3))
+    )
+    for R in (Rotation.random(500, random_state=3).as_matrix(), near_pi.as_matrix()):
+        expected = Rotation.from_matrix(R).as_quat()[:, [3, 0, 1, 2]]
+        expected *= np.where(expected[:, :1] < 0, -1, 1)
+        np.testing.assert_allclose(matrix_to_quat(R), expected, atol=1e-9)
+    with pytest.raises(ValueError, match="zero norm"):
+        quat_to_matrix([0, 0, 0, 0])
+    with pytest.raises(ValueError, match=r"\(\.\.\., 3, 3\)"):
+        matrix_to_quat(np.eye(4))
+
+
 def test_transform_quat_round_trip():
     """RigidTransform.from_quat(T.quat, t) reproduces T."""
     rng = np.random.default_rng(301)

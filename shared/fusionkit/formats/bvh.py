@@ -26,7 +26,6 @@ from dataclasses import dataclass
 from pathlib import Path
 
 import numpy as np
-from scipy.spatial.transform import Rotation
 
 __all__ = ["BvhError", "BvhMotion", "parse_bvh", "read_bvh", "CHANNEL_NAMES"]
 
@@ -158,6 +157,10 @@ class BvhMotion:
                     seq += ch[0]
                     angles.append(values[:, k])
             if seq:  # upper case = intrinsic: "ZXY" is Rz @ Rx @ Ry
+                # imported here: a capture process that plays no motion capture file starts
+                # 0.5 s sooner without scipy.spatial
+                from scipy.spatial.transform import Rotation
+
                 rot[:, j] = Rotation.from_euler(seq, np.stack(angles, -1), degrees=True).as_matrix()
         return rot, trans
 

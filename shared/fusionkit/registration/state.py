@@ -22,6 +22,7 @@ from fusionkit.registration.cloud import PairCloud
 from fusionkit.registration.pairing import Observation
 from fusionkit.registration.schedule import SolveSchedule
 from fusionkit.registration.solve import Diversity, PairSolution
+from fusionkit.registration.vocabulary import STATUSES, USER_MODES
 from fusionkit.skeleton import JOINT_COUNT
 
 __all__ = [
@@ -42,7 +43,6 @@ __all__ = [
     "quat_delta",
 ]
 
-STATUSES = ("unregistered", "converging", "registered", "stale")
 #: No sensor of one mesh stands farther than this from the main sensor (m): a transform that
 #: says so (a command, a state file) is refused, not applied (issue 17: a restored 10^9 m).
 MAX_SENSOR_DISTANCE_M = 100.0
@@ -61,7 +61,6 @@ def too_far(transform: RigidTransform) -> str | None:
     )
 
 
-USER_MODES = ("auto", "single", "pose")
 #: How the joints' depth bias is handled (see solve.solve_pair): corrected by the camera
 #: model's prior; estimated per pair and pooled with the prior by inverse variance (all
 #: sensors are the same camera model); estimated per pair; or not corrected.

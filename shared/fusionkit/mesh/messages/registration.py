@@ -28,7 +28,7 @@ from typing import Any, ClassVar, Self
 from fusionkit.geometry import RigidTransform
 from fusionkit.mesh.messages import wire
 from fusionkit.mesh.messages.wire import MAX_SENSORS, SCHEMA_VERSION, MessageError
-from fusionkit.registration.registrar import STATUSES, USER_MODES
+from fusionkit.registration.vocabulary import STATUSES, USER_MODES
 
 #: A registration's transform on the wire: quaternion to 1e-9, translation to 1 µm.
 TRANSFORM_QUAT_DECIMALS = 9
