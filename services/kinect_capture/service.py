@@ -4,10 +4,12 @@ from __future__ import annotations
 
 import asyncio
 import dataclasses
+import os
 import time
 from collections import Counter
 from dataclasses import dataclass
 from functools import partial
+from pathlib import Path
 
 import zenoh
 
@@ -20,7 +22,9 @@ from fusionkit.capture import (
 )
 from fusionkit.mesh.buffer import LatestPerKey
 from fusionkit.mesh.clock import ClockPoll, ClockSync
-from fusionkit.mesh.config import bind_config, config_group
+from fusionkit.mesh.clock_cache import DEFAULT_MAX_AGE_S, ClockCache
+from fusionkit.mesh.config import bind_config, config_group, state_dir
+from fusionkit.mesh.keys import validate_id
 from fusionkit.mesh.messages import BodyFrameMsg, SensorInfoMsg, TruthFrameMsg
 from fusionkit.mesh.messages.images import ImageFrameMsg
 from fusionkit.mesh.publishers import stream_publisher
@@ -69,6 +73,10 @@ class CaptureConfig:
     start_wall_ns: int | None = None
     clock_period_s: float = 10.0
     clock_samples: int = 16
+    #: Keep the measured clock offsets in ``{state dir}/kinect-capture-{instance}.clock.json``
+    #: and, restarted within this many seconds, publish on them until the first poll
+    #: (fusionkit.mesh.clock_cache); 0: no cache
+    clock_cache_s: float = DEFAULT_MAX_AGE_S
     #: A paced frame whose publication is already this late (s) is skipped, not sent: a real
     #: Kinect's SDK hands a slow reader its newest frame, never one from a third of a second
     #: ago, and a frame later than the fuser's delay plus its extrapolation only costs the
@@ -100,6 +108,8 @@ class CaptureConfig:
         self.speed_factor()  # validates
         if self.max_lateness_s is not None and not 0 < self.max_lateness_s <= 60:
             raise ValueError(f"max_lateness_s must be in (0, 60] s, got {self.max_lateness_s!r}")
+        if not 0 <= self.clock_cache_s <= 3600:
+            raise ValueError(f"clock_cache_s must be in [0, 3600] s, got {self.clock_cache_s!r}")
         if not 0 <= self.worker_nice <= MAX_WORKER_NICE:
             raise ValueError(f"worker_nice must be 0..{MAX_WORKER_NICE}, got {self.worker_nice}")
 
@@ -192,18 +202,57 @@ async def main(ctx: ServiceContext, cfg: CaptureConfig) -> None:
             )
     source = await asyncio.to_thread(open_capture_source, cfg, start_wall_ns)
     try:
-        await _run(ctx, cfg, source)
+        await _run(ctx, cfg, source, start_wall_ns)
     finally:
         source.close()
 
 
-async def _run(ctx: ServiceContext, cfg: CaptureConfig, source: CaptureSource) -> None:
+def clock_identities(
+    cfg: CaptureConfig, source: CaptureSource, start_wall_ns: int, prefix: str
+) -> dict[str, str]:
+    """What decides each local clock of ``source``, for the clock cache: a simulated sensor's
+    clock is the rig's (seed, size, start); every other source stamps with the host clock.
+    Both are measured against the clock host of the mesh ``prefix``."""
+    ids = {HOST_CLOCK: f"host clock, mesh {prefix}"}
+    for info in source.sensors:
+        sid = info.sensor_id
+        if cfg.source == "sim":
+            rig = f"sim seed={cfg.seed} sensors={cfg.sensors} start={start_wall_ns}"
+            ids[sid] = f"{rig} sensor={sid}, mesh {prefix}"
+        else:
+            ids[sid] = ids[HOST_CLOCK]
+    return ids
+
+
+def clock_cache_file(instance: str) -> Path:
+    """Where capture instance ``instance`` keeps its clock offsets (the id checked)."""
+    validate_id("instance", instance)
+    return state_dir(os.environ) / f"{SERVICE}-{instance}.clock.json"
+
+
+async def _run(
+    ctx: ServiceContext, cfg: CaptureConfig, source: CaptureSource, start_wall_ns: int
+) -> None:
+    cache = None
+    if cfg.clock_cache_s > 0:
+        ids = clock_identities(cfg, source, start_wall_ns, ctx.keys.prefix)
+        cache = ClockCache(clock_cache_file(ctx.instance), ids, cfg.clock_cache_s)
     sync = ClockSync(
-        ctx.session, ctx.keys, ClockPoll(period_s=cfg.clock_period_s, samples=cfg.clock_samples)
+        ctx.session,
+        ctx.keys,
+        ClockPoll(period_s=cfg.clock_period_s, samples=cfg.clock_samples),
+        cache,
+        ctx.log,
     )
     for info in source.sensors:
         sync.add_clock(info.sensor_id, source.local_clock(info.sensor_id))
     sync.add_clock(HOST_CLOCK, time.time_ns)
+    assumed = sync.assume_cached()
+    if assumed:
+        ctx.log.info(
+            "clock offsets from the cache until the first poll",
+            extra={"fields": {"clocks": ",".join(assumed), "synced": sync.synced.is_set()}},
+        )
     pubs = {i.sensor_id: ctx.publisher(ctx.keys.sensor_bodies(i.sensor_id)) for i in source.sensors}
     truth_pub = ctx.publisher(ctx.keys.truth_world()) if cfg.truth else None
     images = _ImagePublisher(ctx, cfg, sync, source) if cfg.images else None
@@ -390,6 +439,7 @@ def build(args) -> partial:
         "bodies": args.bodies,
         "start_wall_ns": args.start_at,
         "clock_period_s": args.clock_period,
+        "clock_cache_s": args.clock_cache,
         "max_lateness_s": args.max_lateness,
         "worker_nice": args.worker_nice,
     }
@@ -440,6 +490,17 @@ def add_arguments(parser) -> None:
         help="sim: the wall time (ns) the rig starts at (two instances of one rig)",
     )
     g.add_argument("--clock-period", type=float, metavar="S", help="clock poll period (10)")
+    g.add_argument(
+        "--clock-cache",
+        type=float,
+        metavar="S",
+        help="restarted within S s, publish on the cached clock offsets until the first poll (300)",
+    )
+    g.add_argument(
+        "--no-clock-cache",
+        action="store_true",
+        help="keep no clock offsets across restarts (wait for the first poll)",
+    )
     g.add_argument(
         "--max-lateness",
         type=float,

@@ -86,6 +86,10 @@ class OffsetEstimator:
     once they span at least ``min_drift_span_s``. A poll whose best round trip exceeds
     ``max_rtt_ns`` is refused (its error bound, rtt / 2, would be worse than the drift it
     corrects).
+
+    ``assume`` gives it a provisional estimate (one kept from an earlier run of the node,
+    :mod:`fusionkit.mesh.clock_cache`) to map times with until the first poll, which replaces
+    it.
     """
 
     def __init__(
@@ -98,6 +102,18 @@ class OffsetEstimator:
         self._max_rtt_ns = int(max_rtt_ns)
         self._samples = 0
         self._polls = 0
+        self._assumed: OffsetEstimate | None = None
+
+    def assume(self, estimate: OffsetEstimate) -> None:
+        """Map times with ``estimate`` until the first poll (see the class doc)."""
+        if self._best:
+            raise ValueError("assume: the estimator already has a measured offset")
+        self._assumed = estimate
+
+    @property
+    def provisional(self) -> bool:
+        """True while the estimate is an assumed one, not yet measured."""
+        return not self._best and self._assumed is not None
 
     def add_poll(self, samples: Iterable[ClockSample]) -> OffsetEstimate:
         samples = list(samples)
@@ -108,13 +124,15 @@ class OffsetEstimator:
                 f"{self._max_rtt_ns / 1e6:.0f} ms"
             )
         self._best.append(best)
+        self._assumed = None
         self._samples += len(samples)
         self._polls += 1
         return self.estimate
 
     @property
     def synced(self) -> bool:
-        return bool(self._best)
+        """Whether times can be mapped: a measured offset, or an assumed one."""
+        return bool(self._best) or self._assumed is not None
 
     def drift_ppm(self) -> float:
         """Local clock rate error against the mesh clock, from a line through the best samples."""
@@ -134,6 +152,8 @@ class OffsetEstimator:
     @property
     def estimate(self) -> OffsetEstimate:
         if not self._best:
+            if self._assumed is not None:
+                return self._assumed
             raise RuntimeError("no clock poll yet: the offset to the mesh clock is unknown")
         last = self._best[-1]
         return OffsetEstimate(

@@ -328,3 +328,73 @@ def test_clock_replies_are_validated():
         from fusionkit.mesh.messages import ClockReplyMsg
 
         ClockReplyMsg.decode(b'{"type": "clock", "v": 1, "t_ns": "soon"}')
+
+
+def test_a_restarted_capture_publishes_on_its_cached_clock_offsets_while_the_clock_is_down(
+    state_dir,
+):
+    """A capture keeps its measured offsets (``kinect-capture-t.clock.json``); restarted with
+    the mesh clock gone, it publishes at once on them, its frames in the first run's mesh
+    time, and says in its sensor info that they come from no exchange of this run."""
+    start = time.time_ns() + 1_000_000_000  # one rig, one scene for both runs
+    cfg = CaptureConfig(sensors=2, seed=3, clock_samples=4, truth=False, start_wall_ns=start)
+    cache = state_dir / "kinect-capture-t.clock.json"
+
+    async def frames_of(session, n: int) -> list[tuple[int, BodyFrameMsg]]:
+        got: list = []
+        sub = AsyncSubscriber(session, KEYS.sensor_bodies("*"))
+
+        async def take():
+            async for r in sub:
+                got.append((time.time_ns(), BodyFrameMsg.decode(r.payload)))
+
+        task = asyncio.ensure_future(take())
+        await async_wait_until(
+            lambda: len(got) >= n, STALL_S, what=f"{n} body frames", progress=lambda: len(got)
+        )
+        task.cancel()
+        sub.close()
+        return got
+
+    async def first_run():
+        async with _capture_mesh(cfg) as session:
+            got = await frames_of(session, 30)
+            await async_wait_until(cache.exists, STALL_S, what="the clock cache written")
+        return got
+
+    async def restarted():  # the test's session is the seed; nobody answers the clock
+        seed, peer = loopback_pair()
+        session = await open_session(seed)
+        try:
+            async with run_service("kinect-capture", peer, partial(capture_main, cfg=cfg)):
+                got = await frames_of(session, 30)
+                infos = [
+                    SensorInfoMsg.decode(r.payload)
+                    for r in await aget(session, KEYS.sensor_info("*"))
+                    if r.ok
+                ]
+                clock_answers = [
+                    r for r in await aget(session, KEYS.clock(), timeout_s=0.5) if r.ok
+                ]
+        finally:
+            await close_session(session)
+        return got, infos, clock_answers
+
+    before = asyncio.run(first_run())
+    got, infos, clock_answers = asyncio.run(restarted())
+    assert not clock_answers  # the clock really was down
+    # Each simulated sensor captures on a 30 fps grid of true time, which is mesh time here
+    # (the clock host was this host): with its offset right (-7.3 and +12.9 ms for this rig),
+    # a restarted sensor's frames fall on the grid of its first run's frames.
+    ref = {m.frame.sensor_id: m.frame.t_capture_ns for _, m in before}
+    period_ns = 1e9 / 30
+
+    def off_grid_ms(m: BodyFrameMsg) -> float:
+        d = (m.frame.t_capture_ns - ref[m.frame.sensor_id]) % period_ns
+        return min(d, period_ns - d) / 1e6
+
+    assert max(off_grid_ms(m) for _, m in before) < 0.5  # the grid is there
+    worst = max(off_grid_ms(m) for _, m in got)
+    assert worst < 1.0, f"restarted frames {worst:.3f} ms off their sensor's grid"
+    assert {m.info.sensor_id for m in infos} == {"kinect-0", "kinect-1"}
+    assert all(m.clock is not None and m.clock.samples == 0 for m in infos), infos

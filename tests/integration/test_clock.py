@@ -22,7 +22,7 @@ import numpy as np
 import pytest
 
 from fusionkit.mesh.bridge import AsyncQueryable, aget
-from fusionkit.mesh.clock import ClockPoll, clock_handler, poll_clock
+from fusionkit.mesh.clock import ClockPoll, ClockSync, clock_handler, poll_clock
 from fusionkit.mesh.keys import KeySpace
 from fusionkit.mesh.session import close_session, open_session
 from fusionkit.timesync import OffsetEstimator
@@ -151,3 +151,42 @@ def test_a_busy_loop_on_either_end_does_not_bias_the_offset(busy):
     assert abs(error_ms) <= best_ms / 2 + 0.5, (
         f"offset error {error_ms:.3f} ms; best corrected round trip {best_ms:.3f} ms"
     )
+
+
+def test_a_node_with_several_clocks_syncs_them_all_on_one_polls_exchanges():
+    """A simulated rig's capture has one clock per sensor: ClockSync polls them on the same
+    exchanges (the clock host answers `samples` queries per poll, not one poll per clock),
+    and each clock still gets its own offset within half the poll's best round trip."""
+    offsets_ns = {"kinect-0": int(41e6), "kinect-1": int(-7.5e6), "host": 0}
+    queries = []
+    inner = clock_handler(KEYS)
+
+    async def counted(query):
+        queries.append(time.monotonic())
+        return await inner(query)
+
+    async def run():
+        pair = loopback_pair()
+        host, node = await open_session(pair.a), await open_session(pair.b)
+        try:
+            qbl = AsyncQueryable(host, KEYS.clock(), counted)
+            await async_wait_until(
+                lambda: aget(node, KEYS.clock(), timeout_s=0.5), 15, what="the clock host to answer"
+            )
+            queries.clear()
+            sync = ClockSync(node, KEYS, ClockPoll(samples=8, spacing_s=0.005))
+            for name, off in offsets_ns.items():
+                sync.add_clock(name, lambda off=off: time.time_ns() - off)
+            assert await sync.sync_once()
+            qbl.close()
+            return {name: sync.status(name) for name in offsets_ns}
+        finally:
+            await close_session(node)
+            await close_session(host)
+
+    statuses = asyncio.run(run())
+    assert len(queries) == 8  # one poll's exchanges for the three clocks
+    for name, st in statuses.items():
+        assert st is not None and st.samples == 8, (name, st)
+        error_ns = st.offset_ns - offsets_ns[name]
+        assert abs(error_ns) <= st.rtt_ns / 2 + 50_000, (name, error_ns, st.rtt_ns)
