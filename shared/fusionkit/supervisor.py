@@ -113,9 +113,12 @@ def embedded_default(
     # the images are for marker-extract: not rendered when --only leaves it out
     markers = markers and (not only or "marker-extract" in only)
     seed_ep = f"tcp/127.0.0.1:{port}"
-    # with markers a second kinect-capture of the same rig renders the images in a process of
-    # its own (the rendering never slows the bodies); both start the rig at the same moment
-    start_at = ("--start-at", str(time.time_ns() + 8_000_000_000)) if markers else ()
+    # The rig's scene starts at one given moment: a restarted capture rejoins it rather than
+    # playing it again from the start (its people would be new users), and with markers a
+    # second kinect-capture of the same rig, rendering the images in a process of its own
+    # (the rendering never slows the bodies), plays the same people at the same moments.
+    lead_ns = 8_000_000_000 if markers else 1_500_000_000
+    start_at = ("--start-at", str(time.time_ns() + lead_ns))
     common = ("--no-multicast", "--instance", "local", "--log-format", log_format)
     peer = ("--listen", "tcp/127.0.0.1:0", "--connect", seed_ep, *common)
     extra = {

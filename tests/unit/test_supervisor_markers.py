@@ -1,6 +1,8 @@
 """``fusionkit up`` (markers on by default): the processes the embedded default runs for
 marker tracking, and the simulated props it defines as rigid bodies."""
 
+import time
+
 import numpy as np
 import pytest
 
@@ -18,7 +20,9 @@ def test_without_markers_no_images_are_rendered_and_no_marker_extract_runs():
     procs = {p.name: p for p in embedded_default(markers=False)}
     assert "marker-extract" not in procs and "kinect-images" not in procs
     assert "--images" not in procs["kinect-capture"].args
-    assert "--start-at" not in procs["kinect-capture"].args
+    # the scene still starts at a given moment: a restarted capture rejoins it
+    start = int(_arg(procs["kinect-capture"].args, "--start-at"))
+    assert 0 < start - time.time_ns() < 3e9
 
 
 def test_with_markers_a_second_capture_of_the_same_rig_renders_the_images():
