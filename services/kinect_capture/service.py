@@ -18,6 +18,7 @@ from fusionkit.capture import (
     CapturedImages,
     CapturedTruth,
     CaptureSource,
+    SimulatedRigSource,
     open_source,
 )
 from fusionkit.mesh.buffer import LatestPerKey
@@ -254,6 +255,8 @@ async def _run(
             extra={"fields": {"clocks": ",".join(assumed), "synced": sync.synced.is_set()}},
         )
     pubs = {i.sensor_id: ctx.publisher(ctx.keys.sensor_bodies(i.sensor_id)) for i in source.sensors}
+    if isinstance(source, SimulatedRigSource):  # the scene it skipped, too far behind now
+        ctx.stats.gauge("scene_skipped_ms", lambda: round(source.skipped_s * 1e3))
     truth_pub = ctx.publisher(ctx.keys.truth_world()) if cfg.truth else None
     images = _ImagePublisher(ctx, cfg, sync, source) if cfg.images else None
     if cfg.bodies:

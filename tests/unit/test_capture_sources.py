@@ -149,6 +149,29 @@ def test_a_sim_opened_after_its_rigs_start_rejoins_the_scene_at_now(rig) -> None
     assert plain[0].frame.seq == 0 and plain[0].due_ns < START + 1e9
 
 
+def test_a_running_sim_that_fell_behind_now_skips_its_scene_on(rig) -> None:
+    """A capture loop too slow for real time (a loaded machine) reads its live source later
+    and later: once the scene is FALLEN_BEHIND_S behind now it moves on to shortly before
+    now, frames numbered past the gap, instead of making every frame it could no longer
+    send on time (its frames were 9.5 s late at load 4). Without catch_up: never."""
+    for catch_up in (True, False):
+        wall = FakeWall(START)
+        source = SimulatedRigSource(rig, start_wall_ns=START, wall_clock=wall, catch_up=catch_up)
+        events = iter(source.events())
+        before = frames_of(list(itertools.islice(events, 100)), "kinect-0")
+        wall.t += 6_000_000_000  # the loop stalled for 6 s
+        after = frames_of(list(itertools.islice(events, 400)), "kinect-0")
+        # frames long due (more than a second before now): only those made before the stall
+        stale = [e for e in after if e.due_ns < wall.t - 1e9]
+        if catch_up:
+            assert 4.5 < source.skipped_s < 6.0
+            assert len(stale) <= 6, len(stale)  # at most a chunk's worth (0.1 s at 30 fps)
+            assert after[-1].frame.seq > before[-1].frame.seq + 4 * 30  # numbered past the gap
+        else:
+            assert source.skipped_s == 0 and len(stale) == len(after)
+        source.close()
+
+
 def test_sim_local_clock_reproduces_the_rigs_node_clock_offsets(rig) -> None:
     wall = FakeWall()
     source = SimulatedRigSource(rig, start_wall_ns=START, wall_clock=wall)

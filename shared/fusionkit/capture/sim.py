@@ -38,11 +38,16 @@ from fusionkit.capture.base import (
 from fusionkit.frames import SensorInfo
 from fusionkit.sim.rig import RigSimulator, RigSpec
 
-__all__ = ["CATCH_UP_MARGIN_S", "SimulatedRigSource"]
+__all__ = ["CATCH_UP_MARGIN_S", "FALLEN_BEHIND_S", "SimulatedRigSource"]
 
 #: A source opened this long (s) or more after its rig's start skips the scene up to this long
 #: before now (the frames of the margin are made, and sent when not too late).
 CATCH_UP_MARGIN_S = 0.5
+#: A running source whose scene fell this far (s) behind now (a machine too loaded to simulate
+#: in real time) skips it on to ``FALLEN_BEHIND_MARGIN_S`` before now, as a Kinect hands a slow
+#: reader its newest frame: its frames were otherwise later and later (9.5 s at load 4).
+FALLEN_BEHIND_S = 1.0
+FALLEN_BEHIND_MARGIN_S = 0.2
 
 
 class SimulatedRigSource(OneStream):
@@ -59,9 +64,12 @@ class SimulatedRigSource(OneStream):
     wall_clock: the host wall clock, int ns (injectable for tests).
     catch_up: a live source opened after its rig's start (a restarted capture process of a
     running rig) moves the scene on unobserved to ``CATCH_UP_MARGIN_S`` before now, so its
-    people are where the rig's other processes show them (``RigSimulator.skip``). Off (the
-    default), the stream begins at the rig's start however late it is read: an evaluation
-    that reads the source as fast as it can, with wall time = simulated time.
+    people are where the rig's other processes show them (``RigSimulator.skip``), and one
+    whose scene falls ``FALLEN_BEHIND_S`` behind now while it runs moves it on to
+    ``FALLEN_BEHIND_MARGIN_S`` before now (``skipped_s`` adds up the scene skipped so). Off
+    (the default), the stream begins at the rig's start however late it is read, and never
+    skips: an evaluation that reads the source as fast as it can, with wall time = simulated
+    time.
 
     The event stream is infinite, in non-decreasing ``due_ns``; per sensor ``seq`` runs
     0, 1, 2, ... without gaps. Not blocking: a 0.1 s chunk of a 4-sensor rig takes ~10 ms.
@@ -106,6 +114,8 @@ class SimulatedRigSource(OneStream):
         self._wall_clock = wall_clock
         self._catch_up = bool(catch_up)
         self._closed = False
+        #: Simulated seconds skipped unobserved because the stream had fallen behind now.
+        self.skipped_s = 0.0
 
     def to_wall_ns(self, sim_ns: int) -> int:
         """Simulated (true or node-clock) time -> the host wall-time axis."""
@@ -129,6 +139,14 @@ class SimulatedRigSource(OneStream):
     def close(self) -> None:
         self._closed = True
 
+    def _keep_up(self, rig: RigSimulator, skip: Callable[[float], None]) -> None:
+        """Skip the scene on when it fell ``FALLEN_BEHIND_S`` behind now (see the class doc)."""
+        now_s = (self.to_sim_ns(self._wall_clock()) - self.spec.epoch_ns) / 1e9
+        behind_s = now_s - rig.time_s
+        if behind_s > FALLEN_BEHIND_S:
+            skip(behind_s - FALLEN_BEHIND_MARGIN_S)
+            self.skipped_s += behind_s - FALLEN_BEHIND_MARGIN_S
+
     def _generate(self) -> Iterator[CaptureEvent]:
         if self._images:
             from fusionkit.sim.marker_rig import MarkerRigSim
@@ -148,7 +166,10 @@ class SimulatedRigSource(OneStream):
         pending: list[tuple[int, int, CaptureEvent]] = []  # (due, tiebreak, event)
         order = itertools.count()
         horizon: int | None = None  # every event due at or before this is final (wall ns)
+        rig = image_sim.rig if image_sim is not None else sim
         while not self._closed:
+            if self._catch_up:
+                self._keep_up(rig, image_sim.skip if image_sim is not None else sim.skip)
             marked = image_sim.step(self._chunk_s, lazy=True) if image_sim is not None else None
             chunk = marked.sim if marked is not None else sim.step(self._chunk_s)
             for sid in self._ids:
