@@ -2,6 +2,10 @@
 
 from __future__ import annotations
 
+import os
+import subprocess
+import sys
+
 import pytest
 
 from tests.multihost.netns import Host, NetnsUnavailable, Process, TwoHosts
@@ -37,3 +41,23 @@ def processes(request, hosts):
 
     request.addfinalizer(kill_all)
     return start
+
+
+@pytest.fixture
+def background_load(request) -> int:
+    """``FUSIONKIT_TEST_LOAD=N``: N busy processes (one Python loop each, at the services'
+    priority) for the test's length, to take its figures on a loaded machine; 0 by default.
+    They are killed at the end."""
+    n = int(os.environ.get("FUSIONKIT_TEST_LOAD", "0") or 0)
+    busy = [
+        subprocess.Popen([sys.executable, "-c", "while True: pass"], start_new_session=True)
+        for _ in range(n)
+    ]
+
+    def stop() -> None:
+        for p in busy:
+            p.kill()
+            p.wait()
+
+    request.addfinalizer(stop)
+    return n

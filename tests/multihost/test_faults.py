@@ -2,16 +2,21 @@
 
 Host B (10.77.0.2) runs the cameras: two simulated capture processes of one rig (kinect-0,1
 and kinect-2,3, one scene time base through ``--start-at``). Host A (10.77.0.1) runs the rest:
-mesh-clock (the seed), error-predict, the registrar, an active fuser and a standby one, and a
-``fusionkit sub`` of the fused frames, whose lines are timed as they arrive. One run, in turn:
+mesh-clock (the seed), error-predict, the registrar, the active fuser, and a ``fusionkit sub``
+of the fused frames, whose lines are timed as they arrive; a standby fuser runs on host B.
+One run, in turn:
 
 1. the link between the hosts cut for 5 s and restored (``ip link set ... down / up``);
 2. a capture process SIGKILLed, and started again 1 s later;
 3. the registrar SIGKILLed and started again;
-4. the active fuser SIGKILLed (the standby takes over).
+4. the active fuser SIGKILLed (the standby, on host B, takes over);
+5. the killed fuser restarted (a standby), and the hosts partitioned for 15 s, past Zenoh's
+   lease, and healed (each side elects a fuser; healed, the younger steps down);
+6. the clock host (also the seed) SIGKILLed and restarted 5 s later.
 
 Each fault's figures (the gap in fused frames with users, the time to recover, whether the
-registration and the user ids survived) are printed (``pytest -s -m alone``) and
+registration and the user ids survived) are printed (``pytest -s -m alone``; with
+``FUSIONKIT_TEST_LOAD=N``, beside N busy processes) and
 docs/reliability.md records them; what is asserted is the recovery and what must survive,
 with deadlines that follow the mesh's progress, not the figures' targets (a loaded machine
 is slower, never wrong). Marked ``alone``: it runs after the suite, by itself.
@@ -21,6 +26,7 @@ from __future__ import annotations
 
 import calendar
 import json
+import os
 import re
 import sys
 import time
@@ -36,6 +42,8 @@ pytestmark = [pytest.mark.integration, pytest.mark.slow, pytest.mark.alone]
 #: Seconds without progress before a wait fails (a hang, not a slow machine).
 STALL_S = 60.0
 CUT_S = 5.0
+#: A partition: longer than Zenoh's lease (10 s), so each side sees the other's tokens go.
+PARTITION_S = 15.0
 SENSORS_1 = ("kinect-0", "kinect-1")
 SENSORS_2 = ("kinect-2", "kinect-3")
 
@@ -99,16 +107,15 @@ def _largest_gap_s(frames, t0: int, t1: int) -> float:
     return max(b - a for a, b in zip(t, t[1:], strict=False)) / 1e9
 
 
-def test_the_mesh_recovers_from_a_cut_link_a_killed_capture_registrar_and_fuser(hosts, processes):
+def test_the_mesh_recovers_from_a_cut_link_a_killed_capture_registrar_and_fuser(
+    hosts, processes, background_load
+):
     a, b = hosts.a, hosts.b
     start_at = time.time_ns() + 8_000_000_000  # one scene for both capture processes
     rig = ("--source", "sim", "--seed", "0", "--start-at", str(start_at))
-    seed = processes(
-        "mesh-clock",
-        a,
-        [sys.executable, "-m", "fusionkit_services.mesh_clock", "--listen", SEED,
-         "--no-multicast", "--instance", "clock"],
-    )  # fmt: skip
+    seed_argv = [sys.executable, "-m", "fusionkit_services.mesh_clock", "--listen", SEED,
+                 "--no-multicast", "--instance", "clock"]  # fmt: skip
+    seed = processes("mesh-clock", a, seed_argv)
     wait_until(lambda: a.listening(7447) or not seed.running(), STALL_S, 0.1, what="the seed")
     assert seed.running(), seed.tail()
     sub = processes(
@@ -122,7 +129,8 @@ def test_the_mesh_recovers_from_a_cut_link_a_killed_capture_registrar_and_fuser(
     registrar = processes("registrar", a, registrar_argv)
     active = processes("fuser a", a, _service(a, "fuser", "a", "--no-clock"))
     wait_until(lambda: any("serving" in ln for ln in active.stderr), STALL_S, 0.1, what="fuser a")
-    standby = processes("fuser b", a, _service(a, "fuser", "b", "--no-clock"))
+    # the standby runs beside the cameras: a partition then leaves a fuser on each side
+    standby = processes("fuser b", b, _service(b, "fuser", "b", "--no-clock"))
     capture_argv = [
         _service(b, "kinect_capture", "c1", *rig, "--sensor-id", SENSORS_1[0], "--sensor-id",
                  SENSORS_1[1]),
@@ -132,7 +140,7 @@ def test_the_mesh_recovers_from_a_cut_link_a_killed_capture_registrar_and_fuser(
     captures = [processes(f"capture c{i + 1}", b, argv) for i, argv in enumerate(capture_argv)]
     everyone = [seed, sub, ep, registrar, active, standby, *captures]
     frames = FusedFrames(sub)
-    figures: dict[str, dict] = {}
+    figures: dict[str, dict] = {"load": {"busy_processes": background_load}}
 
     def registered_from_all(t0: int) -> bool:
         fs = [(t, f) for t, f in frames.since(t0) if f["registered"] and f["users"]]
@@ -229,11 +237,62 @@ def test_the_mesh_recovers_from_a_cut_link_a_killed_capture_registrar_and_fuser(
         "ids_kept": _ids(from_b[:30]) == ids_now,
     }
 
+    epoch_b = from_b[-1][1]["epoch_ns"]
+
+    # 5. a partition longer than Zenoh's lease (10 s), then healed: fuser a, restarted on host
+    # A, is the youngest and a standby; cut off from b, it is elected on its side; healed, it
+    # steps down again, and every process of host B rejoins the mesh on its own
+    active = processes("fuser a again", a, _service(a, "fuser", "a", "--no-clock"))
+    everyone.append(active)
+    until(lambda: any("standby" in ln for ln in active.stderr), "fuser a a standby")
+    hosts.set_link(up=False)
+    time.sleep(PARTITION_S)
+    t_heal = time.time_ns()
+    hosts.set_link(up=True)
+    until(
+        lambda: sum(1 for _, f in frames.since(t_heal) if f["users"]) >= 30,
+        "users fused again after the heal",
+    )
+    t_users = next(t for t, f in frames.since(t_heal) if f["users"])
+    after = frames.since(t_heal)
+    elected_a = [t for t, f in frames.all() if t_heal - PARTITION_S * 1e9 <= t and
+                 f["epoch_ns"] not in (epoch_a, epoch_b)]  # fmt: skip
+    figures["partition 15 s, healed"] = {
+        "fuser_a_elected_in_partition": bool(elected_a),
+        "users_after_heal_s": (t_users - t_heal) / 1e9,
+        "both_fusers_published_after_heal_s": max(
+            [(t - t_heal) / 1e9 for t in elected_a if t >= t_heal], default=0.0
+        ),
+        "epochs_in_last_30": sorted({f["epoch_ns"] for _, f in after[-30:]}),
+    }
+
+    # 6. the clock host (also the seed) killed for 5 s, and restarted: nothing stamps mesh time
+    # per frame from it (every node keeps its last offset), so fusion goes on
+    seed.kill()
+    t_clock = time.time_ns()
+    time.sleep(CUT_S)
+    seed = processes("mesh-clock again", a, seed_argv)
+    everyone.append(seed)
+    t_clock_up = time.time_ns()
+    until(
+        lambda: sum(1 for _, f in frames.since(t_clock_up) if f["users"]) >= 30,
+        "users fused after the clock host's restart",
+    )
+    figures["clock host killed 5 s"] = {
+        "largest_gap_with_users_s": _largest_gap_s(frames.all(), t_clock, t_clock_up),
+        "frames_with_users_while_down": sum(
+            1 for t, f in frames.all() if t_clock <= t < t_clock_up and f["users"]
+        ),
+    }
+
+    figures["load"]["loadavg_1min_at_end"] = round(os.getloadavg()[0], 1)
     print("\nfault figures:", json.dumps(figures, indent=1))
     # one person: once recovered, one fused user (a restarted sensor joins the track)
     assert figures["capture process killed"]["users_after"] == [1], figures
     assert not unregistered, f"{len(unregistered)} frames unregistered after the restart"
     assert ids_now and _ids(from_b[:30]) == ids_now
-    for proc in (seed, ep, registrar, standby, *captures):
+    # healed, the older fuser alone publishes
+    assert figures["partition 15 s, healed"]["epochs_in_last_30"] == [epoch_b], figures
+    for proc in (seed, ep, registrar, standby, active, *captures):
         assert proc.running(), f"{proc.name} died\n{proc.tail()}"
     _ = B_ADDRESS  # B's services listen on its address (``_service``)
