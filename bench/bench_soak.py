@@ -9,10 +9,10 @@ every ``--every`` s. A service's **growth** is its largest RSS after ``--settle-
 (2: caches, model sessions and the registrar's clouds filled) minus its RSS at that moment;
 the slope is the least-squares line of the RSS over the same stretch (MB per minute). The
 issue's target: every service within 50 MB of its value after the first 2 minutes over a
-30-minute soak (``--quick``: 3 minutes in all, settled after 1). Exits 1 when a service grew
-more than ``--limit-mb`` (50), or died. Ctrl-C of ``up`` at the end, which must exit 0.
-Progress on stderr; results as JSON (docs/bench-soak.json) and a chart of RSS over time
-(docs/img/bench-soak.png).
+30-minute soak (``--quick``, what CI runs through tests/smoke/test_soak.py: 2 minutes in all,
+settled after 1). Exits 1 when a service grew more than ``--limit-mb`` (50), or died.
+Ctrl-C of ``up`` at the end, which must exit 0. Progress on stderr; results as JSON
+(docs/bench-soak.json) and a chart of RSS over time (docs/img/bench-soak.png).
 """
 
 from __future__ import annotations
@@ -148,10 +148,10 @@ def main() -> int:
     p.add_argument("--people", type=int, default=3)
     p.add_argument("--no-markers", action="store_true")
     p.add_argument("--limit-mb", type=float, default=50.0)
-    add_output_args(p, "soak", "3 minutes, settled after 1, outputs in the temp dir")
+    add_output_args(p, "soak", "2 minutes, settled after 1, outputs in the temp dir")
     args = p.parse_args()
     if args.quick:
-        args.minutes, args.settle_min = 3.0, 1.0
+        args.minutes, args.settle_min = 2.0, 1.0
     json_path, png_path = output_paths(args, "soak")
     with tempfile.TemporaryDirectory(prefix="fk-soak-") as workdir:
         res = soak(args, Path(workdir))

@@ -201,12 +201,16 @@ def test_the_mesh_recovers_from_a_cut_link_a_killed_capture_registrar_and_fuser(
 
     until(lambda: back(t_restart, SENSORS_2), "the restarted capture's sensors fused again")
     t_back = next(t for t, f in frames.since(t_restart) if set(SENSORS_2) & _sensors([(t, f)]))
+    # the fused output over the 3 s after the restarted sensors joined
+    until(lambda: len(frames.since(t_back)) >= 90, "3 s of fused frames after the rejoin")
+    rejoined = frames.since(t_back)[:90]
     figures["capture process killed"] = {
         "largest_gap_with_users_s": _largest_gap_s(frames.all(), t_kill, t_restart),
         "restarted_publishing_after_s": _logged_after_s(captures[1], "publishing", t_restart),
         "restarted_fused_after_s": (t_back - t_restart) / 1e9,
         "ids_seen": sorted(_ids(frames.since(t_kill))),  # the others still see the person
-        "users_after": sorted({len(f["users"]) for _, f in frames.all()[-30:]}),
+        "frames_with_two_users_in_3_s_after": sum(len(f["users"]) > 1 for _, f in rejoined),
+        "users_after": sorted({len(f["users"]) for _, f in rejoined[-30:]}),
     }
 
     # 3. the registrar killed and restarted: the registration survives
