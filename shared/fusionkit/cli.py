@@ -17,11 +17,10 @@ fusionkit capture start|stop|list [--url URL]     fusionkit export RECORDING --b
 from __future__ import annotations
 
 import argparse
+import contextlib
 import sys
 from pathlib import Path
 from typing import TypedDict
-
-from fusionkit.sim.motion import MOTION_TYPES
 
 __all__ = ["main"]
 
@@ -403,6 +402,8 @@ def _participants(text: str) -> int:
 
 
 def build_parser() -> argparse.ArgumentParser:
+    from fusionkit.sim.motion import MOTION_TYPES  # numpy: imported when a parser is built
+
     parser = argparse.ArgumentParser(prog="fusionkit", description=__doc__.split("\n")[0])
     sub = parser.add_subparsers(dest="command", required=True)
 
@@ -572,10 +573,18 @@ def build_parser() -> argparse.ArgumentParser:
 
 
 def main(argv: list[str] | None = None) -> int:
+    import signal
+
+    from fusionkit.interrupt import stop_quietly_while_starting
+
     argv = sys.argv[1:] if argv is None else argv
-    args = build_parser().parse_args(argv)
-    args.argv_rest = argv[1:]  # for records of the exact command (model card)
+    # a Ctrl-C while the command imports what it needs: exit 0, no traceback (a command that
+    # runs an event loop, `up`, handles it from there); the caller's handler is put back
+    previous = signal.getsignal(signal.SIGINT)
+    stop_quietly_while_starting()
     try:
+        args = build_parser().parse_args(argv)
+        args.argv_rest = argv[1:]  # for records of the exact command (model card)
         return args.func(args)
     except BrokenPipeError:  # the reader went away (e.g. `| head`): not an error of ours
         sys.stderr.close()
@@ -583,6 +592,10 @@ def main(argv: list[str] | None = None) -> int:
     except (ValueError, OSError) as e:
         print(f"fusionkit: error: {e}", file=sys.stderr)
         return 2
+    finally:
+        if previous is not None and signal.getsignal(signal.SIGINT) is not previous:
+            with contextlib.suppress(ValueError):  # not the main thread: nothing was set
+                signal.signal(signal.SIGINT, previous)
 
 
 if __name__ == "__main__":

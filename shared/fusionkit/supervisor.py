@@ -8,10 +8,15 @@ hosts the mesh clock). ``mesh-clock`` starts first and listens on
 ``tcp/127.0.0.1:{port}`` (the seed); every other service listens on a loopback port of its
 own and connects to the seed, and gossip links them to each other.
 
-Each child runs in its own process group, so Ctrl-C reaches the supervisor only; it forwards
-SIGINT to every child and waits for them (a second Ctrl-C kills them). A child that exits by
-itself is restarted with exponential backoff (0.5 s doubling to 30 s; the backoff resets after
-a minute of running). Every line a child writes is printed prefixed with its service name.
+Each child runs in its own process group, so Ctrl-C reaches the supervisor only; it sends
+SIGTERM to every child and waits for them (a second Ctrl-C kills them). SIGTERM, not SIGINT:
+a service stops on either once it runs, but a child still starting (the interpreter's own
+start, its imports: seconds under load) has no handler yet, and SIGINT then printed a
+KeyboardInterrupt traceback and failed the child, where SIGTERM ends it quietly; such a child
+(exit -15 after the signal) had done nothing yet and counts as stopped cleanly. A child that
+exits by itself is restarted with exponential backoff (0.5 s doubling to 30 s; the backoff
+resets after a minute of running). Every line a child writes is printed prefixed with its
+service name.
 """
 
 from __future__ import annotations
@@ -276,12 +281,13 @@ class Supervisor:
                         child.send_signal(sig)
 
     def stop(self) -> None:
-        """First call: SIGINT to every child; a second call kills them."""
+        """First call: SIGTERM to every child (see the module doc); a second call kills
+        them."""
         if self._stopping.is_set():
             self._signal_all(signal.SIGKILL)
             return
         self._stopping.set()
-        self._signal_all(signal.SIGINT)
+        self._signal_all(signal.SIGTERM)
 
     async def run(self, started: asyncio.Event | None = None) -> int:
         """Run until stopped; returns 0 when every child stopped cleanly after the signal."""
@@ -317,4 +323,5 @@ class Supervisor:
                 task.cancel()
             await asyncio.gather(*pending, return_exceptions=True)
         codes = [c.returncode for c in self._children.values()]
-        return 0 if all(c == 0 for c in codes) else 1
+        # -SIGTERM: ended by the stop signal before it handled signals (still starting)
+        return 0 if all(c in (0, -signal.SIGTERM) for c in codes) else 1

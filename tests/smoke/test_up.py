@@ -329,3 +329,29 @@ def test_services_stop_when_the_supervisor_is_killed():
         )
     finally:
         up.kill()
+
+
+@pytest.mark.parametrize("after_s", [0.0, 0.5, 2.0])
+def test_ctrl_c_while_up_starts_exits_0_quietly_and_leaves_nothing(state_dir, after_s):
+    """Ctrl-C in the first seconds (issue 17: each child still importing printed a
+    KeyboardInterrupt traceback and exited -2, and ``up`` exited 1): exit 0, no traceback,
+    every child gone, within 12 s. ``after_s`` after ``up`` said what it starts: its children
+    are being spawned, in the interpreter's start or their imports, or starting to serve.
+    (A Ctrl-C within the first tenth of a second of any Python program, in the interpreter's
+    own start before any code of ours runs, is Python's to report.)"""
+    port = free_port()
+    _http, flags = _exporter_ports()
+    up = fusionkit("up", "--port", str(port), *flags)
+    try:
+        up.wait_for("(Ctrl-C stops all)", STALL_S)
+        time.sleep(after_s)
+        t0 = time.monotonic()
+        code = up.interrupt(STALL_S)
+        took = time.monotonic() - t0
+        said = up.output()
+        assert code == 0, said
+        assert "Traceback" not in said and "KeyboardInterrupt" not in said, said
+        assert took < 12, f"{took:.1f} s to stop\n{said}"
+        wait_until(lambda: not supervised_by(up.popen.pid), STALL_S, 0.1, what="no child left")
+    finally:
+        up.kill()

@@ -12,11 +12,12 @@ import time
 from fusionkit import supervisor
 from fusionkit.supervisor import ServiceProcess, Supervisor
 
-# A service that ignores Ctrl-C and starts a helper holding its output pipe open; it prints
-# its stacks on SIGUSR1 as every service does (fusionkit.mesh.service.run_service).
+# A service that ignores the stop signal and starts a helper holding its output pipe open; it
+# prints its stacks on SIGUSR1 as every service does (fusionkit.mesh.service.run_service).
 STUBBORN = """
 import faulthandler, pathlib, signal, subprocess, sys, time
 signal.signal(signal.SIGINT, signal.SIG_IGN)
+signal.signal(signal.SIGTERM, signal.SIG_IGN)
 faulthandler.register(signal.SIGUSR1, all_threads=True)
 helper = subprocess.Popen([sys.executable, "-c", "import time; time.sleep(120)"])
 pathlib.Path(sys.argv[1]).write_text(str(helper.pid))
@@ -53,7 +54,7 @@ def test_a_child_past_the_grace_is_killed_with_its_helpers_and_reported(tmp_path
             assert time.monotonic() < deadline, out.getvalue()
             assert not task.done(), out.getvalue()
             await asyncio.sleep(0.05)
-        sup.stop()  # SIGINT, which the child ignores
+        sup.stop()  # SIGTERM, which the child ignores
         return await asyncio.wait_for(task, 60)
 
     code = asyncio.run(run())
@@ -74,3 +75,48 @@ def test_a_child_past_the_grace_is_killed_with_its_helpers_and_reported(tmp_path
 
 def test_no_services_is_an_error_not_a_hang():
     assert asyncio.run(Supervisor([]).run()) == 1
+
+
+# A child still starting when the stop comes (no signal handler of its own yet, as a service
+# in its imports), and one that fails on it.
+STARTING = """
+import sys, time
+print("up and waiting", flush=True)
+time.sleep(120)
+"""
+FAILING = """
+import signal, sys, time
+signal.signal(signal.SIGTERM, lambda *_: sys.exit(3))
+print("up and waiting", flush=True)
+time.sleep(120)
+"""
+
+
+def _stop_when_started(tmp_path, scripts: dict[str, str]) -> tuple[int, str]:
+    for name, text in scripts.items():
+        (tmp_path / f"{name}.py").write_text(text)
+    out = io.StringIO()
+    procs = [ServiceProcess(name, name, ()) for name in scripts]
+    sup = Supervisor(procs, out=out, env={**os.environ, "PYTHONPATH": str(tmp_path)})
+
+    async def run() -> int:
+        task = asyncio.ensure_future(sup.run())
+        deadline = time.monotonic() + 60  # a hang guard
+        while out.getvalue().count("up and waiting") < len(scripts):
+            assert time.monotonic() < deadline and not task.done(), out.getvalue()
+            await asyncio.sleep(0.05)
+        sup.stop()
+        return await asyncio.wait_for(task, 60)
+
+    code = asyncio.run(run())
+    return code, out.getvalue()
+
+
+def test_a_child_still_starting_when_stopped_is_a_clean_stop(tmp_path):
+    """The stop is SIGTERM: a child with no handler yet (a service in its imports) ends
+    quietly (-15), where SIGINT printed a KeyboardInterrupt traceback, and ``up`` exits 0;
+    a child that fails on it still fails the stop."""
+    code, text = _stop_when_started(tmp_path, {"starting": STARTING})
+    assert code == 0 and "[exited with code -15]" in text and "Traceback" not in text, text
+    code, text = _stop_when_started(tmp_path, {"starting": STARTING, "failing": FAILING})
+    assert code == 1 and "[exited with code 3]" in text, text
