@@ -6,7 +6,7 @@ import numpy as np
 import pytest
 
 from fusionkit.geometry import RigidTransform, look_at, rotation_angle_deg
-from fusionkit.registration.cloud import PairCloud
+from fusionkit.registration.cloud import PairCloud, _cell_keys
 from fusionkit.registration.registrar import (
     CommandError,
     Registrar,
@@ -152,6 +152,61 @@ def test_cloud_index_is_bounded_by_its_capacity_however_many_cells_were_visited(
         q = np.array([[0.05, 0.05, 0.05]]) + (k % 2) * 0.3
         cloud.add(q, q, np.ones(1), np.array([k % 3]), 10_000 + k)
     assert cloud.cell_count <= 200 and len(cloud) == 200
+
+
+def _check_index(cloud: PairCloud) -> None:
+    """Every used slot is in exactly its cell's row, every row's slots point back at it, and
+    every pair lies in its row's cell."""
+    rows = set(cloud._row_of.values())
+    assert len(rows) == len(cloud._row_of) == cloud._rows_used
+    k = cloud.per_cell
+    held = []
+    for key, row in cloud._row_of.items():
+        n = cloud._row_len[row]
+        assert 1 <= n <= k and cloud._row_key[row] == key
+        slots = list(cloud._row_slots[row * k : row * k + n])
+        held += slots
+        for slot in slots:
+            assert cloud._slot_row[slot] == row
+            q, joint = cloud._q[slot : slot + 1], cloud._joint[slot : slot + 1]
+            assert int(_cell_keys(joint, q, cloud.cell_m)[0]) == key
+    assert sorted(held) == list(range(len(cloud)))  # each used slot once, no other
+
+
+def test_cloud_index_stays_consistent_while_its_slots_are_reused():
+    rng = np.random.default_rng(4)
+    cloud = PairCloud(capacity=300, cell_m=0.2, per_cell=4)
+    for k in range(3000):
+        # a few busy cells (reservoir replacements) among many passing ones (slot reuse)
+        q = np.where(
+            rng.random((6, 1)) < 0.5, rng.uniform(0, 0.35, (6, 3)), rng.uniform(-9, 9, (6, 3))
+        )
+        cloud.add(q, q + 1, np.ones(6), rng.integers(0, 3, 6), k)
+        if k % 250 == 0:
+            _check_index(cloud)
+    _check_index(cloud)
+    P, Q, w, joints = cloud.arrays()
+    np.testing.assert_allclose(Q, P + 1)  # each slot's data written together
+
+
+def test_a_full_cloud_of_the_registrars_size_takes_under_11_mb():
+    """The registrar keeps one cloud per sensor pair (6 for 4 sensors); its index took 16 MB
+    per full cloud with tuple keys, lists and a second dict of counts (issue 17's soak: the
+    registrar grew 56 MB in 6 minutes with 3 people), about 9.8 MB now."""
+    import tracemalloc
+
+    rng = np.random.default_rng(0)
+    tracemalloc.start()
+    try:
+        cloud = PairCloud()  # the registrar's: 40,000 pairs
+        for k in range(1700):
+            q = rng.uniform([-3, -1, 0], [3, 1.5, 6], (25, 3))
+            cloud.add(q, q, np.ones(25), np.arange(25), k)
+        used, _peak = tracemalloc.get_traced_memory()
+    finally:
+        tracemalloc.stop()
+    assert len(cloud) == 40_000 and cloud.cell_count > 35_000
+    assert used < 11e6, f"{used / 1e6:.1f} MB"
 
 
 def test_cloud_refuses_bad_sizes():

@@ -12,9 +12,27 @@ space covered (a cell whose pairs were all replaced is forgotten).
 
 from __future__ import annotations
 
+from array import array
+
 import numpy as np
 
 __all__ = ["PairCloud"]
+
+#: Bits per cell coordinate in a packed cell key: +-2^17 cells (of 0.2 m: +-26 km) each way;
+#: a point further out shares the outermost cell (the registrar refuses such sensors anyway).
+_CELL_BITS = 18
+_CELL_OFFSET = 1 << (_CELL_BITS - 1)
+
+
+def _cell_keys(joints: np.ndarray, q: np.ndarray, cell_m: float) -> np.ndarray:
+    """(n,) int64 keys of the (joint, cell) pairs: joint id (< 32) and the three cell
+    coordinates of q (n, 3) packed as 5 + 3 x 18 bits."""
+    cells = np.floor(q / cell_m)
+    cells = np.clip(cells + _CELL_OFFSET, 0, (1 << _CELL_BITS) - 1).astype(np.int64)
+    key = joints.astype(np.int64)
+    for axis in range(3):
+        key = (key << _CELL_BITS) | cells[:, axis]
+    return key
 
 
 class PairCloud:
@@ -41,11 +59,23 @@ class PairCloud:
     def _clear_index(self) -> None:
         self._n = 0
         self._next_reuse = 0
-        # (joint, cell) -> the slots of its pairs (a list: at most per_cell, and a tenth of a
-        # deque's memory; a cell is dropped with its last pair, see _allocate)
-        self._cells: dict[tuple[int, int, int, int], list[int]] = {}
-        self._seen: dict[tuple[int, int, int, int], int] = {}
-        self._slot_cell: list[tuple[int, int, int, int] | None] = [None] * self.capacity
+        cap, k = self.capacity, self.per_cell
+        # The index: one row per (joint, cell) holding pairs, in numpy tables, and a dict from
+        # the cell's packed key to its row (issue 17: a dict of tuple keys to lists and a
+        # second one of counts took 16 MB per full cloud; this takes about 9). A row is freed
+        # with its cell's last pair, so at most one per pair, and one more for a new cell
+        # while the slot it will take is freed.
+        rows = cap + 1
+        # array.array, not numpy: the loop below reads and writes them one item at a time,
+        # where a numpy scalar costs three times as much
+        self._row_of: dict[int, int] = {}
+        self._row_key = array("q", bytes(8 * rows))  # row -> its cell's key
+        self._row_seen = array("q", bytes(8 * rows))  # pairs that fell in the cell (reservoir)
+        self._row_len = array("i", bytes(4 * rows))  # slots the cell holds (<= per_cell)
+        self._row_slots = array("i", bytes(4 * rows * k))  # row r: [r * k, r * k + len)
+        self._free_rows = array("i", range(rows))  # [rows_used:] are free
+        self._rows_used = 0
+        self._slot_row = array("i", [-1]) * cap  # slot -> its cell's row, -1: none
         self.added = 0
 
     def __len__(self) -> int:
@@ -54,54 +84,78 @@ class PairCloud:
     @property
     def cell_count(self) -> int:
         """The (joint, cell) pairs indexed: those holding a pair, so at most ``capacity``."""
-        return len(self._cells)
+        return len(self._row_of)
 
     def clear(self) -> None:
         self._clear_index()
 
+    def _new_row(self, key: int, seen: int) -> int:
+        row = self._free_rows[self._rows_used]
+        self._rows_used += 1
+        self._row_of[key] = row
+        self._row_key[row], self._row_seen[row], self._row_len[row] = key, seen, 0
+        return row
+
     def _allocate(self) -> int:
+        """A slot for a new pair: the next unused one, else the one written longest ago
+        (taken out of its cell, and the cell forgotten with its last pair, its count too, so
+        a later visit samples it afresh: otherwise the index grows with every cell ever
+        visited)."""
         if self._n < self.capacity:
             self._n += 1
             return self._n - 1
         slot = self._next_reuse
         self._next_reuse = (slot + 1) % self.capacity
-        cell = self._slot_cell[slot]
-        if cell is not None:
-            ring = self._cells[cell]
-            ring.remove(slot)
-            if not ring:
-                # the cell's last pair is gone: forget the cell (its count too, so a later
-                # visit samples it afresh), or the index grows with every cell ever visited
-                del self._cells[cell], self._seen[cell]
+        row = self._slot_row[slot]
+        if row >= 0:
+            k, n = self.per_cell, self._row_len[row]
+            slots, base = self._row_slots, row * k
+            i = next(j for j in range(base, base + n) if slots[j] == slot)
+            slots[i] = slots[base + n - 1]  # the order within a cell is no part of the sample
+            self._row_len[row] = n - 1
+            if n == 1:
+                del self._row_of[self._row_key[row]]
+                self._rows_used -= 1
+                self._free_rows[self._rows_used] = row
+            self._slot_row[slot] = -1
         return slot
 
     def add(self, p: np.ndarray, q: np.ndarray, w: np.ndarray, joints: np.ndarray, t_ns: int):
         """Add pairs. p, q: (n, 3) m in the source and target frames; w: (n,) weights > 0;
         joints: (n,) joint ids; t_ns: the instant they were seen (mesh ns)."""
-        cells = np.floor(np.asarray(q) / self.cell_m).astype(np.int64)
+        keys = _cell_keys(np.asarray(joints), np.asarray(q), self.cell_m).tolist()
         draws = self._rng.random(len(p))
-        for i in range(len(p)):
-            key = (int(joints[i]), int(cells[i, 0]), int(cells[i, 1]), int(cells[i, 2]))
-            ring = self._cells.get(key)
-            if ring is None:
-                ring = self._cells[key] = []
-            seen = self._seen[key] = self._seen.get(key, 0) + 1
-            if len(ring) >= self.per_cell:
+        row_of, per_cell = self._row_of, self.per_cell
+        row_seen, row_len, row_slots = self._row_seen, self._row_len, self._row_slots
+        written: dict[int, int] = {}  # slot -> the pair (row of p, q) it takes
+        for i, key in enumerate(keys):
+            row = row_of.get(key)
+            if row is None:
+                row = self._new_row(key, 0)
+            seen = row_seen[row] + 1
+            row_seen[row] = seen
+            if row_len[row] >= per_cell:
                 # Reservoir sampling: the k-th pair of a full cell replaces one of its slots
                 # with probability per_cell / k, so the cell keeps a uniform sample over time.
                 k = int(draws[i] * seen)
-                if k >= self.per_cell:
+                if k >= per_cell:
                     continue
-                slot = ring[k]
+                slot = row_slots[row * per_cell + k]
             else:
                 slot = self._allocate()
-                # the slot reused may have been this very cell's last pair: index it again
-                ring = self._cells.setdefault(key, ring)
-                self._seen.setdefault(key, seen)
-                ring.append(slot)
-            self._slot_cell[slot] = key
-            self._p[slot], self._q[slot] = p[i], q[i]
-            self._w[slot], self._joint[slot], self._t_ns[slot] = w[i], joints[i], t_ns
+                if row_of.get(key) != row:  # the slot reused was this very cell's last pair
+                    row = self._new_row(key, seen)
+                n = row_len[row]
+                row_slots[row * per_cell + n] = slot
+                row_len[row] = n + 1
+                self._slot_row[slot] = row
+            written[slot] = i  # a slot written twice in one call keeps the later pair
+        if written:  # the pairs' data in one go
+            slots = np.fromiter(written.keys(), np.int64, len(written))
+            rows = np.fromiter(written.values(), np.int64, len(written))
+            self._p[slots], self._q[slots] = np.asarray(p)[rows], np.asarray(q)[rows]
+            self._w[slots], self._joint[slots] = np.asarray(w)[rows], np.asarray(joints)[rows]
+            self._t_ns[slots] = t_ns
         self.added += len(p)
 
     def arrays(self) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
