@@ -159,8 +159,11 @@ def test_capture_publishes_ordered_gap_free_frames_in_mesh_time():
         assert gaps <= stale, f"{sid}: {gaps} frames missing, {stale} counted stale: {seq}"
         t = np.array([m.frame.t_capture_ns for m in msgs])
         assert (np.diff(t) > 0).all()
-        # 30 fps on the mesh axis (the sensor's crystal drifts at most 50 ppm)
-        assert np.median(np.diff(t)) == pytest.approx(1e9 / 30, rel=1e-3)
+        # 30 fps on the mesh axis (the sensor's crystal drifts at most 50 ppm): every step is
+        # a whole number of frame periods (more than one where frames were skipped as late:
+        # a loaded machine sends fewer, on the same grid)
+        periods = np.diff(t) / (1e9 / 30)
+        assert np.all(np.abs(periods - np.round(periods)) < 1e-2), periods
         # mesh time here is this machine's clock: capture times fall within this test's run,
         # although the simulated sensor clocks are offset by up to 50 ms
         assert (t > t_start).all() and (t < t_now).all()

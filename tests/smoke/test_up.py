@@ -53,6 +53,18 @@ def _get_json(url: str) -> dict:
         return {}
 
 
+def _restarts(lines: list[str]) -> str:
+    """Each restart `up` reported, with the restarted service's last 20 lines before it (why
+    it exited); "" when none."""
+    said = []
+    for i, line in enumerate(lines):
+        if "; restarting in" in line:
+            name = line.split("|", 1)[0].strip()
+            own = [ln for ln in lines[:i] if ln.split("|", 1)[0].strip() == name]
+            said.append("\n".join([*own[-20:], line]))
+    return "\n\n".join(said)
+
+
 def test_up_serves_four_sensors_at_30_fps_and_stops_cleanly():
     port = free_port()
     seed = ("--connect", f"tcp/127.0.0.1:{port}")
@@ -119,7 +131,7 @@ def test_up_serves_four_sensors_at_30_fps_and_stops_cleanly():
         r = _cli("model", "swap", __file__, *seed, "--timeout", "90")
         assert r.returncode == 1 and "refused" in r.stdout.decode()
         assert up.interrupt() == 0, up.output()
-        assert "restarting" not in up.output()
+        assert not _restarts(up.lines), _restarts(up.lines)
     finally:
         up.kill()
 
@@ -230,7 +242,7 @@ def test_up_registers_all_four_sensors_and_a_restart_restores_them(state_dir, re
         assert len(skeleton["absoluteRawSkeleton"]) == 25
         assert _get_json(f"http://127.0.0.1:{http}/api/v1/health")["frame"]["registered"]
         assert up.interrupt() == 0, up.output()
-        assert "restarting" not in up.output()
+        assert not _restarts(up.lines), _restarts(up.lines)
     finally:
         first_log = up.output()
         up.kill()
@@ -305,7 +317,7 @@ def test_up_tracks_the_simulated_props_as_rigid_bodies_and_stops_cleanly(state_d
             assert np.linalg.norm(p["orientation"]) == pytest.approx(1.0, abs=1e-3)
         assert (state_dir / "rigid_bodies.toml").is_file()
         assert up.interrupt() == 0, up.output()[-6000:]
-        assert "restarting" not in up.output()
+        assert not _restarts(up.lines), _restarts(up.lines)
     finally:
         up.kill()
 

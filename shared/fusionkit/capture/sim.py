@@ -45,9 +45,11 @@ __all__ = ["CATCH_UP_MARGIN_S", "FALLEN_BEHIND_S", "SimulatedRigSource"]
 CATCH_UP_MARGIN_S = 0.5
 #: A running source whose scene fell this far (s) behind now (a machine too loaded to simulate
 #: in real time) skips it on to ``FALLEN_BEHIND_MARGIN_S`` before now, as a Kinect hands a slow
-#: reader its newest frame: its frames were otherwise later and later (9.5 s at load 4).
+#: reader its newest frame: its frames were otherwise later and later (9.5 s at load 4). The
+#: margin is under the capture's max_lateness_s (0.1 s): the frames after the skip are on
+#: time, not skipped as late.
 FALLEN_BEHIND_S = 1.0
-FALLEN_BEHIND_MARGIN_S = 0.2
+FALLEN_BEHIND_MARGIN_S = 0.05
 
 
 class SimulatedRigSource(OneStream):

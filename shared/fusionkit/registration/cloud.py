@@ -49,11 +49,15 @@ class PairCloud:
             raise ValueError("PairCloud: capacity and per_cell must be >= 1 and cell_m > 0")
         self.capacity, self.cell_m, self.per_cell = capacity, cell_m, per_cell
         self._rng = np.random.default_rng(seed)
-        self._p = np.zeros((capacity, 3))
-        self._q = np.zeros((capacity, 3))
-        self._w = np.zeros(capacity)
-        self._joint = np.zeros(capacity, dtype=np.int8)
-        self._t_ns = np.zeros(capacity, dtype=np.int64)
+        # Written through at once (np.full, not np.zeros, whose pages the system hands out
+        # only as they are first written): a cloud takes its memory when its pair is first
+        # seen, not over the next ten minutes as it fills, so a service's memory after its
+        # first minutes is what it keeps (issue 17's soak)
+        self._p = np.full((capacity, 3), 0.0)
+        self._q = np.full((capacity, 3), 0.0)
+        self._w = np.full(capacity, 0.0)
+        self._joint = np.full(capacity, 0, dtype=np.int8)
+        self._t_ns = np.full(capacity, 0, dtype=np.int64)
         self._clear_index()
 
     def _clear_index(self) -> None:
