@@ -20,7 +20,7 @@ from scipy.spatial.transform import Rotation
 
 from fusionkit.registration.registrar import Registrar, RegistrarSettings
 from fusionkit.skeleton import JOINT_COUNT
-from fusionkit_services.registrar.service import in_daemon_thread
+from fusionkit_services.registrar.service import DaemonWorker
 
 SENSORS = ("k0", "k1", "k2", "k3")
 PROBE_S = 0.010
@@ -55,6 +55,7 @@ async def _probe(lags: list[float], stop: asyncio.Event) -> None:
 
 async def _run(reg: Registrar, solves: int, worker: bool) -> dict:
     lags, stop, solve_ms = [], asyncio.Event(), []
+    solver = DaemonWorker("probe-solve")
     probe = asyncio.ensure_future(_probe(lags, stop))
     for k in range(solves):
         await asyncio.sleep(0.05)
@@ -62,7 +63,7 @@ async def _run(reg: Registrar, solves: int, worker: bool) -> dict:
         a = time.perf_counter()
         if worker:
             job = reg.begin_solve(t_ns)
-            reg.finish_solve(await in_daemon_thread(job.compute, "probe-solve"))
+            reg.finish_solve(await solver.submit(job.compute))
         else:
             reg.solve(t_ns)
         solve_ms.append((time.perf_counter() - a) * 1e3)

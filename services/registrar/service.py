@@ -7,6 +7,7 @@ import asyncio
 import contextlib
 import math
 import os
+import queue
 import threading
 import time
 from collections.abc import Callable, Iterable, Mapping
@@ -63,35 +64,54 @@ def default_state_file(env: Mapping[str, str] | None = None) -> Path:
     return state_dir(os.environ if env is None else env) / STATE_FILE_NAME
 
 
-def in_daemon_thread(compute: Callable[[], T], name: str) -> asyncio.Future[T]:
-    """``compute()`` in a daemon thread of its own, as a future of the loop.
+class DaemonWorker:
+    """One daemon thread that runs computations one after another, each as a future of the
+    loop that submits it (the registrar's solves).
 
     Not an executor: a pool's worker threads are joined when the process exits, so a stop
     during a long solve (seconds on a loaded machine) waited for it, past the supervisor's
-    grace. A solve still running at the stop is simply abandoned (its result would be
-    discarded anyway); the state saved is the one applied on the loop.
+    grace; a daemon thread is not. A solve still running at the stop is simply abandoned (its
+    result would be discarded anyway); the state saved is the one applied on the loop. One
+    thread for every solve, not a thread per solve: glibc gives threads malloc arenas of their
+    own, and a new thread each second left the freed snapshot copies of the clouds spread over
+    arenas it keeps (issue 17's soak: about 30 MB more resident memory, measured on a
+    stand-in of the solve).
     """
-    loop = asyncio.get_running_loop()
-    future: asyncio.Future[T] = loop.create_future()
 
-    def settle(result: T | None, exc: BaseException | None) -> None:  # loop thread
-        if future.done():  # cancelled: the service is stopping
-            return
-        if exc is not None:
-            future.set_exception(exc)
-        else:
-            future.set_result(result)  # type: ignore[arg-type]
+    def __init__(self, name: str) -> None:
+        self.name = name
+        self._jobs: queue.SimpleQueue = queue.SimpleQueue()
+        self._thread: threading.Thread | None = None
 
-    def work() -> None:
-        try:
-            result, exc = compute(), None
-        except BaseException as e:  # handed to the awaiting coroutine
-            result, exc = None, e
-        with contextlib.suppress(RuntimeError):  # the loop closed meanwhile: nobody waits
-            loop.call_soon_threadsafe(settle, result, exc)
+    def submit(self, compute: Callable[[], T]) -> asyncio.Future[T]:
+        """``compute()`` on the worker thread, after those submitted before it."""
+        loop = asyncio.get_running_loop()
+        future: asyncio.Future[T] = loop.create_future()
+        if self._thread is None:
+            self._thread = threading.Thread(target=self._work, name=self.name, daemon=True)
+            self._thread.start()
+        self._jobs.put((loop, future, compute))
+        return future
 
-    threading.Thread(target=work, name=name, daemon=True).start()
-    return future
+    def _work(self) -> None:
+        while True:
+            loop, future, compute = self._jobs.get()
+            try:
+                result, exc = compute(), None
+            except BaseException as e:  # handed to the awaiting coroutine
+                result, exc = None, e
+            with contextlib.suppress(RuntimeError):  # the loop closed meanwhile: nobody waits
+                loop.call_soon_threadsafe(_settle, future, result, exc)
+
+
+def _settle(future: asyncio.Future, result: object, exc: BaseException | None) -> None:
+    """On the loop's thread: the computation's outcome into its future."""
+    if future.done():  # cancelled: the service is stopping
+        return
+    if exc is not None:
+        future.set_exception(exc)
+    else:
+        future.set_result(result)
 
 
 @dataclass(frozen=True)
@@ -199,6 +219,7 @@ class RegistrarService:
         self._unpublished: set[str] = set()
         self._publish_wanted = asyncio.Event()
         self.solve_ms_max = 0
+        self.solver = DaemonWorker("registrar-solve")  # at most one solve in flight
         ctx.stats.gauge("solve_ms_max", lambda: self.solve_ms_max)
         # how the user modes matched the unregistered pairs' frames (registration.state)
         for name in ("pose_matched", "ignored_multi_user"):
@@ -472,7 +493,7 @@ class RegistrarService:
         job = r.begin_solve(now_ns)
         t0 = time.perf_counter()
         # at most one solve in flight: the solve loop awaits it
-        result = await in_daemon_thread(job.compute, "registrar-solve")
+        result = await self.solver.submit(job.compute)
         ms = (time.perf_counter() - t0) * 1e3
         changed = r.finish_solve(result)
         self.solve_ms_max = max(self.solve_ms_max, math.ceil(ms))

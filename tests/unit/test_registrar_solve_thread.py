@@ -1,6 +1,7 @@
-"""The registrar's solve thread: results and errors reach the loop, and a stop never waits for
-a solve in flight (a pool's workers are joined at exit: a long solve held the stop past the
-supervisor's grace)."""
+"""The registrar's solve thread: results and errors reach the loop, in order, on one thread for
+every solve (a thread per solve spread the freed clouds over malloc arenas), and a stop never
+waits for a solve in flight (a pool's workers are joined at exit: a long solve held the stop
+past the supervisor's grace)."""
 
 from __future__ import annotations
 
@@ -8,21 +9,34 @@ import asyncio
 import subprocess
 import sys
 import textwrap
+import threading
 import time
 
 import pytest
 
-from fusionkit_services.registrar.service import in_daemon_thread
+from fusionkit_services.registrar.service import DaemonWorker
 
 
-def test_the_result_and_an_exception_reach_the_awaiting_coroutine():
+def test_the_result_and_an_exception_reach_the_awaiting_coroutine_on_one_thread():
+    worker = DaemonWorker("t")
+    threads = []
+
+    def answer(x: int) -> int:
+        threads.append(threading.current_thread())
+        return x
+
     async def run():
-        ok = await in_daemon_thread(lambda: 6 * 7, "t")
+        ok = await worker.submit(lambda: answer(6 * 7))
         with pytest.raises(ZeroDivisionError):
-            await in_daemon_thread(lambda: 1 / 0, "t")
-        return ok
+            await worker.submit(lambda: 1 / 0)
+        both = await asyncio.gather(
+            worker.submit(lambda: answer(1)), worker.submit(lambda: answer(2))
+        )
+        return ok, both
 
-    assert asyncio.run(run()) == 42
+    assert asyncio.run(run()) == (42, [1, 2])
+    assert len(set(threads)) == 1 and threads[0] is not threading.main_thread()
+    assert threads[0].daemon
 
 
 def test_a_process_stopping_during_a_solve_exits_without_waiting_for_it():
@@ -30,10 +44,10 @@ def test_a_process_stopping_during_a_solve_exits_without_waiting_for_it():
     script = textwrap.dedent(
         """
         import asyncio, time
-        from fusionkit_services.registrar.service import in_daemon_thread
+        from fusionkit_services.registrar.service import DaemonWorker
 
         async def main():
-            solve = in_daemon_thread(lambda: time.sleep(60), "solve")
+            solve = DaemonWorker("solve").submit(lambda: time.sleep(60))
             await asyncio.sleep(0.2)
             solve.cancel()  # the service stopping: the solve loop is cancelled
             print("stopped", flush=True)

@@ -138,7 +138,9 @@ def _entry(name: str, entry: object) -> tuple[str, OffsetEstimate]:
     if not isinstance(identity, str):
         raise CacheRefused(f"{at}identity: expected a string")
     drift = entry.get("drift_ppm")
-    if type(drift) not in (int, float) or not abs(drift) <= _MAX_DRIFT_PPM:
+    if not (isinstance(drift, int | float) and not isinstance(drift, bool)):
+        raise CacheRefused(f"{at}drift_ppm: expected a number, got {drift!r}")
+    if not abs(drift) <= _MAX_DRIFT_PPM:  # NaN fails too
         raise CacheRefused(f"{at}drift_ppm: expected a number within ±{_MAX_DRIFT_PPM:g}")
     estimate = OffsetEstimate(
         offset_ns=_int(entry, "offset_ns", -_MAX_OFFSET_NS, _MAX_OFFSET_NS, at),
