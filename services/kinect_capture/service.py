@@ -257,6 +257,7 @@ async def _run(
     pubs = {i.sensor_id: ctx.publisher(ctx.keys.sensor_bodies(i.sensor_id)) for i in source.sensors}
     if isinstance(source, SimulatedRigSource):  # the scene it skipped, too far behind now
         ctx.stats.gauge("scene_skipped_ms", lambda: round(source.skipped_s * 1e3))
+        ctx.stats.gauge("frames_skipped", lambda: source.frames_skipped)  # never made
     truth_pub = ctx.publisher(ctx.keys.truth_world()) if cfg.truth else None
     images = _ImagePublisher(ctx, cfg, sync, source) if cfg.images else None
     if cfg.bodies:

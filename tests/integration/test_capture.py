@@ -97,8 +97,11 @@ def test_a_capture_that_fell_behind_skips_the_stale_frames_and_says_so():
         return frames, stats
 
     frames, stats = asyncio.run(run())
-    stale = sum(
-        ServiceStatsMsg.decode(r.payload).counters.get("frames_stale", 0) for r in stats if r.ok
+    stale = sum(  # skipped as late, or never made (a stall past a second: the scene skipped on)
+        ServiceStatsMsg.decode(r.payload).counters.get(name, 0)
+        for r in stats
+        if r.ok
+        for name in ("frames_stale", "frames_skipped")
     )
     seq = [m.frame.seq for _k, m in frames][10:]
     gaps = seq[-1] - seq[0] + 1 - len(seq)
@@ -140,9 +143,13 @@ def test_capture_publishes_ordered_gap_free_frames_in_mesh_time():
         return frames, truths, infos, stats
 
     frames, truths, infos, stats = asyncio.run(run())
-    # frames skipped as too late to send (a machine too busy to keep real time) are counted
+    # frames skipped as too late to send, or never made (the scene skipped on a second behind:
+    # a machine too busy to keep real time), are counted
     stale = sum(
-        ServiceStatsMsg.decode(r.payload).counters.get("frames_stale", 0) for r in stats if r.ok
+        ServiceStatsMsg.decode(r.payload).counters.get(name, 0)
+        for r in stats
+        if r.ok
+        for name in ("frames_stale", "frames_skipped")
     )
     t_now = time.time_ns()
     by_sensor: dict[str, list[BodyFrameMsg]] = {}

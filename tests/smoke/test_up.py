@@ -88,9 +88,10 @@ def test_up_serves_four_sensors_at_30_fps_and_stops_cleanly():
         # frames skipped as too late to send (a machine too busy to keep real time) are counted
         r = _cli("get", "fusionkit/stats/kinect-capture/*", *seed, "--timeout", "20")
         assert r.returncode == 0, r.stderr.decode()
-        stale = sum(
-            orjson.loads(line)["payload"]["counters"].get("frames_stale", 0)
+        stale = sum(  # or never made: the scene skipped on when it fell a second behind
+            orjson.loads(line)["payload"]["counters"].get(name, 0)
             for line in r.stdout.splitlines()
+            for name in ("frames_stale", "frames_skipped")
         )
         for sensor, got in frames.items():
             assert len(got) >= 30, f"{sensor}: {len(got)} of 240 frames"

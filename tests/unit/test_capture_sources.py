@@ -167,6 +167,11 @@ def test_a_running_sim_that_fell_behind_now_skips_its_scene_on(rig) -> None:
             assert 4.5 < source.skipped_s < 6.0
             assert len(stale) <= 6, len(stale)  # at most a chunk's worth (0.1 s at 30 fps)
             assert after[-1].frame.seq > before[-1].frame.seq + 4 * 30  # numbered past the gap
+            # the gap is counted: every frame of the source's sensors not made for the skip
+            seqs = sorted({e.frame.seq for e in frames_of(before + after, "kinect-0")})
+            gaps = seqs[-1] - seqs[0] + 1 - len(seqs)
+            n = len(rig.sensors)  # each sensor's gap within a frame of kinect-0's
+            assert gaps > 0 and abs(source.frames_skipped - gaps * n) <= n, (gaps, n)
         else:
             assert source.skipped_s == 0 and len(stale) == len(after)
         source.close()

@@ -116,8 +116,11 @@ class SimulatedRigSource(OneStream):
         self._wall_clock = wall_clock
         self._catch_up = bool(catch_up)
         self._closed = False
-        #: Simulated seconds skipped unobserved because the stream had fallen behind now.
+        #: Simulated seconds skipped unobserved because the stream had fallen behind now, and
+        #: the frames of this source's sensors never made for it (gaps in their seq).
         self.skipped_s = 0.0
+        self.frames_skipped = 0
+        self._indices = [i for i, s in enumerate(spec.sensors) if s.sensor_id in self._ids]
 
     def to_wall_ns(self, sim_ns: int) -> int:
         """Simulated (true or node-clock) time -> the host wall-time axis."""
@@ -146,8 +149,11 @@ class SimulatedRigSource(OneStream):
         now_s = (self.to_sim_ns(self._wall_clock()) - self.spec.epoch_ns) / 1e9
         behind_s = now_s - rig.time_s
         if behind_s > FALLEN_BEHIND_S:
+            before = rig.next_frames
             skip(behind_s - FALLEN_BEHIND_MARGIN_S)
             self.skipped_s += behind_s - FALLEN_BEHIND_MARGIN_S
+            after = rig.next_frames
+            self.frames_skipped += sum(after[i] - before[i] for i in self._indices)
 
     def _generate(self) -> Iterator[CaptureEvent]:
         if self._images:

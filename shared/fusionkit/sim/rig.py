@@ -248,6 +248,12 @@ class RigSimulator:
         """Simulated seconds produced so far."""
         return self._grid_i / GRID_HZ
 
+    @property
+    def next_frames(self) -> tuple[int, ...]:
+        """Each sensor's (in ``spec.sensors`` order) next frame number: a :meth:`skip` moves
+        them on past the frames it does not make."""
+        return tuple(int(k) for k in self._next_frame)
+
     def _frame_true_ns(self, i: int, k: np.ndarray) -> np.ndarray:
         s = self.spec.sensors[i]
         # The sensor's crystal runs fast by drift_ppm: its frame period is shorter in true time.
