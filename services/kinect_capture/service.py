@@ -212,13 +212,17 @@ def clock_identities(
     cfg: CaptureConfig, source: CaptureSource, start_wall_ns: int, prefix: str
 ) -> dict[str, str]:
     """What decides each local clock of ``source``, for the clock cache: a simulated sensor's
-    clock is the rig's (seed, size, start); every other source stamps with the host clock.
-    Both are measured against the clock host of the mesh ``prefix``."""
+    clock is the rig's (everything default_rig draws it from, and the start); every other
+    source stamps with the host clock. Both are measured against the clock host of the mesh
+    ``prefix``."""
     ids = {HOST_CLOCK: f"host clock, mesh {prefix}"}
     for info in source.sensors:
         sid = info.sensor_id
         if cfg.source == "sim":
-            rig = f"sim seed={cfg.seed} sensors={cfg.sensors} start={start_wall_ns}"
+            rig = (
+                f"sim seed={cfg.seed} sensors={cfg.sensors} people={cfg.people} "
+                f"motion={cfg.motion} start={start_wall_ns}"
+            )
             ids[sid] = f"{rig} sensor={sid}, mesh {prefix}"
         else:
             ids[sid] = ids[HOST_CLOCK]
