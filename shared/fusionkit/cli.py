@@ -253,6 +253,10 @@ def _cmd_up(args: argparse.Namespace) -> int:
     import asyncio
     import os
 
+    from fusionkit.interrupt import stop_quietly_while_starting
+
+    # Ctrl-C before the supervisor handles it (it starts no child before): exit 0, quietly
+    stop_quietly_while_starting()
     from fusionkit.markers.definitions import RIGID_FILE_NAME
     from fusionkit.mesh.config import state_dir
     from fusionkit.supervisor import Supervisor, define_simulated_props, embedded_default
@@ -578,13 +582,19 @@ def main(argv: list[str] | None = None) -> int:
     from fusionkit.interrupt import stop_quietly_while_starting
 
     argv = sys.argv[1:] if argv is None else argv
-    # a Ctrl-C while the command imports what it needs: exit 0, no traceback (a command that
-    # runs an event loop, `up`, handles it from there); the caller's handler is put back
+    # a Ctrl-C while the parser's modules are imported: exit 0, no traceback; the caller's
+    # handler is back before the command runs (its own Ctrl-C handling: `sub` ends with 0,
+    # `eval --online` stops its mesh; `up` guards its own start the same way)
     previous = signal.getsignal(signal.SIGINT)
     stop_quietly_while_starting()
     try:
         args = build_parser().parse_args(argv)
-        args.argv_rest = argv[1:]  # for records of the exact command (model card)
+    finally:
+        if previous is not None and signal.getsignal(signal.SIGINT) is not previous:
+            with contextlib.suppress(ValueError):  # not the main thread: nothing was set
+                signal.signal(signal.SIGINT, previous)
+    args.argv_rest = argv[1:]  # for records of the exact command (model card)
+    try:
         return args.func(args)
     except BrokenPipeError:  # the reader went away (e.g. `| head`): not an error of ours
         sys.stderr.close()
@@ -592,10 +602,6 @@ def main(argv: list[str] | None = None) -> int:
     except (ValueError, OSError) as e:
         print(f"fusionkit: error: {e}", file=sys.stderr)
         return 2
-    finally:
-        if previous is not None and signal.getsignal(signal.SIGINT) is not previous:
-            with contextlib.suppress(ValueError):  # not the main thread: nothing was set
-                signal.signal(signal.SIGINT, previous)
 
 
 if __name__ == "__main__":
