@@ -77,6 +77,10 @@ class OffsetEstimate:
     polls: int
     samples: int
 
+    def offset_at(self, t_local_ns: int) -> int:
+        """Offset (mesh - local) at local time ``t_local_ns``, along the drift."""
+        return self.offset_ns + round(self.drift_ppm * 1e-6 * (t_local_ns - self.t_local_ns))
+
 
 class OffsetEstimator:
     """Offset of one local clock to the mesh clock, from polls of several samples each.
@@ -167,8 +171,7 @@ class OffsetEstimator:
 
     def offset_at(self, t_local_ns: int) -> int:
         """Offset (mesh - local) at local time ``t_local_ns``, drift-corrected."""
-        est = self.estimate
-        return est.offset_ns + round(est.drift_ppm * 1e-6 * (t_local_ns - est.t_local_ns))
+        return self.estimate.offset_at(t_local_ns)
 
     def to_mesh(self, t_local_ns: int) -> int:
         return int(t_local_ns) + self.offset_at(t_local_ns)

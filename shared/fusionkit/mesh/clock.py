@@ -22,7 +22,7 @@ from fusionkit.mesh.clock_cache import ClockCache
 from fusionkit.mesh.keys import KeySpace
 from fusionkit.mesh.messages import ClockReplyMsg, ClockStatus, MessageError
 from fusionkit.mesh.messages.ops import MAX_CLOCK_HOLD_NS
-from fusionkit.timesync import ClockSample, OffsetEstimate, OffsetEstimator
+from fusionkit.timesync import ClockSample, OffsetEstimator
 
 __all__ = ["ClockPoll", "ClockSync", "clock_handler", "poll_clock", "poll_clocks"]
 
@@ -144,12 +144,6 @@ def _sample(t0: int, t1: int, waited_ns: int, reply: ClockReplyMsg) -> ClockSamp
     return ClockSample(t0 + half, reply.t_ns - half, t_received - half)
 
 
-def _mapped(assumed: OffsetEstimate, measured: OffsetEstimate) -> int:
-    """The mesh time the assumed estimate gave the measured one's local instant."""
-    t = measured.t_local_ns
-    return t + assumed.offset_ns + round(assumed.drift_ppm * 1e-6 * (t - assumed.t_local_ns))
-
-
 class ClockSync:
     """Offsets of several local clocks (e.g. one per simulated sensor) to the mesh clock."""
 
@@ -222,7 +216,8 @@ class ClockSync:
                 self._log.warning("%s: %s", name, exc)
                 continue
             if assumed is not None:  # how far off the cached offset was, drift included
-                error_ns = self.to_mesh(name, est.t_local_ns) - _mapped(assumed, est)
+                t = est.t_local_ns
+                error_ns = self.to_mesh(name, t) - (t + assumed.offset_at(t))
                 cache_error_ms[name] = error_ns / 1e6
             self._t_sync_ns[name] = self.to_mesh(name, est.t_local_ns)
         if cache_error_ms:
