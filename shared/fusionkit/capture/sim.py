@@ -144,10 +144,13 @@ class SimulatedRigSource(OneStream):
     def close(self) -> None:
         self._closed = True
 
+    def _behind_s(self, rig: RigSimulator) -> float:
+        """How far the scene made so far is behind now (s)."""
+        return (self.to_sim_ns(self._wall_clock()) - self.spec.epoch_ns) / 1e9 - rig.time_s
+
     def _keep_up(self, rig: RigSimulator, skip: Callable[[float], None]) -> None:
         """Skip the scene on when it fell ``FALLEN_BEHIND_S`` behind now (see the class doc)."""
-        now_s = (self.to_sim_ns(self._wall_clock()) - self.spec.epoch_ns) / 1e9
-        behind_s = now_s - rig.time_s
+        behind_s = self._behind_s(rig)
         if behind_s > FALLEN_BEHIND_S:
             before = rig.next_frames
             skip(behind_s - FALLEN_BEHIND_MARGIN_S)
@@ -162,22 +165,20 @@ class SimulatedRigSource(OneStream):
             image_sim: MarkerRigSim | None = MarkerRigSim(self.spec, observe=self._bodies)
         else:
             image_sim, sim = None, RigSimulator(self.spec)
+        rig = image_sim.rig if image_sim is not None else sim
+        skip = image_sim.skip if image_sim is not None else sim.skip
         # started after the rig's start (a restarted process of a running rig, --start-at):
         # the scene is moved on unobserved to shortly before now, so the people are where the
         # other processes of the rig show them, and no frame long due is made (issue 17)
-        behind_s = (self.to_sim_ns(self._wall_clock()) - self.spec.epoch_ns) / 1e9
+        behind_s = self._behind_s(rig)
         if self._catch_up and behind_s > CATCH_UP_MARGIN_S:
-            if image_sim is not None:
-                image_sim.skip(behind_s - CATCH_UP_MARGIN_S)
-            else:
-                sim.skip(behind_s - CATCH_UP_MARGIN_S)
+            skip(behind_s - CATCH_UP_MARGIN_S)
         pending: list[tuple[int, int, CaptureEvent]] = []  # (due, tiebreak, event)
         order = itertools.count()
         horizon: int | None = None  # every event due at or before this is final (wall ns)
-        rig = image_sim.rig if image_sim is not None else sim
         while not self._closed:
             if self._catch_up:
-                self._keep_up(rig, image_sim.skip if image_sim is not None else sim.skip)
+                self._keep_up(rig, skip)
             marked = image_sim.step(self._chunk_s, lazy=True) if image_sim is not None else None
             chunk = marked.sim if marked is not None else sim.step(self._chunk_s)
             for sid in self._ids:
