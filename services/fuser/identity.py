@@ -24,7 +24,7 @@ from pathlib import Path
 
 import orjson
 
-from fusionkit.atomic import free_name, remove_leftovers, write_atomic
+from fusionkit.atomic import free_name, read_small_json, remove_leftovers, write_atomic
 from fusionkit.mesh.config import state_dir
 from fusionkit.mesh.keys import validate_id
 
@@ -52,16 +52,9 @@ class ReservationRefused(ValueError):
 
 def _read(path: Path) -> int | None:
     """The saved reservation, None when there is none; ReservationRefused naming the fault."""
-    try:
-        size = path.stat().st_size
-    except FileNotFoundError:
+    doc = read_small_json(path, _MAX_FILE_BYTES, ReservationRefused)
+    if doc is None:
         return None
-    if size > _MAX_FILE_BYTES:
-        raise ReservationRefused(f"{size} bytes, over {_MAX_FILE_BYTES}")
-    try:
-        doc = orjson.loads(path.read_bytes())
-    except orjson.JSONDecodeError as exc:
-        raise ReservationRefused(f"not JSON: {exc}") from None
     if not isinstance(doc, dict) or "reserved_until" not in doc:
         raise ReservationRefused('expected an object with "reserved_until"')
     n = doc["reserved_until"]

@@ -1,5 +1,6 @@
 """Atomic file writes: a temporary file in the same folder, fsync, rename over the target, fsync
 of the folder; a reader sees the old file or the new one, never half of one, even after a crash.
+And the read of such a small JSON state file, bounded in size (:func:`read_small_json`).
 """
 
 from __future__ import annotations
@@ -8,7 +9,9 @@ import os
 import tempfile
 from pathlib import Path
 
-__all__ = ["free_name", "remove_leftovers", "write_atomic"]
+import orjson
+
+__all__ = ["free_name", "read_small_json", "remove_leftovers", "write_atomic"]
 
 
 def _umask() -> int:
@@ -68,3 +71,19 @@ def free_name(path: str | os.PathLike) -> Path:
         k += 1
         candidate = path.with_name(f"{path.name}-{k}")
     return candidate
+
+
+def read_small_json(path: Path, max_bytes: int, refused: type[Exception]) -> object | None:
+    """The JSON document in ``path``, None when there is no file; ``refused(message)`` raised
+    when it is larger than ``max_bytes`` (``"<n> bytes, over <max>"``: no state file of ours
+    is) or not JSON (``"not JSON: ..."``). The caller checks the document's shape."""
+    try:
+        size = path.stat().st_size
+    except FileNotFoundError:
+        return None
+    if size > max_bytes:
+        raise refused(f"{size} bytes, over {max_bytes}")
+    try:
+        return orjson.loads(path.read_bytes())
+    except orjson.JSONDecodeError as exc:
+        raise refused(f"not JSON: {exc}") from None

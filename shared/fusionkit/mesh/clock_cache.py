@@ -28,7 +28,7 @@ from pathlib import Path
 
 import orjson
 
-from fusionkit.atomic import write_atomic
+from fusionkit.atomic import read_small_json, write_atomic
 from fusionkit.timesync import OffsetEstimate
 
 __all__ = ["ClockCache", "DEFAULT_MAX_AGE_S"]
@@ -111,16 +111,9 @@ class ClockCache:
 
 def _read(path: Path) -> tuple[int, dict[str, tuple[str, OffsetEstimate]]] | None:
     """(saved_wall_ns, {name: (identity, estimate)}), None when there is no file."""
-    try:
-        size = path.stat().st_size
-    except FileNotFoundError:
+    doc = read_small_json(path, _MAX_FILE_BYTES, CacheRefused)
+    if doc is None:
         return None
-    if size > _MAX_FILE_BYTES:
-        raise CacheRefused(f"{size} bytes, over {_MAX_FILE_BYTES}")
-    try:
-        doc = orjson.loads(path.read_bytes())
-    except orjson.JSONDecodeError as exc:
-        raise CacheRefused(f"not JSON: {exc}") from None
     if not isinstance(doc, dict):
         raise CacheRefused("expected an object")
     saved = _int(doc, "saved_wall_ns", 0, 2**63 - 1)
