@@ -2,7 +2,7 @@
 
 import sys
 
-from fusionkit_services.entry import run
+from fusionkit.mesh.entry import run
 
 if __name__ == "__main__":
     sys.exit(run(__package__))
