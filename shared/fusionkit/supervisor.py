@@ -253,6 +253,12 @@ class Supervisor:
                 },
             )
             self._children[proc.name] = child
+            if self._stopping.is_set():
+                # the stop came while this child was being spawned, so the SIGTERM to every
+                # child missed it (seen in CI: a Ctrl-C half a second into ``up`` left the
+                # first service running until the kill, and ``up`` exited 1)
+                with contextlib.suppress(ProcessLookupError):
+                    child.send_signal(signal.SIGTERM)
             assert child.stdout is not None  # stdout=PIPE above
             await asyncio.gather(self._pump(proc.name, child.stdout), child.wait())
             if self._stopping.is_set():

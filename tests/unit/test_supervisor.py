@@ -120,3 +120,32 @@ def test_a_child_still_starting_when_stopped_is_a_clean_stop(tmp_path):
     assert code == 0 and "[exited with code -15]" in text and "Traceback" not in text, text
     code, text = _stop_when_started(tmp_path, {"starting": STARTING, "failing": FAILING})
     assert code == 1 and "[exited with code 3]" in text, text
+
+
+def test_a_stop_while_a_child_is_being_spawned_stops_that_child_too(tmp_path, monkeypatch):
+    """The stop comes while the supervisor spawns a child, before its process is known (CI:
+    ``up`` interrupted 0.5 s in, its first service ran on until the kill past the grace and
+    ``up`` exited 1): that child is stopped with SIGTERM too, promptly."""
+    (tmp_path / "starting.py").write_text(STARTING)
+    out = io.StringIO()
+    sup = Supervisor(
+        [ServiceProcess("starting", "starting", ())],
+        out=out,
+        env={**os.environ, "PYTHONPATH": str(tmp_path)},
+    )
+    spawn = asyncio.create_subprocess_exec
+    stopped_at: list[float] = []
+
+    async def spawn_and_stop_meanwhile(*args, **kwargs):
+        spawning = asyncio.ensure_future(spawn(*args, **kwargs))
+        await asyncio.sleep(0)  # the fork is under way
+        stopped_at.append(time.monotonic())
+        sup.stop()  # Ctrl-C now: the child is not in the supervisor's list yet
+        return await spawning
+
+    monkeypatch.setattr(supervisor.asyncio, "create_subprocess_exec", spawn_and_stop_meanwhile)
+    code = asyncio.run(asyncio.wait_for(sup.run(), 60))
+    took = time.monotonic() - stopped_at[0]
+    text = out.getvalue()
+    assert code == 0 and "[exited with code -15]" in text, text
+    assert took < supervisor.STOP_GRACE_S, f"stopped only by the kill past the grace ({took:.1f} s)"
