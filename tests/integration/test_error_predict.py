@@ -192,11 +192,12 @@ async def _service_drops(session) -> int:
     error-predict's drops (its subscriber's and its rating hand-over's drop-oldest buffers:
     ``dropped``) and frames it skipped as waiting too long for the rating thread
     (``frames_stale``), and kinect-capture's frames skipped as too late to send
-    (``frames_stale``)."""
+    (``frames_stale``) or never made (``frames_skipped``: the simulated scene skipped on
+    after a stall of a second or more, which a loaded CI machine produces)."""
     total = 0
     for service, counters in (
         ("error-predict", ("dropped", "frames_stale")),
-        ("kinect-capture", ("frames_stale",)),
+        ("kinect-capture", ("frames_stale", "frames_skipped")),
     ):
         replies = await aget(session, KEYS.stats(service, "*"))
         stats = [ServiceStatsMsg.decode(r.payload) for r in replies if r.ok]
