@@ -21,6 +21,7 @@ import zenoh
 from fusionkit.atomic import free_name, remove_leftovers
 from fusionkit.mesh.bridge import AsyncSubscriber, LatchedPublisher, QueryRequest, put_blocking
 from fusionkit.mesh.config import bind_config, config_group, state_dir
+from fusionkit.mesh.heap import heap_trimmer
 from fusionkit.mesh.keys import validate_id
 from fusionkit.mesh.messages import (
     MAX_NOTES,
@@ -220,6 +221,7 @@ class RegistrarService:
         self._publish_wanted = asyncio.Event()
         self.solve_ms_max = 0
         self.solver = DaemonWorker("registrar-solve")  # at most one solve in flight
+        self.trim_heap = heap_trimmer()
         ctx.stats.gauge("solve_ms_max", lambda: self.solve_ms_max)
         # how the user modes matched the unregistered pairs' frames (registration.state)
         for name in ("pose_matched", "ignored_multi_user"):
@@ -496,6 +498,10 @@ class RegistrarService:
         result = await self.solver.submit(job.compute)
         ms = (time.perf_counter() - t0) * 1e3
         changed = r.finish_solve(result)
+        # the snapshot and the fit's temporaries are garbage now: their pages go back to the
+        # system (off the loop), or the resident memory drifts up (fusionkit.mesh.heap)
+        del job, result
+        await self.solver.submit(self.trim_heap)
         self.solve_ms_max = max(self.solve_ms_max, math.ceil(ms))
         self.ctx.stats.count("solves")
         self.ctx.log.debug("solve: %.1f ms, %d changed", ms, len(changed))

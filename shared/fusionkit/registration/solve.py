@@ -198,6 +198,34 @@ def _skew(v: np.ndarray) -> np.ndarray:
     )
 
 
+#: Pairs per chunk of the normal equations: their per-pair terms are (chunk, 9, 9) floats,
+#: 2.6 MB at 4096, where the whole cloud at once took 26 MB at 40,000 pairs and set the
+#: registrar's memory (issue 17's soak: the allocator keeps what a peak once took).
+_NORMAL_CHUNK = 4096
+
+
+def _block_normal_equations(R, P, Q, w, groups, rays_p, rays_q, block, n_blocks: int):
+    """The depth-bias model's normal equations linearised at R, summed per time block:
+    (sum_i w_i A_i^T A_i (n_blocks, 9, 9), sum_i w_i A_i^T b_i (n_blocks, 9)) over the pairs
+    i of each block (``block``: (n,) ids in [0, n_blocks)); A_i, b_i as in :func:`_depth_bias`.
+    Computed a chunk of pairs at a time so that memory does not grow with the cloud."""
+    AtA_b = np.zeros((n_blocks, 9, 9))
+    Atb_b = np.zeros((n_blocks, 9))
+    for lo in range(0, len(P), _NORMAL_CHUNK):
+        part = slice(lo, lo + _NORMAL_CHUNK)
+        RP, g = P[part] @ R.T, groups[part]
+        ok = g >= 0
+        A = np.zeros((len(RP), 3, 9))
+        A[:, :, :3] = -_skew(RP)
+        A[np.flatnonzero(ok), :, 3 + g[ok]] = rays_p[part][ok] @ R.T - rays_q[part][ok]
+        A[:, :, 6:] = np.eye(3)
+        b = Q[part] - RP
+        wp = w[part]
+        np.add.at(AtA_b, block[part], np.einsum("n,nki,nkj->nij", wp, A, A))
+        np.add.at(Atb_b, block[part], np.einsum("n,nki,nk->ni", wp, A, b))
+    return AtA_b, Atb_b
+
+
 def _depth_bias(R, P, Q, w, groups, rays_p, rays_q, blocks, steps: int = 6) -> tuple | None:
     """Depth bias per group and its variance, (3,) each, fitted jointly with the rotation.
 
@@ -213,13 +241,11 @@ def _depth_bias(R, P, Q, w, groups, rays_p, rays_q, blocks, steps: int = 6) -> t
     textbook variance of the fit would be far too optimistic. None with fewer than 5 blocks
     or 50 joints of a group.
     """
-    n = len(P)
     ok = groups >= 0
     counts = np.bincount(groups[ok], minlength=3)
     ids, block = np.unique(blocks, return_inverse=True)
     if (counts < 50).any() or len(ids) < 5:
         return None
-    rows = np.flatnonzero(ok)
     # Each Gauss-Newton step linearises the model at the current R: with the rotation
     # increment exp([d]x) R ~ (I + [d]x) R and d x (R p) = -[R p]x d,
     #   q - R p = -[R p]x d + beta_g (R rp - rq) + t
@@ -227,16 +253,7 @@ def _depth_bias(R, P, Q, w, groups, rays_p, rays_q, blocks, steps: int = 6) -> t
     # the weighted normal equations (sum_i w_i A_i^T A_i) x = sum_i w_i A_i^T b_i
     x = np.zeros(9)
     for _ in range(steps):
-        RP = P @ R.T
-        A = np.zeros((n, 3, 9))
-        A[:, :, :3] = -_skew(RP)
-        A[rows, :, 3 + groups[ok]] = rays_p[ok] @ R.T - rays_q[ok]
-        A[:, :, 6:] = np.eye(3)
-        b = Q - RP
-        AtA_b = np.zeros((len(ids), 9, 9))
-        Atb_b = np.zeros((len(ids), 9))
-        np.add.at(AtA_b, block, np.einsum("n,nki,nkj->nij", w, A, A))
-        np.add.at(Atb_b, block, np.einsum("n,nki,nk->ni", w, A, b))
+        AtA_b, Atb_b = _block_normal_equations(R, P, Q, w, groups, rays_p, rays_q, block, len(ids))
         AtA, Atb = AtA_b.sum(axis=0), Atb_b.sum(axis=0)
         try:
             x = np.linalg.solve(AtA, Atb)
