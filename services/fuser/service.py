@@ -43,7 +43,7 @@ from fusionkit.mesh.messages import (
 )
 from fusionkit.mesh.service import ServiceContext
 from fusionkit.pipeline.placement import usable_transform
-from fusionkit.pipeline.schedule import TickSchedule, fuse_time_ns
+from fusionkit.pipeline.schedule import AdaptiveDelay, TickSchedule, period_ns
 from fusionkit.skeleton import JOINT_COUNT
 from fusionkit_services.fuser.election import FuserElection
 from fusionkit_services.fuser.identity import MAX_USER_ID, UserIdReservation, ids_file
@@ -141,11 +141,15 @@ def registration_transform(msg: RegistrationMsg) -> RigidTransform | None:
 
 
 def to_message(
-    frame: FusedFrame, settings: FuserSettings, t_published_ns: int, epoch_ns: int = 0
+    frame: FusedFrame,
+    settings: FuserSettings,
+    t_published_ns: int,
+    epoch_ns: int = 0,
+    delay_ns: int | None = None,
 ) -> tuple[FusedFrameMsg, tuple[FusedUserMsg, ...]]:
     """The core's fused frame as the wire's frame and per-user messages
     (fusionkit.mesh.messages.fused_messages, the one converter)."""
-    return fused_messages(frame, settings, t_published_ns, epoch_ns)
+    return fused_messages(frame, settings, t_published_ns, epoch_ns, delay_ns)
 
 
 def _changes(old: dict, new: dict, at: str = "") -> list[str]:
@@ -205,6 +209,10 @@ class FuserService:
         self._failed = Limited(ctx.log.error)
         self.fuse_ms_max = 0
         self.ticks = 0
+        # the output delay: the configured one, more while the inputs arrive later than it
+        s = self.fuser.settings
+        self.delay = AdaptiveDelay(s.delay_s, s.delay_max_s)
+        ctx.stats.gauge("delay_ms", lambda: round(self.delay.current_ns / 1e6, 1))
         ctx.stats.gauge("fuse_ms_max", lambda: self.fuse_ms_max)
         # how late the inputs were when read (the core's InputTiming): a pipeline slower than
         # the delay shows as extrapolated reads, which cost accuracy before any tick is missed
@@ -275,6 +283,7 @@ class FuserService:
             self._refused("refused %s seq %d: %s", f.sensor_id, f.seq, exc)
             return False
         self.ctx.stats.count("frames_in")
+        self.delay.arrived(self.now_ns() - f.t_capture_ns)
         return True
 
     async def consume(self, sub: AsyncSubscriber) -> None:
@@ -380,7 +389,9 @@ class FuserService:
         minus the delay, and publish: the fused times keep the schedule's steps, as offline
         (`in_arrival_order`)."""
         settings = self.fuser.settings
-        t_fuse = fuse_time_ns(t_tick_ns, settings.delay_s)
+        self.delay.configure(settings.delay_s, settings.delay_max_s)
+        delay_ns = self.delay.at_tick(period_ns(settings.rate_hz))
+        t_fuse = t_tick_ns - delay_ns
         t0 = time.perf_counter_ns()
         try:
             frame = self.fuser.fuse(t_fuse)
@@ -398,7 +409,7 @@ class FuserService:
             self.ticks += 1
             return
         self.ids.cover(self.fuser.next_user_id)  # before any frame holding a new id goes out
-        msg, users = to_message(frame, settings, self.now_ns(), self.epoch_ns)
+        msg, users = to_message(frame, settings, self.now_ns(), self.epoch_ns, delay_ns)
         try:
             payload = msg.encode()
             user_payloads = [(u, u.encode()) for u in users]
@@ -493,16 +504,20 @@ class FuserService:
                         "registered": self.fuser.registered,
                         "fuse_p99_ms": round(lat.get("p99", 0.0), 2),
                         "read_ahead_ms": round(timing.mean_ahead_ms(), 1),
+                        "delay_ms": round(self.delay.current_ns / 1e6, 1),
                     }
                 },
             )
             if timing.past_cap > 0.1 * timing.samples:
                 self.ctx.log.warning(
                     "inputs arrive later than the delay allows: %d of %d reads were past "
-                    "max_extrapolation_s (mean %.0f ms ahead of the newest frame); raise --delay",
+                    "max_extrapolation_s (mean %.0f ms ahead of the newest frame) at a delay "
+                    "of %.0f ms; raise --delay-max (%.0f ms)",
                     timing.past_cap,
                     timing.samples,
                     timing.mean_ahead_ms(),
+                    self.delay.current_ns / 1e6,
+                    self.fuser.settings.delay_max_s * 1e3,
                 )
 
     # -- queries ----------------------------------------------------------------------------

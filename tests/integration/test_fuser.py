@@ -118,10 +118,11 @@ def feed() -> Feed:
 
 
 class Player:
-    """Puts the feed's frames on the mesh in real time, capture times moved to now."""
+    """Puts the feed's frames on the mesh in real time, capture times moved to now (``late_ns``
+    earlier: frames that took that long to arrive)."""
 
-    def __init__(self, session, feed: Feed):
-        self.session, self.feed = session, feed
+    def __init__(self, session, feed: Feed, late_ns: int = 0):
+        self.session, self.feed, self.late_ns = session, feed, late_ns
         self.base_ns: int | None = None
         self.sensors = set(SENSORS)  # which sensors are playing (a test may silence some)
         self._pubs: dict[str, object] = {}
@@ -142,14 +143,14 @@ class Player:
                 f = msg.frame
                 if f.sensor_id not in self.sensors:
                     continue
-                frame = dataclasses.replace(f, t_capture_ns=base + f.t_capture_ns)
+                frame = dataclasses.replace(f, t_capture_ns=base - self.late_ns + f.t_capture_ns)
                 self._pubs[f.sensor_id].put(dataclasses.replace(msg, frame=frame).encode())
         finally:
             if seconds is not None:
                 self.close()
 
     def truth(self, main: str, t_ns: int) -> np.ndarray:
-        return self.feed.truth_in(main, t_ns - self.base_ns)
+        return self.feed.truth_in(main, t_ns - (self.base_ns - self.late_ns))
 
     def close(self) -> None:
         for pub in self._pubs.values():
@@ -256,12 +257,13 @@ def _mean_error_m(user: FusedUserMsg, truth: np.ndarray) -> float:
 
 
 def _assert_on_ticks(frames: list[FusedFrameMsg], rate: float, missed: int) -> None:
-    """The fused times are the ticks of ``rate``: every interval a whole number of periods.
-    A tick the machine was too busy to make is skipped and counted (the fuser's
-    ``ticks_missed``, ``missed`` here), never made up: a loaded machine lowers the count of
-    frames, not the rate (at load 13 on 2 cores a 120 Hz fuser made every other tick)."""
+    """The frames' ticks (fused time + the delay it was fused with, which follows late
+    inputs) are the ticks of ``rate``: every interval a whole number of periods. A tick the
+    machine was too busy to make is skipped and counted (the fuser's ``ticks_missed``,
+    ``missed`` here), never made up: a loaded machine lowers the count of frames, not the rate
+    (at load 13 on 2 cores a 120 Hz fuser made every other tick)."""
     period_ns = 1e9 / rate
-    dt = np.diff([m.t_ns for m in frames])
+    dt = np.diff([m.t_ns + m.delay_ns for m in frames])
     ticks = np.round(dt / period_ns)
     assert ticks.min() >= 1 and np.abs(dt - ticks * period_ns).max() <= 0.05 * period_ns, dt
     skipped = int(ticks.sum()) - len(dt)
@@ -335,7 +337,9 @@ def test_fused_frames_arrive_at_the_configured_rate_with_users_once_registered(f
     _assert_no_gap(window, "2 s window", counters.get("ticks_missed", 0))
     _assert_on_ticks(window, rate, counters.get("ticks_missed", 0))
     for m in window:
-        assert m.rate_hz == rate and m.delay_ns == round(DEFAULTS.delay_s * 1e9) and m.registered
+        assert m.rate_hz == rate and m.registered
+        # the configured delay, more only while inputs arrive late (a loaded machine)
+        assert round(DEFAULTS.delay_s * 1e9) <= m.delay_ns <= round(DEFAULTS.delay_max_s * 1e9)
         assert (m.data_model, m.approach) == (DEFAULTS.data_model, DEFAULTS.approach)
         assert m.t_published_ns - m.t_ns >= m.delay_ns
     # fuse() and converting: how fast is bench/bench_fuser.py's to say (a loaded machine took
@@ -352,6 +356,58 @@ def test_fused_frames_arrive_at_the_configured_rate_with_users_once_registered(f
 
 
 # -- latched users ----------------------------------------------------------------------------
+
+
+def test_inputs_arriving_late_are_fused_with_a_delay_that_follows_them(feed):
+    """Frames 300 ms late (a machine too loaded to keep real time, a slow link): with the
+    fixed 35 ms delay every read was 265 ms past the newest frame, beyond the 100 ms cap, and
+    nobody was fused (issue 17's overload runs: inputs 0.3-0.5 s late, one person up to 51
+    user ids). The delay follows them (AdaptiveDelay): the person is fused in nearly every
+    frame, under one id, near the truth, and the fused frames say the delay they used."""
+    late_ns = 300_000_000
+
+    async def run():
+        async with _mesh(FuserConfig()) as (_seed_ep, session):
+            watch = Watch(session)
+            regs = Registrations(session)
+            player = Player(session, feed, late_ns=late_ns)
+            playing = asyncio.ensure_future(player.play())
+            try:
+                regs.put(*(registration(feed.rig, s) for s in SENSORS))
+                # the delay rises 10 ms a tick: about a second to follow 300 ms
+                await async_wait_until(
+                    lambda: any(m.delay_ns >= late_ns and m.users for m in watch.since(0)),
+                    15,
+                    # progress is the delay rising, not frames coming (they come anyway)
+                    progress=lambda: max([m.delay_ns for m in watch.since(0)] or [0]),
+                    what="a fused user at a delay past the inputs' lateness",
+                )
+                t0 = time.time_ns()
+                await async_wait_until(
+                    lambda: len(watch.since(t0)) >= 60,
+                    10,
+                    progress=_frames_growing(watch),
+                    what="two seconds' worth of fused frames",
+                )
+                window = watch.since(t0)
+                truth = [player.truth("kinect-0", m.t_ns) for m in window]
+                return window, truth, await _counters(session)
+            finally:
+                playing.cancel()
+                player.close()
+                watch.close()
+                regs.close()
+
+    window, truth, counters = asyncio.run(run())
+    _assert_on_ticks(window, DEFAULTS.rate_hz, counters.get("ticks_missed", 0))
+    delays = np.array([m.delay_ns for m in window])
+    assert (delays >= late_ns).all() and (delays <= DEFAULTS.delay_max_s * 1e9).all(), delays
+    assert counters["delay_ms"] >= late_ns / 1e6
+    seen = [m for m in window if m.users]
+    assert len(seen) >= 0.9 * len(window), "the one person is fused in nearly every frame"
+    assert len({u.user_id for m in seen for u in m.users}) == 1, "one person, one id"
+    errors = [_mean_error_m(m.users[0], t) for m, t in zip(window, truth, strict=True) if m.users]
+    assert np.median(errors) < TRUTH_TOL_M, f"median error {np.median(errors):.3f} m"
 
 
 def test_a_late_subscriber_and_a_query_get_the_last_user_until_it_is_gone(feed):

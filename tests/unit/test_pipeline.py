@@ -8,6 +8,7 @@ import pytest
 from fusionkit.geometry import RigidTransform
 from fusionkit.pipeline.placement import usable_transform
 from fusionkit.pipeline.schedule import (
+    AdaptiveDelay,
     SolveSchedule,
     Tick,
     TickSchedule,
@@ -123,3 +124,69 @@ def test_offline_ticks_come_after_what_had_arrived_by_them_and_the_stream_is_rea
 
 def test_the_delay_in_whole_nanoseconds():
     assert delay_ns(0.035) == 35 * MS and delay_ns(0.017) == 17 * MS and delay_ns(0.0) == 0
+
+
+PERIOD = period_ns(30.0)
+
+
+def _run_delay(delay: AdaptiveDelay, lateness_ms, ticks: int, seed: int = 0) -> np.ndarray:
+    """Drive ``delay`` for ``ticks`` ticks of 8 sensors at 30 fps whose frames arrive
+    ``lateness_ms(rng)`` after their capture; the delay (ns) of every tick."""
+    rng = np.random.default_rng(seed)
+    out = []
+    for _ in range(ticks):
+        for _sensor in range(8):
+            delay.arrived(round(lateness_ms(rng) * MS))
+        out.append(delay.at_tick(PERIOD))
+    return np.array(out)
+
+
+def test_inputs_in_time_keep_the_configured_delay_exactly():
+    # the simulated rig's arrivals: 6 ms after capture (gamma, sd 2 ms), the rating included
+    d = _run_delay(AdaptiveDelay(0.035, 0.5), lambda r: r.gamma(9.0, 2 / 3), 600)
+    assert (d == 35 * MS).all()
+    # and a delay of 0 (the lowest latency, every sensor extrapolated) stays 0
+    d = _run_delay(AdaptiveDelay(0.0, 0.5), lambda r: r.gamma(9.0, 2 / 3), 600)
+    assert (d == 0).all()
+
+
+def test_late_inputs_raise_the_delay_slewed_so_the_fused_time_keeps_increasing():
+    late = AdaptiveDelay(0.035, 0.5)
+    d = _run_delay(late, lambda r: 300 + r.normal(0, 10), 300)
+    # target: 35 ms + q90 of the ticks' latest arrivals (300 ms + ~2.4 sd: the largest of 8
+    # draws, and its 90th percentile) - the 15 ms an idle mesh's frames take
+    assert 330 * MS <= d[-1] <= 350 * MS, d[-1] / MS
+    steps = np.diff(np.concatenate([[35 * MS], d]))
+    assert steps.max() <= 0.3 * PERIOD  # the rise is slewed
+    # fused time = tick - delay: it advances every tick, at least 70 % of a period
+    fused = np.arange(len(d)) * PERIOD - d
+    assert (np.diff(fused) >= 0.7 * PERIOD - 1).all()
+    reached = int(np.argmax(d >= 320 * MS))
+    assert 0 < reached <= 40, reached  # (320 - 35) ms at 10 ms a tick: 29 ticks
+    # back in time: the delay falls back to the configured one, slowly
+    back = _run_delay(late, lambda r: r.gamma(9.0, 2 / 3), 600)
+    assert back[-1] == 35 * MS
+    assert -np.diff(back).max() <= 0.03 * PERIOD + 1
+    assert back[60] > 250 * MS  # a passing recovery does not drop it at once
+
+
+def test_the_delay_never_exceeds_its_bound_and_a_bound_at_the_base_fixes_it():
+    d = _run_delay(AdaptiveDelay(0.035, 0.5), lambda r: 5_000.0, 400)
+    assert d.max() == 500 * MS and d[-1] == 500 * MS
+    fixed = _run_delay(AdaptiveDelay(0.035, 0.0), lambda r: 300.0, 100)
+    assert (fixed == 35 * MS).all()
+
+
+def test_a_few_late_frames_do_not_move_the_delay():
+    # one frame in 30 ticks 400 ms late (a hiccup of one sensor): under the 90th percentile
+    d = _run_delay(AdaptiveDelay(0.035, 0.5), lambda r: 400.0 if r.random() < 1 / 240 else 8.0, 900)
+    assert (d == 35 * MS).all()
+
+
+def test_a_new_configuration_is_followed_by_the_slew():
+    delay = AdaptiveDelay(0.035, 0.5)
+    delay.configure(0.100, 0.5)
+    d = _run_delay(delay, lambda r: 8.0, 20)
+    assert d[0] == 35 * MS + int(0.3 * PERIOD) and d[-1] == 100 * MS
+    with pytest.raises(ValueError, match="rise and fall"):
+        AdaptiveDelay(0.035, 0.5, rise=1.0)

@@ -109,7 +109,10 @@ class FuserSettings:
     """Everything the fuser does, with the paper's defaults where it gives one.
 
     rate_hz: output frames per second (paper: variable, default 30). delay_s: the output is
-    fused at t - delay (paper: 35 ms). sensor_timeout_s: a sensor silent this long drops out.
+    fused at t - delay (paper: 35 ms). delay_max_s: in the fuser service the delay follows
+    inputs that arrive later than delay_s allows, up to this (ours; a value at or below
+    delay_s keeps it fixed; :class:`fusionkit.pipeline.schedule.AdaptiveDelay`).
+    sensor_timeout_s: a sensor silent this long drops out.
     max_extrapolation_s: how far past its newest frame a sensor is extrapolated.
     sensor_lag_s: how much older than its capture stamp a sensor's skeleton is (the Kinect SDK's
     temporal smoothing trails motion); frames are read that much later. data_model, approach:
@@ -132,6 +135,9 @@ class FuserSettings:
 
     rate_hz: float = setting(30.0, "output rate", "hz")
     delay_s: float = setting(0.035, "fuse at tick time - delay", "s")
+    delay_max_s: float = setting(
+        0.5, "the delay follows late inputs up to this (<= delay_s: fixed)", "s"
+    )
     sensor_timeout_s: float = setting(0.5, "a sensor silent this long drops out", "s")
     max_extrapolation_s: float = setting(
         0.1, "how far past its newest frame a sensor is extrapolated", "s"
@@ -167,6 +173,7 @@ class FuserSettings:
     def __post_init__(self) -> None:
         _check_range("rate_hz", self.rate_hz, 1.0, 240.0)
         _check_range("delay_s", self.delay_s, 0.0, 1.0)
+        _check_range("delay_max_s", self.delay_max_s, 0.0, 2.0)
         _check_range("sensor_timeout_s", self.sensor_timeout_s, 0.05, 10.0)
         _check_range("max_extrapolation_s", self.max_extrapolation_s, 0.0, 1.0)
         _check_range("sensor_lag_s", self.sensor_lag_s, 0.0, 0.5)

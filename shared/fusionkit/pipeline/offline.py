@@ -4,9 +4,10 @@ What ``fusionkit export RECORDING`` fuses a recording with: each body frame, in 
 is rated as error-predict rates it (the heuristics, then the error model), goes to the
 registrar core (a solve whenever its schedule says so, as the registrar service) and to the
 Fuser core, which gets each sensor's registration by the placement rule (as the fuser
-service) and fuses on the output ticks of :class:`~.schedule.TickSchedule`, ``delay_s``
-behind the arrivals, through :func:`~.schedule.in_arrival_order` (the one offline tick
-driver). The stream is read lazily; fused frames come out as their ticks pass.
+service) and fuses on the output ticks of :class:`~.schedule.TickSchedule`, its delay
+(:class:`~.schedule.AdaptiveDelay`: ``delay_s``, more while frames arrived late) behind
+them, through :func:`~.schedule.in_arrival_order` (the one offline tick driver). The stream
+is read lazily; fused frames come out as their ticks pass.
 
 Pure and synchronous: the caller reads the frames (e.g. ``fusionkit.capture.replay``).
 """
@@ -22,7 +23,13 @@ from fusionkit.fusion.fuser import FusedFrame, Fuser, FuserSettings
 from fusionkit.geometry import RigidTransform
 from fusionkit.heuristics import HeuristicsTracker
 from fusionkit.pipeline.placement import usable_transform
-from fusionkit.pipeline.schedule import Tick, TickSchedule, delay_ns, in_arrival_order, period_ns
+from fusionkit.pipeline.schedule import (
+    AdaptiveDelay,
+    Tick,
+    TickSchedule,
+    in_arrival_order,
+    period_ns,
+)
 from fusionkit.registration.registrar import Registrar, RegistrarSettings
 
 __all__ = ["OfflinePipeline", "fuse_frames"]
@@ -55,18 +62,21 @@ def fuse_frames(
         return event[0]
 
     pipeline = OfflinePipeline(model, settings, registrar_settings)
-    # the first tick one period after the first arrival; each fuses delay_s behind its tick
+    # the first tick one period after the first arrival; each fuses its delay behind its
+    # tick: delay_s, more while the frames arrived later than it (as the fuser service)
     schedule = TickSchedule(settings.rate_hz, first[0] + period_ns(settings.rate_hz))
-    lag = delay_ns(settings.delay_s)
+    delay = AdaptiveDelay(settings.delay_s, settings.delay_max_s)
     for ev in in_arrival_order(schedule, events, arrival, _NO_END):
         if isinstance(ev, Tick):
+            t_fuse = ev.due_ns - delay.at_tick(schedule.period_ns)
             # past the last arrival: while frames remain, the one read ahead arrived after
             # this tick, so this holds only once the stream is drained
-            if ev.due_ns - lag > last[0]:
+            if t_fuse > last[0]:
                 return
-            yield pipeline.fuser.fuse(ev.due_ns - lag)
+            yield pipeline.fuser.fuse(t_fuse)
             continue
         pipeline.add(ev[1])
+        delay.arrived(ev[0] - ev[1].t_capture_ns)
 
 
 class OfflinePipeline:

@@ -9,7 +9,9 @@ tick and solve by the same rules:
   skips the ticks it missed and says how many; a new rate re-anchors the schedule one new
   period after the tick that saw the change;
 - the fused time of a tick is the tick's mesh time minus the output delay (paper: 35 ms), so
-  frames from every sensor have arrived;
+  frames from every sensor have arrived; when they arrive later than that (a loaded machine,
+  a slow link) the delay follows them up to a bound (:class:`AdaptiveDelay`), slewed so that
+  the fused times keep increasing;
 - the registrar solves once ``solve_interval_s`` has passed since its last solve (or since the
   first frame), and only when frames came in since then
   (:class:`fusionkit.registration.schedule.SolveSchedule`, which the registrar owns).
@@ -17,6 +19,7 @@ tick and solve by the same rules:
 
 from __future__ import annotations
 
+from collections import deque
 from collections.abc import Callable, Iterable, Iterator
 from dataclasses import dataclass
 from itertools import islice
@@ -27,6 +30,7 @@ from typing import TypeVar
 from fusionkit.registration.schedule import SolveSchedule
 
 __all__ = [
+    "AdaptiveDelay",
     "Tick",
     "TickSchedule",
     "SolveSchedule",
@@ -127,6 +131,76 @@ class TickSchedule:
             self._anchor, self._k = due + self._period, 0
             self._pending_rate = None
         return tick
+
+
+class AdaptiveDelay:
+    """The output delay: ``base_s`` (the paper's fixed 35 ms) while the inputs arrive in time,
+    more while they arrive late, up to ``most_s``.
+
+    With a fixed delay, inputs later than it are extrapolated, by the whole lateness: a
+    machine too loaded to keep real time (inputs 0.3-0.5 s late, issue 17) got extrapolated
+    skeletons capped at ``max_extrapolation_s`` and frozen between frames, and a person split
+    into new users again and again. A frame's lateness is its arrival at the fuser minus its
+    capture (mesh time). At each tick the target is
+
+        target = min(base_s + max(0, q90(late) - expected_s), most_s)
+
+    q90 the 90th percentile (nearest rank), over the last ``window_ticks`` ticks, of each
+    tick's latest arrival (the largest lateness of the frames that came since the previous
+    tick), and ``expected_s`` the lateness an idle mesh shows (capture, rating and two hops:
+    6-12 ms here): the delay grows by what the inputs are later than that, so the read point
+    finds the frames it reads as it does on an idle machine, whatever delay was chosen for it
+    (0 for the lowest latency stays 0 while the inputs are in time). The delay moves toward the
+    target by at most ``rise`` of a tick period per tick up and ``fall`` down: a fused time
+    advances at least ``(1 - rise)`` periods per tick (always increasing), and a passing stall
+    does not make the output jump back and forth.
+    Pure; the caller gives it arrivals and asks once per tick.
+    """
+
+    def __init__(
+        self,
+        base_s: float,
+        most_s: float,
+        *,
+        expected_s: float = 0.015,
+        window_ticks: int = 90,
+        rise: float = 0.3,
+        fall: float = 0.03,
+    ) -> None:
+        if not 0 < rise < 1 or not 0 < fall < 1:
+            raise ValueError(f"AdaptiveDelay: rise and fall must be in (0, 1), got {rise}, {fall}")
+        self._late: deque[int] = deque(maxlen=window_ticks)  # per tick: its latest arrival
+        self._tick_late: int | None = None
+        self._rise, self._fall, self._expected = rise, fall, delay_ns(expected_s)
+        self.configure(base_s, most_s)
+        self.current_ns = self._base
+
+    def configure(self, base_s: float, most_s: float) -> None:
+        """New bounds (a new config): ``most_s`` below ``base_s`` means a fixed ``base_s``."""
+        self._base = delay_ns(base_s)
+        self._most = max(self._base, delay_ns(most_s))
+
+    def arrived(self, lateness_ns: int) -> None:
+        """A frame arrived ``lateness_ns`` after its capture."""
+        late = int(lateness_ns)
+        if self._tick_late is None or late > self._tick_late:
+            self._tick_late = late
+
+    def at_tick(self, period_ns: int) -> int:
+        """The delay (ns) of this tick: the current one moved toward the target."""
+        if self._tick_late is not None:
+            self._late.append(self._tick_late)
+            self._tick_late = None
+        target = self._base
+        if self._late:
+            ranked = sorted(self._late)
+            q90 = ranked[(9 * (len(ranked) - 1)) // 10]  # nearest rank, rounded down
+            # target = min(base + max(0, q90 - expected), most)
+            target = min(self._base + max(0, q90 - self._expected), self._most)
+        step = target - self.current_ns
+        up, down = int(self._rise * period_ns), int(self._fall * period_ns)
+        self.current_ns += min(step, up) if step > 0 else max(step, -down)
+        return self.current_ns
 
 
 def in_arrival_order(

@@ -282,11 +282,17 @@ class FusedFrameMsg(wire.Wire):
 
 
 def fused_messages(
-    frame: FusedFrame, settings: FuserSettings, t_published_ns: int, epoch_ns: int = 0
+    frame: FusedFrame,
+    settings: FuserSettings,
+    t_published_ns: int,
+    epoch_ns: int = 0,
+    delay: int | None = None,
 ) -> tuple[FusedFrameMsg, tuple[FusedUserMsg, ...]]:
     """The Fuser core's fused frame as the wire's frame and per-user messages (the one
     converter: the fuser service publishes them, ``fusionkit export`` writes them).
-    t_published_ns: the mesh time of publication; epoch_ns: when the fuser's run began."""
+    t_published_ns: the mesh time of publication; epoch_ns: when the fuser's run began;
+    delay: the delay (ns) the frame was fused with (None: the settings' ``delay_s``; the
+    fuser service's adapts, fusionkit.pipeline.schedule.AdaptiveDelay)."""
     users = tuple(
         FusedUserMsg(
             user_id=int(u.user_id),
@@ -304,7 +310,7 @@ def fused_messages(
         t_ns=int(frame.t_ns),
         seq=int(frame.seq),
         t_published_ns=int(t_published_ns),
-        delay_ns=delay_ns(settings.delay_s),
+        delay_ns=delay_ns(settings.delay_s) if delay is None else int(delay),
         rate_hz=float(settings.rate_hz),
         data_model=settings.data_model,
         approach=settings.approach,
