@@ -213,6 +213,7 @@ class FuserService:
         s = self.fuser.settings
         self.delay = AdaptiveDelay(s.delay_s, s.delay_max_s)
         ctx.stats.gauge("delay_ms", lambda: round(self.delay.current_ns / 1e6, 1))
+        ctx.stats.gauge("users_merged", lambda: self.fuser.users_merged)
         ctx.stats.gauge("fuse_ms_max", lambda: self.fuse_ms_max)
         # how late the inputs were when read (the core's InputTiming): a pipeline slower than
         # the delay shows as extrapolated reads, which cost accuracy before any tick is missed

@@ -10,6 +10,7 @@ from fusionkit.fusion.fuse import fuse_bone_model, fuse_joint_model, fuse_vector
 from fusionkit.fusion.fuser import Fuser, quat_multiply
 from fusionkit.fusion.settings import FuserSettings
 from fusionkit.fusion.sync import SensorBuffer
+from fusionkit.fusion.users import MERGE_TICKS
 from fusionkit.geometry import RigidTransform, look_at, matrix_to_quat
 from fusionkit.skeleton import JOINT_COUNT, MIRROR, bone_lengths
 from fusionkit.skeleton import JointType as J
@@ -196,6 +197,35 @@ def test_two_people_walking_past_each_other_keep_their_ids():
             ids_seen.setdefault(who, set()).add(u.user_id)
     assert ids_seen["A"] != ids_seen["B"]
     assert len(ids_seen["A"]) == 1 and len(ids_seen["B"]) == 1
+
+
+def test_one_person_seen_as_two_users_is_merged_into_the_older_id():
+    """A sensor whose skeleton started a user of its own (here: its registration 45 cm off,
+    then settling) keeps it by continuity once it agrees with the other sensor: one person,
+    two ids, until one is lost. After MERGE_TICKS ticks in agreement the younger user is
+    merged into the older; two people never come that close (the test above crosses two
+    people 0.35 m apart without a merge)."""
+    cams = _cams(2)
+    fuser = Fuser(_plain(user_timeout_s=1.0))
+    for i, c in enumerate(cams):
+        fuser.set_registration(f"k{i}", c)
+    person = _skeleton(0.0, 0.0)
+    offsets = [0.45] * 10 + list(np.linspace(0.45, 0.02, 10)) + [0.02] * 10
+    frames = []
+    for k, dx in enumerate(offsets):
+        t = k * FRAME_NS
+        fuser.add_frame("k0", t, *_frame(cams[0], [person], [1]))
+        fuser.add_frame("k1", t, *_frame(cams[1], [person + [dx, 0.0, 0.0]], [7]))
+        frames.append(fuser.fuse(t))
+    first = frames[9]
+    assert len(first.users) == 2, "45 cm apart: two users (the setting of the test)"
+    older = min(u.user_id for u in first.users)
+    assert len(frames[-1].users) == 1 and frames[-1].users[0].user_id == older
+    assert frames[-1].users[0].sensors == ("k0", "k1")
+    assert fuser.users_merged == 1
+    together = next(k for k, dx in enumerate(offsets) if dx < 0.1)
+    merged_at = next(k for k, f in enumerate(frames) if len(f.users) == 1)
+    assert merged_at - together + 1 >= MERGE_TICKS  # not at the first tick they agree
 
 
 def test_users_seen_by_different_numbers_of_sensors_are_fused_apart():

@@ -29,7 +29,7 @@ from fusionkit.fusion.lag import LagEstimator
 from fusionkit.fusion.mirroring import back_facing, impossible_mirrors, mirrored
 from fusionkit.fusion.settings import FuserSettings
 from fusionkit.fusion.sync import SensorBuffer, check_frame
-from fusionkit.fusion.users import Observation, Track, assign, match_reference
+from fusionkit.fusion.users import Observation, Track, assign, match_reference, merge_duplicates
 from fusionkit.geometry import RigidTransform, matrix_to_quat
 from fusionkit.registration.solve import correct_depth
 from fusionkit.skeleton import BONES, JOINT_COUNT, MIRROR, PARENTS, ROOT, TOPOLOGICAL_ORDER
@@ -142,6 +142,7 @@ class Fuser:
         self._next_user = first_user_id
         self._seq = 0
         self.input_timing = InputTiming()
+        self.users_merged = 0  # users found to be another user seen twice, merged into it
         #: each sensor's read-time offset from sensor_lag_s, estimated from the motion
         self.lags = LagEstimator()
 
@@ -256,6 +257,10 @@ class Fuser:
         registered = self.registered
         if registered:
             seen, new_groups = assign(observations, self._tracks, t_ns, st.match_threshold_m)
+            seen, merged = merge_duplicates(seen, st.match_threshold_m)
+            if merged:  # one person seen as two users: the younger ids are retired
+                self._tracks = [t for t in self._tracks if all(t is not m for m in merged)]
+                self.users_merged += len(merged)
         else:
             seen, new_groups = self._single_user(observations)
         groups = [(track, obs, False) for track, obs in seen]

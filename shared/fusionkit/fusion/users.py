@@ -7,6 +7,14 @@ problem (Hungarian, scipy), and what is left is grouped across sensors by positi
 ``match_threshold_m`` (paper: 10 cm), each group a new user. A user unseen for longer than
 ``user_timeout_s`` is forgotten; shorter occlusions keep its id.
 
+Two users whose skeletons come together (ours, :func:`merge_duplicates`) are one person seen
+twice, never two people: their sensors' skeletons lie within the match threshold of each other
+(the torso medians of two bodies, even touching, are 0.3 m apart), but each sensor's skeleton
+kept the user it had. That happens when a sensor's skeleton started a user of its own (a
+capture restarted, its registration not yet settled, a partition healed) and its later frames
+stay with it by continuity: the person keeps two ids until one is lost. The younger user is
+merged into the older (the lower id) once they agree for ``MERGE_TICKS`` ticks in a row.
+
 Unregistered state (fewer than two sensors placed in the world): a single-user scenario, as in
 the paper: a sensor that sees more than one skeleton is ignored, the others are the one user.
 
@@ -26,10 +34,13 @@ from scipy.optimize import linear_sum_assignment
 from fusionkit.fusion.filters import BoneLengths, ConstantVelocityKalman
 from fusionkit.skeleton import JointType as J
 
-__all__ = ["Observation", "Track", "assign", "torso_distances"]
+__all__ = ["MERGE_TICKS", "Observation", "Track", "assign", "merge_duplicates", "torso_distances"]
 
 _SPINE = np.array([J.SpineBase, J.SpineMid, J.SpineShoulder, J.Neck])
 _FAR = 1e6
+#: Ticks in a row two users must agree before they are merged (0.1 s at 30 Hz): a single
+#: frame of two skeletons near each other (one of them a ghost, a passing mismatch) does not.
+MERGE_TICKS = 3
 
 
 @dataclass
@@ -70,6 +81,8 @@ class Track:
     kalman: ConstantVelocityKalman | None = None  # the output filter, while one runs
     #: (since ns, frames) while the track's left/right labelling looks turned round
     mirror_doubt: tuple[int, int] | None = None
+    #: (user id of the older track, ticks seen in a row) while this one looks like its duplicate
+    duplicate_of: tuple[int, int] | None = None
 
     def predict(self, t_ns: int, horizon_s: float = 0.3) -> np.ndarray:
         """The user's positions (25, 3) m at ``t_ns`` (mesh ns), at constant velocity:
@@ -165,6 +178,51 @@ def assign(
                 firsts.append(row)
     seen = [(tracks[k], v) for k, v in enumerate(taken) if v]
     return seen, groups
+
+
+def merge_duplicates(
+    seen: list[tuple[Track, list[Observation]]], match_threshold_m: float
+) -> tuple[list[tuple[Track, list[Observation]]], list[Track]]:
+    """Merge users that are one person seen twice (see the module doc); returns the seen
+    users after the merge and the tracks merged away (to forget).
+
+    A pair of users is a duplicate at this tick when they share no sensor and the torso
+    distance of every pair of their skeletons is under ``match_threshold_m``; after
+    :data:`MERGE_TICKS` such ticks in a row the younger (higher id) gives its skeletons to the
+    older. No slack for poorly rated skeletons here, unlike the gates: two people are never
+    this close, and a merge of two people would be worse than a duplicate.
+    """
+    before = {id(track): track.duplicate_of for track, _ in seen}
+    for track, _ in seen:
+        track.duplicate_of = None  # set again below while it still agrees
+    if len(seen) < 2:
+        return seen, []
+    order = sorted(range(len(seen)), key=lambda i: seen[i][0].user_id)
+    centres = [np.stack([o.positions for o in obs]) for _, obs in seen]
+    gone: set[int] = set()
+    for a_pos, a in enumerate(order):
+        if a in gone:
+            continue
+        older, older_obs = seen[a]
+        for b in order[a_pos + 1 :]:
+            if b in gone:
+                continue
+            younger, younger_obs = seen[b]
+            shares = {o.sensor_id for o in older_obs} & {o.sensor_id for o in younger_obs}
+            together = not shares and bool(
+                (torso_distances(centres[a], centres[b]) < match_threshold_m).all()
+            )
+            if not together:
+                continue
+            was = before[id(younger)]
+            ticks = was[1] + 1 if was and was[0] == older.user_id else 1
+            younger.duplicate_of = (older.user_id, ticks)
+            if ticks >= MERGE_TICKS:
+                older_obs.extend(younger_obs)
+                centres[a] = np.concatenate([centres[a], centres[b]])
+                gone.add(b)
+    merged = [seen[i][0] for i in sorted(gone)]
+    return [pair for i, pair in enumerate(seen) if i not in gone], merged
 
 
 def _spine_error_m(o: Observation) -> float:
