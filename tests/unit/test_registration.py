@@ -209,6 +209,27 @@ def test_a_full_cloud_of_the_registrars_size_takes_under_11_mb():
     assert used < 11e6, f"{used / 1e6:.1f} MB"
 
 
+def test_a_solve_fits_a_uniform_sample_of_a_fuller_cloud():
+    """solve_samples: a cloud fuller than it is solved on a sample of it without repeats
+    (issue 17: the full 40,000 pairs' copies grew the registrar 60 MB and took 2.7 x the
+    time); a cloud that holds no more is solved whole."""
+    rng = np.random.default_rng(3)
+    cloud = PairCloud(capacity=5000, per_cell=10**6)
+    p = rng.normal(size=(5000, 3))
+    cloud.add(p, p + 1.0, np.ones(5000), rng.integers(0, 25, 5000), 7)
+    (P, Q, w, joints), t = cloud.sample(1200)
+    assert len(P) == len(Q) == len(w) == len(joints) == len(t) == 1200
+    rows = [int(np.flatnonzero((p == x).all(axis=1))[0]) for x in P]
+    assert len(set(rows)) == 1200 and rows == sorted(rows)  # distinct, in slot order
+    np.testing.assert_array_equal(Q, P + 1.0)  # pairs kept together
+    # uniform: the sample's mean slot is the cloud's (sd of the mean ~ 42 slots)
+    assert abs(np.mean(rows) - 2499.5) < 200
+    (Pall, *_), _ = cloud.sample(5000)
+    np.testing.assert_array_equal(Pall, cloud.arrays()[0])
+    with pytest.raises(ValueError, match="solve_samples"):
+        RegistrarSettings(solve_samples=1000)  # fewer than registered_samples (1500)
+
+
 def test_cloud_refuses_bad_sizes():
     with pytest.raises(ValueError, match="capacity"):
         PairCloud(capacity=0)

@@ -49,6 +49,7 @@ class PairCloud:
             raise ValueError("PairCloud: capacity and per_cell must be >= 1 and cell_m > 0")
         self.capacity, self.cell_m, self.per_cell = capacity, cell_m, per_cell
         self._rng = np.random.default_rng(seed)
+        self._sample_rng = np.random.default_rng(seed + 1)  # for sample(), apart from add()'s
         # Written through at once (np.full, not np.zeros, whose pages the system hands out
         # only as they are first written): a cloud takes its memory when its pair is first
         # seen, not over the next ten minutes as it fills, so a service's memory after its
@@ -166,6 +167,17 @@ class PairCloud:
         """(P (n, 3), Q (n, 3), w (n,), joints (n,)): copies of the filled part."""
         n = self._n
         return self._p[:n].copy(), self._q[:n].copy(), self._w[:n].copy(), self._joint[:n].copy()
+
+    def sample(
+        self, n: int
+    ) -> tuple[tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray], np.ndarray]:
+        """At most ``n`` of the pairs, a uniform sample without replacement (every pair while
+        the cloud holds no more), as copies: ((P, Q, w, joints) as :meth:`arrays`, their
+        times as :meth:`times`), in slot order."""
+        if self._n <= n:
+            return self.arrays(), self.times()
+        rows = np.sort(self._sample_rng.choice(self._n, size=n, replace=False))
+        return (self._p[rows], self._q[rows], self._w[rows], self._joint[rows]), self._t_ns[rows]
 
     def times(self) -> np.ndarray:
         """(n,) when each pair was seen (mesh ns), in the order of :meth:`arrays`."""

@@ -154,14 +154,14 @@ def pool_depth_bias(
 
 
 def snapshot(state: RegistrarState, t_ns: int) -> SolveJob:
-    """Copy what a solve at ``t_ns`` needs: every pair with ``min_samples`` or more."""
+    """Copy what a solve at ``t_ns`` needs: every pair with ``min_samples`` or more (at most
+    ``solve_samples`` of its pairs, a uniform sample)."""
     st = state.settings
     ready = [(k, p) for k, p in state.pairs.items() if len(p.cloud) >= st.min_samples]
     pairs = tuple(
         PairInput(
             key,
-            pair.cloud.arrays(),
-            pair.cloud.times(),
+            *pair.cloud.sample(st.solve_samples),  # a fuller cloud: a uniform sample of it
             None if pair.stale else (pair.solution.transform if pair.solution else None),
             pair.generation,
             pair.epoch,

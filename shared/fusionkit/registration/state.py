@@ -112,6 +112,12 @@ class RegistrarSettings:
     sensors facing each other cannot tell a depth bias from a translation, a pair at an
     angle can, but on 30 s of one user the estimate is poor (docs/registration.md), hence
     the default "prior".
+    cloud_capacity, cloud_cell_m, cloud_per_cell: each pair's cloud (registration.cloud).
+    solve_samples: a solve fits a uniform sample of this many of a fuller cloud's pairs
+    (issue 17's soak: at the full 40,000 the solve's copies and arrays grew the service by 60
+    MB over its first 30 minutes, and a solve of 6 full pairs took 0.73 s against 0.27 s at
+    20,000, docs/benchmarks.md; 20,000 pairs leave a fit's random error far below the
+    sensors' systematic ones).
     joint_refinement: after chaining, refine every registered sensor over all registered
     pairs at once (solve.refine_jointly) rather than along its one path. registered_every: a
     registered pair compares one of every N frames that could be compared (counted in
@@ -142,6 +148,7 @@ class RegistrarSettings:
     cloud_capacity: int = 40_000
     cloud_cell_m: float = 0.2
     cloud_per_cell: int = 6
+    solve_samples: int = 20_000
     marker_error_cm: float = 0.5
     depth_bias: str = "prior"
     depth_bias_prior_m: tuple[float, float, float] = KINECT_V2_DEPTH_BIAS_M
@@ -163,6 +170,11 @@ class RegistrarSettings:
             raise ValueError(f"min_bones: must be >= 3, got {self.min_bones}")
         if self.min_samples < 3 or self.registered_samples < self.min_samples:
             raise ValueError("min_samples must be >= 3 and registered_samples >= min_samples")
+        if self.solve_samples < self.registered_samples:
+            raise ValueError(
+                f"solve_samples: must be >= registered_samples ({self.registered_samples}), "
+                f"got {self.solve_samples}"
+            )
         every = self.registered_every
         if isinstance(every, bool) or not isinstance(every, int):
             raise ValueError(f"registered_every: expected an integer, got {every!r}")
