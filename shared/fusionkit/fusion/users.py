@@ -197,8 +197,16 @@ def merge_duplicates(
         track.duplicate_of = None  # set again below while it still agrees
     if len(seen) < 2:
         return seen, []
+    # a cheap screen first (the common case: nobody together): users whose spine centres are
+    # farther apart than the threshold + _PREFILTER_M are not checked (a pair of skeletons that
+    # far apart is within it only through a broken spine, and a missed merge costs less)
+    centre = _spine_centres(seen)  # (U, 3)
+    apart = np.linalg.norm(centre[:, None] - centre[None], axis=-1)
+    close = np.isfinite(apart) & (apart < match_threshold_m + _PREFILTER_M)
+    np.fill_diagonal(close, False)
+    if not close.any():
+        return seen, []
     order = sorted(range(len(seen)), key=lambda i: seen[i][0].user_id)
-    centres = [np.stack([o.positions for o in obs]) for _, obs in seen]
     gone: set[int] = set()
     for a_pos, a in enumerate(order):
         if a in gone:
@@ -209,20 +217,38 @@ def merge_duplicates(
                 continue
             younger, younger_obs = seen[b]
             shares = {o.sensor_id for o in older_obs} & {o.sensor_id for o in younger_obs}
-            together = not shares and bool(
-                (torso_distances(centres[a], centres[b]) < match_threshold_m).all()
-            )
-            if not together:
+            if shares or not close[a, b]:
+                continue
+            X_a = np.stack([o.positions for o in older_obs])
+            X_b = np.stack([o.positions for o in younger_obs])
+            if not (torso_distances(X_a, X_b) < match_threshold_m).all():
                 continue
             was = before[id(younger)]
             ticks = was[1] + 1 if was and was[0] == older.user_id else 1
             younger.duplicate_of = (older.user_id, ticks)
             if ticks >= MERGE_TICKS:
                 older_obs.extend(younger_obs)
-                centres[a] = np.concatenate([centres[a], centres[b]])
                 gone.add(b)
     merged = [seen[i][0] for i in sorted(gone)]
     return [pair for i, pair in enumerate(seen) if i not in gone], merged
+
+
+#: How much farther apart than the match threshold two users' spine centres may be and still
+#: be checked for a merge (the torso distance is a median of four spine joints, the screen
+#: their mean).
+_PREFILTER_M = 0.3
+
+
+def _spine_centres(seen: list[tuple[Track, list[Observation]]]) -> np.ndarray:
+    """Per user, the mean (3,) of its skeletons' finite spine joints, (U, 3) (NaN: none)."""
+    sizes = [len(obs) for _, obs in seen]
+    spines = np.stack([o.positions for _, obs in seen for o in obs])[:, _SPINE]  # (N, 4, 3)
+    ok = np.isfinite(spines).all(axis=-1)  # (N, 4)
+    starts = np.concatenate([[0], np.cumsum(sizes)[:-1]])
+    sums = np.add.reduceat(np.where(ok[..., None], spines, 0.0).sum(axis=1), starts)
+    counts = np.add.reduceat(ok.sum(axis=1), starts)
+    with np.errstate(invalid="ignore", divide="ignore"):
+        return sums / counts[:, None]
 
 
 def _spine_error_m(o: Observation) -> float:
