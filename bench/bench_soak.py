@@ -141,6 +141,8 @@ def plot(res: dict, path: Path) -> None:
 
 
 def main() -> int:
+    # a SIGTERM (a job stopped) unwinds like Ctrl-C, so the mesh it started is stopped too
+    signal.signal(signal.SIGTERM, lambda *_: sys.exit(143))
     p = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     p.add_argument("--minutes", type=float, default=30.0)
     p.add_argument("--settle-min", type=float, default=2.0)

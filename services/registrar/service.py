@@ -52,8 +52,12 @@ T = TypeVar("T")
 
 SERVICE = "registrar"
 STATE_FILE_NAME = "registration.json"
-#: The subscriber's buffer: over 30 s of 4 sensors at 30 fps, so a solve never drops frames.
-FRAME_BUFFER = 4096
+#: The subscriber's buffer: 4 s of 4 sensors at 30 fps. The solve runs in its worker thread, so
+#: the loop keeps taking frames during it; a registrar that cannot keep up (a machine too
+#: loaded) drops the oldest, counted in ``dropped``, rather than queue up to a minute of them:
+#: 4096 took tens of MB of payloads and put the registrations 33 s behind their frames in the
+#: 30-minute soak with 3 people (issue 17).
+FRAME_BUFFER = 512
 
 
 def default_state_file(env: Mapping[str, str] | None = None) -> Path:
