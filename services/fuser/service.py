@@ -347,6 +347,7 @@ class FuserService:
             )
             raise ValueError(str(exc)) from None
         self.fuser.configure(new)
+        self.delay.configure(new.delay_s, new.delay_max_s)
         self.ctx.stats.count("config_changes")
         what = _changes(old.to_dict(), new.to_dict())
         self.ctx.log.info("config from %s: %s", origin, ", ".join(what) or "nothing changed")
@@ -390,7 +391,6 @@ class FuserService:
         minus the delay, and publish: the fused times keep the schedule's steps, as offline
         (`in_arrival_order`)."""
         settings = self.fuser.settings
-        self.delay.configure(settings.delay_s, settings.delay_max_s)
         delay_ns = self.delay.at_tick(period_ns(settings.rate_hz))
         t_fuse = t_tick_ns - delay_ns
         t0 = time.perf_counter_ns()
