@@ -57,6 +57,8 @@ def mesh_config(connect: list[str], listen: list[str], mode: str) -> zenoh.Confi
     # The mesh finds its members through the seed, never by multicast (docs/deployment.md).
     config.insert_json5("scouting/multicast/enabled", "false")
     config.insert_json5("scouting/gossip/enabled", "true")
+    # Multi-hop: links a network partition broke are made again when it heals (docs/clients.md).
+    config.insert_json5("scouting/gossip/multihop", "true")
     return config
 
 

@@ -416,6 +416,7 @@ def test_container_environment_resolves_to_the_intended_zenoh_config():
         assert cfg.get_json("mode") == '"peer"', where
         assert cfg.get_json("scouting/multicast/enabled") == "false", where
         assert cfg.get_json("scouting/gossip/enabled") == "true", where
+        assert cfg.get_json("scouting/gossip/multihop") == "true", where  # partitions heal
         assert cfg.get_json("transport/shared_memory/enabled") == "false", where
         listen = endpoints(service, "listen") or ["tcp/0.0.0.0:7447"]
         assert cfg.get_json("listen/endpoints") == _json_list(listen), where
@@ -597,6 +598,9 @@ def test_zenoh_files_load_and_set_what_the_mesh_needs():
     assert peer.get_json("connect/endpoints") == "[]"  # the seed can use this file as it is
     assert peer.get_json("scouting/multicast/enabled") == "false"
     assert peer.get_json("scouting/gossip/enabled") == "true"
+    assert peer.get_json("scouting/gossip/multihop") == "true"
+    capture = zenoh.Config.from_file(str(ROOT / "deploy/zenoh/capture-host.json5"))
+    assert capture.get_json("scouting/gossip/multihop") == "true"
     assert peer.get_json("transport/shared_memory/enabled") == "false"
     router = zenoh.Config.from_file(str(ROOT / "deploy/zenoh/router.json5"))
     assert router.get_json("mode") == '"router"'

@@ -241,7 +241,7 @@ def test_its_zenoh_config_is_the_one_fusionkit_up_gives_its_services():
     ours = example.mesh_config(seed, listen, "peer")
     theirs = zenoh_config(MeshSettings(listen=tuple(listen), connect=tuple(seed), multicast=False))
     keys = ("mode", "connect/endpoints", "listen/endpoints", "scouting/multicast/enabled",
-            "scouting/gossip/enabled")  # fmt: skip
+            "scouting/gossip/enabled", "scouting/gossip/multihop")  # fmt: skip
     assert {k: ours.get_json(k) for k in keys} == {k: theirs.get_json(k) for k in keys}
 
 

@@ -40,6 +40,7 @@ def test_explicit_fields_reach_the_zenoh_config():
     assert _get(cfg, "connect/endpoints") == [LOOPBACK_SEED]
     assert _get(cfg, "scouting/multicast/enabled") is False
     assert _get(cfg, "scouting/gossip/enabled") is False
+    assert _get(cfg, "scouting/gossip/multihop") in (None, False)
 
 
 def test_empty_endpoint_lists_keep_the_zenoh_defaults():
@@ -83,6 +84,8 @@ def test_without_a_file_unset_fields_take_the_defaults():
     assert _get(cfg, "mode") == "peer"
     assert _get(cfg, "scouting/multicast/enabled") is True
     assert _get(cfg, "scouting/gossip/enabled") is True
+    # multi-hop: the links a partition broke are made again when it heals (docs/reliability.md)
+    assert _get(cfg, "scouting/gossip/multihop") is True
 
 
 @pytest.mark.integration

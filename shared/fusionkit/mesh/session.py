@@ -130,7 +130,10 @@ class MeshSettings:
     listen / connect: Zenoh endpoints such as ``tcp/0.0.0.0:7447``; ``()`` = keep the Zenoh
         default (or the config file's value).
     multicast: multicast scouting (LAN discovery); off in tests and across hosts.
-    gossip: gossip scouting (peers learn each other from a seed).
+    gossip: gossip scouting (peers learn each other from a seed), multi-hop: a peer passes on
+        what it hears of peers beyond its neighbours, so a link lost in a partition is
+        re-made when the partition heals (single-hop gossip left 6 of 8 partitioned meshes
+        with a pair of peers that never linked again; docs/reliability.md).
     config_file: a Zenoh JSON5/JSON/YAML config; the fields above that are set (not None,
         not empty) are applied on top of it. Without a file, unset fields take the defaults:
         peer mode, multicast on, gossip on.
@@ -221,6 +224,8 @@ def zenoh_config(settings: MeshSettings) -> zenoh.Config:
         _insert(cfg, "scouting/multicast/enabled", multicast, "multicast")
     if gossip is not None:
         _insert(cfg, "scouting/gossip/enabled", gossip, "gossip")
+    if gossip:
+        _insert(cfg, "scouting/gossip/multihop", True, "gossip")
     return cfg
 
 
