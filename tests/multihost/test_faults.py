@@ -206,6 +206,8 @@ def test_the_mesh_recovers_from_a_cut_link_a_killed_capture_registrar_and_fuser(
     rejoined = frames.since(t_back)[:90]
     figures["capture process killed"] = {
         "largest_gap_with_users_s": _largest_gap_s(frames.all(), t_kill, t_restart),
+        # (the interpreter's start and imports, then the cached clock until its first poll)
+        "restarted_started_after_s": _logged_after_s(captures[1], "started", t_restart),
         "restarted_publishing_after_s": _logged_after_s(captures[1], "publishing", t_restart),
         "restarted_fused_after_s": (t_back - t_restart) / 1e9,
         "ids_seen": sorted(_ids(frames.since(t_kill))),  # the others still see the person
@@ -258,6 +260,11 @@ def test_the_mesh_recovers_from_a_cut_link_a_killed_capture_registrar_and_fuser(
         "users fused again after the heal",
     )
     t_users = next(t for t, f in frames.since(t_heal) if f["users"])
+    # both fusers publish until the younger one's next election check: then b's frames alone
+    until(
+        lambda: {f["epoch_ns"] for _, f in frames.since(t_heal)[-30:]} == {epoch_b},
+        "the younger fuser stepped down after the heal",
+    )
     after = frames.since(t_heal)
     elected_a = [t for t, f in frames.all() if t_heal - PARTITION_S * 1e9 <= t and
                  f["epoch_ns"] not in (epoch_a, epoch_b)]  # fmt: skip

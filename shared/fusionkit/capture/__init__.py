@@ -13,13 +13,32 @@ clock to mesh time.
 * :func:`open_source`: any of them by name and options.
 """
 
+from importlib import import_module
+from typing import TYPE_CHECKING, Any
+
 from fusionkit.capture import base
 from fusionkit.capture.base import *  # noqa: F403 - its __all__, extended below
 from fusionkit.capture.factory import SOURCE_KINDS, SOURCE_OPTIONS, open_source
-from fusionkit.capture.kinect_v2 import KinectV2Source
-from fusionkit.capture.ntu import NtuSource
-from fusionkit.capture.replay import ReplaySource
 from fusionkit.capture.sim import SimulatedRigSource
+
+if TYPE_CHECKING:
+    from fusionkit.capture.kinect_v2 import KinectV2Source
+    from fusionkit.capture.ntu import NtuSource
+    from fusionkit.capture.replay import ReplaySource
+
+#: Sources imported on first use (PEP 562): a capture process loads only the one it opens.
+_LAZY = {
+    "ReplaySource": "fusionkit.capture.replay",
+    "NtuSource": "fusionkit.capture.ntu",
+    "KinectV2Source": "fusionkit.capture.kinect_v2",
+}
+
+
+def __getattr__(name: str) -> Any:
+    if name in _LAZY:
+        return getattr(import_module(_LAZY[name]), name)
+    raise AttributeError(f"module {__name__!r} has no attribute {name!r}")
+
 
 __all__ = [
     "SimulatedRigSource",

@@ -21,11 +21,11 @@ from collections.abc import Callable, Mapping
 from typing import Any
 
 from fusionkit.capture.base import CaptureSource
-from fusionkit.capture.kinect_v2 import KinectV2Source
-from fusionkit.capture.ntu import NtuSource
-from fusionkit.capture.replay import ReplaySource
 from fusionkit.capture.sim import SimulatedRigSource
 from fusionkit.sim.rig import default_rig
+
+# The other sources are imported when they are opened: a restarted capture process publishes
+# sooner (issue 17) without the recording formats it does not read.
 
 __all__ = ["SOURCE_KINDS", "SOURCE_OPTIONS", "open_source"]
 
@@ -92,7 +92,13 @@ def open_source(kind: str, **options: Any) -> CaptureSource:
             raise ValueError(f"source 'sim': give either spec or {sorted(rig)}, not both")
         return SimulatedRigSource(spec if spec is not None else default_rig(**rig), **opts)
     if kind == "replay":
+        from fusionkit.capture.replay import ReplaySource
+
         return ReplaySource(opts.pop("path"), **opts)
     if kind == "ntu":
+        from fusionkit.capture.ntu import NtuSource
+
         return NtuSource(opts.pop("paths"), **opts)
+    from fusionkit.capture.kinect_v2 import KinectV2Source
+
     return KinectV2Source(**opts)
