@@ -126,7 +126,9 @@ class RegistrarConfig:
     main_sensor: the sensor whose camera frame is the world (None: the first one heard).
     user_mode: "auto" (default: one user's rule while each sensor sees one skeleton, pose
     matching when several), "single" (one user in the area) or "pose" (several users, told
-    apart by their bones and pose). solve_interval_s: wall seconds between solves. state_file: the
+    apart by their bones and pose). solve_interval_s: wall seconds between solves;
+    solve_interval_max_s: how far apart they may grow while every sensor stays registered and
+    nothing changes (doubling from solve_interval_s; any change brings it back). state_file: the
     persistence file (None: :func:`default_state_file`). sensor_filter: which sensors ("*").
     method: what registers a sensor, skeleton, marker or both (markers.py); methods: per
     sensor, "kinect-2=marker,kinect-3=skeleton".
@@ -135,6 +137,7 @@ class RegistrarConfig:
     main_sensor: str | None = None
     user_mode: str = "auto"
     solve_interval_s: float = 1.0
+    solve_interval_max_s: float = 8.0
     state_file: str | None = None
     sensor_filter: str = "*"
     method: str = "both"
@@ -155,6 +158,11 @@ class RegistrarConfig:
                 f"solve_interval_s: must be a positive number of seconds, "
                 f"got {self.solve_interval_s!r}"
             )
+        if not (math.isfinite(self.solve_interval_max_s) and self.solve_interval_max_s > 0):
+            raise ValueError(
+                f"solve_interval_max_s: must be a positive number of seconds, "
+                f"got {self.solve_interval_max_s!r}"
+            )
         if self.state_file is not None and not self.state_file.strip():
             raise ValueError("state_file: must not be empty")
         if self.sensor_filter != "*":
@@ -165,6 +173,8 @@ class RegistrarConfig:
             main_sensor=self.main_sensor,
             user_mode=self.user_mode,
             solve_interval_s=self.solve_interval_s,
+            # never below the base interval: --solve-interval 10 alone means no back-off
+            solve_interval_max_s=max(self.solve_interval_max_s, self.solve_interval_s),
         )
 
     def state_path(self) -> Path:
@@ -486,7 +496,7 @@ class RegistrarService:
     def _wait_s(self) -> float:
         """How long the solve loop sleeps: until the schedule's next solve, at most (and, when
         nothing is due yet or no frame came in since the last solve, exactly) one interval."""
-        interval_s = self.cfg.solve_interval_s
+        interval_s = self.cfg.solve_interval_s  # at most: a command or a new sensor is seen soon
         now, due = self.solve_clock_ns(), self.registrar.schedule.next_due_ns
         if now is None or due is None or due <= now:
             return interval_s
@@ -598,6 +608,7 @@ def build(args) -> partial:
         "main_sensor": args.main_sensor,
         "user_mode": args.user_mode,
         "solve_interval_s": args.solve_interval,
+        "solve_interval_max_s": args.solve_interval_max,
         "state_file": args.state_file,
         "sensor_filter": args.sensors,
         "method": args.method,
@@ -618,6 +629,13 @@ def add_arguments(parser) -> None:
         "single (one user) or pose (several users, matched by bones and pose)",
     )
     g.add_argument("--solve-interval", type=float, metavar="S", help="seconds between solves (1)")
+    g.add_argument(
+        "--solve-interval-max",
+        type=float,
+        metavar="S",
+        help="while every sensor is registered and nothing changes, solves back off to this far "
+        "apart (8; at most --solve-interval: no back-off)",
+    )
     g.add_argument(
         "--state-file",
         metavar="FILE",

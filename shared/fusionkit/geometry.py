@@ -260,11 +260,21 @@ def kabsch(
     # weights normalised, sum w_i = 1, so the centroids are plain weighted sums (c_P here
     # for the check; both in kabsch_many)
     w = w / w.sum()
-    used = w > 0
-    if np.linalg.matrix_rank(P[used] - w @ P, tol=1e-9) < 2:
+    # centroids c_P = sum w_i p_i, c_Q = sum w_i q_i
+    c_P, c_Q = w @ P, w @ Q
+    P_c = P - c_P
+    # rank of the used points about c_P (np.linalg.matrix_rank's test, tol 1e-9, inlined: one
+    # frame's registration filter fits ~3 times per pair, and the call's overhead was a third)
+    if (np.linalg.svd(P_c[w > 0], compute_uv=False) > 1e-9).sum() < 2:
         raise ValueError("kabsch: the weighted points of P are collinear; rotation is undefined")
-    R, t = kabsch_many(P[None], Q[None], w[None])
-    return R[0], t[0]
+    # one set: the steps of kabsch_many with plain 3 x 3 products (the same numbers, faster)
+    # H = sum w_i (p_i - c_P)(q_i - c_Q)^T = U S V^T
+    U, _, Vt = np.linalg.svd(P_c.T @ ((Q - c_Q) * w[:, None]))
+    # d = sign(det(V U^T)) (1 where exactly 0); R = V diag(1, 1, d) U^T
+    d = np.sign(np.linalg.det(Vt.T @ U.T)) or 1.0
+    R = (Vt.T * np.array([1.0, 1.0, d])) @ U.T
+    # t = c_Q - R c_P
+    return R, c_Q - R @ c_P
 
 
 def kabsch_many(P: np.ndarray, Q: np.ndarray, w: np.ndarray) -> tuple[np.ndarray, np.ndarray]:

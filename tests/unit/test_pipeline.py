@@ -58,6 +58,8 @@ def test_refusals_name_the_setting():
         TickSchedule(0.0, 0)
     with pytest.raises(ValueError, match="solve_interval_s"):
         SolveSchedule(-1.0)
+    with pytest.raises(ValueError, match="solve_interval_max_s"):
+        SolveSchedule(2.0, 1.0)
 
 
 def test_the_fused_time_is_the_delay_behind_the_tick():
@@ -74,6 +76,30 @@ def test_solves_wait_an_interval_from_the_first_frame_and_need_new_frames():
     assert not s.due(5_000 * MS)  # nothing new came in
     s.frame(3_500 * MS)
     assert not s.due(3_900 * MS) and s.due(4_000 * MS)
+
+
+def test_settled_solves_back_off_to_the_maximum_and_any_change_restores_the_base_rate():
+    s = SolveSchedule(1.0, 8.0)
+    s.frame(0)
+    t = 1_000 * MS
+    gaps = []
+    for _ in range(6):  # every solve settled: 1, 2, 4, 8, 8, 8 s apart
+        assert s.due(t) and not s.due(t - 1)
+        s.solved(t)
+        s.settle(True)
+        s.frame(t + 1)
+        gaps.append(s.interval_ns // MS)
+        t += s.interval_ns
+    assert gaps == [2_000, 4_000, 8_000, 8_000, 8_000, 8_000]
+    s.settle(False)  # a solve that changed something: the base rate at once
+    assert s.interval_ns == 1_000 * MS
+    s.settle(True)
+    s.restart()  # a command or a new sensor
+    assert s.interval_ns == 1_000 * MS
+    assert SolveSchedule(1.0).interval_ns == 1_000 * MS  # no maximum: no back-off
+    fixed = SolveSchedule(1.0)
+    fixed.settle(True)
+    assert fixed.interval_ns == 1_000 * MS
 
 
 def test_only_registered_sensors_and_the_main_one_are_placed():

@@ -45,3 +45,22 @@ def test_two_people_in_single_user_mode_are_ignored_not_registered_wrongly(model
     for sid, v in result.to_json()["sensors"].items():
         if v["rotation_error_deg"] is not None and v["status"] == "registered":
             assert v["rotation_error_deg"] < 1.0 and v["translation_error_cm"] < 3.0, sid
+
+
+def test_a_registered_rig_backs_its_solves_off_and_stays_as_accurate(model):
+    """The registrar service's back-off (solve_interval_max_s 8 s): once every sensor is
+    registered and solves change nothing, they come 2, 4, then 8 s apart; the result is as
+    close to the truth as with a solve every second."""
+    rig = default_rig(seed=2)
+    main = rig.sensors[0].sensor_id
+    settings = RegistrarSettings(main_sensor=main, solve_interval_max_s=8.0)
+    result = evaluate(rig, 60.0, model, settings)
+    report = result.to_json()
+    for sid, v in report["sensors"].items():
+        assert v["status"] == "registered", (sid, v["status"])
+        assert v["rotation_error_deg"] < 1.0 and v["translation_error_cm"] < 3.0, (sid, v)
+    t = result.traces[main].t_s  # one entry per solve
+    gaps = [b - a for a, b in zip(t, t[1:], strict=False)]
+    assert max(gaps) >= 4.0, gaps  # it backed off...
+    assert report["seconds_to_registered"] < 30  # ...and did not delay the registration
+    assert len(t) < 40, len(t)  # about one a second without the back-off: 60

@@ -128,8 +128,12 @@ class Registrar(RegistrarState):
         return solving.snapshot(self, t_ns)
 
     def finish_solve(self, result: SolveResult) -> list[str]:
-        """Apply a solve's result; the sensors whose published registration changed."""
-        return solving.apply(self, result)
+        """Apply a solve's result; the sensors whose published registration changed. A solve
+        that changed nothing with every sensor registered lets the schedule back off."""
+        changed = solving.apply(self, result)
+        settled = not changed and all(r.status == "registered" for r in self.current.values())
+        self.schedule.settle(settled)
+        return changed
 
     # -- output -----------------------------------------------------------------------------
 
@@ -144,22 +148,27 @@ class Registrar(RegistrarState):
 
     def reset(self, sensor: str | None, t_ns: int) -> list[str]:
         """Forget the registration of ``sensor`` (None: of every sensor) and its clouds."""
+        self.schedule.restart()
         return commands.reset(self, sensor, t_ns)
 
     def set_transform(self, sensor: str, transform: RigidTransform, t_ns: int) -> list[str]:
         """Set ``sensor``'s transform to the main sensor by hand; it is frozen until unfrozen."""
+        self.schedule.restart()
         return commands.set_transform(self, sensor, transform, t_ns)
 
     def freeze(self, sensor: str | None, t_ns: int) -> list[str]:
         """Stop refining ``sensor`` (None: every sensor): its transform stays as it is."""
+        self.schedule.restart()
         return commands.freeze(self, sensor, t_ns)
 
     def unfreeze(self, sensor: str | None, t_ns: int) -> list[str]:
         """Let the registrar refine ``sensor`` (None: every sensor) again."""
+        self.schedule.restart()
         return commands.unfreeze(self, sensor, t_ns)
 
     def set_main(self, sensor: str, t_ns: int) -> list[str]:
         """Make ``sensor`` the main sensor; fixed transforms are re-expressed in its frame."""
+        self.schedule.restart()
         return commands.set_main(self, sensor, t_ns)
 
     # -- persistence ------------------------------------------------------------------------

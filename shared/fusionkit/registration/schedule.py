@@ -2,9 +2,16 @@
 
 It lives beside the registrar (a core may not import the pipeline above it) and the pipeline
 re-exports it (:mod:`fusionkit.pipeline.schedule`) with the output ticks. The clock is the
-caller's (mesh or simulated ns): a solve is due once ``interval_s`` has passed since the last
+caller's (mesh or simulated ns): a solve is due once the interval has passed since the last
 solve (or since the first frame, so a first solve has an interval's worth of samples), and only
 when frames came in since then.
+
+The interval backs off while nothing changes: with ``max_interval_s`` above ``interval_s``,
+each solve reported ``settle(True)`` (every sensor registered, no registration changed)
+doubles it, up to ``max_interval_s``; ``settle(False)`` or ``restart()`` (a command, a new
+sensor) brings it back to ``interval_s``. A registered rig then costs a solve every few
+seconds instead of one a second (the solves were half a core of a 4-sensor mesh), and any
+change is still seen at the base rate.
 """
 
 from __future__ import annotations
@@ -21,16 +28,34 @@ class SolveSchedule:
     and the frames stay counted as new.
     """
 
-    def __init__(self, interval_s: float) -> None:
+    def __init__(self, interval_s: float, max_interval_s: float | None = None) -> None:
         if not interval_s > 0:
             raise ValueError(f"solve_interval_s: expected a positive interval, got {interval_s!r}")
-        self._interval = round(interval_s * 1e9)
+        top = interval_s if max_interval_s is None else max_interval_s
+        if not top >= interval_s:
+            raise ValueError(
+                f"solve_interval_max_s: expected at least the interval ({interval_s!r} s), "
+                f"got {max_interval_s!r}"
+            )
+        self._base = round(interval_s * 1e9)
+        self._max = round(top * 1e9)
+        self._interval = self._base
         self._since: int | None = None  # the first frame, then the last solve
         self._fresh = False
 
     @property
     def interval_ns(self) -> int:
+        """The interval now (ns): the base one, or longer while the solves settle."""
         return self._interval
+
+    def settle(self, settled: bool) -> None:
+        """A solve's outcome: settled (nothing changed, all registered) doubles the interval
+        up to the maximum; anything else brings it back to the base."""
+        self._interval = min(2 * self._interval, self._max) if settled else self._base
+
+    def restart(self) -> None:
+        """Back to the base interval (a command or a new sensor: solve at the base rate)."""
+        self._interval = self._base
 
     @property
     def next_due_ns(self) -> int | None:

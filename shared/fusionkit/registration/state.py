@@ -11,6 +11,7 @@ functions over it (``sampling``, ``solving``, ``graph``, ``status``, ``commands`
 from __future__ import annotations
 
 import itertools
+import math
 from collections import deque
 from dataclasses import dataclass, field, replace
 
@@ -99,7 +100,8 @@ class RegistrarSettings:
     sensors see one skeleton each, "pose" when either sees several (counted per pair in
     ``pose_matched``), so a crowd registers without a flag and one user keeps the simpler rule.
     max_translation_m, min_bones, max_bone_residual_m: the relative-skeleton filter.
-    solve_interval_s: how often clouds are solved. min_samples: pairs before a first solve.
+    solve_interval_s: how often clouds are solved (solve_interval_max_s: up to how far apart
+    while nothing changes, see SolveSchedule). min_samples: pairs before a first solve.
     registered_samples, max_rms_m, stable_deg, stable_m: a pair counts as registered when its
     cloud has that many inliers, that RMS residual, a good diversity, and its last two solves
     differ by less than stable_deg and stable_m. publish_deg / publish_m: a change smaller
@@ -132,6 +134,9 @@ class RegistrarSettings:
     min_bones: int = 8
     max_bone_residual_m: float | None = 0.08
     solve_interval_s: float = 1.0
+    #: The solve interval's back-off (SolveSchedule): None keeps it at ``solve_interval_s``;
+    #: the registrar service sets 8 s.
+    solve_interval_max_s: float | None = None
     min_samples: int = 300
     registered_samples: int = 1500
     max_rms_m: float = 0.08
@@ -166,6 +171,12 @@ class RegistrarSettings:
         for name in ("max_translation_m", "solve_interval_s", "max_gap_s", "max_rms_m"):
             if not getattr(self, name) > 0:
                 raise ValueError(f"{name}: must be > 0, got {getattr(self, name)!r}")
+        top = self.solve_interval_max_s
+        if top is not None and not (math.isfinite(top) and top >= self.solve_interval_s):
+            raise ValueError(
+                f"solve_interval_max_s: must be at least solve_interval_s "
+                f"({self.solve_interval_s} s), got {top!r}"
+            )
         if self.min_bones < 3:
             raise ValueError(f"min_bones: must be >= 3, got {self.min_bones}")
         if self.min_samples < 3 or self.registered_samples < self.min_samples:
@@ -271,7 +282,9 @@ class RegistrarState:
         self.restored: dict[str, SensorRegistration] = {}
         self.current: dict[str, SensorRegistration] = {}
         #: When to solve: fed every frame taken, on the frames' (mesh) clock.
-        self.schedule = SolveSchedule(self.settings.solve_interval_s)
+        self.schedule = SolveSchedule(
+            self.settings.solve_interval_s, self.settings.solve_interval_max_s
+        )
         #: The depth bias (m) of trunk, girdle and limb joints in use (see RegistrarSettings).
         self.depth_bias_m: tuple[float, float, float] = (0.0, 0.0, 0.0)
         self.frames = 0

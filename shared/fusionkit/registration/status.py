@@ -45,6 +45,7 @@ def see(state: RegistrarState, sensor: str) -> None:
     state.history[sensor] = deque(maxlen=8)
     state.marker_history[sensor] = deque(maxlen=8)
     state.current[sensor] = describe(state, sensor)
+    state.schedule.restart()  # a new sensor: solve at the base rate again
 
 
 def main_registration(sensor: str) -> SensorRegistration:
