@@ -863,6 +863,40 @@ def test_a_joint_no_sensor_gave_is_null_on_the_wire_and_nan_once_decoded() -> No
         dataclasses.replace(msg, positions=partly).encode()
 
 
+def test_a_frame_decodes_the_same_whether_its_users_are_checked_at_once_or_one_by_one() -> None:
+    """The fast path (every kind of array checked once for all users) and the per-user path
+    give the same users; a null joint takes the per-user path, an all-zero orientation (a
+    joint without one) does not."""
+    from fusionkit.mesh.messages import fusion
+
+    base = sample_user()
+    nulls = base.positions.copy()
+    nulls[7] = np.nan
+    zero_q = base.orientations.copy()
+    zero_q[5] = 0.0
+    variants = [
+        tuple(sample_user(i) for i in range(4)),
+        (dataclasses.replace(base, positions=nulls), sample_user(1)),
+        (sample_user(0), dataclasses.replace(sample_user(1), orientations=zero_q)),
+    ]
+    for users, fast in zip(variants, (True, False, True), strict=True):
+        msg = dataclasses.replace(sample_fused_frame(), users=users)
+        d = orjson.loads(msg.encode())
+        at_once = fusion._users_at_once(d["users"], d["t_ns"], d["seq"])
+        one_by_one = [
+            FusedUserMsg._from_content(u, f"users[{i}]", d["t_ns"], d["seq"])
+            for i, u in enumerate(d["users"])
+        ]
+        decoded = FusedFrameMsg.decode(msg.encode())
+        for a, b in zip(decoded.users, one_by_one, strict=True):
+            assert a.user_id == b.user_id and a.sensors == b.sensors
+            for name in ("positions", "orientations", "errors_cm", "contributors"):
+                np.testing.assert_array_equal(getattr(a, name), getattr(b, name))
+        assert (at_once is not None) == fast, users
+        if at_once is not None:
+            assert [u.user_id for u in at_once] == [u.user_id for u in one_by_one]
+
+
 def test_an_empty_fused_frame_round_trips() -> None:
     """Published at every tick, also before anyone is seen (or registered)."""
     msg = FusedFrameMsg(-5, 0, 0, 0, 120.0, "joint", "best", False)

@@ -259,13 +259,15 @@ class FusedFrameMsg(wire.Wire):
         if rate <= 0:
             raise MessageError("rate_hz", f"must be > 0, got {rate}")
         raw = wire.array(wire.req(d, "users"), "users", MAX_USERS, "users")
-        users = []
-        seen: dict[int, int] = {}
-        for i, u in enumerate(raw):
-            w = f"users[{i}]"
-            user = FusedUserMsg._from_content(wire.obj(u, w), w, t_ns, seq)
-            wire.distinct(seen, user.user_id, i, f"{w}.user_id", "user id", "users")
-            users.append(user)
+        users = _users_at_once(raw, t_ns, seq)
+        if users is None:  # a null joint, or something wrong: user by user, naming it
+            users = []
+            seen: dict[int, int] = {}
+            for i, u in enumerate(raw):
+                w = f"users[{i}]"
+                user = FusedUserMsg._from_content(wire.obj(u, w), w, t_ns, seq)
+                wire.distinct(seen, user.user_id, i, f"{w}.user_id", "user id", "users")
+                users.append(user)
         return cls(
             t_ns=t_ns,
             seq=seq,
@@ -279,6 +281,50 @@ class FusedFrameMsg(wire.Wire):
             users=tuple(users),
             epoch_ns=wire.integer(d.get("epoch_ns", 0), "epoch_ns", lo=0),
         )
+
+
+def _users_at_once(raw: list, t_ns: int, seq: int) -> list[FusedUserMsg] | None:
+    """A frame's users when every joint is fused (no null) and every orientation is valid,
+    each kind of array checked once for all users (one ``float_array`` per kind instead of one
+    per user: the exporter and every consumer decode each frame). None when anything else is
+    there (a null joint, a missing field, a bad value): the per-user path then decodes it, or
+    names what is wrong, exactly as before. The same messages either way."""
+    if not raw:
+        return []
+    try:
+        if not all(type(u) is dict for u in raw):
+            return None
+        P, Q, E = ([u[k] for u in raw] for k in ("positions", "orientations", "errors_cm"))
+    except KeyError:
+        return None
+    if any(_nulls(v) for v in P) or any(_nulls(v) for v in E):
+        return None
+    n = (len(raw), JOINT_COUNT)
+    try:
+        positions = wire.float_array(P, (*n, 3), "users")
+        orientations = wire.float_array(Q, (*n, 4), "users")
+        errors = wire.float_array(E, n, "users")
+    except MessageError:
+        return None
+    if not wire.unit_or_zero(orientations) or (errors < 0).any():
+        return None
+    users = []
+    seen: dict[int, int] = {}
+    for i, u in enumerate(raw):
+        w = f"users[{i}]"
+        user = FusedUserMsg(
+            user_id=wire.integer(wire.req(u, "user_id", w), f"{w}.user_id", lo=0),
+            t_ns=t_ns,
+            seq=seq,
+            positions=positions[i],
+            orientations=orientations[i],
+            errors_cm=errors[i],
+            contributors=_contributors(wire.req(u, "contributors", w), f"{w}.contributors"),
+            sensors=wire.sensor_ids(wire.req(u, "sensors", w), f"{w}.sensors"),
+        )
+        wire.distinct(seen, user.user_id, i, f"{w}.user_id", "user id", "users")
+        users.append(user)
+    return users
 
 
 def fused_messages(

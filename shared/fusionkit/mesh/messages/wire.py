@@ -239,6 +239,16 @@ def orientations(v: Any, field: str) -> np.ndarray:
     return q
 
 
+def unit_or_zero(q: np.ndarray) -> bool:
+    """Whether every quaternion of ``q`` (..., 4) passes :func:`orientations`' rule (unit-norm
+    within the tolerance, or all zeros: no orientation), by the same arithmetic."""
+    norm2 = (q * q).sum(axis=-1)
+    if norm2.min() >= _UNIT_NORM2_LO and norm2.max() <= _UNIT_NORM2_HI:
+        return True
+    norm = np.sqrt(norm2)
+    return not bool(((np.abs(norm - 1.0) > UNIT_QUATERNION_TOLERANCE) & (norm != 0.0)).any())
+
+
 def quaternion(v: Any, field: str) -> np.ndarray:
     """(4,) unit quaternion (w, x, y, z) within the orientations' tolerance; all zeros refused."""
     q = float_array(v, (4,), field)
