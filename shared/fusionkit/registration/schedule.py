@@ -9,9 +9,9 @@ when frames came in since then.
 The interval backs off while nothing changes: with ``max_interval_s`` above ``interval_s``,
 each solve reported ``settle(True)`` (every sensor registered, no registration changed)
 doubles it, up to ``max_interval_s``; ``settle(False)`` or ``restart()`` (a command, a new
-sensor) brings it back to ``interval_s``. A registered rig then costs a solve every few
-seconds instead of one a second (the solves were half a core of a 4-sensor mesh), and any
-change is still seen at the base rate.
+sensor) brings it back to ``interval_s``. A registered rig then solves every few seconds
+instead of every second (bench/bench_registrar_cpu.py: 33 solves a minute instead of 59), and
+any change is still seen at the base rate.
 """
 
 from __future__ import annotations
