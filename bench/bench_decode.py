@@ -13,7 +13,6 @@ from __future__ import annotations
 
 import argparse
 import dataclasses
-import json
 import time
 
 import benchutil
@@ -51,7 +50,7 @@ def main() -> None:
         )
         d = orjson.loads(dataclasses.replace(base, users=users).encode())
         raw, t_ns, seq = d["users"], d["t_ns"], d["seq"]
-        assert fusion._users_at_once(raw, t_ns, seq) is not None  # the fast path is taken
+        assert fusion._arrays_at_once(raw) is not None  # the fast path is taken
 
         def one_by_one(raw=raw, t_ns=t_ns, seq=seq):
             return [
@@ -60,9 +59,7 @@ def main() -> None:
 
         fast, slow = [], []
         for _ in range(rounds):
-            fast.append(
-                _us_per_call(lambda raw=raw, t=t_ns, s=seq: fusion._users_at_once(raw, t, s))
-            )
+            fast.append(_us_per_call(lambda raw=raw, t=t_ns, s=seq: fusion.decode_users(raw, t, s)))
             slow.append(_us_per_call(one_by_one))
         row = {"at_once_us": float(np.median(fast)), "one_by_one_us": float(np.median(slow))}
         row["ratio"] = row["at_once_us"] / row["one_by_one_us"]
@@ -73,8 +70,7 @@ def main() -> None:
     for n, row in res["rows"].items():
         print(f"  {n} users: at once {row['at_once_us']:6.0f}   one by one "
               f"{row['one_by_one_us']:6.0f}   ratio {row['ratio']:.2f}")  # fmt: skip
-    json_path.parent.mkdir(parents=True, exist_ok=True)
-    json_path.write_text(json.dumps(res, indent=1) + "\n")
+    benchutil.write_json(res, json_path)
     progress(f"wrote {json_path}")
 
 

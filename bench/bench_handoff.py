@@ -18,7 +18,6 @@ from __future__ import annotations
 
 import argparse
 import asyncio
-import json
 import subprocess
 import sys
 import threading
@@ -119,8 +118,7 @@ def main() -> None:
         q = res[f"{name}_us"]
         print(f"  {name:6s} p50 {q['p50']:7.0f}  p90 {q['p90']:7.0f}  p99 {q['p99']:7.0f}")
     print(f"  mesh / floor at p50: {res['ratio_p50']:.2f}")
-    json_path.parent.mkdir(parents=True, exist_ok=True)
-    json_path.write_text(json.dumps(res, indent=1) + "\n")
+    benchutil.write_json(res, json_path)
     progress(f"wrote {json_path}")
 
 

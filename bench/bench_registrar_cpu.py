@@ -130,8 +130,7 @@ def main() -> None:
     a, b = (res["variants"][k]["cores"]["registrar"] for k in ("every_second", "back_off"))
     res["registrar_cpu_ratio"] = b / a if a else None
     print(f"  back-off / every second, registrar CPU: {res['registrar_cpu_ratio']:.2f}")
-    json_path.parent.mkdir(parents=True, exist_ok=True)
-    json_path.write_text(json.dumps(res, indent=1) + "\n")
+    benchutil.write_json(res, json_path)
     progress(f"wrote {json_path}")
 
 

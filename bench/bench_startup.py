@@ -19,7 +19,6 @@ A seed (mesh-clock on a free loopback port) runs throughout; each round spawns, 
 from __future__ import annotations
 
 import argparse
-import json
 import os
 import signal
 import subprocess
@@ -124,8 +123,7 @@ def main() -> None:
     res |= {"runs": runs, "floor": FLOOR, "seconds": rows, "median_s": med}
     res |= {"publishing_floor_ratio": ratio, "loadavg_start": load0}
     res["loadavg_end"] = rounded_loadavg()
-    json_path.parent.mkdir(parents=True, exist_ok=True)
-    json_path.write_text(json.dumps(res, indent=1) + "\n")
+    benchutil.write_json(res, json_path)
     progress(f"wrote {json_path}")
 
 

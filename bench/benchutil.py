@@ -39,6 +39,7 @@ __all__ = [
     "supervised_services",
     "system_busy_s",
     "versions",
+    "write_json",
     "write_results",
 ]
 
@@ -240,12 +241,17 @@ def print_load(load: dict, rest: str) -> None:
     )
 
 
+def write_json(res: dict, json_path: Path) -> None:
+    """The result file: JSON, numpy floats as floats, its folder made if need be."""
+    json_path.parent.mkdir(parents=True, exist_ok=True)
+    json_path.write_text(json.dumps(res, indent=1, default=float) + "\n")
+
+
 def write_results(
     res: dict, json_path: Path, png_path: Path, plot: Callable[[dict, Path], None]
 ) -> None:
-    """The result file (JSON, numpy floats as floats) and the chart, then a progress line."""
-    json_path.parent.mkdir(parents=True, exist_ok=True)
-    json_path.write_text(json.dumps(res, indent=1, default=float) + "\n")
+    """The result file (:func:`write_json`) and the chart, then a progress line."""
+    write_json(res, json_path)
     plot(res, png_path)
     progress(f"wrote {json_path} and {png_path}")
 

@@ -153,16 +153,10 @@ class RegistrarConfig:
             raise ValueError(
                 f"user_mode: expected one of {', '.join(USER_MODES)}, got {self.user_mode!r}"
             )
-        if not (math.isfinite(self.solve_interval_s) and self.solve_interval_s > 0):
-            raise ValueError(
-                f"solve_interval_s: must be a positive number of seconds, "
-                f"got {self.solve_interval_s!r}"
-            )
-        if not (math.isfinite(self.solve_interval_max_s) and self.solve_interval_max_s > 0):
-            raise ValueError(
-                f"solve_interval_max_s: must be a positive number of seconds, "
-                f"got {self.solve_interval_max_s!r}"
-            )
+        for name in ("solve_interval_s", "solve_interval_max_s"):
+            value = getattr(self, name)
+            if not (math.isfinite(value) and value > 0):
+                raise ValueError(f"{name}: must be a positive number of seconds, got {value!r}")
         if self.state_file is not None and not self.state_file.strip():
             raise ValueError("state_file: must not be empty")
         if self.sensor_filter != "*":

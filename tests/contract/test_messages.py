@@ -882,7 +882,7 @@ def test_a_frame_decodes_the_same_whether_its_users_are_checked_at_once_or_one_b
     for users, fast in zip(variants, (True, False, True), strict=True):
         msg = dataclasses.replace(sample_fused_frame(), users=users)
         d = orjson.loads(msg.encode())
-        at_once = fusion._users_at_once(d["users"], d["t_ns"], d["seq"])
+        at_once = fusion._arrays_at_once(d["users"])
         one_by_one = [
             FusedUserMsg._from_content(u, f"users[{i}]", d["t_ns"], d["seq"])
             for i, u in enumerate(d["users"])
@@ -893,8 +893,9 @@ def test_a_frame_decodes_the_same_whether_its_users_are_checked_at_once_or_one_b
             for name in ("positions", "orientations", "errors_cm", "contributors"):
                 np.testing.assert_array_equal(getattr(a, name), getattr(b, name))
         assert (at_once is not None) == fast, users
-        if at_once is not None:
-            assert [u.user_id for u in at_once] == [u.user_id for u in one_by_one]
+        if at_once is not None:  # the arrays each user checked on its own, exactly
+            for k, name in enumerate(("positions", "orientations", "errors_cm")):
+                np.testing.assert_array_equal(at_once[k], [getattr(u, name) for u in one_by_one])
 
 
 def test_an_empty_fused_frame_round_trips() -> None:

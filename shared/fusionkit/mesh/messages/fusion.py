@@ -174,16 +174,33 @@ class FusedUserMsg(wire.Wire):
         )
 
     @classmethod
-    def _from_content(cls, d: dict, at: str, t_ns: int, seq: int) -> Self:
-        """``at``: the field path when nested in a frame (``users[1]``); t_ns, seq: the frame's."""
+    def _from_content(
+        cls,
+        d: dict,
+        at: str,
+        t_ns: int,
+        seq: int,
+        arrays: tuple[np.ndarray, np.ndarray, np.ndarray] | None = None,
+    ) -> Self:
+        """``at``: the field path when nested in a frame (``users[1]``); t_ns, seq: the frame's.
+        arrays: (positions, orientations, errors_cm) already validated (see
+        :func:`_arrays_at_once`), or None to validate this user's own."""
         f = f"{at}." if at else ""
+        user_id = wire.integer(wire.req(d, "user_id", at), f"{f}user_id", lo=0)
+        if arrays is None:
+            arrays = (
+                _joints_or_null(wire.req(d, "positions", at), 3, f"{f}positions"),
+                wire.orientations(wire.req(d, "orientations", at), f"{f}orientations"),
+                _errors(wire.req(d, "errors_cm", at), f"{f}errors_cm"),
+            )
+        positions, orientations, errors_cm = arrays
         return cls(
-            user_id=wire.integer(wire.req(d, "user_id", at), f"{f}user_id", lo=0),
+            user_id=user_id,
             t_ns=t_ns,
             seq=seq,
-            positions=_joints_or_null(wire.req(d, "positions", at), 3, f"{f}positions"),
-            orientations=wire.orientations(wire.req(d, "orientations", at), f"{f}orientations"),
-            errors_cm=_errors(wire.req(d, "errors_cm", at), f"{f}errors_cm"),
+            positions=positions,
+            orientations=orientations,
+            errors_cm=errors_cm,
             contributors=_contributors(wire.req(d, "contributors", at), f"{f}contributors"),
             sensors=wire.sensor_ids(wire.req(d, "sensors", at), f"{f}sensors"),
         )
@@ -259,15 +276,7 @@ class FusedFrameMsg(wire.Wire):
         if rate <= 0:
             raise MessageError("rate_hz", f"must be > 0, got {rate}")
         raw = wire.array(wire.req(d, "users"), "users", MAX_USERS, "users")
-        users = _users_at_once(raw, t_ns, seq)
-        if users is None:  # a null joint, or something wrong: user by user, naming it
-            users = []
-            seen: dict[int, int] = {}
-            for i, u in enumerate(raw):
-                w = f"users[{i}]"
-                user = FusedUserMsg._from_content(wire.obj(u, w), w, t_ns, seq)
-                wire.distinct(seen, user.user_id, i, f"{w}.user_id", "user id", "users")
-                users.append(user)
+        users = decode_users(raw, t_ns, seq)
         return cls(
             t_ns=t_ns,
             seq=seq,
@@ -283,14 +292,30 @@ class FusedFrameMsg(wire.Wire):
         )
 
 
-def _users_at_once(raw: list, t_ns: int, seq: int) -> list[FusedUserMsg] | None:
-    """A frame's users when every joint is fused (no null) and every orientation is valid,
-    each kind of array checked once for all users (one ``float_array`` per kind instead of one
-    per user: the exporter and every consumer decode each frame). None when anything else is
-    there (a null joint, a missing field, a bad value): the per-user path then decodes it, or
-    names what is wrong, exactly as before. The same messages either way."""
+def decode_users(raw: list, t_ns: int, seq: int) -> list[FusedUserMsg]:
+    """A fused frame's ``users`` (the parsed JSON array), each with distinct ids; MessageError
+    naming the first bad field. The arrays are checked for all users at once when they can be
+    (:func:`_arrays_at_once`), else user by user."""
+    arrays = _arrays_at_once(raw)
+    users: list[FusedUserMsg] = []
+    seen: dict[int, int] = {}
+    for i, u in enumerate(raw):
+        w = f"users[{i}]"
+        mine = None if arrays is None else (arrays[0][i], arrays[1][i], arrays[2][i])
+        user = FusedUserMsg._from_content(wire.obj(u, w), w, t_ns, seq, mine)
+        wire.distinct(seen, user.user_id, i, f"{w}.user_id", "user id", "users")
+        users.append(user)
+    return users
+
+
+def _arrays_at_once(raw: list) -> tuple[np.ndarray, np.ndarray, np.ndarray] | None:
+    """Every user's (positions (U, 25, 3), orientations (U, 25, 4), errors_cm (U, 25)), each
+    kind checked once for all users (one ``float_array`` per kind instead of one per user: the
+    exporter and every consumer decode each frame), when every joint is fused (no null) and
+    every value valid. None otherwise (a null joint, a missing field, a bad value): each user
+    then checks its own, which decodes it or names what is wrong, exactly as before."""
     if not raw:
-        return []
+        return None  # no users: nothing to check
     try:
         if not all(type(u) is dict for u in raw):
             return None
@@ -308,23 +333,7 @@ def _users_at_once(raw: list, t_ns: int, seq: int) -> list[FusedUserMsg] | None:
         return None
     if not wire.unit_or_zero(orientations) or (errors < 0).any():
         return None
-    users = []
-    seen: dict[int, int] = {}
-    for i, u in enumerate(raw):
-        w = f"users[{i}]"
-        user = FusedUserMsg(
-            user_id=wire.integer(wire.req(u, "user_id", w), f"{w}.user_id", lo=0),
-            t_ns=t_ns,
-            seq=seq,
-            positions=positions[i],
-            orientations=orientations[i],
-            errors_cm=errors[i],
-            contributors=_contributors(wire.req(u, "contributors", w), f"{w}.contributors"),
-            sensors=wire.sensor_ids(wire.req(u, "sensors", w), f"{w}.sensors"),
-        )
-        wire.distinct(seen, user.user_id, i, f"{w}.user_id", "user id", "users")
-        users.append(user)
-    return users
+    return positions, orientations, errors
 
 
 def fused_messages(

@@ -224,12 +224,9 @@ def _first_bad(v: Any, shape: tuple[int, ...], field: str) -> MessageError | Non
 def orientations(v: Any, field: str) -> np.ndarray:
     """(25, 4) quaternions (w, x, y, z), each unit-norm within the tolerance or all zeros."""
     q = float_array(v, _ORIENTATIONS_SHAPE, field)
-    norm2 = (q * q).sum(axis=1)
-    if norm2.min() >= _UNIT_NORM2_LO and norm2.max() <= _UNIT_NORM2_HI:
-        return q  # fast path: every joint has an orientation
-    norm = np.sqrt(norm2)
-    bad = (np.abs(norm - 1.0) > UNIT_QUATERNION_TOLERANCE) & (norm != 0.0)
-    if bad.any():
+    found = _bad_quaternions(q)
+    if found is not None:
+        norm, bad = found
         j = int(np.argmax(bad))
         raise MessageError(
             f"{field}[{j}]",
@@ -241,12 +238,19 @@ def orientations(v: Any, field: str) -> np.ndarray:
 
 def unit_or_zero(q: np.ndarray) -> bool:
     """Whether every quaternion of ``q`` (..., 4) passes :func:`orientations`' rule (unit-norm
-    within the tolerance, or all zeros: no orientation), by the same arithmetic."""
+    within the tolerance, or all zeros: no orientation)."""
+    return _bad_quaternions(q) is None
+
+
+def _bad_quaternions(q: np.ndarray) -> tuple[np.ndarray, np.ndarray] | None:
+    """None when every quaternion of ``q`` (..., 4) is unit-norm within the tolerance or all
+    zeros; else (their norms, which ones are neither)."""
     norm2 = (q * q).sum(axis=-1)
     if norm2.min() >= _UNIT_NORM2_LO and norm2.max() <= _UNIT_NORM2_HI:
-        return True
+        return None  # fast path: every joint has an orientation
     norm = np.sqrt(norm2)
-    return not bool(((np.abs(norm - 1.0) > UNIT_QUATERNION_TOLERANCE) & (norm != 0.0)).any())
+    bad = (np.abs(norm - 1.0) > UNIT_QUATERNION_TOLERANCE) & (norm != 0.0)
+    return (norm, bad) if bad.any() else None
 
 
 def quaternion(v: Any, field: str) -> np.ndarray:
