@@ -75,11 +75,16 @@ services:
     depends_on:
       - mesh-clock
 
+  # Under `fusionkit supervise` (docs/reliability.md): a capture that dies is replaced at once
+  # by a warm spare in the same container (publishing in 0.04 s), not after a container
+  # restart and a fresh interpreter's imports.
   kinect-capture:
     <<: *fusionkit-service
     command:
-      - python
-      - -m
+      - fusionkit
+      - supervise
+      - --name
+      - kinect-capture
       - fusionkit_services.kinect_capture
       - --source
       - sim
@@ -122,8 +127,10 @@ services:
     <<: *fusionkit-service
     profiles: ["per-sensor"]
     command:
-      - python
-      - -m
+      - fusionkit
+      - supervise
+      - --name
+      - kinect-capture
       - fusionkit_services.kinect_capture
       - --source
       - sim

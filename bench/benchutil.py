@@ -278,7 +278,9 @@ def save_figure(fig, path: Path) -> None:
 
 
 def supervised_services(up_pid: int) -> dict[str, int]:
-    """The supervised children of ``up``: name -> pid (kinect-images apart from kinect-capture)."""
+    """The supervised children of ``up``: name -> pid (kinect-images apart from kinect-capture;
+    a warm spare, started with ``FUSIONKIT_SPARE=1``, as ``NAME (spare)``: this reads the
+    environment a process started with, so call it before any service is restarted)."""
     pids = {}
     for task in Path(f"/proc/{up_pid}/task").iterdir():
         children = (task / "children").read_text().split()
@@ -291,6 +293,9 @@ def supervised_services(up_pid: int) -> dict[str, int]:
             name = module.removeprefix("fusionkit_services.").replace("_", "-")
             if b"--no-bodies" in cmd:
                 name = "kinect-images"
+            with contextlib.suppress(OSError):
+                if b"FUSIONKIT_SPARE=1" in Path(f"/proc/{pid}/environ").read_bytes().split(b"\0"):
+                    name += " (spare)"
             if name:
                 pids[name] = pid
     return pids

@@ -31,9 +31,13 @@ services:
     init: true
     stop_grace_period: 15s
     restart: unless-stopped
+    # under `fusionkit supervise`: a capture that dies is replaced at once by a warm spare
+    # (docs/reliability.md), not after a container restart
     command:
-      - python
-      - -m
+      - fusionkit
+      - supervise
+      - --name
+      - kinect-capture
       - fusionkit_services.kinect_capture
       - --source
       - kinect

@@ -34,6 +34,15 @@ from fusionkit.mesh.workers import MAX_WORKER_NICE, low_priority_executor
 from fusionkit.sim.motion import MOTION_TYPES
 
 SERVICE = "kinect-capture"
+#: What a capture imports only once it runs: the simulator's random generators and the other
+#: sources (imported when opened); a warm spare imports them all ahead, whichever its flags
+#: open (fusionkit.mesh.entry).
+SPARE_IMPORTS = (
+    "numpy.random",
+    "fusionkit.capture.replay",
+    "fusionkit.capture.ntu",
+    "fusionkit.capture.kinect_v2",
+)
 SOURCES = ("sim", "replay", "ntu", "kinect")
 HOST_CLOCK = "host"
 

@@ -261,7 +261,7 @@ def _cmd_up(args: argparse.Namespace) -> int:
     from fusionkit.mesh.config import state_dir
     from fusionkit.supervisor import Supervisor, define_simulated_props, embedded_default
 
-    only = [s.strip() for s in args.only.split(",") if s.strip()] if args.only else None
+    only = _names(args.only) if args.only else None
     procs = embedded_default(
         port=args.port,
         sensors=args.sensors,
@@ -274,6 +274,7 @@ def _cmd_up(args: argparse.Namespace) -> int:
         fusionkit_port=args.fusionkit_port,
         sensor_port=args.sensor_port,
         markers=args.markers,
+        spares=_names(args.spares),
         **({} if args.images_nice is None else {"images_nice": args.images_nice}),
     )
     print(
@@ -293,6 +294,37 @@ def _cmd_up(args: argparse.Namespace) -> int:
     if any(p.name == "exporter" for p in procs):
         print(f"fusionkit up: open http://127.0.0.1:{args.http_port}/", file=sys.stderr)
     return asyncio.run(Supervisor(procs).run())
+
+
+def _names(text: str) -> list[str]:
+    """``a,b`` -> ``["a", "b"]``; ``none`` or nothing -> ``[]``."""
+    names = [s.strip() for s in text.split(",") if s.strip()]
+    return [] if names == ["none"] else names
+
+
+def _cmd_supervise(args: argparse.Namespace) -> int:
+    import asyncio
+
+    from fusionkit.interrupt import stop_quietly_while_starting
+
+    stop_quietly_while_starting()
+    from fusionkit.supervisor import ServiceProcess, Supervisor, available
+
+    if not available(args.module):
+        print(f"fusionkit supervise: no module {args.module!r}", file=sys.stderr)
+        return 2
+    if args.spare and not available(f"{args.module}.service"):
+        # only a service's entry point (fusionkit.mesh.entry, which runs a package's service
+        # module) waits as a spare; anything else would simply run twice
+        print(
+            f"fusionkit supervise: --spare needs a service package (with a service module, "
+            f"like fusionkit_services.kinect_capture); {args.module!r} is not one: --no-spare",
+            file=sys.stderr,
+        )
+        return 2
+    name = args.name or args.module.rsplit(".", 1)[-1].replace("_", "-")
+    proc = ServiceProcess(name, args.module, tuple(args.args), args.nice, args.spare)
+    return asyncio.run(Supervisor([proc]).run())
 
 
 def _cmd_train(args: argparse.Namespace) -> int:
@@ -407,6 +439,7 @@ def _participants(text: str) -> int:
 
 def build_parser() -> argparse.ArgumentParser:
     from fusionkit.sim.motion import MOTION_TYPES  # numpy: imported when a parser is built
+    from fusionkit.supervisor import DEFAULT_SPARES
 
     parser = argparse.ArgumentParser(prog="fusionkit", description=__doc__.split("\n")[0])
     sub = parser.add_subparsers(dest="command", required=True)
@@ -491,7 +524,37 @@ def build_parser() -> argparse.ArgumentParser:
     up.add_argument(
         "--sensor-port", type=int, default=8081, help="its FusionKit per-sensor WebSocket (8081)"
     )
+    up.add_argument(
+        "--spares",
+        metavar="SERVICE,...",
+        default=",".join(DEFAULT_SPARES),
+        help="the services that keep a warm spare, which runs at once when the service dies "
+        f"(about 60-100 MB each; 'none': no spares; default {','.join(DEFAULT_SPARES)})",
+    )
     up.set_defaults(func=_cmd_up)
+
+    sv = sub.add_parser(
+        "supervise",
+        help="run one service on this machine, restarted when it exits (a warm spare by default)",
+        description="Run `python -m MODULE ARGS...` as `fusionkit up` runs each of its services: "
+        "restarted when it exits (with a backoff), every line prefixed, Ctrl-C or SIGTERM stops "
+        "it; with a warm spare (an interpreter that has done the service's imports and waits), a "
+        "restart takes the service's own start, not a fresh interpreter's. For a camera host: "
+        "`fusionkit supervise fusionkit_services.kinect_capture --source kinect ...`.",
+    )
+    sv.add_argument("--name", help="the name its lines are printed with (default from MODULE)")
+    sv.add_argument(
+        "--spare",
+        action=argparse.BooleanOptionalAction,
+        default=True,
+        help="keep a warm spare (on; about 60-100 MB of memory)",
+    )
+    sv.add_argument(
+        "--nice", type=int, choices=range(20), default=0, metavar="N", help="run N nicer (0)"
+    )
+    sv.add_argument("module", help="the service, e.g. fusionkit_services.kinect_capture")
+    sv.add_argument("args", nargs=argparse.REMAINDER, help="the service's own flags")
+    sv.set_defaults(func=_cmd_supervise)
 
     fe = sub.add_parser(
         "eval",

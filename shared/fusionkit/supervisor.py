@@ -16,7 +16,16 @@ KeyboardInterrupt traceback and failed the child, where SIGTERM ends it quietly;
 (exit -15 after the signal) had done nothing yet and counts as stopped cleanly. A child that
 exits by itself is restarted with exponential backoff (0.5 s doubling to 30 s; the backoff
 resets after a minute of running). Every line a child writes is printed prefixed with its
-service name.
+service name, and each start with the child's pid.
+
+**Warm spares** (``ServiceProcess.spare``; in the embedded default kinect-capture and the
+fuser, ``up --spares``): once a child has run :data:`SPARE_AFTER_S`, a second interpreter of
+the same service does its imports and waits (:mod:`fusionkit.mesh.entry`). When the child
+dies the spare runs at once, with no backoff: the restart costs the service's own start
+(opening its session, reading its state), not an interpreter's and its imports (2.5 s of a
+restarted capture's 3 s on a loaded 2-core machine). A spare that is not there (the child
+died within :data:`SPARE_AFTER_S` of its start, or the spare itself died) means a cold
+start with the backoff, so a service failing at start loops no faster than before.
 """
 
 from __future__ import annotations
@@ -32,10 +41,11 @@ from collections.abc import Mapping, Sequence
 from dataclasses import dataclass
 from functools import partial
 
-from fusionkit.mesh.service import STACKS_SIGNAL, SUPERVISOR_PID_ENV
+from fusionkit.mesh.entry import GO, SPARE_ENV, STACKS_SIGNAL, SUPERVISOR_PID_ENV
 from fusionkit.mesh.workers import MAX_WORKER_NICE, lower_process_priority
 
 __all__ = [
+    "DEFAULT_SPARES",
     "IMAGES_NICE",
     "SERVICE_MODULES",
     "ServiceProcess",
@@ -58,9 +68,22 @@ SERVICE_MODULES: tuple[tuple[str, str], ...] = (
 BACKOFF_START_S = 0.5
 BACKOFF_MAX_S = 30.0
 BACKOFF_RESET_S = 60.0
+#: A spare is started once its service's child has run this long: its imports then do not
+#: compete for the CPU with the child's own start, and a service that keeps failing at start
+#: does not churn spares (it is restarted cold, with the backoff).
+SPARE_AFTER_S = 3.0
 STOP_GRACE_S = 10.0
 #: How long a child that outlived the grace has to print its threads' stacks before the kill.
 STACKS_WAIT_S = 1.0
+
+
+@dataclass
+class _Child:
+    """A started child: its process, the label its lines are printed with, its pump."""
+
+    process: asyncio.subprocess.Process
+    label: list[str]
+    pumped: asyncio.Future = None  # type: ignore[assignment]  # set once the pump starts
 
 
 @dataclass(frozen=True)
@@ -73,10 +96,17 @@ class ServiceProcess:
     module: str
     args: tuple[str, ...] = ()
     nice: int = 0
+    #: keep a warm spare: a second interpreter that has done the service's imports and waits
+    #: (:mod:`fusionkit.mesh.entry`); when the child dies the spare runs at once
+    spare: bool = False
 
     def argv(self) -> list[str]:
         return [sys.executable, "-m", self.module, *self.args]
 
+
+#: The services of the embedded default that keep a warm spare: the two a restart would leave
+#: a gap in the fused output (a capture's sensors; every user, where no standby fuser runs).
+DEFAULT_SPARES = ("kinect-capture", "fuser")
 
 #: How much nicer than the mesh the image processes (the rendering kinect-capture and
 #: marker-extract) run in the embedded default, and inside them their worker threads than
@@ -105,6 +135,7 @@ def embedded_default(
     sensor_port: int = 8081,
     markers: bool = True,
     images_nice: int = IMAGES_NICE,
+    spares: Sequence[str] = DEFAULT_SPARES,
 ) -> list[ServiceProcess]:
     """The services of the embedded default, wired for loopback; the exporter serves on
     ``http_port`` (the viewer, REST), ``fusionkit_port`` and ``sensor_port`` (the FusionKit
@@ -112,7 +143,8 @@ def embedded_default(
     ("kinect-images", instance ``images``) renders the IR + depth images (``--images
     --no-bodies``) and marker-extract runs on them (about one more core), both
     ``images_nice`` nicer than the rest (0..19); without it, or when ``only`` leaves
-    marker-extract out, neither is started."""
+    marker-extract out, neither is started. spares: the services that keep a warm spare
+    (:class:`ServiceProcess`; about 60-100 MB of memory each)."""
     if not 0 <= images_nice <= MAX_WORKER_NICE:
         raise ValueError(f"images_nice: must be 0..{MAX_WORKER_NICE}, got {images_nice}")
     # the images are for marker-extract: not rendered when --only leaves it out
@@ -160,10 +192,10 @@ def embedded_default(
         ),
     }
     known = [name for name, _ in SERVICE_MODULES]
-    if only:
-        unknown = sorted(set(only) - set(known))
+    for what, names in (("service(s)", only or ()), ("spare service(s)", spares)):
+        unknown = sorted(set(names) - set(known))
         if unknown:
-            raise ValueError(f"unknown service(s) {', '.join(unknown)}; known: {', '.join(known)}")
+            raise ValueError(f"unknown {what} {', '.join(unknown)}; known: {', '.join(known)}")
     # inside the image processes their worker threads yield to their own loops, whatever the
     # processes' priority against the rest
     worker_nice = ("--worker-nice", str(IMAGES_NICE))
@@ -179,9 +211,11 @@ def embedded_default(
         # frames (and the skeletons fused from them) keep real time and the images thin out
         args = extra.get(name, peer)
         if name == "marker-extract":
-            procs.append(ServiceProcess(name, module, (*args, *worker_nice), images_nice))
+            procs.append(
+                ServiceProcess(name, module, (*args, *worker_nice), images_nice, name in spares)
+            )
         else:
-            procs.append(ServiceProcess(name, module, args))
+            procs.append(ServiceProcess(name, module, args, spare=name in spares))
         if name == "kinect-capture" and markers:
             images = [a if a != "local" else "images" for a in extra[name]]  # its own instance
             args = (*images, "--images", "--no-bodies", "--no-truth", *worker_nice)
@@ -222,6 +256,8 @@ class Supervisor:
         self._env = None if env is None else dict(env)
         self._out = out or sys.stdout
         self._children: dict[str, asyncio.subprocess.Process] = {}
+        self._spares: dict[str, _Child] = {}
+        self._spawning: dict[str, asyncio.Future] = {}
         self._stopping = asyncio.Event()
         self._width = max((len(p.name) for p in self.procs), default=0)
         self.restarts: dict[str, int] = {p.name: 0 for p in self.procs}
@@ -230,55 +266,117 @@ class Supervisor:
         self._out.write(f"{name:<{self._width}} | {text}\n")
         self._out.flush()
 
-    async def _pump(self, name: str, stream: asyncio.StreamReader) -> None:
+    async def _pump(self, label: list[str], stream: asyncio.StreamReader) -> None:
+        """Print the child's lines prefixed with ``label[0]`` (a spare's label changes when it
+        runs)."""
         while line := await stream.readline():
-            self._print(name, line.decode(errors="replace").rstrip("\n"))
+            self._print(label[0], line.decode(errors="replace").rstrip("\n"))
+
+    async def _spawn(self, proc: ServiceProcess, spare: bool = False) -> _Child:
+        process = await asyncio.create_subprocess_exec(
+            *proc.argv(),
+            stdin=asyncio.subprocess.PIPE if spare else None,  # a spare waits for its GO
+            stdout=asyncio.subprocess.PIPE,
+            stderr=asyncio.subprocess.STDOUT,
+            start_new_session=True,  # Ctrl-C goes to the supervisor, which forwards it
+            # in the child before exec (after its setsid), so every thread inherits it
+            preexec_fn=partial(lower_process_priority, proc.nice) if proc.nice else None,
+            # the child stops by itself if this process dies (mesh.service)
+            env={
+                **(os.environ if self._env is None else self._env),
+                "PYTHONUNBUFFERED": "1",
+                SUPERVISOR_PID_ENV: str(os.getpid()),
+                **({SPARE_ENV: "1"} if spare else {}),
+            },
+        )
+        child = _Child(process, [f"{proc.name} (spare)" if spare else proc.name])
+        # its pid: for an operator (or a test) who wants to stop that process alone
+        self._print(child.label[0], f"[pid {process.pid}{', waiting' if spare else ''}]")
+        assert process.stdout is not None  # stdout=PIPE above
+        child.pumped = asyncio.ensure_future(self._pump(child.label, process.stdout))
+        if self._stopping.is_set():
+            # the stop came while this child was being spawned, so the SIGTERM to every
+            # child missed it (seen in CI: a Ctrl-C half a second into ``up`` left the
+            # first service running until the kill, and ``up`` exited 1)
+            with contextlib.suppress(ProcessLookupError):
+                process.send_signal(signal.SIGTERM)
+        return child
+
+    async def _keep_spare(self, proc: ServiceProcess) -> None:
+        """Start ``proc``'s spare once its child has run :data:`SPARE_AFTER_S`."""
+        with contextlib.suppress(TimeoutError):
+            async with asyncio.timeout(SPARE_AFTER_S):
+                await self._stopping.wait()
+                return
+        spare = self._spares.get(proc.name)
+        if spare is None or spare.process.returncode is not None:
+            # shielded: cancelled mid-spawn (its child died), the spare is still recorded,
+            # never left unwatched
+            self._spawning[proc.name] = asyncio.ensure_future(self._start_spare(proc))
+            await asyncio.shield(self._spawning[proc.name])
+
+    async def _start_spare(self, proc: ServiceProcess) -> None:
+        self._spares[proc.name] = await self._spawn(proc, spare=True)
+
+    async def _promote_spare(self, proc: ServiceProcess) -> _Child | None:
+        """The waiting spare of ``proc``, told to run; None when there is none alive."""
+        spare = self._spares.pop(proc.name, None)
+        if spare is None or spare.process.returncode is not None:
+            return None
+        assert spare.process.stdin is not None  # stdin=PIPE for a spare
+        try:
+            spare.process.stdin.write(GO)
+            await spare.process.stdin.drain()
+        except (BrokenPipeError, ConnectionResetError):  # it died just now
+            return None
+        spare.label[0] = proc.name
+        return spare
 
     async def _supervise(self, proc: ServiceProcess) -> None:
         backoff = BACKOFF_START_S
+        child: _Child | None = None
         while not self._stopping.is_set():
             t_start = time.monotonic()
-            child = await asyncio.create_subprocess_exec(
-                *proc.argv(),
-                stdout=asyncio.subprocess.PIPE,
-                stderr=asyncio.subprocess.STDOUT,
-                start_new_session=True,  # Ctrl-C goes to the supervisor, which forwards it
-                # in the child before exec (after its setsid), so every thread inherits it
-                preexec_fn=partial(lower_process_priority, proc.nice) if proc.nice else None,
-                # the child stops by itself if this process dies (mesh.service)
-                env={
-                    **(os.environ if self._env is None else self._env),
-                    "PYTHONUNBUFFERED": "1",
-                    SUPERVISOR_PID_ENV: str(os.getpid()),
-                },
-            )
-            self._children[proc.name] = child
+            child = await self._promote_spare(proc) if proc.spare else None
+            if child is None:
+                child = await self._spawn(proc)
+            else:
+                self._print(proc.name, f"[the warm spare runs: pid {child.process.pid}]")
+            self._children[proc.name] = child.process
+            spare = asyncio.ensure_future(self._keep_spare(proc)) if proc.spare else None
+            await asyncio.gather(child.pumped, child.process.wait())
+            if spare is not None:
+                spare.cancel()
+                await asyncio.gather(spare, return_exceptions=True)
+                if (spawning := self._spawning.pop(proc.name, None)) is not None:
+                    await asyncio.gather(spawning, return_exceptions=True)
             if self._stopping.is_set():
-                # the stop came while this child was being spawned, so the SIGTERM to every
-                # child missed it (seen in CI: a Ctrl-C half a second into ``up`` left the
-                # first service running until the kill, and ``up`` exited 1)
-                with contextlib.suppress(ProcessLookupError):
-                    child.send_signal(signal.SIGTERM)
-            assert child.stdout is not None  # stdout=PIPE above
-            await asyncio.gather(self._pump(proc.name, child.stdout), child.wait())
-            if self._stopping.is_set():
-                self._print(proc.name, f"[exited with code {child.returncode}]")
-                return
+                self._print(proc.name, f"[exited with code {child.process.returncode}]")
+                break
             if time.monotonic() - t_start > BACKOFF_RESET_S:
                 backoff = BACKOFF_START_S
             self.restarts[proc.name] += 1
+            # a spare that waits runs at once; a cold start backs off (a service failing at
+            # start never has a spare: it is started after SPARE_AFTER_S of running)
+            ready = self._spares.get(proc.name)
+            wait_s = 0.0 if ready is not None and ready.process.returncode is None else backoff
             self._print(
-                proc.name, f"[exited with code {child.returncode}; restarting in {backoff:.1f} s]"
+                proc.name,
+                f"[exited with code {child.process.returncode}; restarting in {wait_s:.1f} s]",
             )
             with contextlib.suppress(TimeoutError):  # not wait_for: see mesh.queries
-                async with asyncio.timeout(backoff):
+                async with asyncio.timeout(wait_s):
                     await self._stopping.wait()
             backoff = min(backoff * 2, BACKOFF_MAX_S)
+        spare_left = self._spares.get(proc.name)
+        if spare_left is not None:  # stopped (SIGTERM) with the others: wait for its exit
+            await asyncio.gather(spare_left.pumped, spare_left.process.wait())
 
     def _signal_all(self, sig: int) -> None:
         """``sig`` to every running child; SIGKILL to each child's whole process group (its
         session: a helper process it started would otherwise keep its output pipe open)."""
-        for child in self._children.values():
+        spares = [spare.process for spare in self._spares.values()]
+        for child in [*self._children.values(), *spares]:
             if child.returncode is None or sig == signal.SIGKILL:
                 with contextlib.suppress(ProcessLookupError, PermissionError):
                     if sig == signal.SIGKILL:

@@ -242,6 +242,17 @@ def resolved_zenoh_config(compose: ComposeFile, service: dict):
 # -- (b) the checks -------------------------------------------------------------------------
 
 
+def service_module(command: list[str]) -> str:
+    """The service module a command runs: ``python -m MODULE ...``, or under the supervisor,
+    ``fusionkit supervise [--name N] [--no-spare] MODULE ...`` (parsed by its own parser)."""
+    if command[:2] == ["python", "-m"]:
+        return command[2]
+    assert command[:2] == ["fusionkit", "supervise"], command
+    from fusionkit.cli import build_parser
+
+    return build_parser().parse_args(command[1:]).module
+
+
 def test_every_command_runs_an_existing_service_module():
     seen = set()
     for compose, name, service in complete_services():
@@ -250,12 +261,15 @@ def test_every_command_runs_an_existing_service_module():
             f"{compose.name}: {name}: command must be a list "
             f'["python", "-m", "fusionkit_services.<module>", ...], got {command!r}'
         )
-        assert command[:2] == ["python", "-m"], f"{compose.name}: {name}: {command!r}"
-        match = _MODULE_RE.match(command[2])
-        assert match, f"{compose.name}: {name}: {command[2]!r} is not fusionkit_services.<module>"
+        assert command[:2] in (["python", "-m"], ["fusionkit", "supervise"]), (
+            f"{compose.name}: {name}: {command!r}"
+        )
+        module = service_module(command)
+        match = _MODULE_RE.match(module)
+        assert match, f"{compose.name}: {name}: {module!r} is not fusionkit_services.<module>"
         main = ROOT / "services" / match.group(1) / "__main__.py"
         assert main.is_file(), (
-            f"{compose.name}: service {name} runs {command[2]}, but {main.relative_to(ROOT)} "
+            f"{compose.name}: service {name} runs {module}, but {main.relative_to(ROOT)} "
             "does not exist"
         )
         seen.add(match.group(1))

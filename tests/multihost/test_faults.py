@@ -7,7 +7,8 @@ of the fused frames, whose lines are timed as they arrive; a standby fuser runs 
 One run, in turn:
 
 1. the link between the hosts cut for 5 s and restored (``ip link set ... down / up``);
-2. a capture process SIGKILLed, and started again 1 s later;
+2. a capture process SIGKILLed: each runs under ``fusionkit supervise``, as on a camera host,
+   whose warm spare takes over;
 3. the registrar SIGKILLed and started again;
 4. the active fuser SIGKILLed (the standby, on host B, takes over);
 5. the killed fuser restarted (a standby), and the hosts partitioned for 15 s, past Zenoh's
@@ -28,6 +29,7 @@ import calendar
 import json
 import os
 import re
+import signal
 import sys
 import time
 
@@ -57,7 +59,8 @@ def _service(host: Host, module: str, instance: str, *args: str) -> list[str]:
 
 
 class FusedFrames:
-    """The fused frames ``fusionkit sub`` printed on host A, with their arrival times."""
+    """The frames (fused, or one sensor's) ``fusionkit sub`` printed on host A, with their
+    arrival times."""
 
     def __init__(self, sub):
         self.sub = sub
@@ -85,14 +88,25 @@ def _ids(frames) -> set[int]:
 
 
 def _logged_after_s(proc, text: str, t0_ns: int) -> float | None:
-    """Seconds from ``t0_ns`` to the first log line of ``proc`` holding ``text`` (by the
-    line's own UTC time stamp, ``2026-12-21T15:37:01.123Z ...``), None without one."""
-    for line in proc.stderr:
-        stamp = re.match(r"(\d{4}-\d\d-\d\dT\d\d:\d\d:\d\d)\.(\d{3})Z", line)
+    """Seconds from ``t0_ns`` to the first log line of ``proc`` (or of a service it
+    supervises) holding ``text`` and stamped after it (by the line's own UTC time stamp,
+    ``2026-12-21T15:37:01.123Z ...``), None without one."""
+    for line in [*proc.stderr, *(ln for _, ln in proc.timed)]:
+        stamp = re.search(r"(\d{4}-\d\d-\d\dT\d\d:\d\d:\d\d)\.(\d{3})Z", line)
         if stamp and text in line:
             t = calendar.timegm(time.strptime(stamp[1], "%Y-%m-%dT%H:%M:%S")) + int(stamp[2]) / 1e3
-            return t - t0_ns / 1e9
+            if t >= t0_ns / 1e9:
+                return t - t0_ns / 1e9
     return None
+
+
+def _supervised_pid(proc, name: str) -> int:
+    """The pid of the service ``fusionkit supervise --name {name}`` runs now: its last
+    ``[pid N]`` (a start) or ``[the warm spare runs: pid N]`` line."""
+    pids = [m[1] for _, ln in proc.timed if ln.startswith(f"{name} ")
+            and (m := re.search(r"\[(?:pid|the warm spare runs: pid) (\d+)\]", ln))]  # fmt: skip
+    assert pids, f"{proc.name}: no pid printed\n" + "\n".join(ln for _, ln in proc.timed[-20:])
+    return int(pids[-1])
 
 
 def _first_from_all(frames) -> int:
@@ -137,9 +151,18 @@ def test_the_mesh_recovers_from_a_cut_link_a_killed_capture_registrar_and_fuser(
         _service(b, "kinect_capture", "c2", *rig, "--sensor-id", SENSORS_2[0], "--sensor-id",
                  SENSORS_2[1], "--no-truth"),
     ]  # fmt: skip
-    captures = [processes(f"capture c{i + 1}", b, argv) for i, argv in enumerate(capture_argv)]
+    # each under `fusionkit supervise`, as on a camera host: restarted, a warm spare waiting
+    supervise = [sys.executable, "-m", "fusionkit.cli", "supervise", "--name"]
+    captures = [
+        processes(f"capture c{i + 1}", b, [*supervise, f"c{i + 1}", *argv[2:]])  # no python -m
+        for i, argv in enumerate(capture_argv)
+    ]
     everyone = [seed, sub, ep, registrar, active, standby, *captures]
     frames = FusedFrames(sub)
+    # one sensor of the capture process killed below: its frames are timed as they arrive
+    kinect_2 = FusedFrames(processes("fusionkit sub kinect-2", a, [
+        sys.executable, "-m", "fusionkit.cli", "sub", f"fusionkit/sensors/{SENSORS_2[0]}/bodies",
+        "--connect", SEED, "--listen", f"tcp/{A_ADDRESS}:0", "--no-multicast"]))  # fmt: skip
     figures: dict[str, dict] = {"load": {"busy_processes": background_load}}
 
     def registered_from_all(t0: int) -> bool:
@@ -188,28 +211,44 @@ def test_the_mesh_recovers_from_a_cut_link_a_killed_capture_registrar_and_fuser(
     }
     ids_before = _ids(frames.all()[-30:])
 
-    # 2. a capture process killed, restarted 1 s later
+    # 2. a capture process killed; its supervisor's warm spare takes over
+    until(lambda: any("waiting]" in ln for _, ln in captures[1].timed), "c2's warm spare")
     t_kill = time.time_ns()
-    captures[1].kill()
-    time.sleep(1.0)
-    t_restart = time.time_ns()
-    captures[1] = processes("capture c2 again", b, capture_argv[1])
-    everyone.append(captures[1])
+    os.kill(_supervised_pid(captures[1], "c2"), signal.SIGKILL)
 
-    def back(t0: int, sensors) -> bool:
-        return bool(set(sensors) & _sensors(frames.since(t0)))
+    def from_2(frame) -> bool:
+        return bool(set(SENSORS_2) & _sensors([frame]))
 
-    until(lambda: back(t_restart, SENSORS_2), "the restarted capture's sensors fused again")
-    t_back = next(t for t, f in frames.since(t_restart) if set(SENSORS_2) & _sensors([(t, f)]))
+    def first_new_bodies() -> tuple[int, dict] | None:
+        """The first body frame of kinect-2 with a body captured after the kill: the restarted
+        process's (the killed one captured nothing after it)."""
+        return next(((t, f) for t, f in kinect_2.since(t_kill)
+                     if f["t_capture_ns"] > t_kill and f["bodies"]), None)  # fmt: skip
+
+    until(lambda: first_new_bodies() is not None, "a body from the restarted capture")
+    t_bodies, new_bodies = first_new_bodies() or (0, {})
+    # fused from it: the first fused frame with its sensors at or after that capture
+    until(
+        lambda: any(from_2((t, f)) for t, f in frames.since(t_bodies)
+                    if f["t_ns"] >= new_bodies["t_capture_ns"]),
+        "the restarted capture's sensors fused",
+    )  # fmt: skip
+    t_back = next(t for t, f in frames.since(t_bodies)
+                  if from_2((t, f)) and f["t_ns"] >= new_bodies["t_capture_ns"])  # fmt: skip
+    with_2 = [(t, f) for t, f in frames.all() if from_2((t, f))]
     # the fused output over the 3 s after the restarted sensors joined
     until(lambda: len(frames.since(t_back)) >= 90, "3 s of fused frames after the rejoin")
     rejoined = frames.since(t_back)[:90]
     figures["capture process killed"] = {
-        "largest_gap_with_users_s": _largest_gap_s(frames.all(), t_kill, t_restart),
-        # (the interpreter's start and imports, then the cached clock until its first poll)
-        "restarted_started_after_s": _logged_after_s(captures[1], "started", t_restart),
-        "restarted_publishing_after_s": _logged_after_s(captures[1], "publishing", t_restart),
-        "restarted_fused_after_s": (t_back - t_restart) / 1e9,
+        "largest_gap_with_users_s": _largest_gap_s(frames.all(), t_kill, t_back),
+        # (the spare's session, then it publishes on its cached clock until its first poll)
+        "restarted_started_after_kill_s": _logged_after_s(captures[1], "started", t_kill),
+        "restarted_publishing_after_kill_s": _logged_after_s(captures[1], "publishing", t_kill),
+        # (then the tracker acquires the person: 6-18 frames)
+        "restarted_bodies_after_kill_s": (t_bodies - t_kill) / 1e9,
+        "restarted_fused_after_kill_s": (t_back - t_kill) / 1e9,
+        # (the fuser bridges a sensor's silence up to its sensor timeout, 0.5 s)
+        "largest_gap_with_its_sensors_s": _largest_gap_s(with_2, t_kill, t_back),
         "ids_seen": sorted(_ids(frames.since(t_kill))),  # the others still see the person
         "frames_with_two_users_in_3_s_after": sum(len(f["users"]) > 1 for _, f in rejoined),
         "users_after": sorted({len(f["users"]) for _, f in rejoined[-30:]}),
@@ -306,4 +345,6 @@ def test_the_mesh_recovers_from_a_cut_link_a_killed_capture_registrar_and_fuser(
     assert figures["partition 15 s, healed"]["epochs_in_last_30"] == [epoch_b], figures
     for proc in (seed, ep, registrar, standby, active, *captures):
         assert proc.running(), f"{proc.name} died\n{proc.tail()}"
+    for proc in captures:  # a supervisor stops its service and its spare, and exits 0
+        assert proc.interrupt() == 0, proc.tail()
     _ = B_ADDRESS  # B's services listen on its address (``_service``)

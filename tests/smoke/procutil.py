@@ -12,7 +12,7 @@ import threading
 import time
 from pathlib import Path
 
-from fusionkit.mesh.service import SUPERVISOR_PID_ENV
+from fusionkit.mesh.entry import SUPERVISOR_PID_ENV
 
 __all__ = ["Proc", "fusionkit", "kill_tree", "service", "supervised_by"]
 

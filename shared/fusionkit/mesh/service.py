@@ -46,6 +46,7 @@ from fusionkit.mesh.bridge import (
     Received,
     stream_publisher,
 )
+from fusionkit.mesh.entry import STACKS_SIGNAL, SUPERVISOR_PID_ENV
 from fusionkit.mesh.keys import KeySpace, validate_id
 from fusionkit.mesh.liveliness import declare_alive
 from fusionkit.mesh.messages import MessageError
@@ -158,10 +159,6 @@ class ServiceContext:
             except Exception:  # closing must go on for the rest
                 self.log.exception("error while closing")
         self._closers.clear()
-
-
-#: Set by ``fusionkit up`` in its children: the supervisor's pid.
-SUPERVISOR_PID_ENV = "FUSIONKIT_SUPERVISOR_PID"
 
 
 async def _watch_supervisor(ctx: ServiceContext, pid: int, period_s: float = 1.0) -> None:
@@ -305,10 +302,6 @@ async def _until_cancelled(task: asyncio.Task, logger: logging.Logger) -> bool:
     if not task.cancelled() and task.exception() is not None:
         logger.warning("main raised while stopping: %r", task.exception())
     return True
-
-
-#: The signal that makes a service print its threads' stacks (faulthandler, C level).
-STACKS_SIGNAL = signal.SIGUSR1
 
 
 def run_service(
