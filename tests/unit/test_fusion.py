@@ -662,3 +662,30 @@ def test_orientations_are_rotated_into_the_world():
     np.testing.assert_allclose(user.orientations * sign, np.tile(expected, (JOINT_COUNT, 1)))
     # the camera's own orientation is not the world's: the turn is really applied
     assert np.min(np.abs(user.orientations @ q_local)) < 0.9
+
+
+def test_the_spine_slack_of_all_observations_at_once_is_each_ones_median():
+    """spine_errors_m: twice the median of each observation's rated spine joints (m), 0
+    without one; the one-pass version agrees with the definition, NaNs or not."""
+    from types import SimpleNamespace
+
+    from fusionkit.fusion.users import _SPINE, spine_errors_m
+
+    rng = np.random.default_rng(3)
+    observations = []
+    for i in range(40):
+        e = rng.uniform(2.0, 12.0, JOINT_COUNT)
+        if i % 3 == 0:  # one to four spine joints unrated
+            e[rng.choice(_SPINE, rng.integers(1, 5), replace=False)] = np.nan
+        observations.append(SimpleNamespace(errors_cm=e))
+
+    def definition(o) -> float:
+        e = o.errors_cm[_SPINE]
+        e = e[np.isfinite(e)]
+        return 2.0 * float(np.median(e)) / 100.0 if len(e) else 0.0
+
+    for subset in (observations, observations[1:3], observations[:1]):  # with and without NaN
+        expected = [definition(o) for o in subset]
+        np.testing.assert_allclose(spine_errors_m(subset), expected, rtol=0, atol=1e-15)
+    assert spine_errors_m([]).shape == (0,)
+    assert any(definition(o) == 0.0 for o in observations)  # the all-unrated case was drawn

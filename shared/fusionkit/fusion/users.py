@@ -26,6 +26,7 @@ the same person, while a well-rated body that far off is somebody else.
 
 from __future__ import annotations
 
+import warnings
 from dataclasses import dataclass, field
 
 import numpy as np
@@ -124,7 +125,7 @@ def assign(
         D = np.full((len(observations), len(tracks)), _FAR)
     gates = np.array([_track_gate(t, t_ns, match_threshold_m) for t in tracks])
     # a skeleton rated as poor at the spine may lie further off: widen by 2 x its prediction
-    slack = np.array([_spine_error_m(o) for o in observations])
+    slack = spine_errors_m(observations)
     owner_of = {key: k for k, t in enumerate(tracks) for key in t.members}
     free: list[int] = []
     # 1) continuity: the same sensor's same tracking id, still near the user's prediction
@@ -251,12 +252,23 @@ def _spine_centres(seen: list[tuple[Track, list[Observation]]]) -> np.ndarray:
         return sums / counts[:, None]
 
 
-def _spine_error_m(o: Observation) -> float:
-    """Twice the median predicted error (m) of an observation's spine joints: how much further
-    off than a good one it may be and still be the same person."""
-    e = o.errors_cm[_SPINE]
-    e = e[np.isfinite(e)]
-    return 2.0 * float(np.median(e)) / 100.0 if len(e) else 0.0
+def spine_errors_m(observations: list[Observation]) -> np.ndarray:
+    """(N,) twice the median predicted error (m) of each observation's spine joints: how much
+    further off than a good one it may be and still be the same person; 0 for one with no
+    rated spine joint. One pass over all observations (a median per observation cost 27 us
+    each: a third of a fuse at 8 sensors x 6 people)."""
+    if not observations:
+        return np.zeros(0)
+    E = np.stack([o.errors_cm for o in observations])[:, _SPINE]  # (N, 4) cm
+    if np.isfinite(E).all():
+        E.sort(axis=-1)
+        median = 0.5 * (E[:, 1] + E[:, 2])  # the median of four
+    else:
+        with np.errstate(all="ignore"), warnings.catch_warnings():
+            warnings.simplefilter("ignore", RuntimeWarning)  # all-NaN rows: 0 below
+            median = np.nanmedian(np.where(np.isfinite(E), E, np.nan), axis=-1)
+        median = np.where(np.isfinite(median), median, 0.0)
+    return 2.0 * median / 100.0
 
 
 def _track_gate(track: Track, t_ns: int, threshold: float) -> float:
