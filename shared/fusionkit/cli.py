@@ -246,6 +246,17 @@ def _cmd_simulate(args: argparse.Namespace) -> int:
         f"wrote {args.out}: {counts['bodies']} body frames from {args.sensors} sensors, "
         f"{counts['truth']} truth frames"
     )
+    if args.ntu:
+        from fusionkit.formats.ntu import write_ntu_skeleton
+        from fusionkit.formats.recording_reader import read_recording
+
+        out = Path(args.ntu)
+        out.mkdir(parents=True, exist_ok=True)
+        by_sensor = read_recording(args.out, include_truth=False).frames_by_sensor()
+        for camera, frames in enumerate(by_sensor.values(), start=1):
+            path = out / f"S001C{camera:03d}P001R001A001.skeleton"
+            write_ntu_skeleton(path, frames)
+            print(f"wrote {path}: {len(frames)} frames")
     return 0
 
 
@@ -463,6 +474,12 @@ def build_parser() -> argparse.ArgumentParser:
     simulate.add_argument("--people", type=int, default=1)
     simulate.add_argument("--motion", choices=(*MOTION_TYPES, "mocap"), default="natural")
     simulate.add_argument("--seed", type=int, default=0)
+    simulate.add_argument(
+        "--ntu",
+        metavar="DIR",
+        help="also write each sensor's frames as an NTU RGB+D .skeleton file here "
+        "(S001C00kP001R001A001: camera k is kinect-(k-1); for fusionkit import ntu)",
+    )
     simulate.set_defaults(func=_cmd_simulate)
 
     tr = sub.add_parser(
@@ -603,8 +620,10 @@ def build_parser() -> argparse.ArgumentParser:
 
     from fusionkit.cli_capture import add_capture_commands
     from fusionkit.cli_mesh import add_mesh_commands
+    from fusionkit.cli_offline import add_offline_commands
 
     add_capture_commands(sub)
+    add_offline_commands(sub)
 
     reg = add_mesh_commands(sub)
     _add_model_ship(sub.choices["model"])

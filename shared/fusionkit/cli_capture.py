@@ -140,15 +140,6 @@ def _cmd_list(args: argparse.Namespace) -> int:
 # -- export -----------------------------------------------------------------------------------
 
 
-def _arrivals(source):
-    """(arrival ns, body frame) of a replay at speed 1 (every event has its due time)."""
-    from fusionkit.frames import BodyFrame
-
-    for ev in source.events():
-        if isinstance(ev.frame, BodyFrame) and ev.due_ns is not None:
-            yield ev.due_ns, ev.frame
-
-
 def export_recording(
     recording: Path,
     bvh_dir: Path,
@@ -160,7 +151,6 @@ def export_recording(
     """Fuse ``recording`` offline and write the capture files (see the module doc); returns
     {"frames", "duration_s", "bvh": {user id: path}, "json": path | None}."""
     from fusionkit.atomic import write_atomic
-    from fusionkit.capture.replay import ReplaySource
     from fusionkit.errormodel.loader import load_error_model_file
     from fusionkit.errormodel.rating import load_default_model
     from fusionkit.export.bvh_writer import bvh_text, frame_bone_lengths, median_bone_lengths
@@ -168,13 +158,13 @@ def export_recording(
     from fusionkit.export.take import UserTimelines
     from fusionkit.fusion.fuser import FuserSettings
     from fusionkit.mesh.messages import fused_messages
+    from fusionkit.offline_runs import recording_arrivals
     from fusionkit.pipeline.offline import fuse_frames
     from fusionkit.pipeline.schedule import delay_ns
 
     settings = FuserSettings() if rate_hz is None else FuserSettings(rate_hz=rate_hz)
     model = load_error_model_file(Path(model_path)) if model_path else load_default_model()
-    source = ReplaySource(recording, start_wall_ns=0, speed=1.0)  # time from its first frame
-    arrivals = _arrivals(source)
+    arrivals, close = recording_arrivals(recording)  # time from its first frame
     timelines = UserTimelines(None if users is None else frozenset(users))
     bvh_dir.mkdir(parents=True, exist_ok=True)
     json_tmp = None
@@ -204,7 +194,7 @@ def export_recording(
             Path(json_tmp).unlink(missing_ok=True)
         raise
     finally:
-        source.close()
+        close()
     written = {}
     for uid in timelines.user_ids:
         path = bvh_dir / f"user-{uid}.bvh"

@@ -13,6 +13,7 @@ from fusionkit.formats.ntu import (
     parse_ntu_name,
     read_ntu_skeleton,
     read_ntu_skeleton_detailed,
+    write_ntu_skeleton,
 )
 
 BODY_IDS = [72057594037931101, 2**64 - 1, 0]
@@ -216,3 +217,38 @@ def test_binary_file(tmp_path: Path) -> None:
     path.write_bytes(b"\xff\xfe\x00\x01")
     with pytest.raises(NtuFormatError, match="not a text file"):
         read_ntu_skeleton(path)
+
+
+def test_written_frames_read_back_as_they_were(tmp_path: Path) -> None:
+    """write_ntu_skeleton is the reader's inverse for what a Body holds (positions to 1e-7 m,
+    orientations, states, 64-bit ids); an untracked (NaN) joint comes back as the SDK writes
+    one: at 0 with state 0."""
+    from fusionkit.frames import Body, BodyFrame
+
+    rng = np.random.default_rng(11)
+
+    def body(tid: int, lost_joint: int | None = None) -> Body:
+        q = rng.normal(size=(25, 4))
+        q /= np.linalg.norm(q, axis=1, keepdims=True)
+        P = rng.normal([0, 0.2, 3], 0.5, (25, 3))
+        if lost_joint is not None:
+            P[lost_joint] = np.nan
+        return Body(tid, P, rng.integers(1, 3, 25), q)
+
+    frames = [
+        BodyFrame("x", 0, 0, ()),
+        BodyFrame("x", 1, 0, (body(2**64 - 1),)),
+        BodyFrame("x", 2, 0, (body(5), body(7, lost_joint=4))),
+    ]
+    path = tmp_path / "S001C001P001R001A001.skeleton"
+    assert write_ntu_skeleton(path, frames) == 3
+    back = read_ntu_skeleton(path, "x")
+    assert [len(f.bodies) for f in back] == [0, 1, 2]
+    for f0, f1 in zip(frames, back, strict=True):
+        for b0, b1 in zip(f0.bodies, f1.bodies, strict=True):
+            assert b1.tracking_id == b0.tracking_id
+            ok = np.isfinite(b0.positions).all(axis=1)
+            np.testing.assert_allclose(b1.positions[ok], b0.positions[ok], atol=1e-7)
+            np.testing.assert_allclose(b1.orientations, b0.orientations, atol=1e-7)
+            np.testing.assert_array_equal(b1.states[ok], b0.states[ok])
+    assert (back[2].bodies[1].positions[4] == 0).all() and back[2].bodies[1].states[4] == 0

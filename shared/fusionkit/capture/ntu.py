@@ -20,16 +20,15 @@ from dataclasses import replace
 from pathlib import Path
 
 from fusionkit.capture.base import (
-    NOMINAL_KINECT2_SERIAL,
     CapturedFrame,
     OneStream,
     check_sensor_id,
     check_speed,
-    nominal_kinect2_intrinsics,
     scale_ns,
     unknown_sensor,
 )
-from fusionkit.formats.ntu import NTU_FPS, frame_time_ns, read_ntu_skeleton
+from fusionkit.formats.ntu import frame_time_ns, read_ntu_skeleton
+from fusionkit.formats.ntu_import import ntu_sensor_info
 from fusionkit.frames import SensorInfo
 
 __all__ = ["NtuSource"]
@@ -75,22 +74,7 @@ class NtuSource(OneStream):
         self._wall_clock = wall_clock
         self._closed = False
         self.sensors: tuple[SensorInfo, ...] = (
-            SensorInfo(
-                sensor_id,
-                serial="unknown",
-                intrinsics=nominal_kinect2_intrinsics(),
-                fps=float(NTU_FPS),
-                source="ntu",
-                extra={
-                    "intrinsics": (
-                        "nominal: NTU RGB+D files carry no intrinsics; these are the "
-                        f"calibration of Kinect v2 unit {NOMINAL_KINECT2_SERIAL} "
-                        "(fusionkit.sim.intrinsics)"
-                    ),
-                    "ntu_files": len(self.paths),
-                    "first_file": self.paths[0].name,
-                },
-            ),
+            ntu_sensor_info(sensor_id, ntu_files=len(self.paths), first_file=self.paths[0].name),
         )
 
     def local_clock(self, sensor_id: str) -> Callable[[], int]:

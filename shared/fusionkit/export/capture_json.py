@@ -116,6 +116,12 @@ def parse_capture(data: bytes, source: str = "<bytes>") -> CaptureFile:
 
 
 def read_capture(path: str | Path) -> CaptureFile:
-    """Read a capture's ``frames.jsonl`` (see :func:`parse_capture`)."""
+    """Read a capture's ``frames.jsonl`` (see :func:`parse_capture`), or ``fusionkit fuse``'s
+    output, gzip-compressed when its name ends in ``.gz``."""
     path = Path(path)
-    return parse_capture(path.read_bytes(), str(path))
+    data = path.read_bytes()
+    if path.name.endswith(".gz"):
+        import gzip
+
+        data = gzip.decompress(data)
+    return parse_capture(data, str(path))

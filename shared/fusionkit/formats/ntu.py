@@ -19,6 +19,9 @@ once and stored each sensor's body stream as a text file named ``SsssCcccPpppRrr
 1920 x 1080 colour image, the orientation a quaternion (w, x, y, z) and the tracking state 0..2.
 ``bodyID`` is the SDK's unsigned 64-bit tracking id.
 
+:func:`write_ntu_skeleton` writes body frames in the same layout (the simulator's takes as the
+data set's files, for the offline path's tests and for trying it without the data set).
+
 :func:`read_ntu_skeleton` gives :class:`~fusionkit.frames.BodyFrame` objects at 30 fps;
 :func:`read_ntu_skeleton_detailed` also keeps, per body, the 2-D joint pixels and the body-level
 fields that have no place in a :class:`~fusionkit.frames.Body`. Any deviation from the layout
@@ -31,7 +34,7 @@ from __future__ import annotations
 import math
 import os
 import re
-from collections.abc import Iterator
+from collections.abc import Iterable, Iterator
 from dataclasses import dataclass
 from pathlib import Path
 
@@ -50,6 +53,7 @@ __all__ = [
     "parse_ntu_name",
     "read_ntu_skeleton",
     "read_ntu_skeleton_detailed",
+    "write_ntu_skeleton",
 ]
 
 #: The Kinect v2 body stream rate at which NTU RGB+D was recorded.
@@ -312,3 +316,41 @@ def _read_body(lines: _Lines, where: str) -> tuple[Body, NtuBodyInfo]:
 def _ro(a: np.ndarray) -> np.ndarray:
     a.setflags(write=False)
     return a
+
+
+def write_ntu_skeleton(path: str | os.PathLike, frames: Iterable[BodyFrame]) -> int:
+    """Write ``frames`` (one sensor's, in order; their times are not stored: the reader puts
+    frame i at i / 30 s) as a ``.skeleton`` file; returns the frame count.
+
+    Positions, orientations, tracking states and ``bodyID`` (the tracking id) are written as
+    the reader reads them back (positions to 0.1 um: ``%.7f``). What a :class:`Body` does not
+    hold is written as the SDK's neutral values: depth and colour pixels 0, the body header
+    ``0 0 0 0 0 0 0 0 2`` after the id (no clipped edges, hands unknown, no lean, tracked).
+    NaN positions (the simulator's untracked joints) are written as 0 with state 0, as the
+    SDK does. The file appears whole or not at all (written beside it, then renamed).
+    """
+    out = Path(path)
+    lines: list[str] = []
+    n = 0
+    for frame in frames:
+        n += 1
+        lines.append(str(len(frame.bodies)))
+        for body in frame.bodies:
+            lines.append(f"{int(body.tracking_id)} 0 0 0 0 0 0 0 0 2")
+            lines.append(str(JOINT_COUNT))
+            P = np.asarray(body.positions, dtype=np.float64)
+            ok = np.all(np.isfinite(P), axis=1)  # np.all: an array result for numpy's stubs
+            states = np.where(ok, np.asarray(body.states), 0)
+            P = np.where(ok[:, None], P, 0.0)
+            Q = np.nan_to_num(np.asarray(body.orientations, dtype=np.float64))
+            for j in range(JOINT_COUNT):
+                x, y, z = P[j]
+                w, qx, qy, qz = Q[j]
+                lines.append(
+                    f"{x:.7f} {y:.7f} {z:.7f} 0 0 0 0 {w:.7f} {qx:.7f} {qy:.7f} {qz:.7f} "
+                    f"{int(states[j])}"
+                )
+    tmp = out.with_name(out.name + ".tmp")
+    tmp.write_text("\n".join([str(n), *lines]) + "\n")
+    os.replace(tmp, out)
+    return n

@@ -43,11 +43,13 @@ def fuse_frames(
     model,
     settings: FuserSettings | None = None,
     registrar_settings: RegistrarSettings | None = None,
+    pipeline: OfflinePipeline | None = None,
 ) -> Iterator[FusedFrame]:
     """Fused frames of a stream of ``(arrival_ns, frame)`` sorted by arrival (ns on the
     frames' capture clock), from the first tick after the first arrival to the tick that
     fuses the last arrival. model: an error model (``rate_frame``'s). The frames' own
-    ``t_capture_ns`` are their capture times (as kinect-capture stamps them).
+    ``t_capture_ns`` are their capture times (as kinect-capture stamps them). pipeline: one
+    prepared by the caller (e.g. with a registration restored), else a new one.
     """
     settings = settings or FuserSettings()
     stream = iter(arrivals)
@@ -61,7 +63,7 @@ def fuse_frames(
         last[0] = max(last[0], event[0])
         return event[0]
 
-    pipeline = OfflinePipeline(model, settings, registrar_settings)
+    pipeline = pipeline or OfflinePipeline(model, settings, registrar_settings)
     # the first tick one period after the first arrival; each fuses its delay behind its
     # tick: delay_s, more while the frames arrived later than it (as the fuser service)
     schedule = TickSchedule(settings.rate_hz, first[0] + period_ns(settings.rate_hz))
