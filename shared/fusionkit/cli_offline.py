@@ -45,11 +45,22 @@ def _cmd_import_ntu(args: argparse.Namespace) -> int:
         return 2
     if not single_file:
         out.mkdir(parents=True, exist_ok=True)
+    try:
+        shifts = _shifts(args.shift or [])
+    except ValueError as exc:
+        print(f"fusionkit import ntu: {exc}", file=sys.stderr)
+        return 2
     for key, cameras in takes.items():
         path = out if single_file else out / f"{take_name(key)}.jsonl.gz"
         try:
-            report = import_take(key, cameras, path)
-        except (NtuFormatError, OSError) as exc:  # the reader's errors name file and line
+            report = import_take(key, cameras, path, shifts)
+        except NtuFormatError as exc:  # the reader's errors name file and line
+            print(f"fusionkit import ntu: {exc}", file=sys.stderr)
+            return 1
+        except ValueError as exc:  # a --shift of a camera the take does not have
+            print(f"fusionkit import ntu: {exc}", file=sys.stderr)
+            return 2
+        except OSError as exc:
             print(f"fusionkit import ntu: {exc}", file=sys.stderr)
             return 1
         counts = ", ".join(
@@ -64,10 +75,29 @@ def _cmd_import_ntu(args: argparse.Namespace) -> int:
     return 0
 
 
+def _shifts(items: list[str]) -> dict[str, float]:
+    """``["kinect-1=-1.0"]`` -> ``{"kinect-1": -1.0}``; ValueError naming a bad item."""
+    out = {}
+    for item in items:
+        sensor, sep, value = item.partition("=")
+        try:
+            seconds = float(value)
+        except ValueError:
+            seconds = float("nan")
+        if not sep or not sensor.strip() or not abs(seconds) <= 3600:  # (NaN fails too)
+            raise ValueError(f"--shift: expected SENSOR=SECONDS (within an hour), got {item!r}")
+        out[sensor.strip()] = seconds
+    return out
+
+
 def _cmd_register(args: argparse.Namespace) -> int:
     from fusionkit.cli_registration import ypr_from_rotation
     from fusionkit.geometry import quat_to_matrix
-    from fusionkit.offline_runs import register_recording, registration_report
+    from fusionkit.offline_runs import (
+        register_recording,
+        registration_report,
+        stream_offsets,
+    )
     from fusionkit.registration.registrar import RegistrarSettings
     from fusionkit.registration.store import save_state
 
@@ -81,7 +111,9 @@ def _cmd_register(args: argparse.Namespace) -> int:
         print(f"fusionkit register: {exc}", file=sys.stderr)
         return 2
     result = register_recording(args.recording, settings=settings, progress=_progress("register"))
-    report = registration_report(result, args.recording)
+    main = result.registrar.main_sensor
+    offsets = stream_offsets(args.recording, main) if main is not None else {}
+    report = registration_report(result, args.recording, offsets)
     print(
         f"{args.recording}: {result.frames} frames, {result.duration_s:.1f} s; main sensor "
         f"{report['main_sensor']}, user mode {report['user_mode']}"
@@ -99,6 +131,16 @@ def _cmd_register(args: argparse.Namespace) -> int:
         print(f"{s:<12} {e['status']:<13} {pose} {rms:>7} {e['samples']:>8}")
         if "reason" in e:
             print(f"{'':<12} why: {e['reason']}")
+        if e.get("out_of_sync"):
+            dt = e["time_offset_s"]
+            print(
+                f"{'':<12} OUT OF SYNC: its stream runs {abs(dt):.2f} s "
+                f"{'behind' if dt > 0 else 'ahead of'} {main}'s (their motion aligns there, "
+                f"correlation {e['time_offset_correlation']:.2f}); re-import with "
+                f"--shift {s}={-dt:+.2f}, or fix the node's clock"
+            )
+        elif s != main and e.get("out_of_sync") is None:
+            print(f"{'':<12} sync: not told (too little motion to align the streams)")
     if args.json:
         import orjson
 
@@ -159,6 +201,13 @@ def add_offline_commands(sub: argparse._SubParsersAction) -> None:
         required=True,
         help="a recording (.jsonl or .jsonl.gz) for one take, else a directory: "
         "one SsssPpppRrrrAaaa.jsonl.gz per take",
+    )
+    ntu.add_argument(
+        "--shift",
+        action="append",
+        metavar="SENSOR=SECONDS",
+        help="move one camera's frames later (negative: earlier), to align a file that "
+        "started late or early (`fusionkit register` measures it); repeatable",
     )
     ntu.set_defaults(func=_cmd_import_ntu)
 

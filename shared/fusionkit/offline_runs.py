@@ -34,6 +34,7 @@ from fusionkit.frames import BodyFrame
 from fusionkit.geometry import matrix_to_quat
 from fusionkit.registration.registrar import Registrar, RegistrarSettings
 from fusionkit.registration.state import SensorRegistration
+from fusionkit.registration.stream_sync import MotionOffset
 
 __all__ = [
     "FuseResult",
@@ -42,6 +43,7 @@ __all__ = [
     "recording_arrivals",
     "register_recording",
     "registration_report",
+    "stream_offsets",
 ]
 
 #: How often (recording seconds) the runs report their progress.
@@ -158,11 +160,52 @@ def _reason(reg: SensorRegistration, settings: RegistrarSettings) -> str | None:
     return f"{why}; {said}" if said else why
 
 
-def registration_report(result: RegisterResult, recording: str | os.PathLike) -> dict[str, Any]:
+#: A stream offset from the main sensor's beyond this (s) is out of sync: two frame periods,
+#: more than the fuser's interpolation absorbs.
+OUT_OF_SYNC_S = 0.07
+
+
+def stream_offsets(path: str | os.PathLike, main_sensor: str) -> dict[str, MotionOffset | None]:
+    """Every other sensor's stream against the main sensor's, by the lag that best aligns
+    their motion (:func:`fusionkit.registration.stream_sync.motion_offset`): None where
+    they cannot be compared (too short an overlap)."""
+    from fusionkit.formats.recording_reader import read_recording
+    from fusionkit.registration.stream_sync import motion_offset, trunk_track
+
+    by_sensor = read_recording(path, include_truth=False).frames_by_sensor()
+    if main_sensor not in by_sensor:
+        return {}
+    ref = trunk_track(by_sensor[main_sensor])
+    return {
+        s: motion_offset(ref, trunk_track(frames))
+        for s, frames in by_sensor.items()
+        if s != main_sensor
+    }
+
+
+def _sync_entry(offset: MotionOffset | None) -> dict[str, Any]:
+    if offset is None:
+        return {"time_offset_s": None, "time_offset_correlation": None, "out_of_sync": None}
+    clear = offset.clear
+    return {
+        # b's events this much later than the main sensor's, on the recording's times
+        "time_offset_s": round(offset.offset_s, 3) if clear else None,
+        "time_offset_correlation": round(offset.correlation, 3),
+        "out_of_sync": (abs(offset.offset_s) > OUT_OF_SYNC_S) if clear else None,
+    }
+
+
+def registration_report(
+    result: RegisterResult,
+    recording: str | os.PathLike,
+    offsets: dict[str, MotionOffset | None] | None = None,
+) -> dict[str, Any]:
     """The JSON of ``fusionkit register --json``: per sensor under ``sensors.{id}``:
     ``status``, ``quaternion`` (w, x, y, z: the sensor's frame to the main sensor's; null when
     unregistered), ``translation_m``, ``rms_cm``, ``samples``, ``source``, ``path``,
-    ``poor_diversity``, and ``reason`` when not registered."""
+    ``poor_diversity``, ``reason`` when not registered; with ``offsets`` (:func:`stream_offsets`)
+    also ``time_offset_s`` (its stream against the main sensor's: null when the motion does not
+    tell), ``time_offset_correlation`` and ``out_of_sync`` (more than :data:`OUT_OF_SYNC_S`)."""
     r = result.registrar
     sensors: dict[str, Any] = {}
     for s, reg in r.registrations().items():
@@ -180,6 +223,8 @@ def registration_report(result: RegisterResult, recording: str | os.PathLike) ->
         reason = _reason(reg, r.settings)
         if reason is not None:
             entry["reason"] = reason
+        if offsets is not None and s != r.main_sensor:
+            entry |= _sync_entry(offsets.get(s))
         sensors[s] = entry
     return {
         "recording": str(recording),

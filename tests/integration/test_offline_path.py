@@ -19,7 +19,7 @@ import pytest
 
 from fusionkit.cli import main
 from fusionkit.export.capture_json import read_capture
-from fusionkit.formats.ntu import read_ntu_skeleton
+from fusionkit.formats.ntu import read_ntu_skeleton, write_ntu_skeleton
 from fusionkit.formats.recording_reader import read_recording
 from fusionkit.geometry import quat_to_matrix
 
@@ -143,3 +143,35 @@ def test_the_offline_commands_name_what_is_wrong(take, tmp_path, capsys):
     assert main(argv) == 2
     assert "junk.json" in capsys.readouterr().err
     assert not out.exists()
+
+
+def test_a_camera_file_that_started_late_is_found_out_of_sync_and_realigned(tmp_path, capsys):
+    """Camera 2's file starting 1 s into the take (its first 30 frames cut) imports 1 s early
+    against camera 1: ``register`` says so (the streams' motion aligns at -1 s), and
+    ``import --shift kinect-1=+1`` realigns it. Seed 11: a person who walks (a take where
+    the person barely moves tells no lag, and the report says that instead)."""
+    argv = ["simulate", "--sensors", "3", "--people", "1", "--duration", "3", "--seed", "11"]
+    assert main([*argv, "--out", str(tmp_path / "sim.jsonl.gz"), "--ntu", str(tmp_path)]) == 0
+    late = tmp_path / "S001C002P001R001A001.skeleton"
+    write_ntu_skeleton(late, read_ntu_skeleton(late)[30:])
+    files = [str(p) for p in sorted(tmp_path.glob("*.skeleton"))]
+
+    def offsets(*shift: str) -> dict:
+        rec, report = tmp_path / "take.jsonl.gz", tmp_path / "reg.json"
+        rec.unlink(missing_ok=True)
+        assert main(["import", "ntu", *files, "--out", str(rec), *shift]) == 0
+        assert main(["register", str(rec), "--json", str(report)]) == 0
+        return json.loads(report.read_text())["sensors"]
+
+    out_of_sync = offsets()
+    assert out_of_sync["kinect-1"]["out_of_sync"] is True, out_of_sync["kinect-1"]
+    assert out_of_sync["kinect-1"]["time_offset_s"] == pytest.approx(-1.0, abs=0.07)
+    assert out_of_sync["kinect-2"]["out_of_sync"] is False
+    assert "OUT OF SYNC" in capsys.readouterr().out
+    realigned = offsets("--shift", "kinect-1=+1.0")
+    for s in ("kinect-1", "kinect-2"):
+        assert realigned[s]["out_of_sync"] is False, realigned[s]
+    # a shift of a camera the take does not have, or not SENSOR=SECONDS: refused, named
+    for bad in ("kinect-7=1", "kinect-1", "kinect-1=soon"):
+        assert main(["import", "ntu", *files, "--out", str(tmp_path / "x"), "--shift", bad]) == 2
+        assert bad.split("=")[0] in capsys.readouterr().err

@@ -124,12 +124,30 @@ def ntu_sensor_info(sensor_id: str, **extra) -> SensorInfo:
     )
 
 
-def import_take(key: TakeKey, cameras: dict[int, Path], out: str | os.PathLike) -> TakeReport:
+def import_take(
+    key: TakeKey,
+    cameras: dict[int, Path],
+    out: str | os.PathLike,
+    shifts_s: dict[str, float] | None = None,
+) -> TakeReport:
     """Write one take's files (``{camera: file}``) as the recording ``out`` (gzip when it ends
-    in ``.gz``), its frames in capture-time order (see the module doc)."""
+    in ``.gz``), its frames in capture-time order (see the module doc). shifts_s: {sensor id:
+    seconds} moves that camera's frames later (negative: earlier), to align a file that
+    started late or early (``fusionkit register`` measures it); the take's time base then
+    starts at its earliest frame. ValueError for a shift of a camera not in the take."""
     out = Path(out)
+    shifts = {s: int(round(v * 1e9)) for s, v in (shifts_s or {}).items()}
+    ids = {camera_sensor_id(c) for c in cameras}
+    unknown = sorted(set(shifts) - ids)
+    if unknown:
+        raise ValueError(
+            f"--shift: {', '.join(unknown)} not in take {take_name(key)} ({', '.join(sorted(ids))})"
+        )
+    base = -min(0, *shifts.values()) if shifts else 0  # every time stays >= 0
     streams = {
-        camera_sensor_id(c): read_ntu_skeleton(p, camera_sensor_id(c))
+        camera_sensor_id(c): read_ntu_skeleton(
+            p, camera_sensor_id(c), start_ns=base + shifts.get(camera_sensor_id(c), 0)
+        )
         for c, p in sorted(cameras.items())
     }
     sensors = [
@@ -140,6 +158,7 @@ def import_take(key: TakeKey, cameras: dict[int, Path], out: str | os.PathLike) 
         "take": take_name(key),
         "files": {camera_sensor_id(c): p.name for c, p in sorted(cameras.items())},
         "time_base": "frame i of every camera at i / 30 s (the files carry no timestamps)",
+        **({"shifts_s": dict(shifts_s)} if shifts_s else {}),
     }
     # the cameras' frames merged by capture time (ties: camera order)
     merged = heapq.merge(
