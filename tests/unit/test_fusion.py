@@ -689,3 +689,29 @@ def test_the_spine_slack_of_all_observations_at_once_is_each_ones_median():
         np.testing.assert_allclose(spine_errors_m(subset), expected, rtol=0, atol=1e-15)
     assert spine_errors_m([]).shape == (0,)
     assert any(definition(o) == 0.0 for o in observations)  # the all-unrated case was drawn
+
+
+def test_facing_is_the_normal_of_the_shoulder_and_hip_line_as_the_cross_product_gives_it():
+    """filters.facing: lr x up, horizontal, unit (zero when undefined), NaN handled as the cross
+    product handles it; ``nan_as_zero`` as facing(np.nan_to_num(X))."""
+    from fusionkit.fusion.filters import facing
+
+    def by_cross(X):
+        lr = (X[..., J.ShoulderLeft, :] - X[..., J.ShoulderRight, :]) + (
+            X[..., J.HipLeft, :] - X[..., J.HipRight, :]
+        )
+        f = np.cross(lr, [0.0, 1.0, 0.0])
+        f[..., 1] = 0.0
+        n = np.linalg.norm(f, axis=-1, keepdims=True)
+        return np.where(n > 1e-9, f / np.maximum(n, 1e-9), 0.0)
+
+    rng = np.random.default_rng(8)
+    X = rng.normal(size=(6, 4, JOINT_COUNT, 3))
+    X[rng.random(X.shape) < 0.1] = np.nan
+    X[0, 0, J.HipLeft, 1] = np.inf
+    with np.errstate(invalid="ignore"):
+        np.testing.assert_array_equal(facing(X), by_cross(X))
+        np.testing.assert_array_equal(facing(X, nan_as_zero=True), by_cross(np.nan_to_num(X)))
+    for heading in (0.0, 1.0, -2.5):  # a person facing (sin h, 0, cos h): that direction
+        f = facing(standing((0.5, 2.0), heading))
+        np.testing.assert_allclose(f, [np.sin(heading), 0.0, np.cos(heading)], atol=0.02)

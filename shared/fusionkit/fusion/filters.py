@@ -29,7 +29,6 @@ __all__ = [
     "limit_velocity",
 ]
 
-_UP = np.array([0.0, 1.0, 0.0])
 #: Joints that change place when left and right labels are swapped (all but the spine and head).
 LATERAL = np.flatnonzero(np.arange(JOINT_COUNT) != MIRROR)
 #: The joints that take the lateral joints' places when left and right are swapped.
@@ -297,13 +296,22 @@ def limit_velocity(
     return np.where(np.isfinite(out), out, X)
 
 
-def facing(X: np.ndarray) -> np.ndarray:
+_FACING = np.array([J.ShoulderLeft, J.ShoulderRight, J.HipLeft, J.HipRight])
+
+
+def facing(X: np.ndarray, nan_as_zero: bool = False) -> np.ndarray:
     """Horizontal unit facing direction (..., 3) of skeletons X (..., 25, 3), world y up: the
-    normal of the left-to-right line of shoulders and hips (zero if undefined)."""
-    lr = (X[..., J.ShoulderLeft, :] - X[..., J.ShoulderRight, :]) + (
-        X[..., J.HipLeft, :] - X[..., J.HipRight, :]
-    )
-    f = np.cross(lr, _UP)
-    f[..., 1] = 0.0
+    normal of the left-to-right line of shoulders and hips (zero if undefined). nan_as_zero:
+    as ``facing(np.nan_to_num(X))``, converting only the four joints it reads."""
+    Y = X[..., _FACING, :]
+    if nan_as_zero:
+        Y = np.nan_to_num(Y)
+    lr = (Y[..., 0, :] - Y[..., 1, :]) + (Y[..., 2, :] - Y[..., 3, :])
+    # f = lr x up with up = (0, 1, 0): (lr_y 0 - lr_z, 0, lr_x - lr_y 0), written out (np.cross
+    # was a tenth of the mirror checks); the lr_y terms, times 0, keep a NaN as the cross did
+    zero_y = 0.0 * lr[..., 1]
+    f = np.zeros_like(lr)
+    f[..., 0] = zero_y - lr[..., 2]
+    f[..., 2] = lr[..., 0] - zero_y
     n = np.linalg.norm(f, axis=-1, keepdims=True)
     return np.where(n > 1e-9, f / np.maximum(n, 1e-9), 0.0)

@@ -45,7 +45,7 @@ def mirrored(P, E, real, ref, has_ref, prior, margin: float = 0.6) -> np.ndarray
     swap = real & np.where(has_ref[None], was ^ flip, was)
     new = ~has_ref & (real.sum(0) >= 2)
     if new.any():
-        F = facing(np.nan_to_num(P))  # (S, U, 3)
+        F = facing(P, nan_as_zero=True)  # (S, U, 3)
         w = np.where(
             real, 1.0 / np.maximum(np.where(real[..., None], E, 1.0).mean(-1), 0.5) ** 2, 0.0
         )
@@ -65,7 +65,7 @@ def impossible_mirrors(P, real, sensor_pos, swap, limit_deg: float = 70.0) -> np
     views mirrored to fit; its opposite labelling breaks nothing, since a plain skeleton may
     face anywhere. Skeletons with no clear facing count for neither."""
     centre = np.nan_to_num(P[:, :, _TORSO].mean(2))
-    cos, clear = _facing_cos(facing(np.nan_to_num(P)), centre, sensor_pos)
+    cos, clear = _facing_cos(facing(P, nan_as_zero=True), centre, sensor_pos)
     away = real & clear & (cos < np.cos(np.radians(limit_deg)))
     return np.stack([(away & swap).sum(0), (away & ~swap).sum(0)])
 
@@ -77,7 +77,7 @@ def back_facing(P, real, ref, has_ref, sensor_pos, limit_deg: float) -> np.ndarr
         mean = np.nanmean(np.where(real[..., None, None], P, np.nan), axis=0)
     X = np.where(has_ref[:, None, None], ref, mean)  # (U, 25, 3)
     centre = np.nan_to_num(X[:, _TORSO].mean(1))
-    cos, clear = _facing_cos(facing(np.nan_to_num(X)), centre, sensor_pos)
+    cos, clear = _facing_cos(facing(X, nan_as_zero=True), centre, sensor_pos)
     return real & clear & (cos < np.cos(np.radians(limit_deg)))
 
 
