@@ -214,6 +214,8 @@ class FuserService:
         self.delay = AdaptiveDelay(s.delay_s, s.delay_max_s)
         ctx.stats.gauge("delay_ms", lambda: round(self.delay.current_ns / 1e6, 1))
         ctx.stats.gauge("users_merged", lambda: self.fuser.users_merged)
+        # skeletons seen by one sensor only with too few joints tracked to start a user
+        ctx.stats.gauge("new_users_refused", lambda: sum(self.fuser.new_users_refused.values()))
         ctx.stats.gauge("fuse_ms_max", lambda: self.fuse_ms_max)
         # how late the inputs were when read (the core's InputTiming): a pipeline slower than
         # the delay shows as extrapolated reads, which cost accuracy before any tick is missed

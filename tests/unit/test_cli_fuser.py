@@ -194,6 +194,8 @@ def test_every_core_setting_is_a_file_key_an_environment_variable_and_a_flag(tmp
     def other(v):  # a valid value other than the default
         if isinstance(v, str):
             return next(x for x in next(e for e in enums if v in e) if x != v)
+        if isinstance(v, int):  # an integer setting takes integers
+            return v // 2 if v else 1
         return v * 0.5 if v else 0.01
 
     d = FuserSettings()

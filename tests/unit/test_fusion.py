@@ -252,6 +252,38 @@ def test_users_seen_by_different_numbers_of_sensors_are_fused_apart():
     assert len(ids) == 1
 
 
+def test_a_ghost_body_one_sensor_sees_with_half_its_joints_inferred_starts_no_user():
+    """The SDK's ghost (a body far off with half its joints inferred, seen by one camera in
+    every frame) is not made a second user (counted per sensor); the rule's setting at 0, or
+    a second sensor seeing it, makes it one."""
+    cams = _cams(4)
+    near, ghost = _skeleton(0.0, 0.0), _skeleton(1.2, 1.2)
+
+    def users_per_frame(settings: FuserSettings, ghost_seen_by: int) -> tuple[set, Fuser]:
+        fuser = Fuser(settings)
+        for i, c in enumerate(cams):
+            fuser.set_registration(f"k{i}", c)
+        counts = set()
+        for k in range(30):
+            for i, c in enumerate(cams):
+                both = i < ghost_seen_by
+                ids, P, states, Q, E = _frame(
+                    c, [near, ghost] if both else [near], [1, 2][: 1 + both]
+                )
+                if both:
+                    states[1, 12:] = 1  # the ghost: 12 joints tracked, 13 inferred
+                fuser.add_frame(f"k{i}", k * FRAME_NS, ids, P, states, Q, E)
+            counts.add(len(fuser.fuse(k * FRAME_NS).users))
+        return counts, fuser
+
+    counts, fuser = users_per_frame(_plain(), ghost_seen_by=1)
+    assert counts == {1} and fuser.new_users_refused == {"k0": 30}
+    assert users_per_frame(_plain(new_user_min_tracked=0), ghost_seen_by=1)[0] == {2}
+    assert users_per_frame(_plain(), ghost_seen_by=2)[0] == {2}  # two sensors agree: a user
+    with pytest.raises(ValueError, match="new_user_min_tracked"):
+        FuserSettings(new_user_min_tracked=26)
+
+
 def _one_person_stepper(cams, fuser: Fuser):
     """Register ``cams`` as k0, k1, ...; returns step(t, tid): one person seen by every
     sensor at ``t`` (SDK ids tid, tid + 1, ...), then fused."""

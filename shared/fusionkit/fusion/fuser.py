@@ -32,7 +32,15 @@ from fusionkit.fusion.sync import SensorBuffer, check_frame
 from fusionkit.fusion.users import Observation, Track, assign, match_reference, merge_duplicates
 from fusionkit.geometry import RigidTransform, matrix_to_quat
 from fusionkit.registration.solve import correct_depth
-from fusionkit.skeleton import BONES, JOINT_COUNT, MIRROR, PARENTS, ROOT, TOPOLOGICAL_ORDER
+from fusionkit.skeleton import (
+    BONES,
+    JOINT_COUNT,
+    MIRROR,
+    PARENTS,
+    ROOT,
+    TOPOLOGICAL_ORDER,
+    TrackingState,
+)
 
 __all__ = ["FusedFrame", "FusedUser", "Fuser", "FuserSettings", "InputTiming", "quat_multiply"]
 
@@ -143,6 +151,8 @@ class Fuser:
         self._seq = 0
         self.input_timing = InputTiming()
         self.users_merged = 0  # users found to be another user seen twice, merged into it
+        #: sensor -> skeletons not made new users (one sensor only, too few joints tracked)
+        self.new_users_refused: dict[str, int] = {}
         #: each sensor's read-time offset from sensor_lag_s, estimated from the motion
         self.lags = LagEstimator()
 
@@ -265,6 +275,10 @@ class Fuser:
             seen, new_groups = self._single_user(observations)
         groups = [(track, obs, False) for track, obs in seen]
         for obs in new_groups:
+            if not self._may_start_user(obs):
+                s = obs[0].sensor_id
+                self.new_users_refused[s] = self.new_users_refused.get(s, 0) + 1
+                continue
             track = Track(
                 self._next_user, t_ns, np.full((JOINT_COUNT, 3), np.nan), np.zeros((JOINT_COUNT, 3))
             )
@@ -276,6 +290,14 @@ class Fuser:
         users.sort(key=lambda u: u.user_id)
         sensors = tuple(sorted({s for u in users for s in u.sensors}))
         return FusedFrame(t_ns, self._seq, tuple(users), sensors, registered)
+
+    def _may_start_user(self, obs: list[Observation]) -> bool:
+        """Whether skeletons that match no user start one: seen by two sensors or more, or
+        by one with at least ``new_user_min_tracked`` joints tracked (FuserSettings)."""
+        need = self.settings.new_user_min_tracked
+        if need == 0 or len({o.sensor_id for o in obs}) > 1:
+            return True
+        return any(int((o.states == TrackingState.Tracked).sum()) >= need for o in obs)
 
     def _prune(self, t_ns: int) -> None:
         keep_ns = int(self.settings.user_timeout_s * 1e9)

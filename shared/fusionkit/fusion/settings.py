@@ -125,7 +125,12 @@ class FuserSettings:
     than this times the median; outlier_min_distance_m: and then those farther from the
     weighted middle than the average distance, but never nearer than this. match_threshold_m:
     correspondence between sensors' users (paper: 10 cm). user_timeout_s: a user unseen this
-    long is forgotten (its id is kept through shorter occlusions). depth_bias_m: the depth
+    long is forgotten (its id is kept through shorter occlusions). new_user_min_tracked: a
+    skeleton that matches no user and is seen by one sensor only starts a user only with at
+    least this many tracked joints (ours: the SDK's "ghost" bodies, a reflection or a chair
+    far off with half its joints inferred, seen by one camera in every frame, would otherwise
+    be a second user for the whole take; a person entering sideways or half occluded starts
+    once tracked better or seen by a second sensor; 0 turns the rule off). depth_bias_m: the depth
     camera's bias toward itself (trunk, girdle, limbs), corrected before fusing.
     marker_match_threshold_m, marker_timeout_s: the marker fusion's (paper,
     "User and Marker Handling"; :mod:`fusionkit.markers.fusion`), which shares the approach,
@@ -158,6 +163,9 @@ class FuserSettings:
     )
     match_threshold_m: float = setting(0.10, "correspondence of users between sensors", "m")
     user_timeout_s: float = setting(1.0, "a user unseen this long is forgotten", "s")
+    new_user_min_tracked: int = setting(
+        13, "a new user seen by one sensor only needs this many tracked joints (0: any)", "joints"
+    )
     depth_bias_m: tuple[float, float, float] = setting(
         KINECT_V2_DEPTH_BIAS_M, "depth bias toward the camera: trunk, girdle, limbs", "m"
     )
@@ -182,6 +190,9 @@ class FuserSettings:
         _check_range("outlier_min_distance_m", self.outlier_min_distance_m, 0.0, 1.0)
         _check_range("match_threshold_m", self.match_threshold_m, 0.01, 2.0)
         _check_range("user_timeout_s", self.user_timeout_s, 0.0, 60.0)
+        n = self.new_user_min_tracked
+        if type(n) is not int or not 0 <= n <= 25:
+            raise ValueError(f"new_user_min_tracked: expected an integer 0..25, got {n!r}")
         if self.data_model not in DATA_MODELS:
             raise ValueError(
                 f"data_model: expected one of {', '.join(DATA_MODELS)}, got {self.data_model!r}"
