@@ -58,6 +58,11 @@ STATE_FILE_NAME = "registration.json"
 #: 4096 took tens of MB of payloads and put the registrations 33 s behind their frames in the
 #: 30-minute soak with 3 people (issue 17).
 FRAME_BUFFER = 512
+#: A sensor restored from the state file but unheard this long while others are heard is
+#: said (s): another rig's registration, a camera unplugged, a sensor renamed.
+UNHEARD_WARN_S = 30.0
+#: How often the restored sensors are checked (s).
+UNHEARD_CHECK_S = 5.0
 
 
 def default_state_file(env: Mapping[str, str] | None = None) -> Path:
@@ -223,6 +228,12 @@ class RegistrarService:
         self._newest_ns: int | None = None
         self._newest_at: float = 0.0  # the loop's time when the newest frame was taken
         self._save_failing = False
+        # state hygiene: the sensors restored from the file, and when each sensor was first
+        # heard (loop time), so that a file naming other sensors than the rig's is said
+        self.restored: set[str] = set()
+        self._first_heard: dict[str, float] = {}
+        self._unheard_said: set[str] = set()
+        ctx.stats.gauge("restored_unheard", lambda: len(self._unheard_said))
         self._publishing = asyncio.Lock()
         # what commands changed, published after their replies (publish_requested)
         self._unpublished: set[str] = set()
@@ -294,6 +305,7 @@ class RegistrarService:
             self._move_aside(f"registration file {self.state_file}: cannot restore it: {exc}")
             return []
         restored = list(self.registrar.sensors)
+        self.restored = set(restored)
         self.ctx.log.info(
             "restored the registration of %d sensor(s) from %s", len(restored), self.state_file
         )
@@ -538,8 +550,45 @@ class RegistrarService:
         if self._newest_ns is None or t_ns > self._newest_ns:
             self._newest_ns = t_ns
             self._newest_at = asyncio.get_running_loop().time()
+        if sensor not in self._first_heard:
+            self._first_heard[sensor] = asyncio.get_running_loop().time()
+            if self.restored and sensor not in self.restored:
+                self.ctx.log.info(
+                    "sensor %s is not in the registration restored from %s: registering it",
+                    sensor,
+                    self.state_file,
+                )
         if sensor not in self._pubs:
             await self.publish([sensor])
+
+    def unheard_restored(self, now: float) -> list[str]:
+        """Sensors restored from the file (not the main one) never heard, while another has
+        been heard for :data:`UNHEARD_WARN_S` (loop time ``now``)."""
+        if not self._first_heard or now - min(self._first_heard.values()) < UNHEARD_WARN_S:
+            return []
+        main = self.registrar.main_sensor
+        return sorted(s for s in self.restored - set(self._first_heard) if s != main)
+
+    async def watch_restored(self) -> None:
+        """Say, once per sensor, a restored sensor the rig does not seem to have."""
+        loop = asyncio.get_running_loop()
+        while True:
+            await asyncio.sleep(UNHEARD_CHECK_S)
+            for s in self.unheard_restored(loop.time()):
+                if s in self._unheard_said:
+                    continue
+                self._unheard_said.add(s)
+                heard = ", ".join(sorted(self._first_heard))
+                self.ctx.log.warning(
+                    "sensor %s, restored from %s, has not been heard in %.0f s while %s have: "
+                    "another rig's registration, or the camera is off? `fusionkit registration "
+                    "reset %s` forgets its registration",
+                    s,
+                    self.state_file,
+                    UNHEARD_WARN_S,
+                    heard,
+                    s,
+                )
 
     async def consume(self, sub) -> None:
         methods = parse_methods(self.cfg.methods)
@@ -577,6 +626,7 @@ async def main(ctx: ServiceContext, cfg: RegistrarConfig) -> None:
     ctx.on_close(svc.save)  # once more on the way out
     ctx.spawn(svc.solve_periodically(), "solve")
     ctx.spawn(svc.publish_requested(), "publish")
+    ctx.spawn(svc.watch_restored(), "restored-watch")
     methods = parse_methods(cfg.methods)
     ctx.spawn(
         consume_markers(ctx, svc.registrar, marker_sub, methods, cfg.method, svc.heard), "markers"

@@ -596,6 +596,54 @@ def test_another_rigs_state_file_is_moved_aside_not_preferred(tmp_path, caplog):
     assert any("'cam-a'" in m and "'kinect-0'" in m and str(aside) in m for m in said)
 
 
+def test_a_restored_sensor_the_rig_does_not_have_is_said_and_a_new_one_too(
+    feed, tmp_path, caplog, monkeypatch
+):
+    """State hygiene: a file naming kinect-0 and a kinect-7 the rig never sends is restored,
+    and once the others have been heard for UNHEARD_WARN_S the registrar says kinect-7 is
+    unheard (once), naming the file and the command; kinect-1, heard but not in the file, is
+    said to be new to it."""
+    from fusionkit_services.registrar import service as registrar_service
+
+    monkeypatch.setattr(registrar_service, "UNHEARD_WARN_S", 1.0)
+    monkeypatch.setattr(registrar_service, "UNHEARD_CHECK_S", 0.2)
+    cfg = _cfg(tmp_path, solve_interval_s=600)
+    path = tmp_path / "state" / "registration.json"
+    path.parent.mkdir()
+    path.write_bytes(orjson.dumps(_saved("kinect-0", ("kinect-0", "kinect-7"))))
+    only_0_and_1 = [f for f in feed.first(2.0) if f[0] in ("kinect-0", "kinect-1")]
+
+    async def run():
+        _seed_ep, test, peer = _seed()
+        session = await open_session(test)
+        try:
+            async with _registrar(peer, cfg):
+                await _ready(session)
+                await _fed(session, only_0_and_1)
+                await async_wait_until(
+                    lambda: any("kinect-7" in r.getMessage() for r in caplog.records
+                                if r.levelno >= logging.WARNING),
+                    60.0, 0.1, what="the unheard restored sensor said",
+                )  # fmt: skip
+                await asyncio.sleep(0.5)  # a few more checks: said once
+                return await _counters(session)
+        finally:
+            await close_session(session)
+
+    with caplog.at_level(logging.INFO, logger=SERVICE):
+        counters = asyncio.run(run())
+    said = [r.getMessage() for r in caplog.records if r.name == SERVICE]
+    unheard = [m for m in said if "kinect-7" in m and "not been heard" in m]
+    assert (
+        len(unheard) == 1
+        and str(path) in unheard[0]
+        and "registration reset kinect-7" in unheard[0]
+    )
+    assert any("kinect-1 is not in the registration restored" in m for m in said)
+    assert not any(m.startswith("sensor kinect-0, restored") for m in said)  # heard: no word
+    assert counters.get("restored_unheard") == 1
+
+
 # -- the command line -------------------------------------------------------------------------
 
 
