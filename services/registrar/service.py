@@ -243,7 +243,7 @@ class RegistrarService:
         self.trim_heap = heap_trimmer()
         ctx.stats.gauge("solve_ms_max", lambda: self.solve_ms_max)
         # how the user modes matched the unregistered pairs' frames (registration.state)
-        for name in ("pose_matched", "ignored_multi_user"):
+        for name in ("pose_matched", "ignored_multi_user", "ghosts_skipped"):
             ctx.stats.gauge(f"frames_{name}", partial(self._pair_frames, name))
 
     def _pair_frames(self, name: str) -> int:

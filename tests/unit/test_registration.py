@@ -427,6 +427,32 @@ def test_single_user_mode_ignores_frames_with_two_people(poses):
     assert all(r.transform is None for s, r in reg.registrations().items() if s != "k0")
 
 
+def test_single_user_mode_takes_the_performer_beside_a_ghost_and_registers(poses):
+    """A ghost (a body far off with half its joints inferred) that k1 sees in every frame beside
+    the performer no longer costs k1 its registration in single-user mode: the skeleton
+    tracked clearly best is used (counted in ghosts_skipped); two people tracked alike are
+    still ignored (the test above)."""
+    reg = Registrar(_fast(user_mode="single"))
+    rng = np.random.default_rng(9)
+    ghost = poses[0] + np.array([2.5, 0.0, 2.5])  # standing still, far off
+    half = TRACKED.copy()
+    half[12:] = 1  # 12 joints tracked, 13 inferred
+    for k in range(0, len(poses), 4):
+        for i, (sid, cam) in enumerate(CAMS.items()):
+            t = int((k + i) * 1e9 / 120)
+            body = poses[min(k + i, len(poses) - 1)]
+            bodies = [body, ghost] if sid == "k1" else [body]
+            pos = np.array([cam.inverse().apply(b) + rng.normal(0, 0.004, (25, 3)) for b in bodies])
+            states = np.stack([TRACKED, half][: len(bodies)])
+            n = len(bodies)
+            reg.add_frame(sid, t, np.arange(1, n + 1), pos, states, np.full((n, 25), 3.0))
+        reg.solve_if_due(t)
+    stats = reg.pair_stats("k0", "k1")
+    assert stats.ghosts_skipped > 100 and stats.ignored_multi_user == 0
+    rot, trans = _err(reg, "k1")
+    assert rot < 0.5 and trans < 0.02
+
+
 def test_auto_mode_matches_one_user_singly_and_a_crowd_by_pose(poses):
     # the default: the one-user rule while each sensor sees one skeleton, pose matching when
     # either sees several, so two people register without a flag

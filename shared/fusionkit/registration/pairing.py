@@ -3,7 +3,8 @@
 Sensors capture out of phase, so a frame of one sensor is compared with the other sensor's
 skeletons linearly interpolated to that frame's capture time (mesh ns) between the frames
 before and after it, matched by tracking id. Who is who across the pair is decided by
-:func:`match_single` (the default while unregistered: exactly one skeleton per sensor),
+:func:`match_single` (single-user mode: one skeleton per sensor, or of several the one
+clearly tracked best, :func:`performer`),
 :func:`match_pose` (bone lengths and the relative-skeleton translation; multi-user) or
 :func:`match_position` (once the pair is registered: by root position).
 """
@@ -24,6 +25,7 @@ __all__ = [
     "match_single",
     "match_pose",
     "match_position",
+    "performer",
 ]
 
 _CHILD = np.flatnonzero(PARENTS >= 0)
@@ -66,12 +68,35 @@ def interpolate(before: Observation, after: Observation, t_ns: int) -> Observati
     )
 
 
+#: A skeleton is the performer among several a sensor sees when it has at least this many
+#: joints tracked ...
+PERFORMER_MIN_TRACKED = 20
+#: ... and this many more than every other: the SDK's "ghost" bodies (a reflection or a chair
+#: far off, about half their joints inferred) beside a person it tracks whole.
+PERFORMER_MARGIN = 6
+
+
+def performer(obs: Observation) -> int | None:
+    """The one skeleton of ``obs``, or among several the one clearly tracked best (see
+    :data:`PERFORMER_MIN_TRACKED`, :data:`PERFORMER_MARGIN`); None when none stands out."""
+    if len(obs) == 1:
+        return 0
+    if len(obs) == 0:
+        return None
+    tracked = (np.asarray(obs.states) >= 2).sum(axis=1)  # TrackingState.Tracked
+    order = np.argsort(tracked)[::-1]
+    best, second = int(tracked[order[0]]), int(tracked[order[1]])
+    if best >= PERFORMER_MIN_TRACKED and best - second >= PERFORMER_MARGIN:
+        return int(order[0])
+    return None
+
+
 def match_single(src: Observation, dst: Observation) -> list[tuple[int, int]]:
-    """Single-user mode: the one skeleton of each, or no match (the frame is ignored) if
-    either sees several."""
-    if len(src) == 1 and len(dst) == 1:
-        return [(0, 0)]
-    return []
+    """Single-user mode: the one skeleton of each (of a sensor that sees several, the one
+    tracked clearly best: :func:`performer`), or no match (the frame is ignored) when a
+    sensor sees several of which none stands out."""
+    i, j = performer(src), performer(dst)
+    return [] if i is None or j is None else [(i, j)]
 
 
 def _bone_lengths(positions: np.ndarray) -> np.ndarray:

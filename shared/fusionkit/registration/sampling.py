@@ -166,6 +166,8 @@ def compare_skeletons(
         matches = match_single(src, dst)
         if not matches:
             pair.stats.ignored_multi_user += 1
+        elif len(src) > 1 or len(dst) > 1:
+            pair.stats.ghosts_skipped += 1  # a ghost beside the performer, left out
     for i, j in matches:
         pair.stats.compared += 1
         res, trust = filtered(i, j), 1.0

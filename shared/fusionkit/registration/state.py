@@ -225,6 +225,7 @@ class PairStats:
     compared: int = 0  # user matches put through the relative-skeleton filter
     accepted: int = 0  # ... that passed and fed the cloud
     ignored_multi_user: int = 0  # frames ignored: single-user mode and several skeletons
+    ghosts_skipped: int = 0  # frames of several skeletons, the clearly best tracked one used
     pose_matched: int = 0  # frames of several skeletons matched by pose (auto mode)
     mirrored: int = 0  # matches left out: one skeleton mirrored relative to the other
     solves: int = 0
