@@ -303,13 +303,22 @@ class Supervisor:
         return child
 
     async def _keep_spare(self, proc: ServiceProcess) -> None:
-        """Start ``proc``'s spare once its child has run :data:`SPARE_AFTER_S`."""
-        with contextlib.suppress(TimeoutError):
-            async with asyncio.timeout(SPARE_AFTER_S):
-                await self._stopping.wait()
-                return
-        spare = self._spares.get(proc.name)
-        if spare is None or spare.process.returncode is not None:
+        """Start ``proc``'s spare once its child has run :data:`SPARE_AFTER_S`, and again
+        whenever the spare itself died (after twice as long each time, up to
+        :data:`BACKOFF_MAX_S`: a spare that cannot start does not churn)."""
+        wait_s = SPARE_AFTER_S
+        while True:
+            with contextlib.suppress(TimeoutError):
+                async with asyncio.timeout(wait_s):
+                    await self._stopping.wait()
+                    return
+            spare = self._spares.get(proc.name)
+            if spare is not None and spare.process.returncode is None:
+                continue  # waiting, as it should
+            if spare is not None:  # it died while waiting
+                code = spare.process.returncode
+                self._print(f"{proc.name} (spare)", f"[exited with code {code}; starting another]")
+                wait_s = min(wait_s * 2, BACKOFF_MAX_S)
             # shielded: cancelled mid-spawn (its child died), the spare is still recorded,
             # never left unwatched
             self._spawning[proc.name] = asyncio.ensure_future(self._start_spare(proc))

@@ -131,6 +131,28 @@ def test_a_killed_service_is_replaced_at_once_by_a_spare_that_imported_before(to
         assert _gone(pid), f"pid {pid} outlived the stop:\n{text}"
 
 
+def test_a_spare_that_dies_while_it_waits_is_replaced(toy, monkeypatch):
+    env, _log = toy
+    monkeypatch.setattr(supervisor, "SPARE_AFTER_S", 0.5)
+    out = io.StringIO()
+    sup = Supervisor([ServiceProcess("toy", "toysvc", SESSION, spare=True)], out=out, env=env)
+
+    def spares() -> list[int]:
+        return [int(p) for p in re.findall(r"\[pid (\d+), waiting\]", out.getvalue())]
+
+    async def scenario() -> None:
+        task = asyncio.ensure_future(sup.run())
+        await _until(lambda: spares(), "a spare", out, task)
+        os.kill(spares()[0], signal.SIGKILL)
+        await _until(lambda: len(spares()) == 2, "another spare", out, task)
+        sup.stop()
+        assert await asyncio.wait_for(task, HANG_S) == 0, out.getvalue()
+
+    asyncio.run(scenario())
+    assert "(spare) | [exited with code -9; starting another]" in out.getvalue()
+    assert "restarting" not in out.getvalue()  # the service itself ran on
+
+
 def test_a_service_failing_at_start_backs_off_and_gets_no_spare(toy, monkeypatch):
     env, log = toy
     out = io.StringIO()
