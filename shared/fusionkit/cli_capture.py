@@ -157,14 +157,10 @@ def export_recording(
     from fusionkit.export.capture_json import capture_header, frame_line
     from fusionkit.export.take import UserTimelines
     from fusionkit.fusion.fuser import FuserSettings
-    from fusionkit.mesh.messages import fused_messages
-    from fusionkit.offline_runs import recording_arrivals
-    from fusionkit.pipeline.offline import fuse_frames
-    from fusionkit.pipeline.schedule import delay_ns
+    from fusionkit.offline_runs import fused_frame_messages
 
     settings = FuserSettings() if rate_hz is None else FuserSettings(rate_hz=rate_hz)
     model = load_error_model_file(Path(model_path)) if model_path else load_default_model()
-    arrivals, close = recording_arrivals(recording)  # time from its first frame
     timelines = UserTimelines(None if users is None else frozenset(users))
     bvh_dir.mkdir(parents=True, exist_ok=True)
     json_tmp = None
@@ -175,9 +171,8 @@ def export_recording(
         out.write(capture_header(recording.stem, 0.0, settings.rate_hz))
     first_t = last_t = None
     try:
-        for frame in fuse_frames(arrivals, model, settings):
-            # published one delay after the fused time, as the fuser does
-            msg = fused_messages(frame, settings, frame.t_ns + delay_ns(settings.delay_s))[0]
+        # time from the recording's first frame; each published one delay after its fused time
+        for msg in fused_frame_messages(recording, model, settings):
             timelines.add(msg)
             first_t = msg.t_ns if first_t is None else first_t
             last_t = msg.t_ns
@@ -193,8 +188,6 @@ def export_recording(
             out.close()
             Path(json_tmp).unlink(missing_ok=True)
         raise
-    finally:
-        close()
     written = {}
     for uid in timelines.user_ids:
         path = bvh_dir / f"user-{uid}.bvh"

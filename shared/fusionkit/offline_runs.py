@@ -28,7 +28,7 @@ import os
 from collections.abc import Callable, Iterator
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Any
+from typing import TYPE_CHECKING, Any
 
 from fusionkit.frames import BodyFrame
 from fusionkit.geometry import matrix_to_quat
@@ -36,10 +36,14 @@ from fusionkit.registration.registrar import Registrar, RegistrarSettings
 from fusionkit.registration.state import SensorRegistration
 from fusionkit.registration.stream_sync import MotionOffset
 
+if TYPE_CHECKING:
+    from fusionkit.mesh.messages import FusedFrameMsg
+
 __all__ = [
     "FuseResult",
     "RegisterResult",
     "fuse_recording",
+    "fused_frame_messages",
     "recording_arrivals",
     "register_recording",
     "registration_report",
@@ -264,9 +268,7 @@ def fuse_recording(
     from fusionkit.errormodel.rating import load_default_model
     from fusionkit.export.capture_json import capture_header, frame_line
     from fusionkit.fusion.fuser import FuserSettings
-    from fusionkit.mesh.messages import fused_messages
-    from fusionkit.pipeline.offline import OfflinePipeline, fuse_frames
-    from fusionkit.pipeline.schedule import delay_ns
+    from fusionkit.pipeline.offline import OfflinePipeline
 
     settings = settings or FuserSettings()
     model = model if model is not None else load_default_model()
@@ -276,21 +278,18 @@ def fuse_recording(
         pipeline.place()
     out = Path(out)
     result = FuseResult(out)
-    tick = _progress_every(progress)
-    arrivals, close = recording_arrivals(Path(path))
     tmp = out.with_name(f".{out.name}.tmp")
     try:
         with open(tmp, "wb") as raw:
             gz = out.name.endswith(".gz")
             sink = gzip.GzipFile(fileobj=raw, mode="wb", mtime=0) if gz else raw
             sink.write(capture_header(Path(path).name, 0.0, settings.rate_hz))
-            for frame in fuse_frames(_ticking(arrivals, tick), model, settings, pipeline=pipeline):
-                msg = fused_messages(frame, settings, frame.t_ns + delay_ns(settings.delay_s))[0]
+            for msg in fused_frame_messages(path, model, settings, pipeline, progress):
                 sink.write(frame_line(msg))
                 result.frames += 1
-                result.registered_frames += frame.registered
-                result.frames_with_users += bool(frame.users)
-                result.users.update(u.user_id for u in frame.users)
+                result.registered_frames += msg.registered
+                result.frames_with_users += bool(msg.users)
+                result.users.update(u.user_id for u in msg.users)
             if sink is not raw:
                 sink.close()
             raw.flush()
@@ -299,8 +298,6 @@ def fuse_recording(
     except BaseException:
         tmp.unlink(missing_ok=True)
         raise
-    finally:
-        close()
     return result
 
 
@@ -325,6 +322,30 @@ def _apply_registration(registrar: Registrar, snapshot: dict) -> None:
     if not placed:
         raise ValueError("the registration file places no sensor besides the main one")
     registrar.freeze(None, 0)
+
+
+def fused_frame_messages(
+    path: str | os.PathLike,
+    model,
+    settings,
+    pipeline=None,
+    progress: Callable[[float], None] | None = None,
+) -> Iterator[FusedFrameMsg]:
+    """The recording at ``path`` fused (:func:`fusionkit.pipeline.offline.fuse_frames`) as the
+    fuser service publishes each frame: ``FusedFrameMsg`` stamped one delay after its fused
+    time. pipeline: a prepared one (a registration applied), else a new one. The file is
+    closed when the iteration ends, however it ends."""
+    from fusionkit.mesh.messages import fused_messages
+    from fusionkit.pipeline.offline import fuse_frames
+    from fusionkit.pipeline.schedule import delay_ns
+
+    arrivals, close = recording_arrivals(Path(path))
+    try:
+        ticking = _ticking(arrivals, _progress_every(progress))
+        for frame in fuse_frames(ticking, model, settings, pipeline=pipeline):
+            yield fused_messages(frame, settings, frame.t_ns + delay_ns(settings.delay_s))[0]
+    finally:
+        close()
 
 
 def _ticking(arrivals, tick):
