@@ -640,8 +640,10 @@ def build_parser() -> argparse.ArgumentParser:
     ev.add_argument("--people", type=_positive(int), default=1)
     ev.add_argument("--motion", choices=(*MOTION_TYPES, "mocap"), default="natural")
     ev.add_argument("--seed", type=int, default=0)
-    # registration.state.USER_MODES, spelt out: importing it costs every command 0.6 s (scipy)
-    ev.add_argument("--user-mode", choices=("auto", "single", "pose"), default="auto")
+    # the names alone (registration.vocabulary): registration.state would import scipy
+    from fusionkit.registration.vocabulary import USER_MODES
+
+    ev.add_argument("--user-mode", choices=USER_MODES, default="auto")
     ev.add_argument(
         "--depth-bias",
         choices=("prior", "pooled", "per-pair", "off"),

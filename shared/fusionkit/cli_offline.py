@@ -112,7 +112,7 @@ def _cmd_register(args: argparse.Namespace) -> int:
         return 2
     result = register_recording(args.recording, settings=settings, progress=_progress("register"))
     main = result.registrar.main_sensor
-    offsets = stream_offsets(args.recording, main) if main is not None else {}
+    offsets = stream_offsets(result, main) if main is not None else {}
     report = registration_report(result, args.recording, offsets)
     print(
         f"{args.recording}: {result.frames} frames, {result.duration_s:.1f} s; main sensor "
@@ -185,6 +185,8 @@ def _cmd_fuse(args: argparse.Namespace) -> int:
 
 
 def add_offline_commands(sub: argparse._SubParsersAction) -> None:
+    from fusionkit.registration.vocabulary import USER_MODES  # names only: no scipy
+
     imp = sub.add_parser("import", help="turn a data set's files into recordings")
     kinds = imp.add_subparsers(dest="kind", required=True)
     ntu = kinds.add_parser(
@@ -221,7 +223,7 @@ def add_offline_commands(sub: argparse._SubParsersAction) -> None:
     reg.add_argument("--main-sensor", help="the sensor defining the world (default: first heard)")
     reg.add_argument(
         "--user-mode",
-        choices=("auto", "single", "pose"),
+        choices=USER_MODES,
         default="auto",
         help="how skeletons are matched between sensors (auto)",
     )

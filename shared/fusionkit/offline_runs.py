@@ -30,11 +30,13 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import TYPE_CHECKING, Any
 
+import numpy as np
+
 from fusionkit.frames import BodyFrame
 from fusionkit.geometry import matrix_to_quat
 from fusionkit.registration.registrar import Registrar, RegistrarSettings
 from fusionkit.registration.state import SensorRegistration
-from fusionkit.registration.stream_sync import MotionOffset
+from fusionkit.registration.stream_sync import MotionOffset, motion_offset, trunk_point
 
 if TYPE_CHECKING:
     from fusionkit.mesh.messages import FusedFrameMsg
@@ -90,12 +92,13 @@ def _progress_every(
 @dataclass
 class RegisterResult:
     """What :func:`register_recording` reached: the registrar core (its registrations, its
-    snapshot), how many frames it read and over how many seconds."""
+    snapshot), how many frames it read and over how many seconds, and each sensor's trunk
+    track on the way (``sensor -> ([t_ns], [trunk (3,) m])``, for :func:`stream_offsets`)."""
 
     registrar: Registrar
     frames: int = 0
     duration_s: float = 0.0
-    sensors_heard: list[str] = field(default_factory=list)
+    trunks: dict[str, tuple[list[int], list[np.ndarray]]] = field(default_factory=dict)
 
 
 def register_recording(
@@ -126,8 +129,9 @@ def register_recording(
             registrar.solve_if_due(frame.t_capture_ns)
             result.frames += 1
             t_last = frame.t_capture_ns if t_last is None else max(t_last, frame.t_capture_ns)
-            if frame.sensor_id not in result.sensors_heard:
-                result.sensors_heard.append(frame.sensor_id)
+            times, points = result.trunks.setdefault(frame.sensor_id, ([], []))
+            times.append(frame.t_capture_ns)
+            points.append(trunk_point(frame))
             tick(t_ns)
             result.duration_s = t_ns / 1e9
     finally:
@@ -169,22 +173,19 @@ def _reason(reg: SensorRegistration, settings: RegistrarSettings) -> str | None:
 OUT_OF_SYNC_S = 0.07
 
 
-def stream_offsets(path: str | os.PathLike, main_sensor: str) -> dict[str, MotionOffset | None]:
+def stream_offsets(result: RegisterResult, main_sensor: str) -> dict[str, MotionOffset | None]:
     """Every other sensor's stream against the main sensor's, by the lag that best aligns
-    their motion (:func:`fusionkit.registration.stream_sync.motion_offset`): None where
-    they cannot be compared (too short an overlap)."""
-    from fusionkit.formats.recording_reader import read_recording
-    from fusionkit.registration.stream_sync import motion_offset, trunk_track
-
-    by_sensor = read_recording(path, include_truth=False).frames_by_sensor()
-    if main_sensor not in by_sensor:
-        return {}
-    ref = trunk_track(by_sensor[main_sensor])
-    return {
-        s: motion_offset(ref, trunk_track(frames))
-        for s, frames in by_sensor.items()
-        if s != main_sensor
+    their motion (:func:`fusionkit.registration.stream_sync.motion_offset`), from the trunk
+    tracks gathered while registering (the recording is not read again): None where they
+    cannot be compared (too short an overlap)."""
+    tracks = {
+        s: (np.asarray(t, dtype=np.int64), np.asarray(X, dtype=np.float64).reshape(-1, 3))
+        for s, (t, X) in result.trunks.items()
     }
+    if main_sensor not in tracks:
+        return {}
+    ref = tracks[main_sensor]
+    return {s: motion_offset(ref, track) for s, track in tracks.items() if s != main_sensor}
 
 
 def _sync_entry(offset: MotionOffset | None) -> dict[str, Any]:

@@ -343,7 +343,6 @@ class Supervisor:
 
     async def _supervise(self, proc: ServiceProcess) -> None:
         backoff = BACKOFF_START_S
-        child: _Child | None = None
         while not self._stopping.is_set():
             t_start = time.monotonic()
             child = await self._promote_spare(proc) if proc.spare else None

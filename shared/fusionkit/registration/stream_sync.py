@@ -26,7 +26,7 @@ import numpy as np
 from fusionkit.frames import BodyFrame
 from fusionkit.skeleton import JointType as J
 
-__all__ = ["MotionOffset", "motion_offset", "trunk_track"]
+__all__ = ["MotionOffset", "motion_offset", "trunk_point", "trunk_track"]
 
 #: The joints whose mean is the trunk point tracked (stable, rarely occluded).
 _TRUNK = np.array([J.SpineBase, J.SpineMid, J.SpineShoulder])
@@ -53,19 +53,21 @@ class MotionOffset:
         return self.correlation >= MIN_CORRELATION
 
 
+def trunk_point(frame: BodyFrame) -> np.ndarray:
+    """(3,) m: the trunk of the body with the most tracked joints in ``frame`` (NaN where the
+    frame has none, or its trunk is not tracked)."""
+    best = max(frame.bodies, key=lambda b: int((np.asarray(b.states) > 0).sum()), default=None)
+    if best is None:
+        return np.full(3, np.nan)
+    P = np.asarray(best.positions, dtype=np.float64)[_TRUNK]
+    return P.mean(axis=0) if np.isfinite(P).all() else np.full(3, np.nan)
+
+
 def trunk_track(frames: Iterable[BodyFrame]) -> tuple[np.ndarray, np.ndarray]:
-    """(t_ns (N,), trunk positions (N, 3) m) of the body with the most tracked joints in
-    each frame (NaN where a frame has none, or its trunk is not tracked)."""
-    t, X = [], []
-    for f in frames:
-        t.append(f.t_capture_ns)
-        best = max(f.bodies, key=lambda b: int((np.asarray(b.states) > 0).sum()), default=None)
-        if best is None:
-            X.append(np.full(3, np.nan))
-            continue
-        P = np.asarray(best.positions, dtype=np.float64)[_TRUNK]
-        X.append(P.mean(axis=0) if np.isfinite(P).all() else np.full(3, np.nan))
-    return np.asarray(t, dtype=np.int64), np.asarray(X, dtype=np.float64).reshape(-1, 3)
+    """(t_ns (N,), trunk positions (N, 3) m) of one sensor's frames (:func:`trunk_point`)."""
+    frames = list(frames)
+    t = np.array([f.t_capture_ns for f in frames], dtype=np.int64)
+    return t, np.array([trunk_point(f) for f in frames], dtype=np.float64).reshape(-1, 3)
 
 
 def _speed_on_grid(t_ns: np.ndarray, X: np.ndarray, grid_ns: np.ndarray) -> np.ndarray:
