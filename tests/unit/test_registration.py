@@ -159,11 +159,11 @@ def _check_index(cloud: PairCloud) -> None:
     every pair lies in its row's cell."""
     rows = set(cloud._row_of.values())
     assert len(rows) == len(cloud._row_of) == cloud._rows_used
-    k = cloud.per_cell
+    k = cloud._stride  # a row's width in the slot table: per_cell, at most the capacity
     held = []
     for key, row in cloud._row_of.items():
         n = cloud._row_len[row]
-        assert 1 <= n <= k and cloud._row_key[row] == key
+        assert 1 <= n <= min(k, cloud.per_cell) and cloud._row_key[row] == key
         slots = list(cloud._row_slots[row * k : row * k + n])
         held += slots
         for slot in slots:

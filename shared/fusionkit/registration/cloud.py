@@ -64,7 +64,11 @@ class PairCloud:
     def _clear_index(self) -> None:
         self._n = 0
         self._next_reuse = 0
-        cap, k = self.capacity, self.per_cell
+        # a row's stride: a cell never holds more slots than the cloud has, so a per_cell
+        # above the capacity (no cap per cell) needs no larger table (at per_cell 10**6 the
+        # table alone took 20 GB)
+        cap = self.capacity
+        k = self._stride = min(self.per_cell, cap)
         # The index: one row per (joint, cell) holding pairs, in numpy tables, and a dict from
         # the cell's packed key to its row (issue 17: a dict of tuple keys to lists and a
         # second one of counts took 16 MB per full cloud; this takes about 9). A row is freed
@@ -113,7 +117,7 @@ class PairCloud:
         self._next_reuse = (slot + 1) % self.capacity
         row = self._slot_row[slot]
         if row >= 0:
-            k, n = self.per_cell, self._row_len[row]
+            k, n = self._stride, self._row_len[row]
             slots, base = self._row_slots, row * k
             i = next(j for j in range(base, base + n) if slots[j] == slot)
             slots[i] = slots[base + n - 1]  # the order within a cell is no part of the sample
@@ -130,7 +134,7 @@ class PairCloud:
         joints: (n,) joint ids; t_ns: the instant they were seen (mesh ns)."""
         keys = _cell_keys(np.asarray(joints), np.asarray(q), self.cell_m).tolist()
         draws = self._rng.random(len(p))
-        row_of, per_cell = self._row_of, self.per_cell
+        row_of, per_cell, stride = self._row_of, self.per_cell, self._stride
         row_seen, row_len, row_slots = self._row_seen, self._row_len, self._row_slots
         written: dict[int, int] = {}  # slot -> the pair (row of p, q) it takes
         for i, key in enumerate(keys):
@@ -145,13 +149,13 @@ class PairCloud:
                 k = int(draws[i] * seen)
                 if k >= per_cell:
                     continue
-                slot = row_slots[row * per_cell + k]
+                slot = row_slots[row * stride + k]
             else:
                 slot = self._allocate()
                 if row_of.get(key) != row:  # the slot reused was this very cell's last pair
                     row = self._new_row(key, seen)
                 n = row_len[row]
-                row_slots[row * per_cell + n] = slot
+                row_slots[row * stride + n] = slot
                 row_len[row] = n + 1
                 self._slot_row[slot] = row
             written[slot] = i  # a slot written twice in one call keeps the later pair
